@@ -1,0 +1,26 @@
+# The two commands of the README, plus helpers.
+SHELL := /bin/bash
+PY := .venv/bin/python
+EXTRAS := dev,torch,real,ray
+
+.PHONY: demo test test-all fmt setup
+
+setup:
+	bash scripts/setup.sh $(EXTRAS)
+
+## Main job end to end on the embedded defaults (no API key, no GPU, no download).
+demo: setup
+	$(PY) -m labelkit.demo --out out/demo
+
+## Lint, format check, then the test suite (slow tests excluded; `make test-all` runs them).
+test: setup
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
+	.venv/bin/pytest -m "not slow"
+
+test-all: setup
+	.venv/bin/pytest
+
+fmt:
+	.venv/bin/ruff format .
+	.venv/bin/ruff check --fix .

@@ -1,0 +1,115 @@
+"""One owned PyBullet client, and the quaternion boundary.
+
+``BulletClient`` binds every pybullet call to its own ``physicsClientId`` so no
+call ever reaches pybullet's global default client (several scenes may live in
+one process). Records use xyzw quaternions, which is also pybullet's order, so
+``to_pb_quat`` / ``from_pb_quat`` are identities kept as the single named place
+where the convention is crossed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import importlib.util
+import pkgutil
+from collections.abc import Callable
+from typing import Any
+
+import pybullet
+
+RENDERER_EGL = "egl"
+RENDERER_TINY = "tiny"
+
+
+class BulletClient:
+    """A pybullet connection owned by one object; ``client.loadURDF(...)`` etc.
+
+    Use as a context manager or call ``close()``; ``renderer`` is ``"egl"`` when the
+    EGL plugin loaded (it must load before any body exists), else ``"tiny"``.
+    """
+
+    def __init__(self, renderer: str = "auto") -> None:
+        if renderer not in ("auto", RENDERER_EGL, RENDERER_TINY):
+            raise ValueError(f"renderer must be 'auto', 'egl' or 'tiny', got {renderer!r}")
+        self._id = pybullet.connect(pybullet.DIRECT)
+        self._plugin = -1
+        self.renderer = RENDERER_TINY
+        if renderer in ("auto", RENDERER_EGL):
+            self._plugin = _load_egl(self._id)
+            if self._plugin >= 0:
+                self.renderer = RENDERER_EGL
+            elif renderer == RENDERER_EGL:
+                self.close()
+                raise RuntimeError(
+                    "the PyBullet EGL renderer did not load; install libegl1 libegl-mesa0 "
+                    "libgl1-mesa-dri, or use renderer='tiny'"
+                )
+
+    @property
+    def client_id(self) -> int:
+        return self._id
+
+    @property
+    def render_flag(self) -> int:
+        """The ``renderer=`` argument for ``getCameraImage``."""
+        if self.renderer == RENDERER_EGL:
+            return pybullet.ER_BULLET_HARDWARE_OPENGL
+        return pybullet.ER_TINY_RENDERER
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(pybullet, name)
+        if callable(attr):
+            return _bind(attr, self._id)
+        return attr
+
+    def close(self) -> None:
+        if self._id >= 0:
+            if self._plugin >= 0:
+                pybullet.unloadPlugin(self._plugin, physicsClientId=self._id)
+            pybullet.disconnect(physicsClientId=self._id)
+            self._id = -1
+
+    def __enter__(self) -> BulletClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
+        with contextlib.suppress(Exception):
+            self.close()
+
+
+def _bind(fn: Callable, client_id: int) -> Callable:
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("physicsClientId", client_id)
+        return fn(*args, **kwargs)
+
+    return call
+
+
+def _egl_plugin_path() -> str | None:
+    spec = importlib.util.find_spec("eglRenderer")
+    if spec is not None and spec.origin:
+        return spec.origin
+    loader = pkgutil.get_loader("eglRenderer")  # Python < 3.12 finds it this way
+    return None if loader is None else loader.get_filename()
+
+
+def _load_egl(client_id: int) -> int:
+    path = _egl_plugin_path()
+    if path is None:
+        return -1
+    return pybullet.loadPlugin(path, "_eglRendererPlugin", physicsClientId=client_id)
+
+
+def to_pb_quat(q_xyzw) -> list[float]:
+    """Record quaternion (xyzw) -> pybullet quaternion (also xyzw)."""
+    return [float(x) for x in q_xyzw]
+
+
+def from_pb_quat(q) -> tuple[float, float, float, float]:
+    """pybullet quaternion (xyzw) -> record quaternion (xyzw)."""
+    return tuple(float(x) for x in q)

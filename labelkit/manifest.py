@@ -1,0 +1,194 @@
+"""``manifest.json`` of a stage output: what was made, from what, and how far it got.
+
+    {
+      "stage": "generate", "labelkit_version": "0.1.0", "schema_version": "1.0",
+      "config": {...}, "config_hash": "…", "renderer": "egl",
+      "inputs": {"scenes": "../scenes"}, "num_shards": 4,
+      "shards": {"0": {"file": "data/shard-00000.parquet", "rows": 12, "bytes": …,
+                       "sha256": "…", "status": "done", "stats": {...}}}
+    }
+
+Several processes (a process pool, a Slurm array) commit shards into one manifest:
+every update takes an exclusive ``flock`` on ``manifest.lock``, re-reads the file,
+changes one entry and replaces the file atomically. A shard counts as committed when
+its entry says ``done`` and its file exists with the recorded size.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from collections.abc import Callable
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from labelkit import __version__
+from schemas.arrow import SCHEMA_VERSION
+from schemas.io import ShardInfo
+
+MANIFEST = "manifest.json"
+
+
+class ManifestMismatch(RuntimeError):
+    """The output folder holds a manifest of another config or stage."""
+
+
+def manifest_path(stage_dir: str | os.PathLike) -> Path:
+    return Path(stage_dir) / MANIFEST
+
+
+def read_manifest(stage_dir: str | os.PathLike) -> dict | None:
+    p = manifest_path(stage_dir)
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ManifestMismatch(f"{p}: not valid JSON ({e}); remove the folder to rebuild") from None
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+@contextmanager
+def _locked(stage_dir: Path):
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    with open(stage_dir / "manifest.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def update_manifest(stage_dir: str | os.PathLike, change: Callable[[dict], None]) -> dict:
+    """Apply ``change`` to the manifest under the lock and write it back atomically."""
+    d = Path(stage_dir)
+    with _locked(d):
+        data = read_manifest(d) or {}
+        change(data)
+        _write_json_atomic(manifest_path(d), data)
+    return data
+
+
+def init_manifest(
+    stage_dir: str | os.PathLike,
+    stage: str,
+    config: dict,
+    config_hash: str,
+    num_shards: int,
+    inputs: dict[str, str] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict:
+    """Create the manifest, or check that the existing one is of the same stage and config.
+
+    Raises ``ManifestMismatch`` (naming both hashes) when the folder was made by another
+    config: nothing is written then.
+    """
+
+    def change(data: dict) -> None:
+        if data:
+            if data.get("stage") != stage or data.get("config_hash") != config_hash:
+                raise ManifestMismatch(
+                    f"{manifest_path(stage_dir)}: this folder holds the '{data.get('stage')}' "
+                    f"output of config {data.get('config_hash')}, not '{stage}' of config "
+                    f"{config_hash}. Use another --out folder, or delete this one to rebuild."
+                )
+            if extra:
+                for key, value in extra.items():
+                    data.setdefault(key, value)
+            return
+        data.update(
+            stage=stage,
+            labelkit_version=__version__,
+            schema_version=SCHEMA_VERSION,
+            config=config,
+            config_hash=config_hash,
+            inputs=inputs or {},
+            num_shards=int(num_shards),
+            shards={},
+            **(extra or {}),
+        )
+
+    d = Path(stage_dir)
+    existing = read_manifest(d)
+    if existing is not None:
+        # Check before taking the lock so a mismatch never creates files.
+        change(dict(existing))
+    return update_manifest(d, change)
+
+
+def commit_shard(
+    stage_dir: str | os.PathLike, index: int, info: ShardInfo, stats: dict | None = None
+) -> None:
+    """Record a finished shard (its file is already in place)."""
+
+    def change(data: dict) -> None:
+        data.setdefault("shards", {})[str(index)] = {
+            "file": info.file,
+            "rows": info.rows,
+            "bytes": info.bytes,
+            "sha256": info.sha256,
+            "status": "done",
+            "stats": stats or {},
+        }
+
+    update_manifest(stage_dir, change)
+
+
+def record_failure(stage_dir: str | os.PathLike, index: int, error: str) -> None:
+    def change(data: dict) -> None:
+        data.setdefault("shards", {})[str(index)] = {"status": "failed", "error": error}
+
+    update_manifest(stage_dir, change)
+
+
+def shard_done(stage_dir: str | os.PathLike, index: int, manifest: dict | None = None) -> bool:
+    data = manifest if manifest is not None else read_manifest(stage_dir)
+    if not data:
+        return False
+    entry = data.get("shards", {}).get(str(index))
+    if not entry or entry.get("status") != "done":
+        return False
+    path = Path(stage_dir) / entry["file"]
+    return path.is_file() and path.stat().st_size == entry["bytes"]
+
+
+def done_shards(stage_dir: str | os.PathLike) -> set[int]:
+    data = read_manifest(stage_dir)
+    if not data:
+        return set()
+    return {int(k) for k in data.get("shards", {}) if shard_done(stage_dir, int(k), data)}
+
+
+def format_manifest(data: dict, stage_dir: str | os.PathLike = "") -> str:
+    """A readable summary of a manifest for ``labelkit info``."""
+    shards = data.get("shards", {})
+    done = [s for s in shards.values() if s.get("status") == "done"]
+    failed = {k: s for k, s in shards.items() if s.get("status") == "failed"}
+    rows = sum(s["rows"] for s in done)
+    size = sum(s["bytes"] for s in done)
+    lines = [
+        f"{stage_dir}",
+        f"  stage            {data.get('stage')}",
+        f"  labelkit         {data.get('labelkit_version')}  (schema {data.get('schema_version')})",
+        f"  config hash      {data.get('config_hash')}",
+    ]
+    if data.get("renderer"):
+        lines.append(f"  renderer         {data['renderer']}")
+    for name, path in (data.get("inputs") or {}).items():
+        lines.append(f"  input {name:<10} {path}")
+    lines += [
+        f"  shards           {len(done)} done / {data.get('num_shards')} ({len(failed)} failed)",
+        f"  rows             {rows}",
+        f"  bytes            {size / 1e6:.1f} MB"
+        + (f"  ({size / rows / 1e3:.0f} kB per row)" if rows else ""),
+    ]
+    for k, s in sorted(failed.items(), key=lambda kv: int(kv[0])):
+        lines.append(f"  failed shard {k}: {s.get('error', '')[:200]}")
+    return "\n".join(lines)

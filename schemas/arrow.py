@@ -1,0 +1,144 @@
+"""Arrow schemas of every stage's shards, and the schema version.
+
+``SCHEMA_VERSION`` travels in the key-value metadata of every Parquet file we write
+(key ``labelkit.schema_version``); readers refuse other major versions with a message
+that says what to do (``schemas.io.check_schema``).
+
+Tables:
+
+- ``SAMPLE_SCHEMA``: one row per RGB-D image. Written by ``generate`` (labels, order
+  empty) and, self-contained, by ``aggregate`` (the benchmark export).
+- ``ANNOTATION_SCHEMA``: narrow, keyed by ``sample_id``: objects with their boxes,
+  priors and attributes (written by ``annotate``; images are not copied).
+- ``LABEL_SCHEMA``: one row per label (sample, labeller, sample index).
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION_KEY = b"labelkit.schema_version"
+TABLE_KIND_KEY = b"labelkit.table"
+
+
+def _vec(n: int) -> pa.DataType:
+    return pa.list_(pa.float64(), n)
+
+
+FIT_QUALITY_STRUCT = pa.struct(
+    [
+        ("inlier_ratio", pa.float64()),
+        ("residual", pa.float64()),
+        ("visible_fraction", pa.float64()),
+        ("num_points", pa.int32()),
+        ("reason", pa.string()),
+    ]
+)
+
+ATTRIBUTES_STRUCT = pa.struct(
+    [
+        ("is_isolated", pa.bool_()),
+        ("is_local_highest", pa.bool_()),
+        ("size", pa.string()),
+        ("box_area", pa.string()),
+        ("rotation_degree", pa.float64()),
+        ("rotation_class", pa.string()),
+        ("relative_position_to_robot", pa.float64()),
+        ("min_footprint_distance", pa.float64()),
+        ("z_max", pa.float64()),
+    ]
+)
+
+OBJECT_STRUCT = pa.struct(
+    [
+        ("id", pa.int32()),
+        ("category", pa.string()),
+        ("center_world", _vec(3)),
+        ("quat_world", _vec(4)),
+        ("euler_world", _vec(3)),
+        ("extent", _vec(3)),
+        ("center_cam", _vec(3)),
+        ("bbox_2d", _vec(4)),
+        ("visible_px", pa.int32()),
+        ("visibility", pa.float64()),
+        ("fit_quality", FIT_QUALITY_STRUCT),
+        ("attributes", ATTRIBUTES_STRUCT),
+    ]
+)
+
+LABEL_FIELDS = [
+    ("labeler", pa.string()),
+    ("model", pa.string()),
+    ("prompt_version", pa.string()),
+    ("sample_index", pa.int32()),
+    ("ranking", pa.list_(pa.int32())),
+    ("valid", pa.bool_()),
+    ("error", pa.string()),
+    ("simulated", pa.bool_()),
+    ("raw_text", pa.string()),
+    ("latency_s", pa.float64()),
+    ("input_tokens", pa.int64()),
+    ("output_tokens", pa.int64()),
+    ("cost_usd", pa.float64()),
+]
+LABEL_STRUCT = pa.struct(LABEL_FIELDS)
+
+_KEY_FIELDS = [
+    ("sample_id", pa.string()),
+    ("scene_id", pa.string()),
+    ("step", pa.int32()),
+    ("source", pa.string()),
+    ("difficulty", pa.string()),
+]
+
+
+def _with_meta(fields: list, kind: str) -> pa.Schema:
+    return pa.schema(
+        fields,
+        metadata={SCHEMA_VERSION_KEY: SCHEMA_VERSION.encode(), TABLE_KIND_KEY: kind.encode()},
+    )
+
+
+SAMPLE_SCHEMA = _with_meta(
+    [
+        *_KEY_FIELDS,
+        ("split", pa.string()),
+        ("seed", pa.int64()),
+        ("width", pa.int32()),
+        ("height", pa.int32()),
+        ("rgb", pa.binary()),
+        ("depth", pa.binary()),
+        ("instances", pa.binary()),
+        ("depth_scale", pa.float64()),
+        ("intrinsics", _vec(9)),
+        ("cam_to_world", _vec(16)),
+        ("ee_pose", _vec(7)),
+        ("objects", pa.list_(OBJECT_STRUCT)),
+        ("labels", pa.list_(LABEL_STRUCT)),
+        ("order", pa.list_(pa.int32())),
+        ("order_scores", pa.list_(pa.float64())),
+        ("label_agreement", pa.float64()),
+        ("label_flagged", pa.bool_()),
+    ],
+    "sample",
+)
+
+ANNOTATION_SCHEMA = _with_meta(
+    [
+        *_KEY_FIELDS,
+        ("seed", pa.int64()),
+        ("ee_pose", _vec(7)),
+        ("objects", pa.list_(OBJECT_STRUCT)),
+        ("sph_order", pa.list_(pa.int32())),
+        ("depth_filled_fraction", pa.float64()),
+    ],
+    "annotation",
+)
+
+LABEL_SCHEMA = _with_meta([("sample_id", pa.string()), *LABEL_FIELDS], "label")
+
+IMAGE_COLUMNS = ("rgb", "depth", "instances")
+"""Binary PNG columns: no dictionary encoding or statistics for them."""
+
+SCHEMAS = {"sample": SAMPLE_SCHEMA, "annotation": ANNOTATION_SCHEMA, "label": LABEL_SCHEMA}

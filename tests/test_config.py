@@ -1,0 +1,76 @@
+"""The TOML -> dataclass loader: types, unknown keys, overrides, validation messages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from labelkit.config import ConfigError, config_hash, load_config, to_dict
+
+
+@dataclass
+class Inner:
+    width: int = 64
+    renderer: Literal["auto", "egl", "tiny"] = "auto"
+
+    def __post_init__(self):
+        if self.width <= 0:
+            raise ValueError(f"width must be > 0, got {self.width}")
+
+
+@dataclass
+class Outer:
+    seed: int = 0
+    scale: float = 1.0
+    scenes: dict[str, int] = field(default_factory=lambda: {"easy": 1})
+    inner: Inner = field(default_factory=Inner)
+    name: str | None = None
+
+
+def write(tmp_path, text):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return p
+
+
+def test_loads_nested_and_overrides(tmp_path):
+    p = write(tmp_path, "[stage]\nseed = 3\nscale = 2\n[stage.inner]\nwidth = 10\n")
+    cfg = load_config(Outer, p, "stage", ["inner.renderer=tiny", "scenes.hard=2"])
+    assert cfg.seed == 3 and cfg.scale == 2.0 and isinstance(cfg.scale, float)
+    assert cfg.inner == Inner(10, "tiny")
+    assert cfg.scenes == {"hard": 2}
+
+
+def test_unknown_key_named_with_file(tmp_path):
+    p = write(tmp_path, "[stage.inner]\nwidht = 10\n")
+    with pytest.raises(ConfigError, match=r"c.toml \[stage\]: unknown key 'inner.widht'"):
+        load_config(Outer, p, "stage")
+
+
+@pytest.mark.parametrize(
+    "text, pattern",
+    [
+        ("seed = 'x'", "seed must be an integer"),
+        ("[inner]\nrenderer = 'vulkan'", "inner.renderer = 'vulkan'; expected one of"),
+        ("[inner]\nwidth = -1", "inner.width must be > 0"),
+        ("seed = [", "not valid TOML"),
+    ],
+)
+def test_bad_values(tmp_path, text, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        load_config(Outer, write(tmp_path, text))
+
+
+def test_missing_file():
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(Outer, "/nonexistent/x.toml")
+
+
+def test_hash_is_stable_and_sensitive():
+    a, b = Outer(), Outer()
+    assert config_hash(a) == config_hash(b)
+    b.inner.width = 65
+    assert config_hash(a) != config_hash(b)
+    assert to_dict(a)["inner"] == {"width": 64, "renderer": "auto"}
