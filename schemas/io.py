@@ -134,11 +134,20 @@ class ShardWriter:
         if exc_type is None:
             os.replace(self.tmp_path, self.path)
             self.info = ShardInfo(
-                file=str(Path(DATA_DIR) / self.path.name),
+                file=_relative_to_stage(self.path),
                 rows=self._rows,
                 bytes=self.path.stat().st_size,
                 sha256=sha256_file(self.path),
             )
+
+
+def _relative_to_stage(path: Path) -> str:
+    """``.../<stage>/data/a/b.parquet`` -> ``data/a/b.parquet`` (the manifest's ``file``)."""
+    parts = path.parts
+    if DATA_DIR in parts:
+        k = len(parts) - 1 - parts[::-1].index(DATA_DIR)
+        return str(Path(*parts[k:]))
+    return path.name
 
 
 def _approx_bytes(row: dict) -> int:
