@@ -32,6 +32,7 @@ class BulletClient:
     def __init__(self, renderer: str = "auto") -> None:
         if renderer not in ("auto", RENDERER_EGL, RENDERER_TINY):
             raise ValueError(f"renderer must be 'auto', 'egl' or 'tiny', got {renderer!r}")
+        self._bound_names: list[str] = []
         self._id = pybullet.connect(pybullet.DIRECT)
         self._plugin = -1
         self.renderer = RENDERER_TINY
@@ -58,12 +59,22 @@ class BulletClient:
         return pybullet.ER_TINY_RENDERER
 
     def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
         attr = getattr(pybullet, name)
-        if callable(attr):
-            return _bind(attr, self._id)
-        return attr
+        if not callable(attr):
+            return attr
+        bound = _bind(attr, self._id)
+        # Cached on the instance: hot loops (settling calls getBaseVelocity per body per
+        # step) then skip re-binding; ``close`` drops the cache with the connection.
+        self.__dict__[name] = bound
+        self._bound_names.append(name)
+        return bound
 
     def close(self) -> None:
+        for name in self.__dict__.pop("_bound_names", []):
+            self.__dict__.pop(name, None)
+        self._bound_names = []
         if self._id >= 0:
             if self._plugin >= 0:
                 pybullet.unloadPlugin(self._plugin, physicsClientId=self._id)

@@ -13,6 +13,18 @@ import numpy as np
 TABLE_HALF_EXTENT = 0.5
 """The table is a 1.0 x 1.0 m static slab centred at the origin, top at z = 0."""
 
+TABLE_THICKNESS = 0.05
+"""Thickness of the table slab (metres); its top face is z = 0."""
+
+FLOOR_Z = -0.75
+"""A static floor below the table (z, metres): image borders beyond the table show floor,
+not empty background, and objects that fall off the table come to rest instead of
+falling forever."""
+
+FALLEN_Z = -0.05
+"""An object whose centre drops below this z (metres), or leaves the table's square, has
+fallen off the table and is removed from the scene."""
+
 DROP_HALF_EXTENT = 0.3
 """Objects are dropped over a 0.6 x 0.6 m square centred on the table."""
 

@@ -1,0 +1,127 @@
+"""``SimConfig``: everything that decides what a simulated scene looks like.
+
+Defaults follow the paper (1408 x 1024 top-down RGB-D; easy / moderate / hard = 24 / 36 /
+60 objects) and ``shared/docs/sim-notes.md`` (waves of 12, a 1e-3 m/s speed threshold held
+for 24 steps, a step cap). The camera geometry itself lives in ``generators.workspace``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from generators.sim.objects import OBJECT_SETS, find_ycb_meshes
+from generators.workspace import CAMERA_FOV_Y_DEG, IMAGE_HEIGHT, IMAGE_WIDTH
+from schemas.records import DIFFICULTIES
+
+DIFFICULTY_OBJECTS: dict[str, int] = {"easy": 24, "moderate": 36, "hard": 60}
+"""Objects per scene for each difficulty (the paper's Experimental Settings)."""
+
+RENDERERS = ("auto", "egl", "tiny")
+ROLLOUT_POLICY_NAMES = ("topmost", "random", "sph")
+"""Names of the policies in ``generators.sim.rollout.ROLLOUT_POLICIES`` (tested equal)."""
+
+MAX_IMAGE_SIDE = 8192
+"""Largest image side accepted (pybullet's renderers allocate W x H buffers)."""
+
+
+@dataclass
+class SimConfig:
+    """Simulated scene generation.
+
+    object_set: a name in ``generators.sim.objects.OBJECT_SETS``; mesh_dir: its folder
+    (the ``ycb`` set). width / height: image size (pixels); fov_y_deg: vertical field of
+    view (degrees). renderer: ``auto`` (EGL when it loads, else TinyRenderer), ``egl`` or
+    ``tiny``. difficulty_objects: objects per scene per difficulty.
+    Settling: waves of ``wave_size`` objects, ``wave_steps`` simulation steps between
+    waves, then settled when every linear speed stays below ``settle_speed`` (m/s) for
+    ``hold_steps`` consecutive steps, at most ``max_settle_steps`` steps per settle;
+    objects that fell off the table are replaced by up to ``refill_rounds`` new drops.
+    Rollouts: ``states_per_scene`` samples per scene (step 0 = the full scene, then one
+    object removed by ``rollout_policy`` before each further render). 16 states amortise
+    a scene's build over many samples (``benchmarks/bench_generate.py``); the paper's
+    images are likewise states of full clearance runs.
+    The 1200-step cap (5 s simulated) bounds the rare pile that keeps creeping above the
+    threshold (sim-notes: one such run in 30); capped settles count as timeouts.
+    """
+
+    object_set: str = "primitives"
+    mesh_dir: str = ""
+    width: int = IMAGE_WIDTH
+    height: int = IMAGE_HEIGHT
+    fov_y_deg: float = CAMERA_FOV_Y_DEG
+    renderer: str = "auto"
+    difficulty_objects: dict[str, int] = field(default_factory=lambda: dict(DIFFICULTY_OBJECTS))
+    wave_size: int = 12
+    wave_steps: int = 120
+    settle_speed: float = 1e-3
+    hold_steps: int = 24
+    max_settle_steps: int = 1200
+    refill_rounds: int = 2
+    solver_iterations: int = 50
+    states_per_scene: int = 16
+    rollout_policy: str = "topmost"
+
+    def __post_init__(self) -> None:
+        if self.object_set not in OBJECT_SETS:
+            known = ", ".join(sorted(OBJECT_SETS))
+            raise ValueError(f"object_set: unknown set {self.object_set!r}; known sets: {known}")
+        if self.object_set == "ycb":
+            _check_mesh_dir(self.mesh_dir)
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not 8 <= value <= MAX_IMAGE_SIDE:
+                raise ValueError(f"{name}: must be in 8..{MAX_IMAGE_SIDE} pixels, got {value}")
+        if not 1.0 <= self.fov_y_deg <= 170.0:
+            raise ValueError(f"fov_y_deg: must be in 1..170 degrees, got {self.fov_y_deg}")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer: must be one of {RENDERERS}, got {self.renderer!r}")
+        if self.rollout_policy not in ROLLOUT_POLICY_NAMES:
+            raise ValueError(
+                f"rollout_policy: must be one of {ROLLOUT_POLICY_NAMES}, got {self.rollout_policy!r}"
+            )
+        self._check_counts()
+
+    def _check_counts(self) -> None:
+        for name, value in self.difficulty_objects.items():
+            if name not in DIFFICULTIES:
+                raise ValueError(
+                    f"difficulty_objects.{name}: unknown difficulty; use {DIFFICULTIES}"
+                )
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(
+                    f"difficulty_objects.{name}: must be a positive integer, got {value!r}"
+                )
+        for name in ("wave_size", "wave_steps", "hold_steps", "max_settle_steps",
+                     "solver_iterations", "states_per_scene"):  # fmt: skip
+            value = getattr(self, name)
+            if value < 1:
+                raise ValueError(f"{name}: must be >= 1, got {value}")
+        if self.refill_rounds < 0:
+            raise ValueError(f"refill_rounds: must be >= 0, got {self.refill_rounds}")
+        if self.hold_steps > self.max_settle_steps:
+            raise ValueError(
+                f"hold_steps: {self.hold_steps} exceeds max_settle_steps {self.max_settle_steps}"
+            )
+        if not self.settle_speed > 0:
+            raise ValueError(f"settle_speed: must be > 0 m/s, got {self.settle_speed}")
+
+    def num_objects(self, difficulty: str) -> int:
+        """Objects dropped in a scene of ``difficulty``."""
+        if difficulty not in self.difficulty_objects:
+            raise ValueError(
+                f"difficulty: {difficulty!r} is not one of {sorted(self.difficulty_objects)}"
+            )
+        return self.difficulty_objects[difficulty]
+
+
+def _check_mesh_dir(mesh_dir: str) -> None:
+    """The ``ycb`` set's folder exists and holds every category's mesh (file checks only)."""
+    if not mesh_dir:
+        raise ValueError("mesh_dir: the 'ycb' object set needs a folder of YCB models")
+    if not Path(mesh_dir).is_dir():
+        raise ValueError(f"mesh_dir: folder {mesh_dir} does not exist")
+    try:
+        find_ycb_meshes(mesh_dir)
+    except FileNotFoundError as e:
+        raise ValueError(f"mesh_dir: {e}") from None

@@ -1,0 +1,410 @@
+"""Build and settle a cluttered tabletop scene in an owned pybullet client.
+
+``build_scene`` drops objects in waves onto the table (``generators.workspace``), settles
+them on a velocity threshold held for several steps with a step cap, removes the objects
+that fell off and numbers the rest 1..N in creation order (the instance-mask values).
+``SimScene`` is reused by the pick rollouts and the closed-loop evaluator: ``remove`` an
+object, ``settle`` again, read ``poses``.
+
+Determinism: fixed time step, ``deterministicOverlappingPairs=1``, a fixed body creation
+order and all randomness drawn from the ``rng`` passed in, so the same seed rebuilds a
+bit-identical scene (within one pybullet build and CPU).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
+from generators.sim.config import SimConfig
+from generators.sim.objects import ObjectSpec, load_object_set
+from generators.workspace import (
+    DROP_HALF_EXTENT,
+    FALLEN_Z,
+    FLOOR_Z,
+    TABLE_HALF_EXTENT,
+    TABLE_THICKNESS,
+)
+from schemas.records import ObjectArrays
+
+TIME_STEP = 1.0 / 240.0
+"""Physics time step (s): pybullet's default, fixed for determinism."""
+
+GRAVITY = 9.81
+"""m/s^2, along world -z."""
+
+SPAWN_GAP = 0.01
+"""Clearance (m) between the bounding spheres of objects spawned in one wave, and above
+the current pile top, so nothing starts interpenetrated."""
+
+TABLE_RGBA = (0.78, 0.72, 0.62, 1.0)
+FLOOR_RGBA = (0.25, 0.25, 0.27, 1.0)
+SPAWN_TRIES = 8
+"""Candidate drop columns drawn per object; it takes the one where it starts lowest."""
+
+FLOOR_HALF_EXTENT = 3.0
+"""Half side (m) of the floor slab; larger than anything the camera sees."""
+
+
+@dataclass
+class SimObject:
+    """One object in a scene.
+
+    body_id: the pybullet body. object_id: its instance-mask value (1..N; 0 until the
+    scene is numbered). spawn_index: 1-based creation order. box_from_body: (4, 4)
+    float64, T_body_box, the box frame in the body frame (identity here: bodies are built
+    in their box frame, so their base pose is the box pose).
+    """
+
+    body_id: int
+    object_id: int
+    spawn_index: int
+    spec: ObjectSpec
+    box_from_body: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def category(self) -> str:
+        return self.spec.category
+
+    @property
+    def extent(self) -> np.ndarray:
+        """(3,) float64, metres, full box edges along the box axes."""
+        return np.asarray(self.spec.extent, dtype=np.float64)
+
+    @property
+    def mass(self) -> float:
+        return self.spec.mass
+
+
+@dataclass
+class SimScene:
+    """A settled scene: the present ``objects`` (sorted by object_id) and what left it.
+
+    fallen: objects removed because they fell off the table (during the build their
+    object_id is 0). removed: objects taken out by ``remove`` (picks), in order.
+    settle_timeouts: settles that hit their step cap.
+    """
+
+    client: BulletClient
+    objects: list[SimObject]
+    settle_speed: float
+    hold_steps: int
+    fallen: list[SimObject] = field(default_factory=list)
+    removed: list[SimObject] = field(default_factory=list)
+    settle_timeouts: int = 0
+    static_ids: tuple[int, ...] = ()
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Box poses of the present objects: centres (N, 3) metres and quats (N, 4) xyzw, world."""
+        n = len(self.objects)
+        centres, quats = np.zeros((n, 3)), np.zeros((n, 4))
+        get_pose = self.client.getBasePositionAndOrientation
+        for i, obj in enumerate(self.objects):
+            pos, orn = get_pose(obj.body_id)
+            rot = Rotation.from_quat(from_pb_quat(orn))
+            box_rot = rot * Rotation.from_matrix(obj.box_from_body[:3, :3])
+            centres[i] = np.asarray(pos) + rot.apply(obj.box_from_body[:3, 3])
+            quats[i] = box_rot.as_quat()
+        return centres, quats
+
+    def object_arrays(self) -> ObjectArrays:
+        """The present objects as ``ObjectArrays`` (for ``priors``)."""
+        centres, quats = self.poses()
+        return ObjectArrays(
+            ids=np.array([o.object_id for o in self.objects], dtype=np.int32),
+            centers=centres,
+            quats=quats,
+            extents=np.array([o.extent for o in self.objects]).reshape(-1, 3),
+            categories=tuple(o.category for o in self.objects),
+        )
+
+    @property
+    def fallen_ids(self) -> list[int]:
+        """spawn_index (1-based creation order) of every fallen object, in falling order."""
+        return [o.spawn_index for o in self.fallen]
+
+    def find(self, object_id: int) -> SimObject:
+        for obj in self.objects:
+            if obj.object_id == object_id:
+                return obj
+        raise KeyError(f"object {object_id} is not in the scene")
+
+    def remove(self, object_id: int) -> SimObject:
+        """Take object ``object_id`` out of the scene (a pick); returns it."""
+        obj = self.find(object_id)
+        self._drop(obj)
+        self.removed.append(obj)
+        return obj
+
+    def settle(self, max_steps: int) -> int:
+        """Step until every linear speed stays below ``settle_speed`` for ``hold_steps``
+        consecutive steps, or ``max_steps`` steps (counted in ``settle_timeouts``);
+        returns the steps taken. Objects found falling off the table are removed.
+        """
+        steps, converged = self.step_until_calm(max_steps)
+        if not converged:
+            self.settle_timeouts += 1
+        return steps
+
+    def step_until_calm(self, max_steps: int) -> tuple[int, bool]:
+        """``settle`` without the timeout count: (steps taken, whether it came to rest)."""
+        step = self.client.stepSimulation
+        calm = 0
+        for i in range(1, max_steps + 1):
+            step()
+            calm = calm + 1 if self._all_slow() else 0
+            if calm >= self.hold_steps:
+                return i, True
+        return max_steps, False
+
+    def remove_fallen(self) -> list[SimObject]:
+        """Remove the objects whose centre left the table (see ``workspace.FALLEN_Z``)."""
+        get_pose = self.client.getBasePositionAndOrientation
+        gone = [o for o in self.objects if _is_fallen(get_pose(o.body_id)[0])]
+        for obj in gone:
+            self._fall(obj)
+        return gone
+
+    def _all_slow(self) -> bool:
+        """True when every object moves slower than ``settle_speed``; removes fallers."""
+        get_velocity = self.client.getBaseVelocity
+        get_pose = self.client.getBasePositionAndOrientation
+        limit_sq = self.settle_speed**2
+        slow = True
+        for obj in list(self.objects):
+            v = get_velocity(obj.body_id)[0]
+            if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] < limit_sq:
+                continue
+            if _is_fallen(get_pose(obj.body_id)[0]):
+                self._fall(obj)
+                continue
+            slow = False
+            break  # one moving object is enough to keep stepping
+        return slow
+
+    def _fall(self, obj: SimObject) -> None:
+        self._drop(obj)
+        self.fallen.append(obj)
+
+    def _drop(self, obj: SimObject) -> None:
+        self.client.removeBody(obj.body_id)
+        self.objects.remove(obj)
+
+
+def _is_fallen(position: Sequence[float]) -> bool:
+    x, y, z = position
+    return z < FALLEN_Z or abs(x) > TABLE_HALF_EXTENT or abs(y) > TABLE_HALF_EXTENT
+
+
+def build_scene(
+    client: BulletClient,
+    cfg: SimConfig,
+    num_objects: int,
+    rng: np.random.Generator,
+    specs: Sequence[ObjectSpec] | None = None,
+) -> SimScene:
+    """Drop ``num_objects`` objects in waves, settle, remove fallers, number 1..N.
+
+    Objects that fall off the table are recorded in ``fallen`` and replaced by a new
+    drop, at most ``cfg.refill_rounds`` times, so the scene holds ``num_objects`` objects
+    unless the refills also spill.
+
+    client: a fresh client holding no bodies. specs: the object set (loaded from
+    ``cfg.object_set`` when None; pass it in to load a mesh set once per process).
+    Categories, spawn poses and the creation order all come from ``rng``.
+    """
+    if num_objects < 0:
+        raise ValueError(f"num_objects: must be >= 0, got {num_objects}")
+    if client.getNumBodies() != 0:
+        raise ValueError("build_scene needs a client without bodies (one client per scene)")
+    specs = tuple(specs) if specs is not None else load_object_set(cfg.object_set, cfg.mesh_dir)
+    _configure_physics(client, cfg)
+    static_ids = _add_table_and_floor(client)
+    shapes = _ShapeLibrary(client, specs)
+    scene = SimScene(
+        client=client,
+        objects=[],
+        settle_speed=cfg.settle_speed,
+        hold_steps=cfg.hold_steps,
+        static_ids=static_ids,
+    )
+    spawned = 0
+    for _ in range(cfg.refill_rounds + 1):
+        missing = num_objects - len(scene.objects)
+        if missing <= 0:
+            break
+        spawned = _drop_waves(scene, shapes, specs, cfg, missing, spawned, rng)
+        scene.settle(cfg.max_settle_steps)
+        scene.remove_fallen()
+    for number, obj in enumerate(scene.objects, start=1):
+        obj.object_id = number
+    return scene
+
+
+def _drop_waves(
+    scene: SimScene,
+    shapes: _ShapeLibrary,
+    specs: Sequence[ObjectSpec],
+    cfg: SimConfig,
+    count: int,
+    spawned: int,
+    rng: np.random.Generator,
+) -> int:
+    """Drop ``count`` objects of random categories in waves of ``cfg.wave_size``, with
+    ``cfg.wave_steps`` steps after each but the last; returns the total spawned so far."""
+    for start in range(0, count, cfg.wave_size):
+        size = min(cfg.wave_size, count - start)
+        wave = [specs[k] for k in rng.integers(0, len(specs), size=size)]
+        _spawn_wave(scene, shapes, wave, spawned, rng)
+        spawned += size
+        if start + size < count:
+            scene.step_until_calm(cfg.wave_steps)
+    return spawned
+
+
+def _configure_physics(client: BulletClient, cfg: SimConfig) -> None:
+    client.setPhysicsEngineParameter(
+        fixedTimeStep=TIME_STEP,
+        numSolverIterations=cfg.solver_iterations,
+        deterministicOverlappingPairs=1,
+        numSubSteps=0,
+    )
+    client.setGravity(0.0, 0.0, -GRAVITY)
+
+
+def _add_table_and_floor(client: BulletClient) -> tuple[int, int]:
+    """Static table (top face at z = 0) and floor (top at ``FLOOR_Z``); their body ids."""
+    table = _static_box(
+        client,
+        (TABLE_HALF_EXTENT, TABLE_HALF_EXTENT, TABLE_THICKNESS / 2),
+        -TABLE_THICKNESS / 2,
+        TABLE_RGBA,
+    )
+    floor = _static_box(
+        client,
+        (FLOOR_HALF_EXTENT, FLOOR_HALF_EXTENT, TABLE_THICKNESS / 2),
+        FLOOR_Z - TABLE_THICKNESS / 2,
+        FLOOR_RGBA,
+    )
+    return table, floor
+
+
+def _static_box(client: BulletClient, half: tuple[float, float, float], z: float, rgba) -> int:
+    col = client.createCollisionShape(client.GEOM_BOX, halfExtents=half)
+    vis = client.createVisualShape(client.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
+    return client.createMultiBody(0.0, col, vis, basePosition=(0.0, 0.0, z))
+
+
+class _ShapeLibrary:
+    """Collision / visual shapes and textures of each spec, created once per client and
+    shared by every body of that category (EGL uploads a mesh texture once, not per body)."""
+
+    def __init__(self, client: BulletClient, specs: Sequence[ObjectSpec]) -> None:
+        self._client = client
+        # Textures reach pybullet as image files: written to a temporary folder that only
+        # lives while they load.
+        with tempfile.TemporaryDirectory(prefix="labelkit-tex-") as tmp:
+            self._shapes = {
+                id(s): self._create(s, Path(tmp) / f"{i}.png") for i, s in enumerate(specs)
+            }
+
+    def shapes(self, spec: ObjectSpec) -> tuple[int, int, int]:
+        """(collision shape, visual shape, texture id or -1) of ``spec``."""
+        return self._shapes[id(spec)]
+
+    def _create(self, spec: ObjectSpec, texture_path: Path) -> tuple[int, int, int]:
+        c = self._client
+        half = [0.5 * e for e in spec.extent]
+        if spec.collision.vertices is None:
+            col = c.createCollisionShape(c.GEOM_BOX, halfExtents=half)
+        else:
+            col = c.createCollisionShape(c.GEOM_MESH, vertices=spec.collision.vertices.tolist())
+        if spec.visual.mesh is None:
+            vis = c.createVisualShape(c.GEOM_BOX, halfExtents=half, rgbaColor=spec.visual.rgba)
+        else:
+            t = spec.visual.mesh_to_box
+            vis = c.createVisualShape(
+                c.GEOM_MESH,
+                fileName=str(spec.visual.mesh),
+                rgbaColor=spec.visual.rgba,
+                visualFramePosition=t[:3, 3].tolist(),
+                visualFrameOrientation=to_pb_quat(Rotation.from_matrix(t[:3, :3]).as_quat()),
+            )
+        texture = -1
+        if spec.visual.texture is not None:
+            cv2.imwrite(str(texture_path), cv2.cvtColor(spec.visual.texture, cv2.COLOR_RGB2BGR))
+            texture = c.loadTexture(str(texture_path))
+        return col, vis, texture
+
+
+def _spawn_wave(
+    scene: SimScene,
+    shapes: _ShapeLibrary,
+    wave: list[ObjectSpec],
+    first_index: int,
+    rng: np.random.Generator,
+) -> None:
+    """Create the bodies of one wave just above the pile, at non-overlapping random poses."""
+    radii = np.array([0.5 * np.linalg.norm(s.extent) for s in wave])
+    candidates = rng.uniform(-DROP_HALF_EXTENT, DROP_HALF_EXTENT, size=(len(wave), SPAWN_TRIES, 2))
+    quats = rng.standard_normal((len(wave), 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    centres = _place_spheres(candidates, radii, _pile_top(scene) + SPAWN_GAP)
+    c = scene.client
+    for k, spec in enumerate(wave):
+        col, vis, texture = shapes.shapes(spec)
+        body = c.createMultiBody(
+            spec.mass,
+            col,
+            vis,
+            basePosition=centres[k].tolist(),
+            baseOrientation=to_pb_quat(quats[k]),
+        )
+        c.changeDynamics(body, -1, localInertiaDiagonal=spec.inertia.tolist())
+        if texture >= 0:
+            c.changeVisualShape(body, -1, textureUniqueId=texture)
+        scene.objects.append(SimObject(body, 0, first_index + k + 1, spec))
+
+
+def _pile_top(scene: SimScene) -> float:
+    """Highest point (m, world z) of the present objects' AABBs; 0 (the table) if none."""
+    tops = [scene.client.getAABB(o.body_id)[1][2] for o in scene.objects]
+    return max(tops, default=0.0)
+
+
+def _place_spheres(candidates: np.ndarray, radii: np.ndarray, floor: float) -> np.ndarray:
+    """Centres (K, 3) of K bounding spheres placed one after the other.
+
+    candidates: (K, T, 2) metres, T candidate xy columns per sphere; radii: (K,) metres;
+    floor: lowest allowed sphere bottom (m, world z). Each sphere takes the candidate
+    column where it rests lowest without touching the spheres placed before it (gap
+    ``SPAWN_GAP``), so a wave fills the drop area before it stacks.
+    """
+    centres = np.zeros((len(radii), 3))
+    for k in range(len(radii)):
+        heights = [_lowest_z(centres[:k], radii[:k], xy, radii[k], floor) for xy in candidates[k]]
+        best = int(np.argmin(heights))
+        centres[k] = (*candidates[k, best], heights[best])
+    return centres
+
+
+def _lowest_z(
+    placed: np.ndarray, placed_r: np.ndarray, xy: np.ndarray, r: float, floor: float
+) -> float:
+    """Lowest centre z (m) at column ``xy`` for a sphere of radius ``r`` clear of ``placed``."""
+    reach = placed_r + r + SPAWN_GAP
+    d_xy = np.linalg.norm(placed[:, :2] - xy, axis=1)
+    dz = np.sqrt(np.maximum(reach**2 - d_xy**2, 0.0))
+    z = floor + r
+    while True:
+        clash = (d_xy < reach) & (np.abs(placed[:, 2] - z) < dz)
+        if not clash.any():
+            return z
+        z = float(np.max(placed[clash, 2] + dz[clash])) + 1e-9
