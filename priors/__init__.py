@@ -1,0 +1,29 @@
+"""Spatial priors, object attributes and the SPH order: pure numpy geometry.
+
+Imports numpy and ``schemas.records`` only (plus the constants of
+``generators.workspace``, which imports math and numpy): no simulator, network or
+deep-learning library. Entry points:
+
+- ``compute_priors(objects, ee_pose, cfg) -> ScenePriorResult``: independence and
+  local-optimality priors plus the prompt attributes, vectorised over the scene.
+- ``prompt_attributes(result)`` / ``object_attributes(result)``: per-object dicts with the
+  prompt template's fields / ``schemas.records.ObjectAttributes``.
+- ``sph_order(objects, ee_pose, cfg)``: the spatial-priors heuristic pick order (ids).
+"""
+
+from priors.config import DEFAULT_ISOLATION_THRESHOLD, ISOLATION_SAFETY_MARGIN, PriorsConfig
+from priors.scene import ScenePriorResult, compute_priors, object_attributes, prompt_attributes
+from priors.sph import sph_order, sph_order_from_priors, sph_sort_keys
+
+__all__ = [
+    "DEFAULT_ISOLATION_THRESHOLD",
+    "ISOLATION_SAFETY_MARGIN",
+    "PriorsConfig",
+    "ScenePriorResult",
+    "compute_priors",
+    "object_attributes",
+    "prompt_attributes",
+    "sph_order",
+    "sph_order_from_priors",
+    "sph_sort_keys",
+]
