@@ -1,0 +1,533 @@
+"""The batch engine: K labels per sample from every configured labeller, never paying twice.
+
+Outline of a run (``label_requests``):
+
+1. One ``_Endpoint`` per labeller: provider spec, base URL, key (read from the
+   environment by name), rate buckets, a shared pause gate, a stop reason.
+2. Offline labellers fill their rows at once (no network).
+3. Each HTTP labeller gets ``concurrency`` workers on one shared ``httpx.AsyncClient``;
+   a worker takes a label slot (request, sample index) and runs ``_label_slot``:
+   cache lookup -> send with retries -> cache the answer -> parse -> re-ask or keep.
+4. A stopping error (bad key, quota, a too-long Retry-After, ...) stops that
+   labeller: its in-flight requests finish, its other slots become failed rows that
+   say why, and a later run with the same cache resumes where this one stopped.
+
+Exceptions of httpx used here: ``TimeoutException`` (connect/read/write/pool) and the
+other ``TransportError`` subclasses (connection refused or dropped, protocol errors);
+both count as "no response" and are retried.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import time
+import urllib.request
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+from tqdm import tqdm
+
+from vlm_clients.answers import parse_answer
+from vlm_clients.cache import ResponseCache, cache_key
+from vlm_clients.config import LabelConfig, LabelerConfig
+from vlm_clients.labels import LabelRequest, LabelRow, LabelRunResult, PlanSummary, RunTotals
+from vlm_clients.offline import simulated_ranking
+from vlm_clients.prompt_text import SYSTEM_TEXT, prompt_version, reask_text
+from vlm_clients.providers import PROVIDERS, ProviderSpec
+from vlm_clients.ratelimit import Gate, TokenBucket
+from vlm_clients.retry import PAUSE_ALL_STATUS, STOP, classify, retry_delay
+from vlm_clients.transport import ShardedTransport
+from vlm_clients.wire import BLOCKED, ERROR, FINISH_LENGTH, Call, ErrorInfo, Reply
+
+REASK_SEED_STRIDE = 1000
+"""Seed offset of each re-ask, so re-asks of sample k never reuse another sample's seed."""
+CHARS_PER_TOKEN = 4
+"""Rough text-token estimate for plans and the tokens-per-minute bucket."""
+OUTPUT_TOKENS_PER_ID = 4
+OUTPUT_TOKENS_OVERHEAD = 16
+TOKENS_PER_MILLION = 1e6
+
+
+@dataclass
+class _Endpoint:
+    """Runtime state of one labeller."""
+
+    lab: LabelerConfig
+    spec: ProviderSpec | None
+    base_url: str
+    api_key: str
+    gate: Gate
+    rpm: TokenBucket | None
+    tpm: TokenBucket | None
+    stop_reason: str = ""
+    stopped: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def stop(self, reason: str) -> None:
+        if not self.stop_reason:
+            self.stop_reason = reason
+        self.stopped.set()
+
+    def redact(self, text: str) -> str:
+        return text.replace(self.api_key, "***") if self.api_key else text
+
+
+@dataclass
+class _PlanEndpoint:
+    lab: LabelerConfig
+    spec: ProviderSpec | None
+
+
+@dataclass
+class _Tally:
+    """Usage of one label slot across its attempts."""
+
+    input_tokens: int = 0
+    output_tokens: int = 0
+    cost_usd: float = 0.0
+    latency_s: float = 0.0
+    attempts: int = 0
+    fresh: int = 0
+
+    def add(self, reply: Reply, latency_s: float, lab: LabelerConfig, fresh: bool) -> None:
+        self.input_tokens += reply.input_tokens or 0
+        self.output_tokens += reply.output_tokens or 0
+        self.cost_usd += reply_cost(reply, lab)
+        self.latency_s += latency_s
+        self.fresh += int(fresh)
+
+
+@dataclass
+class _Failure:
+    reason: str
+    stop: bool
+
+
+def reply_cost(reply: Reply, lab: LabelerConfig) -> float:
+    """USD of one reply: the provider's reported cost, else tokens times the price table."""
+    if reply.reported_cost is not None:
+        return float(reply.reported_cost)
+    return (
+        (reply.input_tokens or 0) * lab.price_input_per_mtok
+        + (reply.output_tokens or 0) * lab.price_output_per_mtok
+    ) / TOKENS_PER_MILLION
+
+
+def _make_call(
+    req: LabelRequest,
+    ep: _Endpoint | _PlanEndpoint,
+    k: int,
+    reask: int,
+    note: str,
+    max_tokens: int,
+) -> Call:
+    """The content of attempt ``reask`` of sample ``k``: seed and text change per re-ask."""
+    lab = ep.lab
+    seeded = ep.spec is not None and ep.spec.supports_seed
+    seed = lab.seed + k + REASK_SEED_STRIDE * reask if seeded else None
+    return Call(
+        model=lab.model,
+        system=SYSTEM_TEXT,
+        text=req.prompt_text + (reask_text(note, req.ids) if reask else ""),
+        image_b64=req.image_b64 if req.image else "",
+        image_mime=req.image_mime,
+        temperature=lab.temperature,
+        top_p=lab.top_p,
+        seed=seed,
+        max_tokens=max_tokens,
+        structured_output=lab.structured_output,
+        image_detail=lab.image_detail,
+    )
+
+
+def _call_key(lab: LabelerConfig, call: Call, req: LabelRequest, k: int, reask: int) -> str:
+    """Cache key: provider, model, every parameter, the texts and the image's hash."""
+    return cache_key(
+        {
+            "provider": lab.provider,
+            "model": call.model,
+            "system": call.system,
+            "text": call.text,
+            "image_sha256": req.image_sha256 if req.image else "",
+            "image_mime": call.image_mime if req.image else "",
+            "image_detail": call.image_detail,
+            "temperature": call.temperature,
+            "top_p": call.top_p,
+            "seed": call.seed,
+            "max_tokens": call.max_tokens,
+            "structured_output": call.structured_output,
+            "sample_index": k,
+            "reask": reask,
+        }
+    )
+
+
+def _make_endpoint(lab: LabelerConfig) -> _Endpoint:
+    spec = None if lab.simulated else PROVIDERS.get(lab.provider)
+    if not lab.simulated and spec is None:
+        raise ValueError(f"provider: unknown {lab.provider!r}; known: {sorted(PROVIDERS)}")
+    ep = _Endpoint(
+        lab=lab,
+        spec=spec,
+        base_url=lab.base_url or (spec.default_base_url if spec else ""),
+        api_key=os.environ.get(lab.api_key_env, "") if lab.api_key_env else "",
+        gate=Gate(),
+        rpm=TokenBucket(lab.rpm) if lab.rpm > 0 else None,
+        tpm=TokenBucket(lab.tpm) if lab.tpm > 0 else None,
+    )
+    if spec is not None and lab.api_key_env and not ep.api_key:
+        ep.stop(f"environment variable {lab.api_key_env} is not set (labeller {lab.name})")
+    elif spec is not None and spec.needs_key and not lab.api_key_env:
+        ep.stop(f"provider {lab.provider} needs a key: set api_key_env (labeller {lab.name})")
+    return ep
+
+
+def estimate_input_tokens(req: LabelRequest, spec: ProviderSpec | None) -> int:
+    text = (len(req.prompt_text) + len(SYSTEM_TEXT)) // CHARS_PER_TOKEN
+    image = spec.image_tokens(*req.image_size) if spec and req.image else 0
+    return text + image
+
+
+def estimate_output_tokens(req: LabelRequest, lab: LabelerConfig) -> int:
+    return min(lab.max_tokens, OUTPUT_TOKENS_PER_ID * len(req.ids) + OUTPUT_TOKENS_OVERHEAD)
+
+
+class _Run:
+    """One run's shared state: config, cache, client, rows and totals."""
+
+    def __init__(
+        self, requests: list[LabelRequest], cfg: LabelConfig, cache: ResponseCache
+    ) -> None:
+        self.requests = requests
+        self.cfg = cfg
+        self.cache = cache
+        self.version = prompt_version(cfg.render)
+        self.rng = np.random.default_rng(cfg.retry.jitter_seed)
+        self.totals = RunTotals()
+        self.client: httpx.AsyncClient | None = None
+        self.lab_index = {lab.name: i for i, lab in enumerate(cfg.labelers)}
+        self.timeout = httpx.Timeout(
+            connect=cfg.retry.connect_timeout_s,
+            read=cfg.retry.read_timeout_s,
+            write=cfg.retry.write_timeout_s,
+            pool=cfg.retry.pool_timeout_s,
+        )
+
+    def row(self, ep: _Endpoint, req: LabelRequest, k: int, tally: _Tally, **kw) -> LabelRow:
+        base = {
+            "sample_id": req.sample_id,
+            "labeler": ep.lab.name,
+            "model": ep.lab.model or ep.lab.provider,
+            "prompt_version": self.version,
+            "sample_index": k,
+            "ranking": [],
+            "valid": False,
+            "error": "",
+            "raw_text": "",
+            "latency_s": tally.latency_s,
+            "input_tokens": tally.input_tokens,
+            "output_tokens": tally.output_tokens,
+            "cost_usd": tally.cost_usd,
+            "simulated": ep.lab.simulated,
+            "cached": tally.attempts > 0 and tally.fresh == 0,
+            "attempts": tally.attempts,
+        }
+        base.update(kw)
+        if "error" in kw:
+            base["error"] = ep.redact(kw["error"])
+        return LabelRow(**base)
+
+    def offline_row(self, ep: _Endpoint, req: LabelRequest, k: int) -> LabelRow:
+        lab = ep.lab
+        if req.reference_order is None:
+            return self.row(
+                ep, req, k, _Tally(), error="offline labeller needs reference_order", failed=True
+            )
+        ranking = simulated_ranking(
+            req.sample_id, lab.name, k, req.reference_order, lab.pl_temperature
+        )
+        parsed = parse_answer('{"ranking": "' + " -> ".join(map(str, ranking)) + '"}', req.ids)
+        model = lab.model or f"plackett-luce(T={lab.pl_temperature:g})"
+        return self.row(
+            ep,
+            req,
+            k,
+            _Tally(),
+            model=model,
+            ranking=parsed.ranking,
+            valid=parsed.valid,
+            error=parsed.error,
+            raw_text=" -> ".join(map(str, ranking)),
+        )
+
+    async def send(
+        self, ep: _Endpoint, call: Call, req: LabelRequest
+    ) -> tuple[Reply, float] | _Failure:
+        """One request with retries; an answer/block, or why it failed (and whether to stop)."""
+        assert ep.spec is not None and self.client is not None
+        http = ep.spec.build_request(call, ep.base_url, ep.api_key)
+        tokens = estimate_input_tokens(req, ep.spec) + call.max_tokens
+        policy = self.cfg.retry
+        last: ErrorInfo | None = None
+        for attempt in range(policy.max_attempts):
+            if ep.stop_reason:
+                return _Failure(f"not sent: labeller stopped: {ep.stop_reason}", stop=False)
+            await ep.gate.wait()
+            if ep.rpm is not None:
+                await ep.rpm.acquire(1)
+            if ep.tpm is not None:
+                await ep.tpm.acquire(tokens)
+            reply, latency = await self._post(ep, http)
+            if reply.outcome != ERROR:
+                return reply, latency
+            last = reply.error
+            decision = classify(last, policy)
+            if decision.action == STOP:
+                return _Failure(decision.reason, stop=True)
+            if attempt + 1 == policy.max_attempts:
+                break
+            delay = retry_delay(last, attempt, policy, self.rng)
+            if last.status in PAUSE_ALL_STATUS:
+                ep.gate.pause(delay)
+            await self._sleep(ep, delay)
+        summary = last.summary() if last else "no attempt"
+        return _Failure(f"gave up after {policy.max_attempts} attempts: {summary}", stop=False)
+
+    async def _post(self, ep: _Endpoint, http) -> tuple[Reply, float]:
+        t0 = time.perf_counter()
+        self.totals.sent += 1
+        try:
+            resp = await self.client.post(
+                http.url, headers=http.headers, content=http.body, timeout=self.timeout
+            )
+        except httpx.TimeoutException as exc:
+            return Reply(ERROR, error=ErrorInfo(0, f"timeout ({type(exc).__name__})")), 0.0
+        except httpx.TransportError as exc:
+            return Reply(
+                ERROR, error=ErrorInfo(0, f"connection error ({type(exc).__name__}: {exc})")
+            ), 0.0
+        reply = ep.spec.parse_reply(resp.status_code, resp.headers, resp.content)
+        return reply, time.perf_counter() - t0
+
+    @staticmethod
+    async def _sleep(ep: _Endpoint, seconds: float) -> None:
+        """Sleep, waking early when the labeller stops."""
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(ep.stopped.wait(), timeout=seconds)
+
+    async def label_slot(self, ep: _Endpoint, req: LabelRequest, k: int) -> LabelRow:
+        """All attempts of one label: cached or sent, parsed, re-asked per the policy."""
+        lab, tally = ep.lab, _Tally()
+        reask, note, max_tokens = 0, "", lab.max_tokens
+        while True:
+            call = _make_call(req, ep, k, reask, note, max_tokens)
+            key = _call_key(lab, call, req, k, reask)
+            hit = self.cache.get(key)
+            if hit is not None:
+                reply, latency, fresh = hit.reply, hit.latency_s, False
+                self.totals.cache_hits += 1
+            else:
+                if ep.stop_reason:
+                    return self.row(
+                        ep,
+                        req,
+                        k,
+                        tally,
+                        failed=True,
+                        error=f"not sent: labeller stopped: {ep.stop_reason}",
+                    )
+                sent = await self.send(ep, call, req)
+                if isinstance(sent, _Failure):
+                    if sent.stop:
+                        ep.stop(ep.redact(sent.reason))
+                    return self.row(ep, req, k, tally, failed=True, error=sent.reason)
+                reply, latency = sent
+                fresh = True
+                self.cache.put(key, lab.provider, lab.model, reply, latency)
+                self.totals.cost_usd_sent += reply_cost(reply, lab)
+            tally.attempts += 1
+            tally.add(reply, latency, lab, fresh)
+            if reply.outcome == BLOCKED:
+                return self.row(
+                    ep,
+                    req,
+                    k,
+                    tally,
+                    raw_text=reply.text,
+                    error=f"blocked ({reply.finish})",
+                    reasks=reask,
+                )
+            if reply.finish == FINISH_LENGTH:
+                error = f"truncated at max_tokens={max_tokens} (finish_reason length)"
+                if reask < self.cfg.max_reasks:
+                    reask, note, max_tokens = reask + 1, "the answer was cut off", max_tokens * 2
+                    continue
+                return self.row(ep, req, k, tally, raw_text=reply.text, error=error, reasks=reask)
+            parsed = parse_answer(reply.text, req.ids)
+            if parsed.valid or self.cfg.invalid_policy == "partial" or reask >= self.cfg.max_reasks:
+                return self.row(
+                    ep,
+                    req,
+                    k,
+                    tally,
+                    ranking=parsed.ranking,
+                    valid=parsed.valid,
+                    error=parsed.error,
+                    raw_text=reply.text,
+                    reasks=reask,
+                )
+            reask, note = reask + 1, parsed.error
+
+    async def worker(self, ep: _Endpoint, queue: deque, rows: dict, bar: tqdm) -> None:
+        while queue:
+            slot = queue.popleft()
+            req_i, k = slot
+            rows[(req_i, self.lab_index[ep.lab.name], k)] = await self.label_slot(
+                ep, self.requests[req_i], k
+            )
+            bar.update(1)
+
+    async def run(
+        self, transport: httpx.AsyncBaseTransport | None, progress: bool
+    ) -> LabelRunResult:
+        t0 = time.perf_counter()
+        endpoints = [_make_endpoint(lab) for lab in self.cfg.labelers]
+        rows: dict[tuple[int, int, int], LabelRow] = {}
+        http_eps = [ep for ep in endpoints if ep.spec is not None]
+        n_slots = sum(len(self.requests) * ep.lab.samples for ep in endpoints)
+        with tqdm(total=n_slots, disable=not progress, desc="label", unit="label") as bar:
+            for li, ep in enumerate(endpoints):
+                if ep.spec is None:
+                    for ri, req in enumerate(self.requests):
+                        for k in range(ep.lab.samples):
+                            rows[(ri, li, k)] = self.offline_row(ep, req, k)
+                    bar.update(len(self.requests) * ep.lab.samples)
+            if http_eps:
+                await self._run_http(http_eps, rows, bar, transport)
+        result_rows = [rows[key] for key in sorted(rows)]
+        self._finish_totals(result_rows, time.perf_counter() - t0)
+        stopped = {ep.lab.name: ep.stop_reason for ep in endpoints if ep.stop_reason}
+        return LabelRunResult(result_rows, self.totals, stopped)
+
+    async def _run_http(self, eps: list[_Endpoint], rows: dict, bar: tqdm, transport) -> None:
+        conns = sum(ep.lab.concurrency for ep in eps)
+        limits = httpx.Limits(max_connections=conns, max_keepalive_connections=conns)
+        if transport is None and not (self.cfg.trust_env and urllib.request.getproxies()):
+            transport = ShardedTransport(conns)  # env proxies need httpx's own transports
+        async with httpx.AsyncClient(
+            transport=transport, limits=limits, timeout=self.timeout, trust_env=self.cfg.trust_env
+        ) as client:
+            self.client = client
+            tasks = []
+            for ep in eps:
+                queue = deque(
+                    (ri, k) for ri in range(len(self.requests)) for k in range(ep.lab.samples)
+                )
+                n = min(ep.lab.concurrency, len(queue))
+                tasks += [asyncio.create_task(self.worker(ep, queue, rows, bar)) for _ in range(n)]
+            await asyncio.gather(*tasks)
+            self.client = None
+
+    def _finish_totals(self, rows: list[LabelRow], wall_s: float) -> None:
+        t = self.totals
+        t.labels = len(rows)
+        t.valid = sum(r.valid for r in rows)
+        t.failed = sum(r.failed for r in rows)
+        t.invalid = t.labels - t.valid - t.failed
+        t.input_tokens = sum(r.input_tokens for r in rows)
+        t.output_tokens = sum(r.output_tokens for r in rows)
+        t.cost_usd = sum(r.cost_usd for r in rows)
+        t.wall_s = wall_s
+
+
+async def alabel_requests(
+    requests: list[LabelRequest],
+    cfg: LabelConfig,
+    cache_path: str | Path | None,
+    transport: httpx.AsyncBaseTransport | None = None,
+    progress: bool = True,
+) -> LabelRunResult:
+    """Async form of ``label_requests`` (for callers that already run an event loop)."""
+    with ResponseCache(cache_path) as cache:
+        return await _Run(requests, cfg, cache).run(transport, progress)
+
+
+def label_requests(
+    requests: list[LabelRequest],
+    cfg: LabelConfig,
+    cache_path: str | Path | None,
+    transport: httpx.AsyncBaseTransport | None = None,
+    progress: bool = True,
+) -> LabelRunResult:
+    """Label every request with every labeller (K samples each); synchronous entry point.
+
+    cache_path: the SQLite response cache (created if missing; None = in memory).
+    transport: an httpx async transport to use instead of the default (tests, proxies).
+    Returns rows in (request, labeller, sample index) order, totals, and the reason
+    each stopped labeller stopped; rerun with the same cache to resume.
+    """
+    return asyncio.run(alabel_requests(requests, cfg, cache_path, transport, progress))
+
+
+def plan(
+    requests: list[LabelRequest], cfg: LabelConfig, cache_path: str | Path | None = None
+) -> PlanSummary:
+    """Count labels, estimate tokens and cost, and check the cache; sends nothing."""
+    per: dict[str, dict] = {}
+    cache = ResponseCache(cache_path) if cache_path is None or Path(cache_path).exists() else None
+    try:
+        for lab in cfg.labelers:
+            per[lab.name] = _plan_labeler(requests, lab, cache)
+    finally:
+        if cache is not None:
+            cache.close()
+    return PlanSummary(
+        labels=sum(p["labels"] for p in per.values()),
+        cached=sum(p["cached"] for p in per.values()),
+        to_send=sum(p["to_send"] for p in per.values()),
+        est_input_tokens=sum(p["input_tokens"] for p in per.values()),
+        est_output_tokens=sum(p["output_tokens"] for p in per.values()),
+        est_cost_usd=sum(p["cost_usd"] for p in per.values()),
+        per_labeler=per,
+    )
+
+
+def _plan_labeler(
+    requests: list[LabelRequest], lab: LabelerConfig, cache: ResponseCache | None
+) -> dict:
+    labels = len(requests) * lab.samples
+    if lab.simulated:
+        return {
+            "labels": labels,
+            "cached": 0,
+            "to_send": 0,
+            "input_tokens": 0,
+            "output_tokens": 0,
+            "cost_usd": 0.0,
+        }
+    spec = PROVIDERS.get(lab.provider)
+    if spec is None:
+        raise ValueError(f"provider: unknown {lab.provider!r}; known: {sorted(PROVIDERS)}")
+    cached = tin = tout = 0
+    for req in requests:
+        for k in range(lab.samples):
+            call = _make_call(req, _PlanEndpoint(lab, spec), k, 0, "", lab.max_tokens)
+            key = _call_key(lab, call, req, k, 0)
+            if cache is not None and cache.contains(key):
+                cached += 1
+                continue
+            tin += estimate_input_tokens(req, spec)
+            tout += estimate_output_tokens(req, lab)
+    cost = (tin * lab.price_input_per_mtok + tout * lab.price_output_per_mtok) / TOKENS_PER_MILLION
+    return {
+        "labels": labels,
+        "cached": cached,
+        "to_send": labels - cached,
+        "input_tokens": tin,
+        "output_tokens": tout,
+        "cost_usd": cost,
+    }

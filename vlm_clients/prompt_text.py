@@ -1,0 +1,142 @@
+"""The prompt text, in our own words, with the structure of the paper's prompt.
+
+Structure (OrderMind appendix, "Order Label Generation Pipeline"): the robot's role and
+start corner, the three ranked criteria, the per-object attribute template filled
+with each object's attributes, and the required output format
+``{"ranking": "<id> -> <id> -> ..."}``. ``prompt_version`` hashes the template and the
+image-rendering settings, so every label says which prompt produced it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+from vlm_clients import prompt_image
+from vlm_clients.config import RenderConfig
+
+TEMPLATE_REVISION = 1
+"""Bump when the wording below changes in a way the hash alone should not hide."""
+
+ATTRIBUTE_KEYS = (
+    "id",
+    "is_isolated",
+    "is_local_highest",
+    "size",
+    "box_area",
+    "rotation_degree",
+    "relative_position_to_robot",
+)
+"""Per-object attribute keys, in template order (produced by the priors stage)."""
+
+FLOAT_DECIMALS = 3
+
+SYSTEM_TEXT = (
+    "You plan pick orders for a suction-cup robot arm from a top-down image of a table. "
+    "You answer with a single JSON object and nothing else."
+)
+
+ROLE_TEXT = (
+    "The image shows a cluttered table seen from above, {width}x{height} pixels. Every "
+    "object is tinted, outlined and marked with its numeric id. You control a robot arm "
+    "with a suction cup that must clear the table quickly and reliably. The arm starts at "
+    "pixel [{width}, {height}], the bottom-right corner of the image, and goes back there "
+    "after each pick before taking the next object.\n"
+    "Decide the order in which to pick the objects, following 'pick_criteria'. Criterion 1 "
+    "matters most and each later criterion matters less; use judgement where they conflict, "
+    "but every object must be picked. Each object is described by 'object_template'; the "
+    "actual objects are listed in 'objects'. Reply in the form of 'output_format': "
+    "'ranking' lists every id exactly once, first pick first. Reason carefully over the "
+    "image and the attributes before answering."
+)
+
+CRITERIA = {
+    "criterion_1": "Prefer objects whose <is_isolated> is true and whose <size> is large.",
+    "criterion_2": (
+        "Then prefer objects whose <is_local_highest> is true and whose "
+        "<relative_position_to_robot> is small."
+    ),
+    "criterion_3": "Then prefer objects whose <rotation_degree> is small.",
+}
+
+OBJECT_TEMPLATE = {
+    "id": "<id> (integer, the number drawn on the object)",
+    "is_isolated": "<is_isolated> (true / false: no other object within suction clearance)",
+    "is_local_highest": "<is_local_highest> (true / false: nothing lies on top of it)",
+    "size": "<size> (small / large)",
+    "box_area": "<box_area> (small / large: top-face area)",
+    "rotation_degree": "<rotation_degree> (small / large: tilt from lying flat)",
+    "relative_position_to_robot": "<relative_position_to_robot> (float: distance to the arm)",
+}
+
+OUTPUT_FORMAT = {"ranking": "<id> -> <id> -> <id> -> ... -> <id>"}
+
+REASK_TEXT = (
+    "\n\nYour previous answer could not be used: {reason}. Answer again with every id "
+    "listed exactly once: {ids}."
+)
+
+
+def _format_value(value: object) -> object:
+    """JSON-ready attribute value: bools stay bools, floats are rounded, numpy unwrapped."""
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):
+        value = value.item()  # numpy scalar
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, float):
+        return round(value, FLOAT_DECIMALS)
+    if isinstance(value, int):
+        return value
+    return str(value)
+
+
+def object_lines(attributes: list[dict]) -> str:
+    """One JSON object per line, keys in template order; raises ValueError on a missing key."""
+    lines = []
+    for i, obj in enumerate(attributes):
+        missing = [k for k in ATTRIBUTE_KEYS if k not in obj]
+        if missing:
+            raise ValueError(f"attributes[{i}]: missing keys {missing}")
+        lines.append(json.dumps({k: _format_value(obj[k]) for k in ATTRIBUTE_KEYS}))
+    return "\n".join(lines)
+
+
+def build_prompt_text(attributes: list[dict], width: int, height: int) -> str:
+    """The user prompt for one sample.
+
+    attributes: one dict per object with ``ATTRIBUTE_KEYS``. width, height: pixels of
+    the prompt image as sent (after any downscale); the start corner is (width, height).
+    """
+    sections = [
+        ROLE_TEXT.format(width=width, height=height),
+        '"pick_criteria": ' + json.dumps(CRITERIA, indent=1),
+        '"object_template": ' + json.dumps(OBJECT_TEMPLATE, indent=1),
+        '"objects":\n' + object_lines(attributes),
+        '"output_format": ' + json.dumps(OUTPUT_FORMAT),
+    ]
+    return "\n\n".join(sections)
+
+
+def reask_text(reason: str, ids: list[int]) -> str:
+    """Corrective note appended to the prompt when an answer is re-asked."""
+    return REASK_TEXT.format(reason=reason, ids=", ".join(str(i) for i in sorted(ids)))
+
+
+def prompt_version(render: RenderConfig) -> str:
+    """12-hex-digit hash of the template (all texts above) and the rendering settings."""
+    payload = {
+        "revision": TEMPLATE_REVISION,
+        "system": SYSTEM_TEXT,
+        "role": ROLE_TEXT,
+        "criteria": CRITERIA,
+        "template": OBJECT_TEMPLATE,
+        "keys": ATTRIBUTE_KEYS,
+        "output": OUTPUT_FORMAT,
+        "reask": REASK_TEXT,
+        "decimals": FLOAT_DECIMALS,
+        "render": dataclasses.asdict(render),
+        "drawing": [prompt_image.FONT, prompt_image.TEXT_PAD_PX, prompt_image.FONT_SHRINK],
+    }
+    blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
+    return "p" + hashlib.sha256(blob).hexdigest()[:11]
