@@ -1,0 +1,439 @@
+"""Oriented 3D boxes for the instances of a real RGB-D frame (the paper's annotation pipeline).
+
+Outline of ``fit_boxes(sample, cfg)``:
+
+1. Depth holes are filled (``generators.real.inpaint``, ``cfg.inpaint_method``); the
+   fill fraction is recorded. Visibility always counts the sensor's own pixels.
+2. The table plane: RANSAC (open3d ``segment_plane``) over the valid pixels outside
+   the instance masks, refined by least squares. With a recorded camera pose, planes
+   tilted more than ``table_max_tilt_deg`` from world up are skipped.
+3. The world frame: the recorded ``cam_to_world`` when there is one (and
+   ``world_frame = "auto"``); otherwise the table frame (z = table normal, table top
+   at z = 0, origin where the optical axis meets the table, x along the camera's x
+   projected on the table), which ``FrameFitInfo.cam_to_world`` returns.
+4. Per instance (in its bounding-box crop): erode the mask by ``erosion_px`` against
+   bleeding edges; back-project; gate points lower than ``min_height_m`` above the
+   table (table pixels) or farther than ``depth_gate_m`` from the median depth
+   (background, neighbours); voxel-downsample and remove statistical outliers; the
+   dominant roughly horizontal face by RANSAC is the top face (up to
+   ``face_max_planes`` tries, skipping side faces). Height = the top face's median
+   height above the table; the footprint = the top face's pixels (grown back inside
+   the un-eroded mask, largest connected part) projected on the table; yaw and the
+   two horizontal extents from its minimum-area rectangle, plus one pixel (points are
+   pixel centres). The box's bottom rests on the table. Without a horizontal face
+   the footprint is all gated points and the height their 98th percentile (noted).
+5. Every object comes back, with ``fit_quality``; an object that cannot be fitted has
+   NaN box fields and ``fit_quality.reason`` says why.
+
+Box axes: x along the longer horizontal side, z = table normal; so extent =
+(length, width, height) and yaw is in (-90, 90] degrees. Model limits: a box lying on
+another box gets the height of the stack (its bottom is put on the table).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from generators.real.errors import RealDataError
+from generators.real.frames import RealConfig, mask_bbox
+from generators.real.inpaint import inpaint_depth
+from generators.real.plane import (
+    Plane,
+    backproject,
+    fit_table_plane,
+    optical_axis_point,
+    plane_basis,
+    ransac_plane,
+    ray_plane,
+    table_frame,
+    tilt_deg,
+)
+from generators.workspace import EE_START_HEIGHT
+from schemas.records import FitQuality, ObjectRecord, Sample
+
+HIGH_PERCENTILE = 98.0
+"""Height of an object without a horizontal top face: this percentile of its point heights."""
+
+MIN_FACE_PIXELS = 10
+"""Fewest top-face pixels from which a footprint is taken (else the face's RANSAC inliers)."""
+
+_NAN3 = (math.nan,) * 3
+
+
+@dataclass
+class FrameFitInfo:
+    """What ``fit_boxes`` found for the frame as a whole.
+
+    table_normal_cam: (3,) unit, camera frame; table_offset_m: d of n . p + d = 0.
+    up_angle_deg: angle between the table normal and the recorded pose's world up (NaN
+    without a recorded pose). world_frame: ``recorded`` or ``table``. cam_to_world:
+    (4, 4) T_wc the boxes are expressed in. ee_pose: (7,) xyz + xyzw, world.
+    notes: object id -> remark on a fit that succeeded in a degraded way.
+    reason: empty, or why no object could be fitted (e.g. no table plane).
+    """
+
+    sample_id: str
+    table_normal_cam: tuple[float, float, float] = _NAN3
+    table_offset_m: float = math.nan
+    table_inlier_ratio: float = 0.0
+    table_residual_m: float = math.nan
+    up_angle_deg: float = math.nan
+    world_frame: str = "recorded"
+    cam_to_world: np.ndarray = field(default_factory=lambda: np.full((4, 4), np.nan))
+    ee_pose: np.ndarray = field(default_factory=lambda: np.full(7, np.nan))
+    inpaint_method: str = "none"
+    filled_fraction: float = 0.0
+    num_fitted: int = 0
+    num_failed: int = 0
+    seconds: float = 0.0
+    notes: dict[int, str] = field(default_factory=dict)
+    reason: str = ""
+
+
+@dataclass
+class _Frame:
+    """Per-frame arrays shared by the object fits."""
+
+    depth: np.ndarray  # (H, W) float32 metres, filled, 0 outside [min, max] depth
+    raw_valid: np.ndarray  # (H, W) bool, the sensor's own valid pixels
+    instances: np.ndarray  # (H, W) uint16
+    k: np.ndarray  # (3, 3)
+    plane: Plane
+    t_wc: np.ndarray  # (4, 4)
+    e1: np.ndarray  # (3,) in-plane axes, camera frame
+    e2: np.ndarray
+
+
+def fit_boxes(sample: Sample, cfg: RealConfig) -> tuple[list[ObjectRecord], FrameFitInfo]:
+    """Fit an oriented box to every object of a real ``sample``; see the module docstring."""
+    start = time.perf_counter()
+    _check_sample(sample)
+    info = FrameFitInfo(sample_id=sample.sample_id, inpaint_method=cfg.inpaint_method)
+    raw_valid = _in_range(sample.depth, cfg)
+    filled = inpaint_depth(
+        np.where(raw_valid, sample.depth, 0.0), sample.rgb, cfg.inpaint_method, cfg.inpaint_band_px,
+        cfg.inpaint_max_unknowns,
+    )  # fmt: skip
+    info.filled_fraction = filled.filled_fraction
+    depth = np.where(_in_range(filled.depth, cfg), filled.depth, 0.0).astype(np.float32)
+    plane = _table(sample, raw_valid, cfg, info)
+    if plane is None:
+        objects = [_failed(o, sample, raw_valid, info.reason) for o in sample.objects]
+        return objects, _finish(info, objects, start)
+    t_wc = _world_frame(sample, plane, cfg, info)
+    e1, e2 = plane_basis(plane, np.linalg.inv(t_wc)[:3, 0])
+    frame = _Frame(depth, raw_valid, sample.instances, sample.intrinsics, plane, t_wc, e1, e2)
+    objects = [_fit_one(obj, frame, cfg, info) for obj in sample.objects]
+    return objects, _finish(info, objects, start)
+
+
+def annotate_sample(sample: Sample, cfg: RealConfig) -> tuple[Sample, FrameFitInfo]:
+    """``fit_boxes``, then a copy of ``sample`` with the fitted objects, cam_to_world and ee_pose."""
+    objects, info = fit_boxes(sample, cfg)
+    if info.reason:
+        return replace(sample, objects=objects), info
+    return replace(
+        sample, objects=objects, cam_to_world=info.cam_to_world, ee_pose=info.ee_pose
+    ), info
+
+
+def _check_sample(sample: Sample) -> None:
+    name = sample.sample_id
+    k = np.asarray(sample.intrinsics, dtype=np.float64)
+    if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise RealDataError(
+            name, f"intrinsics must be a finite 3x3 K with fx, fy > 0, got {k.tolist()}"
+        )
+    shape = sample.depth.shape
+    if sample.instances.shape != shape or sample.rgb.shape[:2] != shape:
+        raise RealDataError(
+            name,
+            f"depth {shape}, instances {sample.instances.shape} and rgb {sample.rgb.shape[:2]} differ in size",
+        )
+    finite = np.isfinite(sample.depth)
+    if (finite & (sample.depth < 0)).any() or not finite.all():
+        raise RealDataError(name, "depth has NaN, inf or negative values (use 0 for missing)")
+
+
+def _in_range(depth: np.ndarray, cfg: RealConfig) -> np.ndarray:
+    return (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m)
+
+
+def _table(
+    sample: Sample, raw_valid: np.ndarray, cfg: RealConfig, info: FrameFitInfo
+) -> Plane | None:
+    """The table plane from valid pixels outside the (dilated) masks; fills the table fields of info."""
+    objects = cv2.dilate((sample.instances > 0).astype(np.uint8), _disk(cfg.erosion_px + 1)) > 0
+    rows, cols = np.nonzero(raw_valid & ~objects)
+    stride = max(1, math.ceil(rows.size / cfg.table_max_points))
+    rows, cols = rows[::stride], cols[::stride]
+    if rows.size < cfg.min_points:
+        info.reason = f"no table plane: only {rows.size} valid pixels outside the masks"
+        return None
+    points = backproject(sample.depth, sample.intrinsics, rows, cols)
+    up_cam = _recorded_up(sample)
+    plane = fit_table_plane(
+        points, cfg.table_distance_m, cfg.table_ransac_iters, cfg.table_max_planes, up_cam,
+        cfg.table_max_tilt_deg, cfg.seed,
+    )  # fmt: skip
+    if plane is None:
+        info.reason = "no table plane: no RANSAC plane within table_max_tilt_deg of world up"
+        return None
+    info.table_normal_cam = tuple(float(x) for x in plane.normal)
+    info.table_offset_m = plane.offset
+    info.table_inlier_ratio = plane.inlier_ratio
+    info.table_residual_m = plane.residual
+    info.up_angle_deg = math.nan if up_cam is None else tilt_deg(plane.normal, up_cam)
+    return plane
+
+
+def _recorded_up(sample: Sample) -> np.ndarray | None:
+    """World +z in the camera frame, (3,), from a recorded (finite) cam_to_world; else None."""
+    t_wc = np.asarray(sample.cam_to_world, dtype=np.float64)
+    if not np.isfinite(t_wc).all():
+        return None
+    return t_wc[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+def _world_frame(sample: Sample, plane: Plane, cfg: RealConfig, info: FrameFitInfo) -> np.ndarray:
+    """T_wc (4, 4) of the boxes' world; sets info.world_frame, info.cam_to_world, info.ee_pose."""
+    recorded = np.asarray(sample.cam_to_world, dtype=np.float64)
+    has_pose = bool(np.isfinite(recorded).all())
+    if has_pose and cfg.world_frame == "auto":
+        t_wc, info.world_frame = recorded, "recorded"
+    elif has_pose:  # the table frame, keeping the recorded world's origin and x direction
+        t_cw = np.linalg.inv(recorded)
+        t_wc, info.world_frame = table_frame(plane, t_cw[:3, 3], t_cw[:3, 0]), "table"
+    else:
+        t_wc = table_frame(plane, optical_axis_point(plane), np.array([1.0, 0.0, 0.0]))
+        info.world_frame = "table"
+    info.cam_to_world = t_wc
+    ee = np.asarray(sample.ee_pose, dtype=np.float64)
+    keep_ee = info.world_frame == "recorded" and np.isfinite(ee).all()
+    info.ee_pose = ee.copy() if keep_ee else _default_ee(sample, plane, t_wc)
+    return t_wc
+
+
+def _default_ee(sample: Sample, plane: Plane, t_wc: np.ndarray) -> np.ndarray:
+    """The sim convention: above the table point seen at the image's bottom-right corner."""
+    hit = ray_plane(plane, sample.intrinsics, float(sample.width), float(sample.height))
+    if hit is None:
+        return np.full(7, np.nan)
+    up_world = t_wc[:3, :3] @ plane.normal
+    p = t_wc[:3, :3] @ hit + t_wc[:3, 3] + EE_START_HEIGHT * up_world
+    return np.array([p[0], p[1], p[2], 0.0, 0.0, 0.0, 1.0])
+
+
+def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: RealConfig, info: FrameFitInfo) -> ObjectRecord:
+    crop = _crop(frame.instances == obj.id, cfg.erosion_px + 2)
+    if crop is None:
+        return _with_fit(obj, FitQuality(reason="empty mask"), 0, 0.0)
+    (r0, c0), mask = crop
+    window = (slice(r0, r0 + mask.shape[0]), slice(c0, c0 + mask.shape[1]))
+    raw = frame.raw_valid[window] & mask
+    visible = float(raw.sum() / mask.sum())
+    mask_px = int(mask.sum())
+    if raw.sum() < cfg.min_points:
+        reason = (
+            "no valid depth in mask"
+            if not raw.any()
+            else f"only {int(raw.sum())} mask pixels with depth"
+        )
+        return _with_fit(obj, FitQuality(visible_fraction=visible, reason=reason), mask_px, visible)
+    depth = frame.depth[window]
+    eroded = cv2.erode(mask.astype(np.uint8), _disk(cfg.erosion_px)) > 0
+    if (eroded & (depth > 0)).sum() < cfg.min_points:
+        eroded = mask
+        info.notes[obj.id] = "mask too thin to erode"
+    points = _gated_points(eroded & (depth > 0), r0, c0, frame, cfg)
+    if len(points) < cfg.min_points:
+        quality = FitQuality(
+            visible_fraction=visible,
+            num_points=len(points),
+            reason="too few points after depth gating",
+        )
+        return _with_fit(obj, quality, mask_px, visible)
+    cloud = _clean_cloud(points, cfg)
+    if len(cloud) < cfg.min_points:
+        quality = FitQuality(
+            visible_fraction=visible,
+            num_points=len(cloud),
+            reason="too few points after outlier removal",
+        )
+        return _with_fit(obj, quality, mask_px, visible)
+    face = _top_face(cloud, frame.plane, cfg)
+    if face is None:
+        height = float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE))
+        footprint = cloud
+        quality = FitQuality(0.0, math.nan, visible, len(cloud), "")
+        info.notes[obj.id] = "no horizontal top face; height from the highest points"
+    else:
+        plane, ratio = face
+        height = float(
+            np.median(frame.plane.height(cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]))
+        )
+        footprint = _face_region(mask & raw, depth, r0, c0, plane, frame, cfg)
+        if len(footprint) < MIN_FACE_PIXELS:
+            footprint = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
+        quality = FitQuality(ratio, plane.residual, visible, len(cloud), "")
+    if height <= 0:
+        quality.reason = "object not above the table plane"
+        return _with_fit(obj, quality, mask_px, visible)
+    pixel_m = float(np.median(depth[eroded & (depth > 0)])) / frame.k[0, 0]
+    return _box_record(obj, footprint, height, pixel_m, frame, quality, mask_px, visible)
+
+
+def _crop(mask: np.ndarray, pad: int) -> tuple[tuple[int, int], np.ndarray] | None:
+    x0, y0, x1, y1 = (int(v) for v in mask_bbox(mask))
+    if x1 == 0:
+        return None
+    h, w = mask.shape
+    r0, c0 = max(0, y0 - pad), max(0, x0 - pad)
+    r1, c1 = min(h, y1 + pad), min(w, x1 + pad)
+    return (r0, c0), mask[r0:r1, c0:c1]
+
+
+def _gated_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame, cfg: RealConfig) -> np.ndarray:
+    """(N, 3) camera points of the selected crop pixels that pass the height and depth gates."""
+    points = _crop_points(sel, r0, c0, frame)
+    z = points[:, 2]
+    keep = (frame.plane.height(points) >= cfg.min_height_m) & (
+        np.abs(z - np.median(z)) <= cfg.depth_gate_m
+    )
+    return points[keep]
+
+
+def _crop_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame) -> np.ndarray:
+    """(N, 3) camera points of the ``sel`` pixels of the crop whose top-left pixel is (r0, c0)."""
+    rows, cols = np.nonzero(sel)
+    return backproject(frame.depth, frame.k, rows + r0, cols + c0)
+
+
+def _clean_cloud(points: np.ndarray, cfg: RealConfig) -> np.ndarray:
+    """Voxel-downsample and drop statistical outliers: (N, 3) -> (M, 3) camera frame."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud = cloud.voxel_down_sample(cfg.voxel_m)
+    if len(cloud.points) > cfg.outlier_neighbors:
+        cloud, _ = cloud.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std_ratio)
+    return np.asarray(cloud.points)
+
+
+def _top_face(cloud: np.ndarray, table: Plane, cfg: RealConfig) -> tuple[Plane, float] | None:
+    """The dominant face within ``face_max_tilt_deg`` of the table, and its inlier ratio."""
+    remaining = cloud
+    for attempt in range(cfg.face_max_planes):
+        if len(remaining) < cfg.min_points:
+            return None
+        plane, inliers = ransac_plane(
+            remaining, cfg.face_distance_m, cfg.face_ransac_iters, cfg.seed + attempt
+        )
+        if tilt_deg(plane.normal, table.normal) <= cfg.face_max_tilt_deg:
+            return plane, float(inliers.sum() / len(cloud))
+        remaining = remaining[~inliers]
+    return None
+
+
+def _face_region(
+    mask: np.ndarray,
+    depth: np.ndarray,
+    r0: int,
+    c0: int,
+    face: Plane,
+    frame: _Frame,
+    cfg: RealConfig,
+) -> np.ndarray:
+    """(N, 3) camera points of the top face: on its plane, inside the mask, largest connected part."""
+    sel = mask & (depth > 0)
+    rows, cols = np.nonzero(sel)
+    points = _crop_points(sel, r0, c0, frame)
+    on = np.abs(face.height(points)) <= cfg.face_distance_m
+    image = np.zeros(mask.shape, np.uint8)
+    image[rows[on], cols[on]] = 1
+    count, comps, stats, _ = cv2.connectedComponentsWithStats(image, connectivity=8)
+    if count <= 1:
+        return points[:0]
+    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return points[on & (comps[rows, cols] == largest)]
+
+
+def _box_record(
+    obj: ObjectRecord,
+    footprint: np.ndarray,
+    height: float,
+    pixel_m: float,
+    frame: _Frame,
+    quality: FitQuality,
+    mask_px: int,
+    visible: float,
+) -> ObjectRecord:
+    """The box resting on the table under ``footprint`` (N, 3) camera points, ``height`` metres tall."""
+    plane = frame.plane
+    uv = np.stack([footprint @ frame.e1, footprint @ frame.e2], axis=1)
+    (_, _), (w, h), angle = cv2.minAreaRect(uv.astype(np.float32))
+    theta = math.radians(angle) + (0.0 if w >= h else math.pi / 2)
+    axis = np.array([math.cos(theta), math.sin(theta)])
+    side = np.array([-axis[1], axis[0]])
+    a, b = uv @ axis, uv @ side
+    length = float(a.max() - a.min()) + pixel_m
+    width = float(b.max() - b.min()) + pixel_m
+    mid = 0.5 * (a.max() + a.min()) * axis + 0.5 * (b.max() + b.min()) * side
+    origin = -plane.offset * plane.normal
+    center_cam = origin + mid[0] * frame.e1 + mid[1] * frame.e2 + 0.5 * height * plane.normal
+    x_cam = axis[0] * frame.e1 + axis[1] * frame.e2
+    rot_cam = np.column_stack([x_cam, np.cross(plane.normal, x_cam), plane.normal])
+    rot_world = frame.t_wc[:3, :3] @ rot_cam
+    if rot_world[0, 0] < 0:  # yaw in (-90, 90]: turn the box half a turn about its z
+        rot_world[:, :2] *= -1.0
+    center_world = frame.t_wc[:3, :3] @ center_cam + frame.t_wc[:3, 3]
+    rotation = Rotation.from_matrix(rot_world)
+    return replace(
+        obj,
+        center_world=tuple(float(x) for x in center_world),
+        quat_world=tuple(float(x) for x in rotation.as_quat()),  # scipy's order is xyzw
+        euler_world=tuple(float(x) for x in rotation.as_euler("xyz")),  # extrinsic, like pybullet
+        extent=(length, width, float(height)),
+        center_cam=tuple(float(x) for x in center_cam),
+        visible_px=mask_px,
+        visibility=visible,
+        fit_quality=quality,
+    )
+
+
+def _with_fit(obj: ObjectRecord, quality: FitQuality, mask_px: int, visible: float) -> ObjectRecord:
+    return replace(
+        obj,
+        center_world=_NAN3,
+        quat_world=(math.nan,) * 4,
+        euler_world=_NAN3,
+        extent=_NAN3,
+        center_cam=_NAN3,
+        visible_px=mask_px,
+        visibility=visible,
+        fit_quality=quality,
+    )
+
+
+def _failed(obj: ObjectRecord, sample: Sample, raw_valid: np.ndarray, reason: str) -> ObjectRecord:
+    mask = sample.instances == obj.id
+    count = int(mask.sum())
+    visible = float((mask & raw_valid).sum() / count) if count else 0.0
+    return _with_fit(obj, FitQuality(visible_fraction=visible, reason=reason), count, visible)
+
+
+def _finish(info: FrameFitInfo, objects: list[ObjectRecord], start: float) -> FrameFitInfo:
+    failed = sum(1 for o in objects if o.fit_quality is not None and o.fit_quality.reason)
+    info.num_failed = failed
+    info.num_fitted = len(objects) - failed
+    info.seconds = time.perf_counter() - start
+    return info
+
+
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))

@@ -1,0 +1,155 @@
+"""Box fitting on the realistic-sensor test set (rendered, degraded) against ground truth."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from generators.real.boxfit import annotate_sample, fit_boxes
+from generators.real.errors import RealDataError
+from generators.real.frames import RealConfig
+from generators.real.metrics import UprightBox, box_errors, iou_upright
+from generators.real.synthetic import (
+    MaskModel,
+    SensorModel,
+    degrade,
+    realistic_scenes,
+    render_box_scene,
+    upright_truth,
+)
+from schemas.records import ObjectRecord
+
+WIDTH, HEIGHT = 704, 512
+MIN_VISIBILITY = 0.8
+TARGETS = {"center_m": 0.005, "yaw_deg": 3.0, "extent_m": 0.005}
+MIN_IOU = 0.7
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return realistic_scenes(2, 14, WIDTH, HEIGHT, np.random.default_rng(7))
+
+
+def _errors(objects: list[ObjectRecord], truth: list[ObjectRecord]) -> np.ndarray:
+    """(M, 4): centre m, yaw deg, extent m, IoU for the visible ground-truth boxes."""
+    rows = []
+    for fit, gt in zip(objects, truth, strict=True):
+        assert fit.id == gt.id
+        if gt.visibility < MIN_VISIBILITY:
+            continue
+        assert fit.fit_quality is not None and fit.fit_quality.reason == ""
+        e = box_errors(upright_truth(fit), upright_truth(gt))
+        rows.append([e.center_m, e.yaw_deg, e.extent_m, e.iou])
+    return np.array(rows)
+
+
+def test_realistic_sensor_accuracy_meets_the_targets(scenes):
+    cfg = RealConfig()
+    errors = np.vstack([_errors(fit_boxes(s.sample, cfg)[0], s.truth) for s in scenes])
+    assert len(errors) >= 20
+    median = np.median(errors, axis=0)
+    assert median[0] <= TARGETS["center_m"]
+    assert median[1] <= TARGETS["yaw_deg"]
+    assert median[2] <= TARGETS["extent_m"]
+    assert median[3] >= MIN_IOU
+
+
+def test_degradation_really_degrades(scenes):
+    s = scenes[0].sample
+    clean = render_box_scene(14, WIDTH, HEIGHT, np.random.default_rng(7), 0).sample
+    assert 0.02 < 1 - (s.depth > 0).mean() < 0.4  # holes were punched
+    assert (s.instances != clean.instances).any()  # masks moved
+    both = (s.depth > 0) & (clean.depth > 0)
+    assert 0 < np.abs(s.depth - clean.depth)[both].mean() < 0.005
+
+
+def test_without_a_pose_boxes_come_out_in_the_table_frame(scenes):
+    scene = scenes[0]
+    sample = replace(scene.sample, cam_to_world=np.full((4, 4), np.nan))
+    annotated, info = annotate_sample(sample, RealConfig())
+    assert info.world_frame == "table" and math.isnan(info.up_angle_deg)
+    # the workspace camera looks straight down at the world origin with x along world x,
+    # so the table frame it builds is the world frame
+    np.testing.assert_allclose(info.cam_to_world, scene.sample.cam_to_world, atol=0.01)
+    np.testing.assert_allclose(annotated.cam_to_world, info.cam_to_world)
+    assert np.isfinite(annotated.ee_pose).all()
+    errors = _errors(annotated.objects, scene.truth)
+    assert np.median(errors[:, 0]) <= TARGETS["center_m"]
+
+
+def test_fit_is_reproducible_and_reports_quality(scenes):
+    sample = scenes[1].sample
+    cfg = RealConfig(inpaint_method="nearest")
+    first, info = fit_boxes(sample, cfg)
+    second, _ = fit_boxes(sample, cfg)
+    assert [o.to_dict() for o in first] == [o.to_dict() for o in second]
+    assert info.up_angle_deg < 1.0 and info.filled_fraction > 0 and info.num_failed == 0
+    for obj in first:
+        q = obj.fit_quality
+        assert 0 < q.inlier_ratio <= 1 and 0 <= q.residual < 0.004 and 0 < q.visible_fraction <= 1
+        assert q.num_points > 0 and abs(obj.euler_world[0]) < 0.05
+
+
+def test_unfittable_objects_are_kept_with_a_reason(scenes):
+    sample = scenes[0].sample
+    target = sample.objects[0]
+    depth = sample.depth.copy()
+    depth[sample.instances == target.id] = 0.0
+    empty = replace(target, id=999, visible_px=0)
+    broken = replace(sample, depth=depth, objects=[*sample.objects, empty])
+    objects, info = fit_boxes(broken, RealConfig(inpaint_method="none"))
+    by_id = {o.id: o for o in objects}
+    assert len(objects) == len(broken.objects)
+    assert by_id[target.id].fit_quality.reason == "no valid depth in mask"
+    assert by_id[999].fit_quality.reason == "empty mask"
+    assert all(math.isnan(x) for x in by_id[target.id].center_world)
+    assert info.num_failed == 2
+
+
+def test_frame_level_problems_raise(scenes):
+    sample = scenes[0].sample
+    with pytest.raises(RealDataError, match="differ in size"):
+        fit_boxes(replace(sample, instances=sample.instances[:-1]), RealConfig())
+    bad = sample.depth.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(RealDataError, match="NaN"):
+        fit_boxes(replace(sample, depth=bad), RealConfig())
+    with pytest.raises(RealDataError, match="intrinsics"):
+        fit_boxes(replace(sample, intrinsics=np.zeros((3, 3))), RealConfig())
+
+
+def test_no_table_plane_keeps_every_object():
+    scene = render_box_scene(3, 160, 120, np.random.default_rng(3), 0)
+    sample = scene.sample
+    everything = np.where(sample.depth > 0, sample.instances, 0)
+    everything[everything == 0] = sample.objects[0].id  # no pixel left for the table
+    objects, info = fit_boxes(replace(sample, instances=everything), RealConfig())
+    assert info.reason.startswith("no table plane")
+    assert len(objects) == 3 and all(o.fit_quality.reason == info.reason for o in objects)
+
+
+def test_iou_of_known_boxes():
+    a = UprightBox(np.array([0.0, 0.0, 0.5]), 0.0, np.array([2.0, 1.0, 1.0]))
+    assert iou_upright(a, a) == pytest.approx(1.0)
+    shifted = UprightBox(np.array([1.0, 0.0, 0.5]), 0.0, np.array([2.0, 1.0, 1.0]))
+    assert iou_upright(a, shifted) == pytest.approx(1 / 3)
+    turned = UprightBox(np.array([0.0, 0.0, 0.5]), math.pi / 2, np.array([1.0, 1.0, 1.0]))
+    square = UprightBox(np.array([0.0, 0.0, 0.5]), 0.0, np.array([1.0, 1.0, 1.0]))
+    assert iou_upright(turned, square) == pytest.approx(1.0)
+    diamond = UprightBox(np.array([0.0, 0.0, 0.5]), math.pi / 4, np.array([1.0, 1.0, 1.0]))
+    assert iou_upright(diamond, square) == pytest.approx(
+        (2 * math.sqrt(2) - 2) / (4 - 2 * math.sqrt(2))
+    )
+    lifted = UprightBox(np.array([0.0, 0.0, 1.0]), 0.0, np.array([1.0, 1.0, 1.0]))
+    assert iou_upright(lifted, square) == pytest.approx(1 / 3)
+
+
+def test_degrade_is_a_pure_function_of_the_generator():
+    scene = render_box_scene(4, 160, 120, np.random.default_rng(5), 0)
+    a = degrade(scene, np.random.default_rng(9), SensorModel(), MaskModel())
+    b = degrade(scene, np.random.default_rng(9), SensorModel(), MaskModel())
+    np.testing.assert_array_equal(a.sample.depth, b.sample.depth)
+    np.testing.assert_array_equal(a.sample.instances, b.sample.instances)
