@@ -1,0 +1,418 @@
+"""Training: the paper's two stages, AdamW + cosine, exact resume, CSV metrics.
+
+    stage "detector"   (vision only): focal heatmap + L1 box losses
+    stage "end_to_end": detection losses + order_weight * pairwise order loss, the
+                        ordering head reading tokens at matched detections (Hungarian)
+                        or at the ground-truth centres (``order_tokens = "gt"``)
+
+A checkpoint (``RUN_DIR/last.pt`` and ``RUN_DIR/step-XXXXXXX.pt``) holds the config,
+model, optimizer, scheduler, AMP scaler, torch RNG state and the data position
+(stage, epoch, rows consumed per stream), so a resumed run takes the very batch and
+the very step that the uninterrupted run would have taken.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from labelkit.config import from_dict, to_dict
+from labelkit.ordermind.data import DataConfig, make_dataset, make_loader, to_device
+from labelkit.ordermind.loss import detection_losses, order_loss
+from labelkit.ordermind.matching import DEFAULT_MAX_DISTANCE, ranks_for_detections
+from labelkit.ordermind.model import OrderMindConfig, build_model, decode_boxes
+from schemas.records import Sample
+from schemas.torch_dataset import StreamingBenchmark
+
+CHECKPOINT_FORMAT = 1
+LAST_CHECKPOINT = "last.pt"
+METRICS_CSV = "metrics.csv"
+STAGES = ("detector", "end_to_end")
+
+
+@dataclass
+class TrainConfig:
+    """One training run. ``size`` picks the preset, ``model_overrides`` replaces preset fields.
+
+    detector_epochs / end_to_end_epochs: the paper's 50 + 10 (the detector stage is
+    skipped for the privileged variant). amp: ``auto`` = bf16 (or fp16) on CUDA, off on
+    CPU; compile: ``auto`` = ``torch.compile`` the backbone on CUDA only.
+    """
+
+    size: Literal["mini", "full"] = "mini"
+    variant: Literal["vision", "privileged"] = "vision"
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    data: DataConfig = field(default_factory=DataConfig)
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    order_weight: float = 5.0
+    order_loss_reduction: Literal["mean", "sum"] = "mean"
+    order_tokens: Literal["detections", "gt"] = "detections"
+    match_distance: float = DEFAULT_MAX_DISTANCE
+    detection_weights: dict[str, float] = field(
+        default_factory=lambda: {
+            "heatmap": 1.0,
+            "offset": 1.0,
+            "depth": 1.0,
+            "log_size": 1.0,
+            "rot6": 1.0,
+        }
+    )
+    detector_epochs: int = 50
+    end_to_end_epochs: int = 10
+    grad_clip: float = 10.0
+    seed: int = 0
+    amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
+    compile: Literal["auto", "on", "off"] = "auto"
+    checkpoint_every: int = 1000
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "order_weight", "match_distance", "grad_clip"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
+        for name in ("detector_epochs", "end_to_end_epochs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        unknown = set(self.detection_weights) - {"heatmap", "offset", "depth", "log_size", "rot6"}
+        if unknown:
+            raise ValueError(f"detection_weights: unknown head {sorted(unknown)[0]!r}")
+        try:
+            self.model_config()
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"model_overrides: {e}") from None
+
+    def model_config(self) -> OrderMindConfig:
+        return OrderMindConfig.preset(self.size, variant=self.variant, **self.model_overrides)
+
+    def stage_epochs(self) -> list[tuple[str, int]]:
+        stages = [("detector", self.detector_epochs), ("end_to_end", self.end_to_end_epochs)]
+        if self.variant == "privileged":
+            stages = stages[1:]
+        return [(s, e) for s, e in stages if e > 0]
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int
+    last_checkpoint: Path | None
+    losses: list[float]
+    metrics_csv: Path
+
+
+@dataclass
+class RunState:
+    """Where a run is: the data position is rows consumed per stream in this epoch."""
+
+    stage: int = 0
+    epoch: int = 0
+    step: int = 0
+    stage_step: int = 0
+    consumed: dict[int, int] = field(default_factory=dict)
+    next_stream: int = 0
+
+
+# ----------------------------------------------------------------------------- one step
+
+
+def amp_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | None:
+    if cfg.amp == "off" or (cfg.amp == "auto" and device.type != "cuda"):
+        return None
+    if cfg.amp == "fp16" or (cfg.amp == "auto" and not torch.cuda.is_bf16_supported()):
+        return torch.float16
+    return torch.bfloat16
+
+
+def gt_boxes(batch: dict, num_classes: int) -> dict:
+    """Ground-truth boxes in the layout of ``decode_boxes``: at det_ind cells, det_mask objects."""
+    return {
+        "ind": batch["det_ind"],
+        "mask": batch["det_mask"],
+        "center_world": batch["obj_center_world"],
+        "extent": batch["obj_extent"],
+        "rot_world": batch["obj_rot_world"],
+        "class_probs": F.one_hot(batch["obj_class"].clamp_min(0), num_classes).float(),
+    }
+
+
+def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torch.Tensor, dict]:
+    """Total loss and its parts (floats) for one batch; ``stage`` in ``STAGES``."""
+    mcfg = model.cfg
+    if mcfg.variant == "privileged":
+        scores = model(
+            batch["obj_center_world"], batch["obj_extent"], batch["obj_rot_world"],
+            batch["obj_class"], batch["obj_mask"], batch["ee_pose"],
+        )  # fmt: skip
+        lo = order_loss(scores.float(), batch["obj_rank"], cfg.order_loss_reduction)
+        return cfg.order_weight * lo, {"order": lo.detach().item()}
+    dense = model.dense(batch["image"])
+    parts = detection_losses(dense, batch)
+    total = sum(cfg.detection_weights.get(k, 1.0) * v for k, v in parts.items())
+    if stage == "end_to_end":
+        if cfg.order_tokens == "gt":
+            boxes = gt_boxes(batch, mcfg.num_classes)
+            ranks = torch.where(batch["det_mask"], batch["obj_rank"], -1)
+        else:
+            boxes = decode_boxes(
+                dense, mcfg.max_objects, batch["intrinsics"], batch["cam_to_world"]
+            )
+            boxes["mask"] = boxes["score"] >= mcfg.score_threshold
+            ranks, _ = ranks_for_detections(boxes, batch, cfg.match_distance)
+        scores = model.order(dense, boxes, batch["ee_pose"])
+        parts["order"] = order_loss(scores.float(), ranks, cfg.order_loss_reduction)
+        total = total + cfg.order_weight * parts["order"]
+    return total, {k: v.detach().item() for k, v in parts.items()}
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def train(
+    benchmark_dir: str | os.PathLike | list[Sample],
+    out_dir: str | os.PathLike,
+    cfg: TrainConfig,
+    max_steps: int | None = None,
+    device: str = "cpu",
+    resume: bool = True,
+) -> TrainResult:
+    """Train on a benchmark export (or in-memory samples) into ``out_dir``.
+
+    Resumes from ``out_dir/last.pt`` when it exists (and ``resume``); stops after
+    ``max_steps`` optimizer steps in total (checkpointing there) or at the end of the
+    last stage.
+    """
+    run_dir = Path(out_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    dev = torch.device(device)
+    set_determinism(cfg.seed, dev)
+    model = build_model(cfg.model_config()).to(dev)
+    dataset = make_dataset(benchmark_dir, cfg.data, cfg.seed, train=True)
+    loader = make_loader(dataset, cfg.data, cfg.seed, shuffle=True)
+    steps_per_epoch = math.ceil(len(dataset) / cfg.data.batch_size)
+    state, ckpt = RunState(), None
+    if resume and (run_dir / LAST_CHECKPOINT).is_file():
+        ckpt = torch.load(run_dir / LAST_CHECKPOINT, map_location=dev, weights_only=False)
+        check_same_config(ckpt, cfg)
+        model.load_state_dict(ckpt["model"])
+        state = RunState(**ckpt["state"])
+        state.consumed = {int(k): v for k, v in state.consumed.items()}
+    maybe_compile(model, cfg, dev)
+    losses: list[float] = []
+    logger = MetricsLog(run_dir / METRICS_CSV)
+    stages = cfg.stage_epochs()
+    bar = tqdm(total=max_steps, disable=not cfg.progress, desc="train", dynamic_ncols=True)
+    last = run_dir / LAST_CHECKPOINT if ckpt is not None else None
+    while state.stage < len(stages):
+        stage, epochs = stages[state.stage]
+        opt, sched, scaler = make_optimizer(model, cfg, epochs * steps_per_epoch, dev)
+        if ckpt is not None:  # mid-stage: continue its optimizer; at a stage start: a fresh one
+            restore_optimizer(ckpt, opt, sched, scaler, dev, state.stage_step > 0)
+            ckpt = None
+        while state.epoch < epochs:
+            done = run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev,
+                             max_steps, losses, logger, run_dir, bar)  # fmt: skip
+            if not done:
+                last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+                bar.close()
+                return TrainResult(run_dir, state.step, last, losses, logger.path)
+            state.epoch, state.consumed, state.next_stream = state.epoch + 1, {}, 0
+            last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+        state.stage, state.epoch, state.stage_step = state.stage + 1, 0, 0
+        last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+    bar.close()
+    return TrainResult(run_dir, state.step, last, losses, logger.path)
+
+
+def run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev, max_steps,
+              losses, logger, run_dir, bar) -> bool:  # fmt: skip
+    """Train until the epoch ends (True) or ``max_steps`` is reached (False)."""
+    set_data_position(loader, dataset, state, cfg.data.num_workers)
+    model.train()
+    sums: dict[str, float] = {}
+    n_batches, n_samples, t0 = 0, 0, time.perf_counter()
+    dtype = amp_dtype(cfg, dev)
+    if max_steps is not None and state.step >= max_steps:
+        return False
+    for batch in loader:
+        batch = to_device(batch, dev)
+        ctx = torch.autocast(dev.type, dtype=dtype) if dtype is not None else nullcontext()
+        with ctx:
+            loss, parts = compute_loss(model, batch, cfg, stage)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        scaler.step(opt)
+        scaler.update()
+        sched.step()
+        advance_position(state, batch, cfg.data.num_workers)
+        losses.append(loss.item())
+        for k, v in {"loss": loss.item(), **parts}.items():
+            sums[k] = sums.get(k, 0.0) + v
+        n_batches, n_samples = n_batches + 1, n_samples + len(batch["ee_pose"])
+        bar.update(1)
+        bar.set_postfix(stage=stage, epoch=state.epoch, loss=f"{loss.item():.4f}")
+        if state.step % cfg.checkpoint_every == 0:
+            save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state, keep_step=True)
+        if max_steps is not None and state.step >= max_steps:
+            return False
+    if n_batches == 0:  # resumed exactly at the end of an epoch
+        return True
+    elapsed = time.perf_counter() - t0
+    row = {k: v / max(n_batches, 1) for k, v in sums.items()}
+    row.update(stage=stage, epoch=state.epoch, step=state.step, lr=sched.get_last_lr()[0],
+               samples_per_s=n_samples / max(elapsed, 1e-9))  # fmt: skip
+    logger.write(row)
+    return True
+
+
+def set_data_position(loader, dataset, state: RunState, num_workers: int) -> None:
+    if isinstance(dataset, StreamingBenchmark):
+        dataset.set_epoch(state.epoch, skip=state.consumed, phase=state.next_stream)
+    else:
+        dataset.set_epoch(state.epoch)
+        loader.sampler.set_epoch(state.epoch, start=state.consumed.get(0, 0))
+
+
+def advance_position(state: RunState, batch: dict, num_workers: int) -> None:
+    n = len(batch["ee_pose"])
+    stream = int(batch["stream"][0]) if "stream" in batch else 0
+    state.consumed[stream] = state.consumed.get(stream, 0) + n
+    state.next_stream = (stream + 1) % max(num_workers, 1)
+    state.step += 1
+    state.stage_step += 1
+
+
+# ----------------------------------------------------------------------------- plumbing
+
+
+def set_determinism(seed: int, device: torch.device) -> None:
+    torch.manual_seed(seed)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
+
+
+def maybe_compile(model, cfg: TrainConfig, device: torch.device) -> None:
+    """Compile in place (state-dict keys unchanged): the backbone, the costly part."""
+    on = cfg.compile == "on" or (cfg.compile == "auto" and device.type == "cuda")
+    if on and hasattr(model, "backbone"):
+        model.backbone.compile()
+
+
+def make_optimizer(model, cfg: TrainConfig, total_steps: int, device: torch.device):
+    """AdamW and a per-stage cosine schedule over ``total_steps`` (the paper's settings)."""
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    horizon = max(total_steps, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, horizon) / horizon))
+    )
+    fp16 = amp_dtype(cfg, device) == torch.float16
+    scaler = torch.amp.GradScaler(device.type, enabled=fp16)
+    return opt, sched, scaler
+
+
+def restore_optimizer(
+    ckpt: dict, opt, sched, scaler, device: torch.device, optimizer: bool
+) -> None:
+    if optimizer:
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    if device.type == "cuda" and ckpt.get("cuda_rng") is not None:
+        torch.cuda.set_rng_state(ckpt["cuda_rng"], device)
+
+
+def save_checkpoint(
+    run_dir: Path, model, opt, sched, scaler, cfg, state: RunState, keep_step: bool = False
+) -> Path:
+    """Write ``last.pt`` atomically (and ``step-XXXXXXX.pt`` when ``keep_step``)."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "train_config": to_dict(cfg),
+        "model_config": to_dict(model.cfg),
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "scaler": scaler.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "cuda_rng": torch.cuda.get_rng_state() if torch.cuda.is_available() else None,
+        "state": vars(state).copy(),
+    }
+    last = run_dir / LAST_CHECKPOINT
+    tmp = run_dir / f".{LAST_CHECKPOINT}.tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, last)
+    if keep_step:
+        torch.save(payload, run_dir / f"step-{state.step:07d}.pt")
+    return last
+
+
+def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
+    saved = dict(ckpt["train_config"])
+    now = to_dict(cfg)
+    saved.pop("progress", None), now.pop("progress", None)
+    if saved != now:
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        raise ValueError(
+            f"the checkpoint in this run folder was trained with another config (differs in: "
+            f"{', '.join(diff)}); use a new --out folder or the same config"
+        )
+
+
+def load_checkpoint(
+    path: str | os.PathLike, device: str = "cpu"
+) -> tuple[torch.nn.Module, TrainConfig]:
+    """The model (eval mode) and the training config stored in a checkpoint."""
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{path}: checkpoint format {ckpt.get('format')}, expected {CHECKPOINT_FORMAT}"
+        )
+    cfg = from_dict(TrainConfig, ckpt["train_config"], where=str(path))
+    model = build_model(from_dict(OrderMindConfig, ckpt["model_config"], where=str(path)))
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval(), cfg
+
+
+class MetricsLog:
+    """Per-epoch metrics appended to a CSV (and TensorBoard when it is installed)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(path.parent / "tb"))
+        except ImportError:
+            self.tb = None
+
+    def write(self, row: dict) -> None:
+        keys = ["stage", "epoch", "step", "lr", "samples_per_s", "loss", "heatmap", "offset",
+                "depth", "log_size", "rot6", "order"]  # fmt: skip
+        new = not self.path.exists()
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        if self.tb is not None:
+            for k, v in row.items():
+                if isinstance(v, float):
+                    self.tb.add_scalar(f"{row['stage']}/{k}", v, row["step"])

@@ -1,0 +1,405 @@
+"""PyTorch datasets over benchmark shards (the ``torch`` extra; the only torch module in schemas).
+
+- ``BenchmarkDataset``: map-style, random access by index (reads one row group at a
+  time and keeps the last one), or over an in-memory list of ``Sample``.
+- ``StreamingBenchmark``: an ``IterableDataset`` that streams row groups (never the
+  whole benchmark in memory), shuffles the row-group order and the rows inside each
+  row group with ``(seed, epoch)``, and splits row groups over distributed ranks and
+  DataLoader workers. It can resume mid-epoch: every item carries its ``stream`` and
+  ``position`` and ``set_epoch(epoch, skip=..., phase=...)`` fast-forwards without
+  decoding the skipped rows.
+
+Both decode images lazily (in the worker that needs them), then apply ``Augment``
+(image and boxes together: horizontal flip of the camera image with the matching
+mirror of every pose, colour jitter) with a generator seeded by
+``(seed, epoch, row index)``, so an item's augmentation does not depend on which
+worker reads it, and finally a ``transform(Sample) -> dict``
+(default ``sample_arrays``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from scipy.spatial.transform import Rotation
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
+
+from schemas.codec import decode_row
+from schemas.io import open_dataset
+from schemas.records import SIM_CATEGORIES, ObjectRecord, Sample
+
+Transform = Callable[[Sample], dict]
+
+
+# ----------------------------------------------------------------------------- augmentation
+
+
+@dataclass
+class Augment:
+    """Training augmentation; all image and pose changes are applied consistently.
+
+    hflip_prob: probability of a horizontal image flip (= a mirrored scene: poses,
+    boxes, intrinsics and the end effector mirrored with it). brightness / contrast /
+    saturation: maximum relative change, drawn uniformly in [1 - x, 1 + x].
+    """
+
+    hflip_prob: float = 0.5
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.hflip_prob <= 1.0:
+            raise ValueError(f"hflip_prob must be in [0, 1], got {self.hflip_prob}")
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        if rng.random() < self.hflip_prob:
+            sample = hflip_sample(sample)
+        factors = rng.uniform(-1.0, 1.0, size=3) * (self.brightness, self.contrast, self.saturation)
+        return dataclasses.replace(sample, rgb=color_jitter(sample.rgb, 1.0 + factors))
+
+
+def color_jitter(rgb: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 -> uint8 with brightness, contrast, saturation scaled by ``factors`` (3,)."""
+    x = rgb.astype(np.float32) * factors[0]
+    x = (x - x.mean()) * factors[1] + x.mean()
+    gray = x @ np.array([0.299, 0.587, 0.114], np.float32)
+    x = (x - gray[..., None]) * factors[2] + gray[..., None]
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def hflip_sample(sample: Sample) -> Sample:
+    """Mirror image columns and every pose with them (camera x -> -x), keeping T_wc.
+
+    The mirror in world is A = R_wc diag(-1, 1, 1) R_wc^T about the camera's y-z plane;
+    a box rotation R becomes A R diag(-1, 1, 1) (proper again; a box is symmetric under
+    flipping its x axis). Pixel x -> W - x (continuous), so cx -> W - cx and
+    bbox x0, x1 -> W - x1, W - x0.
+    """
+    w = sample.width
+    t_wc = sample.cam_to_world
+    mirror_c = np.diag([-1.0, 1.0, 1.0])
+    a = t_wc[:3, :3] @ mirror_c @ t_wc[:3, :3].T
+
+    def point(p: np.ndarray) -> np.ndarray:
+        return a @ (np.asarray(p) - t_wc[:3, 3]) + t_wc[:3, 3]
+
+    def rot(quat: np.ndarray) -> Rotation:
+        return Rotation.from_matrix(a @ Rotation.from_quat(quat).as_matrix() @ mirror_c)
+
+    objects = []
+    for o in sample.objects:
+        r = rot(o.quat_world)
+        x0, y0, x1, y1 = o.bbox_2d
+        box = (0.0, 0.0, 0.0, 0.0) if x1 <= x0 else (w - x1, y0, w - x0, y1)
+        cc = o.center_cam
+        objects.append(
+            dataclasses.replace(
+                o,
+                center_world=tuple(point(o.center_world)),
+                quat_world=tuple(r.as_quat()),
+                euler_world=tuple(r.as_euler("xyz")),
+                center_cam=(-cc[0], cc[1], cc[2]),
+                bbox_2d=box,
+            )
+        )
+    k = sample.intrinsics.copy()
+    k[0, 2] = w - k[0, 2]
+    ee = sample.ee_pose
+    ee_new = np.concatenate([point(ee[:3]), rot(ee[3:7]).as_quat()])
+    return dataclasses.replace(
+        sample,
+        rgb=np.ascontiguousarray(sample.rgb[:, ::-1]),
+        depth=np.ascontiguousarray(sample.depth[:, ::-1]),
+        instances=np.ascontiguousarray(sample.instances[:, ::-1]),
+        intrinsics=k,
+        ee_pose=ee_new,
+        objects=objects,
+    )
+
+
+def resize_sample(sample: Sample, scale: float) -> Sample:
+    """Downscale images by ``scale`` (area for RGB, nearest for depth and ids); K and boxes follow."""
+    if scale == 1.0:
+        return sample
+    h, w = sample.height, sample.width
+    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+    sx, sy = nw / w, nh / h
+    k = sample.intrinsics.copy()
+    k[0] *= sx
+    k[1] *= sy
+    objects = [
+        dataclasses.replace(
+            o, bbox_2d=(o.bbox_2d[0] * sx, o.bbox_2d[1] * sy, o.bbox_2d[2] * sx, o.bbox_2d[3] * sy)
+        )
+        for o in sample.objects
+    ]
+    return dataclasses.replace(
+        sample,
+        rgb=cv2.resize(sample.rgb, (nw, nh), interpolation=cv2.INTER_AREA),
+        depth=cv2.resize(sample.depth, (nw, nh), interpolation=cv2.INTER_NEAREST),
+        instances=cv2.resize(sample.instances, (nw, nh), interpolation=cv2.INTER_NEAREST),
+        intrinsics=k,
+        objects=objects,
+    )
+
+
+# ----------------------------------------------------------------------------- tensors
+
+
+def object_ranks(objects: Sequence[ObjectRecord], order: Sequence[int]) -> np.ndarray:
+    """(N,) int64: each object's position in ``order`` (ids, first pick first); -1 if absent."""
+    pos = {int(i): r for r, i in enumerate(order)}
+    return np.array([pos.get(int(o.id), -1) for o in objects], dtype=np.int64)
+
+
+def sample_arrays(
+    sample: Sample, max_objects: int = 64, categories: Sequence[str] = SIM_CATEGORIES
+) -> dict:
+    """A ``Sample`` as fixed-shape arrays that the default collate stacks.
+
+    image (4, H, W) float32: RGB in [0, 1], depth in metres (0 = missing);
+    ee_pose (7,), intrinsics (3, 3), cam_to_world (4, 4) float32;
+    obj_* padded to ``max_objects`` (M): obj_mask (M,) bool, obj_id (M,) int64,
+    obj_class (M,) int64 index into ``categories`` (-1 = other), obj_rank (M,) int64
+    (-1 = not in ``order``), obj_center_world / obj_center_cam / obj_extent (M, 3),
+    obj_quat_world (M, 4) xyzw, obj_bbox_2d (M, 4) pixels; float32, metres.
+    """
+    objs = sample.objects
+    n = len(objs)
+    if n > max_objects:
+        raise ValueError(f"{sample.sample_id}: {n} objects > max_objects={max_objects}; raise it")
+    cat_index = {c: i for i, c in enumerate(categories)}
+
+    def pad(values: list, width: int, dtype: type) -> np.ndarray:
+        out = np.zeros((max_objects, width), dtype=dtype)
+        if n:
+            out[:n] = np.asarray(values, dtype=np.float64).reshape(n, width)
+        return out
+
+    mask = np.zeros(max_objects, bool)
+    mask[:n] = True
+    ids = np.zeros(max_objects, np.int64)
+    ids[:n] = [o.id for o in objs]
+    cls = np.full(max_objects, -1, np.int64)
+    cls[:n] = [cat_index.get(o.category, -1) for o in objs]
+    rank = np.full(max_objects, -1, np.int64)
+    rank[:n] = object_ranks(objs, sample.order)
+    image = np.concatenate(
+        [
+            sample.rgb.astype(np.float32).transpose(2, 0, 1) / 255.0,
+            sample.depth[None].astype(np.float32),
+        ]
+    )
+    return {
+        "sample_id": sample.sample_id,
+        "image": image,
+        "ee_pose": np.asarray(sample.ee_pose, np.float32),
+        "intrinsics": np.asarray(sample.intrinsics, np.float32),
+        "cam_to_world": np.asarray(sample.cam_to_world, np.float32),
+        "obj_mask": mask,
+        "obj_id": ids,
+        "obj_class": cls,
+        "obj_rank": rank,
+        "obj_center_world": pad([o.center_world for o in objs], 3, np.float32),
+        "obj_center_cam": pad([o.center_cam for o in objs], 3, np.float32),
+        "obj_extent": pad([o.extent for o in objs], 3, np.float32),
+        "obj_quat_world": pad([o.quat_world for o in objs], 4, np.float32),
+        "obj_bbox_2d": pad([o.bbox_2d for o in objs], 4, np.float32),
+    }
+
+
+# ----------------------------------------------------------------------------- datasets
+
+
+@dataclass(frozen=True)
+class RowGroup:
+    """One Parquet row group: ``file`` path, ``index`` in the file, ``rows``, ``start`` (global row)."""
+
+    file: str
+    index: int
+    rows: int
+    start: int
+
+
+def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
+    """Row groups of a benchmark (folder or file) from Parquet metadata, in file order."""
+    groups, start = [], 0
+    for f in open_dataset(path, kind="sample").files:
+        meta = pq.ParquetFile(f).metadata
+        for i in range(meta.num_row_groups):
+            rows = meta.row_group(i).num_rows
+            groups.append(RowGroup(f, i, rows, start))
+            start += rows
+    return groups
+
+
+def _read_rows(group: RowGroup) -> list[dict]:
+    return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
+
+
+class _Pipeline:
+    """decode -> resize -> augment -> transform, shared by both datasets."""
+
+    def __init__(
+        self, transform: Transform | None, augment: Augment | None, scale: float, seed: int
+    ) -> None:
+        if not 0.0 < scale <= 1.0:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        self.transform = transform or sample_arrays
+        self.augment, self.scale, self.seed = augment, scale, seed
+        self.epoch = 0
+
+    def __call__(self, sample: Sample, row: int) -> dict:
+        sample = resize_sample(sample, self.scale)
+        if self.augment is not None:
+            sample = self.augment(sample, np.random.default_rng([self.seed, self.epoch, row]))
+        return self.transform(sample)
+
+
+class BenchmarkDataset(Dataset):
+    """Map-style dataset over benchmark shards (``path``) or a list of ``Sample``.
+
+    ``scale`` downsizes every image (the trainer's downscale factor); ``augment`` is
+    seeded by ``(seed, epoch, index)``; call ``set_epoch`` to vary it per epoch.
+    """
+
+    def __init__(
+        self,
+        source: str | os.PathLike | Sequence[Sample],
+        transform: Transform | None = None,
+        augment: Augment | None = None,
+        scale: float = 1.0,
+        seed: int = 0,
+    ) -> None:
+        self.pipeline = _Pipeline(transform, augment, scale, seed)
+        self.samples: Sequence[Sample] | None = None
+        self.groups: list[RowGroup] = []
+        if isinstance(source, (str, os.PathLike)):
+            self.groups = list_row_groups(source)
+        else:
+            self.samples = list(source)
+        self._cache: tuple[RowGroup | None, list[dict]] = (None, [])
+
+    def set_epoch(self, epoch: int) -> None:
+        self.pipeline.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        if self.samples is not None:
+            return len(self.samples)
+        return sum(g.rows for g in self.groups)
+
+    def sample(self, index: int) -> Sample:
+        """The decoded, un-augmented sample at ``index``."""
+        if self.samples is not None:
+            return self.samples[index]
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        group = next(g for g in self.groups if g.start <= index < g.start + g.rows)
+        if self._cache[0] != group:
+            self._cache = (group, _read_rows(group))
+        return decode_row(self._cache[1][index - group.start])
+
+    def __getitem__(self, index: int) -> dict:
+        return self.pipeline(self.sample(index), index)
+
+
+class StreamingBenchmark(IterableDataset):
+    """Streams benchmark shards row group by row group; see the module docstring.
+
+    rank / world_size: this process's place among distributed ranks (default: from
+    ``torch.distributed`` when initialised, else 0 / 1). With several ranks every rank
+    yields the same number of rows per epoch (a few rows are dropped) so that
+    distributed steps stay in lockstep.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        transform: Transform | None = None,
+        augment: Augment | None = None,
+        scale: float = 1.0,
+        seed: int = 0,
+        shuffle: bool = True,
+        rank: int | None = None,
+        world_size: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.groups = list_row_groups(path)
+        self.pipeline = _Pipeline(transform, augment, scale, seed)
+        self.seed, self.shuffle = seed, shuffle
+        dist = torch.distributed
+        initialised = dist.is_available() and dist.is_initialized()
+        self.rank = rank if rank is not None else (dist.get_rank() if initialised else 0)
+        self.world_size = (
+            world_size if world_size is not None else (dist.get_world_size() if initialised else 1)
+        )
+        if not 0 <= self.rank < self.world_size:
+            raise ValueError(f"rank {self.rank} not in [0, world_size={self.world_size})")
+        self.skip: dict[int, int] = {}
+        self.phase = 0
+
+    def set_epoch(self, epoch: int, skip: dict[int, int] | None = None, phase: int = 0) -> None:
+        """Start ``epoch``; ``skip[stream]`` rows already consumed per stream; ``phase``
+        rotates streams over workers so a resumed loader continues the same round robin."""
+        self.pipeline.epoch = int(epoch)
+        self.skip = dict(skip or {})
+        self.phase = int(phase)
+
+    def __len__(self) -> int:
+        """Rows this rank yields per epoch (with several ranks and workers, at most this)."""
+        if self.world_size > 1:
+            return self._stream_limit(0, 1)
+        return sum(g.rows for g in self.groups)
+
+    def _epoch_groups(self) -> list[RowGroup]:
+        if not self.shuffle:
+            return list(self.groups)
+        perm = np.random.default_rng([self.seed, self.pipeline.epoch]).permutation(len(self.groups))
+        return [self.groups[i] for i in perm]
+
+    def _rank_groups(self, rank: int) -> list[RowGroup]:
+        return self._epoch_groups()[rank :: self.world_size]
+
+    def _stream_limit(self, stream: int, num_streams: int) -> int:
+        counts = [
+            sum(g.rows for g in self._rank_groups(r)[stream::num_streams])
+            for r in range(self.world_size)
+        ]
+        return min(counts)
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        stream = (worker + self.phase) % num_workers
+        groups = self._rank_groups(self.rank)[stream::num_workers]
+        limit = self._stream_limit(stream, num_workers) if self.world_size > 1 else None
+        position, skip = 0, self.skip.get(stream, 0)
+        for group in groups:
+            if position + group.rows <= skip:  # fast-forward without reading
+                position += group.rows
+                continue
+            rows = _read_rows(group)
+            order = np.arange(group.rows)
+            if self.shuffle:
+                order = np.random.default_rng(
+                    [self.seed, self.pipeline.epoch, group.start]
+                ).permutation(group.rows)
+            for i in order:
+                if limit is not None and position >= limit:
+                    return
+                if position >= skip:
+                    item = self.pipeline(decode_row(rows[i]), group.start + int(i))
+                    item.update(stream=stream, position=position)
+                    yield item
+                position += 1

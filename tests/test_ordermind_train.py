@@ -1,0 +1,97 @@
+"""Training end to end on tiny shards: two steps, exact resume, overfitting, predict / evaluate."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from labelkit.config import load_config  # noqa: E402
+from labelkit.ordermind import OrderMindPolicy, TrainConfig, evaluate, predict, train  # noqa: E402
+from labelkit.ordermind.data import DataConfig  # noqa: E402
+from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
+from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
+from schemas.codec import encode_sample  # noqa: E402
+from schemas.io import ShardWriter, shard_path  # noqa: E402
+from schemas.torch_dataset import Augment  # noqa: E402
+
+W, H = 64, 48
+TINY = dict(stem_channels=8, stage_channels=[8, 16, 16, 32], stage_blocks=[1, 1, 1, 1], neck_channels=16,
+            head_channels=16, d_model=32, n_heads=4, order_layers=1, knn_k=3, memory_size=[2, 3],
+            max_objects=8)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    rng = np.random.default_rng(0)
+    with ShardWriter(shard_path(root, 0), SAMPLE_SCHEMA, target_row_group_bytes=1) as w:
+        w.write_rows(encode_sample(synthetic_sample(rng, W, H, 5, i)) for i in range(6))
+    return root
+
+
+def tiny_cfg(**kw) -> TrainConfig:
+    data = DataConfig(scale=1.0, batch_size=2, max_objects=8, augment=Augment())
+    base = dict(
+        model_overrides=TINY, data=data, detector_epochs=1, end_to_end_epochs=2, progress=False
+    )
+    return TrainConfig(**{**base, **kw})
+
+
+def test_two_step_train_writes_checkpoint_and_metrics(bench, tmp_path):
+    res = train(bench, tmp_path / "run", tiny_cfg(), max_steps=2)
+    assert res.steps == 2 and len(res.losses) == 2 and all(np.isfinite(res.losses))
+    assert (tmp_path / "run" / "last.pt").is_file()
+    full = train(bench, tmp_path / "run", tiny_cfg())  # resumes to the end of both stages
+    assert full.steps == 3 * 3 and len(full.losses) == 7
+    rows = list(csv.DictReader(full.metrics_csv.read_text().splitlines()))
+    assert [r["stage"] for r in rows][-2:] == ["end_to_end", "end_to_end"]
+    assert float(rows[-1]["order"]) >= 0.0
+
+
+def test_resume_reproduces_the_next_steps_exactly(bench, tmp_path):
+    cfg = tiny_cfg(order_tokens="gt")
+    straight = train(bench, tmp_path / "a", cfg, max_steps=5)
+    train(bench, tmp_path / "b", cfg, max_steps=4)
+    resumed = train(bench, tmp_path / "b", cfg, max_steps=5)  # crosses into stage 2
+    assert resumed.losses == straight.losses[4:5]
+    with pytest.raises(ValueError, match="another config"):
+        train(bench, tmp_path / "b", tiny_cfg(lr=1e-3), max_steps=6)
+
+
+def test_privileged_model_overfits_to_kendall_tau_09(bench, tmp_path):
+    data = DataConfig(scale=1.0, batch_size=6, max_objects=8)  # one step per epoch
+    cfg = tiny_cfg(variant="privileged", lr=3e-3, end_to_end_epochs=80, data=data)
+    res = train(bench, tmp_path / "p", cfg)
+    assert res.losses[-1] < 0.5 * res.losses[0]
+    ev = evaluate(res.last_checkpoint, bench)
+    assert ev.samples == 6 and ev.kendall_tau >= 0.9 and np.isnan(ev.map50)
+    sample = synthetic_sample(np.random.default_rng(0), W, H, 5, 0)  # the first training sample
+    obs = {"rgb": sample.rgb, "depth": sample.depth, "intrinsics": sample.intrinsics,
+           "cam_to_world": sample.cam_to_world, "ee_pose": sample.ee_pose, "objects": sample.objects}  # fmt: skip
+    plan = OrderMindPolicy(res.last_checkpoint).plan(obs)
+    assert sorted(plan) == sorted(o.id for o in sample.objects)
+
+
+def test_predict_and_evaluate_vision_checkpoint(bench, tmp_path):
+    res = train(bench, tmp_path / "v", tiny_cfg(), max_steps=2)
+    paths = predict(res.last_checkpoint, bench, tmp_path / "pred", limit=2)
+    assert len(paths) == 2 and paths[0].with_suffix(".png").is_file()
+    out = json.loads(paths[0].read_text())
+    assert set(out) == {"sample_id", "order", "seconds", "boxes"}
+    ev = evaluate(res.last_checkpoint, bench, limit=2)
+    assert ev.samples == 2 and ev.fps > 0
+
+
+def test_train_config_from_toml_rejects_unknown_keys(tmp_path):
+    p = tmp_path / "train.toml"
+    p.write_text('size = "full"\nlr = 1e-4\n[data]\nscale = 0.25\nbatch_size = 8\n')
+    cfg = load_config(TrainConfig, p)
+    assert cfg.size == "full" and cfg.data.scale == 0.25 and cfg.model_config().neck_channels == 128
+    p.write_text("learning_rate = 1.0\n")
+    with pytest.raises(ValueError, match="learning_rate"):
+        load_config(TrainConfig, p)
+    with pytest.raises(ValueError, match="model_overrides"):
+        TrainConfig(model_overrides={"d_model": 30})
