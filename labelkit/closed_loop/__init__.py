@@ -1,0 +1,66 @@
+"""Closed-loop evaluation: suction picking with replanning in PyBullet (``labelkit eval``).
+
+The protocol of the OrderMind paper's simulation experiments, so any ordering policy can
+be compared on the same scenes:
+
+- **Scenes**: generated from held-out seeds per difficulty (``scenes.GeneratedScenes``),
+  identical for every policy.
+- **Robot**: a floating suction cup (``suction.SuctionCup``) starting and parking at
+  ``generators.workspace.ee_start_pose`` (above the image's bottom-right corner).
+- **Episode** (``episode.run_episode``): the policy sees an ``Observation`` (rendered RGB-D
+  when it reads images, camera intrinsics and pose, the end-effector pose, and the
+  ground-truth boxes for privileged policies) and returns an order; the robot attempts
+  the first object; the scene settles; the policy replans every ``interval`` attempts.
+- **Pick** (``pick.attempt_pick``): step-capped checks, descent, attach on contact,
+  lift, success test, removal; each attempt has an outcome code.
+
+Metrics (``metrics``; per episode, then mean ± std over episodes):
+
+- **SR** (%) = successful picks / attempts. Every attempt counts, also those refused
+  before moving (``not_exposed``, ``surface_tilt``, ``out_of_workspace``).
+- **Succ. Num. / Fail Num.**: successful / failed attempts.
+- **RC**: objects whose centre left the reachable workspace W (``|x|, |y| <=
+  WORKSPACE_HALF_EXTENT``, ``z >= WORKSPACE_MIN_Z``) or fell off the table, after the
+  settle that follows an attempt (action-caused). The **initial spill**, objects out of
+  W before the first action, is reported apart (``spill``) and never counted in RC.
+  ``left`` = starting objects not picked (the paper's Succ. Num. + RC always equals the
+  object count, so its RC is closest to our ``left``).
+- **OD** (cm): per executed attempt, the summed displacement of the *other* objects
+  between the settled scene before and after it, counting only displacements of at
+  least ``EvalConfig.disturbance_threshold`` (5 mm; settled piles drift 0.3-2.8 mm);
+  averaged over the episode's executed attempts. Objects removed as residuals count with
+  their last position.
+- **LD**: mean Levenshtein distance between consecutive plans (the policy's id
+  sequences; objects removed in between count as deletions, so at interval K the floor
+  is about K).
+- **FPS**: 1 / median wall time of the policy's ``plan`` call (decisions per second).
+
+**Success test.** The paper accepts a pick when the end effector is within 0.05 m of the
+object pose. That pose is the box *centre*, which for a tall box (a cracker box standing
+on end is 0.21 m tall) lies about 0.1 m below the top face the cup holds: a perfect
+pick fails the test (measured: 23% of real successful lifts would). We instead require
+that the suction constraint still holds after the lift, the object rose at least 80% of
+the commanded lift, and the **pick point on the object's surface** (the contact point
+stored at attach time, in the object's frame) is within 1 cm of the cup tip.
+
+**Determinism.** Physics uses a fixed step, ``deterministicOverlappingPairs=1``, a fixed
+body creation order and step-capped loops (never wall-clock), and the planner draws from
+its own generator seeded by (base seed, difficulty, episode). The same scene, policy and
+seed give a byte-identical JSONL log; wall-clock timings are kept out of it, in a
+separate ``.timing.json`` file. Bit-exactness holds within one pybullet build and CPU.
+"""
+
+from labelkit.closed_loop.config import EvalConfig, PickConfig, SimSettings
+from labelkit.closed_loop.policies import POLICIES, Policy, make_policy
+from labelkit.closed_loop.run import EvalReport, run_eval
+
+__all__ = [
+    "POLICIES",
+    "EvalConfig",
+    "EvalReport",
+    "PickConfig",
+    "Policy",
+    "SimSettings",
+    "make_policy",
+    "run_eval",
+]

@@ -1,0 +1,203 @@
+"""Validated configs of the closed-loop evaluator.
+
+Three layers, each a plain dataclass that checks itself in ``__post_init__`` and raises
+``ValueError`` naming the field:
+
+- ``PickConfig``: the suction cup and one pick attempt (speeds, step caps, thresholds).
+- ``SimSettings``: physics stepping, settling and the scene's camera resolution.
+- ``EvalConfig``: which policies on which difficulties, how many episodes, the
+  replanning interval, seeds and workers; it holds the other two.
+
+Every motion is capped in simulation steps, never in wall-clock time, so an episode is a
+pure function of (config, policy, difficulty, episode index).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from generators.sim.config import SimConfig
+from generators.workspace import SUCTION_CUP_RADIUS
+from schemas.records import DIFFICULTIES
+from vlm_clients.config import LabelConfig
+
+PAPER_INTERVALS = (1, 5, 10)
+"""Replanning intervals of the paper's order-stability study (Table 2)."""
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def _positive_int(name: str, value: int) -> None:
+    if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+@dataclass
+class PickConfig:
+    """The floating suction cup and the step-capped pick procedure.
+
+    Lengths in metres, speeds in m/s, forces in newtons, angles in degrees.
+    """
+
+    cup_radius: float = SUCTION_CUP_RADIUS
+    cup_height: float = 0.04
+    cup_mass: float = 0.1
+    cup_friction: float = 1.0
+    drive_force: float = 300.0
+    """maxForce of the world constraint that drives the cup (holds cup + heaviest box)."""
+    attach_force: float = 50.0
+    """maxForce of the suction constraint, about 10x the heaviest object's weight."""
+    prepick_clearance: float = 0.10
+    """The cup is placed this far above the ray-cast pick point before descending."""
+    approach_speed: float = 0.10
+    approach_travel: float = 0.13
+    """Longest descent before the attempt is ``no_contact``."""
+    lift_speed: float = 0.25
+    lift_height: float = 0.45
+    """Lift target: max(lift_height, pile top + lift_above_pile), world z."""
+    lift_above_pile: float = 0.15
+    lift_fraction: float = 0.8
+    """Success needs the target to rise at least this fraction of the commanded lift."""
+    seal_tolerance: float = 0.01
+    """The stored contact point must stay this close to the cup tip (seal; success test)."""
+    contact_distance: float = 1e-3
+    """Contacts with ``contactDistance`` at most this count as touching."""
+    max_surface_tilt_deg: float = 25.0
+    """``surface_tilt`` when the pick surface normal is further than this from vertical
+    (sim-notes: 20-25 degrees; the upper end, since settled boxes often rest on edges)."""
+    rim_rays: int = 8
+    """Rays on the cup's rim around the central ray (the exposure test uses 1 + rim_rays)."""
+    occluder_tolerance: float = 1e-3
+    """A rim ray's first hit on another body counts as covering the cup's footprint when
+    it lies above the central hit minus this tolerance (metres)."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "cup_radius",
+            "cup_height",
+            "cup_mass",
+            "drive_force",
+            "attach_force",
+            "prepick_clearance",
+            "approach_speed",
+            "approach_travel",
+            "lift_speed",
+            "lift_height",
+            "seal_tolerance",
+            "contact_distance",
+        ):
+            _positive(name, getattr(self, name))
+        if self.cup_friction < 0:
+            raise ValueError(f"cup_friction must be >= 0, got {self.cup_friction!r}")
+        if self.lift_above_pile < 0:
+            raise ValueError(f"lift_above_pile must be >= 0, got {self.lift_above_pile!r}")
+        if not 0.0 < self.lift_fraction <= 1.0:
+            raise ValueError(f"lift_fraction must be in (0, 1], got {self.lift_fraction!r}")
+        if not 0.0 < self.max_surface_tilt_deg < 90.0:
+            raise ValueError(
+                f"max_surface_tilt_deg must be in (0, 90), got {self.max_surface_tilt_deg!r}"
+            )
+        _positive_int("rim_rays", self.rim_rays)
+        if self.occluder_tolerance < 0:
+            raise ValueError(f"occluder_tolerance must be >= 0, got {self.occluder_tolerance!r}")
+
+
+@dataclass
+class SimSettings:
+    """Settling during evaluation (the time step and solver come from the scene config).
+
+    Settling: at least ``settle_min_steps``, then until every object's linear speed has
+    stayed below ``settle_speed`` (m/s) for ``settle_hold_steps`` consecutive steps,
+    capped at ``settle_max_steps`` (a capped settle is logged as ``settle_timeout``).
+    """
+
+    settle_min_steps: int = 240
+    settle_hold_steps: int = 24
+    settle_max_steps: int = 1200
+    settle_speed: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _positive("settle_speed", self.settle_speed)
+        for name in (
+            "settle_min_steps",
+            "settle_hold_steps",
+            "settle_max_steps",
+        ):
+            _positive_int(name, getattr(self, name))
+        if self.settle_max_steps < self.settle_min_steps + self.settle_hold_steps:
+            raise ValueError(
+                "settle_max_steps must be >= settle_min_steps + settle_hold_steps, got "
+                f"{self.settle_max_steps} < {self.settle_min_steps + self.settle_hold_steps}"
+            )
+
+
+@dataclass
+class EvalConfig:
+    """One evaluation run: policies x difficulties x episodes.
+
+    ``policies``: registry names (``sph``, ``random``, ``distance``, ``height``, ``vlm``,
+    ``vlm:PROVIDER``, ``model:CHECKPOINT``). ``interval``: replan every this many attempts
+    (the paper uses 1, 5 and 10). ``base_seed``: held-out scene seeds derive from it, the
+    same for every policy. ``scene``: the generator's config (object set, objects per
+    difficulty, renderer; its width x height is also the observation and frame size, used
+    only by policies that read images and for frames).
+    ``max_attempts_factor``: attempt cap = factor x objects in the workspace at the start.
+    ``max_consecutive_failures``: the episode ends after this many failed attempts in a row.
+    ``disturbance_threshold``: displacements (m) below it are settling drift, ignored.
+    ``frames_episodes``: how many episodes per (policy, difficulty) save annotated frames.
+    ``vlm``: the labellers the ``vlm`` policy may use (the label stage's config; the
+    offline labeller by default); ``vlm_cache``: its SQLite response cache ("" = memory).
+    """
+
+    policies: list[str] = field(default_factory=lambda: ["sph", "random", "distance"])
+    difficulties: list[str] = field(default_factory=lambda: list(DIFFICULTIES))
+    episodes: int = 20
+    interval: int = 1
+    base_seed: int = 900_000
+    max_attempts_factor: float = 3.0
+    max_consecutive_failures: int = 10
+    disturbance_threshold: float = 0.005
+    workers: int = 1
+    frames_episodes: int = 0
+    progress: bool = True
+    pick: PickConfig = field(default_factory=PickConfig)
+    sim: SimSettings = field(default_factory=SimSettings)
+    scene: SimConfig = field(default_factory=SimConfig)
+    vlm: LabelConfig = field(default_factory=LabelConfig)
+    vlm_cache: str = ""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.pick, dict):
+            self.pick = PickConfig(**self.pick)
+        if isinstance(self.sim, dict):
+            self.sim = SimSettings(**self.sim)
+        if isinstance(self.scene, dict):
+            self.scene = SimConfig(**self.scene)
+        if isinstance(self.vlm, dict):
+            self.vlm = LabelConfig(**self.vlm)
+        if not self.policies or not all(isinstance(p, str) and p for p in self.policies):
+            raise ValueError(f"policies must be a non-empty list of names, got {self.policies!r}")
+        if len(set(self.policies)) != len(self.policies):
+            raise ValueError(f"policies must not repeat a name, got {self.policies!r}")
+        if not self.difficulties or any(d not in DIFFICULTIES for d in self.difficulties):
+            raise ValueError(
+                f"difficulties must be among {DIFFICULTIES}, got {self.difficulties!r}"
+            )
+        _positive_int("episodes", self.episodes)
+        _positive_int("interval", self.interval)
+        _positive_int("max_consecutive_failures", self.max_consecutive_failures)
+        _positive_int("workers", self.workers)
+        _positive("max_attempts_factor", self.max_attempts_factor)
+        _positive("disturbance_threshold", self.disturbance_threshold)
+        if not isinstance(self.base_seed, int) or self.base_seed < 0:
+            raise ValueError(f"base_seed must be a non-negative integer, got {self.base_seed!r}")
+        if not isinstance(self.frames_episodes, int) or self.frames_episodes < 0:
+            raise ValueError(f"frames_episodes must be >= 0, got {self.frames_episodes!r}")
+
+    def objects_for(self, difficulty: str) -> int:
+        """Objects dropped into a scene of ``difficulty`` (the generator's config decides)."""
+        return self.scene.num_objects(difficulty)

@@ -1,0 +1,305 @@
+"""One closed-loop episode: observe, plan, attempt, settle, measure; repeat.
+
+Loop (``run_episode``):
+
+1. The scene settles once more with the cup parked; objects outside W now are the
+   **initial spill**: logged and removed. ``n0`` objects remain.
+2. A decision: the policy sees an ``Observation`` and returns an order. The loop keeps
+   the ids still in the scene, in the policy's order, without repeats.
+3. The robot attempts the first object of the current plan that is still in the scene
+   and has not failed since the last successful pick (a failed target is not retried
+   on an unchanged scene; the next one in the plan is tried instead).
+4. After an attempt that moved the robot the scene settles; objects that fell off the
+   table or whose centre left W are residuals (removed); the other objects'
+   displacements give the attempt's disturbance.
+5. The policy replans after every ``interval`` attempts; between replans the loop
+   follows the remaining plan. A plan with nothing left to try forces a replan; a fresh
+   plan with nothing to try ends the episode.
+
+End reasons: ``cleared`` (no object left in W), ``attempt_cap`` (``max_attempts_factor``
+x n0 attempts), ``consecutive_failures`` (``max_consecutive_failures`` in a row),
+``plan_exhausted`` (a fresh plan whose every object already failed on this scene).
+
+The log is a list of JSON-able records (``start``, ``plan``, ``attempt``, ``end``). It
+holds no wall-clock value, so the same (scene, policy, seed) gives the same bytes; the
+policy's wall time per decision is returned separately in ``EpisodeResult.plan_seconds``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from generators.workspace import IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose
+from labelkit.closed_loop.config import EvalConfig
+from labelkit.closed_loop.metrics import (
+    EpisodeMetrics,
+    displacements,
+    disturbance_cm,
+    episode_metrics,
+)
+from labelkit.closed_loop.observation import Frame, observe
+from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, PickResult, attempt_pick
+from labelkit.closed_loop.policies import Policy
+from labelkit.closed_loop.suction import SuctionCup
+from labelkit.closed_loop.world import EvalWorld
+
+CLEARED = "cleared"
+ATTEMPT_CAP = "attempt_cap"
+CONSECUTIVE_FAILURES = "consecutive_failures"
+PLAN_EXHAUSTED = "plan_exhausted"
+END_REASONS = (CLEARED, ATTEMPT_CAP, CONSECUTIVE_FAILURES, PLAN_EXHAUSTED)
+
+MOVED_REPORT_M = 0.01
+"""Objects displaced by at least this much (m) are also counted per attempt (``moved``)."""
+
+FrameSink = Callable[[int, Frame, list[int], int | None], None]
+"""Receives (decision, frame, plan, target) when frames are requested."""
+
+
+@dataclass
+class EpisodeResult:
+    """An episode's deterministic log records, its metrics and its policy timings (s)."""
+
+    records: list[dict]
+    metrics: EpisodeMetrics
+    plan_seconds: list[float] = field(default_factory=list)
+
+    def log_bytes(self) -> bytes:
+        """The JSONL log: one sorted-key JSON object per line (no wall-clock fields)."""
+        return "".join(json.dumps(r, sort_keys=True) + "\n" for r in self.records).encode()
+
+    def write(self, path: Path) -> None:
+        """Write the JSONL log to ``path`` and the timings next to it (``.timing.json``)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_bytes(self.log_bytes())
+        tmp.replace(path)
+        timing = {"plan_seconds": self.plan_seconds, "fps": self.metrics.fps}
+        path.with_suffix(".timing.json").write_text(json.dumps(timing, indent=1) + "\n")
+
+
+def start_pose() -> np.ndarray:
+    """(7,) the end effector's start (and park) pose: the full-size image's bottom-right
+    corner, lifted; it depends only on the camera's aspect ratio, not the render size."""
+    return ee_start_pose(IMAGE_WIDTH, IMAGE_HEIGHT)
+
+
+@dataclass
+class _State:
+    plan: list[int] = field(default_factory=list)
+    since_plan: int = 0
+    failed: set[int] = field(default_factory=set)
+    consecutive: int = 0
+    attempts: list[dict] = field(default_factory=list)
+    plans: list[list[int]] = field(default_factory=list)
+    plan_seconds: list[float] = field(default_factory=list)
+
+
+def run_episode(
+    world: EvalWorld,
+    policy: Policy,
+    cfg: EvalConfig,
+    rng: np.random.Generator,
+    header: dict,
+    scene_key: str,
+    frame_sink: FrameSink | None = None,
+) -> EpisodeResult:
+    """Run one episode on ``world`` (freshly built, not yet settled with the cup).
+
+    rng: the planner's generator (only policies draw from it). header: fields copied into
+    the ``start`` record (policy, difficulty, episode, seed, ...). scene_key: names the
+    scene in observations (``<difficulty>-e<episode>``).
+    """
+    pose = start_pose()
+    cup = SuctionCup(world.client, cfg.pick, pose[:3])
+    start = _initial_settle(world, cfg)
+    records = [{"event": "start", **header, **start}]
+    n0 = len(world.objects)
+    state = _State()
+    ctx = _Context(world, cup, policy, cfg, rng, pose, scene_key, frame_sink)
+    reason = _loop(ctx, state, records)
+    metrics = episode_metrics(
+        state.attempts, state.plans, state.plan_seconds, n0, start["spill"], reason
+    )
+    summary = {k: v for k, v in metrics.to_dict().items() if k != "fps"}
+    records.append({"event": "end", **_jsonable(summary)})
+    return EpisodeResult(records, metrics, state.plan_seconds)
+
+
+def _initial_settle(world: EvalWorld, cfg: EvalConfig) -> dict:
+    present = len(world.objects)
+    settle = world.settle(cfg.sim)
+    outside = world.outside_workspace()
+    for oid in outside:
+        world.remove(oid)
+    spilled = sorted(list(settle.fallen) + outside)
+    return {
+        "objects_built": present,
+        "spill": len(spilled),
+        "spill_ids": spilled,
+        "n0": len(world.objects),
+        "settle_steps": settle.steps,
+        "settle_timeout": settle.timeout,
+    }
+
+
+@dataclass
+class _Context:
+    """What stays fixed during an episode's loop."""
+
+    world: EvalWorld
+    cup: SuctionCup
+    policy: Policy
+    cfg: EvalConfig
+    rng: np.random.Generator
+    pose: np.ndarray
+    scene_key: str
+    frame_sink: FrameSink | None
+
+
+def _loop(ctx: _Context, state: _State, records: list[dict]) -> str:
+    world, cfg = ctx.world, ctx.cfg
+    cap = math.ceil(cfg.max_attempts_factor * max(len(world.objects), 1))
+    while True:
+        if not world.objects:
+            return CLEARED
+        if len(state.attempts) >= cap:
+            return ATTEMPT_CAP
+        if state.consecutive >= cfg.max_consecutive_failures:
+            return CONSECUTIVE_FAILURES
+        target = _next_target(world, state)
+        if target is None or state.since_plan >= cfg.interval or not state.plans:
+            _replan(ctx, state, records)
+            target = _next_target(world, state)
+            if target is None:
+                return PLAN_EXHAUSTED
+        _attempt(world, ctx.cup, cfg, ctx.pose, target, state, records)
+
+
+def _next_target(world: EvalWorld, state: _State) -> int | None:
+    for oid in state.plan:
+        if oid in world.objects and oid not in state.failed:
+            return oid
+    return None
+
+
+def _replan(ctx: _Context, state: _State, records: list[dict]) -> None:
+    world, cfg, policy, frame_sink = ctx.world, ctx.cfg, ctx.policy, ctx.frame_sink
+    decision = len(state.plans)
+    obs = observe(
+        world,
+        ctx.scene_key,
+        decision,
+        ctx.pose,
+        (cfg.scene.width, cfg.scene.height),
+        cfg.scene.fov_y_deg,
+        with_image=policy.uses_image or frame_sink is not None,
+        privileged=policy.privileged,
+    )
+    t0 = time.perf_counter()
+    raw = policy.plan(obs, ctx.rng)
+    state.plan_seconds.append(time.perf_counter() - t0)
+    plan = _clean_plan(raw, world)
+    state.plan = plan
+    state.since_plan = 0
+    state.plans.append(plan)
+    records.append({"event": "plan", "decision": decision, "plan": plan})
+    if frame_sink is not None and obs.frame is not None:
+        frame_sink(decision, obs.frame, plan, _next_target(world, state))
+
+
+def _clean_plan(raw: list[int], world: EvalWorld) -> list[int]:
+    """The policy's ids that are in the scene, in its order, first occurrence only."""
+    seen: set[int] = set()
+    plan = []
+    for oid in raw:
+        oid = int(oid)
+        if oid in world.objects and oid not in seen:
+            seen.add(oid)
+            plan.append(oid)
+    return plan
+
+
+def _attempt(
+    world: EvalWorld,
+    cup: SuctionCup,
+    cfg: EvalConfig,
+    pose: np.ndarray,
+    target: int,
+    state: _State,
+    records: list[dict],
+) -> None:
+    before = world.positions()
+    result = attempt_pick(world, cup, target, pose[:3])
+    executed = result.outcome not in PRECHECK_OUTCOMES
+    record = _attempt_record(len(state.attempts), result, executed)
+    if executed:
+        record.update(_after_action(world, cfg, before, target))
+    else:
+        record.update({"od_cm": 0.0, "moved": 0, "residuals": [], "settle_steps": 0})
+        record["settle_timeout"] = False
+    state.attempts.append(record)
+    records.append(record)
+    state.since_plan += 1
+    if result.success:
+        state.failed.clear()
+        state.consecutive = 0
+    else:
+        state.failed.add(target)
+        state.consecutive += 1
+
+
+def _after_action(world: EvalWorld, cfg: EvalConfig, before: dict, target: int) -> dict:
+    """Settle, take residuals out, and measure the other objects' displacement."""
+    settle = world.settle(cfg.sim)
+    after = world.positions()
+    after.update(settle.fallen)
+    outside = world.outside_workspace()
+    for oid in outside:
+        world.remove(oid)
+    moved = displacements(before, after, exclude=target)
+    return {
+        "od_cm": disturbance_cm(moved, cfg.disturbance_threshold),
+        "moved": sum(d >= MOVED_REPORT_M for d in moved.values()),
+        "residuals": sorted(list(settle.fallen) + outside),
+        "settle_steps": settle.steps,
+        "settle_timeout": settle.timeout,
+    }
+
+
+def _attempt_record(index: int, result: PickResult, executed: bool) -> dict:
+    return _jsonable(
+        {
+            "event": "attempt",
+            "attempt": index,
+            "target": result.target,
+            "outcome": result.outcome,
+            "executed": executed,
+            "pick_point": result.pick_point,
+            "steps": result.steps,
+            "touched": result.touched,
+            "rise": result.rise,
+            "seal_gap": result.seal_gap,
+        }
+    )
+
+
+def _jsonable(value):
+    """Numpy -> plain Python; NaN and infinities -> None (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.integer | bool):
+        return value if isinstance(value, bool) else int(value)
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return value

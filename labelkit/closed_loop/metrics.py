@@ -1,0 +1,141 @@
+"""The paper's closed-loop metrics, in measurable terms (see the package docs).
+
+Per episode (``EpisodeMetrics``), from the attempts of one episode:
+
+- ``sr``: successful picks / attempts, in percent. An attempt is every time the robot
+  goes for an object, including attempts refused by the checks before moving.
+- ``succ``, ``fail``: successful and failed attempts.
+- ``rc``: objects that left the reachable workspace W *because of the robot's actions*
+  (counted after the settle that follows each attempt). ``spill``: objects already out of
+  W when the scene finished settling, before the first action; never in ``rc``.
+  ``left``: objects of the starting set not picked at the end (= ``n0 - succ``), which is
+  what the paper's RC column adds up to (its Succ. Num. + RC = the object count).
+- ``od``: object disturbance, centimetres: for each executed attempt (one that moved
+  the robot, i.e. not refused before moving), the sum over the other objects of their
+  displacement between the settled scene before and after the attempt, counting only
+  displacements of at least ``disturbance_threshold`` (5 mm by default: settled piles
+  drift 0.3-2.8 mm); averaged over the episode's executed attempts.
+- ``ld``: mean Levenshtein distance between consecutive plans (id sequences, as the
+  policy returned them, so removed objects count as deletions).
+- ``fps``: decisions per second = 1 / median wall time of the policy's ``plan`` call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+CM_PER_M = 100.0
+
+
+def levenshtein(a: Sequence[int], b: Sequence[int]) -> int:
+    """Edit distance (insertions, deletions, substitutions; unit costs) between sequences."""
+    prev = list(range(len(b) + 1))
+    for i, x in enumerate(a, start=1):
+        cur = [i] + [0] * len(b)
+        for j, y in enumerate(b, start=1):
+            cur[j] = min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (x != y))
+        prev = cur
+    return prev[-1]
+
+
+def displacements(
+    before: dict[int, np.ndarray], after: dict[int, np.ndarray], exclude: int
+) -> dict[int, float]:
+    """Object id -> displacement (m) of each object present before, except ``exclude``.
+
+    ``before``/``after``: id -> (3,) centre (m, world). An object missing from ``after``
+    (removed as residual) must be given its last centre in ``after`` by the caller.
+    """
+    return {
+        oid: float(np.linalg.norm(after[oid] - p))
+        for oid, p in before.items()
+        if oid != exclude and oid in after
+    }
+
+
+def disturbance_cm(moved: dict[int, float], threshold: float) -> float:
+    """Sum (cm) of the displacements (m) that reach ``threshold`` (m)."""
+    return CM_PER_M * sum(d for d in moved.values() if d >= threshold)
+
+
+@dataclass
+class EpisodeMetrics:
+    """The metrics of one episode (see the module docs for each definition)."""
+
+    n0: int
+    succ: int
+    fail: int
+    rc: int
+    spill: int
+    left: int
+    od: float
+    ld: float
+    fps: float
+    attempts: int
+    end_reason: str
+
+    @property
+    def sr(self) -> float:
+        return 100.0 * self.succ / self.attempts if self.attempts else 0.0
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["sr"] = self.sr
+        return out
+
+
+def episode_metrics(
+    attempts: list[dict],
+    plans: list[list[int]],
+    plan_seconds: list[float],
+    n0: int,
+    spill: int,
+    end_reason: str,
+) -> EpisodeMetrics:
+    """Metrics from an episode's attempt records (``outcome``, ``od_cm``, ``executed``,
+    ``residuals``), its plans in order, and the wall time (s) of each ``plan`` call."""
+    succ = sum(a["outcome"] == "success" for a in attempts)
+    executed = [a["od_cm"] for a in attempts if a["executed"]]
+    lds = [levenshtein(p, q) for p, q in zip(plans, plans[1:], strict=False)]
+    median_s = float(np.median(plan_seconds)) if plan_seconds else math.nan
+    return EpisodeMetrics(
+        n0=n0,
+        succ=succ,
+        fail=len(attempts) - succ,
+        rc=sum(len(a["residuals"]) for a in attempts),
+        spill=spill,
+        left=n0 - succ,
+        od=float(np.mean(executed)) if executed else 0.0,
+        ld=float(np.mean(lds)) if lds else 0.0,
+        fps=1.0 / median_s if median_s > 0 else math.inf,
+        attempts=len(attempts),
+        end_reason=end_reason,
+    )
+
+
+TABLE_FIELDS = ("sr", "rc", "od", "succ", "fail", "ld", "fps")
+"""The results table's metric columns, in the paper's order plus LD and FPS."""
+
+
+@dataclass
+class MetricSummary:
+    """Mean and sample standard deviation (ddof=1; 0 for one episode) over episodes."""
+
+    mean: float
+    std: float
+
+    def format(self, digits: int = 1) -> str:
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+
+
+def summarize(values: Sequence[float]) -> MetricSummary:
+    """Mean ± std of finite values; NaN when none are finite."""
+    arr = np.array([v for v in values if math.isfinite(v)], dtype=np.float64)
+    if arr.size == 0:
+        return MetricSummary(math.nan, math.nan)
+    std = float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+    return MetricSummary(float(arr.mean()), std)

@@ -1,0 +1,213 @@
+"""Ordering policies for the closed loop, registered by name.
+
+A policy is any object with ``name``, ``privileged`` (reads ground-truth boxes),
+``uses_image`` (reads the rendered RGB-D) and ``plan(obs, rng) -> list[int]``, the object
+ids in the order it would pick them. Adding a policy is one class plus one entry in
+``POLICIES`` (a factory taking the text after ``name:`` or None, and the run's config).
+
+Built in:
+
+- ``sph``: ground truth + the Spatial Priors Heuristic (``priors.sph_order``), GT+SPH.
+- ``random``: a uniformly random order from the episode's planner generator.
+- ``distance``: nearest object centre to the end effector first (3-D, metres).
+- ``height``: highest box top first; a privileged sanity baseline needing no priors.
+- ``vlm`` / ``vlm:LABELER``: a labeller of ``EvalConfig.vlm`` (``vlm_clients``) on the
+  rendered scene with ground-truth attributes (the offline labeller by default), cached.
+- ``model:CHECKPOINT``: the trained OrderMind model (``labelkit.ordermind.predict``);
+  privileged or image-based as the checkpoint says.
+
+Optional dependencies (priors, vlm_clients' engine, torch) are imported when the policy
+is built, so the evaluator itself imports none of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from labelkit.closed_loop.config import EvalConfig
+from labelkit.closed_loop.geometry import box_tops
+from labelkit.closed_loop.observation import Observation, to_sample
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What the episode loop calls once per replanning decision."""
+
+    name: str
+    privileged: bool
+    uses_image: bool
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        """Object ids, first pick first. Unknown or repeated ids are dropped by the loop."""
+        ...
+
+
+def _objects(obs: Observation, policy: str):
+    if obs.objects is None:
+        raise ValueError(f"policy {policy!r} is privileged but the observation has no objects")
+    return obs.objects
+
+
+class RandomPolicy:
+    """A uniformly random permutation of the objects (the paper's GT+random)."""
+
+    name = "random"
+    privileged = True
+    uses_image = False
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        ids = _objects(obs, self.name).ids
+        return [int(i) for i in rng.permutation(ids)]
+
+
+class DistancePolicy:
+    """Closest object centre to the end effector's position first (ties: lower id)."""
+
+    name = "distance"
+    privileged = True
+    uses_image = False
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        objs = _objects(obs, self.name)
+        dist = np.linalg.norm(objs.centers - obs.ee_pose[:3], axis=1)  # (N,) m
+        order = np.lexsort((objs.ids, dist))
+        return [int(objs.ids[k]) for k in order]
+
+
+class HeightPolicy:
+    """Highest box top (m, world) first (ties: lower id)."""
+
+    name = "height"
+    privileged = True
+    uses_image = False
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        objs = _objects(obs, self.name)
+        tops = box_tops(objs.centers, objs.quats, objs.extents)
+        order = np.lexsort((objs.ids, -tops))
+        return [int(objs.ids[k]) for k in order]
+
+
+class SphPolicy:
+    """Ground-truth boxes ordered by the Spatial Priors Heuristic (``priors.sph_order``)."""
+
+    name = "sph"
+    privileged = True
+    uses_image = False
+
+    def __init__(self) -> None:
+        try:
+            from priors import PriorsConfig, sph_order
+        except ImportError as e:  # the priors package is another stage's work
+            raise RuntimeError(f"policy 'sph' needs priors.sph_order and PriorsConfig: {e}") from e
+        self._order = sph_order
+        self._cfg = PriorsConfig()
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        order = self._order(_objects(obs, self.name), obs.ee_pose, self._cfg)
+        return [int(i) for i in order]
+
+
+class VlmPolicy:
+    """A ``vlm_clients`` labeller ranking the rendered scene with ground-truth attributes.
+
+    The prompt is the labelling stage's (ids drawn on the image, the priors' attributes);
+    the offline labeller ranks around the SPH order. ``labeler`` picks one of
+    ``EvalConfig.vlm.labelers`` by name (default: the first); one answer per decision,
+    cached in the SQLite response cache ``EvalConfig.vlm_cache`` (in memory when empty),
+    so a rerun pays nothing twice. The sample id of a decision names the scene and the
+    decision, and the offline labeller's seed derives from it.
+    """
+
+    privileged = True
+    uses_image = True
+
+    def __init__(self, labeler: str | None, cfg: EvalConfig) -> None:
+        import dataclasses
+
+        try:
+            from priors import PriorsConfig
+            from vlm_clients.engine import label_requests
+        except ImportError as e:
+            raise RuntimeError(f"policy 'vlm' needs priors and vlm_clients.engine: {e}") from e
+        labs = [lab for lab in cfg.vlm.labelers if labeler in (None, lab.name)][:1]
+        if not labs:
+            names = [lab.name for lab in cfg.vlm.labelers]
+            raise ValueError(f"policy 'vlm:{labeler}': no such labeller in vlm.labelers {names}")
+        one = dataclasses.replace(labs[0], samples=1)
+        self._cfg = dataclasses.replace(cfg.vlm, labelers=[one])
+        self._label = label_requests
+        self._priors = PriorsConfig()
+        self._cache = cfg.vlm_cache or None
+        self.name = f"vlm:{one.name}"
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        from priors import compute_priors, prompt_attributes, sph_order_from_priors
+        from vlm_clients.labels import make_request
+
+        objs = _objects(obs, self.name)
+        if obs.frame is None:
+            raise ValueError("policy 'vlm' needs a rendered frame")
+        priors = compute_priors(objs, obs.ee_pose, self._priors)
+        request = make_request(
+            f"eval-{obs.scene_key}-d{obs.decision:03d}",
+            obs.frame.rgb,
+            obs.frame.instances,
+            prompt_attributes(priors),
+            self._cfg,
+            reference_order=[int(i) for i in sph_order_from_priors(priors)],
+        )
+        rows = self._label([request], self._cfg, self._cache, progress=False).rows
+        return [int(i) for i in rows[0].ranking] if rows else []
+
+
+class ModelPolicy:
+    """The trained OrderMind model from a checkpoint (``labelkit.ordermind.predict``).
+
+    The checkpoint says whether it reads GT boxes (privileged) or only RGB-D; either way
+    it receives the observation as a ``Sample`` (image-based: no GT objects in it, the
+    detections are named by the instance id under their centre).
+    """
+
+    uses_image = True
+
+    def __init__(self, checkpoint: str | None, cfg: EvalConfig) -> None:
+        if not checkpoint:
+            raise ValueError("policy 'model' needs a checkpoint: model:PATH")
+        try:
+            from labelkit.ordermind.predict import OrderMindPolicy
+        except ImportError as e:  # torch is an optional extra
+            raise RuntimeError(f"policy 'model' needs labelkit.ordermind (torch): {e}") from e
+        self._model = OrderMindPolicy(checkpoint)
+        self.name = f"model:{checkpoint}"
+        self.privileged = bool(self._model.predictor.privileged)
+
+    def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
+        sample = to_sample(obs, obs.objects, f"eval-{obs.scene_key}-d{obs.decision:03d}")
+        return [int(i) for i in self._model.plan(sample)]
+
+
+POLICIES: dict[str, Callable[[str | None, EvalConfig], Policy]] = {
+    "sph": lambda arg, cfg: SphPolicy(),
+    "random": lambda arg, cfg: RandomPolicy(),
+    "distance": lambda arg, cfg: DistancePolicy(),
+    "height": lambda arg, cfg: HeightPolicy(),
+    "vlm": VlmPolicy,
+    "model": ModelPolicy,
+}
+"""Name -> factory(argument after ``name:`` or None, the run's config)."""
+
+TAKES_ARGUMENT = ("vlm", "model")
+
+
+def make_policy(spec: str, cfg: EvalConfig | None = None) -> Policy:
+    """Build a policy from ``name`` or ``name:argument`` (``model:runs/ckpt.pt``)."""
+    name, sep, arg = spec.partition(":")
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {spec!r}; known: {', '.join(sorted(POLICIES))}")
+    if sep and name not in TAKES_ARGUMENT:
+        raise ValueError(f"policy {name!r} takes no argument, got {spec!r}")
+    return POLICIES[name](arg if sep else None, cfg if cfg is not None else EvalConfig())

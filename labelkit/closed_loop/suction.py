@@ -1,0 +1,146 @@
+"""A floating suction cup: a dynamic cylinder driven by a world ``JOINT_FIXED`` constraint.
+
+No arm: inverse-kinematics failures and link sweeps would add noise that has nothing to
+do with the picking order. The cup is a cylinder (radius ``PickConfig.cup_radius``, the
+workspace's ``SUCTION_CUP_RADIUS``; height ``cup_height``) whose tip (the centre of its
+bottom face) is the commanded point. Each step the world constraint's pivot moves to the
+next waypoint (``maxForce = drive_force``), so the cup pushes on what it meets, as a
+compliant real cup would, instead of teleporting through it.
+
+Suction is a second ``JOINT_FIXED`` constraint, cup -> target, created at the current
+relative pose on contact (``maxForce = attach_force``). The contact point is stored in
+the target's frame: if it drifts more than ``seal_tolerance`` from the tip the seal is
+broken and the object is dropped.
+
+Frames: world, z up, metres; the cup always points straight down (identity rotation).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from generators.bullet import BulletClient
+from labelkit.closed_loop.config import PickConfig
+
+IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)
+
+
+class SuctionCup:
+    """The cup body, its drive constraint and (while holding) the suction constraint."""
+
+    def __init__(self, client: BulletClient, cfg: PickConfig, tip: np.ndarray) -> None:
+        """Create the cup with its tip at ``tip`` (3,) metres, world."""
+        self.client = client
+        self.cfg = cfg
+        shape = client.createCollisionShape(
+            client.GEOM_CYLINDER, radius=cfg.cup_radius, height=cfg.cup_height
+        )
+        visual = client.createVisualShape(
+            client.GEOM_CYLINDER,
+            radius=cfg.cup_radius,
+            length=cfg.cup_height,
+            rgbaColor=[0.2, 0.2, 0.25, 1],
+        )
+        self.body_id = client.createMultiBody(
+            baseMass=cfg.cup_mass,
+            baseCollisionShapeIndex=shape,
+            baseVisualShapeIndex=visual,
+            basePosition=list(self._centre(tip)),
+        )
+        client.changeDynamics(self.body_id, -1, lateralFriction=cfg.cup_friction)
+        self._drive = client.createConstraint(
+            self.body_id,
+            -1,
+            -1,
+            -1,
+            client.JOINT_FIXED,
+            [0.0, 0.0, 0.0],
+            [0.0, 0.0, -cfg.cup_height / 2.0],
+            list(tip),
+        )
+        client.changeConstraint(self._drive, maxForce=cfg.drive_force)
+        self._grip: int | None = None
+        self.held: int | None = None
+        self._contact_local: np.ndarray | None = None
+
+    def _centre(self, tip: np.ndarray) -> np.ndarray:
+        return np.asarray(tip, dtype=np.float64) + np.array([0.0, 0.0, self.cfg.cup_height / 2.0])
+
+    def tip(self) -> np.ndarray:
+        """(3,) float64, metres, world: the centre of the cup's bottom face now."""
+        pos, quat = self.client.getBasePositionAndOrientation(self.body_id)
+        offset, _ = self.client.multiplyTransforms(
+            pos, quat, [0.0, 0.0, -self.cfg.cup_height / 2.0], IDENTITY_QUAT
+        )
+        return np.array(offset)
+
+    def command(self, tip: np.ndarray) -> None:
+        """Move the drive constraint's target to ``tip`` (3,) m, world; takes effect on step."""
+        self.client.changeConstraint(
+            self._drive,
+            jointChildPivot=[float(x) for x in tip],
+            jointChildFrameOrientation=IDENTITY_QUAT,
+            maxForce=self.cfg.drive_force,
+        )
+
+    def teleport(self, tip: np.ndarray) -> None:
+        """Place the cup (no sweep) with its tip at ``tip`` (3,) m, world, at rest."""
+        self.client.resetBasePositionAndOrientation(
+            self.body_id, list(self._centre(tip)), IDENTITY_QUAT
+        )
+        self.client.resetBaseVelocity(self.body_id, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        self.command(tip)
+
+    def touching(self) -> set[int]:
+        """Body ids in contact with the cup (``contactDistance <= cfg.contact_distance``)."""
+        points = self.client.getContactPoints(bodyA=self.body_id)
+        # getContactPoints tuples: index 2 = bodyUniqueIdB, index 8 = contactDistance (m).
+        return {p[2] for p in points if p[8] <= self.cfg.contact_distance}
+
+    def attach(self, body_id: int) -> None:
+        """Seal onto ``body_id`` at the current relative pose (the tip is the pivot)."""
+        c = self.client
+        tip = self.tip()
+        obj_pos, obj_quat = c.getBasePositionAndOrientation(body_id)
+        inv_pos, inv_quat = c.invertTransform(obj_pos, obj_quat)
+        tip_local, _ = c.multiplyTransforms(inv_pos, inv_quat, list(tip), IDENTITY_QUAT)
+        cup_quat = c.getBasePositionAndOrientation(self.body_id)[1]
+        _, rel_quat = c.multiplyTransforms([0, 0, 0], inv_quat, [0, 0, 0], cup_quat)
+        self._grip = c.createConstraint(
+            self.body_id,
+            -1,
+            body_id,
+            -1,
+            c.JOINT_FIXED,
+            [0.0, 0.0, 0.0],
+            [0.0, 0.0, -self.cfg.cup_height / 2.0],
+            list(tip_local),
+            IDENTITY_QUAT,
+            list(rel_quat),
+        )
+        c.changeConstraint(self._grip, maxForce=self.cfg.attach_force)
+        self.held = body_id
+        self._contact_local = np.array(tip_local)
+
+    def contact_point(self) -> np.ndarray | None:
+        """(3,) m, world: the stored contact point on the held object, or None."""
+        if self.held is None or self._contact_local is None:
+            return None
+        pos, quat = self.client.getBasePositionAndOrientation(self.held)
+        point, _ = self.client.multiplyTransforms(
+            pos, quat, list(self._contact_local), IDENTITY_QUAT
+        )
+        return np.array(point)
+
+    def seal_gap(self) -> float:
+        """Distance (m) between the stored contact point and the tip; inf when not holding."""
+        point = self.contact_point()
+        return float("inf") if point is None else float(np.linalg.norm(point - self.tip()))
+
+    def release(self) -> None:
+        """Remove the suction constraint (if any)."""
+        if self._grip is not None:
+            self.client.removeConstraint(self._grip)
+        self._grip = None
+        self.held = None
+        self._contact_local = None
