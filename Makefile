@@ -9,8 +9,10 @@ setup:
 	bash scripts/setup.sh $(EXTRAS)
 
 ## Main job end to end on the embedded defaults (no API key, no GPU, no download).
-demo: setup
-	$(PY) -m labelkit.demo --out out/demo
+demo:
+	bash scripts/setup.sh
+	.venv/bin/labelkit build configs/demo.toml --out out/demo
+	.venv/bin/labelkit show out/demo/benchmark --out out/demo/sample.png
 
 ## Lint, format check, then the test suite (slow tests excluded; `make test-all` runs them).
 test: setup

@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import importlib
 import logging
-import os
 import time
 import traceback
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -109,6 +107,29 @@ def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Pat
     return plan
 
 
+def input_shards(stage_dir: Path, expected_stage: str) -> int:
+    """Shard count of an input stage folder; every shard must be committed.
+
+    Stages downstream of ``generate`` keep its shard indices (shard i reads shard i), so
+    a shard can start as soon as its input shard is committed.
+    """
+    data = read_manifest(stage_dir)
+    if data is None:
+        raise FileNotFoundError(f"{stage_dir}: no manifest.json (is this a labelkit stage folder?)")
+    if data.get("stage") != expected_stage:
+        raise FileNotFoundError(
+            f"{stage_dir}: holds the '{data.get('stage')}' stage, expected '{expected_stage}'"
+        )
+    return int(data["num_shards"])
+
+
+def require_input(stage_dir: str | Path, index: int) -> Path:
+    """The committed input shard ``index`` of ``stage_dir``, or a clear error."""
+    if not shard_done(stage_dir, index):
+        raise FileNotFoundError(f"{stage_dir}: shard {index} is not committed yet")
+    return shard_path(stage_dir, index)
+
+
 def stage_module(stage: ModuleType | str) -> ModuleType:
     """A stage module, or its name (``"generate"``): names cross process boundaries."""
     if isinstance(stage, str):
@@ -126,8 +147,10 @@ def run_shard(
         return ShardResult(index, entry["rows"], entry["bytes"], skipped=True)
     t0, c0 = time.perf_counter(), time.process_time()
     stats: dict = {}
+    shard_file = getattr(stage, "shard_file", None)
+    path = out_dir / shard_file(plan, index) if shard_file else shard_path(out_dir, index)
     try:
-        with ShardWriter(shard_path(out_dir, index), stage.SCHEMA) as writer:
+        with ShardWriter(path, stage.SCHEMA) as writer:
             writer.write_rows(stage.shard_rows(cfg, plan, index, stats))
     except Exception:
         err = traceback.format_exc()
@@ -139,11 +162,6 @@ def run_shard(
     return ShardResult(index, writer.info.rows, writer.info.bytes, seconds, cpu, stats=stats)
 
 
-def _worker_init() -> None:
-    # One Mesa thread per worker process: the pool provides the parallelism.
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-
-
 def run_stage(
     stage: ModuleType,
     cfg: Any,
@@ -152,7 +170,7 @@ def run_stage(
     shards: Iterable[int] | None = None,
     workers: int = 1,
     progress: bool = True,
-    max_tasks_per_child: int = 8,
+    recycle_after: int = 8,
 ) -> StageSummary:
     """Run ``shards`` (default: all) of a planned stage; returns the summary."""
     indices = list(range(plan.num_shards)) if shards is None else list(shards)
@@ -164,13 +182,18 @@ def run_stage(
             results.append(_report(run_shard(stage, cfg, plan, out_dir, i)))
             bar.update()
     else:
-        with ProcessPoolExecutor(
-            max_workers=workers, initializer=_worker_init, max_tasks_per_child=max_tasks_per_child
-        ) as pool:
-            futures = [pool.submit(run_shard, stage.NAME, cfg, plan, out_dir, i) for i in indices]
-            for fut in as_completed(futures):
-                results.append(_report(fut.result()))
-                bar.update()
+        from labelkit.executors import LocalExecutor
+
+        executor = LocalExecutor(workers, recycle_after)
+        try:
+            handles = {executor.submit(stage.NAME, cfg, plan, out_dir, i): i for i in indices}
+            while handles:
+                for h in executor.wait_any(set(handles)):
+                    handles.pop(h)
+                    results.append(_report(executor.result(h)))
+                    bar.update()
+        finally:
+            executor.close()
     bar.close()
     results.sort(key=lambda r: r.index)
     return StageSummary(stage.NAME, out_dir, results, time.perf_counter() - t0)

@@ -1,0 +1,170 @@
+"""The sub-commands behind ``labelkit.cli``: parse arguments into configs, run, summarise.
+
+Heavy modules (pybullet scenes, torch, ray, httpx engines) are imported inside the
+command that needs them, so ``labelkit info`` stays instant and a rendering-only
+install never imports torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from labelkit.cli import EXIT_FAILED, EXIT_OK, UsageError
+from labelkit.config import load_config
+from labelkit.manifest import format_manifest, read_manifest
+
+
+def _section(args: argparse.Namespace, cls, section: str):
+    return load_config(cls, args.config, section=section, overrides=args.overrides)
+
+
+def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
+    from labelkit.stages.base import open_stage, run_stage, select_shards, stage_module
+
+    stage = stage_module(stage_name)
+    plan = open_stage(stage, cfg, out, inputs)
+    try:
+        shards = select_shards(
+            plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    summary = run_stage(stage, cfg, plan, out, shards, workers=getattr(args, "workers", 1) or 1)
+    print(summary.format())
+    if summary.failed:
+        return EXIT_FAILED
+    finalize = getattr(stage, "finalize", None)
+    if finalize is not None:
+        from labelkit.manifest import done_shards
+
+        if len(done_shards(out)) == plan.num_shards:
+            print(f"dataset card: {finalize(cfg, plan, out)}")
+    return EXIT_OK
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from labelkit.stages.generate import GenerateConfig
+
+    if args.from_real is not None:
+        args.overrides = [*args.overrides, "source=real", f'real_dir="{args.from_real}"']
+    cfg = _section(args, GenerateConfig, "generate")
+    return _run("generate", cfg, args.out, {}, args)
+
+
+def cmd_annotate(args: argparse.Namespace) -> int:
+    from labelkit.stages.annotate import AnnotateConfig
+
+    cfg = _section(args, AnnotateConfig, "annotate")
+    return _run("annotate", cfg, args.out, {"scenes": args.input}, args)
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from labelkit.stages.label import LabelStageConfig, apply_flags, print_plan
+
+    cfg = apply_flags(_section(args, LabelStageConfig, "label"), args)
+    if args.plan:
+        print_plan(cfg, args.input, args.out)
+        return EXIT_OK
+    return _run("label", cfg, args.out, {"annotated": args.input}, args)
+
+
+def cmd_aggregate(args: argparse.Namespace) -> int:
+    from labelkit.stages.aggregate import AggregateConfig
+
+    cfg = _section(args, AggregateConfig, "aggregate")
+    return _run("aggregate", cfg, args.out, {"labels": args.input}, args)
+
+
+def cmd_noise(args: argparse.Namespace) -> int:
+    from labelkit.noise import NoiseConfig
+    from labelkit.stages.noise import NoiseStageConfig
+
+    try:
+        cfg = NoiseStageConfig(noise=NoiseConfig(ratio=args.ratio, seed=args.seed))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return _run("noise", cfg, args.out, {"benchmark": args.input}, args)
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from labelkit.build import BuildOptions, run_build
+
+    opts = BuildOptions(
+        config=args.config,
+        out=args.out,
+        executor=args.executor,
+        workers=args.workers,
+        address=args.address,
+        stages=args.stages.split(",") if args.stages else None,
+        plan_only=args.plan,
+        overrides=args.overrides,
+    )
+    return run_build(opts)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from labelkit.ordermind.train import TrainConfig, train
+
+    cfg = _section(args, TrainConfig, "train")
+    result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
+    print(result)
+    return EXIT_OK
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from labelkit.ordermind.predict import predict
+
+    result = predict(args.checkpoint, args.input, args.out, device=args.device, limit=args.limit)
+    print(result)
+    return EXIT_OK
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from labelkit.closed_loop.config import EvalConfig
+    from labelkit.closed_loop.run import run_eval
+
+    overrides = list(args.overrides)
+    if args.policy:
+        overrides.append("policies=" + json.dumps(args.policy))
+    if args.difficulty:
+        overrides.append("difficulties=" + json.dumps(args.difficulty))
+    for name in ("episodes", "interval", "workers"):
+        if getattr(args, name) is not None:
+            overrides.append(f"{name}={getattr(args, name)}")
+    cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
+    report = run_eval(cfg, args.out)
+    print(report)
+    return EXIT_OK
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from labelkit.show import render_sample_png
+    from schemas.io import iter_samples, read_sample
+
+    if args.sample_id:
+        sample = read_sample(args.input, args.sample_id)
+    else:
+        sample = next(iter_samples(args.input))
+    out = args.out or Path(f"{sample.sample_id}.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(render_sample_png(sample))
+    print(f"wrote {out}")
+    return EXIT_OK
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    root = Path(args.input)
+    dirs = (
+        [root]
+        if (root / "manifest.json").is_file()
+        else sorted(p.parent for p in root.glob("*/manifest.json"))
+    )
+    if not dirs:
+        raise FileNotFoundError(f"{root}: no manifest.json here or in its sub-folders")
+    for d in dirs:
+        print(format_manifest(read_manifest(d), d))
+    sys.stdout.flush()
+    return EXIT_OK

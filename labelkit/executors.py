@@ -1,0 +1,155 @@
+"""Where shards run: a local process pool, or Ray tasks. Both take the same calls.
+
+``submit(stage, cfg, plan, out, index)`` runs ``labelkit.stages.base.run_shard`` and
+returns a handle; ``wait_any(handles)`` returns the finished ones; ``result(handle)``
+gives the ``ShardResult``. Stage names (not modules) cross process boundaries.
+
+Worker recycling (local): long-lived PyBullet / Mesa processes leak memory and slow
+down, so the pool is replaced after every ``recycle_after * workers`` shards: new
+submissions wait until the running shards finish, then a fresh pool starts. (The
+standard library's ``max_tasks_per_child`` deadlocks on Python 3.11 when a worker
+retires while tasks are queued, so it is not used.)
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+from labelkit.config import ConfigError
+from labelkit.stages.base import ShardResult, StagePlan, run_shard
+
+
+def worker_init() -> None:
+    """One Mesa thread per worker process: the pool provides the parallelism."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+class LocalExecutor:
+    """A process pool of ``workers`` processes, replaced every ``recycle_after`` shards each."""
+
+    def __init__(self, workers: int, recycle_after: int = 8) -> None:
+        self.workers = max(1, int(workers))
+        self.budget = max(1, int(recycle_after)) * self.workers
+        self._pool: ProcessPoolExecutor | None = None
+        self._submitted = 0
+        self._queued: list[tuple[Future, tuple]] = []
+        self._running: set[Future] = set()
+        self._lock = threading.Lock()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        self._submitted = 0
+        return ProcessPoolExecutor(max_workers=self.workers, initializer=worker_init)
+
+    def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> Future:
+        handle: Future = Future()
+        self._queued.append((handle, (stage, cfg, plan, out, index)))
+        self._dispatch()
+        return handle
+
+    def _dispatch(self) -> None:
+        while self._queued:
+            if self._pool is None:
+                self._pool = self._new_pool()
+            if self._submitted >= self.budget:
+                with self._lock:
+                    busy = bool(self._running)
+                if busy:
+                    return  # wait for the old pool to drain before recycling it
+                self._pool.shutdown(wait=True)
+                self._pool = self._new_pool()
+            handle, args = self._queued.pop(0)
+            inner = self._pool.submit(run_shard, *args)
+            self._submitted += 1
+            with self._lock:
+                self._running.add(inner)
+            inner.add_done_callback(lambda f, h=handle, a=args: self._finish(f, h, a))
+
+    def _finish(self, inner: Future, handle: Future, args: tuple) -> None:
+        with self._lock:
+            self._running.discard(inner)
+        try:
+            handle.set_result(inner.result())
+        except BrokenProcessPool as e:  # a worker died (segfault, OOM kill)
+            handle.set_result(ShardResult(args[4], error=f"worker process died: {e}"))
+        except Exception as e:
+            handle.set_result(ShardResult(args[4], error=f"{type(e).__name__}: {e}"))
+
+    def wait_any(self, handles: set) -> set:
+        while True:
+            done = {h for h in handles if h.done()}
+            if done:
+                return done
+            self._dispatch()
+            with self._lock:
+                inner = set(self._running)
+            if inner:
+                wait(inner, timeout=1.0, return_when=FIRST_COMPLETED)
+            else:
+                wait(handles, timeout=0.05, return_when=FIRST_COMPLETED)
+
+    @staticmethod
+    def result(handle: Future) -> ShardResult:
+        return handle.result()
+
+    def close(self) -> None:
+        self._queued.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+class RayExecutor:
+    """Shard tasks on Ray; worker or node deaths and shard errors are retried.
+
+    Every stage is idempotent (a shard is a pure function of config and index, committed
+    atomically), so application errors are retried too (``retry_exceptions``).
+    """
+
+    def __init__(self, workers: int, address: str | None, max_retries: int) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError(
+                "--executor ray needs the ray extra: pip install 'labelkit[ray]'"
+            ) from None
+        self.ray = ray
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        self.workers = workers
+        self._task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=True)(
+            _ray_shard
+        )
+
+    def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int):
+        return self._task.remote(stage, cfg, plan, str(out), index)
+
+    def wait_any(self, handles: set) -> set:
+        done, _ = self.ray.wait(list(handles), num_returns=1)
+        return set(done)
+
+    def result(self, handle) -> ShardResult:
+        try:
+            return self.ray.get(handle)
+        except Exception as e:  # a task that exhausted its retries
+            return ShardResult(index=-1, error=f"ray task failed after retries: {e}")
+
+    def close(self) -> None:
+        if self.ray.is_initialized():
+            self.ray.shutdown()
+
+
+def _ray_shard(stage: str, cfg: Any, plan: StagePlan, out: str, index: int) -> ShardResult:
+    worker_init()
+    result = run_shard(stage, cfg, plan, Path(out), index)
+    if result.error:
+        # Raise so that Ray retries it; the last error is what the driver reports.
+        raise RuntimeError(result.error.strip().splitlines()[-1])
+    return result

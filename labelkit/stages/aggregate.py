@@ -1,0 +1,234 @@
+"""``aggregate``: Plackett-Luce consensus per sample and the self-contained benchmark.
+
+Reads a ``label`` folder and, through the manifests, the ``annotate`` and ``generate``
+folders behind it (no extra arguments). Writes::
+
+    OUT/data/<split>/<difficulty>/shard-XXXXX.parquet   SAMPLE_SCHEMA, one row per sample
+    OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png
+
+Splits are made by scene, never by sample, so no rollout state of a validation scene
+is in training: the scene ids are shuffled with ``split_seed`` and, in that order,
+each whole scene goes to ``val`` if it still fits in ``val_samples`` (so the split is
+exact whenever the scene sizes allow it; at least one scene always stays in
+``train``). Output shard ``k`` is the part of input shard ``i`` in one
+split; its file keeps the input's index, so the export is a pure function of the
+inputs and the config and reruns are byte-identical.
+
+Low-agreement samples (``fusion.min_agreement``) are flagged (``label_flagged``) or,
+with ``fusion.low_agreement = "exclude"``, left out; either way they are counted in
+the manifest and the card.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from labelkit.fusion import FusionConfig, fuse_labels
+from labelkit.stages.base import StagePlan, input_shards, require_input
+from schemas.arrow import SAMPLE_SCHEMA
+from schemas.codec import label_from_dict
+from schemas.io import iter_rows, read_table
+from schemas.records import SPLITS
+
+NAME = "aggregate"
+SCHEMA = SAMPLE_SCHEMA
+
+
+@dataclass
+class AggregateConfig:
+    """The ``[aggregate]`` section.
+
+    val_samples: samples in the validation split (whole scenes; the paper: 1,500).
+    split_seed: seed of the scene shuffle that picks validation scenes.
+    fusion: Plackett-Luce settings (``labelkit.fusion.FusionConfig``).
+    """
+
+    val_samples: int = 1500
+    split_seed: int = 0
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+    def __post_init__(self) -> None:
+        if self.val_samples < 0:
+            raise ValueError(f"val_samples: must be >= 0, got {self.val_samples}")
+
+
+def stage_inputs(labels_dir: Path) -> dict[str, str]:
+    """The label, annotate and generate folders behind a label folder (from manifests)."""
+    from labelkit.manifest import read_manifest
+
+    labels_dir = Path(labels_dir)
+    lab = read_manifest(labels_dir)
+    if lab is None or lab.get("stage") != "label":
+        raise FileNotFoundError(f"{labels_dir}: not a label stage folder (no label manifest.json)")
+    annotated = Path(lab["inputs"]["annotated"])
+    ann = read_manifest(annotated)
+    if ann is None:
+        raise FileNotFoundError(
+            f"{annotated}: the annotate folder named by {labels_dir} is missing"
+        )
+    scenes = Path(ann["inputs"]["scenes"])
+    if read_manifest(scenes) is None:
+        raise FileNotFoundError(f"{scenes}: the generate folder named by {annotated} is missing")
+    return {"labels": str(labels_dir.resolve()), "annotated": str(annotated), "scenes": str(scenes)}
+
+
+def assign_splits(scene_samples: dict[str, int], val_samples: int, seed: int) -> dict[str, str]:
+    """scene_id -> split. Deterministic in (scene ids, counts, val_samples, seed)."""
+    scenes = sorted(scene_samples)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5C1]))
+    shuffled = [scenes[k] for k in rng.permutation(len(scenes))]
+    split = {s: "train" for s in scenes}
+    taken = 0
+    for scene in shuffled[: max(0, len(scenes) - 1)]:
+        if taken >= val_samples:
+            break
+        if taken + scene_samples[scene] <= val_samples:
+            split[scene] = "val"
+            taken += scene_samples[scene]
+    return split
+
+
+def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
+    paths = stage_inputs(Path(inputs["labels"]))
+    num_in = input_shards(Path(paths["labels"]), "label")
+    per_shard: list[tuple[str, Counter]] = []
+    scene_samples: Counter = Counter()
+    for i in range(num_in):
+        table = read_table(require_input(paths["annotated"], i), ["scene_id", "difficulty"])
+        scenes = Counter(table.column("scene_id").to_pylist())
+        difficulty = table.column("difficulty")[0].as_py() if table.num_rows else "easy"
+        per_shard.append((difficulty, scenes))
+        scene_samples.update(scenes)
+    split_of = assign_splits(dict(scene_samples), cfg.val_samples, cfg.split_seed)
+    table = []
+    for i, (difficulty, scenes) in enumerate(per_shard):
+        for split in SPLITS:
+            n = sum(c for s, c in scenes.items() if split_of[s] == split)
+            if n:
+                table.append((i, split, difficulty, n))
+    return StagePlan(
+        num_shards=len(table),
+        inputs=paths,
+        rows_per_shard=[n for *_, n in table],
+        extra={"_table": table, "_split_of": split_of},
+    )
+
+
+def shard_file(plan: StagePlan, index: int) -> str:
+    i, split, difficulty, _ = plan.extra["_table"][index]
+    return f"data/{split}/{difficulty}/shard-{i:05d}.parquet"
+
+
+def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
+    i, split, _, _ = plan.extra["_table"][index]
+    split_of = plan.extra["_split_of"]
+    annotations = {
+        r["sample_id"]: r
+        for r in read_table(require_input(plan.inputs["annotated"], i)).to_pylist()
+    }
+    labels: dict[str, list] = defaultdict(list)
+    for r in read_table(require_input(plan.inputs["labels"], i)).to_pylist():
+        labels[r.pop("sample_id")].append(r)
+    counts = Counter()
+    for row in iter_rows(require_input(plan.inputs["scenes"], i), batch_size=4):
+        if split_of[row["scene_id"]] != split:
+            continue
+        ann = annotations.get(row["sample_id"])
+        if ann is None:
+            raise KeyError(f"{row['sample_id']}: missing from {plan.inputs['annotated']} shard {i}")
+        sample_labels = sorted(
+            labels.get(row["sample_id"], []), key=lambda d: (d["labeler"], d["sample_index"])
+        )
+        ids = [o["id"] for o in ann["objects"]]
+        fusion = fuse_labels([label_from_dict(d) for d in sample_labels], ids, cfg.fusion)
+        counts["samples"] += 1
+        counts["flagged"] += int(fusion.flagged)
+        if fusion.excluded:
+            counts["excluded"] += 1
+            continue
+        row.update(
+            split=split,
+            objects=ann["objects"],
+            labels=sample_labels,
+            order=[int(x) for x in fusion.order],
+            order_scores=[float(x) for x in fusion.scores],
+            label_agreement=float(fusion.agreement),
+            label_flagged=bool(fusion.flagged),
+        )
+        yield row
+    stats.update(counts)
+
+
+# --- the dataset card, once every shard is committed --------------------------------------
+
+
+def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
+    """Write ``splits.json`` and the dataset card (``README.md`` + figures)."""
+    from labelkit.card import write_card
+    from labelkit.manifest import read_manifest
+    from schemas.io import iter_samples
+
+    split_of = plan.extra["_split_of"]
+    splits = {s: sorted(k for k, v in split_of.items() if v == s) for s in SPLITS}
+    (out_dir / "splits.json").write_text(json.dumps(splits, indent=1, sort_keys=True) + "\n")
+    stats = collect_card_stats(out_dir)
+    manifest = read_manifest(out_dir)
+    stats.config_hash = manifest["config_hash"]
+    example = None
+    for sample in iter_samples(out_dir):
+        from labelkit.show import render_sample_png
+
+        example = render_sample_png(sample)
+        break
+    return write_card(out_dir, stats, example)
+
+
+def collect_card_stats(out_dir: Path):
+    """Counts for the card from the export itself (non-image columns only)."""
+    from labelkit.card import CardStats
+    from schemas.arrow import SCHEMA_VERSION
+
+    counts: Counter = Counter()
+    categories: Counter = Counter()
+    agreement, objects_per_sample = [], []
+    labelers, versions = set(), set()
+    scenes: dict[str, set] = defaultdict(set)
+    flagged = 0
+    cols = [
+        "split",
+        "difficulty",
+        "scene_id",
+        "objects",
+        "labels",
+        "label_agreement",
+        "label_flagged",
+    ]
+    for row in iter_rows(out_dir, columns=cols, batch_size=256):
+        counts[(row["split"], row["difficulty"])] += 1
+        scenes[row["split"]].add(row["scene_id"])
+        objects_per_sample.append(len(row["objects"]))
+        categories.update(o["category"] for o in row["objects"])
+        agreement.append(row["label_agreement"])
+        flagged += int(bool(row["label_flagged"]))
+        for lab in row["labels"]:
+            labelers.add(
+                f"{lab['labeler']} ({lab['model'] or 'n/a'})"
+                + (" simulated" if lab["simulated"] else "")
+            )
+            versions.add(lab["prompt_version"])
+    return CardStats(
+        counts={f"{s}/{d}": n for (s, d), n in sorted(counts.items())},
+        scenes_per_split={s: len(v) for s, v in sorted(scenes.items())},
+        objects_per_sample=np.asarray(objects_per_sample, dtype=np.int64),
+        agreement=np.asarray(agreement, dtype=np.float64),
+        category_counts=dict(sorted(categories.items())),
+        labelers=sorted(labelers),
+        prompt_versions=sorted(versions),
+        flagged=flagged,
+        schema_version=SCHEMA_VERSION,
+    )

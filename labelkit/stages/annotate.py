@@ -1,0 +1,151 @@
+"""``annotate``: 3D boxes, spatial priors and prompt attributes -> ``annotated/`` shards.
+
+One output shard per ``generate`` shard (same index), narrow and keyed by
+``sample_id``: images are not copied. Simulated samples take their boxes from the
+ground truth; real samples get boxes fitted from masks + depth first
+(``generators.real.boxfit``), then the same priors code runs on both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from labelkit.stages.base import StagePlan, input_shards, require_input
+from priors import PriorsConfig, compute_priors, sph_order
+from schemas.arrow import ANNOTATION_SCHEMA
+from schemas.codec import decode_row
+from schemas.io import iter_rows
+from schemas.records import ObjectArrays, ObjectAttributes, ObjectRecord, Sample
+
+NAME = "annotate"
+SCHEMA = ANNOTATION_SCHEMA
+
+
+@dataclass
+class AnnotateConfig:
+    """The ``[annotate]`` section: ``priors`` thresholds, and ``real`` box-fitting options
+    (those of ``generators.real.frames.RealConfig``; used for real samples only)."""
+
+    priors: PriorsConfig = field(default_factory=PriorsConfig)
+    real: dict = field(default_factory=dict)
+
+
+def prepare(cfg: AnnotateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
+    scenes = Path(inputs["scenes"])
+    num = input_shards(scenes, "generate")
+    return StagePlan(num_shards=num, inputs={"scenes": str(scenes.resolve())})
+
+
+def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
+    scenes = require_input(plan.inputs["scenes"], index)
+    real_cfg = None
+    n_objects = n_unfitted = 0
+    for row in iter_rows(scenes, columns=None if _is_real(scenes) else _NO_IMAGES):
+        filled = float("nan")
+        if row["source"] == "real":
+            real_cfg = real_cfg or _real_config(cfg)
+            sample = decode_row(row)
+            objects, filled = _fit_real(sample, real_cfg)
+        else:
+            objects = [ObjectRecord.from_dict(o) for o in row["objects"]]
+        objects = annotate_objects(objects, np.asarray(row["ee_pose"]), cfg.priors)
+        order = scene_sph_order(objects, np.asarray(row["ee_pose"]), cfg.priors)
+        n_objects += len(objects)
+        n_unfitted += sum(1 for o in objects if o.fit_quality is not None and o.fit_quality.reason)
+        yield {
+            "sample_id": row["sample_id"],
+            "scene_id": row["scene_id"],
+            "step": row["step"],
+            "source": row["source"],
+            "difficulty": row["difficulty"],
+            "seed": row["seed"],
+            "ee_pose": row["ee_pose"],
+            "objects": [o.to_dict() for o in objects],
+            "sph_order": [int(i) for i in order],
+            "depth_filled_fraction": filled,
+        }
+    stats.update(objects=n_objects, unfitted=n_unfitted)
+
+
+_NO_IMAGES = [
+    "sample_id",
+    "scene_id",
+    "step",
+    "source",
+    "difficulty",
+    "seed",
+    "ee_pose",
+    "objects",
+]
+
+
+def _is_real(path: Path) -> bool:
+    import pyarrow.parquet as pq
+
+    pf = pq.ParquetFile(path)
+    if pf.metadata.num_rows == 0:
+        return False
+    return pf.read_row_group(0, columns=["source"]).column(0)[0].as_py() == "real"
+
+
+def _fitted(objects: list[ObjectRecord]) -> list[ObjectRecord]:
+    """Objects whose box is known (real objects that could not be fitted have NaN poses)."""
+    return [o for o in objects if np.all(np.isfinite(o.center_world))]
+
+
+def annotate_objects(
+    objects: list[ObjectRecord], ee_pose: np.ndarray, cfg: PriorsConfig
+) -> list[ObjectRecord]:
+    """The same objects with ``attributes`` filled (objects without a box keep ``None``)."""
+    boxed = _fitted(objects)
+    if not boxed:
+        return objects
+    arrays = ObjectArrays.from_records(boxed)
+    result = compute_priors(arrays, ee_pose, cfg)
+    by_id = {}
+    for k, obj in enumerate(boxed):
+        by_id[obj.id] = ObjectAttributes(
+            is_isolated=bool(result.is_isolated[k]),
+            is_local_highest=bool(result.is_local_highest[k]),
+            size=str(result.size_class[k]),
+            box_area=str(result.box_area_class[k]),
+            rotation_degree=float(result.rotation_degree[k]),
+            rotation_class=str(result.rotation_class[k]),
+            relative_position_to_robot=float(result.relative_position_to_robot[k]),
+            min_footprint_distance=float(result.min_footprint_distance[k]),
+            z_max=float(result.z_max[k]),
+        )
+    out = []
+    for obj in objects:
+        obj.attributes = by_id.get(obj.id)
+        out.append(obj)
+    return out
+
+
+def scene_sph_order(
+    objects: list[ObjectRecord], ee_pose: np.ndarray, cfg: PriorsConfig
+) -> list[int]:
+    """SPH order of the boxed objects, then any unboxed ones by id (they cannot be ranked)."""
+    boxed = _fitted(objects)
+    order = (
+        [int(i) for i in sph_order(ObjectArrays.from_records(boxed), ee_pose, cfg)] if boxed else []
+    )
+    rest = sorted(o.id for o in objects if o.id not in set(order))
+    return order + rest
+
+
+def _real_config(cfg: AnnotateConfig):
+    from generators.real.frames import RealConfig
+    from labelkit.config import from_dict
+
+    return from_dict(RealConfig, cfg.real, where="[annotate.real]")
+
+
+def _fit_real(sample: Sample, real_cfg) -> tuple[list[ObjectRecord], float]:
+    from generators.real.boxfit import fit_boxes
+
+    objects, info = fit_boxes(sample, real_cfg)
+    return objects, float(info.filled_fraction)

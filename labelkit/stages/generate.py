@@ -1,0 +1,166 @@
+"""``generate``: simulated clutter scenes (or imported real frames) -> ``scenes/`` shards.
+
+Counts are given in samples per difficulty. A difficulty with ``n`` samples has
+``ceil(n / sim.states_per_scene)`` scenes; every scene yields ``states_per_scene``
+rollout states except the last, which yields the remainder, so the totals are exact
+(the paper's 163,222). Shards never mix difficulties: for each difficulty in
+``easy, moderate, hard`` order, its scenes are cut into runs of ``scenes_per_shard``
+consecutive scene indices. A
+shard is a pure function of (config, shard index): each scene's seed derives from
+the base seed, the difficulty and the scene index (``scene_seed``), so shard 7 of a
+Slurm array renders the same bytes as shard 7 of a workstation run.
+
+Real frames (``source = "real"``): every frame folder found under ``real_dir`` becomes
+one sample; shards hold ``frames_per_shard`` frames in sorted order.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from generators.sim.config import SimConfig
+from labelkit.stages.base import StagePlan
+from schemas.arrow import SAMPLE_SCHEMA
+from schemas.codec import PNG_LEVEL, encode_sample
+from schemas.records import DIFFICULTIES
+
+NAME = "generate"
+SCHEMA = SAMPLE_SCHEMA
+
+
+@dataclass
+class GenerateConfig:
+    """The ``[generate]`` section.
+
+    seed: base seed of every scene. samples: number of samples per difficulty.
+    scenes_per_shard: scenes in one shard (each gives ``sim.states_per_scene`` samples).
+    source: ``sim`` renders PyBullet scenes; ``real`` imports frames from ``real_dir``.
+    png_level: zlib level of the stored PNGs (0-9).
+    """
+
+    seed: int = 0
+    samples: dict[str, int] = field(default_factory=lambda: {"easy": 4})
+    scenes_per_shard: int = 1
+    source: Literal["sim", "real"] = "sim"
+    real_dir: str = ""
+    frames_per_shard: int = 16
+    png_level: int = PNG_LEVEL
+    sim: SimConfig = field(default_factory=SimConfig)
+    real: dict = field(default_factory=dict)
+    """Options of ``generators.real.frames.RealConfig`` (checked when ``source = "real"``)."""
+
+    def __post_init__(self) -> None:
+        for name, n in self.samples.items():
+            if name not in DIFFICULTIES:
+                raise ValueError(f"samples.{name}: unknown difficulty; use one of {DIFFICULTIES}")
+            if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+                raise ValueError(f"samples.{name}: must be a count >= 0, got {n!r}")
+        if self.scenes_per_shard < 1:
+            raise ValueError(f"scenes_per_shard: must be >= 1, got {self.scenes_per_shard}")
+        if self.frames_per_shard < 1:
+            raise ValueError(f"frames_per_shard: must be >= 1, got {self.frames_per_shard}")
+        if not 0 <= self.png_level <= 9:
+            raise ValueError(f"png_level: must be in 0..9, got {self.png_level}")
+        if self.source == "real" and not self.real_dir:
+            raise ValueError("real_dir: source = 'real' needs a folder of frames (--from-real DIR)")
+
+    def num_scenes(self, difficulty: str) -> int:
+        return math.ceil(self.samples.get(difficulty, 0) / self.sim.states_per_scene)
+
+    def states_of(self, difficulty: str, scene_index: int) -> int:
+        """Rollout states rendered for one scene (the last scene takes the remainder)."""
+        left = self.samples.get(difficulty, 0) - scene_index * self.sim.states_per_scene
+        return max(0, min(self.sim.states_per_scene, left))
+
+    def shard_table(self) -> list[tuple[str, int, int]]:
+        """(difficulty, first scene index, end scene index) of every shard, in order."""
+        table = []
+        for difficulty in DIFFICULTIES:
+            n = self.num_scenes(difficulty)
+            for start in range(0, n, self.scenes_per_shard):
+                table.append((difficulty, start, min(n, start + self.scenes_per_shard)))
+        return table
+
+    def shard_samples(self, index: int) -> int:
+        difficulty, start, end = self.shard_table()[index]
+        return sum(self.states_of(difficulty, s) for s in range(start, end))
+
+    def num_samples(self) -> int:
+        return sum(self.samples.values())
+
+
+def prepare(cfg: GenerateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
+    if cfg.source == "real":
+        return _prepare_real(cfg)
+    from generators.bullet import BulletClient
+
+    with BulletClient(cfg.sim.renderer) as client:
+        renderer = client.renderer
+    table = cfg.shard_table()
+    return StagePlan(
+        num_shards=len(table),
+        rows_per_shard=[cfg.shard_samples(i) for i in range(len(table))],
+        extra={"renderer": renderer, "source": "sim"},
+    )
+
+
+def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
+    if cfg.source == "real":
+        yield from _real_rows(cfg, plan, index, stats)
+        return
+    from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
+
+    difficulty, start, end = cfg.shard_table()[index]
+    gen_stats = GenerationStats()
+    for scene_index in range(start, end):
+        seed = scene_seed(cfg.seed, difficulty, scene_index)
+        states = generate_scene_samples(cfg.sim, difficulty, scene_index, seed, gen_stats)
+        for sample in itertools.islice(states, cfg.states_of(difficulty, scene_index)):
+            if gen_stats.renderer and gen_stats.renderer != plan.extra["renderer"]:
+                raise RuntimeError(
+                    f"this worker renders with {gen_stats.renderer!r} but the output was started "
+                    f"with {plan.extra['renderer']!r}; renderers must not be mixed in one benchmark"
+                )
+            with gen_stats.timed("encode"):
+                row = encode_sample(sample, png_level=cfg.png_level)
+            yield row
+    stats.update(
+        scenes=gen_stats.scenes,
+        samples=gen_stats.samples,
+        objects=gen_stats.objects,
+        fallen=gen_stats.fallen,
+        settle_timeouts=gen_stats.settle_timeouts,
+        **{f"{k}_cpu_s": round(v.cpu_s, 3) for k, v in sorted(gen_stats.phases.items())},
+    )
+
+
+def _prepare_real(cfg: GenerateConfig) -> StagePlan:
+    from generators.real.frames import RealConfig, list_frames
+    from labelkit.config import from_dict
+
+    real_cfg = from_dict(RealConfig, cfg.real, where="[generate.real]")
+    frames = list_frames(Path(cfg.real_dir), real_cfg)
+    if not frames:
+        raise FileNotFoundError(f"{cfg.real_dir}: no RGB-D frames found")
+    n = math.ceil(len(frames) / cfg.frames_per_shard)
+    return StagePlan(
+        num_shards=n,
+        inputs={"real": str(Path(cfg.real_dir).resolve())},
+        extra={"renderer": "real", "source": "real"},
+    )
+
+
+def _real_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
+    from generators.real.frames import RealConfig, import_frames
+    from labelkit.config import from_dict
+
+    real_cfg = from_dict(RealConfig, cfg.real, where="[generate.real]")
+    start = index * cfg.frames_per_shard
+    for k, sample in enumerate(import_frames(Path(cfg.real_dir), real_cfg)):
+        if start <= k < start + cfg.frames_per_shard:
+            yield encode_sample(sample, png_level=cfg.png_level)
+    stats["frames"] = cfg.frames_per_shard

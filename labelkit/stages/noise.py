@@ -1,0 +1,67 @@
+"""``labelkit noise``: a copy of a benchmark with a fraction of pairwise label orders flipped.
+
+For the paper's label-noise study. Every shard of the input benchmark maps to the
+same relative file in the output; each sample's noise comes from
+``labelkit.noise.sample_rng(seed, sample_id)``, so the result does not depend on the
+shard layout. The consensus is re-fused with the benchmark's own fusion settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from labelkit.config import from_dict
+from labelkit.fusion import FusionConfig
+from labelkit.manifest import read_manifest
+from labelkit.noise import NoiseConfig, apply_noise, sample_rng
+from labelkit.stages.base import StagePlan
+from schemas.arrow import SAMPLE_SCHEMA
+from schemas.codec import label_from_dict, label_to_dict
+from schemas.io import iter_rows
+
+NAME = "noise"
+SCHEMA = SAMPLE_SCHEMA
+
+
+@dataclass
+class NoiseStageConfig:
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+
+
+def prepare(cfg: NoiseStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
+    bench = Path(inputs["benchmark"])
+    data = read_manifest(bench)
+    if data is None or data.get("stage") not in ("aggregate", "noise"):
+        raise FileNotFoundError(f"{bench}: not a benchmark folder (no aggregate manifest.json)")
+    files = [s["file"] for _, s in sorted(data["shards"].items(), key=lambda kv: int(kv[0]))]
+    fusion = data["config"].get("fusion", {})
+    return StagePlan(
+        num_shards=len(files),
+        inputs={"benchmark": str(bench.resolve())},
+        extra={"_files": files, "_fusion": fusion},
+    )
+
+
+def shard_file(plan: StagePlan, index: int) -> str:
+    return plan.extra["_files"][index]
+
+
+def shard_rows(cfg: NoiseStageConfig, plan: StagePlan, index: int, stats: dict):
+    fusion = from_dict(FusionConfig, plan.extra["_fusion"], where="benchmark manifest [fusion]")
+    moved = []
+    source = Path(plan.inputs["benchmark"]) / plan.extra["_files"][index]
+    for row in iter_rows(source, batch_size=4):
+        labels = [label_from_dict(d) for d in row["labels"]]
+        ids = [o["id"] for o in row["objects"]]
+        rng = sample_rng(cfg.noise.seed, row["sample_id"])
+        noisy = apply_noise(labels, ids, row["order"], cfg.noise, fusion, rng)
+        row.update(
+            labels=[label_to_dict(lb) for lb in noisy.labels],
+            order=[int(x) for x in noisy.fusion.order],
+            order_scores=[float(x) for x in noisy.fusion.scores],
+            label_agreement=float(noisy.fusion.agreement),
+        )
+        moved.append(noisy.consensus_discordance)
+        yield row
+    stats["mean_consensus_discordance"] = sum(moved) / len(moved) if moved else 0.0

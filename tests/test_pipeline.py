@@ -1,0 +1,270 @@
+"""End to end: generate -> annotate -> label -> aggregate on tiny scenes, through the CLI.
+
+Also: bad input exits 2 and writes nothing; determinism of the whole export; the
+build resumes after kill -9 with a byte-identical result; a failing shard is reported
+and retried; a changed config is refused; the Ray executor builds the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labelkit.cli import main
+from schemas.io import iter_samples, shard_files
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = """
+[generate]
+seed = 3
+scenes_per_shard = 1
+samples = {{ easy = {easy}, moderate = {moderate} }}
+
+[generate.sim]
+width = 96
+height = 72
+states_per_scene = 2
+rollout_policy = "{policy}"
+renderer = "{renderer}"
+difficulty_objects = {{ easy = 6, moderate = 9, hard = 12 }}
+
+[label]
+[[label.labelers]]
+name = "offline"
+provider = "offline"
+samples = 3
+
+[aggregate]
+val_samples = 2
+"""
+
+
+def tiny_config(
+    tmp_path: Path, easy=4, moderate=2, policy="sph", renderer="tiny", name="tiny.toml"
+) -> Path:
+    p = tmp_path / name
+    p.write_text(TINY.format(easy=easy, moderate=moderate, policy=policy, renderer=renderer))
+    return p
+
+
+def digest_tree(root: Path) -> dict[str, str]:
+    """sha256 of every data file and the card under ``root`` (manifests hold timings)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and (p.suffix == ".parquet" or p.name in ("README.md", "splits.json")):
+            if p.name.startswith("."):
+                continue
+            out[str(p.relative_to(root))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def labelkit(*args: str) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("build")
+    cfg = tiny_config(tmp)
+    assert labelkit("build", cfg, "--out", tmp / "out", "--workers", "1") == 0
+    return tmp / "out"
+
+
+def test_build_writes_every_stage_and_the_card(built: Path):
+    for stage in ("generate", "annotate", "label", "benchmark"):
+        assert (built / stage / "manifest.json").is_file(), stage
+    card = (built / "benchmark" / "README.md").read_text()
+    samples = list(iter_samples(built / "benchmark"))
+    assert len(samples) == 6
+    splits = {s.split for s in samples}
+    assert splits == {"train", "val"}
+    val = [s for s in samples if s.split == "val"]
+    assert len(val) == 2
+    # the split is by scene: no scene in both splits
+    scenes = {sp: {s.scene_id for s in samples if s.split == sp} for sp in splits}
+    assert not scenes["train"] & scenes["val"]
+    assert str(len(samples)) in card
+    for s in samples:
+        ids = sorted(o.id for o in s.objects)
+        assert sorted(s.order) == ids
+        assert len(s.labels) == 3 and all(lb.simulated for lb in s.labels)
+        assert len(s.order_scores) == len(s.objects)
+        assert all(o.attributes is not None for o in s.objects)
+        mask_ids = set(np.unique(s.instances).tolist()) - {0}
+        assert mask_ids <= set(ids)
+
+
+def test_partitioned_by_split_and_difficulty(built: Path):
+    files = [f.relative_to(built / "benchmark" / "data") for f in shard_files(built / "benchmark")]
+    parts = {(f.parts[0], f.parts[1]) for f in files}
+    assert ("train", "easy") in parts and all(p[0] in ("train", "val") for p in parts)
+
+
+def test_info_and_show(built: Path, tmp_path, capsys):
+    assert labelkit("info", built) == 0
+    text = capsys.readouterr().out
+    assert "stage            generate" in text and "stage            aggregate" in text
+    sample_id = next(iter_samples(built / "benchmark", images=False)).sample_id
+    png = tmp_path / "s.png"
+    assert labelkit("show", built / "benchmark", sample_id, "--out", png) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rebuild_is_skipped_and_identical(built: Path, tmp_path, capsys):
+    before = digest_tree(built)
+    cfg = tiny_config(tmp_path)
+    assert labelkit("build", cfg, "--out", built, "--workers", "1") == 0
+    assert digest_tree(built) == before
+
+
+def test_stage_commands_match_build(built: Path, tmp_path):
+    cfg = tiny_config(tmp_path)
+    out = tmp_path / "stages"
+    assert labelkit("generate", cfg, "--out", out / "generate") == 0
+    assert labelkit("annotate", out / "generate", cfg, "--out", out / "annotate") == 0
+    assert labelkit("label", out / "annotate", cfg, "--out", out / "label") == 0
+    assert labelkit("aggregate", out / "label", cfg, "--out", out / "benchmark") == 0
+    assert digest_tree(out) == digest_tree(built)
+
+
+def test_changed_config_is_refused(built: Path, tmp_path, capsys):
+    cfg = tiny_config(tmp_path, easy=2)
+    before = digest_tree(built)
+    assert labelkit("build", cfg, "--out", built) == 2
+    assert "Use another --out folder" in capsys.readouterr().err
+    assert digest_tree(built) == before
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("generate.sim.widht=3", "unknown key 'sim.widht'"),
+        ("generate.samples.easy=-1", "samples.easy: must be a count >= 0"),
+        ('generate.sim.object_set="lego"', "object_set"),
+        ('generate.sim.object_set="ycb"', "mesh_dir"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, override, message):
+    cfg = tiny_config(tmp_path)
+    out = tmp_path / "out"
+    assert labelkit("build", cfg, "--out", out, "--set", override) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_missing_mesh_folder_names_the_path(tmp_path, capsys):
+    cfg = tiny_config(tmp_path)
+    out = tmp_path / "g"
+    rc = labelkit(
+        "generate",
+        cfg,
+        "--out",
+        out,
+        "--set",
+        'sim.object_set="ycb"',
+        "--set",
+        'sim.mesh_dir="/no/such/dir"',
+    )
+    assert rc == 2
+    assert "/no/such/dir" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_unknown_key_in_file(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[generate]\nsamplez = 3\n")
+    assert labelkit("generate", cfg, "--out", tmp_path / "g") == 2
+    err = capsys.readouterr().err
+    assert "bad.toml [generate]: unknown key 'samplez'" in err
+
+
+def test_failed_shard_is_reported_and_retried(tmp_path, monkeypatch, capsys):
+    import labelkit.stages.annotate as annotate
+
+    cfg = tiny_config(tmp_path, easy=4, moderate=0)
+    out = tmp_path / "out"
+    real = annotate.shard_rows
+
+    def flaky(cfg_, plan, index, stats):
+        if index == 1:
+            raise RuntimeError("injected failure in shard 1")
+        yield from real(cfg_, plan, index, stats)
+
+    monkeypatch.setattr(annotate, "shard_rows", flaky)
+    assert labelkit("build", cfg, "--out", out, "--workers", "1") == 1
+    text = capsys.readouterr().out
+    assert "shard 1: RuntimeError: injected failure in shard 1" in text
+    assert "rerun the same command" in text
+    assert not (out / "benchmark").exists()
+    monkeypatch.setattr(annotate, "shard_rows", real)
+    assert labelkit("build", cfg, "--out", out, "--workers", "1") == 0
+    assert (out / "benchmark" / "README.md").is_file()
+
+
+def _build_cmd(cfg: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "labelkit.cli", "build", str(cfg), "--out", str(out), *extra]
+
+
+def _kill_and_resume(cfg: Path, out: Path, delays: list[float], extra: tuple[str, ...]) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    for delay in delays:
+        proc = subprocess.Popen(
+            _build_cmd(cfg, out, *extra),
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        time.sleep(delay)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, as a crash would
+        proc.wait()
+    done = subprocess.run(_build_cmd(cfg, out, *extra), env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_kill9_then_resume_is_byte_identical(built: Path, tmp_path):
+    cfg = tiny_config(tmp_path)
+    out = tmp_path / "killed"
+    rng = np.random.default_rng(0)
+    _kill_and_resume(cfg, out, list(rng.uniform(1.5, 6.0, size=3)), ("--workers", "2"))
+    assert digest_tree(out) == digest_tree(built)
+    ids = [s.sample_id for s in iter_samples(out / "benchmark", images=False)]
+    assert len(ids) == len(set(ids)) == 6
+
+
+@pytest.mark.ray
+def test_ray_executor_builds_the_same_bytes(built: Path, tmp_path):
+    pytest.importorskip("ray")
+    cfg = tiny_config(tmp_path)
+    out = tmp_path / "ray"
+    _kill_and_resume(cfg, out, [8.0], ("--executor", "ray", "--workers", "2"))
+    assert digest_tree(out) == digest_tree(built)
+
+
+def test_plan_of_the_paper_config(capsys):
+    assert (
+        labelkit("build", REPO / "configs" / "ordermind-sim.toml", "--out", "/tmp/never", "--plan")
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "samples       163222" in text
+    assert "val 1500" in text
+    assert not Path("/tmp/never").exists()
+
+
+def test_manifest_records_renderer_and_inputs(built: Path):
+    gen = json.loads((built / "generate" / "manifest.json").read_text())
+    assert gen["renderer"] == "tiny"
+    ann = json.loads((built / "annotate" / "manifest.json").read_text())
+    assert ann["inputs"]["scenes"] == str((built / "generate").resolve())
