@@ -10,13 +10,47 @@ where the convention is crossed.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
 import importlib.util
+import os
 import pkgutil
+import sys
 from collections.abc import Callable
 from typing import Any
 
-import pybullet
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence C-level writes to stdout and stderr while pybullet loads or unloads the EGL
+    plugin (about ten lines per client) or prints its build time on import."""
+    streams = [s for s in (sys.stdout, sys.stderr) if s is not None]
+    fds = []
+    for stream in streams:
+        stream.flush()
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            fds.append(stream.fileno())  # captured streams have no file descriptor
+    saved = [os.dup(fd) for fd in fds]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in fds:
+            os.dup2(devnull, fd)
+        yield
+    finally:
+        _libc_flush()  # C stdio buffers when stdout is a pipe: flush into /dev/null first
+        for fd, old in zip(fds, saved, strict=True):
+            os.dup2(old, fd)
+            os.close(old)
+        os.close(devnull)
+
+
+def _libc_flush() -> None:
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).fflush(None)
+
+
+with quiet_stdout():  # pybullet prints its build time on import
+    import pybullet
 
 RENDERER_EGL = "egl"
 RENDERER_TINY = "tiny"
@@ -77,8 +111,10 @@ class BulletClient:
         self._bound_names = []
         if self._id >= 0:
             if self._plugin >= 0:
-                pybullet.unloadPlugin(self._plugin, physicsClientId=self._id)
-            pybullet.disconnect(physicsClientId=self._id)
+                with quiet_stdout():
+                    pybullet.unloadPlugin(self._plugin, physicsClientId=self._id)
+            with quiet_stdout():
+                pybullet.disconnect(physicsClientId=self._id)
             self._id = -1
 
     def __enter__(self) -> BulletClient:
@@ -113,7 +149,8 @@ def _load_egl(client_id: int) -> int:
     path = _egl_plugin_path()
     if path is None:
         return -1
-    return pybullet.loadPlugin(path, "_eglRendererPlugin", physicsClientId=client_id)
+    with quiet_stdout():
+        return pybullet.loadPlugin(path, "_eglRendererPlugin", physicsClientId=client_id)
 
 
 def to_pb_quat(q_xyzw) -> list[float]:

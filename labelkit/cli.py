@@ -128,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int)
     p.add_argument("--interval", type=int, help="replan every K picks (1, 5, 10)")
     p.add_argument("--workers", type=int)
+    p.add_argument("--frames", type=int, help="write plan-annotated frames of the first N episodes")
     p.add_argument("--out", type=Path, required=True)
     _add_common(p)
 

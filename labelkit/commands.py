@@ -134,6 +134,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for name in ("episodes", "interval", "workers"):
         if getattr(args, name) is not None:
             overrides.append(f"{name}={getattr(args, name)}")
+    if args.frames is not None:
+        overrides.append(f"frames_episodes={args.frames}")
     cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
     report = run_eval(cfg, args.out)
     print(report)

@@ -4,7 +4,7 @@ Outline of ``fit_boxes(sample, cfg)``:
 
 1. Depth holes are filled (``generators.real.inpaint``, ``cfg.inpaint_method``); the
    fill fraction is recorded. Visibility always counts the sensor's own pixels.
-2. The table plane: RANSAC (open3d ``segment_plane``) over the valid pixels outside
+2. The table plane: RANSAC (``plane.ransac_plane``, seeded numpy) over the valid pixels outside
    the instance masks, refined by least squares. With a recorded camera pose, planes
    tilted more than ``table_max_tilt_deg`` from world up are skipped.
 3. The world frame: the recorded ``cam_to_world`` when there is one (and

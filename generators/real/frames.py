@@ -192,7 +192,7 @@ class RealConfig:
     world_frame: str = "auto"
     """``auto``: the recorded pose, else the table frame; ``table``: always the table frame."""
     seed: int = 0
-    """Seeds open3d's RANSAC (its generator is global to open3d) so fits are reproducible."""
+    """Seed of the RANSAC generators (table plane, top faces): the same seed, the same fit."""
 
     def __post_init__(self) -> None:
         if self.layout not in LAYOUTS:

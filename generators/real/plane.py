@@ -1,11 +1,16 @@
-"""Back-projection, the table plane by RANSAC (open3d), and the table frame.
+"""Back-projection, the table plane by RANSAC, and the table frame.
 
 Planes are ``n . p + d = 0`` in the camera frame (OpenCV axes, metres) with the unit
 normal ``n`` pointing to the side the camera is on (up, for a table seen from above),
 so ``n . p + d`` is a point's height above the plane.
 
-open3d's RANSAC draws from open3d's own global generator; ``fit_table_plane`` seeds it
-(``open3d.utility.random.seed``) before every call so that fits are reproducible.
+RANSAC is our own, vectorised in numpy and driven by a ``np.random.Generator`` from
+the config's seed. open3d's ``segment_plane`` was the first choice, but its result
+varies from call to call on the same points even after ``open3d.utility.random.seed``
+(measured with open3d 0.20: 2 different planes in 30 identical calls), and annotate
+shards must be byte-identical for identical inputs. Hypotheses are scored on a fixed
+random subset of at most ``SCORE_POINTS`` points (the best one is then re-scored and
+refined by least squares on every point), which keeps a 1408 x 1024 table fit cheap.
 """
 
 from __future__ import annotations
@@ -14,10 +19,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 RANSAC_SAMPLE = 3
 """Points per RANSAC hypothesis of a plane."""
+
+SCORE_POINTS = 20_000
+"""Points a hypothesis is scored on (a fixed random subset when there are more)."""
 
 
 @dataclass
@@ -52,14 +59,12 @@ def backproject(depth: np.ndarray, k: np.ndarray, rows: np.ndarray, cols: np.nda
 def ransac_plane(
     points: np.ndarray, distance: float, iterations: int, seed: int
 ) -> tuple[Plane, np.ndarray]:
-    """RANSAC plane of (N, 3) points (open3d ``segment_plane``), refined by least squares.
+    """RANSAC plane of (N, 3) points, refined by least squares; deterministic in ``seed``.
 
     Returns the plane (normal towards the camera at the origin) and the (N,) bool inliers.
     """
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    o3d.utility.random.seed(seed)
-    model, _ = cloud.segment_plane(distance, RANSAC_SAMPLE, iterations)
-    plane = _oriented(np.asarray(model[:3], dtype=np.float64), float(model[3]))
+    normal, offset = _best_hypothesis(points, distance, iterations, np.random.default_rng(seed))
+    plane = _oriented(normal, offset)
     inliers = np.abs(plane.height(points)) <= distance
     if inliers.sum() >= RANSAC_SAMPLE:
         plane = refine_plane(points[inliers], plane)
@@ -71,6 +76,32 @@ def ransac_plane(
     plane.residual = residual
     plane.num_points = int(inliers.sum())
     return plane, inliers
+
+
+def _best_hypothesis(
+    points: np.ndarray, distance: float, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, float]:
+    """The (unit normal, offset) of the sampled 3-point plane with the most inliers."""
+    n = len(points)
+    if n < RANSAC_SAMPLE:
+        raise ValueError(f"RANSAC needs at least {RANSAC_SAMPLE} points, got {n}")
+    score = points if n <= SCORE_POINTS else points[rng.choice(n, SCORE_POINTS, replace=False)]
+    idx = rng.integers(0, n, size=(max(1, iterations), RANSAC_SAMPLE))
+    p0, p1, p2 = points[idx[:, 0]], points[idx[:, 1]], points[idx[:, 2]]
+    normals = np.cross(p1 - p0, p2 - p0)  # (I, 3)
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-12
+    if not ok.any():
+        return np.array([0.0, 0.0, -1.0]), float(points[:, 2].mean())
+    normals = normals[ok] / norms[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, p0[ok])
+    counts = np.zeros(len(normals), dtype=np.int64)
+    for start in range(0, len(normals), 256):  # (S, 256) blocks bound the memory
+        block = slice(start, start + 256)
+        heights = score @ normals[block].T + offsets[block]
+        counts[block] = (np.abs(heights) <= distance).sum(axis=0)
+    best = int(np.argmax(counts))  # first maximum: ties resolve the same way every time
+    return normals[best], float(offsets[best])
 
 
 def refine_plane(points: np.ndarray, guess: Plane) -> Plane:

@@ -7,10 +7,11 @@ folders behind it (no extra arguments). Writes::
     OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png
 
 Splits are made by scene, never by sample, so no rollout state of a validation scene
-is in training: the scene ids are shuffled with ``split_seed`` and, in that order,
-each whole scene goes to ``val`` if it still fits in ``val_samples`` (so the split is
-exact whenever the scene sizes allow it; at least one scene always stays in
-``train``). Output shard ``k`` is the part of input shard ``i`` in one
+is in training: the scene ids are shuffled with ``split_seed`` and, in that order
+(scenes of the common size first, then the shorter last scenes of each difficulty),
+each whole scene goes to ``val`` if it still fits in ``val_samples``. The split is
+therefore exact whenever ``val_samples`` is a multiple of the rollout length, and
+at least one scene always stays in ``train``. Output shard ``k`` is the part of input shard ``i`` in one
 split; its file keeps the input's index, so the export is a pure function of the
 inputs and the config and reruns are byte-identical.
 
@@ -82,6 +83,8 @@ def assign_splits(scene_samples: dict[str, int], val_samples: int, seed: int) ->
     scenes = sorted(scene_samples)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5C1]))
     shuffled = [scenes[k] for k in rng.permutation(len(scenes))]
+    common = max(scene_samples.values(), default=0)
+    shuffled.sort(key=lambda s: scene_samples[s] != common)  # stable: keeps the shuffle
     split = {s: "train" for s in scenes}
     taken = 0
     for scene in shuffled[: max(0, len(scenes) - 1)]:
@@ -153,6 +156,8 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
             continue
         row.update(
             split=split,
+            cam_to_world=ann["cam_to_world"],  # real frames: the fitted table frame
+            ee_pose=ann["ee_pose"],
             objects=ann["objects"],
             labels=sample_labels,
             order=[int(x) for x in fusion.order],

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from labelkit.stages.base import StagePlan, input_shards, require_input
-from priors import PriorsConfig, compute_priors, sph_order
+from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
 from schemas.codec import decode_row
 from schemas.io import iter_rows
-from schemas.records import ObjectArrays, ObjectAttributes, ObjectRecord, Sample
+from schemas.records import ObjectArrays, ObjectRecord, Sample
 
 NAME = "annotate"
 SCHEMA = ANNOTATION_SCHEMA
@@ -45,14 +45,14 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
     n_objects = n_unfitted = 0
     for row in iter_rows(scenes, columns=None if _is_real(scenes) else _NO_IMAGES):
         filled = float("nan")
+        cam_to_world, ee_pose = row["cam_to_world"], row["ee_pose"]
         if row["source"] == "real":
             real_cfg = real_cfg or _real_config(cfg)
-            sample = decode_row(row)
-            objects, filled = _fit_real(sample, real_cfg)
+            objects, filled, cam_to_world, ee_pose = _fit_real(decode_row(row), real_cfg)
         else:
             objects = [ObjectRecord.from_dict(o) for o in row["objects"]]
-        objects = annotate_objects(objects, np.asarray(row["ee_pose"]), cfg.priors)
-        order = scene_sph_order(objects, np.asarray(row["ee_pose"]), cfg.priors)
+        objects = annotate_objects(objects, np.asarray(ee_pose), cfg.priors)
+        order = scene_sph_order(objects, np.asarray(ee_pose), cfg.priors)
         n_objects += len(objects)
         n_unfitted += sum(1 for o in objects if o.fit_quality is not None and o.fit_quality.reason)
         yield {
@@ -62,7 +62,8 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
             "source": row["source"],
             "difficulty": row["difficulty"],
             "seed": row["seed"],
-            "ee_pose": row["ee_pose"],
+            "cam_to_world": [float(x) for x in np.asarray(cam_to_world).reshape(16)],
+            "ee_pose": [float(x) for x in np.asarray(ee_pose).reshape(7)],
             "objects": [o.to_dict() for o in objects],
             "sph_order": [int(i) for i in order],
             "depth_filled_fraction": filled,
@@ -77,6 +78,7 @@ _NO_IMAGES = [
     "source",
     "difficulty",
     "seed",
+    "cam_to_world",
     "ee_pose",
     "objects",
 ]
@@ -101,23 +103,10 @@ def annotate_objects(
 ) -> list[ObjectRecord]:
     """The same objects with ``attributes`` filled (objects without a box keep ``None``)."""
     boxed = _fitted(objects)
-    if not boxed:
+    if not boxed or not np.all(np.isfinite(ee_pose[:3])):
         return objects
-    arrays = ObjectArrays.from_records(boxed)
-    result = compute_priors(arrays, ee_pose, cfg)
-    by_id = {}
-    for k, obj in enumerate(boxed):
-        by_id[obj.id] = ObjectAttributes(
-            is_isolated=bool(result.is_isolated[k]),
-            is_local_highest=bool(result.is_local_highest[k]),
-            size=str(result.size_class[k]),
-            box_area=str(result.box_area_class[k]),
-            rotation_degree=float(result.rotation_degree[k]),
-            rotation_class=str(result.rotation_class[k]),
-            relative_position_to_robot=float(result.relative_position_to_robot[k]),
-            min_footprint_distance=float(result.min_footprint_distance[k]),
-            z_max=float(result.z_max[k]),
-        )
+    result = compute_priors(ObjectArrays.from_records(boxed), ee_pose, cfg)
+    by_id = {obj.id: attrs for obj, attrs in zip(boxed, object_attributes(result), strict=True)}
     out = []
     for obj in objects:
         obj.attributes = by_id.get(obj.id)
@@ -144,8 +133,10 @@ def _real_config(cfg: AnnotateConfig):
     return from_dict(RealConfig, cfg.real, where="[annotate.real]")
 
 
-def _fit_real(sample: Sample, real_cfg) -> tuple[list[ObjectRecord], float]:
-    from generators.real.boxfit import fit_boxes
+def _fit_real(sample: Sample, real_cfg) -> tuple[list[ObjectRecord], float, np.ndarray, np.ndarray]:
+    """Fitted objects, filled-depth fraction, and the camera pose and robot start (the table
+    frame's when the frame had no recorded pose)."""
+    from generators.real.boxfit import annotate_sample
 
-    objects, info = fit_boxes(sample, real_cfg)
-    return objects, float(info.filled_fraction)
+    fitted, info = annotate_sample(sample, real_cfg)
+    return fitted.objects, float(info.filled_fraction), fitted.cam_to_world, fitted.ee_pose

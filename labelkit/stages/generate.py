@@ -16,6 +16,7 @@ one sample; shards hold ``frames_per_shard`` frames in sorted order.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -113,21 +114,16 @@ def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
         yield from _real_rows(cfg, plan, index, stats)
         return
     from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
+    from generators.sim.objects import load_object_set
 
     difficulty, start, end = cfg.shard_table()[index]
     gen_stats = GenerationStats()
+    specs = load_object_set(cfg.sim.object_set, cfg.sim.mesh_dir or None)  # once per shard
     for scene_index in range(start, end):
         seed = scene_seed(cfg.seed, difficulty, scene_index)
-        states = generate_scene_samples(cfg.sim, difficulty, scene_index, seed, gen_stats)
-        for sample in itertools.islice(states, cfg.states_of(difficulty, scene_index)):
-            if gen_stats.renderer and gen_stats.renderer != plan.extra["renderer"]:
-                raise RuntimeError(
-                    f"this worker renders with {gen_stats.renderer!r} but the output was started "
-                    f"with {plan.extra['renderer']!r}; renderers must not be mixed in one benchmark"
-                )
-            with gen_stats.timed("encode"):
-                row = encode_sample(sample, png_level=cfg.png_level)
-            yield row
+        states = generate_scene_samples(cfg.sim, difficulty, scene_index, seed, gen_stats, specs)
+        with contextlib.closing(states):  # closes the scene's pybullet client at once
+            yield from _encode_states(cfg, plan, gen_stats, states, difficulty, scene_index)
     stats.update(
         scenes=gen_stats.scenes,
         samples=gen_stats.samples,
@@ -136,6 +132,18 @@ def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
         settle_timeouts=gen_stats.settle_timeouts,
         **{f"{k}_cpu_s": round(v.cpu_s, 3) for k, v in sorted(gen_stats.phases.items())},
     )
+
+
+def _encode_states(cfg, plan, gen_stats, states, difficulty: str, scene_index: int):
+    for sample in itertools.islice(states, cfg.states_of(difficulty, scene_index)):
+        if gen_stats.renderer and gen_stats.renderer != plan.extra["renderer"]:
+            raise RuntimeError(
+                f"this worker renders with {gen_stats.renderer!r} but the output was started "
+                f"with {plan.extra['renderer']!r}; renderers must not be mixed in one benchmark"
+            )
+        with gen_stats.timed("encode"):
+            row = encode_sample(sample, png_level=cfg.png_level)
+        yield row
 
 
 def _prepare_real(cfg: GenerateConfig) -> StagePlan:
