@@ -35,7 +35,7 @@ from tqdm import tqdm
 from labelkit.config import ConfigError, config_hash, load_toml, to_dict
 from labelkit.executors import LocalExecutor, RayExecutor
 from labelkit.manifest import done_shards
-from labelkit.stages.base import ShardResult, StagePlan, open_stage, stage_module
+from labelkit.stages.base import SUMMARY_STATS, ShardResult, StagePlan, open_stage, stage_module
 
 log = logging.getLogger("labelkit.build")
 
@@ -63,8 +63,8 @@ class BuildConfig:
     workers: int = 0
     recycle_after: int = 8
     max_retries: int = 3
-    est_core_seconds_per_sample: float = 0.25
-    est_bytes_per_sample: float = 2.5e6
+    est_core_seconds_per_sample: float = 0.45
+    est_bytes_per_sample: float = 0.85e6
 
     def __post_init__(self) -> None:
         if self.workers < 0:
@@ -85,6 +85,9 @@ class BuildOptions:
     stages: list[str] | None = None
     plan_only: bool = False
     overrides: list[str] = field(default_factory=list)
+    on_change: str = "refuse"
+    """What to do when OUT holds a build of another config: ``refuse`` (exit 2), or
+    ``new`` to build into ``OUT-<config hash>`` instead."""
     progress: bool = True
 
 
@@ -151,6 +154,10 @@ def run_build(opts: BuildOptions) -> int:
     if opts.plan_only:
         print(format_plan(cfgs, opts.out))
         return 0
+    if opts.on_change == "new" and _holds_other_config(cfgs, opts.out):
+        digest = config_hash(to_dict(cfgs))[:8]
+        opts.out = opts.out.with_name(f"{opts.out.name}-{digest}")
+        print(f"{opts.config}: config changed; building into {opts.out}")
     workers = opts.workers or cfgs.build.workers or os.cpu_count() or 1
     executor = (
         RayExecutor(workers, opts.address, cfgs.build.max_retries)
@@ -165,6 +172,16 @@ def run_build(opts: BuildOptions) -> int:
     finally:
         executor.close()
     return _summarise(states, time.perf_counter() - t0, opts)
+
+
+def _holds_other_config(cfgs: StageConfigs, out: Path) -> bool:
+    from labelkit.manifest import read_manifest
+
+    for stage in CHAIN:
+        data = read_manifest(_stage_dir(out, stage))
+        if data is not None and data.get("config_hash") != config_hash(getattr(cfgs, stage)):
+            return True
+    return False
 
 
 def _failed(state: _StageState) -> list[ShardResult]:
@@ -298,6 +315,16 @@ def _summarise(states: dict, wall: float, opts: BuildOptions) -> int:
             f"{len(fails)} failed, {cpu / 3600:.3f} core-h, {size / 1e6:.1f} MB"
             + (f", ${cost:.2f}" if cost else "")
         )
+        counts = {
+            k: sum(float(r.stats.get(k, 0)) for r in ran)
+            for k in SUMMARY_STATS
+            if k != "cost_usd" and any(k in r.stats for r in ran)
+        }
+        if counts:
+            lines.append(
+                "            "
+                + ", ".join(f"{k.replace('_', ' ')} {v:g}" for k, v in counts.items())
+            )
         for r in fails:
             lines.append(f"    shard {r.index}: {r.error.strip().splitlines()[-1]}")
     lines.append(f"  wall time {wall:.1f} s")
@@ -311,6 +338,20 @@ def _summarise(states: dict, wall: float, opts: BuildOptions) -> int:
     return 1 if failures else 0
 
 
+def _measured_costs(out: Path, build: BuildConfig) -> tuple[float, float, str]:
+    """(core-s, bytes) per sample from committed generate shards of ``out``, else the config's."""
+    from labelkit.manifest import read_manifest
+
+    data = read_manifest(_stage_dir(out, "generate")) or {}
+    done = [s for s in data.get("shards", {}).values() if s.get("status") == "done"]
+    rows = sum(s["rows"] for s in done)
+    if rows:
+        cpu = sum(s.get("stats", {}).get("cpu_seconds", 0.0) for s in done)
+        size = sum(s["bytes"] for s in done)
+        return cpu / rows, size / rows, f"measured over {rows} samples in {out}"
+    return build.est_core_seconds_per_sample, build.est_bytes_per_sample, "[build] estimate"
+
+
 def format_plan(cfgs: StageConfigs, out: Path) -> str:
     """Shards, samples, core-hours, disk and VLM cost of a config, without running anything."""
     from labelkit.stages.label import estimate_cost
@@ -320,8 +361,9 @@ def format_plan(cfgs: StageConfigs, out: Path) -> str:
     samples = g.num_samples()
     per_difficulty = {d: n for d, n in g.samples.items() if n}
     scenes = sum(g.num_scenes(d) for d in per_difficulty)
-    core_s = samples * cfgs.build.est_core_seconds_per_sample
-    disk = samples * cfgs.build.est_bytes_per_sample
+    per_sample, per_bytes, source = _measured_costs(out, cfgs.build)
+    core_s = samples * per_sample
+    disk = samples * per_bytes
     cost = estimate_cost(cfgs.label, samples)
     lines = [
         f"plan for {out} (config {config_hash(to_dict(cfgs.generate))[:8]})",
@@ -333,11 +375,11 @@ def format_plan(cfgs: StageConfigs, out: Path) -> str:
         + ")",
         f"  split         val {cfgs.aggregate.val_samples} samples (whole scenes), train the rest",
         f"  shards        {len(table)} per stage ({g.scenes_per_shard} scenes each)",
-        f"  core-hours    {core_s / 3600:.1f} (at {cfgs.build.est_core_seconds_per_sample} "
-        "core-s per sample)",
+        f"  core-hours    {core_s / 3600:.1f} (generate at {per_sample:.3f} core-s per sample, {source})",
         f"  wall time     {core_s / 3600 / (os.cpu_count() or 1):.1f} h on {os.cpu_count()} cores; "
         f"{core_s / 3600 / 64:.2f} h on 64",
-        f"  disk          {disk / 1e9:.1f} GB (at {cfgs.build.est_bytes_per_sample / 1e6:.1f} MB per sample)",
+        f"  disk          {disk / 1e9:.1f} GB benchmark + {disk / 1e9:.1f} GB generate/ "
+        f"({per_bytes / 1e6:.2f} MB per sample, {source})",
         f"  VLM requests  {cost.requests} ({cost.describe()})",
     ]
     return "\n".join(lines)

@@ -86,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path, help="a label output folder")
     p.add_argument("config", nargs="?", type=Path, help="TOML config ([aggregate] section)")
     p.add_argument("--out", type=Path, required=True)
+    _add_shard_args(p)
     _add_common(p)
 
     p = sub.add_parser(
@@ -104,6 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="Ray cluster address (with --executor ray)")
     p.add_argument("--stages", help="comma-separated subset, e.g. generate,annotate")
     p.add_argument("--plan", action="store_true", help="print shards, samples, cost; run nothing")
+    p.add_argument(
+        "--on-change",
+        choices=("refuse", "new"),
+        default="refuse",
+        help="OUT holds another config's build: refuse (default) or build into OUT-<hash>",
+    )
     _add_common(p)
 
     p = sub.add_parser("train", help="train the reference OrderMind model on a benchmark")

@@ -101,6 +101,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         stages=args.stages.split(",") if args.stages else None,
         plan_only=args.plan,
         overrides=args.overrides,
+        on_change=args.on_change,
     )
     return run_build(opts)
 

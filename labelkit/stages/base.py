@@ -83,12 +83,39 @@ class StageSummary:
             f"  rows {rows}, {size / 1e6:.1f} MB, wall {self.wall_seconds:.1f} s, "
             f"{cpu:.1f} core-s" + (f" ({cpu / rows:.3f} core-s per row)" if rows else ""),
         ]
+        counts = {k: self.stat(k) for k in SUMMARY_STATS if any(k in r.stats for r in ran)}
+        if counts:
+            lines.append(
+                "  " + ", ".join(f"{k.replace('_', ' ')} {_fmt(v)}" for k, v in counts.items())
+            )
         for r in self.failed:
             lines.append(f"  shard {r.index} failed: {r.error.strip().splitlines()[-1]}")
         if self.failed:
             idx = ",".join(str(r.index) for r in self.failed)
             lines.append(f"  rerun the same command to retry them (failed shards: {idx})")
         return "\n".join(lines)
+
+
+SUMMARY_STATS = (
+    "scenes",
+    "objects",
+    "fallen",
+    "settle_timeouts",
+    "unfitted",
+    "labels",
+    "valid",
+    "invalid",
+    "sent",
+    "cache_hits",
+    "cost_usd",
+    "flagged",
+    "excluded",
+)
+"""Per-shard counters that stage summaries add up and print when a stage reports them."""
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.2f}" if v != int(v) else str(int(v))
 
 
 def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
