@@ -26,7 +26,7 @@ def annotate_sample(sample: Sample) -> np.ndarray:
         mask = (sample.instances == obj.id).astype(np.uint8)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(img, contours, -1, colour, thick)
-        if obj.visible_px > 0:
+        if obj.visible_px > 0 and not sample.order:  # with an order, ranks say enough
             x0, y0, x1, y1 = (int(round(v)) for v in obj.bbox_2d)
             cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), colour, 1)
     if sample.order:

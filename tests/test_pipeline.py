@@ -252,6 +252,16 @@ def test_ray_executor_builds_the_same_bytes(built: Path, tmp_path):
     assert digest_tree(out) == digest_tree(built)
 
 
+@pytest.mark.timeout(240)
+def test_egl_build_in_worker_processes(tmp_path):
+    """The default renderer through the process pool (a parent holding an EGL context
+    once made forked workers hang on their first render)."""
+    cfg = tiny_config(tmp_path, easy=2, moderate=0, renderer="auto")
+    out = tmp_path / "egl"
+    assert labelkit("build", cfg, "--out", out, "--workers", "2", "--stages", "generate") == 0
+    assert len(list(iter_samples(out / "generate", images=False))) == 2
+
+
 def test_plan_of_the_paper_config(capsys):
     assert (
         labelkit("build", REPO / "configs" / "ordermind-sim.toml", "--out", "/tmp/never", "--plan")

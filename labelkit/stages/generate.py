@@ -19,6 +19,9 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import os
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -97,16 +100,40 @@ class GenerateConfig:
 def prepare(cfg: GenerateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     if cfg.source == "real":
         return _prepare_real(cfg)
-    from generators.bullet import BulletClient
-
-    with BulletClient(cfg.sim.renderer) as client:
-        renderer = client.renderer
+    renderer = probe_renderer(cfg.sim.renderer)
     table = cfg.shard_table()
     return StagePlan(
         num_shards=len(table),
         rows_per_shard=[cfg.shard_samples(i) for i in range(len(table))],
         extra={"renderer": renderer, "source": "sim"},
     )
+
+
+def probe_renderer(requested: str) -> str:
+    """The renderer a worker will get (``egl`` or ``tiny``), found in a child process.
+
+    The probe must not load the EGL plugin in this process: worker processes forked
+    from a parent that once held an EGL context hang on their first render.
+    """
+    code = (
+        "import sys\n"
+        "from generators.bullet import BulletClient\n"
+        f"c = BulletClient({requested!r})\n"
+        "sys.stderr.write('RENDERER=' + c.renderer)\n"
+        "c.close()\n"
+    )
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [_ROOT, os.environ.get("PYTHONPATH")])),
+    }
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    for line in done.stderr.splitlines():
+        if line.startswith("RENDERER="):
+            return line.removeprefix("RENDERER=")
+    raise RuntimeError(f"renderer {requested!r} is not available: {done.stderr.strip()[-500:]}")
+
+
+_ROOT = str(Path(__file__).resolve().parents[2])
 
 
 def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
