@@ -128,6 +128,7 @@ ANNOTATION_SCHEMA = _with_meta(
     [
         *_KEY_FIELDS,
         ("seed", pa.int64()),
+        ("cam_to_world", _vec(16)),
         ("ee_pose", _vec(7)),
         ("objects", pa.list_(OBJECT_STRUCT)),
         ("sph_order", pa.list_(pa.int32())),
