@@ -1,9 +1,10 @@
 """`labelkit build` throughput: the demo config with 1 and 2 local workers and with Ray.
 
-    .venv/bin/python benchmarks/bench_build.py [--config configs/demo.toml] [--no-ray]
+    .venv/bin/python benchmarks/bench_build.py [--config configs/demo.toml] [--scale 3] [--no-ray]
 
-Each run builds the config from scratch into a temporary folder (all four stages) and
-reports samples per second of wall time; scaling efficiency = (2-worker rate) /
+Each run builds the config from scratch into a temporary folder (all four stages; the
+config's sample counts multiplied by ``--scale`` so that there are enough shards to
+share) and reports samples per second of wall time; scaling efficiency = (2-worker rate) /
 (2 x 1-worker rate). From the generate manifest's measured core-seconds per sample it
 projects the wall time of the full paper benchmark (163,222 samples) on N cores.
 """
@@ -41,8 +42,14 @@ def samples_and_cost(out: Path) -> tuple[int, float]:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--config", type=Path, default=REPO / "configs" / "demo.toml")
+    p.add_argument("--scale", type=int, default=3, help="multiply the config's sample counts")
     p.add_argument("--no-ray", action="store_true")
     args = p.parse_args()
+    from labelkit.config import load_toml
+
+    counts = load_toml(args.config)["generate"]["samples"]
+    scaled = "{" + ", ".join(f"{d} = {n * args.scale}" for d, n in counts.items()) + "}"
+    common = ("--set", f"generate.samples={scaled}")
     tmp = Path(tempfile.mkdtemp(prefix="bench-build-"))
     runs = [("local, 1 worker", ("--workers", "1")), ("local, 2 workers", ("--workers", "2"))]
     if not args.no_ray:
@@ -51,13 +58,13 @@ def main() -> None:
     per_sample = None
     for name, extra in runs:
         out = tmp / name.replace(" ", "").replace(",", "-")
-        wall = build(args.config, out, *extra)
+        wall = build(args.config, out, *extra, *common)
         n, cost = samples_and_cost(out)
         per_sample = per_sample or cost
         rows.append((name, n, wall, n / wall))
         shutil.rmtree(out)
     base = rows[0][3]
-    print(f"\nconfig: {args.config.relative_to(REPO)}\n")
+    print(f"\nconfig: {args.config.relative_to(REPO)}, samples {scaled}\n")
     print("| executor | samples | wall s | samples/s | vs 1 worker |")
     print("|---|---|---|---|---|")
     for name, n, wall, rate in rows:

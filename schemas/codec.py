@@ -14,8 +14,10 @@ import numpy as np
 from schemas.records import DEPTH_SCALE, Label, ObjectRecord, Sample
 
 PNG_LEVEL = 1
-"""zlib level for PNG encoding: level 1 is ~3x faster than the default 3 on our frames
-for a few percent more bytes (measured in benchmarks/bench_generate.py)."""
+"""zlib level for PNG encoding, with zlib's run-length strategy. On a rendered 1408 x 1024
+scene (process CPU, medians of 5): level 1 + RLE 41 ms / 0.70 MB, level 1 default
+strategy 46 ms / 0.77 MB, level 3 57 ms / 0.73 MB, level 0 42 ms / 4.33 MB. PNG stays
+lossless whatever the level, so decoders never care."""
 
 
 class DecodeError(ValueError):
@@ -26,7 +28,13 @@ def encode_png(image: np.ndarray, level: int = PNG_LEVEL) -> bytes:
     """(H, W) uint8/uint16 or (H, W, 3) uint8 RGB -> PNG bytes (RGB order preserved)."""
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    params = [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        int(level),
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_RLE,
+    ]
+    ok, buf = cv2.imencode(".png", image, params)
     if not ok:
         raise ValueError(f"PNG encoding failed for an image of shape {image.shape}")
     return buf.tobytes()

@@ -93,7 +93,8 @@ def test_build_writes_every_stage_and_the_card(built: Path):
     # the split is by scene: no scene in both splits
     scenes = {sp: {s.scene_id for s in samples if s.split == sp} for sp in splits}
     assert not scenes["train"] & scenes["val"]
-    assert str(len(samples)) in card
+    assert f"samples: **{len(samples)}**" in card
+    assert "labels: 18" in card or "18 labels" in card, card[card.find("## Labels") :][:400]
     for s in samples:
         ids = sorted(o.id for o in s.objects)
         assert sorted(s.order) == ids
@@ -260,6 +261,19 @@ def test_egl_build_in_worker_processes(tmp_path):
     out = tmp_path / "egl"
     assert labelkit("build", cfg, "--out", out, "--workers", "2", "--stages", "generate") == 0
     assert len(list(iter_samples(out / "generate", images=False))) == 2
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(300)
+def test_demo_config_builds_with_ray(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "demo-ray"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = _build_cmd(REPO / "configs" / "demo.toml", out, "--executor", "ray", "--workers", "2")
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "benchmark:" in done.stdout
+    assert len(list(iter_samples(out / "benchmark", images=False))) == 12
 
 
 def test_plan_of_the_paper_config(capsys):

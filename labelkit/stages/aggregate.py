@@ -184,6 +184,9 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     stats = collect_card_stats(out_dir)
     manifest = read_manifest(out_dir)
     stats.config_hash = manifest["config_hash"]
+    stats.excluded = sum(
+        int(s.get("stats", {}).get("excluded", 0)) for s in manifest["shards"].values()
+    )
     example = None
     for sample in iter_samples(out_dir):
         from labelkit.show import render_sample_png
@@ -195,6 +198,7 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
 
 def collect_card_stats(out_dir: Path):
     """Counts for the card from the export itself (non-image columns only)."""
+    from labelkit import __version__
     from labelkit.card import CardStats
     from schemas.arrow import SCHEMA_VERSION
 
@@ -203,11 +207,13 @@ def collect_card_stats(out_dir: Path):
     agreement, objects_per_sample = [], []
     labelers, versions = set(), set()
     scenes: dict[str, set] = defaultdict(set)
-    flagged = 0
+    flagged = labels_total = labels_invalid = 0
+    sources: Counter = Counter()
     cols = [
         "split",
         "difficulty",
         "scene_id",
+        "source",
         "objects",
         "labels",
         "label_agreement",
@@ -220,6 +226,9 @@ def collect_card_stats(out_dir: Path):
         categories.update(o["category"] for o in row["objects"])
         agreement.append(row["label_agreement"])
         flagged += int(bool(row["label_flagged"]))
+        sources[row["source"]] += 1
+        labels_total += len(row["labels"])
+        labels_invalid += sum(1 for lab in row["labels"] if not lab["valid"])
         for lab in row["labels"]:
             labelers.add(
                 f"{lab['labeler']} ({lab['model'] or 'n/a'})"
@@ -235,5 +244,9 @@ def collect_card_stats(out_dir: Path):
         labelers=sorted(labelers),
         prompt_versions=sorted(versions),
         flagged=flagged,
+        labels_total=labels_total,
+        labels_invalid=labels_invalid,
+        sources=dict(sorted(sources.items())),
         schema_version=SCHEMA_VERSION,
+        package_version=__version__,
     )
