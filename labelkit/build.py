@@ -199,11 +199,14 @@ def _open(stage: str, cfg: Any, out: Path) -> tuple[StagePlan, Path]:
 
 def _run_chain(cfgs: StageConfigs, opts: BuildOptions, stages: list[str], executor) -> dict:
     states: dict[str, _StageState] = {}
+    rows: list[int] = []
     for name in CHAIN:
         if name not in stages:
             continue
         cfg = getattr(cfgs, name)
         plan, stage_out = _open(name, cfg, opts.out)
+        # annotate and label shard i hold the samples of generate shard i
+        rows = plan.rows_per_shard = plan.rows_per_shard or rows
         state = _StageState(name, cfg, plan, stage_out)
         state.done = done_shards(stage_out)
         total = sum(plan.rows_per_shard) if plan.rows_per_shard else None
@@ -249,7 +252,7 @@ def _run_chain(cfgs: StageConfigs, opts: BuildOptions, stages: list[str], execut
                 log.error("%s shard %d failed: %s", name, i, result.error.strip().splitlines()[-1])
             else:
                 st.done.add(i)
-                st.bar.update(result.rows if st.plan.rows_per_shard else 1)
+                st.bar.update(st.plan.rows_per_shard[i] if st.plan.rows_per_shard else 1)
         submit_ready()
     for st in states.values():
         st.bar.close()

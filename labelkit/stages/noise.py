@@ -65,3 +65,18 @@ def shard_rows(cfg: NoiseStageConfig, plan: StagePlan, index: int, stats: dict):
         moved.append(noisy.consensus_discordance)
         yield row
     stats["mean_consensus_discordance"] = sum(moved) / len(moved) if moved else 0.0
+
+
+def finalize(cfg: NoiseStageConfig, plan: StagePlan, out_dir: Path) -> Path:
+    """The input's ``splits.json`` and a dataset card counted from the noisy copy."""
+    import shutil
+
+    from labelkit.card import write_card
+    from labelkit.stages.aggregate import collect_card_stats
+
+    splits = Path(plan.inputs["benchmark"]) / "splits.json"
+    if splits.is_file():
+        shutil.copyfile(splits, out_dir / "splits.json")
+    stats = collect_card_stats(out_dir)
+    stats.config_hash = read_manifest(out_dir)["config_hash"]
+    return write_card(out_dir, stats, None)
