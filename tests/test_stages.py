@@ -14,7 +14,7 @@ from labelkit.fusion import kendall_tau
 from schemas.io import iter_rows, iter_samples, shard_files
 from vlm_clients.loopback import LoopbackServer
 
-KEY = "sk-test-0123456789abcdefghijklmnop"
+KEY = "fake-test-key-0123456789abcdef"
 
 CONFIG = """
 [generate]

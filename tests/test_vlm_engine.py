@@ -22,7 +22,7 @@ from vlm_clients.loopback import Fault, LoopbackServer
 from vlm_clients.ratelimit import TokenBucket
 
 KEY_ENV = "LABELKIT_TEST_VLM_KEY"
-KEY = "sk-test-NOT-A-REAL-KEY-4f7c2a9e"
+KEY = "fake-test-key-NOT-REAL-4f7c2a9e"
 PROTOCOLS = ("openai", "anthropic", "gemini")
 REPO = Path(__file__).resolve().parents[1]
 
