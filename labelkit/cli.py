@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("build", help="all stages of a config, shard by shard, resumable")
     p.add_argument("config", type=Path)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, help="build folder (default out/<config name>)")
     p.add_argument("--executor", choices=("local", "ray"), default="local")
     p.add_argument("--workers", type=int, help="worker processes (default: the cores)")
     p.add_argument("--address", help="Ray cluster address (with --executor ray)")

@@ -94,7 +94,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     opts = BuildOptions(
         config=args.config,
-        out=args.out,
+        out=args.out or Path("out") / Path(args.config).stem,
         executor=args.executor,
         workers=args.workers,
         address=args.address,
