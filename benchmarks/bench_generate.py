@@ -157,10 +157,18 @@ def main() -> None:
     )
     ap.add_argument("--width", type=int, default=1408)
     ap.add_argument("--height", type=int, default=1024)
+    ap.add_argument("--rollout-settle-speed", type=float, default=SimConfig.rollout_settle_speed)
+    ap.add_argument("--rollout-hold-steps", type=int, default=SimConfig.rollout_hold_steps)
     args = ap.parse_args()
 
-    cfg = SimConfig(width=args.width, height=args.height, states_per_scene=args.states)
-    naive = SimConfig(width=args.width, height=args.height, states_per_scene=1, renderer="tiny")
+    settle = {
+        "rollout_settle_speed": args.rollout_settle_speed,
+        "rollout_hold_steps": args.rollout_hold_steps,
+    }
+    cfg = SimConfig(width=args.width, height=args.height, states_per_scene=args.states, **settle)
+    naive = SimConfig(
+        width=args.width, height=args.height, states_per_scene=1, renderer="tiny", **settle
+    )
     specs = load_object_set(cfg.object_set)
     with tempfile.TemporaryDirectory() as tmp:
         ours = [

@@ -99,11 +99,26 @@ class BulletClient:
         if not callable(attr):
             return attr
         bound = _bind(attr, self._id)
+        if name == "getCameraImage" and self.renderer == RENDERER_EGL:
+            bound = self._quiet_first_call(name, bound)
         # Cached on the instance: hot loops (settling calls getBaseVelocity per body per
         # step) then skip re-binding; ``close`` drops the cache with the connection.
         self.__dict__[name] = bound
         self._bound_names.append(name)
         return bound
+
+    def _quiet_first_call(self, name: str, fn: Callable) -> Callable:
+        """The EGL plugin prints its GL vendor on the first render of a client: silence it,
+        then replace the wrapper by the plain bound call."""
+
+        @functools.wraps(fn)
+        def first(*args: Any, **kwargs: Any) -> Any:
+            with quiet_stdout():
+                out = fn(*args, **kwargs)
+            self.__dict__[name] = fn
+            return out
+
+        return first
 
     def close(self) -> None:
         for name in self.__dict__.pop("_bound_names", []):

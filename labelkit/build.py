@@ -63,7 +63,7 @@ class BuildConfig:
     workers: int = 0
     recycle_after: int = 8
     max_retries: int = 3
-    est_core_seconds_per_sample: float = 0.45
+    est_core_seconds_per_sample: float = 0.37
     est_bytes_per_sample: float = 0.85e6
 
     def __post_init__(self) -> None:

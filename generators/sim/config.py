@@ -56,6 +56,13 @@ class SimConfig:
     wave_steps: int = 120
     settle_speed: float = 1e-3
     hold_steps: int = 24
+    rollout_settle_speed: float = 5e-3
+    """After each rollout pick, a state is rendered once every object moves slower than
+    this (m/s) for ``rollout_hold_steps`` steps: the static test of ravens' environment.
+    The scene build keeps the stricter ``settle_speed``. Measured on 60-object scenes
+    (2 scenes x 16 states): 1e-3 / 24 steps cost 0.27 core-s of rollout physics per
+    sample, 5e-3 / 12 steps 0.03."""
+    rollout_hold_steps: int = 12
     max_settle_steps: int = 1200
     refill_rounds: int = 2
     solver_iterations: int = 50
@@ -92,7 +99,7 @@ class SimConfig:
                 raise ValueError(
                     f"difficulty_objects.{name}: must be a positive integer, got {value!r}"
                 )
-        for name in ("wave_size", "wave_steps", "hold_steps", "max_settle_steps",
+        for name in ("wave_size", "wave_steps", "hold_steps", "rollout_hold_steps", "max_settle_steps",
                      "solver_iterations", "states_per_scene"):  # fmt: skip
             value = getattr(self, name)
             if value < 1:
@@ -105,6 +112,10 @@ class SimConfig:
             )
         if not self.settle_speed > 0:
             raise ValueError(f"settle_speed: must be > 0 m/s, got {self.settle_speed}")
+        if not self.rollout_settle_speed > 0:
+            raise ValueError(
+                f"rollout_settle_speed: must be > 0 m/s, got {self.rollout_settle_speed}"
+            )
 
     def num_objects(self, difficulty: str) -> int:
         """Objects dropped in a scene of ``difficulty``."""

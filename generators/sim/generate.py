@@ -122,6 +122,7 @@ def generate_scene_samples(
             scene = build_scene(client, cfg, num_objects, scene_rng, specs=specs)
         stats.scenes += 1
         _count_losses(stats, scene, 0, 0)
+        scene.settle_speed, scene.hold_steps = cfg.rollout_settle_speed, cfg.rollout_hold_steps
         for step in range(cfg.states_per_scene):
             if step > 0:
                 fallen, timeouts = len(scene.fallen), scene.settle_timeouts
