@@ -33,6 +33,20 @@ class AnnotateConfig:
     real: dict = field(default_factory=dict)
 
 
+_NO_IMAGES = [
+    "sample_id",
+    "scene_id",
+    "step",
+    "source",
+    "difficulty",
+    "seed",
+    "cam_to_world",
+    "ee_pose",
+    "objects",
+]
+"""Columns of a simulated scene row that annotate reads (no image bytes)."""
+
+
 def prepare(cfg: AnnotateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     scenes = Path(inputs["scenes"])
     num = input_shards(scenes, "generate")
@@ -69,19 +83,6 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
             "depth_filled_fraction": filled,
         }
     stats.update(objects=n_objects, unfitted=n_unfitted)
-
-
-_NO_IMAGES = [
-    "sample_id",
-    "scene_id",
-    "step",
-    "source",
-    "difficulty",
-    "seed",
-    "cam_to_world",
-    "ee_pose",
-    "objects",
-]
 
 
 def _is_real(path: Path) -> bool:

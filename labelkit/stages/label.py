@@ -19,6 +19,8 @@ import argparse
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from labelkit.stages.base import StagePlan, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import iter_rows, read_table
@@ -145,8 +147,6 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
                 decode_png(row["rgb"], f"{row['sample_id']} rgb"),
                 decode_png(row["instances"], f"{row['sample_id']} instances"),
             )
-    import numpy as np
-
     requests = []
     for ann in annotations:
         rgb, inst = images.pop(
