@@ -242,21 +242,26 @@ def _run_chain(cfgs: StageConfigs, opts: BuildOptions, stages: list[str], execut
 
     submit_ready()
     while pending:
-        for fut in executor.wait_any(set(pending)):
-            name, i = pending.pop(fut)
-            result = executor.result(fut)
-            result.index = i
-            st = states[name]
-            st.results.append(result)
-            if result.error:
-                log.error("%s shard %d failed: %s", name, i, result.error.strip().splitlines()[-1])
-            else:
-                st.done.add(i)
-                st.bar.update(st.plan.rows_per_shard[i] if st.plan.rows_per_shard else 1)
+        _collect_finished(executor, pending, states)
         submit_ready()
     for st in states.values():
         st.bar.close()
     return states
+
+
+def _collect_finished(executor, pending: dict, states: dict[str, _StageState]) -> None:
+    """Wait for at least one shard of ``pending`` (handle -> (stage, index)) and record it."""
+    for handle in executor.wait_any(set(pending)):
+        name, i = pending.pop(handle)
+        result = executor.result(handle)
+        result.index = i
+        st = states[name]
+        st.results.append(result)
+        if result.error:
+            log.error("%s shard %d failed: %s", name, i, result.error.strip().splitlines()[-1])
+        else:
+            st.done.add(i)
+            st.bar.update(st.plan.rows_per_shard[i] if st.plan.rows_per_shard else 1)
 
 
 def _rows_done(plan: StagePlan, done: set) -> int:
@@ -273,30 +278,21 @@ def _run_aggregate(cfgs: StageConfigs, opts: BuildOptions, executor) -> _StageSt
     )
     out = _stage_dir(opts.out, "aggregate")
     st = _StageState("aggregate", cfgs.aggregate, plan, out, done=done_shards(out))
-    bar = tqdm(
-        total=plan.num_shards,
-        initial=len(st.done),
+    st.bar = tqdm(
+        total=sum(plan.rows_per_shard),
+        initial=_rows_done(plan, st.done),
         desc="aggregate",
-        unit="shard",
+        unit="sample",
         disable=not opts.progress,
     )
     pending = {
-        executor.submit("aggregate", cfgs.aggregate, plan, out, i): i
+        executor.submit("aggregate", cfgs.aggregate, plan, out, i): ("aggregate", i)
         for i in range(plan.num_shards)
         if i not in st.done
     }
     while pending:
-        for fut in executor.wait_any(set(pending)):
-            i = pending.pop(fut)
-            result = executor.result(fut)
-            result.index = i
-            st.results.append(result)
-            if result.error:
-                log.error("aggregate shard %d failed: %s", i, result.error.strip().splitlines()[-1])
-            else:
-                st.done.add(i)
-                bar.update()
-    bar.close()
+        _collect_finished(executor, pending, {"aggregate": st})
+    st.bar.close()
     if len(st.done) == plan.num_shards:
         stage.finalize(cfgs.aggregate, plan, out)
     return st

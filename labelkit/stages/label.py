@@ -16,7 +16,7 @@ outputs.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,13 +25,7 @@ from labelkit.stages.base import StagePlan, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import iter_rows, read_table
 from schemas.records import ObjectAttributes
-from vlm_clients.config import (
-    LabelConfig,
-    LabelerConfig,
-    RenderConfig,
-    RetryPolicy,
-    apply_overrides,
-)
+from vlm_clients.config import LabelConfig, apply_overrides
 
 NAME = "label"
 SCHEMA = LABEL_SCHEMA
@@ -40,54 +34,26 @@ _ROW_FIELDS = [f.name for f in LABEL_SCHEMA]
 
 
 @dataclass
-class LabelStageConfig:
+class LabelStageConfig(LabelConfig):
     """The ``[label]`` section: ``vlm_clients.config.LabelConfig`` plus where to cache.
 
     cache: SQLite response cache path; empty = ``<label folder>/cache.sqlite``. Point
     several builds at one file to share paid answers between them.
     """
 
-    labelers: list[LabelerConfig] = field(default_factory=lambda: [LabelerConfig()])
-    retry: RetryPolicy = field(default_factory=RetryPolicy)
-    render: RenderConfig = field(default_factory=RenderConfig)
-    invalid_policy: str = "reask"
-    max_reasks: int = 2
-    trust_env: bool = True
     cache: str = ""
-
-    def __post_init__(self) -> None:
-        self.label_config()  # validates
-
-    def label_config(self) -> LabelConfig:
-        return LabelConfig(
-            labelers=list(self.labelers),
-            retry=self.retry,
-            render=self.render,
-            invalid_policy=self.invalid_policy,
-            max_reasks=self.max_reasks,
-            trust_env=self.trust_env,
-        )
 
 
 def apply_flags(cfg: LabelStageConfig, args: argparse.Namespace) -> LabelStageConfig:
     """``--provider``, ``--model`` etc. override the config for every labeller."""
-    lc = apply_overrides(
-        cfg.label_config(),
+    return apply_overrides(
+        cfg,
         provider=args.provider,
         base_url=args.base_url,
         model=args.model,
         api_key_env=args.api_key_env,
         samples=args.samples,
         concurrency=args.concurrency,
-    )
-    return LabelStageConfig(
-        labelers=lc.labelers,
-        retry=lc.retry,
-        render=lc.render,
-        invalid_policy=lc.invalid_policy,
-        max_reasks=lc.max_reasks,
-        trust_env=lc.trust_env,
-        cache=cfg.cache,
     )
 
 
@@ -134,9 +100,8 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
     from schemas.codec import decode_png
     from vlm_clients.labels import make_request
 
-    lc = cfg.label_config()
     annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
-    needs_images = any(not lab.simulated for lab in lc.labelers)
+    needs_images = any(not lab.simulated for lab in cfg.labelers)
     images = {}
     if needs_images:
         cols = ["sample_id", "rgb", "instances"]
@@ -158,7 +123,7 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
                 rgb,
                 inst,
                 attributes_for_prompt(ann["objects"]),
-                lc,
+                cfg,
                 reference_order=list(ann["sph_order"]),
             )
         )
@@ -169,9 +134,7 @@ def shard_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     from vlm_clients.engine import label_requests
 
     requests = build_requests(cfg, plan, index)
-    result = label_requests(
-        requests, cfg.label_config(), Path(plan.extra["_cache"]), progress=False
-    )
+    result = label_requests(requests, cfg, Path(plan.extra["_cache"]), progress=False)
     t = result.totals
     stats.update(
         labels=t.labels, valid=t.valid, invalid=t.invalid, failed=t.failed, sent=t.sent,
@@ -227,7 +190,7 @@ def print_plan(cfg: LabelStageConfig, annotated: Path, out_dir: Path) -> None:
     total = None
     for i in range(stage_plan.num_shards):
         summary = plan_requests(
-            build_requests(cfg, stage_plan, i), cfg.label_config(), Path(stage_plan.extra["_cache"])
+            build_requests(cfg, stage_plan, i), cfg, Path(stage_plan.extra["_cache"])
         )
         total = summary if total is None else _add(total, summary)
     if total is None:
