@@ -139,6 +139,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     _add_common(p)
 
+    p = sub.add_parser("study", help="a paper study as one resumable command (tables and plot)")
+    p.add_argument("name", help="main | noise | replanning | loss-weight | ablation | labels")
+    p.add_argument("config", nargs="?", type=Path, help="TOML config of the study")
+    p.add_argument("--out", type=Path, required=True, help="study folder (cells are reused)")
+    p.add_argument("--mode", help="study-specific variant, e.g. noise --mode flip")
+    p.add_argument("--workers", type=int, help="worker processes (default: the study's config)")
+    _add_common(p)
+
+    p = sub.add_parser("cache", help="decoded, resized training arrays for fast loading")
+    p.add_argument("input", type=Path, help="a benchmark folder")
+    p.add_argument("--scale", type=float, default=0.5, help="resize factor (default 0.5)")
+    p.add_argument("--out", type=Path, required=True)
+    _add_shard_args(p)
+
     p = sub.add_parser("show", help="write a PNG of one sample with boxes, ids and order")
     p.add_argument("input", type=Path, help="a scenes or benchmark folder")
     p.add_argument("sample_id", nargs="?", help="default: the first sample")

@@ -143,6 +143,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_study(args: argparse.Namespace) -> int:
+    from labelkit.studies import run_study
+
+    return run_study(args)
+
+
+def cmd_cache(args: argparse.Namespace) -> int:
+    from labelkit.cache import cmd_cache as run_cache
+
+    return run_cache(args)
+
+
 def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import render_sample_png
     from schemas.io import iter_samples, read_sample

@@ -1,0 +1,38 @@
+"""The paper's studies as commands: ``labelkit study NAME CONFIG --out DIR``.
+
+Each study is one module of this package with a ``main(args) -> int``; the name on the
+command line maps to it here. A study writes its table in the paper's layout as
+Markdown, CSV, JSON and a PNG plot (``labelkit.studies.report``), and keeps each
+finished cell so that a rerun only does what is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+from labelkit.cli import UsageError
+
+STUDIES = {
+    "main": "labelkit.studies.main",
+    "noise": "labelkit.studies.noise",
+    "replanning": "labelkit.studies.replanning",
+    "loss-weight": "labelkit.studies.loss_weight",
+    "ablation": "labelkit.studies.ablation",
+    "labels": "labelkit.studies.labels",
+}
+
+
+def run_study(args: argparse.Namespace) -> int:
+    module = STUDIES.get(args.name)
+    if module is None:
+        raise UsageError(
+            f"study: unknown study {args.name!r}; expected one of {', '.join(STUDIES)}"
+        )
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module:
+            raise
+        raise UsageError(f"study: {args.name!r} is not available in this version") from None
+    return int(mod.main(args) or 0)
