@@ -13,13 +13,8 @@ from pathlib import Path
 
 from labelkit import __version__
 from labelkit.config import ConfigError
+from labelkit.errors import EXIT_BAD_INPUT, EXIT_OK, UsageError
 from labelkit.manifest import ManifestMismatch
-
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-
-
-class UsageError(ValueError):
-    """Bad command-line input; the message says what to give instead."""
 
 
 def _add_common(p: argparse.ArgumentParser, config_optional: bool = True) -> None:

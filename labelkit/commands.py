@@ -12,8 +12,8 @@ import json
 import sys
 from pathlib import Path
 
-from labelkit.cli import EXIT_FAILED, EXIT_OK, UsageError
 from labelkit.config import load_config
+from labelkit.errors import EXIT_FAILED, EXIT_OK, UsageError
 from labelkit.manifest import format_manifest, read_manifest
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from labelkit.cli import UsageError
+from labelkit.errors import UsageError
 
 STUDIES = {
     "main": "labelkit.studies.main",
