@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from generators.real.boxfit import fit_boxes
-from generators.real.frames import RealConfig, import_frames, write_categories
+from generators.real.frames import ImportStats, RealConfig, import_frames, write_categories
 from generators.real.inpaint import inpaint_depth
 
 ASSETS = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "real"
@@ -74,6 +74,27 @@ def _table_height_world(info) -> float:
     return float((info.cam_to_world[:3, :3] @ point_cam + info.cam_to_world[:3, 3])[2])
 
 
+def test_m2t2_published_folders_read_like_the_converted_ones():
+    """depth.npy (metres) + meta_data.pkl as NVlabs publishes them == depth.png (mm) + meta.json."""
+    cfg = RealConfig(layout="m2t2")
+    stats = ImportStats()
+    published = list(import_frames(ASSETS / "m2t2-published", cfg, stats))
+    converted = list(import_frames(ASSETS / "m2t2", cfg))
+    assert stats.frames == 2 and stats.skipped == [] and stats.ids_out_of_range == 0
+    assert [s.sample_id for s in published] == [
+        "real-easy-s0000000-t00-00",
+        "real-easy-s0000001-t00-01",
+    ]
+    for pub, conv in zip(published, converted, strict=True):
+        assert pub.sample_id == conv.sample_id and pub.difficulty == "easy"  # 12 objects
+        np.testing.assert_allclose(pub.intrinsics, conv.intrinsics, atol=1e-3)
+        np.testing.assert_allclose(pub.cam_to_world, conv.cam_to_world, atol=1e-4)
+        np.testing.assert_allclose(pub.ee_pose, conv.ee_pose, atol=1e-4)
+        assert np.abs(pub.depth - conv.depth).max() <= 0.0005 + 1e-6  # mm rounding
+        assert [o.id for o in pub.objects] == [o.id for o in conv.objects]
+        np.testing.assert_array_equal(pub.instances, conv.instances)
+
+
 @pytest.mark.parametrize("method", ["nearest", "colorization"])
 def test_phoxi_bins_inpaint_and_give_a_level_bin_floor(method):
     cfg = RealConfig(layout="gqcnn_phoxi", inpaint_method=method)
@@ -91,7 +112,7 @@ def test_phoxi_bins_inpaint_and_give_a_level_bin_floor(method):
 
 
 def test_uoc_tabletop_without_pose_builds_a_table_frame():
-    cfg = RealConfig(layout="uoc", inpaint_method="colorization")
+    cfg = RealConfig(layout="uoc", inpaint_method="colorization", min_objects=0)
     samples = list(import_frames(ASSETS / "uoc_demo", cfg))
     assert len(samples) == 3 and all(s.objects == [] for s in samples)
     sample = samples[0]

@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from generators.real.errors import RealDataError
-from generators.real.frames import RealConfig, discover_frames, import_frames, write_categories
+from generators.real.frames import (
+    ImportStats,
+    RealConfig,
+    discover_frames,
+    import_frames,
+    import_shard,
+    list_frames,
+    write_categories,
+)
 from generators.real.readers import read_intrinsics, read_pose
 
 W, H = 32, 24
@@ -48,7 +56,10 @@ def test_generic_layout_imports_frames_in_natural_order(tmp_path):
     for name in ("frame10", "frame2"):
         _write_frame(tmp_path, name)
     samples = list(import_frames(tmp_path, RealConfig()))
-    assert [s.sample_id for s in samples] == ["real-easy-s0000000-t00", "real-easy-s0000001-t00"]
+    assert [s.sample_id for s in samples] == [
+        "real-easy-s0000000-t00-frame2",
+        "real-easy-s0000001-t00-frame10",
+    ]
     assert [f.name for f in discover_frames(tmp_path, RealConfig())] == ["frame2", "frame10"]
     s = samples[0]
     assert s.source == "real" and s.rgb.shape == (H, W, 3) and s.depth.dtype == np.float32
@@ -175,9 +186,13 @@ def test_nan_is_missing_and_negative_depth_is_an_error(tmp_path, value, match):
 def test_no_masks_says_what_to_provide_and_none_imports_without_objects(tmp_path):
     _intrinsics(tmp_path)
     _write_frame(tmp_path, "f01", masks=None)
-    with pytest.raises(RealDataError, match="'f01'.*no masks.*sam_checkpoint.*mask_format='none'"):
+    with pytest.raises(
+        RealDataError, match="'f01' has no masks.*sam_checkpoint.*mask_format='none'"
+    ):
         list(import_frames(tmp_path, RealConfig()))
-    (s,) = import_frames(tmp_path, RealConfig(mask_format="none"))
+    with pytest.raises(RealDataError, match="'f01'.*0 object.*min_objects = 1"):
+        list(import_frames(tmp_path, RealConfig(mask_format="none")))
+    (s,) = import_frames(tmp_path, RealConfig(mask_format="none", min_objects=0))
     assert s.objects == [] and not s.instances.any()
 
 
@@ -194,3 +209,76 @@ def test_empty_input_folder(tmp_path):
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
         RealConfig(**{field: value})
+
+
+def test_frame_missing_a_file_is_skipped_warned_and_counted(tmp_path, caplog):
+    _intrinsics(tmp_path)
+    for name in ("a", "b", "c"):
+        _write_frame(tmp_path, name)
+    (tmp_path / "b" / "rgb.png").unlink()
+    (tmp_path / "c" / "masks.png").unlink()
+    stats = ImportStats()
+    with caplog.at_level("WARNING", logger="generators.real"):
+        samples = list(import_frames(tmp_path, RealConfig(), stats))
+    assert [s.sample_id for s in samples] == ["real-easy-s0000000-t00-a"]
+    assert stats.frames == 1 and stats.skipped == ["b: no rgb", "c: no masks"]
+    assert stats.to_dict()["skipped_frames"] == 2
+    assert "skipping frame 'b': no rgb" in caplog.text
+    assert [f.name for f in list_frames(tmp_path, RealConfig())] == ["a", "b", "c"]
+
+
+def test_shard_reads_only_its_frames_and_keeps_indices(tmp_path):
+    _intrinsics(tmp_path)
+    for name in ("f1", "f2", "f3"):
+        _write_frame(tmp_path, name)
+    (tmp_path / "f1" / "depth.png").unlink()
+    stats = ImportStats()
+    (s,) = import_shard(tmp_path, RealConfig(), 1, 1, stats)
+    assert s.sample_id == "real-easy-s0000001-t00-f2" and stats.frames == 1
+    (s,) = import_shard(tmp_path, RealConfig(), 0, 2, stats)  # f1 (skipped) and f2
+    assert stats.skipped == ["f1: no depth"]
+
+
+def test_mask_ids_outside_the_id_range_are_dropped_warned_and_counted(tmp_path, caplog):
+    _intrinsics(tmp_path)
+    labels = np.zeros((H, W), np.uint16)
+    labels[8:14, 10:20] = 3
+    labels[0:4, 0:4] = 900
+    _write_frame(tmp_path, "f01", labels=labels)
+    stats = ImportStats()
+    with caplog.at_level("WARNING", logger="generators.real"):
+        (s,) = import_frames(tmp_path, RealConfig(id_max=500), stats)
+    assert [o.id for o in s.objects] == [3] and not (s.instances == 900).any()
+    assert stats.ids_out_of_range == 1 and stats.frames_with_ids_out_of_range == 1
+    assert "outside id_range [1, 500]" in caplog.text
+
+
+def test_frame_without_objects_or_too_small_is_refused(tmp_path):
+    _intrinsics(tmp_path)
+    _write_frame(tmp_path, "f01", labels=np.zeros((H, W), np.uint16))
+    with pytest.raises(RealDataError, match="'f01'.*0 object.*min_objects"):
+        list(import_frames(tmp_path, RealConfig()))
+    with pytest.raises(RealDataError, match="'f01'.*32x24, smaller than min_image_px = 30"):
+        list(import_frames(tmp_path, RealConfig(min_image_px=30, min_objects=0)))
+
+
+@pytest.mark.parametrize(
+    ("count", "difficulty"),
+    [(1, "easy"), (30, "easy"), (31, "moderate"), (48, "moderate"), (49, "hard")],
+)
+def test_difficulty_comes_from_the_object_count(count, difficulty):
+    assert RealConfig().difficulty_for(count) == difficulty
+    assert RealConfig(difficulty="hard").difficulty_for(count) == "hard"
+    assert RealConfig(easy_max_objects=2, moderate_max_objects=3).difficulty_for(3) in (
+        "easy", "moderate"
+    )  # fmt: skip
+
+
+def test_frame_with_many_objects_is_hard_and_its_name_is_made_safe(tmp_path):
+    _intrinsics(tmp_path)
+    labels = np.zeros((H, W), np.uint16)
+    labels.reshape(-1)[: 50 * 4] = np.repeat(np.arange(1, 51), 4)
+    _write_frame(tmp_path, "scan 7", labels=labels)
+    (s,) = import_frames(tmp_path, RealConfig())
+    assert s.difficulty == "hard" and len(s.objects) == 50
+    assert s.sample_id == "real-hard-s0000000-t00-scan_7" and s.scene_id == "real-hard-s0000000"

@@ -42,7 +42,8 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from generators.real.errors import RealDataError
-from generators.real.frames import RealConfig, mask_bbox
+from generators.real.fitconfig import FitConfig
+from generators.real.frames import mask_bbox
 from generators.real.inpaint import inpaint_depth
 from generators.real.plane import (
     Plane,
@@ -111,7 +112,7 @@ class _Frame:
     e2: np.ndarray
 
 
-def fit_boxes(sample: Sample, cfg: RealConfig) -> tuple[list[ObjectRecord], FrameFitInfo]:
+def fit_boxes(sample: Sample, cfg: FitConfig) -> tuple[list[ObjectRecord], FrameFitInfo]:
     """Fit an oriented box to every object of a real ``sample``; see the module docstring."""
     start = time.perf_counter()
     _check_sample(sample)
@@ -134,7 +135,7 @@ def fit_boxes(sample: Sample, cfg: RealConfig) -> tuple[list[ObjectRecord], Fram
     return objects, _finish(info, objects, start)
 
 
-def annotate_sample(sample: Sample, cfg: RealConfig) -> tuple[Sample, FrameFitInfo]:
+def annotate_sample(sample: Sample, cfg: FitConfig) -> tuple[Sample, FrameFitInfo]:
     """``fit_boxes``, then a copy of ``sample`` with the fitted objects, cam_to_world and ee_pose."""
     objects, info = fit_boxes(sample, cfg)
     if info.reason:
@@ -162,12 +163,12 @@ def _check_sample(sample: Sample) -> None:
         raise RealDataError(name, "depth has NaN, inf or negative values (use 0 for missing)")
 
 
-def _in_range(depth: np.ndarray, cfg: RealConfig) -> np.ndarray:
+def _in_range(depth: np.ndarray, cfg: FitConfig) -> np.ndarray:
     return (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m)
 
 
 def _table(
-    sample: Sample, raw_valid: np.ndarray, cfg: RealConfig, info: FrameFitInfo
+    sample: Sample, raw_valid: np.ndarray, cfg: FitConfig, info: FrameFitInfo
 ) -> Plane | None:
     """The table plane from valid pixels outside the (dilated) masks; fills the table fields of info."""
     objects = cv2.dilate((sample.instances > 0).astype(np.uint8), _disk(cfg.erosion_px + 1)) > 0
@@ -202,7 +203,7 @@ def _recorded_up(sample: Sample) -> np.ndarray | None:
     return t_wc[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-def _world_frame(sample: Sample, plane: Plane, cfg: RealConfig, info: FrameFitInfo) -> np.ndarray:
+def _world_frame(sample: Sample, plane: Plane, cfg: FitConfig, info: FrameFitInfo) -> np.ndarray:
     """T_wc (4, 4) of the boxes' world; sets info.world_frame, info.cam_to_world, info.ee_pose."""
     recorded = np.asarray(sample.cam_to_world, dtype=np.float64)
     has_pose = bool(np.isfinite(recorded).all())
@@ -231,7 +232,7 @@ def _default_ee(sample: Sample, plane: Plane, t_wc: np.ndarray) -> np.ndarray:
     return np.array([p[0], p[1], p[2], 0.0, 0.0, 0.0, 1.0])
 
 
-def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: RealConfig, info: FrameFitInfo) -> ObjectRecord:
+def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInfo) -> ObjectRecord:
     crop = _crop(frame.instances == obj.id, cfg.erosion_px + 2)
     if crop is None:
         return _with_fit(obj, FitQuality(reason="empty mask"), 0, 0.0)
@@ -300,7 +301,7 @@ def _crop(mask: np.ndarray, pad: int) -> tuple[tuple[int, int], np.ndarray] | No
     return (r0, c0), mask[r0:r1, c0:c1]
 
 
-def _gated_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame, cfg: RealConfig) -> np.ndarray:
+def _gated_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame, cfg: FitConfig) -> np.ndarray:
     """(N, 3) camera points of the selected crop pixels that pass the height and depth gates."""
     points = _crop_points(sel, r0, c0, frame)
     z = points[:, 2]
@@ -316,7 +317,7 @@ def _crop_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame) -> np.ndarray
     return backproject(frame.depth, frame.k, rows + r0, cols + c0)
 
 
-def _clean_cloud(points: np.ndarray, cfg: RealConfig) -> np.ndarray:
+def _clean_cloud(points: np.ndarray, cfg: FitConfig) -> np.ndarray:
     """Voxel-downsample and drop statistical outliers: (N, 3) -> (M, 3) camera frame."""
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     cloud = cloud.voxel_down_sample(cfg.voxel_m)
@@ -325,7 +326,7 @@ def _clean_cloud(points: np.ndarray, cfg: RealConfig) -> np.ndarray:
     return np.asarray(cloud.points)
 
 
-def _top_face(cloud: np.ndarray, table: Plane, cfg: RealConfig) -> tuple[Plane, float] | None:
+def _top_face(cloud: np.ndarray, table: Plane, cfg: FitConfig) -> tuple[Plane, float] | None:
     """The dominant face within ``face_max_tilt_deg`` of the table, and its inlier ratio."""
     remaining = cloud
     for attempt in range(cfg.face_max_planes):
@@ -347,7 +348,7 @@ def _face_region(
     c0: int,
     face: Plane,
     frame: _Frame,
-    cfg: RealConfig,
+    cfg: FitConfig,
 ) -> np.ndarray:
     """(N, 3) camera points of the top face: on its plane, inside the mask, largest connected part."""
     sel = mask & (depth > 0)

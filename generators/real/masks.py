@@ -7,7 +7,10 @@ whose mask is empty (they are kept so that the annotator can report them).
 Formats (``mask_format``):
 
 - ``label``: a label image (8- or 16-bit PNG, or ``.npy``); values inside
-  ``[id_min, id_max]`` are instances, everything else background.
+  ``[id_min, id_max]`` are instances, everything else background. Values outside the
+  range that are not the layout's known background labels (M2T2: 0 ground, 2 table,
+  3 robot) are listed in ``InstanceMasks.dropped_ids`` so the importer can warn and
+  count them. Ids of the other formats outside the range are dropped the same way.
 - ``folder``: a directory of binary PNGs, one instance each (nonzero = inside). The id
   is the last integer in the file name (``mask_012.png`` -> 12), else the 1-based
   position in sorted order.
@@ -48,6 +51,8 @@ class InstanceMasks:
 
     labels: np.ndarray
     ids: tuple[int, ...]
+    dropped_ids: tuple[int, ...] = ()
+    """Ids found in the source but outside ``id_range`` (not instances; reported and counted)."""
 
 
 def rle_decode(rle: dict) -> np.ndarray:
@@ -134,30 +139,54 @@ def masks_from_stack(stack: np.ndarray, ids: list[int] | None = None) -> Instanc
 
 
 def read_masks(
-    path: Path, fmt: str, frame: str, id_range: tuple[int, int], min_area_px: int = 1
+    path: Path,
+    fmt: str,
+    frame: str,
+    id_range: tuple[int, int],
+    min_area_px: int = 1,
+    background_ids: tuple[int, ...] = (0,),
 ) -> InstanceMasks:
     """Read one frame's masks from ``path`` in format ``fmt`` (``auto`` picks by suffix / folder).
 
-    ``min_area_px`` drops smaller connected components of a ``foreground`` mask.
+    ``min_area_px`` drops smaller connected components of a ``foreground`` mask. Ids
+    outside ``id_range`` become background; those not in ``background_ids`` are listed
+    in ``dropped_ids``.
     """
     if fmt == "auto":
         fmt = _guess_format(path)
+    readers = {
+        "label": _read_label,
+        "folder": _read_folder,
+        "sam_json": _read_sam_json,
+        "npz": _read_npz,
+        "foreground": lambda p, f: _read_foreground(p, f, min_area_px),
+    }
+    if fmt not in readers:
+        raise RealDataError(frame, f"mask format {fmt!r} cannot be read from a file")
     try:
-        if fmt == "label":
-            return _read_label(path, frame, id_range)
-        if fmt == "folder":
-            return _read_folder(path, frame)
-        if fmt == "sam_json":
-            return _read_sam_json(path, frame)
-        if fmt == "npz":
-            return _read_npz(path, frame)
-        if fmt == "foreground":
-            return _read_foreground(path, frame, min_area_px)
+        found = readers[fmt](path, frame)
     except (ValueError, KeyError, TypeError) as exc:
         if isinstance(exc, RealDataError):
             raise
         raise RealDataError(frame, f"cannot read masks {path.name} as {fmt}: {exc}") from exc
-    raise RealDataError(frame, f"mask format {fmt!r} cannot be read from a file")
+    return restrict_ids(found, id_range, background_ids)
+
+
+def restrict_ids(
+    found: InstanceMasks, id_range: tuple[int, int], background_ids: tuple[int, ...] = (0,)
+) -> InstanceMasks:
+    """Keep the ids inside ``id_range`` (inclusive); the others become background pixels."""
+    lo, hi = id_range
+    outside = [i for i in found.ids if not lo <= i <= hi]
+    if not outside:
+        return found
+    labels = np.where(np.isin(found.labels, outside), 0, found.labels).astype(np.uint16)
+    dropped = tuple(i for i in outside if i not in background_ids)
+    return InstanceMasks(
+        labels=labels,
+        ids=tuple(i for i in found.ids if lo <= i <= hi),
+        dropped_ids=tuple(sorted({*found.dropped_ids, *dropped})),
+    )
 
 
 def _guess_format(path: Path) -> str:
@@ -170,7 +199,7 @@ def _guess_format(path: Path) -> str:
     return guesses[suffix]
 
 
-def _read_label(path: Path, frame: str, id_range: tuple[int, int]) -> InstanceMasks:
+def _read_label(path: Path, frame: str) -> InstanceMasks:
     if path.suffix.lower() == ".npy":
         raw = np.load(path, allow_pickle=False)
     else:
@@ -179,9 +208,11 @@ def _read_label(path: Path, frame: str, id_range: tuple[int, int]) -> InstanceMa
         raise RealDataError(
             frame, f"label image {path.name} must be (H, W) integers, got {raw.dtype} {raw.shape}"
         )
-    lo, hi = id_range
-    keep = (raw >= lo) & (raw <= hi)
-    labels = np.where(keep, raw, 0).astype(np.uint16)
+    if raw.min() < 0 or raw.max() > MAX_INSTANCE_ID:
+        raise RealDataError(
+            frame, f"label image {path.name} has values outside 0..{MAX_INSTANCE_ID}"
+        )
+    labels = raw.astype(np.uint16)
     ids = tuple(int(i) for i in np.unique(labels) if i != 0)
     return InstanceMasks(labels=labels, ids=ids)
 

@@ -10,6 +10,9 @@ and which file is at fault. Conventions at this boundary:
 - Intrinsics come out as K (3, 3) float64 in pixels, plus the image size they were
   calibrated for when the file states it.
 - Poses come out as T_wc (4, 4) float64, camera (OpenCV axes) to world.
+- Side files are JSON, YAML, or a pickle (``.pkl``, as M2T2 publishes ``meta_data.pkl``)
+  read with ``generators.real.safe_pickle.load_restricted``: plain data and numpy arrays
+  only, anything else refused.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import cv2
 import numpy as np
 
 from generators.real.errors import RealDataError
+from generators.real.safe_pickle import UnsafePickleError, load_restricted
 
 ROTATION_TOLERANCE = 1e-3
 """Largest |R^T R - I| entry accepted for a pose's rotation block."""
@@ -262,6 +266,8 @@ def _read_text(path: Path, frame: str, what: str) -> str:
 
 
 def _read_any(path: Path, frame: str, what: str) -> object:
+    if path.suffix.lower() == ".pkl":
+        return _read_pickle(path, frame, what)
     text = _read_text(path, frame, what)
     if path.suffix.lower() in (".yaml", ".yml"):
         import yaml
@@ -274,6 +280,19 @@ def _read_any(path: Path, frame: str, what: str) -> object:
         return json.loads(text)
     except ValueError as exc:
         raise RealDataError(frame, f"cannot parse {what} file {path.name}: {exc}") from exc
+
+
+def _read_pickle(path: Path, frame: str, what: str) -> object:
+    if not path.is_file():
+        raise RealDataError(frame, f"{what} file {path} does not exist")
+    try:
+        return load_restricted(path.read_bytes())
+    except UnsafePickleError as exc:
+        raise RealDataError(
+            frame,
+            f"refusing {what} file {path.name}: {exc} (only dicts, lists, scalars "
+            "and numpy arrays are read from a pickle)",
+        ) from exc
 
 
 def read_mapping(path: Path, frame: str, what: str) -> dict:
