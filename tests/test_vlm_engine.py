@@ -7,16 +7,24 @@ import hashlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 
 from vlm_clients.cache import ResponseCache
 from vlm_clients.config import LabelConfig, LabelerConfig, RetryPolicy
-from vlm_clients.engine import label_requests, plan
+from vlm_clients.engine import (
+    UNREACHABLE_ATTEMPTS,
+    MissingCredentials,
+    check_credentials,
+    label_requests,
+    plan,
+)
 from vlm_clients.labels import LabelRequest
 from vlm_clients.loopback import Fault, LoopbackServer
 from vlm_clients.ratelimit import TokenBucket
@@ -99,6 +107,11 @@ FAST = RetryPolicy(
 
 def config(labs, **kw) -> LabelConfig:
     return LabelConfig(labelers=labs, retry=kw.pop("retry", FAST), trust_env=False, **kw)
+
+
+def _chained(exc: BaseException, cause: BaseException) -> BaseException:
+    exc.__cause__ = cause
+    return exc
 
 
 def _pick(ctx, options):
@@ -213,14 +226,113 @@ def test_non_retryable_errors_stop_quickly(tmp_path, key_env, protocol, fault, r
     assert all(KEY not in json.dumps(r.to_dict()) for r in res.rows)
 
 
-def test_missing_key_env_stops_without_sending(monkeypatch):
+def test_missing_key_is_found_before_any_request_or_file(tmp_path, monkeypatch):
     monkeypatch.delenv(KEY_ENV, raising=False)
+    cache = tmp_path / "sub" / "cache.sqlite"
     with LoopbackServer() as srv:
-        res = label_requests(
-            make_requests(2), config([labeler(srv, "openai")]), None, progress=False
-        )
+        cfg = config([labeler(srv, "openai")])
+        with pytest.raises(MissingCredentials, match=f"labeller openai: .*{KEY_ENV} is not set"):
+            check_credentials(cfg)
+        with pytest.raises(MissingCredentials, match=KEY_ENV):
+            label_requests(make_requests(2), cfg, cache, progress=False)
         assert srv.received == 0
-    assert KEY_ENV in res.stopped["openai"]
+    assert not cache.exists() and not cache.parent.exists()
+    check_credentials(config([LabelerConfig(samples=1)]))  # offline: no key needed
+    check_credentials(cfg, environ={KEY_ENV: "x"})
+    keyless = LabelerConfig(name="o", provider="openai", base_url="http://x/v1", model="m")
+    with pytest.raises(MissingCredentials, match="provider openai needs an API key"):
+        check_credentials(config([keyless]))
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_refused_connection_stops_the_labeller_quickly_and_says_so(key_env):
+    slow = RetryPolicy(max_attempts=6, backoff_base_s=0.2, backoff_max_s=5.0, connect_timeout_s=5.0)
+    lab = LabelerConfig(
+        name="local", provider="openai", base_url=f"http://127.0.0.1:{_free_port()}/v1",
+        model="m", api_key_env=KEY_ENV, samples=2, concurrency=1,
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    res = label_requests(make_requests(6), config([lab], retry=slow), None, progress=False)
+    elapsed = time.perf_counter() - t0
+    # bound: UNREACHABLE_ATTEMPTS attempts, backoff <= 0.2 + 0.4 between them
+    assert elapsed < UNREACHABLE_ATTEMPTS * (0.2 * 2) + 1.0
+    assert res.totals.sent == UNREACHABLE_ATTEMPTS
+    assert "unreachable (connection refused)" in res.stopped["local"]
+    assert res.rows[0].cause == "connection refused" and res.rows[-1].cause == "not sent"
+    line = res.failure_summary()
+    assert line.startswith("12 of 12 labels failed or invalid: local: 11 not sent")
+    assert "local: 1 connection refused" in line and "\n" not in line
+    assert res.totals.no_valid_label == 6 and len(res.samples_without_valid_label()) == 6
+
+
+def test_tls_to_a_plain_http_server_stops_at_once(key_env):
+    with LoopbackServer(api_key=KEY) as srv:
+        lab = labeler(srv, "openai", base_url=srv.url.replace("http://", "https://") + "/v1")
+        res = label_requests(make_requests(3), config([lab]), None, progress=False)
+    assert "TLS error" in res.stopped["openai"]
+    assert res.totals.sent <= lab.concurrency  # one attempt per worker at most
+
+
+def _raise(exc):
+    def handler(request):
+        raise exc
+
+    return handler
+
+
+@pytest.mark.parametrize(
+    ("transport", "cause", "text"),
+    [
+        (_raise(_chained(httpx.ConnectError("[Errno -2] Name or service not known"),
+                         socket.gaierror(-2, "Name or service not known"))), "DNS lookup failed", "Name or service"),
+        (_raise(httpx.ConnectTimeout("timed out")), "connect timeout", "ConnectTimeout"),
+        (lambda r: httpx.Response(502, text="<html><body>Bad gateway</body></html>"),
+         "non-JSON body", "HTTP 502, non-JSON body: '<html><body>Bad gateway"),
+        (lambda r: httpx.Response(401, json={"error": {"message": "Incorrect API key provided",
+                                                         "type": "invalid_request_error", "code": "invalid_api_key"}}),
+         "HTTP 401", "Incorrect API key provided"),
+    ],
+    ids=["dns", "connect-timeout", "html-502", "http-401"],
+)  # fmt: skip
+def test_summary_names_the_cause(key_env, transport, cause, text):
+    lab = LabelerConfig(
+        name="p", provider="openai", base_url="http://api.example/v1", model="m",
+        api_key_env=KEY_ENV, samples=1, concurrency=1,
+    )  # fmt: skip
+    res = label_requests(
+        make_requests(2), config([lab]), None, transport=httpx.MockTransport(transport),
+        progress=False,
+    )  # fmt: skip
+    assert res.rows[0].cause == cause, res.rows[0].error
+    assert text in res.rows[0].error
+    assert f" {cause} (" in res.failure_summary()
+    assert KEY not in res.failure_summary()
+
+
+def test_an_endpoint_that_answered_once_is_retried_not_declared_unreachable(key_env):
+    calls = {"n": 0}
+
+    def flaky(request):
+        calls["n"] += 1
+        if calls["n"] == 1 or calls["n"] > 5:
+            return httpx.Response(503, json={"error": {"message": "busy"}})
+        raise httpx.ConnectError("[Errno 111] Connection refused")
+
+    lab = LabelerConfig(
+        name="p", provider="openai", base_url="http://api.example/v1", model="m",
+        api_key_env=KEY_ENV, samples=1, concurrency=1,
+    )  # fmt: skip
+    res = label_requests(
+        make_requests(1), config([lab]), None, transport=httpx.MockTransport(flaky), progress=False
+    )
+    assert not res.stopped and res.totals.sent == FAST.max_attempts
+    assert res.rows[0].cause == "connection refused"  # the last attempt's cause
+    assert "gave up after 4 attempts" in res.rows[0].error
 
 
 def test_stopped_run_resumes_and_sends_only_what_is_missing(tmp_path, key_env):

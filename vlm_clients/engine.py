@@ -12,9 +12,28 @@ Outline of a run (``label_requests``):
    labeller: its in-flight requests finish, its other slots become failed rows that
    say why, and a later run with the same cache resumes where this one stopped.
 
+Before anything: ``check_credentials`` refuses a run whose labeller needs an API key
+that the environment does not hold; it raises before a request is sent or the cache
+file is created.
+
+An unreachable endpoint fails within a stated bound: a labeller that has never had
+an HTTP response stops after ``UNREACHABLE_ATTEMPTS`` consecutive attempts without
+one (connection refused, DNS, TLS, timeouts), and at once on a TLS error. Attempts of
+its workers run in parallel, so with the default policy the labeller stops within
+``UNREACHABLE_ATTEMPTS * (connect_timeout_s + backoff_base_s * 2)`` seconds when
+connections fail (about 36 s; a refused connection fails in milliseconds, so well under
+a second), or ``UNREACHABLE_ATTEMPTS * read_timeout_s`` for a server that accepts
+connections and never answers. Once an endpoint has answered, failures without a
+response are retried per ``vlm_clients.retry``.
+
+Every failed label names its cause (``LabelRow.cause``: connection refused, DNS lookup
+failed, TLS error, timeout, non-JSON body, ``HTTP <status>``); the error text holds the
+provider's message. ``LabelRunResult.failure_summary()`` is one line counting them.
+
 Exceptions of httpx used here: ``TimeoutException`` (connect/read/write/pool) and the
 other ``TransportError`` subclasses (connection refused or dropped, protocol errors);
-both count as "no response" and are retried.
+both count as "no response" (``wire.transport_error_info`` names the root cause) and
+are retried, within the bound above.
 """
 
 from __future__ import annotations
@@ -25,6 +44,7 @@ import os
 import time
 import urllib.request
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,14 +55,30 @@ from tqdm import tqdm
 from vlm_clients.answers import parse_answer
 from vlm_clients.cache import ResponseCache, cache_key
 from vlm_clients.config import LabelConfig, LabelerConfig
-from vlm_clients.labels import LabelRequest, LabelRow, LabelRunResult, PlanSummary, RunTotals
+from vlm_clients.labels import (
+    LabelRequest,
+    LabelRow,
+    LabelRunResult,
+    PlanSummary,
+    RunTotals,
+    samples_without_valid_label,
+)
 from vlm_clients.offline import simulated_ranking
 from vlm_clients.prompt_text import SYSTEM_TEXT, prompt_version, reask_text
 from vlm_clients.providers import PROVIDERS, ProviderSpec
 from vlm_clients.ratelimit import Gate, TokenBucket
 from vlm_clients.retry import PAUSE_ALL_STATUS, STOP, classify, retry_delay
 from vlm_clients.transport import ShardedTransport
-from vlm_clients.wire import BLOCKED, ERROR, FINISH_LENGTH, Call, ErrorInfo, Reply
+from vlm_clients.wire import (
+    BLOCKED,
+    ERROR,
+    FINISH_LENGTH,
+    NEVER_TRANSIENT,
+    Call,
+    ErrorInfo,
+    Reply,
+    transport_error_info,
+)
 
 REASK_SEED_STRIDE = 1000
 """Seed offset of each re-ask, so re-asks of sample k never reuse another sample's seed."""
@@ -51,6 +87,41 @@ CHARS_PER_TOKEN = 4
 OUTPUT_TOKENS_PER_ID = 4
 OUTPUT_TOKENS_OVERHEAD = 16
 TOKENS_PER_MILLION = 1e6
+UNREACHABLE_ATTEMPTS = 3
+"""Consecutive attempts without any HTTP response, from a labeller that never had one,
+after which the endpoint counts as unreachable and the labeller stops."""
+
+
+class MissingCredentials(ValueError):
+    """A labeller needs an API key that the environment does not hold (one-line message)."""
+
+
+def check_credentials(cfg: LabelConfig, environ: Mapping[str, str] | None = None) -> None:
+    """Raise ``MissingCredentials`` when an HTTP labeller lacks its key; reads nothing else.
+
+    Call it before creating any file (the label stage's ``prepare``, ``build``'s start):
+    it sends nothing and writes nothing. ``environ`` defaults to ``os.environ``.
+    """
+    environ = os.environ if environ is None else environ
+    for lab in cfg.labelers:
+        if lab.simulated:
+            continue
+        spec = PROVIDERS.get(lab.provider)
+        if spec is None:
+            raise MissingCredentials(
+                f"labeller {lab.name}: unknown provider {lab.provider!r}; known: "
+                f"{', '.join(sorted(PROVIDERS))}"
+            )
+        if lab.api_key_env and not environ.get(lab.api_key_env):
+            raise MissingCredentials(
+                f"labeller {lab.name}: environment variable {lab.api_key_env} is not set "
+                f"(it must hold the {lab.provider} API key; or use --provider offline)"
+            )
+        if spec.needs_key and not lab.api_key_env:
+            raise MissingCredentials(
+                f"labeller {lab.name}: provider {lab.provider} needs an API key: set "
+                "api_key_env (or --api-key-env NAME) to the variable that holds it"
+            )
 
 
 @dataclass
@@ -66,6 +137,9 @@ class _Endpoint:
     tpm: TokenBucket | None
     stop_reason: str = ""
     stopped: asyncio.Event = field(default_factory=asyncio.Event)
+    answered: bool = False
+    """Whether any HTTP response came back from this endpoint in this run."""
+    no_response_streak: int = 0
 
     def stop(self, reason: str) -> None:
         if not self.stop_reason:
@@ -105,6 +179,7 @@ class _Tally:
 class _Failure:
     reason: str
     stop: bool
+    cause: str = ""
 
 
 def reply_cost(reply: Reply, lab: LabelerConfig) -> float:
@@ -235,6 +310,7 @@ class _Run:
             "simulated": ep.lab.simulated,
             "cached": tally.attempts > 0 and tally.fresh == 0,
             "attempts": tally.attempts,
+            "cause": "",
         }
         base.update(kw)
         if "error" in kw:
@@ -245,7 +321,13 @@ class _Run:
         lab = ep.lab
         if req.reference_order is None:
             return self.row(
-                ep, req, k, _Tally(), error="offline labeller needs reference_order", failed=True
+                ep,
+                req,
+                k,
+                _Tally(),
+                error="offline labeller needs reference_order",
+                failed=True,
+                cause="no reference order",
             )
         ranking = simulated_ranking(
             req.sample_id, lab.name, k, req.reference_order, lab.pl_temperature
@@ -275,7 +357,9 @@ class _Run:
         last: ErrorInfo | None = None
         for attempt in range(policy.max_attempts):
             if ep.stop_reason:
-                return _Failure(f"not sent: labeller stopped: {ep.stop_reason}", stop=False)
+                return _Failure(
+                    f"not sent: labeller stopped: {ep.stop_reason}", stop=False, cause="not sent"
+                )
             await ep.gate.wait()
             if ep.rpm is not None:
                 await ep.rpm.acquire(1)
@@ -285,9 +369,12 @@ class _Run:
             if reply.outcome != ERROR:
                 return reply, latency
             last = reply.error
+            unreachable = self._unreachable(ep, last)
+            if unreachable is not None:
+                return unreachable
             decision = classify(last, policy)
             if decision.action == STOP:
-                return _Failure(decision.reason, stop=True)
+                return _Failure(decision.reason, stop=True, cause=last.category)
             if attempt + 1 == policy.max_attempts:
                 break
             delay = retry_delay(last, attempt, policy, self.rng)
@@ -295,7 +382,29 @@ class _Run:
                 ep.gate.pause(delay)
             await self._sleep(ep, delay)
         summary = last.summary() if last else "no attempt"
-        return _Failure(f"gave up after {policy.max_attempts} attempts: {summary}", stop=False)
+        return _Failure(
+            f"gave up after {policy.max_attempts} attempts: {summary}",
+            stop=False,
+            cause=last.category if last else "",
+        )
+
+    @staticmethod
+    def _unreachable(ep: _Endpoint, err: ErrorInfo) -> _Failure | None:
+        """Stop a labeller whose endpoint never answered (see the module docstring's bound)."""
+        if err.status != 0:
+            ep.answered, ep.no_response_streak = True, 0
+            return None
+        if ep.answered:
+            return None
+        ep.no_response_streak += 1
+        if err.cause in NEVER_TRANSIENT or ep.no_response_streak >= UNREACHABLE_ATTEMPTS:
+            return _Failure(
+                f"endpoint {ep.base_url} unreachable ({err.category}) after "
+                f"{ep.no_response_streak} attempt(s) without a response: {err.message}",
+                stop=True,
+                cause=err.category,
+            )
+        return None
 
     async def _post(self, ep: _Endpoint, http) -> tuple[Reply, float]:
         t0 = time.perf_counter()
@@ -304,12 +413,9 @@ class _Run:
             resp = await self.client.post(
                 http.url, headers=http.headers, content=http.body, timeout=self.timeout
             )
-        except httpx.TimeoutException as exc:
-            return Reply(ERROR, error=ErrorInfo(0, f"timeout ({type(exc).__name__})")), 0.0
-        except httpx.TransportError as exc:
-            return Reply(
-                ERROR, error=ErrorInfo(0, f"connection error ({type(exc).__name__}: {exc})")
-            ), 0.0
+        except httpx.TransportError as exc:  # TimeoutException included
+            return Reply(ERROR, error=transport_error_info(exc)), 0.0
+        ep.answered, ep.no_response_streak = True, 0
         reply = ep.spec.parse_reply(resp.status_code, resp.headers, resp.content)
         return reply, time.perf_counter() - t0
 
@@ -339,12 +445,15 @@ class _Run:
                         tally,
                         failed=True,
                         error=f"not sent: labeller stopped: {ep.stop_reason}",
+                        cause="not sent",
                     )
                 sent = await self.send(ep, call, req)
                 if isinstance(sent, _Failure):
                     if sent.stop:
                         ep.stop(ep.redact(sent.reason))
-                    return self.row(ep, req, k, tally, failed=True, error=sent.reason)
+                    return self.row(
+                        ep, req, k, tally, failed=True, error=sent.reason, cause=sent.cause
+                    )
                 reply, latency = sent
                 fresh = True
                 self.cache.put(key, lab.provider, lab.model, reply, latency)
@@ -360,13 +469,23 @@ class _Run:
                     raw_text=reply.text,
                     error=f"blocked ({reply.finish})",
                     reasks=reask,
+                    cause="blocked",
                 )
             if reply.finish == FINISH_LENGTH:
                 error = f"truncated at max_tokens={max_tokens} (finish_reason length)"
                 if reask < self.cfg.max_reasks:
                     reask, note, max_tokens = reask + 1, "the answer was cut off", max_tokens * 2
                     continue
-                return self.row(ep, req, k, tally, raw_text=reply.text, error=error, reasks=reask)
+                return self.row(
+                    ep,
+                    req,
+                    k,
+                    tally,
+                    raw_text=reply.text,
+                    error=error,
+                    reasks=reask,
+                    cause="truncated",
+                )
             parsed = parse_answer(reply.text, req.ids)
             if parsed.valid or self.cfg.invalid_policy == "partial" or reask >= self.cfg.max_reasks:
                 return self.row(
@@ -379,6 +498,7 @@ class _Run:
                     error=parsed.error,
                     raw_text=reply.text,
                     reasks=reask,
+                    cause="" if parsed.valid else "invalid answer",
                 )
             reask, note = reask + 1, parsed.error
 
@@ -441,6 +561,7 @@ class _Run:
         t.input_tokens = sum(r.input_tokens for r in rows)
         t.output_tokens = sum(r.output_tokens for r in rows)
         t.cost_usd = sum(r.cost_usd for r in rows)
+        t.no_valid_label = len(samples_without_valid_label(r.to_dict() for r in rows))
         t.wall_s = wall_s
 
 
@@ -452,6 +573,7 @@ async def alabel_requests(
     progress: bool = True,
 ) -> LabelRunResult:
     """Async form of ``label_requests`` (for callers that already run an event loop)."""
+    check_credentials(cfg)  # before the cache file exists
     with ResponseCache(cache_path) as cache:
         return await _Run(requests, cfg, cache).run(transport, progress)
 
@@ -468,7 +590,8 @@ def label_requests(
     cache_path: the SQLite response cache (created if missing; None = in memory).
     transport: an httpx async transport to use instead of the default (tests, proxies).
     Returns rows in (request, labeller, sample index) order, totals, and the reason
-    each stopped labeller stopped; rerun with the same cache to resume.
+    each stopped labeller stopped; rerun with the same cache to resume. Raises
+    ``MissingCredentials`` (nothing sent, no cache created) when a key is missing.
     """
     return asyncio.run(alabel_requests(requests, cfg, cache_path, transport, progress))
 

@@ -1,9 +1,18 @@
-"""What the label stage hands in (``LabelRequest``) and gets back (``LabelRow``)."""
+"""What the label stage hands in (``LabelRequest``) and gets back (``LabelRow``).
+
+A sample has a label only through its ``valid`` rows. A sample none of whose rows is
+valid has **no valid label** (``samples_without_valid_label``): its rows may carry
+partial rankings (``invalid_policy = "partial"``) or none, but no order may be made up
+for it; the consumer (aggregate) must exclude it, or keep it with an empty order and
+flag it, and count it.
+"""
 
 from __future__ import annotations
 
 import base64
 import hashlib
+from collections import Counter
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 
@@ -93,6 +102,10 @@ class LabelRow:
     error: empty when valid; else why (invalid ids, truncated, blocked, failed, not sent).
     input_tokens / output_tokens / cost_usd: summed over every billed attempt of this
     label, re-asks included. cached: every attempt came from the cache (nothing sent).
+    cause: "" when valid; else a short class for summaries: ``invalid answer``,
+    ``truncated``, ``blocked``, ``not sent``, or a transport / HTTP cause
+    (``connection refused``, ``DNS lookup failed``, ``TLS error``, ``timeout``,
+    ``non-JSON body``, ``HTTP 401`` ...); ``error`` has the details.
     """
 
     sample_id: str
@@ -113,6 +126,7 @@ class LabelRow:
     failed: bool = False
     attempts: int = 0
     reasks: int = 0
+    cause: str = ""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -146,6 +160,8 @@ class RunTotals:
     cost_usd: float = 0.0
     cost_usd_sent: float = 0.0
     wall_s: float = 0.0
+    no_valid_label: int = 0
+    """Samples without a single valid row (see the module docstring)."""
 
 
 @dataclass
@@ -160,6 +176,49 @@ class LabelRunResult:
     def complete(self) -> bool:
         """No provider stopped and no label failed to come back (resume when False)."""
         return not self.stopped and self.totals.failed == 0
+
+    def failure_summary(self, limit: int = 4) -> str:
+        """One line naming why labels failed or are invalid, most frequent cause first.
+
+        e.g. ``12 of 40 labels failed or invalid: openai: 8 connection refused (endpoint
+        http://127.0.0.1:9/v1 unreachable ...), 4 not sent``; "" when every label is valid.
+        """
+        bad = [r for r in self.rows if not r.valid]
+        if not bad:
+            return ""
+        counts = Counter((r.labeler, r.cause or "error") for r in bad)
+        example = {}
+        for r in bad:
+            example.setdefault((r.labeler, r.cause or "error"), r.error)
+        parts = []
+        for (labeler, cause), n in counts.most_common(limit):
+            detail = example[(labeler, cause)]
+            parts.append(f"{labeler}: {n} {cause}" + (f" ({detail[:160]})" if detail else ""))
+        more = len(counts) - limit
+        tail = f"; and {more} more cause(s)" if more > 0 else ""
+        return (
+            f"{len(bad)} of {len(self.rows)} labels failed or invalid: " + "; ".join(parts) + tail
+        )
+
+    def samples_without_valid_label(self) -> list[str]:
+        return samples_without_valid_label(r.to_dict() for r in self.rows)
+
+
+NO_VALID_LABEL = "no valid label"
+"""What a consumer records for a sample none of whose label rows is valid."""
+
+
+def samples_without_valid_label(rows: Iterable[Mapping]) -> list[str]:
+    """Sample ids (first-seen order) none of whose rows has ``valid`` true.
+
+    ``rows``: label rows as dicts with ``sample_id`` and ``valid`` (``LabelRow.to_dict()``
+    or rows of a label shard, ``schemas.arrow.LABEL_SCHEMA``).
+    """
+    any_valid: dict[str, bool] = {}
+    for row in rows:
+        sid = row["sample_id"]
+        any_valid[sid] = any_valid.get(sid, False) or bool(row["valid"])
+    return [sid for sid, ok in any_valid.items() if not ok]
 
 
 @dataclass

@@ -77,11 +77,71 @@ class ErrorInfo:
     details: list[str] = field(default_factory=list)
     retry_after_s: float | None = None
     should_retry: bool | None = None
+    cause: str = ""
+    """Short failure class for summaries: one of ``CAUSES``, or "" = ``HTTP <status>``."""
+
+    @property
+    def category(self) -> str:
+        """The cause a run summary counts: ``connection refused``, ``DNS``, ``HTTP 401`` ..."""
+        return self.cause or (f"HTTP {self.status}" if self.status else "no response")
 
     def summary(self) -> str:
         head = f"HTTP {self.status}" if self.status else "no response"
+        if self.cause and self.status:
+            head = f"{head}, {self.cause}"
+        elif self.cause:
+            head = self.cause
         tags = ", ".join(t for t in (self.type, self.code, *self.details) if t)
         return f"{head} ({tags}): {self.message}" if tags else f"{head}: {self.message}"
+
+
+REFUSED = "connection refused"
+DNS = "DNS lookup failed"
+TLS = "TLS error"
+CONNECT_TIMEOUT = "connect timeout"
+TIMEOUT = "timeout"
+DROPPED = "connection dropped"
+CONNECTION = "connection error"
+NON_JSON = "non-JSON body"
+CAUSES = (REFUSED, DNS, TLS, CONNECT_TIMEOUT, TIMEOUT, DROPPED, CONNECTION, NON_JSON)
+"""Failure classes without a usable HTTP answer (``ErrorInfo.cause``)."""
+NEVER_TRANSIENT = frozenset({TLS})
+"""Causes that a retry cannot fix (a certificate or protocol mismatch)."""
+
+
+def transport_error_info(exc: BaseException) -> ErrorInfo:
+    """``ErrorInfo`` (status 0) for an httpx transport exception, naming its root cause.
+
+    The cause is read from the exception chain: ``ConnectionRefusedError`` -> connection
+    refused; ``socket.gaierror`` -> DNS; ``ssl.SSLError`` -> TLS; httpx's
+    ``ConnectTimeout`` / other ``TimeoutException`` -> connect timeout / timeout;
+    ``RemoteProtocolError`` / ``ReadError`` -> connection dropped.
+    """
+    import socket
+    import ssl
+
+    chain, seen = [], exc
+    while seen is not None and len(chain) < 8:
+        chain.append(seen)
+        seen = seen.__cause__ or seen.__context__
+    names = {type(e).__name__ for e in chain}
+    text = " ".join(str(e) for e in chain).lower()
+    if any(isinstance(e, ssl.SSLError) for e in chain) or "ssl" in text or "certificate" in text:
+        cause = TLS
+    elif any(isinstance(e, socket.gaierror) for e in chain) or "name or service" in text:
+        cause = DNS
+    elif any(isinstance(e, ConnectionRefusedError) for e in chain) or "refused" in text:
+        cause = REFUSED
+    elif "ConnectTimeout" in names:
+        cause = CONNECT_TIMEOUT
+    elif any("Timeout" in n for n in names):
+        cause = TIMEOUT
+    elif names & {"RemoteProtocolError", "ReadError", "WriteError"}:
+        cause = DROPPED
+    else:
+        cause = CONNECTION
+    detail = str(exc) or type(exc).__name__
+    return ErrorInfo(0, f"{type(exc).__name__}: {detail}"[:300], cause=cause)
 
 
 @dataclass
@@ -184,8 +244,12 @@ def error_from_body(status: int, headers: Mapping[str, str], body: object) -> Er
         body = body[0]  # Gemini sometimes wraps the Status in a list
     hint = retry_after_from_headers(headers)
     should = _should_retry(headers)
+    if isinstance(body, (str, bytes)):
+        text = body.decode("utf-8", "replace") if isinstance(body, bytes) else body
+        message = f"{text.strip()[:200]!r}" if text.strip() else "empty body"
+        return ErrorInfo(status, message, retry_after_s=hint, should_retry=should, cause=NON_JSON)
     if not isinstance(body, Mapping):
-        text = "" if body is None else str(body)
+        text = "" if body is None else json.dumps(body)
         return ErrorInfo(
             status, text[:300] or "no error body", retry_after_s=hint, should_retry=should
         )

@@ -69,8 +69,6 @@ def parse_reply(status: int, headers: Mapping[str, str], body: bytes) -> Reply:
     data = load_json(body)
     if status != 200 or not isinstance(data, dict) or data.get("type") == "error":
         err = error_from_body(status, headers, data if data is not None else raw)
-        if status == 200 and data is None:
-            err.message = f"malformed JSON body: {raw[:120]!r}"
         return Reply(ERROR, error=err, request_id=rid, raw_body=raw)
     usage = data.get("usage") if isinstance(data.get("usage"), dict) else {}
     inputs = [as_int(usage.get(k)) for k in ("input_tokens", "cache_read_input_tokens")]

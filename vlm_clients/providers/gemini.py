@@ -83,8 +83,6 @@ def parse_reply(status: int, headers: Mapping[str, str], body: bytes) -> Reply:
         data = data[0]
     if status != 200 or not isinstance(data, dict) or "error" in data:
         err = error_from_body(status, headers, data if data is not None else raw)
-        if status == 200 and data is None:
-            err.message = f"malformed JSON body: {raw[:120]!r}"
         return Reply(ERROR, error=err, request_id=rid, raw_body=raw)
     usage = data.get("usageMetadata") if isinstance(data.get("usageMetadata"), dict) else {}
     out = as_int(usage.get("candidatesTokenCount"))
