@@ -9,13 +9,20 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from generators.bullet import BulletClient
-from generators.sim.config import SimConfig
+from generators.sim.config import PILE_HEIGHT_M, SimConfig, min_fov_y_deg, view_half_extents
 from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
 from generators.sim.objects import box_corners, load_object_set
 from generators.sim.render import Camera, object_views, render
 from generators.sim.rollout import topmost
 from generators.sim.scene import build_scene
-from generators.workspace import CAMERA_HEIGHT, TABLE_HALF_EXTENT, ee_start_pose
+from generators.workspace import (
+    CAMERA_HEIGHT,
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    TABLE_HALF_EXTENT,
+    WORKSPACE_HALF_EXTENT,
+    ee_start_pose,
+)
 from schemas.records import Sample
 
 W, H = 160, 120
@@ -82,7 +89,7 @@ def test_records_fields(samples):
     assert s.depth.shape == (H, W) and s.depth.dtype == np.float32
     assert s.instances.dtype == np.uint16
     assert s.source == "sim" and s.split == "" and s.difficulty == "moderate"
-    np.testing.assert_allclose(s.ee_pose, ee_start_pose(W, H))
+    np.testing.assert_allclose(s.ee_pose, ee_start_pose(W, H, SimConfig().fov_y_deg))
     t_cw = np.linalg.inv(s.cam_to_world)
     for o in s.objects:
         cam = t_cw[:3, :3] @ np.array(o.center_world) + t_cw[:3, 3]
@@ -317,3 +324,66 @@ def test_refills_replace_fallen_objects(monkeypatch, primitives):
         assert len(scene.objects) == 10  # ... and were replaced
         assert [o.object_id for o in scene.objects] == list(range(1, 11))
         assert all(o.object_id == 0 for o in scene.fallen)
+
+
+def _corners_world(o) -> np.ndarray:
+    """(8, 3) world corners of a record's box."""
+    return Rotation.from_quat(o.quat_world).apply(box_corners(np.array(o.extent))) + o.center_world
+
+
+@pytest.mark.parametrize(("width", "height"), [(IMAGE_WIDTH, IMAGE_HEIGHT), (W, H), (96, 128)])
+def test_workspace_is_in_view_up_to_the_pile_height(width, height):
+    cfg = SimConfig(width=width, height=height, fov_y_deg=max(SimConfig().fov_y_deg,
+                                                              min_fov_y_deg(width, height)))  # fmt: skip
+    cam = Camera.top_down(width, height, cfg.fov_y_deg)
+    e = WORKSPACE_HALF_EXTENT
+    for z in (0.0, PILE_HEIGHT_M / 2, PILE_HEIGHT_M):
+        square = np.array([[x, y, z] for x in (-e, e) for y in (-e, e)])
+        uv, _ = cam.project(square)
+        assert (uv >= 0).all() and (uv[:, 0] <= width).all() and (uv[:, 1] <= height).all()
+        half_x, half_y = view_half_extents(width, height, cfg.fov_y_deg, z)
+        assert min(half_x, half_y) >= e
+    with pytest.raises(ValueError, match="fov_y_deg: 42.0 degrees cuts the workspace"):
+        SimConfig(width=width, height=height, fov_y_deg=42.0)
+
+
+def test_settled_boxes_inside_the_workspace_are_fully_in_view(samples):
+    checked = 0
+    for s in samples:
+        cam = Camera(W, H, s.intrinsics, s.cam_to_world)
+        for o in s.objects:
+            corners = _corners_world(o)
+            if not (np.abs(corners[:, :2]) <= WORKSPACE_HALF_EXTENT).all():
+                continue
+            assert corners[:, 2].max() <= PILE_HEIGHT_M
+            uv, _ = cam.project(corners)
+            assert (uv >= 0).all() and (uv[:, 0] <= W).all() and (uv[:, 1] <= H).all(), o.id
+            checked += 1
+    assert checked >= 10
+
+
+def test_border_cut_object_counts_outside_pixels_as_hidden(primitives):
+    cfg = small_cfg()
+    cam = Camera.top_down(W, H, cfg.fov_y_deg)
+    with BulletClient(renderer="tiny") as client:
+        scene = build_scene(client, cfg, 2, np.random.default_rng(3), specs=primitives)
+        inner, cut = scene.objects
+        client.resetBasePositionAndOrientation(inner.body_id, (0.0, 0.0, 0.1), (0, 0, 0, 1))
+        client.resetBasePositionAndOrientation(cut.body_id, (0.0, 0.4, 0.1), (0, 0, 0, 1))
+        scene.settle(cfg.max_settle_steps)
+        centres, quats = scene.poses()
+        # put the second box's centre on the image's top border line at its top height
+        top = (
+            centres[1, 2]
+            + 0.5 * np.abs(Rotation.from_quat(quats[1]).apply(np.diag(cut.extent)))[:, 2].sum()
+        )
+        edge_y = view_half_extents(W, H, cfg.fov_y_deg, top)[1]
+        client.resetBasePositionAndOrientation(cut.body_id, (0.0, edge_y, centres[1, 2]), quats[1])
+        centres, quats = scene.poses()
+        frame = render(client, cam, scene)
+        views = object_views(cam, scene, frame.instances, centres, quats)
+    whole, border = views
+    assert not whole.truncated and whole.in_frame == 1.0 and whole.visibility > 0.9
+    assert border.truncated and 0.2 < border.in_frame < 0.8
+    assert border.visible_px > 0 and border.visibility < 0.8
+    assert border.visibility == pytest.approx(border.in_frame, abs=0.1)  # nothing occludes it

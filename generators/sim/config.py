@@ -7,11 +7,17 @@ for 24 steps, a step cap). The camera geometry itself lives in ``generators.work
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from generators.sim.objects import OBJECT_SETS, find_ycb_meshes
-from generators.workspace import CAMERA_FOV_Y_DEG, IMAGE_HEIGHT, IMAGE_WIDTH
+from generators.workspace import (
+    CAMERA_HEIGHT,
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    WORKSPACE_HALF_EXTENT,
+)
 from schemas.records import DIFFICULTIES
 
 DIFFICULTY_OBJECTS: dict[str, int] = {"easy": 24, "moderate": 36, "hard": 60}
@@ -24,6 +30,42 @@ ROLLOUT_POLICY_NAMES = ("topmost", "random", "sph")
 MAX_IMAGE_SIDE = 8192
 """Largest image side accepted (pybullet's renderers allocate W x H buffers)."""
 
+PILE_HEIGHT_M = 0.35
+"""Design bound (z, metres) on the top of a settled pile. Measured 2026-12-15 on 30
+settled scenes (primitives set, 10 seeds per difficulty): the highest box top was
+0.337 m, the highest top of a box lying inside the workspace 0.302 m."""
+
+FOV_Y_DEG = 57.0
+"""Default vertical field of view (degrees) of the top-down camera: the smallest whole
+degree that keeps the workspace (``WORKSPACE_HALF_EXTENT``) in view up to
+``PILE_HEIGHT_M`` from ``CAMERA_HEIGHT`` (``min_fov_y_deg``: 56.6 degrees at
+1408 x 1024). The former 42 degrees saw only +-0.38 m at the table and +-0.25 m at
+the top of a tall pile, so boxes inside the workspace were cut by the image border.
+At 1408 x 1024 it images the table at about 940 px per metre."""
+
+
+def view_half_extents(
+    width: int, height: int, fov_y_deg: float, z: float, cam_height: float = CAMERA_HEIGHT
+) -> tuple[float, float]:
+    """Half-widths (x, y) in metres, world frame, of the top-down camera's view of the
+    horizontal plane at height ``z`` (metres); the principal point is the image centre."""
+    half_y = math.tan(math.radians(fov_y_deg) / 2.0) * (cam_height - z)
+    return half_y * width / height, half_y
+
+
+def min_fov_y_deg(
+    width: int,
+    height: int,
+    z: float = PILE_HEIGHT_M,
+    half_extent: float = WORKSPACE_HALF_EXTENT,
+    cam_height: float = CAMERA_HEIGHT,
+) -> float:
+    """Smallest vertical field of view (degrees) whose view of the plane at ``z`` covers
+    the square ``|x|, |y| <= half_extent`` (metres): every point of the workspace at or
+    below that height then projects inside the image."""
+    limiting = half_extent * max(1.0, height / width)  # y, or x for a portrait image
+    return math.degrees(2.0 * math.atan(limiting / (cam_height - z)))
+
 
 @dataclass
 class SimConfig:
@@ -31,7 +73,8 @@ class SimConfig:
 
     object_set: a name in ``generators.sim.objects.OBJECT_SETS``; mesh_dir: its folder
     (the ``ycb`` set). width / height: image size (pixels); fov_y_deg: vertical field of
-    view (degrees). renderer: ``auto`` (EGL when it loads, else TinyRenderer), ``egl`` or
+    view (degrees), at least ``min_fov_y_deg(width, height)`` so that every box inside the
+    workspace stays fully in view up to ``PILE_HEIGHT_M``. renderer: ``auto`` (EGL when it loads, else TinyRenderer), ``egl`` or
     ``tiny``. difficulty_objects: objects per scene per difficulty.
     Settling: waves of ``wave_size`` objects, ``wave_steps`` simulation steps between
     waves, then settled when every linear speed stays below ``settle_speed`` (m/s) for
@@ -49,7 +92,7 @@ class SimConfig:
     mesh_dir: str = ""
     width: int = IMAGE_WIDTH
     height: int = IMAGE_HEIGHT
-    fov_y_deg: float = CAMERA_FOV_Y_DEG
+    fov_y_deg: float = FOV_Y_DEG
     renderer: str = "auto"
     difficulty_objects: dict[str, int] = field(default_factory=lambda: dict(DIFFICULTY_OBJECTS))
     wave_size: int = 12
@@ -81,6 +124,12 @@ class SimConfig:
                 raise ValueError(f"{name}: must be in 8..{MAX_IMAGE_SIDE} pixels, got {value}")
         if not 1.0 <= self.fov_y_deg <= 170.0:
             raise ValueError(f"fov_y_deg: must be in 1..170 degrees, got {self.fov_y_deg}")
+        need = min_fov_y_deg(self.width, self.height)
+        if self.fov_y_deg < need:
+            raise ValueError(
+                f"fov_y_deg: {self.fov_y_deg} degrees cuts the workspace (+-{WORKSPACE_HALF_EXTENT}"
+                f" m) at the pile height {PILE_HEIGHT_M} m; use at least {need:.1f}"
+            )
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer: must be one of {RENDERERS}, got {self.renderer!r}")
         if self.rollout_policy not in ROLLOUT_POLICY_NAMES:

@@ -8,12 +8,18 @@ Visibility (visible pixels / pixels of the unoccluded silhouette) needs the silh
 each object as if it were alone. Rendering every object alone costs one extra render per
 object (60 renders per image); instead each object's silhouette is computed
 analytically: its silhouette points (the 8 box corners, or a mesh's collision-hull
-vertices) are projected with K and T_wc, their 2-D convex hull is clipped to the image
-and its area taken (shoelace). A convex object's silhouette is exactly the hull of its
-projected vertices (for a mesh object: of its collision hull), and the area equals the
-rendered pixel count up to edge rounding (a pixel counts when its centre is covered), so
-a fully visible object scores ~1.0 (clipped to 1). Cost: ~30 us per object (2 ms for 60
-objects), against ~50 ms per extra EGL render at 1408 x 1024.
+vertices) are projected with K and T_wc and the area of their 2-D convex hull is taken
+(shoelace). A convex object's silhouette is exactly the hull of its projected vertices
+(for a mesh object: of its collision hull), and the area equals the rendered pixel count
+up to edge rounding (a pixel counts when its centre is covered), so a fully visible
+object scores ~1.0 (clipped to 1). Cost: ~30 us per object (2 ms for 60 objects),
+against ~50 ms per extra EGL render at 1408 x 1024.
+
+Objects cut by the image border: the silhouette is NOT clipped to the image before the
+ratio, so the part of an object outside the frame counts as hidden (an object half out
+of the frame and otherwise unoccluded has visibility ~0.5). Such an object is
+*truncated*: ``ObjectView.in_frame`` (the fraction of its silhouette inside the image)
+is below 1 and ``ObjectView.truncated`` is True.
 """
 
 from __future__ import annotations
@@ -33,6 +39,10 @@ _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 _ROI_PAD = 2
 """Pixels added around a projected silhouette when cropping the mask (rasteriser slack)."""
+
+TRUNCATION_TOLERANCE = 1e-6
+"""Relative silhouette area outside the image below which an object is not truncated
+(float round-off of the clip; a silhouette inside the image is never changed by it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,15 +153,20 @@ class ObjectView:
     """How one object appears in a frame.
 
     visible_px: its pixels in the instance mask. silhouette_px: area (pixels) of its
-    unoccluded silhouette, clipped to the image. visibility: visible_px / silhouette_px,
-    clipped to [0, 1] (0 when the silhouette is empty). bbox_2d: x0, y0, x1, y1 pixels of the visible
-    mask, half-open; zeros when unseen.
+    unoccluded silhouette on the image plane, including any part outside the image.
+    visibility: visible_px / silhouette_px, clipped to [0, 1] (0 when the silhouette is
+    empty): pixels beyond the border count as hidden. in_frame: the fraction of the
+    silhouette inside the image, in [0, 1]. truncated: the image border cuts the object
+    (``in_frame < 1``). bbox_2d: x0, y0, x1, y1 pixels of the visible mask, half-open;
+    zeros when unseen.
     """
 
     visible_px: int
     silhouette_px: float
     visibility: float
     bbox_2d: tuple[int, int, int, int]
+    in_frame: float = 1.0
+    truncated: bool = False
 
 
 def object_views(
@@ -176,7 +191,10 @@ def object_views(
 def _view(uv: np.ndarray, instances: np.ndarray, object_id: int, visible: int) -> ObjectView:
     h, w = instances.shape
     hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-    silhouette = polygon_area(clip_polygon(hull, w, h))
+    silhouette = polygon_area(hull)
+    inside = polygon_area(clip_polygon(hull, w, h))
+    in_frame = min(1.0, inside / silhouette) if silhouette > 0 else 0.0
+    truncated = bool(silhouette > 0 and inside < silhouette * (1.0 - TRUNCATION_TOLERANCE))
     bbox = (0, 0, 0, 0)
     if visible > 0:
         x0, y0 = np.floor(uv.min(axis=0)).astype(int) - _ROI_PAD
@@ -184,7 +202,7 @@ def _view(uv: np.ndarray, instances: np.ndarray, object_id: int, visible: int) -
         roi = (max(x0, 0), max(y0, 0), min(x1, w), min(y1, h))
         bbox = _mask_bbox(instances, object_id, roi, visible)
     visibility = min(1.0, visible / silhouette) if silhouette > 0 else 0.0
-    return ObjectView(visible, silhouette, float(visibility), bbox)
+    return ObjectView(visible, silhouette, float(visibility), bbox, float(in_frame), truncated)
 
 
 def clip_polygon(poly: np.ndarray, width: int, height: int) -> np.ndarray:
