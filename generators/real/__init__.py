@@ -2,9 +2,16 @@
 
 Modules (import them directly; only ``plane`` and ``boxfit`` need open3d):
 
-- ``frames``: ``RealConfig``, ``import_frames(root, cfg)`` and the folder layouts.
+- ``frames``: ``import_frames(root, cfg)`` / ``import_shard``: frames -> ``Sample``s, with
+  ``ImportStats`` (skipped frames, mask ids out of range).
+- ``layouts``: the folder layouts (``LAYOUTS``) and the import options (``FrameConfig``).
+- ``fitconfig``: the annotate-side options (``FitConfig``: inpainting, plane, box fit).
+- ``config``: ``RealConfig`` = ``FrameConfig`` + ``FitConfig``, the ``[generate.real]`` /
+  ``[annotate.real]`` table.
+- ``categories``: the optional per-frame categories file.
 - ``masks``: mask formats (label image, PNG folder, SAM JSON with COCO RLE, ``.npz``) and SAM.
-- ``readers``: RGB, depth, intrinsics and pose files.
+- ``readers``: RGB, depth, intrinsics and pose files (JSON, YAML, restricted pickle).
+- ``safe_pickle``: the restricted unpickler (plain data and numpy arrays only).
 - ``inpaint``: ``inpaint_depth`` (colorization as in the NYU toolbox, OpenCV, nearest).
 - ``plane``: back-projection, RANSAC table plane, table frame.
 - ``boxfit``: ``fit_boxes(sample, cfg)`` and ``annotate_sample``.
