@@ -6,7 +6,10 @@ what the benchmark is, its counts per split and difficulty, object and category 
 the labellers and prompt versions, label agreement statistics and how to load the data
 (pyarrow.dataset, labelkit's readers and torch Dataset, Hugging Face ``datasets``,
 DuckDB). Its YAML front matter lists the Parquet files per split in the Hugging Face
-``configs`` form, so ``datasets.load_dataset(BENCHMARK_DIR)`` finds them.
+``configs`` form, so ``datasets.load_dataset(BENCHMARK_DIR)`` finds them, and declares
+every column in ``dataset_info`` (``schemas.hf``), with ``rgb``, ``depth`` and
+``instances`` as ``Image()`` features so that ``datasets`` and the hub viewer show them
+as pictures (16-bit depth and instance PNGs decode to PIL mode ``I;16``, values exact).
 
 Figures go to ``figures/``: the histogram of objects per sample and of label agreement
 (matplotlib's Agg canvas when matplotlib imports, else drawn with cv2) and, when given,
@@ -25,6 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from schemas.arrow import SAMPLE_SCHEMA
+from schemas.hf import features_yaml
 from schemas.records import DIFFICULTIES, SPLITS, Label
 
 CARD_NAME = "README.md"
@@ -336,6 +341,7 @@ def _front_matter(stats: CardStats) -> list[str]:
         lines += ["configs:", "- config_name: default", "  data_files:"]
         for split in _ordered_keys(stats.data_globs, SPLITS):
             lines += [f"  - split: {split}", f'    path: "{stats.data_globs[split]}"']
+    lines += features_yaml(SAMPLE_SCHEMA)
     return lines + ["---", ""]
 
 
@@ -456,11 +462,17 @@ def _loading_section(stats: CardStats) -> list[str]:
         f'train = {map_style}("data/train")  # or {iterable}("data/train") to stream',
         "```",
         "",
-        "Hugging Face `datasets` (the splits come from this card's `configs` block):",
+        "Hugging Face `datasets` (the splits come from this card's `configs` block; `rgb`,",
+        "`depth` and `instances` are `Image()` features, decoded to PIL images; depth is",
+        "16-bit, metres = value * `depth_scale`):",
         "",
         "```python",
+        "import numpy as np",
         "from datasets import load_dataset",
-        f'bench = load_dataset("path/to/this/folder")  # bench["{hf_split}"]',
+        'bench = load_dataset("path/to/this/folder")',
+        f'row = bench["{hf_split}"][0]',
+        'rgb = row["rgb"]  # PIL RGB image, width x height',
+        'depth_m = np.asarray(row["depth"], dtype=np.float32) * row["depth_scale"]',
         "```",
         "",
         "DuckDB (or pandas / polars on the same files):",

@@ -11,15 +11,37 @@ Tables:
 - ``ANNOTATION_SCHEMA``: narrow, keyed by ``sample_id``: objects with their boxes,
   priors and attributes (written by ``annotate``; images are not copied).
 - ``LABEL_SCHEMA``: one row per label (sample, labeller, sample index).
+
+Image columns (``rgb``, ``depth``, ``instances``) are ``IMAGE_STRUCT``,
+``struct<bytes: binary, path: string>`` with the PNG in ``bytes`` and ``path`` null: the
+storage of Hugging Face's ``Image()`` feature, declared in the ``huggingface`` key of
+the file metadata (``HF_METADATA_KEY``), so ``datasets`` decodes them as PIL images.
+
+Versions: 1.x stored the PNGs as plain ``binary`` columns; 2.0 wraps them in
+``IMAGE_STRUCT`` (the same PNG bytes). ``python -m schemas.upgrade OLD NEW`` rewrites a
+1.x folder as 2.0 without decoding any image.
 """
 
 from __future__ import annotations
 
+import json
+
 import pyarrow as pa
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "2.0"
 SCHEMA_VERSION_KEY = b"labelkit.schema_version"
 TABLE_KIND_KEY = b"labelkit.table"
+HF_METADATA_KEY = b"huggingface"
+
+IMAGE_COLUMNS = ("rgb", "depth", "instances")
+"""PNG image columns: no dictionary encoding or statistics for them."""
+
+IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+"""Hugging Face ``Image()`` storage: PNG bytes, ``path`` always null."""
+
+HF_IMAGE_FEATURES = {"info": {"features": {c: {"_type": "Image"} for c in IMAGE_COLUMNS}}}
+"""The ``huggingface`` metadata: ``datasets`` takes these columns as ``Image()`` and infers
+every other feature from the Arrow type."""
 
 
 def _vec(n: int) -> pa.DataType:
@@ -94,10 +116,10 @@ _KEY_FIELDS = [
 
 
 def _with_meta(fields: list, kind: str) -> pa.Schema:
-    return pa.schema(
-        fields,
-        metadata={SCHEMA_VERSION_KEY: SCHEMA_VERSION.encode(), TABLE_KIND_KEY: kind.encode()},
-    )
+    meta = {SCHEMA_VERSION_KEY: SCHEMA_VERSION.encode(), TABLE_KIND_KEY: kind.encode()}
+    if any(name in IMAGE_COLUMNS for name, _ in fields):
+        meta[HF_METADATA_KEY] = json.dumps(HF_IMAGE_FEATURES, sort_keys=True).encode()
+    return pa.schema(fields, metadata=meta)
 
 
 SAMPLE_SCHEMA = _with_meta(
@@ -107,9 +129,9 @@ SAMPLE_SCHEMA = _with_meta(
         ("seed", pa.int64()),
         ("width", pa.int32()),
         ("height", pa.int32()),
-        ("rgb", pa.binary()),
-        ("depth", pa.binary()),
-        ("instances", pa.binary()),
+        ("rgb", IMAGE_STRUCT),
+        ("depth", IMAGE_STRUCT),
+        ("instances", IMAGE_STRUCT),
         ("depth_scale", pa.float64()),
         ("intrinsics", _vec(9)),
         ("cam_to_world", _vec(16)),
@@ -138,8 +160,5 @@ ANNOTATION_SCHEMA = _with_meta(
 )
 
 LABEL_SCHEMA = _with_meta([("sample_id", pa.string()), *LABEL_FIELDS], "label")
-
-IMAGE_COLUMNS = ("rgb", "depth", "instances")
-"""Binary PNG columns: no dictionary encoding or statistics for them."""
 
 SCHEMAS = {"sample": SAMPLE_SCHEMA, "annotation": ANNOTATION_SCHEMA, "label": LABEL_SCHEMA}

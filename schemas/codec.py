@@ -4,6 +4,9 @@ Images are PNG: RGB uint8 (H, W, 3); depth uint16 with metres = value * depth_sc
 (0 = missing; depths beyond 65535 * depth_scale are clipped and stored as missing);
 instances uint16 (0 = background). PNG is lossless, so decode(encode(x)) == x for the
 RGB and instance images, and depth is quantised to ``depth_scale``.
+
+In a row an image is ``{"bytes": png, "path": None}`` (``schemas.arrow.IMAGE_STRUCT``, the
+Hugging Face ``Image()`` storage); ``decode_png`` also takes the bare bytes of a 1.x row.
 """
 
 from __future__ import annotations
@@ -40,8 +43,26 @@ def encode_png(image: np.ndarray, level: int = PNG_LEVEL) -> bytes:
     return buf.tobytes()
 
 
-def decode_png(data: bytes, what: str = "image") -> np.ndarray:
-    """PNG bytes -> array as written by ``encode_png`` (colour images come back RGB)."""
+def image_value(png: bytes) -> dict:
+    """PNG bytes -> the value of an image column (``IMAGE_STRUCT``)."""
+    return {"bytes": png, "path": None}
+
+
+def image_bytes(value: bytes | dict | None, what: str = "image") -> bytes:
+    """The PNG bytes of an image column value (a struct dict, or bare bytes of schema 1.x)."""
+    if isinstance(value, dict):
+        value = value.get("bytes")
+    if not isinstance(value, (bytes, bytearray, memoryview)):
+        raise DecodeError(f"cannot decode {what}: no PNG bytes stored")
+    return bytes(value)
+
+
+def decode_png(data: bytes | dict, what: str = "image") -> np.ndarray:
+    """PNG bytes (or an image column value) -> array as written by ``encode_png``.
+
+    Colour images come back RGB (H, W, 3) uint8; 16-bit PNGs come back (H, W) uint16.
+    """
+    data = image_bytes(data, what)
     arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if arr is None:
         raise DecodeError(f"cannot decode {what}: not a valid PNG ({len(data)} bytes)")
@@ -78,9 +99,11 @@ def encode_sample(
         "seed": int(sample.seed),
         "width": int(w),
         "height": int(h),
-        "rgb": encode_png(np.ascontiguousarray(sample.rgb, dtype=np.uint8), png_level),
-        "depth": encode_png(quantise_depth(sample.depth, depth_scale), png_level),
-        "instances": encode_png(np.ascontiguousarray(sample.instances, dtype=np.uint16), png_level),
+        "rgb": image_value(encode_png(np.ascontiguousarray(sample.rgb, np.uint8), png_level)),
+        "depth": image_value(encode_png(quantise_depth(sample.depth, depth_scale), png_level)),
+        "instances": image_value(
+            encode_png(np.ascontiguousarray(sample.instances, dtype=np.uint16), png_level)
+        ),
         "depth_scale": float(depth_scale),
         "intrinsics": [float(x) for x in np.asarray(sample.intrinsics).reshape(9)],
         "cam_to_world": [float(x) for x in np.asarray(sample.cam_to_world).reshape(16)],

@@ -34,6 +34,8 @@ from schemas.records import Sample
 
 DATA_DIR = "data"
 TARGET_ROW_GROUP_BYTES = 16 << 20
+UPGRADABLE_MAJORS = ("1",)
+"""Schema majors that ``schemas.upgrade`` converts to the current one."""
 
 
 class SchemaVersionError(RuntimeError):
@@ -113,6 +115,10 @@ class ShardWriter:
             if self._buffer_bytes >= self.target_row_group_bytes:
                 self._flush()
 
+    def end_row_group(self) -> None:
+        """Write the buffered rows as one row group now (e.g. to keep an input's row groups)."""
+        self._flush()
+
     def _flush(self) -> None:
         if not self._buffer:
             return
@@ -153,6 +159,8 @@ def _relative_to_stage(path: Path) -> str:
 def _approx_bytes(row: dict) -> int:
     n = 256
     for v in row.values():
+        if isinstance(v, dict) and isinstance(v.get("bytes"), bytes):  # an image column
+            v = v["bytes"]
         if isinstance(v, (bytes, str)):
             n += len(v)
         elif isinstance(v, list):
@@ -166,10 +174,15 @@ def check_schema(path: str | os.PathLike, kind: str | None = None) -> pa.Schema:
     meta = schema.metadata or {}
     found = meta.get(SCHEMA_VERSION_KEY, b"").decode() or "none"
     if found.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+        how = (
+            "Upgrade the folder with `python -m schemas.upgrade OLD_DIR NEW_DIR` (it rewrites "
+            "the image columns, no re-rendering), rebuild it (labelkit build CONFIG)"
+            if found.split(".")[0] in UPGRADABLE_MAJORS
+            else "Rebuild the stage with this version (labelkit build CONFIG)"
+        )
         raise SchemaVersionError(
             f"{path}: written with labelkit schema version {found}, this labelkit reads "
-            f"{SCHEMA_VERSION}. Rebuild the stage with this version (labelkit build CONFIG), "
-            "or install the labelkit release that wrote it."
+            f"{SCHEMA_VERSION}. {how}, or install the labelkit release that wrote it."
         )
     found_kind = meta.get(TABLE_KIND_KEY, b"").decode()
     if kind is not None and found_kind != kind:
