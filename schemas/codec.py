@@ -83,6 +83,17 @@ def encode_sample(
     sample: Sample, depth_scale: float = DEPTH_SCALE, png_level: int = PNG_LEVEL
 ) -> dict:
     """A ``Sample`` -> a dict row of ``schemas.arrow.SAMPLE_SCHEMA``."""
+    row = encode_sample_fields(sample, depth_scale)
+    row["rgb"] = image_value(encode_png(np.ascontiguousarray(sample.rgb, np.uint8), png_level))
+    row["depth"] = image_value(encode_png(quantise_depth(sample.depth, depth_scale), png_level))
+    row["instances"] = image_value(
+        encode_png(np.ascontiguousarray(sample.instances, dtype=np.uint16), png_level)
+    )
+    return row
+
+
+def encode_sample_fields(sample: Sample, depth_scale: float = DEPTH_SCALE) -> dict:
+    """Every column of ``encode_sample`` but the images (shapes checked)."""
     h, w = sample.rgb.shape[:2]
     if sample.depth.shape != (h, w) or sample.instances.shape != (h, w):
         raise ValueError(
@@ -99,11 +110,6 @@ def encode_sample(
         "seed": int(sample.seed),
         "width": int(w),
         "height": int(h),
-        "rgb": image_value(encode_png(np.ascontiguousarray(sample.rgb, np.uint8), png_level)),
-        "depth": image_value(encode_png(quantise_depth(sample.depth, depth_scale), png_level)),
-        "instances": image_value(
-            encode_png(np.ascontiguousarray(sample.instances, dtype=np.uint16), png_level)
-        ),
         "depth_scale": float(depth_scale),
         "intrinsics": [float(x) for x in np.asarray(sample.intrinsics).reshape(9)],
         "cam_to_world": [float(x) for x in np.asarray(sample.cam_to_world).reshape(16)],

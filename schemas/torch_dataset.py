@@ -9,6 +9,11 @@
   ``position`` and ``set_epoch(epoch, skip=..., phase=...)`` fast-forwards without
   decoding the skipped rows.
 
+Both read either benchmark shards (Parquet, PNG images) or a training cache folder
+written by ``labelkit cache`` (``schemas.cache``: decoded, resized arrays; no PNG
+decoding), chosen by what the path holds. A cache is read at its own scale: ``scale``
+may be left out (``None``), equal the cache's, or be smaller (the rest is resized).
+
 Both decode images lazily (in the worker that needs them), then apply ``Augment``
 (image and boxes together: horizontal flip of the camera image with the matching
 mirror of every pose, colour jitter) with a generator seeded by
@@ -24,13 +29,13 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
+from schemas.cache import CacheFile, cache_files, is_cache, resize_sample
 from schemas.codec import decode_row
 from schemas.io import open_dataset
 from schemas.records import SIM_CATEGORIES, ObjectRecord, Sample
@@ -128,32 +133,6 @@ def hflip_sample(sample: Sample) -> Sample:
     )
 
 
-def resize_sample(sample: Sample, scale: float) -> Sample:
-    """Downscale images by ``scale`` (area for RGB, nearest for depth and ids); K and boxes follow."""
-    if scale == 1.0:
-        return sample
-    h, w = sample.height, sample.width
-    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
-    sx, sy = nw / w, nh / h
-    k = sample.intrinsics.copy()
-    k[0] *= sx
-    k[1] *= sy
-    objects = [
-        dataclasses.replace(
-            o, bbox_2d=(o.bbox_2d[0] * sx, o.bbox_2d[1] * sy, o.bbox_2d[2] * sx, o.bbox_2d[3] * sy)
-        )
-        for o in sample.objects
-    ]
-    return dataclasses.replace(
-        sample,
-        rgb=cv2.resize(sample.rgb, (nw, nh), interpolation=cv2.INTER_AREA),
-        depth=cv2.resize(sample.depth, (nw, nh), interpolation=cv2.INTER_NEAREST),
-        instances=cv2.resize(sample.instances, (nw, nh), interpolation=cv2.INTER_NEAREST),
-        intrinsics=k,
-        objects=objects,
-    )
-
-
 # ----------------------------------------------------------------------------- tensors
 
 
@@ -224,7 +203,8 @@ def sample_arrays(
 
 @dataclass(frozen=True)
 class RowGroup:
-    """One Parquet row group: ``file`` path, ``index`` in the file, ``rows``, ``start`` (global row)."""
+    """One Parquet row group (or one cached sample): ``file`` path, ``index`` in the file,
+    ``rows``, ``start`` (global row)."""
 
     file: str
     index: int
@@ -232,9 +212,21 @@ class RowGroup:
     start: int
 
 
+def source_scale(path: str | os.PathLike) -> float:
+    """The scale of the images stored under ``path``: 1.0 for shards, a cache's own scale."""
+    return cache_files(path)[1] if is_cache(path) else 1.0
+
+
 def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
-    """Row groups of a benchmark (folder or file) from Parquet metadata, in file order."""
+    """Row groups of a benchmark (folder or file) from Parquet metadata, in file order; for
+    a cache folder one group per sample (a record batch of its Arrow files)."""
     groups, start = [], 0
+    if is_cache(path):
+        for f in cache_files(path)[0]:
+            for i in range(len(CacheFile(f))):
+                groups.append(RowGroup(str(f), i, 1, start))
+                start += 1
+        return groups
     for f in open_dataset(path, kind="sample").files:
         meta = pq.ParquetFile(f).metadata
         for i in range(meta.num_row_groups):
@@ -244,34 +236,85 @@ def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
     return groups
 
 
-def _read_rows(group: RowGroup) -> list[dict]:
-    return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
+@dataclass(frozen=True)
+class _CachedRow:
+    """A sample in a cache file, decoded on demand (``decode``)."""
+
+    file: CacheFile
+    index: int
+
+
+class _Reader:
+    """Reads row groups, keeping the last cache file open (memory-mapped) per process."""
+
+    def __init__(self) -> None:
+        self._file: CacheFile | None = None
+
+    def __getstate__(self) -> dict:
+        return {"_file": None}  # memory maps do not travel to DataLoader workers
+
+    def rows(self, group: RowGroup) -> list:
+        if group.file.endswith(".parquet"):
+            return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
+        if self._file is None or self._file.path != group.file:
+            self._file = CacheFile(group.file)
+        return [_CachedRow(self._file, group.index)]
+
+
+def _decode(row: dict | _CachedRow) -> Sample:
+    if isinstance(row, _CachedRow):
+        return row.file.sample(row.index)
+    return decode_row(row)
+
+
+def _resolve_scale(scale: float | None, stored: float) -> float:
+    """The resize still to apply to stored images for the requested ``scale``."""
+    if scale is None:
+        return 1.0
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    if scale > stored + 1e-9:
+        raise ValueError(
+            f"scale {scale}: this cache holds images at scale {stored}; pass scale={stored} "
+            "(or less), or rebuild it with labelkit cache --scale"
+        )
+    return 1.0 if abs(scale - stored) <= 1e-9 else scale / stored
 
 
 class _Pipeline:
-    """decode -> resize -> augment -> transform, shared by both datasets."""
+    """decode -> resize -> augment -> transform, shared by both datasets.
+
+    scale: the trainer's downscale factor of the original images (None = as stored);
+    stored: the scale of the stored images (1.0 for shards, a cache's own scale).
+    """
 
     def __init__(
-        self, transform: Transform | None, augment: Augment | None, scale: float, seed: int
+        self,
+        transform: Transform | None,
+        augment: Augment | None,
+        scale: float | None,
+        seed: int,
+        stored: float = 1.0,
     ) -> None:
-        if not 0.0 < scale <= 1.0:
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
         self.transform = transform or sample_arrays
-        self.augment, self.scale, self.seed = augment, scale, seed
+        self.augment, self.seed = augment, seed
+        self.resize = _resolve_scale(scale, stored)
         self.epoch = 0
 
     def __call__(self, sample: Sample, row: int) -> dict:
-        sample = resize_sample(sample, self.scale)
+        sample = resize_sample(sample, self.resize)
         if self.augment is not None:
             sample = self.augment(sample, np.random.default_rng([self.seed, self.epoch, row]))
         return self.transform(sample)
 
 
 class BenchmarkDataset(Dataset):
-    """Map-style dataset over benchmark shards (``path``) or a list of ``Sample``.
+    """Map-style dataset over benchmark shards or a cache folder (``path``), or a list of
+    ``Sample``.
 
-    ``scale`` downsizes every image (the trainer's downscale factor); ``augment`` is
-    seeded by ``(seed, epoch, index)``; call ``set_epoch`` to vary it per epoch.
+    ``scale`` downsizes every image (the trainer's downscale factor of the original
+    images; None = as stored); ``augment`` is seeded by ``(seed, epoch, index)``; call
+    ``set_epoch`` to vary it per epoch.
     """
 
     def __init__(
@@ -279,17 +322,20 @@ class BenchmarkDataset(Dataset):
         source: str | os.PathLike | Sequence[Sample],
         transform: Transform | None = None,
         augment: Augment | None = None,
-        scale: float = 1.0,
+        scale: float | None = None,
         seed: int = 0,
     ) -> None:
-        self.pipeline = _Pipeline(transform, augment, scale, seed)
         self.samples: Sequence[Sample] | None = None
         self.groups: list[RowGroup] = []
+        stored = 1.0
         if isinstance(source, (str, os.PathLike)):
             self.groups = list_row_groups(source)
+            stored = source_scale(source)
         else:
             self.samples = list(source)
-        self._cache: tuple[RowGroup | None, list[dict]] = (None, [])
+        self.pipeline = _Pipeline(transform, augment, scale, seed, stored)
+        self._reader = _Reader()
+        self._cache: tuple[RowGroup | None, list] = (None, [])
 
     def set_epoch(self, epoch: int) -> None:
         self.pipeline.epoch = int(epoch)
@@ -307,15 +353,16 @@ class BenchmarkDataset(Dataset):
             raise IndexError(index)
         group = next(g for g in self.groups if g.start <= index < g.start + g.rows)
         if self._cache[0] != group:
-            self._cache = (group, _read_rows(group))
-        return decode_row(self._cache[1][index - group.start])
+            self._cache = (group, self._reader.rows(group))
+        return _decode(self._cache[1][index - group.start])
 
     def __getitem__(self, index: int) -> dict:
         return self.pipeline(self.sample(index), index)
 
 
 class StreamingBenchmark(IterableDataset):
-    """Streams benchmark shards row group by row group; see the module docstring.
+    """Streams benchmark shards row group by row group (or a cache folder sample by
+    sample); see the module docstring. ``scale`` as in ``BenchmarkDataset``.
 
     rank / world_size: this process's place among distributed ranks (default: from
     ``torch.distributed`` when initialised, else 0 / 1). With several ranks every rank
@@ -328,7 +375,7 @@ class StreamingBenchmark(IterableDataset):
         path: str | os.PathLike,
         transform: Transform | None = None,
         augment: Augment | None = None,
-        scale: float = 1.0,
+        scale: float | None = None,
         seed: int = 0,
         shuffle: bool = True,
         rank: int | None = None,
@@ -336,7 +383,8 @@ class StreamingBenchmark(IterableDataset):
     ) -> None:
         super().__init__()
         self.groups = list_row_groups(path)
-        self.pipeline = _Pipeline(transform, augment, scale, seed)
+        self.pipeline = _Pipeline(transform, augment, scale, seed, source_scale(path))
+        self._reader = _Reader()
         self.seed, self.shuffle = seed, shuffle
         dist = torch.distributed
         initialised = dist.is_available() and dist.is_initialized()
@@ -389,7 +437,7 @@ class StreamingBenchmark(IterableDataset):
             if position + group.rows <= skip:  # fast-forward without reading
                 position += group.rows
                 continue
-            rows = _read_rows(group)
+            rows = self._reader.rows(group)
             order = np.arange(group.rows)
             if self.shuffle:
                 order = np.random.default_rng(
@@ -399,7 +447,7 @@ class StreamingBenchmark(IterableDataset):
                 if limit is not None and position >= limit:
                     return
                 if position >= skip:
-                    item = self.pipeline(decode_row(rows[i]), group.start + int(i))
+                    item = self.pipeline(_decode(rows[i]), group.start + int(i))
                     item.update(stream=stream, position=position)
                     yield item
                 position += 1

@@ -1,0 +1,91 @@
+"""The training cache: same arrays as the PNG path, torch datasets read it, sharded,
+resumable and verified."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from labelkit.cli import main  # noqa: E402
+from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
+from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
+from schemas.cache import CacheFile, verify_cache  # noqa: E402
+from schemas.codec import encode_sample  # noqa: E402
+from schemas.io import ShardWriter  # noqa: E402
+from schemas.torch_dataset import BenchmarkDataset, StreamingBenchmark  # noqa: E402
+
+W, H, N_OBJ = 44, 32, 4
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    """Three shards in the export layout (train/easy x 2, val/easy), 3 rows each."""
+    root = tmp_path_factory.mktemp("bench")
+    rng = np.random.default_rng(0)
+    for shard, split in enumerate(("train", "train", "val")):
+        path = root / "data" / split / "easy" / f"shard-{shard:05d}.parquet"
+        with ShardWriter(path, SAMPLE_SCHEMA, target_row_group_bytes=1) as w:
+            w.write_rows(
+                encode_sample(synthetic_sample(rng, W, H, N_OBJ, 3 * shard + i)) for i in range(3)
+            )
+    return root
+
+
+def _cache(bench, out, *extra) -> int:
+    return main(["cache", str(bench), "--scale", "0.5", "--out", str(out), *extra])
+
+
+def test_cached_items_equal_the_png_path_at_that_scale(bench, tmp_path, capsys):
+    out = tmp_path / "cache"
+    assert _cache(bench, out) == 0
+    summary = capsys.readouterr().out
+    assert "9 samples at scale 0.5" in summary and "MB per sample" in summary
+    assert "verified" in summary
+    cached, png = BenchmarkDataset(out), BenchmarkDataset(bench, scale=0.5)
+    assert len(cached) == len(png) == 9
+    for i in (0, 4, 8):
+        a, b = cached[i], png[i]
+        assert a["sample_id"] == b["sample_id"]
+        assert a["image"].shape == (4, H // 2, W // 2)
+        for key in ("image", "intrinsics", "obj_bbox_2d", "obj_rank", "obj_mask"):
+            assert np.array_equal(a[key], b[key]), key
+    assert len(BenchmarkDataset(out / "data" / "val")) == 3  # a split of the cache
+    with pytest.raises(ValueError, match="scale 0.5"):
+        BenchmarkDataset(out, scale=1.0)
+    assert BenchmarkDataset(out, scale=0.25)[0]["image"].shape == (4, H // 4, W // 4)
+
+
+def test_streaming_from_the_cache_with_two_workers(bench, tmp_path):
+    out = tmp_path / "cache"
+    assert _cache(bench, out) == 0
+    ds = StreamingBenchmark(out, seed=1)
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2)
+    ids = [item["sample_id"] for item in loader]
+    assert sorted(ids) == sorted(BenchmarkDataset(bench).sample(i).sample_id for i in range(9))
+
+
+def test_sharded_resumable_and_verified(bench, tmp_path, capsys):
+    out = tmp_path / "cache"
+    assert _cache(bench, out, "--shard", "1") == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert list(manifest["shards"]) == ["1"] and manifest["shards"]["1"]["rows"] == 3
+    with pytest.raises(Exception, match="not written"):
+        BenchmarkDataset(out)  # incomplete cache is refused
+    capsys.readouterr()
+    assert _cache(bench, out, "--workers", "2") == 0
+    assert "2 written, 1 already done" in capsys.readouterr().out
+    first = out / "data" / "train" / "easy" / "shard-00000.arrow"
+    assert len(CacheFile(first)) == 3
+    first.unlink()  # an interrupted or lost shard is redone
+    assert _cache(bench, out) == 0
+    assert "1 written, 2 already done" in capsys.readouterr().out
+    raw = bytearray(first.read_bytes())
+    raw[-100] ^= 0xFF
+    first.write_bytes(bytes(raw))
+    assert any("sha256" in p for p in verify_cache(out))
+    assert _cache(bench, out) == 1  # verification failure is an error
+    assert "verification FAILED" in capsys.readouterr().out
+    assert main(["cache", str(bench), "--scale", "0.25", "--out", str(out)]) == 2
+    assert "config" in capsys.readouterr().err
