@@ -10,12 +10,13 @@ reads one sample's buffers only). Its columns are the benchmark's non-image colu
 already resized (``width``, ``height``, ``intrinsics`` and every ``bbox_2d`` follow the
 images), and three ``binary`` columns holding the raw pixel buffers, C order:
 ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) uint16 in units of ``depth_scale`` (0 =
-missing) and ``instances`` (H, W) uint16. Buffers are compressed with zstd by default
-(Arrow's per-buffer IPC compression; ``CODECS``). Measured on rendered 704 x 512 scenes
-(the paper's 1408 x 1024 at scale 0.5), per sample: uncompressed 2.52 MB and about 2 ms
-to read, lz4 0.44 MB / 3 ms, zstd 0.34 MB / 3 ms, while decoding the three PNGs at that
-size takes 22-35 ms (2-core VM under load; BENCHMARKS.md). zstd reads as fast as lz4
-and is 7x smaller than raw arrays, so more of a cache stays in the page cache.
+missing) and ``instances`` (H, W) uint16. Buffers are compressed with lz4 by default
+(Arrow's per-buffer IPC compression, ``CODECS``). Measured on rendered 1408 x 1024 scenes
+cached at scale 0.5 (704 x 512), process CPU per sample to read a sample back, on the
+shared 2-core VM (load 6): uncompressed 2.54 MB and 1.1 ms, lz4 0.41 MB and 2.3 ms,
+zstd 0.32 MB and 3.8 ms, while decoding the three PNGs at that size takes 22-35 ms.
+lz4 is 6x smaller than raw arrays (161,722 samples: 66 GB instead of 410 GB) for
+about 1 ms more per sample; zstd saves another 20 % of disk for 1.5 ms more.
 
 A cached sample equals the PNG path's ``resize_sample(decode_row(row), scale)`` exactly:
 RGB is resized with area averaging, depth and instances with nearest neighbour, and the
@@ -50,7 +51,7 @@ CACHE_STAGE = "cache"
 CACHE_SUFFIX = ".arrow"
 MANIFEST = "manifest.json"
 CODECS = ("zstd", "lz4", "none")
-DEFAULT_CODEC = "zstd"
+DEFAULT_CODEC = "lz4"
 SCALE_KEY = b"labelkit.cache_scale"
 
 CACHE_SCHEMA = pa.schema(

@@ -143,11 +143,17 @@ def object_ranks(objects: Sequence[ObjectRecord], order: Sequence[int]) -> np.nd
 
 
 def sample_arrays(
-    sample: Sample, max_objects: int = 64, categories: Sequence[str] = SIM_CATEGORIES
+    sample: Sample,
+    max_objects: int = 64,
+    categories: Sequence[str] = SIM_CATEGORIES,
+    compact: bool = False,
 ) -> dict:
     """A ``Sample`` as fixed-shape arrays that the default collate stacks.
 
-    image (4, H, W) float32: RGB in [0, 1], depth in metres (0 = missing);
+    image (4, H, W) float32: RGB in [0, 1], depth in metres (0 = missing); with
+    ``compact=True`` instead rgb (3, H, W) uint8 and depth (1, H, W) float32 metres, 2.3x
+    fewer bytes through the DataLoader's shared memory (``image_from_compact`` makes the
+    same ``image`` on the device: uint8 is how a GPU trainer should ship pixels);
     ee_pose (7,), intrinsics (3, 3), cam_to_world (4, 4) float32;
     obj_* padded to ``max_objects`` (M): obj_mask (M,) bool, obj_id (M,) int64,
     obj_class (M,) int64 index into ``categories`` (-1 = other), obj_rank (M,) int64
@@ -174,15 +180,20 @@ def sample_arrays(
     cls[:n] = [cat_index.get(o.category, -1) for o in objs]
     rank = np.full(max_objects, -1, np.int64)
     rank[:n] = object_ranks(objs, sample.order)
-    image = np.concatenate(
-        [
-            sample.rgb.astype(np.float32).transpose(2, 0, 1) / 255.0,
-            sample.depth[None].astype(np.float32),
-        ]
-    )
+    h, w = sample.depth.shape
+    if compact:
+        pixels = {
+            "rgb": np.ascontiguousarray(sample.rgb.transpose(2, 0, 1)),
+            "depth": sample.depth.reshape(1, h, w).astype(np.float32),
+        }
+    else:  # one float32 buffer, written in two passes (memory bandwidth bounds the loader)
+        image = np.empty((4, h, w), np.float32)
+        np.divide(sample.rgb.transpose(2, 0, 1), np.float32(255.0), out=image[:3])
+        image[3] = sample.depth
+        pixels = {"image": image}
     return {
         "sample_id": sample.sample_id,
-        "image": image,
+        **pixels,
         "ee_pose": np.asarray(sample.ee_pose, np.float32),
         "intrinsics": np.asarray(sample.intrinsics, np.float32),
         "cam_to_world": np.asarray(sample.cam_to_world, np.float32),
@@ -196,6 +207,12 @@ def sample_arrays(
         "obj_quat_world": pad([o.quat_world for o in objs], 4, np.float32),
         "obj_bbox_2d": pad([o.bbox_2d for o in objs], 4, np.float32),
     }
+
+
+def image_from_compact(batch: dict) -> torch.Tensor:
+    """(B, 4, H, W) float32 ``image`` from a compact batch's ``rgb`` (B, 3, H, W) uint8 and
+    ``depth`` (B, 1, H, W) float32, on their device; equal to ``sample_arrays``' image."""
+    return torch.cat([batch["rgb"].float() / 255.0, batch["depth"].float()], dim=1)
 
 
 # ----------------------------------------------------------------------------- datasets
