@@ -12,7 +12,7 @@ import pytest
 from labelkit.cli import main
 from labelkit.fusion import kendall_tau
 from schemas.io import iter_rows, iter_samples, shard_files
-from vlm_clients.loopback import LoopbackServer
+from vlm_clients.testing.loopback import LoopbackServer
 
 KEY = "fake-test-key-0123456789abcdef"
 

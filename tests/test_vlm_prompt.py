@@ -179,3 +179,95 @@ def test_make_request_renders_only_for_network_labellers():
     )
     label = row.to_label()
     assert (label.ranking, label.valid, label.error) == ([2, 1], False, "missing ids [3]")
+
+
+# ----------------------------------------------------------------- reasoning modes
+
+
+def test_step_by_step_prompt_asks_for_reasoning_then_the_json():
+    from vlm_clients.config import PromptConfig
+    from vlm_clients.prompt_text import (
+        STEP_BY_STEP_MARKER,
+        STEP_BY_STEP_TEXT,
+        SYSTEM_TEXT,
+        system_text,
+    )
+
+    attrs = [dict.fromkeys(ATTRIBUTE_KEYS, 1) | {"id": i} for i in (1, 2)]
+    plain = build_prompt_text(attrs, 64, 48)
+    assert plain == build_prompt_text(attrs, 64, 48, PromptConfig("none"))
+    assert STEP_BY_STEP_MARKER not in plain
+    step = build_prompt_text(attrs, 64, 48, PromptConfig("step_by_step"))
+    assert step.startswith(plain) and step.endswith(STEP_BY_STEP_TEXT)
+    assert STEP_BY_STEP_MARKER in step
+    assert system_text(PromptConfig()) == SYSTEM_TEXT and "nothing else" in SYSTEM_TEXT
+    assert "step by step" in system_text("step_by_step")
+    with pytest.raises(ValueError, match="reasoning"):
+        PromptConfig("verbose")
+
+
+def test_prompt_version_changes_with_the_mode_only():
+    from vlm_clients.config import PromptConfig
+
+    render = RenderConfig()
+    none = prompt_version(render, PromptConfig("none"))
+    assert none == prompt_version(render)  # labels made before the mode existed keep theirs
+    step = prompt_version(render, PromptConfig("step_by_step"))
+    assert step != none and step == prompt_version(render, "step_by_step") and len(step) == 12
+
+
+def test_expected_output_tokens_per_mode():
+    from vlm_clients.prompt_text import expected_output_tokens
+
+    assert expected_output_tokens("none", 40) == 176
+    assert expected_output_tokens("step_by_step", 40) == 1576
+    assert expected_output_tokens("step_by_step", 0) > expected_output_tokens("none", 0)
+
+
+def test_step_by_step_config_needs_free_text_and_room_for_the_reasoning():
+    from vlm_clients.config import PromptConfig
+
+    net = LabelerConfig(name="n", provider="openai", model="m", structured_output="none")
+    with pytest.raises(ValueError, match=r"labelers\[0\].max_tokens: 512 .* raise it"):
+        LabelConfig(labelers=[net], prompt=PromptConfig("step_by_step"))
+    schema = dataclasses.replace(net, structured_output="json_schema", max_tokens=4096)
+    with pytest.raises(ValueError, match=r"labelers\[0\].structured_output"):
+        LabelConfig(labelers=[schema], prompt=PromptConfig("step_by_step"))
+    ok = dataclasses.replace(net, max_tokens=4096)
+    LabelConfig(labelers=[ok, LabelerConfig()], prompt=PromptConfig("step_by_step"))
+    LabelConfig(labelers=[dataclasses.replace(net, structured_output="json_schema")])
+
+
+def test_parser_takes_the_final_ranking_after_reasoning():
+    text = (
+        "Step by step: object 3 is isolated and large, so it goes first.\n"
+        'A draft: {"ranking": "2 -> 1 -> 3"}. But 2 lies under 1, so:\n'
+        '{"ranking": "3 -> 1 -> 2"}'
+    )
+    got = parse_answer(text, [1, 2, 3])
+    assert got.valid and got.ranking == [3, 1, 2]
+    lines = "ranking: 1 -> 2 -> 3 at first, then on reflection\nranking: 3 -> 2 -> 1"
+    assert parse_answer(lines, [1, 2, 3]).ranking == [3, 2, 1]
+
+
+def test_loopback_answers_both_styles():
+    from vlm_clients.testing.loopback import RequestContext, _answer_text
+
+    ctx = RequestContext("openai", "m", "", [1, 2, 3, 4], 0, 512, "abc", 0, 0)
+    plain = _answer_text(ctx, None)
+    step = _answer_text(ctx, None, step=True)
+    assert json.loads(plain)["ranking"] and step.endswith(plain)
+    assert "step by step" in step and step.count('"ranking"') == 2  # a draft, then the final
+    assert parse_answer(step, [1, 2, 3, 4]).ranking == parse_answer(plain, [1, 2, 3, 4]).ranking
+
+
+def test_loopback_is_not_imported_by_the_labelling_code():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, labelkit.cli, labelkit.stages.label, vlm_clients, vlm_clients.engine\n"
+        "bad = [m for m in sys.modules if m.startswith('vlm_clients.testing')]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,8 +1,11 @@
 """Answer parsing: find the ranking in a model's text and check it against the scene's ids.
 
-Tolerates code fences, prose before and after the JSON, single JSON objects anywhere in
-the text, ``ranking`` as a string (``"3 -> 1 -> 2"``, also commas or ``>``) or as a list
-of ints or digit strings, and a bare ``ranking: 3 -> 1`` line when no JSON parses.
+Tolerates code fences, prose before and after the JSON, JSON objects anywhere in the
+text, ``ranking`` as a string (``"3 -> 1 -> 2"``, also commas or ``>``) or as a list of
+ints or digit strings, and a bare ``ranking: 3 -> 1`` line when no JSON parses.
+
+The final ranking wins: a step-by-step answer may write draft rankings while it reasons,
+so the last JSON object with a ``ranking`` (else the last ``ranking:`` line) is read.
 """
 
 from __future__ import annotations
@@ -33,20 +36,33 @@ class ParsedAnswer:
     missing: list[int] = field(default_factory=list)
 
 
+def _ranking_of(obj: object) -> tuple[bool, object]:
+    if isinstance(obj, dict):
+        for key, value in obj.items():
+            if str(key).strip().lower() == "ranking":
+                return True, value
+    return False, None
+
+
 def find_ranking_value(text: str) -> object | None:
-    """The ``ranking`` value of the first JSON object in ``text`` that has one, else None."""
+    """The ``ranking`` value of the last JSON object in ``text`` that has one, else the
+    last ``ranking:`` line's value, else None."""
     decoder = json.JSONDecoder()
+    found, value, pos = False, None, 0
     for m in re.finditer(r"\{", text):
+        if m.start() < pos:
+            continue  # inside an object already read
         try:
-            obj, _ = decoder.raw_decode(text, m.start())
+            obj, end = decoder.raw_decode(text, m.start())
         except ValueError:
             continue
-        if isinstance(obj, dict):
-            for key, value in obj.items():
-                if str(key).strip().lower() == "ranking":
-                    return value
-    line = _RANKING_LINE.search(text)
-    return line.group(1) if line else None
+        has, v = _ranking_of(obj)
+        if has:
+            found, value, pos = True, v, end
+    if found:
+        return value
+    lines = list(_RANKING_LINE.finditer(text))
+    return lines[-1].group(1) if lines else None
 
 
 def ranking_tokens(value: object) -> list[str] | None:

@@ -16,6 +16,10 @@ OFFLINE_PROVIDER = "offline"
 """Provider name of the simulated Plackett-Luce labeller (no network)."""
 
 STRUCTURED_MODES = ("none", "json_object", "json_schema")
+REASONING_MODES = ("none", "step_by_step")
+BUDGET_OBJECTS = 60
+"""Objects in the largest scenes (hard: 60); a step-by-step labeller's ``max_tokens`` must
+cover ``prompt_text.expected_output_tokens`` for this many objects."""
 IMAGE_FORMATS = ("png", "jpeg")
 INVALID_POLICIES = ("reask", "partial")
 _ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
@@ -62,6 +66,24 @@ class RenderConfig:
     @property
     def mime(self) -> str:
         return "image/png" if self.image_format == "png" else "image/jpeg"
+
+
+@dataclass
+class PromptConfig:
+    """The ``[label.prompt]`` section: what the prompt asks the model to write.
+
+    reasoning: ``none`` asks for the JSON ranking and nothing else; ``step_by_step`` asks
+        the model to reason over the objects and criteria first and end with the JSON
+        ranking, as the paper's prompt does ("think step by step"). The parser takes the
+        last ranking in the answer; ``raw_text`` keeps the reasoning. The mode is part of
+        ``prompt_version``, and step-by-step answers are longer: about
+        ``prompt_text.expected_output_tokens`` (``--plan`` prices them).
+    """
+
+    reasoning: str = "none"
+
+    def __post_init__(self) -> None:
+        _require(self.reasoning in REASONING_MODES, "reasoning", f"one of {REASONING_MODES}")
 
 
 @dataclass
@@ -179,11 +201,16 @@ class LabelConfig:
         policy it is re-asked with twice the token limit while ``max_reasks`` allows.
     trust_env: honour proxy environment variables (then httpx's own transport is used
         instead of the sharded one).
+    prompt: ``PromptConfig`` (``reasoning``); with ``step_by_step`` every network
+        labeller needs ``structured_output = "none"`` (the answer schema holds the ranking
+        alone) and a ``max_tokens`` that covers a step-by-step answer for
+        ``BUDGET_OBJECTS`` objects.
     """
 
     labelers: list[LabelerConfig] = field(default_factory=lambda: [LabelerConfig()])
     retry: RetryPolicy = field(default_factory=RetryPolicy)
     render: RenderConfig = field(default_factory=RenderConfig)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
     invalid_policy: str = "reask"
     max_reasks: int = 2
     trust_env: bool = True
@@ -196,6 +223,23 @@ class LabelConfig:
             self.invalid_policy in INVALID_POLICIES, "invalid_policy", f"one of {INVALID_POLICIES}"
         )
         _require(self.max_reasks >= 0, "max_reasks", "must be >= 0")
+        from vlm_clients.prompt_text import expected_output_tokens
+
+        need = expected_output_tokens(self.prompt, BUDGET_OBJECTS)
+        for i, lab in enumerate(self.labelers):
+            _require(
+                lab.simulated or self.prompt.reasoning == "none" or lab.structured_output == "none",
+                f"labelers[{i}].structured_output",
+                f"{lab.structured_output!r} forces a JSON-only answer, which leaves no room for "
+                'the reasoning of prompt.reasoning="step_by_step"; set structured_output = "none"',
+            )
+            _require(
+                lab.simulated or lab.max_tokens >= need,
+                f"labelers[{i}].max_tokens",
+                f"{lab.max_tokens} is below the ~{need} output tokens a "
+                f"prompt.reasoning={self.prompt.reasoning!r} answer for {BUDGET_OBJECTS} objects "
+                f"needs; raise it (e.g. {1 << (need - 1).bit_length()})",
+            )
 
 
 def apply_overrides(

@@ -3,8 +3,23 @@
 Structure (OrderMind appendix, "Order Label Generation Pipeline"): the robot's role and
 start corner, the three ranked criteria, the per-object attribute template filled
 with each object's attributes, and the required output format
-``{"ranking": "<id> -> <id> -> ..."}``. ``prompt_version`` hashes the template and the
-image-rendering settings, so every label says which prompt produced it.
+``{"ranking": "<id> -> <id> -> ..."}``. ``prompt_version`` hashes the template, the
+image-rendering settings and the reasoning mode, so every label says which prompt
+produced it.
+
+Reasoning modes (``PromptConfig.reasoning``): ``none`` asks for the JSON object and
+nothing else (the texts and the ``prompt_version`` of labelkit before the mode existed);
+``step_by_step`` asks, as the paper's prompt does, to think step by step over the
+objects and criteria first and to end with the JSON object, of which the parser reads
+the last one (``answers.parse_answer``).
+
+Output tokens per answer (``expected_output_tokens``, what ``--plan`` prices): the
+ranking costs ``ANSWER_TOKENS_OVERHEAD + ANSWER_TOKENS_PER_ID * N`` (about 4 tokens per
+``"12 -> "``); step-by-step reasoning adds ``REASONING_TOKENS_OVERHEAD +
+REASONING_TOKENS_PER_ID * N``, i.e. a short sentence per object plus an introduction and
+a summary. For N = 40: 176 tokens without reasoning, 1,576 with (N = 60: 256 and
+2,256). These are our estimates for instruction-tuned VLMs answering this prompt, not
+measurements of one model.
 """
 
 from __future__ import annotations
@@ -14,7 +29,7 @@ import hashlib
 import json
 
 from vlm_clients import prompt_image
-from vlm_clients.config import RenderConfig
+from vlm_clients.config import REASONING_MODES, PromptConfig, RenderConfig
 
 TEMPLATE_REVISION = 1
 """Bump when the wording below changes in a way the hash alone should not hide."""
@@ -72,6 +87,25 @@ OBJECT_TEMPLATE = {
 
 OUTPUT_FORMAT = {"ranking": "<id> -> <id> -> <id> -> ... -> <id>"}
 
+SYSTEM_TEXT_STEP_BY_STEP = (
+    "You plan pick orders for a suction-cup robot arm from a top-down image of a table. "
+    "You think step by step, briefly, and end your answer with a single JSON object."
+)
+
+STEP_BY_STEP_TEXT = (
+    "Think step by step before you answer: go through the objects and the pick criteria "
+    "in a few short sentences (one per object at most), then write the final answer as "
+    "one JSON object in the form of 'output_format' on the last line. Only that last JSON "
+    "object is read."
+)
+STEP_BY_STEP_MARKER = "Think step by step"
+"""Text that marks a step-by-step prompt (the loopback test server answers in kind)."""
+
+ANSWER_TOKENS_PER_ID = 4
+ANSWER_TOKENS_OVERHEAD = 16
+REASONING_TOKENS_PER_ID = 30
+REASONING_TOKENS_OVERHEAD = 200
+
 REASK_TEXT = (
     "\n\nYour previous answer could not be used: {reason}. Answer again with every id "
     "listed exactly once: {ids}."
@@ -102,11 +136,21 @@ def object_lines(attributes: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def build_prompt_text(attributes: list[dict], width: int, height: int) -> str:
+def _reasoning(prompt: PromptConfig | str | None) -> str:
+    mode = prompt.reasoning if isinstance(prompt, PromptConfig) else (prompt or "none")
+    if mode not in REASONING_MODES:
+        raise ValueError(f"reasoning: one of {REASONING_MODES}, got {mode!r}")
+    return mode
+
+
+def build_prompt_text(
+    attributes: list[dict], width: int, height: int, prompt: PromptConfig | str | None = None
+) -> str:
     """The user prompt for one sample.
 
     attributes: one dict per object with ``ATTRIBUTE_KEYS``. width, height: pixels of
     the prompt image as sent (after any downscale); the start corner is (width, height).
+    prompt: the ``PromptConfig`` (or its ``reasoning`` mode); None = ``none``.
     """
     sections = [
         ROLE_TEXT.format(width=width, height=height),
@@ -115,7 +159,23 @@ def build_prompt_text(attributes: list[dict], width: int, height: int) -> str:
         '"objects":\n' + object_lines(attributes),
         '"output_format": ' + json.dumps(OUTPUT_FORMAT),
     ]
+    if _reasoning(prompt) == "step_by_step":
+        sections.append(STEP_BY_STEP_TEXT)
     return "\n\n".join(sections)
+
+
+def system_text(prompt: PromptConfig | str | None = None) -> str:
+    """The system prompt of a reasoning mode (``SYSTEM_TEXT`` for ``none``)."""
+    return SYSTEM_TEXT_STEP_BY_STEP if _reasoning(prompt) == "step_by_step" else SYSTEM_TEXT
+
+
+def expected_output_tokens(prompt: PromptConfig | str | None, num_objects: int) -> int:
+    """Estimated output tokens of one answer for ``num_objects`` objects (module docstring)."""
+    n = max(int(num_objects), 0)
+    tokens = ANSWER_TOKENS_OVERHEAD + ANSWER_TOKENS_PER_ID * n
+    if _reasoning(prompt) == "step_by_step":
+        tokens += REASONING_TOKENS_OVERHEAD + REASONING_TOKENS_PER_ID * n
+    return tokens
 
 
 def reask_text(reason: str, ids: list[int]) -> str:
@@ -123,9 +183,10 @@ def reask_text(reason: str, ids: list[int]) -> str:
     return REASK_TEXT.format(reason=reason, ids=", ".join(str(i) for i in sorted(ids)))
 
 
-def prompt_version(render: RenderConfig) -> str:
-    """12-hex-digit hash of the template (all texts above) and the rendering settings."""
-    payload = {
+def prompt_version(render: RenderConfig, prompt: PromptConfig | str | None = None) -> str:
+    """12-hex-digit hash of the template (all texts above), the rendering settings and the
+    reasoning mode (``none`` hashes exactly as before the mode existed)."""
+    payload: dict = {
         "revision": TEMPLATE_REVISION,
         "system": SYSTEM_TEXT,
         "role": ROLE_TEXT,
@@ -138,5 +199,12 @@ def prompt_version(render: RenderConfig) -> str:
         "render": dataclasses.asdict(render),
         "drawing": [prompt_image.FONT, prompt_image.TEXT_PAD_PX, prompt_image.FONT_SHRINK],
     }
+    mode = _reasoning(prompt)
+    if mode != "none":
+        payload["reasoning"] = {
+            "mode": mode,
+            "system": SYSTEM_TEXT_STEP_BY_STEP,
+            "text": STEP_BY_STEP_TEXT,
+        }
     blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
     return "p" + hashlib.sha256(blob).hexdigest()[:11]

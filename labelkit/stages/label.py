@@ -164,12 +164,17 @@ class CostEstimate:
 
 
 def estimate_cost(
-    cfg: LabelStageConfig, samples: int, tokens_in: int = 2500, tokens_out: int = 300
+    cfg: LabelStageConfig, samples: int, tokens_in: int = 2500, tokens_out: int | None = None
 ) -> CostEstimate:
     """Requests and cost for ``samples`` samples from the price table (no cache lookup).
 
     tokens_in / tokens_out: per-request estimates (a 1408 x 1024 image plus the prompt
-    text for ~40 objects; ``labelkit label --plan`` counts the real prompts)."""
+    text for ~40 objects; None: the answer for 40 objects in ``cfg.prompt``'s reasoning
+    mode, ``expected_output_tokens``; ``labelkit label --plan`` counts the real prompts)."""
+    from vlm_clients.prompt_text import expected_output_tokens
+
+    if tokens_out is None:
+        tokens_out = expected_output_tokens(cfg.prompt, 40)
     requests, cost = 0, 0.0
     for lab in cfg.labelers:
         n = samples * lab.samples

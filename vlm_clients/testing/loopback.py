@@ -1,5 +1,7 @@
 """A loopback test server on 127.0.0.1 speaking the three wire protocols, with faults.
 
+A test utility (``vlm_clients.testing``): the labelling code never imports it.
+
 Routes: ``POST .../chat/completions`` (OpenAI-compatible), ``POST /v1/messages``
 (Anthropic), ``POST /v1beta/models/{model}:generateContent`` (Gemini). It reads the
 scene's ids from the prompt's ``"objects"`` lines and answers a deterministic
@@ -15,8 +17,14 @@ a hang past the client's read timeout, a dropped connection, a malformed JSON bo
 answers with missing / duplicate / unknown ids, answers in prose and code fences or as a
 list, an error inside an HTTP 200 body, a safety block, a refusal, a truncated answer.
 
+Answer styles (``REASONING_STYLES``, the server's ``reasoning``): ``none`` answers the
+JSON object alone; ``step_by_step`` answers a few lines of reasoning (one per object,
+with a draft ranking in JSON halfway) and then the final JSON ranking on the last line,
+as a step-by-step prompt asks; ``auto`` (default) answers step by step when the prompt
+contains ``prompt_text.STEP_BY_STEP_MARKER``.
+
 Run it in a thread (``with LoopbackServer(...) as srv: srv.url``) or as its own process
-(``python -m vlm_clients.loopback --latency 0.25``), which prints ``PORT <n>``.
+(``python -m vlm_clients.testing.loopback --latency 0.25``), which prints ``PORT <n>``.
 """
 
 from __future__ import annotations
@@ -34,6 +42,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vlm_clients.prompt_text import STEP_BY_STEP_MARKER
+
 FAULT_KINDS = (
     "status",
     "hang",
@@ -49,6 +59,7 @@ FAULT_KINDS = (
     "refusal",
     "length",
 )
+REASONING_STYLES = ("auto", "none", "step_by_step")
 ERROR_STYLES = ("native", "vllm", "vllm_legacy", "string", "openrouter", "gemini_list")
 UNKNOWN_ID = 9999
 _OBJECT_ID = re.compile(r'^\{"id": (\d+)', re.M)
@@ -169,6 +180,7 @@ class LoopbackServer:
 
     latency_s: delay before every answer. faults: see the module docstring.
     api_key: when set, requests must carry it in the protocol's auth header (else 401).
+    reasoning: answer style, one of ``REASONING_STYLES`` (module docstring).
     Counters: ``received`` (all requests), ``attempts`` (per identity), ``answered``
     (HTTP 200 answers sent).
     """
@@ -180,7 +192,11 @@ class LoopbackServer:
         api_key: str | None = None,
         host: str = "127.0.0.1",
         port: int = 0,
+        reasoning: str = "auto",
     ) -> None:
+        if reasoning not in REASONING_STYLES:
+            raise ValueError(f"reasoning: one of {REASONING_STYLES}, got {reasoning!r}")
+        self.reasoning = reasoning
         self.latency_s = latency_s
         self.faults = faults
         self.api_key = api_key
@@ -305,7 +321,10 @@ class LoopbackServer:
             await asyncio.sleep(self.latency_s)
         if fault is not None and fault.kind == "drop":
             return None
-        resp = _answer(ctx, fault)
+        step = self.reasoning == "step_by_step" or (
+            self.reasoning == "auto" and STEP_BY_STEP_MARKER in text
+        )
+        resp = _answer(ctx, fault, step)
         if resp.status == 200:
             with self._lock:
                 self.answered += 1
@@ -439,7 +458,17 @@ def _ranking(ctx: RequestContext) -> list[int]:
     return [ctx.ids[i] for i in rng.permutation(len(ctx.ids))]
 
 
-def _answer_text(ctx: RequestContext, fault: Fault | None) -> str:
+def _reasoning_text(ctx: RequestContext, ranking: list[int]) -> str:
+    """A short step-by-step preamble: one line per object and a draft ranking (reversed)."""
+    lines = ["Let me go through the objects step by step."]
+    for rank, i in enumerate(ranking):
+        lines.append(f"- Object {i}: I would pick it as number {rank + 1}.")
+    draft = " -> ".join(str(i) for i in reversed(ranking))
+    lines.append(f'A first draft was {{"ranking": "{draft}"}}, but the criteria favour:')
+    return "\n".join(lines)
+
+
+def _answer_text(ctx: RequestContext, fault: Fault | None, step: bool = False) -> str:
     ranking = _ranking(ctx)
     kind = fault.kind if fault else ""
     if kind == "missing_ids" and ranking:
@@ -449,8 +478,11 @@ def _answer_text(ctx: RequestContext, fault: Fault | None) -> str:
     elif kind == "unknown_ids":
         ranking = [*ranking, UNKNOWN_ID]
     if kind == "list_ranking":
-        return json.dumps({"ranking": ranking})
-    text = json.dumps({"ranking": " -> ".join(str(i) for i in ranking)})
+        text = json.dumps({"ranking": ranking})
+    else:
+        text = json.dumps({"ranking": " -> ".join(str(i) for i in ranking)})
+    if step:
+        text = _reasoning_text(ctx, _ranking(ctx)) + "\n" + text
     if kind == "prose":
         return f"Let me think step by step.\n```json\n{text}\n```\nThat is the order."
     if kind == "length":
@@ -458,7 +490,7 @@ def _answer_text(ctx: RequestContext, fault: Fault | None) -> str:
     return text
 
 
-def _answer(ctx: RequestContext, fault: Fault | None) -> _Response:
+def _answer(ctx: RequestContext, fault: Fault | None, step: bool = False) -> _Response:
     kind = fault.kind if fault else ""
     if kind == "status":
         return _error(ctx.protocol, fault.status, fault)
@@ -466,7 +498,7 @@ def _answer(ctx: RequestContext, fault: Fault | None) -> _Response:
         return _Response(200, b'{"id": "x", "choices": [{"message": {"content": "{\\"ranking')
     if kind == "body_error":
         return _body_error(ctx, fault)
-    text = _answer_text(ctx, fault)
+    text = _answer_text(ctx, fault, step)
     usage_in = max(1, len(ctx.text) // 4)
     usage_out = max(1, len(text) // 4)
     rid = f"req_{ctx.identity[:12]}_{ctx.attempt}"
@@ -634,8 +666,8 @@ def _gemini_error(status: int, fault: Fault, msg: str) -> object:
     return [body] if fault.style == "gemini_list" else body
 
 
-async def _serve_forever(latency_s: float, port: int) -> None:
-    server = LoopbackServer(latency_s=latency_s, port=port)
+async def _serve_forever(latency_s: float, port: int, reasoning: str) -> None:
+    server = LoopbackServer(latency_s=latency_s, port=port, reasoning=reasoning)
     await server.start_async()
     print(f"PORT {server.port}", flush=True)
     await asyncio.Event().wait()
@@ -646,9 +678,10 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--latency", type=float, default=0.0, help="seconds before each answer")
     ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--reasoning", choices=REASONING_STYLES, default="auto", help="answer style")
     args = ap.parse_args(argv)
     with contextlib.suppress(KeyboardInterrupt):
-        asyncio.run(_serve_forever(args.latency, args.port))
+        asyncio.run(_serve_forever(args.latency, args.port, args.reasoning))
 
 
 if __name__ == "__main__":
