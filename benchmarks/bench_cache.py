@@ -10,7 +10,11 @@ no augmentation, persistent workers): the benchmark's PNG path
 the cache (``BenchmarkDataset(cache)``), each with the default ``sample_arrays`` tensors
 (float32 image) and with ``sample_arrays(compact=True)`` (uint8 RGB, float32 depth; the
 trainer makes the float image on the device). Each epoch walks the samples 4 times in
-order; one warm-up epoch, then the median of 3.
+order; one warm-up epoch, then the median of 3. CPU per sample counts the main process
+and both workers (``/proc``); "2 idle cores" is 2 / that, the CPU-bound ceiling on this
+machine when nothing else runs. Last, the codecs: the first benchmark shard cached with
+each of ``schemas.cache.CODECS``, its size and the process CPU to read a sample back
+(``CacheFile.sample``, median over the shard's samples, 3 passes).
 """
 
 from __future__ import annotations
@@ -118,6 +122,28 @@ def main() -> None:
         print(
             f"| {source}, {tensors} | {rate:.1f} ({rate / base:.1f}x) | {cpu_ms:.1f} | "
             f"{2000 / cpu_ms:.0f} samples/s |"
+        )
+    codec_table(bench, args.scale, tmp)
+
+
+def codec_table(bench: Path, scale: float, tmp: Path) -> None:
+    from schemas.cache import CODECS, CacheFile, write_cache_file
+
+    src = sorted((bench / "data").rglob("*.parquet"))[0]
+    print("\n| codec | MB per sample | read ms per sample (process CPU) |")
+    print("|---|---|---|")
+    for codec in CODECS:
+        dst = tmp / f"codec-{codec}" / "data" / "shard.arrow"
+        info = write_cache_file(src, dst, scale, codec)
+        f = CacheFile(dst)
+        times = []
+        for _ in range(3):
+            for i in range(len(f)):
+                t0 = time.process_time()
+                f.sample(i)
+                times.append(time.process_time() - t0)
+        print(
+            f"| {codec} | {info.bytes / info.rows / 1e6:.2f} | {statistics.median(times) * 1e3:.1f} |"
         )
 
 
