@@ -238,7 +238,11 @@ class CacheFile:
         return self._reader.num_record_batches
 
     def sample(self, index: int) -> Sample:
-        """The cached (resized, un-augmented) sample ``index`` of this file."""
+        """The cached (resized, un-augmented) sample ``index`` of this file.
+
+        ``rgb`` and ``instances`` are read-only views of the file's buffers (copy them
+        before writing in place); ``depth`` is a new float32 array in metres.
+        """
         batch = self._reader.get_batch(index)
         row = {
             name: batch.column(name)[0].as_py()
@@ -249,15 +253,14 @@ class CacheFile:
         h, w = int(row["height"]), int(row["width"])
 
         def pixels(name: str, dtype: type, shape: tuple) -> np.ndarray:
-            buf = batch.column(name)[0].as_buffer()
-            # copy: the mapped buffer is read-only and torch wants writable arrays
-            return np.frombuffer(buf, dtype=dtype).reshape(shape).copy()
+            # a read-only view of the (mapped or decompressed) buffer: no copy
+            return np.frombuffer(batch.column(name)[0].as_buffer(), dtype=dtype).reshape(shape)
 
         depth_q = pixels("depth", np.uint16, (h, w))
         return dataclasses.replace(
             sample,
             rgb=pixels("rgb", np.uint8, (h, w, 3)),
-            depth=depth_q.astype(np.float32) * np.float32(row["depth_scale"]),
+            depth=np.multiply(depth_q, np.float32(row["depth_scale"]), dtype=np.float32),
             instances=pixels("instances", np.uint16, (h, w)),
         )
 

@@ -155,3 +155,23 @@ def test_other_schema_version_refused(tmp_path):
         check_schema(path)
     with pytest.raises(SchemaVersionError):
         list(iter_samples(tmp_path))
+
+
+def test_schemas_import_without_simulator_network_or_torch():
+    import subprocess
+    import sys
+
+    code = (
+        "import importlib, pkgutil, sys\n"
+        "for name in ('pybullet', 'torch', 'httpx', 'datasets', 'labelkit'):\n"
+        "    sys.modules[name] = None\n"
+        "import schemas\n"
+        "names = [m.name for m in pkgutil.iter_modules(schemas.__path__)]\n"
+        "for name in names:\n"
+        "    if name != 'torch_dataset':\n"
+        "        importlib.import_module('schemas.' + name)\n"
+        "print(len(names))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) >= 7
