@@ -24,8 +24,10 @@ worker reads it, and finally a ``transform(Sample) -> dict``
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import os
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
@@ -261,21 +263,27 @@ class _CachedRow:
     index: int
 
 
+OPEN_CACHE_FILES = 32
+"""Cache files a reader keeps open (memory-mapped), least recently used closed first."""
+
+
 class _Reader:
-    """Reads row groups, keeping the last cache file open (memory-mapped) per process."""
+    """Reads row groups; keeps up to ``OPEN_CACHE_FILES`` cache files open per process."""
 
     def __init__(self) -> None:
-        self._file: CacheFile | None = None
+        self._files: OrderedDict[str, CacheFile] = OrderedDict()
 
     def __getstate__(self) -> dict:
-        return {"_file": None}  # memory maps do not travel to DataLoader workers
+        return {"_files": OrderedDict()}  # memory maps do not travel to DataLoader workers
 
     def rows(self, group: RowGroup) -> list:
         if group.file.endswith(".parquet"):
             return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
-        if self._file is None or self._file.path != group.file:
-            self._file = CacheFile(group.file)
-        return [_CachedRow(self._file, group.index)]
+        f = self._files.pop(group.file, None) or CacheFile(group.file)
+        self._files[group.file] = f
+        while len(self._files) > OPEN_CACHE_FILES:
+            self._files.popitem(last=False)
+        return [_CachedRow(f, group.index)]
 
 
 def _decode(row: dict | _CachedRow) -> Sample:
@@ -351,6 +359,7 @@ class BenchmarkDataset(Dataset):
         else:
             self.samples = list(source)
         self.pipeline = _Pipeline(transform, augment, scale, seed, stored)
+        self._starts = [g.start for g in self.groups]
         self._reader = _Reader()
         self._cache: tuple[RowGroup | None, list] = (None, [])
 
@@ -368,7 +377,7 @@ class BenchmarkDataset(Dataset):
             return self.samples[index]
         if not 0 <= index < len(self):
             raise IndexError(index)
-        group = next(g for g in self.groups if g.start <= index < g.start + g.rows)
+        group = self.groups[bisect.bisect_right(self._starts, index) - 1]
         if self._cache[0] != group:
             self._cache = (group, self._reader.rows(group))
         return _decode(self._cache[1][index - group.start])
