@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from generators.sim.config import SimConfig  # noqa: E402
 from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed  # noqa: E402
 from generators.sim.objects import load_object_set  # noqa: E402
+from schemas.arrow import IMAGE_COLUMNS  # noqa: E402
 from schemas.records import DIFFICULTIES  # noqa: E402
 
 STATE_COUNTS = (1, 4, 8, 16)
@@ -104,7 +105,7 @@ def measure_scene(cfg: SimConfig, difficulty: str, index: int, specs, out_dir: P
                 t = time.process_time()
                 writer.write_rows([row])
                 state["write"] = time.process_time() - t
-                cost.state_bytes.append(len(row["rgb"]) + len(row["depth"]) + len(row["instances"]))
+                cost.state_bytes.append(sum(len(row[c]["bytes"]) for c in IMAGE_COLUMNS))
             cost.state_cpu.append(state)
     cost.wall = time.perf_counter() - wall0
     return cost
