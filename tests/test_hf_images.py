@@ -119,6 +119,10 @@ def test_old_export_is_refused_with_the_upgrade_command_then_upgraded(tmp_path):
             {"schema_version": "1.0", "shards": {"0": {"file": str(shard.relative_to(old))}}}
         )
     )
+    card = (old / "README.md").read_text()  # as 1.0 wrote it: no dataset_info block
+    head, rest = card.split("dataset_info:", 1)
+    old_card = head + rest[rest.index("---") :]
+    (old / "README.md").write_text(old_card.replace(f"`{SCHEMA_VERSION}`", "`1.0`"))
     new = tmp_path / "new"
     assert upgrade_folder(old, new) == 2
     check_schema(new / "data" / "train" / "easy" / "shard-00000.parquet", "sample")
@@ -127,7 +131,7 @@ def test_old_export_is_refused_with_the_upgrade_command_then_upgraded(tmp_path):
     assert np.array_equal(back[2].rgb, samples[2].rgb)
     manifest = json.loads((new / "manifest.json").read_text())
     assert manifest["schema_version"] == SCHEMA_VERSION and "sha256" in manifest["shards"]["0"]
-    assert "dataset_info:" in (new / "README.md").read_text()
+    assert (new / "README.md").read_text() == card  # the card as 2.0 writes it
 
 
 def test_readme_duckdb_query_runs(tmp_path, monkeypatch):
