@@ -126,3 +126,18 @@ def test_augment_is_seeded_and_resize_scales_intrinsics():
         Augment(hflip_prob=2.0)
     with pytest.raises(ValueError, match="max_objects"):
         sample_arrays(s, max_objects=2)
+
+
+def test_compact_arrays_make_the_same_image_on_the_device():
+    from schemas.torch_dataset import image_from_compact
+
+    s = synthetic_sample(np.random.default_rng(4), W, H, N_OBJ, 0)
+    full = sample_arrays(s)
+    compact = sample_arrays(s, compact=True)
+    assert "image" not in compact and compact["rgb"].dtype == np.uint8
+    assert compact["rgb"].shape == (3, H, W) and compact["depth"].shape == (1, H, W)
+    batch = torch.utils.data.default_collate([compact, compact])
+    image = image_from_compact(batch)
+    assert image.dtype == torch.float32 and torch.equal(image[1], torch.from_numpy(full["image"]))
+    for key in ("obj_rank", "obj_bbox_2d", "intrinsics"):
+        assert np.array_equal(compact[key], full[key])
