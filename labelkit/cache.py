@@ -42,7 +42,7 @@ from schemas.cache import (
     verify_cache,
     write_cache_file,
 )
-from schemas.io import check_schema, shard_files
+from schemas.io import SchemaVersionError, check_schema, shard_files
 
 
 def source_shards(bench: Path) -> list[tuple[str, str]]:
@@ -75,7 +75,6 @@ def _check_args(args: argparse.Namespace, bench: Path) -> tuple[float, str]:
 
 def _write_one(bench: str, out: str, index: int, file: str, scale: float, codec: str):
     src = Path(bench) / file
-    check_schema(src, "sample")
     return index, write_cache_file(src, Path(out) / cache_file_name(file), scale, codec)
 
 
@@ -84,6 +83,11 @@ def cmd_cache(args: argparse.Namespace) -> int:
     bench, out = Path(args.input), Path(args.out)
     scale, codec = _check_args(args, bench)
     shards = source_shards(bench)
+    try:
+        for file, _ in shards:
+            check_schema(bench / file, "sample")
+    except (SchemaVersionError, OSError) as e:
+        raise UsageError(str(e)) from None
     bench_manifest = read_manifest(bench) or {}
     config = {
         "scale": scale,
