@@ -9,6 +9,11 @@
   ``position`` and ``set_epoch(epoch, skip=..., phase=...)`` fast-forwards without
   decoding the skipped rows.
 
+Both read either benchmark shards (Parquet, PNG images) or a training cache folder
+written by ``labelkit cache`` (``schemas.cache``: decoded, resized arrays; no PNG
+decoding), chosen by what the path holds. A cache is read at its own scale: ``scale``
+may be left out (``None``), equal the cache's, or be smaller (the rest is resized).
+
 Both decode images lazily (in the worker that needs them), then apply ``Augment``
 (image and boxes together: horizontal flip of the camera image with the matching
 mirror of every pose, colour jitter) with a generator seeded by
@@ -19,18 +24,20 @@ worker reads it, and finally a ``transform(Sample) -> dict``
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import os
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
+from schemas.cache import CacheFile, cache_files, is_cache, resize_sample
 from schemas.codec import decode_row
 from schemas.io import open_dataset
 from schemas.records import SIM_CATEGORIES, ObjectRecord, Sample
@@ -128,32 +135,6 @@ def hflip_sample(sample: Sample) -> Sample:
     )
 
 
-def resize_sample(sample: Sample, scale: float) -> Sample:
-    """Downscale images by ``scale`` (area for RGB, nearest for depth and ids); K and boxes follow."""
-    if scale == 1.0:
-        return sample
-    h, w = sample.height, sample.width
-    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
-    sx, sy = nw / w, nh / h
-    k = sample.intrinsics.copy()
-    k[0] *= sx
-    k[1] *= sy
-    objects = [
-        dataclasses.replace(
-            o, bbox_2d=(o.bbox_2d[0] * sx, o.bbox_2d[1] * sy, o.bbox_2d[2] * sx, o.bbox_2d[3] * sy)
-        )
-        for o in sample.objects
-    ]
-    return dataclasses.replace(
-        sample,
-        rgb=cv2.resize(sample.rgb, (nw, nh), interpolation=cv2.INTER_AREA),
-        depth=cv2.resize(sample.depth, (nw, nh), interpolation=cv2.INTER_NEAREST),
-        instances=cv2.resize(sample.instances, (nw, nh), interpolation=cv2.INTER_NEAREST),
-        intrinsics=k,
-        objects=objects,
-    )
-
-
 # ----------------------------------------------------------------------------- tensors
 
 
@@ -164,11 +145,17 @@ def object_ranks(objects: Sequence[ObjectRecord], order: Sequence[int]) -> np.nd
 
 
 def sample_arrays(
-    sample: Sample, max_objects: int = 64, categories: Sequence[str] = SIM_CATEGORIES
+    sample: Sample,
+    max_objects: int = 64,
+    categories: Sequence[str] = SIM_CATEGORIES,
+    compact: bool = False,
 ) -> dict:
     """A ``Sample`` as fixed-shape arrays that the default collate stacks.
 
-    image (4, H, W) float32: RGB in [0, 1], depth in metres (0 = missing);
+    image (4, H, W) float32: RGB in [0, 1], depth in metres (0 = missing); with
+    ``compact=True`` instead rgb (3, H, W) uint8 and depth (1, H, W) float32 metres, 2.3x
+    fewer bytes through the DataLoader's shared memory (``image_from_compact`` makes the
+    same ``image`` on the device: uint8 is how a GPU trainer should ship pixels);
     ee_pose (7,), intrinsics (3, 3), cam_to_world (4, 4) float32;
     obj_* padded to ``max_objects`` (M): obj_mask (M,) bool, obj_id (M,) int64,
     obj_class (M,) int64 index into ``categories`` (-1 = other), obj_rank (M,) int64
@@ -195,15 +182,20 @@ def sample_arrays(
     cls[:n] = [cat_index.get(o.category, -1) for o in objs]
     rank = np.full(max_objects, -1, np.int64)
     rank[:n] = object_ranks(objs, sample.order)
-    image = np.concatenate(
-        [
-            sample.rgb.astype(np.float32).transpose(2, 0, 1) / 255.0,
-            sample.depth[None].astype(np.float32),
-        ]
-    )
+    h, w = sample.depth.shape
+    if compact:
+        pixels = {
+            "rgb": np.ascontiguousarray(sample.rgb.transpose(2, 0, 1)),
+            "depth": sample.depth.reshape(1, h, w).astype(np.float32),
+        }
+    else:  # one float32 buffer, written in two passes (memory bandwidth bounds the loader)
+        image = np.empty((4, h, w), np.float32)
+        np.divide(sample.rgb.transpose(2, 0, 1), np.float32(255.0), out=image[:3])
+        image[3] = sample.depth
+        pixels = {"image": image}
     return {
         "sample_id": sample.sample_id,
-        "image": image,
+        **pixels,
         "ee_pose": np.asarray(sample.ee_pose, np.float32),
         "intrinsics": np.asarray(sample.intrinsics, np.float32),
         "cam_to_world": np.asarray(sample.cam_to_world, np.float32),
@@ -219,12 +211,19 @@ def sample_arrays(
     }
 
 
+def image_from_compact(batch: dict) -> torch.Tensor:
+    """(B, 4, H, W) float32 ``image`` from a compact batch's ``rgb`` (B, 3, H, W) uint8 and
+    ``depth`` (B, 1, H, W) float32, on their device; equal to ``sample_arrays``' image."""
+    return torch.cat([batch["rgb"].float() / 255.0, batch["depth"].float()], dim=1)
+
+
 # ----------------------------------------------------------------------------- datasets
 
 
 @dataclass(frozen=True)
 class RowGroup:
-    """One Parquet row group: ``file`` path, ``index`` in the file, ``rows``, ``start`` (global row)."""
+    """One Parquet row group (or one cached sample): ``file`` path, ``index`` in the file,
+    ``rows``, ``start`` (global row)."""
 
     file: str
     index: int
@@ -232,9 +231,21 @@ class RowGroup:
     start: int
 
 
+def source_scale(path: str | os.PathLike) -> float:
+    """The scale of the images stored under ``path``: 1.0 for shards, a cache's own scale."""
+    return cache_files(path)[1] if is_cache(path) else 1.0
+
+
 def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
-    """Row groups of a benchmark (folder or file) from Parquet metadata, in file order."""
+    """Row groups of a benchmark (folder or file) from Parquet metadata, in file order; for
+    a cache folder one group per sample (a record batch of its Arrow files)."""
     groups, start = [], 0
+    if is_cache(path):
+        for f in cache_files(path)[0]:
+            for i in range(len(CacheFile(f))):
+                groups.append(RowGroup(str(f), i, 1, start))
+                start += 1
+        return groups
     for f in open_dataset(path, kind="sample").files:
         meta = pq.ParquetFile(f).metadata
         for i in range(meta.num_row_groups):
@@ -244,34 +255,91 @@ def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
     return groups
 
 
-def _read_rows(group: RowGroup) -> list[dict]:
-    return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
+@dataclass(frozen=True)
+class _CachedRow:
+    """A sample in a cache file, decoded on demand (``decode``)."""
+
+    file: CacheFile
+    index: int
+
+
+OPEN_CACHE_FILES = 32
+"""Cache files a reader keeps open (memory-mapped), least recently used closed first."""
+
+
+class _Reader:
+    """Reads row groups; keeps up to ``OPEN_CACHE_FILES`` cache files open per process."""
+
+    def __init__(self) -> None:
+        self._files: OrderedDict[str, CacheFile] = OrderedDict()
+
+    def __getstate__(self) -> dict:
+        return {"_files": OrderedDict()}  # memory maps do not travel to DataLoader workers
+
+    def rows(self, group: RowGroup) -> list:
+        if group.file.endswith(".parquet"):
+            return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
+        f = self._files.pop(group.file, None) or CacheFile(group.file)
+        self._files[group.file] = f
+        while len(self._files) > OPEN_CACHE_FILES:
+            self._files.popitem(last=False)
+        return [_CachedRow(f, group.index)]
+
+
+def _decode(row: dict | _CachedRow) -> Sample:
+    if isinstance(row, _CachedRow):
+        return row.file.sample(row.index)
+    return decode_row(row)
+
+
+def _resolve_scale(scale: float | None, stored: float) -> float:
+    """The resize still to apply to stored images for the requested ``scale``."""
+    if scale is None:
+        return 1.0
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    if scale > stored + 1e-9:
+        raise ValueError(
+            f"scale {scale}: this cache holds images at scale {stored}; pass scale={stored} "
+            "(or less), or rebuild it with labelkit cache --scale"
+        )
+    return 1.0 if abs(scale - stored) <= 1e-9 else scale / stored
 
 
 class _Pipeline:
-    """decode -> resize -> augment -> transform, shared by both datasets."""
+    """decode -> resize -> augment -> transform, shared by both datasets.
+
+    scale: the trainer's downscale factor of the original images (None = as stored);
+    stored: the scale of the stored images (1.0 for shards, a cache's own scale).
+    """
 
     def __init__(
-        self, transform: Transform | None, augment: Augment | None, scale: float, seed: int
+        self,
+        transform: Transform | None,
+        augment: Augment | None,
+        scale: float | None,
+        seed: int,
+        stored: float = 1.0,
     ) -> None:
-        if not 0.0 < scale <= 1.0:
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
         self.transform = transform or sample_arrays
-        self.augment, self.scale, self.seed = augment, scale, seed
+        self.augment, self.seed = augment, seed
+        self.resize = _resolve_scale(scale, stored)
         self.epoch = 0
 
     def __call__(self, sample: Sample, row: int) -> dict:
-        sample = resize_sample(sample, self.scale)
+        sample = resize_sample(sample, self.resize)
         if self.augment is not None:
             sample = self.augment(sample, np.random.default_rng([self.seed, self.epoch, row]))
         return self.transform(sample)
 
 
 class BenchmarkDataset(Dataset):
-    """Map-style dataset over benchmark shards (``path``) or a list of ``Sample``.
+    """Map-style dataset over benchmark shards or a cache folder (``path``), or a list of
+    ``Sample``.
 
-    ``scale`` downsizes every image (the trainer's downscale factor); ``augment`` is
-    seeded by ``(seed, epoch, index)``; call ``set_epoch`` to vary it per epoch.
+    ``scale`` downsizes every image (the trainer's downscale factor of the original
+    images; None = as stored); ``augment`` is seeded by ``(seed, epoch, index)``; call
+    ``set_epoch`` to vary it per epoch.
     """
 
     def __init__(
@@ -279,17 +347,21 @@ class BenchmarkDataset(Dataset):
         source: str | os.PathLike | Sequence[Sample],
         transform: Transform | None = None,
         augment: Augment | None = None,
-        scale: float = 1.0,
+        scale: float | None = None,
         seed: int = 0,
     ) -> None:
-        self.pipeline = _Pipeline(transform, augment, scale, seed)
         self.samples: Sequence[Sample] | None = None
         self.groups: list[RowGroup] = []
+        stored = 1.0
         if isinstance(source, (str, os.PathLike)):
             self.groups = list_row_groups(source)
+            stored = source_scale(source)
         else:
             self.samples = list(source)
-        self._cache: tuple[RowGroup | None, list[dict]] = (None, [])
+        self.pipeline = _Pipeline(transform, augment, scale, seed, stored)
+        self._starts = [g.start for g in self.groups]
+        self._reader = _Reader()
+        self._cache: tuple[RowGroup | None, list] = (None, [])
 
     def set_epoch(self, epoch: int) -> None:
         self.pipeline.epoch = int(epoch)
@@ -305,17 +377,18 @@ class BenchmarkDataset(Dataset):
             return self.samples[index]
         if not 0 <= index < len(self):
             raise IndexError(index)
-        group = next(g for g in self.groups if g.start <= index < g.start + g.rows)
+        group = self.groups[bisect.bisect_right(self._starts, index) - 1]
         if self._cache[0] != group:
-            self._cache = (group, _read_rows(group))
-        return decode_row(self._cache[1][index - group.start])
+            self._cache = (group, self._reader.rows(group))
+        return _decode(self._cache[1][index - group.start])
 
     def __getitem__(self, index: int) -> dict:
         return self.pipeline(self.sample(index), index)
 
 
 class StreamingBenchmark(IterableDataset):
-    """Streams benchmark shards row group by row group; see the module docstring.
+    """Streams benchmark shards row group by row group (or a cache folder sample by
+    sample); see the module docstring. ``scale`` as in ``BenchmarkDataset``.
 
     rank / world_size: this process's place among distributed ranks (default: from
     ``torch.distributed`` when initialised, else 0 / 1). With several ranks every rank
@@ -328,7 +401,7 @@ class StreamingBenchmark(IterableDataset):
         path: str | os.PathLike,
         transform: Transform | None = None,
         augment: Augment | None = None,
-        scale: float = 1.0,
+        scale: float | None = None,
         seed: int = 0,
         shuffle: bool = True,
         rank: int | None = None,
@@ -336,7 +409,8 @@ class StreamingBenchmark(IterableDataset):
     ) -> None:
         super().__init__()
         self.groups = list_row_groups(path)
-        self.pipeline = _Pipeline(transform, augment, scale, seed)
+        self.pipeline = _Pipeline(transform, augment, scale, seed, source_scale(path))
+        self._reader = _Reader()
         self.seed, self.shuffle = seed, shuffle
         dist = torch.distributed
         initialised = dist.is_available() and dist.is_initialized()
@@ -389,7 +463,7 @@ class StreamingBenchmark(IterableDataset):
             if position + group.rows <= skip:  # fast-forward without reading
                 position += group.rows
                 continue
-            rows = _read_rows(group)
+            rows = self._reader.rows(group)
             order = np.arange(group.rows)
             if self.shuffle:
                 order = np.random.default_rng(
@@ -399,7 +473,7 @@ class StreamingBenchmark(IterableDataset):
                 if limit is not None and position >= limit:
                     return
                 if position >= skip:
-                    item = self.pipeline(decode_row(rows[i]), group.start + int(i))
+                    item = self.pipeline(_decode(rows[i]), group.start + int(i))
                     item.update(stream=stream, position=position)
                     yield item
                 position += 1
