@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pyarrow.parquet as pq
-import pytest
 
 from labelkit.stages.label import estimate_cost
 from schemas.io import shard_files
@@ -58,10 +57,6 @@ def test_step_by_step_config_is_read_and_priced(tmp_path):
     assert estimate_cost(step, 100).cost_usd > estimate_cost(plain, 100).cost_usd
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs the engine to send prompt_text/system_text of cfg.prompt (see the report)",
-)
 def test_step_by_step_mode_reaches_the_prompt_and_the_labels(
     annotated: Path, tmp_path, monkeypatch
 ):

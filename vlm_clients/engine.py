@@ -64,7 +64,12 @@ from vlm_clients.labels import (
     samples_without_valid_label,
 )
 from vlm_clients.offline import simulated_ranking
-from vlm_clients.prompt_text import SYSTEM_TEXT, prompt_version, reask_text
+from vlm_clients.prompt_text import (
+    expected_output_tokens,
+    prompt_version,
+    reask_text,
+    system_text,
+)
 from vlm_clients.providers import PROVIDERS, ProviderSpec
 from vlm_clients.ratelimit import Gate, TokenBucket
 from vlm_clients.retry import PAUSE_ALL_STATUS, STOP, classify, retry_delay
@@ -84,8 +89,6 @@ REASK_SEED_STRIDE = 1000
 """Seed offset of each re-ask, so re-asks of sample k never reuse another sample's seed."""
 CHARS_PER_TOKEN = 4
 """Rough text-token estimate for plans and the tokens-per-minute bucket."""
-OUTPUT_TOKENS_PER_ID = 4
-OUTPUT_TOKENS_OVERHEAD = 16
 TOKENS_PER_MILLION = 1e6
 UNREACHABLE_ATTEMPTS = 3
 """Consecutive attempts without any HTTP response, from a labeller that never had one,
@@ -206,7 +209,7 @@ def _make_call(
     seed = lab.seed + k + REASK_SEED_STRIDE * reask if seeded else None
     return Call(
         model=lab.model,
-        system=SYSTEM_TEXT,
+        system=system_text(req.reasoning),
         text=req.prompt_text + (reask_text(note, req.ids) if reask else ""),
         image_b64=req.image_b64 if req.image else "",
         image_mime=req.image_mime,
@@ -262,13 +265,13 @@ def _make_endpoint(lab: LabelerConfig) -> _Endpoint:
 
 
 def estimate_input_tokens(req: LabelRequest, spec: ProviderSpec | None) -> int:
-    text = (len(req.prompt_text) + len(SYSTEM_TEXT)) // CHARS_PER_TOKEN
+    text = (len(req.prompt_text) + len(system_text(req.reasoning))) // CHARS_PER_TOKEN
     image = spec.image_tokens(*req.image_size) if spec and req.image else 0
     return text + image
 
 
 def estimate_output_tokens(req: LabelRequest, lab: LabelerConfig) -> int:
-    return min(lab.max_tokens, OUTPUT_TOKENS_PER_ID * len(req.ids) + OUTPUT_TOKENS_OVERHEAD)
+    return min(lab.max_tokens, expected_output_tokens(req.reasoning, len(req.ids)))
 
 
 class _Run:
@@ -280,7 +283,7 @@ class _Run:
         self.requests = requests
         self.cfg = cfg
         self.cache = cache
-        self.version = prompt_version(cfg.render)
+        self.version = prompt_version(cfg.render, cfg.prompt)
         self.rng = np.random.default_rng(cfg.retry.jitter_seed)
         self.totals = RunTotals()
         self.client: httpx.AsyncClient | None = None

@@ -33,6 +33,7 @@ class LabelRequest:
     image: the encoded prompt image (``render_prompt_image``); b"" for offline-only runs.
     image_size: (width, height) pixels of ``image`` as sent.
     reference_order: the spatial-priors heuristic order (offline labeller only).
+    reasoning: the prompt's reasoning mode, ``none`` or ``step_by_step`` (``PromptConfig``).
     """
 
     sample_id: str
@@ -42,10 +43,11 @@ class LabelRequest:
     image_mime: str = "image/jpeg"
     image_size: tuple[int, int] = (0, 0)
     reference_order: list[int] | None = None
+    reasoning: str = "none"
 
     @cached_property
     def prompt_text(self) -> str:
-        return build_prompt_text(self.attributes, *self.image_size)
+        return build_prompt_text(self.attributes, *self.image_size, self.reasoning)
 
     @cached_property
     def image_b64(self) -> str:
@@ -83,6 +85,7 @@ def make_request(
         image_mime=cfg.render.mime,
         image_size=size,
         reference_order=reference_order,
+        reasoning=cfg.prompt.reasoning,
     )
 
 
