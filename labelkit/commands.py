@@ -22,27 +22,29 @@ def _section(args: argparse.Namespace, cls, section: str):
 
 
 def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
-    from labelkit.stages.base import open_stage, run_stage, select_shards, stage_module
+    """One stage as a chain of one through ``labelkit.runner``."""
+    from labelkit.executors import make_executor
+    from labelkit.runner import StageRun, open_run, run_chain
+    from labelkit.stages.base import select_shards
 
-    stage = stage_module(stage_name)
-    plan = open_stage(stage, cfg, out, inputs)
+    run = StageRun(stage_name, cfg, Path(out), inputs)
+    open_run(run, None, progress=False)  # plans and checks the manifest first
     try:
-        shards = select_shards(
-            plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
+        run.shards = select_shards(
+            run.plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    summary = run_stage(stage, cfg, plan, out, shards, workers=getattr(args, "workers", 1) or 1)
-    print(summary.format())
-    if summary.failed:
-        return EXIT_FAILED
-    finalize = getattr(stage, "finalize", None)
-    if finalize is not None:
-        from labelkit.manifest import done_shards
-
-        if len(done_shards(out)) == plan.num_shards:
-            print(f"dataset card: {finalize(cfg, plan, out)}")
-    return EXIT_OK
+    run.bar.close()
+    open_run(run, None, progress=True)  # the bar counts the chosen shards
+    workers = getattr(args, "workers", 1) or 1
+    executor = make_executor("local", workers, inline_one=True)
+    try:
+        report = run_chain([run], executor)
+    finally:
+        executor.close()
+    print(report.format())
+    return EXIT_FAILED if report.failures else EXIT_OK
 
 
 def cmd_generate(args: argparse.Namespace) -> int:

@@ -24,11 +24,11 @@ from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
 import tomllib
 
+from labelkit.errors import ConfigError
+
 T = TypeVar("T")
 
-
-class ConfigError(ValueError):
-    """A config file or override is wrong; the message names the file and the key."""
+__all__ = ["ConfigError", "config_hash", "from_dict", "load_config", "load_toml", "to_dict"]
 
 
 def load_toml(path: str | Path) -> dict:

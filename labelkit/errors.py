@@ -1,11 +1,17 @@
-"""Exit codes and the user-error family of every ``labelkit`` command.
+"""Exit codes and the error family of every ``labelkit`` command.
 
 Exit codes: 0 success; 1 a stage ran but some shards failed; 2 bad input (config,
 paths, arguments, data) with nothing written; 130 interrupted.
 
-``UsageError`` is bad command-line or data input: its message is one line that names
-the file, field or argument and what was expected. The CLI prints it as
-``labelkit COMMAND: error: MESSAGE`` and exits 2.
+The family (all print as one line ``labelkit COMMAND: error: MESSAGE`` and exit 2)::
+
+    UsageError(ValueError)          bad command-line or data input
+     +-- ConfigError                a config file or override (names file and key)
+     +-- ManifestMismatch           a folder holds another stage's or config's output
+     +-- DamagedShard               a shard's bytes do not match its manifest
+
+Any other exception is unexpected: the CLI prints one short line and the path of a
+log holding the traceback (``--debug`` prints the traceback instead).
 """
 
 from __future__ import annotations
@@ -15,3 +21,15 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 class UsageError(ValueError):
     """Bad command-line or data input; the message says what to give instead."""
+
+
+class ConfigError(UsageError):
+    """A config file or override is wrong; the message names the file and the key."""
+
+
+class ManifestMismatch(UsageError):
+    """The output folder holds a manifest of another config or stage."""
+
+
+class DamagedShard(UsageError):
+    """A shard file is missing or its bytes no longer match its manifest entry."""

@@ -20,13 +20,42 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from labelkit.config import ConfigError
+from labelkit.errors import ConfigError
 from labelkit.stages.base import ShardResult, StagePlan, run_shard
 
 
 def worker_init() -> None:
     """One Mesa thread per worker process: the pool provides the parallelism."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+class InlineExecutor:
+    """Runs each shard in this process at submit time (one worker, no pool)."""
+
+    def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> Future:
+        handle: Future = Future()
+        handle.set_result(run_shard(stage, cfg, plan, out, index))
+        return handle
+
+    @staticmethod
+    def wait_any(handles: set) -> set:
+        return {h for h in handles if h.done()}
+
+    @staticmethod
+    def result(handle: Future) -> ShardResult:
+        return handle.result()
+
+    def close(self) -> None:
+        pass
+
+
+def make_executor(kind: str, workers: int, address: str | None = None, **options):
+    """``local`` (a process pool; inline when ``workers == 1`` and ``inline_one``) or ``ray``."""
+    if kind == "ray":
+        return RayExecutor(workers, address, options.get("max_retries", 3))
+    if workers <= 1 and options.get("inline_one", False):
+        return InlineExecutor()
+    return LocalExecutor(workers, options.get("recycle_after", 8))
 
 
 class LocalExecutor:

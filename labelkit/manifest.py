@@ -25,14 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from labelkit import __version__
+from labelkit.errors import ManifestMismatch
 from schemas.arrow import SCHEMA_VERSION
 from schemas.io import ShardInfo
 
 MANIFEST = "manifest.json"
-
-
-class ManifestMismatch(RuntimeError):
-    """The output folder holds a manifest of another config or stage."""
 
 
 def manifest_path(stage_dir: str | os.PathLike) -> Path:
@@ -84,20 +81,34 @@ def init_manifest(
     num_shards: int,
     inputs: dict[str, str] | None = None,
     extra: dict[str, Any] | None = None,
+    lineage: str | None = None,
 ) -> dict:
     """Create the manifest, or check that the existing one is of the same stage and config.
 
+    ``lineage`` (``lineage_hash``) identifies the stage's own config together with what
+    its inputs hold; a folder of the same config over other inputs is another output.
     Raises ``ManifestMismatch`` (naming both hashes) when the folder was made by another
-    config: nothing is written then.
+    config or from other inputs: nothing is written then.
     """
 
     def change(data: dict) -> None:
         if data:
+            same_lineage = (
+                lineage is None
+                or data.get("lineage_hash") is None
+                or data.get("lineage_hash") == lineage
+            )
             if data.get("stage") != stage or data.get("config_hash") != config_hash:
                 raise ManifestMismatch(
                     f"{manifest_path(stage_dir)}: this folder holds the '{data.get('stage')}' "
                     f"output of config {data.get('config_hash')}, not '{stage}' of config "
                     f"{config_hash}. Use another --out folder, or delete this one to rebuild."
+                )
+            if not same_lineage:
+                raise ManifestMismatch(
+                    f"{manifest_path(stage_dir)}: this folder holds '{stage}' made from other "
+                    f"inputs (lineage {data.get('lineage_hash')}, not {lineage}). Use another "
+                    "--out folder, or delete this one to rebuild."
                 )
             if extra:
                 for key, value in extra.items():
@@ -109,6 +120,7 @@ def init_manifest(
             schema_version=SCHEMA_VERSION,
             config=config,
             config_hash=config_hash,
+            lineage_hash=lineage or config_hash,
             inputs=inputs or {},
             num_shards=int(num_shards),
             shards={},
@@ -121,6 +133,21 @@ def init_manifest(
         # Check before taking the lock so a mismatch never creates files.
         change(dict(existing))
     return update_manifest(d, change)
+
+
+def lineage_hash(config_hash: str, inputs: dict[str, str]) -> str:
+    """The identity of a stage's output: its own config hash and its inputs' lineages.
+
+    Recorded in every manifest as ``lineage_hash``. A root stage (no inputs) has
+    ``lineage_hash == config_hash``; a change in one section changes the lineage of
+    that stage and of every stage after it, and of nothing before it.
+    """
+    if not inputs:
+        return config_hash
+    import hashlib
+
+    blob = json.dumps({"config": config_hash, "inputs": inputs}, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def commit_shard(

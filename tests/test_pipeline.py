@@ -204,7 +204,7 @@ def test_failed_shard_is_reported_and_retried(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(annotate, "shard_rows", flaky)
     assert labelkit("build", cfg, "--out", out, "--workers", "1") == 1
     text = capsys.readouterr().out
-    assert "shard 1: RuntimeError: injected failure in shard 1" in text
+    assert "shard 1 failed: RuntimeError: injected failure in shard 1" in text
     assert "rerun the same command" in text
     assert not (out / "benchmark").exists()
     monkeypatch.setattr(annotate, "shard_rows", real)

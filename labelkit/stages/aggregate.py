@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from labelkit.fusion import FusionConfig, fuse_labels
-from labelkit.stages.base import StagePlan, input_shards, require_input
+from labelkit.images import scene_rows
+from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict
 from schemas.io import iter_rows, read_table
 from schemas.records import SPLITS
 
-NAME = "aggregate"
 SCHEMA = SAMPLE_SCHEMA
 
 
@@ -56,6 +56,16 @@ class AggregateConfig:
     def __post_init__(self) -> None:
         if self.val_samples < 0:
             raise ValueError(f"val_samples: must be >= 0, got {self.val_samples}")
+
+
+STAGE = StageSpec(
+    "aggregate",
+    "aggregate",
+    AggregateConfig,
+    reads={"labels": "label"},
+    output="benchmark",
+    sharding="gather",
+)
 
 
 def stage_inputs(labels_dir: Path) -> dict[str, str]:
@@ -138,7 +148,7 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
     for r in read_table(require_input(plan.inputs["labels"], i)).to_pylist():
         labels[r.pop("sample_id")].append(r)
     counts = Counter()
-    for row in iter_rows(require_input(plan.inputs["scenes"], i), batch_size=4):
+    for row in scene_rows(plan.inputs["scenes"], i, batch_size=4):
         if split_of[row["scene_id"]] != split:
             continue
         ann = annotations.get(row["sample_id"])

@@ -13,14 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from labelkit.stages.base import StagePlan, input_shards, require_input
+from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
 from schemas.codec import decode_row
 from schemas.io import iter_rows
 from schemas.records import ObjectArrays, ObjectRecord, Sample
 
-NAME = "annotate"
 SCHEMA = ANNOTATION_SCHEMA
 
 
@@ -32,6 +31,8 @@ class AnnotateConfig:
     priors: PriorsConfig = field(default_factory=PriorsConfig)
     real: dict = field(default_factory=dict)
 
+
+STAGE = StageSpec("annotate", "annotate", AnnotateConfig, reads={"scenes": "generate"})
 
 _NO_IMAGES = [
     "sample_id",

@@ -1,37 +1,71 @@
-"""What every stage shares: shard commit, skip-if-done, a process pool, a summary.
+"""The stage protocol: what a stage module declares, and how one shard is written.
 
-A stage is a module with
+A stage is one module under ``labelkit/stages/`` and one line in
+``labelkit.stages.registry``. The module defines:
 
-- ``NAME`` and ``SCHEMA`` (the Arrow schema of its shards),
+- ``STAGE = StageSpec(...)``: its name, config section and class, the stages it reads
+  (``reads``, input key -> stage name), its output folder in a build and how it shards;
+- ``SCHEMA``: the Arrow schema of its shards;
 - ``prepare(cfg, out_dir, inputs) -> StagePlan``: how many shards, what it reads,
-  checked before anything is written,
+  checked before anything is written;
 - ``shard_rows(cfg, plan, index, stats) -> Iterable[dict]``: the rows of one shard, a
   pure function of (config, shard index, committed inputs); it may add numbers to
-  ``stats`` (seconds per phase, counts).
+  ``stats`` (seconds per phase, counts);
+- optionally ``shard_file(plan, index) -> str`` (default ``data/shard-XXXXX.parquet``)
+  and ``finalize(cfg, plan, out_dir) -> Path`` run once every shard is committed.
 
-``run_stage`` runs a list of shard indices, skipping committed ones, each in a worker
-process when ``workers > 1``, and never lets one failed shard stop the others.
+``run_shard`` writes one shard (skipping a committed one); ``labelkit.runner`` decides
+which shards run where.
 """
 
 from __future__ import annotations
 
-import importlib
-import logging
 import time
 import traceback
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import Any
-
-from tqdm import tqdm
+from typing import Any, Literal
 
 from labelkit.config import config_hash, to_dict
-from labelkit.manifest import commit_shard, init_manifest, read_manifest, record_failure, shard_done
+from labelkit.manifest import (
+    commit_shard,
+    init_manifest,
+    lineage_hash,
+    read_manifest,
+    record_failure,
+    shard_done,
+)
 from schemas.io import ShardWriter, shard_path
 
-log = logging.getLogger("labelkit")
+Sharding = Literal["source", "follow", "gather"]
+"""``source``: shards are the stage's own (generate). ``follow``: shard i reads shard i
+of every input and may start as soon as those are committed. ``gather``: the stage
+plans from all of its inputs, so it starts once they are complete (aggregate)."""
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """What a stage declares to the registry, the runner, ``build`` and the CLI.
+
+    name: the stage and CLI command name. section: its TOML section (None: no section,
+    e.g. ``noise``, whose settings come from flags). config: the section's dataclass.
+    reads: input key -> upstream stage name (the keys of ``prepare``'s ``inputs``).
+    output: its folder name inside a build folder. sharding: see ``Sharding``.
+    in_build: whether ``labelkit build`` runs it.
+    """
+
+    name: str
+    section: str | None
+    config: type
+    reads: dict[str, str] = field(default_factory=dict)
+    output: str = ""
+    sharding: Sharding = "follow"
+    in_build: bool = True
+
+    @property
+    def folder(self) -> str:
+        return self.output or self.name
 
 
 @dataclass
@@ -57,85 +91,38 @@ class ShardResult:
     stats: dict = field(default_factory=dict)
 
 
-@dataclass
-class StageSummary:
-    stage: str
-    out_dir: Path
-    results: list[ShardResult]
-    wall_seconds: float
-
-    @property
-    def failed(self) -> list[ShardResult]:
-        return [r for r in self.results if r.error]
-
-    def stat(self, key: str) -> float:
-        return sum(float(r.stats.get(key, 0.0)) for r in self.results)
-
-    def format(self) -> str:
-        ran = [r for r in self.results if not r.skipped and not r.error]
-        rows = sum(r.rows for r in ran)
-        cpu = sum(r.cpu_seconds for r in ran)
-        size = sum(r.bytes for r in ran)
-        skipped = sum(r.skipped for r in self.results)
-        lines = [
-            f"{self.stage}: {len(ran)} shards written, {skipped} already done, "
-            f"{len(self.failed)} failed -> {self.out_dir}",
-            f"  rows {rows}, {size / 1e6:.1f} MB, wall {self.wall_seconds:.1f} s, "
-            f"{cpu:.1f} core-s" + (f" ({cpu / rows:.3f} core-s per row)" if rows else ""),
-        ]
-        counts = {k: self.stat(k) for k in SUMMARY_STATS if any(k in r.stats for r in ran)}
-        if counts:
-            lines.append(
-                "  " + ", ".join(f"{k.replace('_', ' ')} {_fmt(v)}" for k, v in counts.items())
-            )
-        for r in self.failed:
-            lines.append(f"  shard {r.index} failed: {r.error.strip().splitlines()[-1]}")
-        if self.failed:
-            idx = ",".join(str(r.index) for r in self.failed)
-            lines.append(f"  rerun the same command to retry them (failed shards: {idx})")
-        return "\n".join(lines)
-
-
-SUMMARY_STATS = (
-    "scenes",
-    "objects",
-    "fallen",
-    "settle_timeouts",
-    "unfitted",
-    "labels",
-    "valid",
-    "invalid",
-    "sent",
-    "cache_hits",
-    "cost_usd",
-    "flagged",
-    "excluded",
-)
-"""Per-shard counters that stage summaries add up and print when a stage reports them."""
-
-
-def _fmt(v: float) -> str:
-    return f"{v:.2f}" if v != int(v) else str(int(v))
+def stage_inputs_hash(stage: ModuleType, inputs: dict[str, Path]) -> dict[str, str]:
+    """input key -> lineage hash of the upstream stage folder it names (from its manifest)."""
+    hashes = {}
+    for key in stage.STAGE.reads:
+        if key not in inputs:
+            continue
+        data = read_manifest(inputs[key]) or {}
+        hashes[key] = str(data.get("lineage_hash") or data.get("config_hash") or "")
+    return hashes
 
 
 def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     """Plan the stage and create (or check) its manifest. Raises before writing on mismatch."""
     plan = stage.prepare(cfg, out_dir, inputs)
     extra = {k: v for k, v in plan.extra.items() if not k.startswith("_")}
+    own = config_hash(cfg)
+    upstream = stage_inputs_hash(stage, inputs)
     init_manifest(
         out_dir,
-        stage.NAME,
+        stage.STAGE.name,
         to_dict(cfg),
-        config_hash(cfg),
+        own,
         plan.num_shards,
         inputs=plan.inputs,
         extra=extra,
+        lineage=lineage_hash(own, upstream),
     )
     return plan
 
 
 def input_shards(stage_dir: Path, expected_stage: str) -> int:
-    """Shard count of an input stage folder; every shard must be committed.
+    """Shard count of an input stage folder.
 
     Stages downstream of ``generate`` keep its shard indices (shard i reads shard i), so
     a shard can start as soon as its input shard is committed.
@@ -151,23 +138,20 @@ def input_shards(stage_dir: Path, expected_stage: str) -> int:
 
 
 def require_input(stage_dir: str | Path, index: int) -> Path:
-    """The committed input shard ``index`` of ``stage_dir``, or a clear error."""
-    if not shard_done(stage_dir, index):
+    """The committed input shard ``index`` of ``stage_dir`` (its manifest's file), or a clear
+    error."""
+    data = read_manifest(stage_dir)
+    if not shard_done(stage_dir, index, data):
         raise FileNotFoundError(f"{stage_dir}: shard {index} is not committed yet")
-    return shard_path(stage_dir, index)
-
-
-def stage_module(stage: ModuleType | str) -> ModuleType:
-    """A stage module, or its name (``"generate"``): names cross process boundaries."""
-    if isinstance(stage, str):
-        return importlib.import_module(f"labelkit.stages.{stage}")
-    return stage
+    return Path(stage_dir) / data["shards"][str(index)]["file"]
 
 
 def run_shard(
     stage: ModuleType | str, cfg: Any, plan: StagePlan, out_dir: Path, index: int
 ) -> ShardResult:
     """Write one shard unless it is committed; failures are recorded, not raised."""
+    from labelkit.stages.registry import stage_module
+
     stage = stage_module(stage)
     if shard_done(out_dir, index):
         entry = read_manifest(out_dir)["shards"][str(index)]
@@ -187,49 +171,6 @@ def run_shard(
     stats.update(seconds=round(seconds, 3), cpu_seconds=round(cpu, 3))
     commit_shard(out_dir, index, writer.info, stats)
     return ShardResult(index, writer.info.rows, writer.info.bytes, seconds, cpu, stats=stats)
-
-
-def run_stage(
-    stage: ModuleType,
-    cfg: Any,
-    plan: StagePlan,
-    out_dir: Path,
-    shards: Iterable[int] | None = None,
-    workers: int = 1,
-    progress: bool = True,
-    recycle_after: int = 8,
-) -> StageSummary:
-    """Run ``shards`` (default: all) of a planned stage; returns the summary."""
-    indices = list(range(plan.num_shards)) if shards is None else list(shards)
-    t0 = time.perf_counter()
-    results: list[ShardResult] = []
-    bar = tqdm(total=len(indices), desc=stage.NAME, unit="shard", disable=not progress)
-    if workers <= 1 or len(indices) <= 1:
-        for i in indices:
-            results.append(_report(run_shard(stage, cfg, plan, out_dir, i)))
-            bar.update()
-    else:
-        from labelkit.executors import LocalExecutor
-
-        executor = LocalExecutor(workers, recycle_after)
-        try:
-            handles = {executor.submit(stage.NAME, cfg, plan, out_dir, i): i for i in indices}
-            while handles:
-                for h in executor.wait_any(set(handles)):
-                    handles.pop(h)
-                    results.append(_report(executor.result(h)))
-                    bar.update()
-        finally:
-            executor.close()
-    bar.close()
-    results.sort(key=lambda r: r.index)
-    return StageSummary(stage.NAME, out_dir, results, time.perf_counter() - t0)
-
-
-def _report(r: ShardResult) -> ShardResult:
-    if r.error:
-        log.error("shard %d failed: %s", r.index, r.error.strip().splitlines()[-1])
-    return r
 
 
 def select_shards(num_shards: int, shard: int | None, every: int | None) -> list[int]:

@@ -27,13 +27,16 @@ from pathlib import Path
 from typing import Literal
 
 from generators.sim.config import SimConfig
-from labelkit.stages.base import StagePlan
+from labelkit.stages.base import StagePlan, StageSpec
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import PNG_LEVEL, encode_sample
 from schemas.records import DIFFICULTIES
 
-NAME = "generate"
 SCHEMA = SAMPLE_SCHEMA
+
+MAX_SAMPLES = 10_000_000
+"""Most samples per difficulty one build accepts (60x the paper's 54,408): above it the
+per-shard lists of the plan and the manifests stop being small."""
 
 
 @dataclass
@@ -63,6 +66,11 @@ class GenerateConfig:
                 raise ValueError(f"samples.{name}: unknown difficulty; use one of {DIFFICULTIES}")
             if isinstance(n, bool) or not isinstance(n, int) or n < 0:
                 raise ValueError(f"samples.{name}: must be a count >= 0, got {n!r}")
+            if n > MAX_SAMPLES:
+                raise ValueError(
+                    f"samples.{name}: {n} is more than the {MAX_SAMPLES:,} samples per "
+                    "difficulty labelkit plans for; split the build into several configs"
+                )
         if self.scenes_per_shard < 1:
             raise ValueError(f"scenes_per_shard: must be >= 1, got {self.scenes_per_shard}")
         if self.frames_per_shard < 1:
@@ -80,31 +88,47 @@ class GenerateConfig:
         left = self.samples.get(difficulty, 0) - scene_index * self.sim.states_per_scene
         return max(0, min(self.sim.states_per_scene, left))
 
-    def shard_table(self) -> list[tuple[str, int, int]]:
-        """(difficulty, first scene index, end scene index) of every shard, in order."""
-        table = []
+    def num_shards(self) -> int:
+        """Shards of the whole build, O(1): per difficulty, ceil(scenes / scenes_per_shard)."""
+        return sum(-(-self.num_scenes(d) // self.scenes_per_shard) for d in DIFFICULTIES)
+
+    def shard_range(self, index: int) -> tuple[str, int, int]:
+        """(difficulty, first scene index, end scene index) of shard ``index``, in O(1)."""
+        first = index
         for difficulty in DIFFICULTIES:
             n = self.num_scenes(difficulty)
-            for start in range(0, n, self.scenes_per_shard):
-                table.append((difficulty, start, min(n, start + self.scenes_per_shard)))
-        return table
+            count = -(-n // self.scenes_per_shard)
+            if first < count:
+                start = first * self.scenes_per_shard
+                return difficulty, start, min(n, start + self.scenes_per_shard)
+            first -= count
+        raise IndexError(f"shard {index} is out of range: this build has {self.num_shards()}")
+
+    def shard_table(self) -> list[tuple[str, int, int]]:
+        """``shard_range`` of every shard, in order (small builds and tests only)."""
+        return [self.shard_range(i) for i in range(self.num_shards())]
 
     def shard_samples(self, index: int) -> int:
-        difficulty, start, end = self.shard_table()[index]
-        return sum(self.states_of(difficulty, s) for s in range(start, end))
+        """Samples of shard ``index`` in O(1) (the last scene of a difficulty may be short)."""
+        difficulty, start, end = self.shard_range(index)
+        per = self.sim.states_per_scene
+        return min(self.samples.get(difficulty, 0), end * per) - start * per
 
     def num_samples(self) -> int:
         return sum(self.samples.values())
+
+
+STAGE = StageSpec("generate", "generate", GenerateConfig, sharding="source")
 
 
 def prepare(cfg: GenerateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     if cfg.source == "real":
         return _prepare_real(cfg)
     renderer = probe_renderer(cfg.sim.renderer)
-    table = cfg.shard_table()
+    n = cfg.num_shards()
     return StagePlan(
-        num_shards=len(table),
-        rows_per_shard=[cfg.shard_samples(i) for i in range(len(table))],
+        num_shards=n,
+        rows_per_shard=[cfg.shard_samples(i) for i in range(n)],
         extra={"renderer": renderer, "source": "sim"},
     )
 
@@ -143,7 +167,7 @@ def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
     from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
     from generators.sim.objects import load_object_set
 
-    difficulty, start, end = cfg.shard_table()[index]
+    difficulty, start, end = cfg.shard_range(index)
     gen_stats = GenerationStats()
     specs = load_object_set(cfg.sim.object_set, cfg.sim.mesh_dir or None)  # once per shard
     for scene_index in range(start, end):

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from labelkit.stages.base import StagePlan, input_shards, require_input
+from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
-from schemas.io import iter_rows, read_table
+from schemas.io import read_table
 from schemas.records import ObjectAttributes
 from vlm_clients.config import LabelConfig, apply_overrides
 
-NAME = "label"
 SCHEMA = LABEL_SCHEMA
 
 _ROW_FIELDS = [f.name for f in LABEL_SCHEMA]
@@ -42,6 +41,9 @@ class LabelStageConfig(LabelConfig):
     """
 
     cache: str = ""
+
+
+STAGE = StageSpec("label", "label", LabelStageConfig, reads={"annotated": "annotate"})
 
 
 def apply_flags(cfg: LabelStageConfig, args: argparse.Namespace) -> LabelStageConfig:
@@ -97,6 +99,7 @@ def attributes_for_prompt(objects: list[dict]) -> list[dict]:
 
 
 def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
+    from labelkit.images import scene_rows
     from schemas.codec import decode_png
     from vlm_clients.labels import make_request
 
@@ -105,9 +108,7 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
     images = {}
     if needs_images:
         cols = ["sample_id", "rgb", "instances"]
-        for row in iter_rows(
-            require_input(plan.inputs["scenes"], index), columns=cols, batch_size=2
-        ):
+        for row in scene_rows(plan.inputs["scenes"], index, columns=cols, batch_size=2):
             images[row["sample_id"]] = (
                 decode_png(row["rgb"], f"{row['sample_id']} rgb"),
                 decode_png(row["instances"], f"{row['sample_id']} instances"),

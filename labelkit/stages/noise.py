@@ -15,18 +15,27 @@ from labelkit.config import from_dict
 from labelkit.fusion import FusionConfig
 from labelkit.manifest import read_manifest
 from labelkit.noise import NoiseConfig, apply_noise, sample_rng
-from labelkit.stages.base import StagePlan
+from labelkit.stages.base import StagePlan, StageSpec
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict, label_to_dict
 from schemas.io import iter_rows
 
-NAME = "noise"
 SCHEMA = SAMPLE_SCHEMA
 
 
 @dataclass
 class NoiseStageConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+
+
+STAGE = StageSpec(
+    "noise",
+    None,
+    NoiseStageConfig,
+    reads={"benchmark": "aggregate"},
+    sharding="follow",
+    in_build=False,
+)
 
 
 def prepare(cfg: NoiseStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:

@@ -1,0 +1,244 @@
+"""The shard runner: one or several chained stages on an executor, resumable.
+
+Every command that writes shards goes through ``run_chain``: ``labelkit build`` with
+the chain ``generate -> annotate -> label -> aggregate``, a single-stage command
+(``labelkit label ...``) with a chain of one. The runner
+
+- opens each stage (``prepare`` + manifest check) before any shard runs, except a
+  ``gather`` stage, which is opened once the stages it reads are complete;
+- submits shard i of a ``follow`` stage as soon as shard i of the stage it reads is
+  committed, so labelling starts while rendering goes on;
+- never lets one failed shard stop the others (the executor retries where it can);
+- shows one progress bar per stage and ends with one summary (``RunReport.format``);
+- runs each stage's ``finalize`` (the dataset card) once all its shards are committed.
+
+Crash safety comes from ``labelkit.stages.base.run_shard``: a shard is renamed into
+place and then entered in its manifest under a lock, and a rerun skips entries whose
+file is present. Kill the driver or a worker at any point and run the same command
+again: interrupted shards are redone, committed ones are kept.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from tqdm import tqdm
+
+from labelkit.manifest import done_shards
+from labelkit.stages.base import ShardResult, StagePlan, open_stage
+from labelkit.stages.registry import stage_module
+
+log = logging.getLogger("labelkit.runner")
+
+SUMMARY_STATS = (
+    "scenes",
+    "objects",
+    "fallen",
+    "settle_timeouts",
+    "unfitted",
+    "labels",
+    "valid",
+    "invalid",
+    "sent",
+    "cache_hits",
+    "cost_usd",
+    "flagged",
+    "excluded",
+)
+"""Per-shard counters that summaries add up and print when a stage reports them."""
+
+
+@dataclass
+class StageRun:
+    """One stage of a chain.
+
+    name: registered stage name. cfg: its config. out: its output folder.
+    inputs: input key -> folder (``STAGE.reads``'s keys). shards: the indices to run
+    (None: all). The runner fills the rest.
+    """
+
+    name: str
+    cfg: Any
+    out: Path
+    inputs: dict[str, Path] = field(default_factory=dict)
+    shards: list[int] | None = None
+    module: ModuleType | None = None
+    plan: StagePlan | None = None
+    done: set[int] = field(default_factory=set)
+    results: list[ShardResult] = field(default_factory=list)
+    bar: Any = None
+    card: Path | None = None
+
+    @property
+    def failed(self) -> list[ShardResult]:
+        return [r for r in self.results if r.error]
+
+    @property
+    def complete(self) -> bool:
+        return self.plan is not None and len(self.done) >= self.plan.num_shards
+
+    def wanted(self) -> list[int]:
+        n = self.plan.num_shards if self.plan else 0
+        return list(range(n)) if self.shards is None else [i for i in self.shards if i < n]
+
+
+def open_run(run: StageRun, upstream: StageRun | None, progress: bool) -> None:
+    """Plan ``run`` (and create its manifest) unless planned; (re)starts its progress bar."""
+    run.module = stage_module(run.name)
+    if run.plan is None:
+        run.plan = open_stage(run.module, run.cfg, run.out, run.inputs)
+    up_rows = upstream.plan.rows_per_shard if upstream and upstream.plan else []
+    if not run.plan.rows_per_shard and len(up_rows) == run.plan.num_shards:
+        run.plan.rows_per_shard = list(up_rows)  # shard i holds the samples of shard i
+    run.done = done_shards(run.out)
+    rows = run.plan.rows_per_shard
+    wanted = run.wanted()
+    by_rows = bool(rows) and len(rows) == run.plan.num_shards
+    run.bar = tqdm(
+        total=sum(rows[i] for i in wanted) if by_rows else len(wanted),
+        initial=sum(rows[i] for i in wanted if i in run.done)
+        if by_rows
+        else len(run.done & set(wanted)),
+        desc=f"{run.name:9s}",
+        unit="sample" if by_rows else "shard",
+        disable=not progress,
+    )
+
+
+def run_chain(
+    runs: list[StageRun],
+    executor,
+    progress: bool = True,
+    on_commit: Callable[[StageRun, int], None] | None = None,
+) -> RunReport:
+    """Run the stages of ``runs`` (each after the ones it reads) on ``executor``."""
+    t0 = time.perf_counter()
+    by_name = {r.name: r for r in runs}
+
+    def upstream_of(run: StageRun) -> list[StageRun]:
+        reads = stage_module(run.name).STAGE.reads.values()
+        return [by_name[n] for n in reads if n in by_name]
+
+    for run in runs:
+        ups = upstream_of(run)
+        if run.plan is None and (stage_module(run.name).STAGE.sharding != "gather" or not ups):
+            open_run(run, ups[0] if ups else None, progress)
+
+    pending: dict[Any, tuple[StageRun, int]] = {}
+    submitted: set[tuple[str, int]] = set()
+
+    def ready(run: StageRun, i: int) -> bool:
+        return all(i in up.done for up in upstream_of(run))
+
+    def submit_ready() -> None:
+        for run in runs:
+            if run.plan is None:
+                ups = upstream_of(run)
+                if not ups or not all(u.complete and not u.failed for u in ups):
+                    continue
+                if any(u.plan is None for u in ups):
+                    continue
+                open_run(run, ups[0], progress)
+            for i in run.wanted():
+                key = (run.name, i)
+                if key in submitted or i in run.done or not ready(run, i):
+                    continue
+                submitted.add(key)
+                pending[executor.submit(run.name, run.cfg, run.plan, run.out, i)] = (run, i)
+
+    submit_ready()
+    while pending:
+        for handle in executor.wait_any(set(pending)):
+            run, i = pending.pop(handle)
+            result = executor.result(handle)
+            result.index = i
+            run.results.append(result)
+            if result.error:
+                log.error(
+                    "%s shard %d failed: %s", run.name, i, result.error.strip().splitlines()[-1]
+                )
+                continue
+            run.done.add(i)
+            rows = run.plan.rows_per_shard
+            run.bar.update(rows[i] if rows and len(rows) == run.plan.num_shards else 1)
+            if on_commit is not None:
+                on_commit(run, i)
+        submit_ready()
+    for run in runs:
+        if run.bar is not None:
+            run.bar.close()
+        finalize = getattr(run.module, "finalize", None)
+        if finalize is not None and run.complete and not run.failed:
+            run.card = finalize(run.cfg, run.plan, run.out)
+    return RunReport(runs, time.perf_counter() - t0)
+
+
+@dataclass
+class RunReport:
+    """What a chain did: per stage the shard results; ``format()`` is the summary."""
+
+    runs: list[StageRun]
+    wall_seconds: float
+    title: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def failures(self) -> int:
+        return sum(len(r.failed) for r in self.runs)
+
+    def stat(self, stage: str, key: str) -> float:
+        run = next(r for r in self.runs if r.name == stage)
+        return sum(float(x.stats.get(key, 0.0)) for x in run.results if not x.error)
+
+    def format(self) -> str:
+        lines = [self.title] if self.title else []
+        for run in self.runs:
+            lines += _stage_lines(run)
+        lines.append(f"  wall time {self.wall_seconds:.1f} s")
+        for run in self.runs:
+            if run.card is not None:
+                folder = run.module.STAGE.folder
+                lines.append(f"  {folder}: {run.out} (dataset card: {run.card})")
+        lines += [f"  {n}" for n in self.notes]
+        if self.failures:
+            lines.append(f"  {self.failures} shard(s) failed; rerun the same command to retry them")
+        return "\n".join(lines)
+
+
+def _stage_lines(run: StageRun) -> list[str]:
+    if run.plan is None:
+        return [f"  {run.name:9s} not run: the stages it reads are incomplete -> {run.out}"]
+    ran = [r for r in run.results if not r.error and not r.skipped]
+    fails = run.failed
+    rows = sum(r.rows for r in ran)
+    cpu = sum(r.cpu_seconds for r in ran)
+    size = sum(r.bytes for r in ran)
+    cost = sum(float(r.stats.get("cost_usd", 0.0)) for r in ran)
+    lines = [
+        f"  {run.name:9s} {len(run.done)}/{run.plan.num_shards} shards ({len(ran)} written, "
+        f"{len(run.done) - len(ran)} already done, {len(fails)} failed), {rows} new rows, {size / 1e6:.1f} MB, "
+        f"{cpu / 3600:.3f} core-h" + (f", ${cost:.2f}" if cost else "") + f" -> {run.out}"
+    ]
+    counts = {
+        k: sum(float(r.stats.get(k, 0)) for r in ran)
+        for k in SUMMARY_STATS
+        if k != "cost_usd" and any(k in r.stats for r in ran)
+    }
+    if counts:
+        lines.append(
+            "            "
+            + ", ".join(f"{k.replace('_', ' ')} {_fmt(v)}" for k, v in counts.items())
+        )
+    for r in fails:
+        lines.append(f"    shard {r.index} failed: {r.error.strip().splitlines()[-1]}")
+    return lines
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.2f}" if v != int(v) else str(int(v))
