@@ -64,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
 
     p = sub.add_parser("label", help="K order labels per sample from VLMs or the offline labeller")
-    p.add_argument("input", type=Path, help="an annotate output folder")
+    p.add_argument(
+        "input", type=Path, help="an annotate folder, or a benchmark folder (relabel its scenes)"
+    )
     p.add_argument("config", nargs="?", type=Path, help="TOML config ([label] section)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--provider", help="openai | anthropic | gemini | offline (overrides config)")

@@ -181,7 +181,31 @@ def cmd_info(args: argparse.Namespace) -> int:
     )
     if not dirs:
         raise FileNotFoundError(f"{root}: no manifest.json here or in its sub-folders")
-    for d in dirs:
-        print(format_manifest(read_manifest(d), d))
+    manifests = {d: read_manifest(d) for d in dirs}
+    if len(dirs) > 1:
+        print(format_build_folder(root, manifests))
+    for d, data in manifests.items():
+        print(format_manifest(data, d))
     sys.stdout.flush()
     return EXIT_OK
+
+
+def _reads_of(stage: str | None) -> list[str]:
+    from labelkit.stages.registry import REGISTRY, spec
+
+    return list(spec(stage).reads) if stage in REGISTRY else []
+
+
+def format_build_folder(root: Path, manifests: dict[Path, dict]) -> str:
+    """The stage folders of a build folder, each with its stage and what it reads:
+    ``label@<hash>`` beside ``label`` is a second labelling of the same scenes."""
+    lines = [f"build folder {root}: {len(manifests)} stage folders"]
+    for d, data in manifests.items():
+        inputs = data.get("inputs") or {}
+        keys = _reads_of(data.get("stage"))
+        reads = [Path(inputs[k]).name for k in keys if k in inputs]
+        lines.append(
+            f"  {d.name:<20} {data.get('stage', '?'):<10} lineage {str(data.get('lineage_hash'))[:8]}"
+            + (f"  reads {reads[0]}" if reads else "")
+        )
+    return "\n".join(lines) + "\n"

@@ -68,8 +68,10 @@ def update_manifest(stage_dir: str | os.PathLike, change: Callable[[dict], None]
     d = Path(stage_dir)
     with _locked(d):
         data = read_manifest(d) or {}
+        before = json.dumps(data, sort_keys=True)
         change(data)
-        _write_json_atomic(manifest_path(d), data)
+        if json.dumps(data, sort_keys=True) != before or not manifest_path(d).is_file():
+            _write_json_atomic(manifest_path(d), data)  # an unchanged manifest is not rewritten
     return data
 
 
@@ -205,6 +207,7 @@ def format_manifest(data: dict, stage_dir: str | os.PathLike = "") -> str:
         f"  stage            {data.get('stage')}",
         f"  labelkit         {data.get('labelkit_version')}  (schema {data.get('schema_version')})",
         f"  config hash      {data.get('config_hash')}",
+        f"  lineage hash     {data.get('lineage_hash')}",
     ]
     if data.get("renderer"):
         lines.append(f"  renderer         {data['renderer']}")

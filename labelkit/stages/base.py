@@ -91,8 +91,11 @@ class ShardResult:
     stats: dict = field(default_factory=dict)
 
 
-def stage_inputs_hash(stage: ModuleType, inputs: dict[str, Path]) -> dict[str, str]:
-    """input key -> lineage hash of the upstream stage folder it names (from its manifest)."""
+def stage_inputs_hash(stage: ModuleType, inputs: dict[str, str]) -> dict[str, str]:
+    """input key -> lineage hash of the upstream stage folder it names (from its manifest).
+
+    ``inputs``: the plan's resolved inputs (``StagePlan.inputs``), so a stage given a
+    folder further down (``label`` given a benchmark) records the folder it really reads."""
     hashes = {}
     for key in stage.STAGE.reads:
         if key not in inputs:
@@ -107,7 +110,7 @@ def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Pat
     plan = stage.prepare(cfg, out_dir, inputs)
     extra = {k: v for k, v in plan.extra.items() if not k.startswith("_")}
     own = config_hash(cfg)
-    upstream = stage_inputs_hash(stage, inputs)
+    upstream = stage_inputs_hash(stage, plan.inputs)
     init_manifest(
         out_dir,
         stage.STAGE.name,

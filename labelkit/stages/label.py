@@ -1,5 +1,9 @@
 """``label``: K order labels per sample from VLMs (or the offline labeller) -> ``label/``.
 
+The input is an ``annotate`` folder, or a benchmark folder: then the annotate folder
+behind it (its manifest's ``inputs``) is labelled again, and images come from the
+benchmark when ``generate/`` dropped them (``labelkit.images``).
+
 One output shard per ``annotate`` shard (same index), one row per label
 (``schemas.arrow.LABEL_SCHEMA``). Requests go through ``vlm_clients``: one SQLite
 response cache per output folder (``cache.sqlite`` unless ``cache`` names another
@@ -67,6 +71,9 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
     from labelkit.manifest import read_manifest
 
     annotated = Path(inputs["annotated"])
+    given = read_manifest(annotated) or {}
+    if given.get("stage") == "aggregate":  # a benchmark: relabel the scenes behind it
+        annotated = Path(given["inputs"]["annotated"])
     num = input_shards(annotated, "annotate")
     scenes = read_manifest(annotated)["inputs"]["scenes"]
     return StagePlan(
