@@ -63,10 +63,25 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     return _run("annotate", cfg, args.out, {"scenes": args.input}, args)
 
 
-def cmd_label(args: argparse.Namespace) -> int:
-    from labelkit.stages.label import LabelStageConfig, apply_flags, print_plan
+def apply_label_flags(cfg, args: argparse.Namespace):
+    """``--provider``, ``--model`` etc. override the ``[label]`` config for every labeller."""
+    from vlm_clients.config import apply_overrides
 
-    cfg = apply_flags(_section(args, LabelStageConfig, "label"), args)
+    return apply_overrides(
+        cfg,
+        provider=args.provider,
+        base_url=args.base_url,
+        model=args.model,
+        api_key_env=args.api_key_env,
+        samples=args.samples,
+        concurrency=args.concurrency,
+    )
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from labelkit.stages.label import LabelStageConfig, print_plan
+
+    cfg = apply_label_flags(_section(args, LabelStageConfig, "label"), args)
     if args.plan:
         print_plan(cfg, args.input, args.out)
         return EXIT_OK

@@ -54,6 +54,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labelkit.plackett_luce import (  # noqa: F401  (re-exported: one import for callers)
+    ChoiceEvents,
+    build_events,
+    clean_rankings,
+    fit_ilsr,
+    fit_map,
+    fit_strengths,
+    mean_rank_start,
+)
+from priors.ranking import agreement_to, kendall_tau, pairwise_agreement  # noqa: F401
 from schemas.records import Label
 
 ESTIMATORS = ("map", "ilsr")
@@ -66,9 +76,6 @@ UNMENTIONED_GAP = 1.0
 
 TIE_DECIMALS = 9
 """Scores equal after rounding to this many decimals count as tied."""
-
-_MAX_HALVINGS = 40
-"""Newton backtracking: most step halvings before giving up on an ascent step."""
 
 
 @dataclass
@@ -148,228 +155,6 @@ class FusionResult:
     flag_reason: str = ""
     iterations: int = 0
     rankings: list[list[int]] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class ChoiceEvents:
-    """All choice events of a scene's rankings, over item indices 0..N-1.
-
-    winners: (E,) int64 index of the object chosen at each event.
-    members: (E, N) float64 0/1, the event's choice set (winner included).
-    wins: (N,) float64 number of events each object won.
-    """
-
-    winners: np.ndarray
-    members: np.ndarray
-    wins: np.ndarray
-
-
-# --------------------------------------------------------------------------- agreement
-
-
-def kendall_tau(a: Sequence[int], b: Sequence[int]) -> float:
-    """Kendall tau between two rankings of ids (first pick first), in [-1, 1].
-
-    Partial rankings are compared over their common ids only: tau = (concordant -
-    discordant) / (pairs of common ids). Returns nan when fewer than two ids are common.
-    Each ranking must list an id at most once.
-    """
-    pos_b = {int(x): i for i, x in enumerate(b)}
-    common = [int(x) for x in a if int(x) in pos_b]
-    if len(common) < 2:
-        return float("nan")
-    pb = np.array([pos_b[x] for x in common], dtype=np.int64)  # (n,) positions in b, a's order
-    n = pb.size
-    upper = np.triu(np.ones((n, n), dtype=bool), k=1)
-    concordant = (pb[None, :] > pb[:, None]) & upper  # (n, n): i before j in both
-    num_pairs = n * (n - 1) // 2
-    num_concordant = int(concordant.sum())
-    return (2 * num_concordant - num_pairs) / num_pairs
-
-
-def _nanmean(values: list[float]) -> float:
-    finite = [v for v in values if not math.isnan(v)]
-    return float(np.mean(finite)) if finite else float("nan")
-
-
-def agreement_to(rankings: Sequence[Sequence[int]], order: Sequence[int]) -> float:
-    """Mean Kendall tau of each ranking to ``order`` (undefined taus skipped; nan if none)."""
-    return _nanmean([kendall_tau(r, order) for r in rankings])
-
-
-def pairwise_agreement(rankings: Sequence[Sequence[int]]) -> float:
-    """Mean Kendall tau over all pairs of rankings (pairs with undefined tau skipped)."""
-    taus = [
-        kendall_tau(rankings[i], rankings[j])
-        for i in range(len(rankings))
-        for j in range(i + 1, len(rankings))
-    ]
-    return _nanmean(taus)
-
-
-# --------------------------------------------------------------------------- events
-
-
-def clean_rankings(rankings: Sequence[Sequence[int]], ids: Sequence[int]) -> list[list[int]]:
-    """Each ranking without ids not in ``ids`` and without repeats (first one kept)."""
-    known = {int(x) for x in ids}
-    cleaned: list[list[int]] = []
-    for ranking in rankings:
-        seen: set[int] = set()
-        kept = []
-        for x in ranking:
-            x = int(x)
-            if x in known and x not in seen:
-                kept.append(x)
-                seen.add(x)
-        cleaned.append(kept)
-    return cleaned
-
-
-def build_events(index_rankings: Sequence[Sequence[int]], n: int, partial: str) -> ChoiceEvents:
-    """Choice events of rankings given as item indices in [0, n).
-
-    prefix: ranking r yields events i < len(r) whose choice set is every item not in
-    r[:i] (events with a one-item set carry no information and are skipped).
-    subset: ranking r yields events i < len(r) - 1 with choice set r[i:].
-    """
-    winners: list[np.ndarray] = []
-    members: list[np.ndarray] = []
-    for ranking in index_rankings:
-        r = np.asarray(ranking, dtype=np.int64)
-        m = r.size
-        steps = np.arange(m)  # (m,) event positions
-        if partial == "prefix":
-            pos = np.full(n, m, dtype=np.int64)  # unlisted items sit after the prefix
-            pos[r] = steps
-            keep = steps < n - 1
-            sets = pos[None, :] >= steps[keep, None]  # (m', n)
-        else:
-            pos = np.full(n, -1, dtype=np.int64)  # -1: not in this ranking's subset
-            pos[r] = steps
-            keep = steps < m - 1
-            sets = pos[None, :] >= steps[keep, None]
-        winners.append(r[keep])
-        members.append(sets)
-    if winners:
-        w = np.concatenate(winners)
-        mem = np.concatenate(members).astype(np.float64)
-    else:
-        w = np.zeros(0, dtype=np.int64)
-        mem = np.zeros((0, n), dtype=np.float64)
-    wins = np.bincount(w, minlength=n).astype(np.float64)
-    return ChoiceEvents(winners=w, members=mem, wins=wins)
-
-
-def mean_rank_start(events: ChoiceEvents) -> np.ndarray:
-    """Warm start: (N,) float64 centred log-strengths from wins minus expected wins.
-
-    Each event credits its winner 1 and every member 1/|set| (what a uniform model
-    expects); the sum is a Borda-like mean-rank score, scaled to unit spread.
-    """
-    n = events.members.shape[1]
-    if events.winners.size == 0:
-        return np.zeros(n)
-    sizes = events.members.sum(axis=1)  # (E,)
-    expected = (events.members / sizes[:, None]).sum(axis=0)  # (N,)
-    score = events.wins - expected
-    spread = float(np.std(score))
-    return (score - score.mean()) / spread if spread > 0 else np.zeros(n)
-
-
-# --------------------------------------------------------------------------- estimators
-
-
-def _log_posterior(
-    theta: np.ndarray, events: ChoiceEvents, alpha: float
-) -> tuple[float, np.ndarray]:
-    """Penalised PL log-likelihood and the (E, N) choice probabilities at ``theta``."""
-    shifted = theta - theta.max()
-    z = events.members * np.exp(shifted)[None, :]  # (E, N)
-    totals = z.sum(axis=1)  # (E,)
-    loglik = float(shifted[events.winners].sum() - np.log(totals).sum())
-    return loglik - alpha * float(theta @ theta), z / totals[:, None]
-
-
-def fit_map(
-    events: ChoiceEvents, alpha: float, max_iter: int, tol: float
-) -> tuple[np.ndarray, int]:
-    """MAP log-strengths (N,) under penalty ``alpha * |theta|^2``; Newton + backtracking.
-
-    Same objective as ``choix.opt_rankings`` / ``choix.opt_top1`` with that ``alpha``.
-    Returns (theta centred, iterations).
-    """
-    n = events.members.shape[1]
-    theta = mean_rank_start(events)
-    value, probs = _log_posterior(theta, events, alpha)
-    eye = np.eye(n)
-    for iteration in range(1, max_iter + 1):
-        expected = probs.sum(axis=0)  # (N,) expected wins
-        grad = events.wins - expected - 2.0 * alpha * theta
-        neg_hess = np.diag(expected) - probs.T @ probs + 2.0 * alpha * eye  # (N, N) SPD
-        step = np.linalg.solve(neg_hess, grad)
-        scale = 1.0
-        for _ in range(_MAX_HALVINGS):
-            new_theta = theta + scale * step
-            new_value, new_probs = _log_posterior(new_theta, events, alpha)
-            if new_value >= value - 1e-12 * abs(value):
-                break
-            scale *= 0.5
-        theta, value, probs = new_theta, new_value, new_probs
-        if float(np.max(np.abs(scale * step))) < tol:
-            return theta - theta.mean(), iteration
-    raise RuntimeError(f"MAP Plackett-Luce fit did not converge in {max_iter} iterations")
-
-
-def _stationary(generator: np.ndarray) -> np.ndarray:
-    """Stationary distribution (N,) of a CTMC generator, scaled to sum N."""
-    n = generator.shape[0]
-    system = generator.T.copy()
-    system[-1, :] = 1.0  # replace one balance equation by the normalisation
-    rhs = np.zeros(n)
-    rhs[-1] = float(n)
-    return np.linalg.solve(system, rhs)
-
-
-def fit_ilsr(
-    events: ChoiceEvents, alpha: float, max_iter: int, tol: float
-) -> tuple[np.ndarray, int]:
-    """I-LSR log-strengths (N,): the fixed point of ``choix.ilsr_rankings(alpha)``.
-
-    Chain rate loser -> winner of each event is 1 / (sum of the set's weights), plus
-    ``alpha`` on every pair. Converged when the mean absolute change of the centred
-    log-strengths is <= ``tol`` (choix's test). Returns (theta centred, iterations).
-    """
-    n = events.members.shape[1]
-    onehot = np.zeros((events.winners.size, n))  # (E, N)
-    onehot[np.arange(events.winners.size), events.winners] = 1.0
-    theta = mean_rank_start(events)
-    for iteration in range(1, max_iter + 1):
-        weights = np.exp(theta - theta.max())
-        weights *= n / weights.sum()
-        inv_totals = 1.0 / (events.members @ weights)  # (E,)
-        chain = (events.members * inv_totals[:, None]).T @ onehot + alpha  # (N, N) [l, w]
-        np.fill_diagonal(chain, 0.0)
-        np.fill_diagonal(chain, -chain.sum(axis=1))
-        new_theta = np.log(_stationary(chain))
-        new_theta -= new_theta.mean()
-        if float(np.abs(new_theta - theta).sum()) <= tol * n:
-            return new_theta, iteration
-        theta = new_theta
-    raise RuntimeError(f"I-LSR Plackett-Luce fit did not converge in {max_iter} iterations")
-
-
-_FITTERS = {"map": fit_map, "ilsr": fit_ilsr}
-
-
-def fit_strengths(
-    index_rankings: Sequence[Sequence[int]], n: int, cfg: FusionConfig
-) -> tuple[np.ndarray, int]:
-    """PL log-strengths (n,) float64, centred, from rankings of indices in [0, n)."""
-    events = build_events(index_rankings, n, cfg.partial)
-    if events.winners.size == 0:
-        return np.zeros(n), 0
-    return _FITTERS[cfg.estimator](events, cfg.alpha, cfg.max_iter, cfg.tol)
 
 
 # --------------------------------------------------------------------------- fusion

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-from generators.workspace import SUCTION_CUP_RADIUS
+from priors.workspace import SUCTION_CUP_RADIUS
 
 ISOLATION_SAFETY_MARGIN = 0.01
 """Metres added to the suction-cup radius to form the default isolation threshold tau:

@@ -12,7 +12,8 @@ box axis is vertical its generator is zero and two consecutive vertices coincide
 zero-length edge), so the array needs no padding and every consumer can stay
 vectorised. The six vertices are the convex hull of the eight projected corners.
 
-World frame: z up, table top at z = 0, metres. Quaternions are xyzw.
+World frame: z up, table top at z = 0, metres. Quaternions are xyzw; the rotation math
+lives in ``priors.rotations``.
 """
 
 from __future__ import annotations
@@ -21,15 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from priors.rotations import CORNER_SIGNS, quat_to_matrix
 from schemas.records import ObjectArrays
+
+__all__ = ["BoxGeometry", "box_corners", "box_geometry", "quat_to_matrix"]
 
 FOOTPRINT_VERTICES = 6
 """Vertices per footprint polygon (a projected box is a zonotope with three generators)."""
-
-_CORNER_SIGNS = np.array(
-    [[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)]
-)
-"""(8, 3) sign patterns of the corners, in box axes."""
 
 
 @dataclass(frozen=True)
@@ -104,23 +103,6 @@ def _validated(
     return centers, quats, extents
 
 
-def quat_to_matrix(quats: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) float64 from quaternions (N, 4) xyzw (normalised here)."""
-    q = quats / np.linalg.norm(quats, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    r = np.empty((q.shape[0], 3, 3))
-    r[:, 0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    r[:, 0, 1] = 2.0 * (x * y - z * w)
-    r[:, 0, 2] = 2.0 * (x * z + y * w)
-    r[:, 1, 0] = 2.0 * (x * y + z * w)
-    r[:, 1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    r[:, 1, 2] = 2.0 * (y * z - x * w)
-    r[:, 2, 0] = 2.0 * (x * z - y * w)
-    r[:, 2, 1] = 2.0 * (y * z + x * w)
-    r[:, 2, 2] = 1.0 - 2.0 * (x * x + y * y)
-    return r
-
-
 def half_axis_vectors(rotations: np.ndarray, extents: np.ndarray) -> np.ndarray:
     """(N, 3, 3) float64 metres: row m of box n is its m-th axis scaled by half its edge."""
     return np.swapaxes(rotations, 1, 2) * (0.5 * extents)[:, :, None]
@@ -128,7 +110,7 @@ def half_axis_vectors(rotations: np.ndarray, extents: np.ndarray) -> np.ndarray:
 
 def box_corners(geometry: BoxGeometry) -> np.ndarray:
     """The 8 corners of each box, (N, 8, 3) float64 metres, world frame."""
-    return geometry.centers[:, None, :] + _CORNER_SIGNS @ geometry.half_axes
+    return geometry.centers[:, None, :] + CORNER_SIGNS @ geometry.half_axes
 
 
 def footprint_generators(half_axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

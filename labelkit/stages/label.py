@@ -19,7 +19,6 @@ outputs.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_inp
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import read_table
 from schemas.records import ObjectAttributes
-from vlm_clients.config import LabelConfig, apply_overrides
+from vlm_clients.config import LabelConfig
 
 SCHEMA = LABEL_SCHEMA
 
@@ -48,19 +47,6 @@ class LabelStageConfig(LabelConfig):
 
 
 STAGE = StageSpec("label", "label", LabelStageConfig, reads={"annotated": "annotate"})
-
-
-def apply_flags(cfg: LabelStageConfig, args: argparse.Namespace) -> LabelStageConfig:
-    """``--provider``, ``--model`` etc. override the config for every labeller."""
-    return apply_overrides(
-        cfg,
-        provider=args.provider,
-        base_url=args.base_url,
-        model=args.model,
-        api_key_env=args.api_key_env,
-        samples=args.samples,
-        concurrency=args.concurrency,
-    )
 
 
 def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:

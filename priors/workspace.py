@@ -1,0 +1,87 @@
+"""The scene's fixed geometry: table, drop area, reachable workspace, camera, robot start.
+
+One home for these numbers; the generator, the priors defaults and the closed-loop
+evaluator import them. It lives in ``priors`` (numpy only, the lowest floor) so that
+``priors``, ``generators`` and ``labelkit.closed_loop`` all import it from below;
+``generators.workspace`` re-exports it. World frame: z up, table top at z = 0, metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TABLE_HALF_EXTENT = 0.5
+"""The table is a 1.0 x 1.0 m static slab centred at the origin, top at z = 0."""
+
+TABLE_THICKNESS = 0.05
+"""Thickness of the table slab (metres); its top face is z = 0."""
+
+FLOOR_Z = -0.75
+"""A static floor below the table (z, metres): image borders beyond the table show floor,
+not empty background, and objects that fall off the table come to rest instead of
+falling forever."""
+
+FALLEN_Z = -0.05
+"""An object whose centre drops below this z (metres), or leaves the table's square, has
+fallen off the table and is removed from the scene."""
+
+DROP_HALF_EXTENT = 0.3
+"""Objects are dropped over a 0.6 x 0.6 m square centred on the table."""
+
+WORKSPACE_HALF_EXTENT = 0.35
+"""Reachable workspace (closed-loop residual test): |x|, |y| <= 0.35 m, z >= -0.02 m."""
+
+WORKSPACE_MIN_Z = -0.02
+
+CAMERA_HEIGHT = 1.0
+"""Top-down camera optical centre at (0, 0, 1.0) m looking straight down."""
+
+CAMERA_FOV_Y_DEG = 42.0
+"""Vertical field of view; 1024 rows cover about 0.77 m of the table."""
+
+CAMERA_NEAR = 0.05
+CAMERA_FAR = 2.0
+
+IMAGE_WIDTH = 1408
+IMAGE_HEIGHT = 1024
+
+EE_START_HEIGHT = 0.5
+"""The suction end effector starts 0.5 m above the table, above the image's bottom-right corner."""
+
+SUCTION_CUP_RADIUS = 0.015
+"""Radius of the suction cup (metres); the priors' isolation threshold derives from it."""
+
+
+def intrinsics(width: int, height: int, fov_y_deg: float = CAMERA_FOV_Y_DEG) -> np.ndarray:
+    """Pinhole K (3, 3) float64 in pixels for a ``width`` x ``height`` image, square pixels."""
+    fy = 0.5 * height / math.tan(math.radians(fov_y_deg) / 2.0)
+    return np.array([[fy, 0.0, width / 2.0], [0.0, fy, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def cam_to_world(height: float = CAMERA_HEIGHT) -> np.ndarray:
+    """T_wc (4, 4) float64 of the top-down camera, OpenCV axes.
+
+    Camera x (image right) = world +x, camera y (image down) = world -y,
+    camera z (forward) = world -z. So the image's bottom-right corner is world (+x, -y).
+    """
+    t = np.eye(4)
+    t[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    t[:3, 3] = (0.0, 0.0, height)
+    return t
+
+
+def ee_start_pose(
+    width: int, height: int, fov_y_deg: float = CAMERA_FOV_Y_DEG, cam_height: float = CAMERA_HEIGHT
+) -> np.ndarray:
+    """(7,) float64: xyz (m) + quaternion xyzw of the end effector's start, world frame.
+
+    The table point seen at pixel (width, height), the image's bottom-right corner,
+    lifted to ``EE_START_HEIGHT``; the cup points straight down (identity rotation).
+    """
+    k = intrinsics(width, height, fov_y_deg)
+    x_cam = (width - k[0, 2]) / k[0, 0] * cam_height
+    y_cam = (height - k[1, 2]) / k[1, 1] * cam_height
+    p = cam_to_world(cam_height) @ np.array([x_cam, y_cam, cam_height, 1.0])
+    return np.array([p[0], p[1], EE_START_HEIGHT, 0.0, 0.0, 0.0, 1.0])
