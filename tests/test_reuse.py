@@ -139,3 +139,14 @@ def test_plan_of_the_paper_config_keeps_one_copy(capsys):
     ratio = float(line.split("(")[1].split("x")[0])
     assert ratio <= 1.1, line
     assert "disk peak" in text
+
+
+def test_plan_of_a_huge_config_and_the_cap(tmp_path, capsys):
+    cfg = REPO / "configs" / "ordermind-sim.toml"
+    big = "generate.samples={easy = 10000000, moderate = 10000000, hard = 10000000}"
+    assert labelkit("build", cfg, "--out", tmp_path / "o", "--plan", "--set", big) == 0
+    assert "samples       30000000" in capsys.readouterr().out
+    huge = "generate.samples={easy = 1000000000000}"
+    assert labelkit("build", cfg, "--out", tmp_path / "o", "--plan", "--set", huge) == 2
+    assert "samples.easy: 1000000000000 is more than the 10,000,000" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

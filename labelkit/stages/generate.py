@@ -124,13 +124,23 @@ STAGE = StageSpec("generate", "generate", GenerateConfig, sharding="source")
 def prepare(cfg: GenerateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     if cfg.source == "real":
         return _prepare_real(cfg)
-    renderer = probe_renderer(cfg.sim.renderer)
     n = cfg.num_shards()
+    renderer = _recorded_renderer(out_dir, n) or probe_renderer(cfg.sim.renderer)
     return StagePlan(
         num_shards=n,
         rows_per_shard=[cfg.shard_samples(i) for i in range(n)],
         extra={"renderer": renderer, "source": "sim"},
     )
+
+
+def _recorded_renderer(out_dir: Path, num_shards: int) -> str | None:
+    """The renderer of a complete generate folder (no shard left to render: no probe)."""
+    from labelkit.manifest import done_shards, read_manifest
+
+    data = read_manifest(out_dir) if Path(out_dir).is_dir() else None
+    if not data or not data.get("renderer") or len(done_shards(out_dir)) < num_shards:
+        return None
+    return str(data["renderer"])
 
 
 def probe_renderer(requested: str) -> str:
