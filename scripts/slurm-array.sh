@@ -31,6 +31,9 @@ ann=$(submit annotate "$gen" --array="0-$last" \
   --wrap="$LABELKIT annotate $OUT/generate $CONFIG --out $OUT/annotate --shard \$SLURM_ARRAY_TASK_ID")
 lab=$(submit label "$ann" --array="0-$last" \
   --wrap="$LABELKIT label $OUT/annotate $CONFIG --out $OUT/label --shard \$SLURM_ARRAY_TASK_ID")
+# The last step is `build --stages aggregate`: it finds the stage folders above by their
+# manifests' lineage, writes the benchmark and the card, and applies [build] options
+# such as drop_generate_images (one copy of the images).
 agg=$(submit aggregate "$lab" --cpus-per-task=4 \
-  --wrap="$LABELKIT aggregate $OUT/label $CONFIG --out $OUT/benchmark --workers 4")
+  --wrap="$LABELKIT build $CONFIG --out $OUT --stages aggregate --workers 4")
 echo "jobs: generate $gen, annotate $ann, label $lab, aggregate $agg"
