@@ -157,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="print a stage folder's manifest readably")
     p.add_argument("input", type=Path)
+    p.add_argument(
+        "--verify",
+        action="store_true",
+        help="check every shard named in the manifests (exists, size, sha256); exit 1 if not",
+    )
     return parser
 
 

@@ -201,8 +201,30 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(format_build_folder(root, manifests))
     for d, data in manifests.items():
         print(format_manifest(data, d))
+    problems = verify_folders(manifests) if getattr(args, "verify", False) else None
+    if problems is not None:
+        for line in problems:
+            print(f"  damaged: {line}")
+        count = sum(len(m.get("shards") or {}) for m in manifests.values())
+        print("verified: every shard" if not problems else f"{len(problems)} problem(s)",
+              f"({count} shards in {len(manifests)} folders)")  # fmt: skip
     sys.stdout.flush()
-    return EXIT_OK
+    return EXIT_FAILED if problems else EXIT_OK
+
+
+def verify_folders(manifests: dict[Path, dict]) -> list[str]:
+    """One line per committed shard that is missing, of another size, or changed."""
+    from labelkit.manifest import shard_problem
+
+    problems = []
+    for d, data in manifests.items():
+        for key, entry in sorted((data.get("shards") or {}).items(), key=lambda kv: int(kv[0])):
+            if entry.get("status") != "done":
+                continue
+            problem = shard_problem(d, int(key), data)
+            if problem is not None:
+                problems.append(f"{problem} ('{data.get('stage')}' shard {key})")
+    return problems
 
 
 def _reads_of(stage: str | None) -> list[str]:

@@ -137,6 +137,37 @@ def init_manifest(
     return update_manifest(d, change)
 
 
+def record_path(stage_dir: str | os.PathLike, target: str | os.PathLike) -> str:
+    """How a manifest in ``stage_dir`` records the folder ``target`` it reads: relative to
+    ``stage_dir`` (``../generate``) when both lie in the same build folder (the parent of
+    ``stage_dir``), absolute otherwise. A copied or moved build folder then reads its own
+    data."""
+    base = Path(os.path.abspath(stage_dir))
+    t = Path(os.path.abspath(target))
+    if base.parent in (t, *t.parents):
+        return os.path.relpath(t, base)
+    return str(t)
+
+
+def input_path(stage_dir: str | os.PathLike, recorded: str) -> Path:
+    """The folder a manifest of ``stage_dir`` names (``record_path``'s inverse), absolute."""
+    p = Path(recorded)
+    if p.is_absolute():
+        return p
+    return Path(os.path.normpath(Path(os.path.abspath(stage_dir)) / p))
+
+
+def manifest_input(stage_dir: str | os.PathLike, key: str) -> Path:
+    """Input ``key`` of the manifest of ``stage_dir``, resolved; a clear error when absent."""
+    data = read_manifest(stage_dir) or {}
+    inputs = data.get("inputs")
+    if not isinstance(inputs, dict) or key not in inputs:
+        raise ManifestMismatch(
+            f"{manifest_path(stage_dir)}: names no '{key}' input; is this a labelkit stage folder?"
+        )
+    return input_path(stage_dir, inputs[key])
+
+
 def lineage_hash(config_hash: str, inputs: dict[str, str]) -> str:
     """The identity of a stage's output: its own config hash and its inputs' lineages.
 
@@ -188,11 +219,64 @@ def shard_done(stage_dir: str | os.PathLike, index: int, manifest: dict | None =
     return path.is_file() and path.stat().st_size == entry["bytes"]
 
 
-def done_shards(stage_dir: str | os.PathLike) -> set[int]:
+def done_shards(stage_dir: str | os.PathLike, verify: bool = False) -> set[int]:
+    """Indices of committed shards; with ``verify``, only those whose sha256 still matches."""
     data = read_manifest(stage_dir)
     if not data:
         return set()
-    return {int(k) for k in data.get("shards", {}) if shard_done(stage_dir, int(k), data)}
+    done = {int(k) for k in data.get("shards", {}) if shard_done(stage_dir, int(k), data)}
+    if verify:
+        done = {i for i in done if shard_problem(stage_dir, i, data) is None}
+    return done
+
+
+def shard_problem(stage_dir: str | os.PathLike, index: int, data: dict | None = None) -> str | None:
+    """Why committed shard ``index`` cannot be used (missing, size, sha256), or None."""
+    from schemas.io import sha256_file
+
+    data = data if data is not None else read_manifest(stage_dir) or {}
+    entry = data.get("shards", {}).get(str(index))
+    if not entry or entry.get("status") != "done":
+        return "not committed"
+    path = Path(stage_dir) / entry["file"]
+    if not path.is_file():
+        return f"{path}: missing"
+    if path.stat().st_size != entry["bytes"]:
+        return f"{path}: {path.stat().st_size} bytes, the manifest says {entry['bytes']}"
+    if entry.get("sha256") and sha256_file(path) != entry["sha256"]:
+        return f"{path}: sha256 does not match the manifest (the file was changed or damaged)"
+    return None
+
+
+ORPHAN_AGE_S = 60.0
+"""A temporary shard file (``.NAME.PID.tmp``) older than this whose process is gone from
+this host is an orphan of a killed writer; younger ones may belong to a writer on
+another node (a Slurm array), so they are left alone."""
+
+
+def clean_orphans(stage_dir: str | os.PathLike) -> int:
+    """Remove orphaned temporary files under ``stage_dir``; returns how many."""
+    import time
+
+    removed = 0
+    now = time.time()
+    for tmp in Path(stage_dir).rglob(".*.tmp"):
+        pid = tmp.name.rsplit(".", 2)[-2]
+        alive = pid.isdigit() and _pid_alive(int(pid))
+        if not alive and now - tmp.stat().st_mtime > ORPHAN_AGE_S:
+            tmp.unlink(missing_ok=True)
+            removed += 1
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def format_manifest(data: dict, stage_dir: str | os.PathLike = "") -> str:

@@ -30,7 +30,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from labelkit.manifest import done_shards
+from labelkit.manifest import clean_orphans, done_shards
 from labelkit.stages.base import ShardResult, StagePlan, open_stage
 from labelkit.stages.registry import stage_module
 
@@ -96,7 +96,8 @@ def open_run(run: StageRun, upstream: StageRun | None, progress: bool) -> None:
     up_rows = upstream.plan.rows_per_shard if upstream and upstream.plan else []
     if not run.plan.rows_per_shard and len(up_rows) == run.plan.num_shards:
         run.plan.rows_per_shard = list(up_rows)  # shard i holds the samples of shard i
-    run.done = done_shards(run.out)
+    clean_orphans(run.out)
+    run.done = done_shards(run.out, verify=True)  # a damaged committed shard is redone
     rows = run.plan.rows_per_shard
     wanted = run.wanted()
     by_rows = bool(rows) and len(rows) == run.plan.num_shards

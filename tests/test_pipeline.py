@@ -291,4 +291,4 @@ def test_manifest_records_renderer_and_inputs(built: Path):
     gen = json.loads((built / "generate" / "manifest.json").read_text())
     assert gen["renderer"] == "tiny"
     ann = json.loads((built / "annotate" / "manifest.json").read_text())
-    assert ann["inputs"]["scenes"] == str((built / "generate").resolve())
+    assert ann["inputs"]["scenes"] == "../generate"  # relative: the folder can move

@@ -15,6 +15,9 @@ at least one scene always stays in ``train``. Output shard ``k`` is the part of 
 split; its file keeps the input's index, so the export is a pure function of the
 inputs and the config and reruns are byte-identical.
 
+Every image column is decoded once before export (``check_images``), so an image that
+does not decode never reaches a benchmark.
+
 Low-agreement samples (``fusion.min_agreement``) are flagged (``label_flagged``) or,
 with ``fusion.low_agreement = "exclude"``, left out; either way they are counted in
 the manifest and the card.
@@ -70,22 +73,26 @@ STAGE = StageSpec(
 
 def stage_inputs(labels_dir: Path) -> dict[str, str]:
     """The label, annotate and generate folders behind a label folder (from manifests)."""
-    from labelkit.manifest import read_manifest
+    from labelkit.manifest import manifest_input, read_manifest
 
     labels_dir = Path(labels_dir)
     lab = read_manifest(labels_dir)
     if lab is None or lab.get("stage") != "label":
         raise FileNotFoundError(f"{labels_dir}: not a label stage folder (no label manifest.json)")
-    annotated = Path(lab["inputs"]["annotated"])
+    annotated = manifest_input(labels_dir, "annotated")
     ann = read_manifest(annotated)
     if ann is None:
         raise FileNotFoundError(
             f"{annotated}: the annotate folder named by {labels_dir} is missing"
         )
-    scenes = Path(ann["inputs"]["scenes"])
+    scenes = manifest_input(annotated, "scenes")
     if read_manifest(scenes) is None:
         raise FileNotFoundError(f"{scenes}: the generate folder named by {annotated} is missing")
-    return {"labels": str(labels_dir.resolve()), "annotated": str(annotated), "scenes": str(scenes)}
+    return {
+        "labels": str(labels_dir.absolute()),
+        "annotated": str(annotated),
+        "scenes": str(scenes),
+    }
 
 
 def assign_splits(scene_samples: dict[str, int], val_samples: int, seed: int) -> dict[str, str]:
@@ -151,6 +158,7 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
     for row in scene_rows(plan.inputs["scenes"], i, batch_size=4):
         if split_of[row["scene_id"]] != split:
             continue
+        check_images(row, plan.inputs["scenes"], i)
         ann = annotations.get(row["sample_id"])
         if ann is None:
             raise KeyError(f"{row['sample_id']}: missing from {plan.inputs['annotated']} shard {i}")
@@ -177,6 +185,22 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
         )
         yield row
     stats.update(counts)
+
+
+def check_images(row: dict, scenes: str, index: int) -> None:
+    """Decode every image column of a row before it is exported; a row that does not
+    decode stops the shard with a message naming the sample and the generate shard."""
+    from labelkit.errors import DamagedShard
+    from schemas.arrow import IMAGE_COLUMNS
+    from schemas.codec import decode_png
+
+    for column in IMAGE_COLUMNS:
+        try:
+            decode_png(row[column], f"{row['sample_id']} {column}")
+        except Exception as e:
+            raise DamagedShard(
+                f"{scenes} shard {index}: {e}; rerun the generate stage for this shard"
+            ) from None
 
 
 # --- the dataset card, once every shard is committed --------------------------------------

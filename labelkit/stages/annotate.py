@@ -51,7 +51,7 @@ _NO_IMAGES = [
 def prepare(cfg: AnnotateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     scenes = Path(inputs["scenes"])
     num = input_shards(scenes, "generate")
-    return StagePlan(num_shards=num, inputs={"scenes": str(scenes.resolve())})
+    return StagePlan(num_shards=num, inputs={"scenes": str(scenes.absolute())})
 
 
 def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):

@@ -28,13 +28,16 @@ from types import ModuleType
 from typing import Any, Literal
 
 from labelkit.config import config_hash, to_dict
+from labelkit.errors import DamagedShard
 from labelkit.manifest import (
     commit_shard,
     init_manifest,
     lineage_hash,
     read_manifest,
     record_failure,
+    record_path,
     shard_done,
+    shard_problem,
 )
 from schemas.io import ShardWriter, shard_path
 
@@ -117,7 +120,7 @@ def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Pat
         to_dict(cfg),
         own,
         plan.num_shards,
-        inputs=plan.inputs,
+        inputs={k: record_path(out_dir, v) for k, v in plan.inputs.items()},
         extra=extra,
         lineage=lineage_hash(own, upstream),
     )
@@ -146,6 +149,13 @@ def require_input(stage_dir: str | Path, index: int) -> Path:
     data = read_manifest(stage_dir)
     if not shard_done(stage_dir, index, data):
         raise FileNotFoundError(f"{stage_dir}: shard {index} is not committed yet")
+    problem = shard_problem(stage_dir, index, data)
+    if problem is not None:
+        stage = data.get("stage", "?")
+        raise DamagedShard(
+            f"{problem}; it is shard {index} of the '{stage}' stage: rerun the build (or "
+            f"`labelkit {stage}`) to redo it"
+        )
     return Path(stage_dir) / data["shards"][str(index)]["file"]
 
 
@@ -156,8 +166,9 @@ def run_shard(
     from labelkit.stages.registry import stage_module
 
     stage = stage_module(stage)
-    if shard_done(out_dir, index):
-        entry = read_manifest(out_dir)["shards"][str(index)]
+    data = read_manifest(out_dir)
+    if shard_done(out_dir, index, data) and shard_problem(out_dir, index, data) is None:
+        entry = data["shards"][str(index)]
         return ShardResult(index, entry["rows"], entry["bytes"], skipped=True)
     t0, c0 = time.perf_counter(), time.process_time()
     stats: dict = {}

@@ -54,17 +54,17 @@ def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
 
 
 def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
-    from labelkit.manifest import read_manifest
+    from labelkit.manifest import manifest_input, read_manifest
 
     annotated = Path(inputs["annotated"])
     given = read_manifest(annotated) or {}
     if given.get("stage") == "aggregate":  # a benchmark: relabel the scenes behind it
-        annotated = Path(given["inputs"]["annotated"])
+        annotated = manifest_input(annotated, "annotated")
     num = input_shards(annotated, "annotate")
-    scenes = read_manifest(annotated)["inputs"]["scenes"]
+    scenes = str(manifest_input(annotated, "scenes"))
     return StagePlan(
         num_shards=num,
-        inputs={"annotated": str(annotated.resolve()), "scenes": scenes},
+        inputs={"annotated": str(annotated.absolute()), "scenes": scenes},
         extra={"_cache": str(cache_path(cfg, out_dir).resolve())},
     )
 

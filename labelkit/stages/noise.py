@@ -47,7 +47,7 @@ def prepare(cfg: NoiseStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
     fusion = data["config"].get("fusion", {})
     return StagePlan(
         num_shards=len(files),
-        inputs={"benchmark": str(bench.resolve())},
+        inputs={"benchmark": str(bench.absolute())},
         extra={"_files": files, "_fusion": fusion},
     )
 
