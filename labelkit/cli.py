@@ -12,9 +12,16 @@ import sys
 from pathlib import Path
 
 from labelkit import __version__
-from labelkit.config import ConfigError
-from labelkit.errors import EXIT_BAD_INPUT, EXIT_OK, UsageError
-from labelkit.manifest import ManifestMismatch
+from labelkit.errors import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    UsageError,
+)
+
+LOG_DIR_ENV = "LABELKIT_LOG_DIR"
+"""Where tracebacks of unexpected errors go (default: ``<tmp>/labelkit-logs``)."""
 
 
 def _add_common(p: argparse.ArgumentParser, config_optional: bool = True) -> None:
@@ -45,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"labelkit {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--debug", action="store_true", help="print the traceback of an unexpected error"
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("generate", help="render simulated clutter scenes (or import real frames)")
@@ -173,16 +183,46 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     from labelkit import commands
+    from schemas.io import SchemaVersionError
 
     handler = getattr(commands, f"cmd_{args.command}")
     try:
         return int(handler(args) or EXIT_OK)
-    except (ConfigError, ManifestMismatch, UsageError, FileNotFoundError) as e:
-        print(f"labelkit {args.command}: error: {e}", file=sys.stderr)
+    except (UsageError, FileNotFoundError, NotADirectoryError, SchemaVersionError) as e:
+        print(f"labelkit {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"labelkit {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception as e:
+        if args.debug:
+            raise
+        log = _write_traceback(args.command)
+        print(
+            f"labelkit {args.command}: internal error: {type(e).__name__}: {_one_line(e)}\n"
+            f"  the traceback is in {log} (or rerun with --debug); please report it",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip() or type(e).__name__
+    return " ".join(text.split())
+
+
+def _write_traceback(command: str) -> Path:
+    """Write the current exception's traceback to a new log file; returns its path."""
+    import os
+    import tempfile
+    import time
+    import traceback
+
+    folder = Path(os.environ.get(LOG_DIR_ENV) or Path(tempfile.gettempdir()) / "labelkit-logs")
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"labelkit-{command}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+    path.write_text(f"labelkit {' '.join(sys.argv[1:])}\n\n{traceback.format_exc()}")
+    return path
 
 
 if __name__ == "__main__":

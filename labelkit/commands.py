@@ -21,22 +21,43 @@ def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
 
 
+def check_out(out: Path, flag: str = "--out") -> None:
+    """An output folder must be a folder (or not exist yet) and writable."""
+    import os
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{flag} {out}: is a file; expected a folder (or a new path)")
+    parent = out
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"{flag} {out}: {parent} is not writable; choose a writable folder")
+
+
+def check_workers(workers: int | None) -> None:
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: expected a number of processes >= 1")
+
+
 def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
     """One stage as a chain of one through ``labelkit.runner``."""
     from labelkit.executors import make_executor
     from labelkit.runner import StageRun, open_run, run_chain
     from labelkit.stages.base import select_shards
+    from labelkit.stages.registry import stage_module
 
+    check_out(out)
+    check_workers(getattr(args, "workers", None))
     run = StageRun(stage_name, cfg, Path(out), inputs)
-    open_run(run, None, progress=False)  # plans and checks the manifest first
+    plan = stage_module(stage_name).prepare(cfg, Path(out), inputs)  # nothing written yet
     try:
         run.shards = select_shards(
-            run.plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
+            plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    run.bar.close()
-    open_run(run, None, progress=True)  # the bar counts the chosen shards
+    open_run(run, None, progress=True)  # the manifest, and a bar for the chosen shards
     workers = getattr(args, "workers", 1) or 1
     executor = make_executor("local", workers, inline_one=True)
     try:
@@ -66,16 +87,27 @@ def cmd_annotate(args: argparse.Namespace) -> int:
 def apply_label_flags(cfg, args: argparse.Namespace):
     """``--provider``, ``--model`` etc. override the ``[label]`` config for every labeller."""
     from vlm_clients.config import apply_overrides
+    from vlm_clients.providers import PROVIDERS
 
-    return apply_overrides(
-        cfg,
-        provider=args.provider,
-        base_url=args.base_url,
-        model=args.model,
-        api_key_env=args.api_key_env,
-        samples=args.samples,
-        concurrency=args.concurrency,
-    )
+    known = ["offline", *PROVIDERS]
+    if args.provider is not None and args.provider not in known:
+        raise UsageError(f"--provider {args.provider}: unknown; expected one of {', '.join(known)}")
+    for flag in ("samples", "concurrency"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise UsageError(f"--{flag} {value}: expected an integer >= 1")
+    try:
+        return apply_overrides(
+            cfg,
+            provider=args.provider,
+            base_url=args.base_url,
+            model=args.model,
+            api_key_env=args.api_key_env,
+            samples=args.samples,
+            concurrency=args.concurrency,
+        )
+    except ValueError as e:
+        raise UsageError(f"label flags: {e}") from None
 
 
 def cmd_label(args: argparse.Namespace) -> int:
@@ -109,6 +141,9 @@ def cmd_noise(args: argparse.Namespace) -> int:
 def cmd_build(args: argparse.Namespace) -> int:
     from labelkit.build import BuildOptions, run_build
 
+    check_workers(args.workers)
+    if args.out is not None and not args.plan:
+        check_out(args.out)
     opts = BuildOptions(
         config=args.config,
         out=args.out or Path("out") / Path(args.config).stem,
@@ -126,6 +161,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from labelkit.ordermind.train import TrainConfig, train
 
+    require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
     result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
     print(result)
@@ -172,12 +208,32 @@ def cmd_cache(args: argparse.Namespace) -> int:
     return run_cache(args)
 
 
+def require_samples(folder: Path, command: str) -> None:
+    """``folder`` must hold sample shards (a generate or benchmark folder), else exit 2."""
+    from schemas.io import check_schema, shard_files
+
+    folder = Path(folder)
+    if not folder.exists():
+        raise UsageError(f"{folder}: no such folder")
+    files = shard_files(folder)
+    try:
+        check_schema(files[0], kind="sample")
+    except Exception as e:
+        raise UsageError(
+            f"{folder}: `labelkit {command}` needs a scenes or benchmark folder ({e})"
+        ) from None
+
+
 def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import render_sample_png
     from schemas.io import iter_samples, read_sample
 
+    require_samples(args.input, "show")
     if args.sample_id:
-        sample = read_sample(args.input, args.sample_id)
+        try:
+            sample = read_sample(args.input, args.sample_id)
+        except KeyError:
+            raise UsageError(f"{args.input}: no sample {args.sample_id!r}") from None
     else:
         sample = next(iter_samples(args.input))
     out = args.out or Path(f"{sample.sample_id}.png")

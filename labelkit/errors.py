@@ -1,7 +1,9 @@
 """Exit codes and the error family of every ``labelkit`` command.
 
-Exit codes: 0 success; 1 a stage ran but some shards failed; 2 bad input (config,
-paths, arguments, data) with nothing written; 130 interrupted.
+Exit codes: 0 success; 1 a stage ran but some shards failed (or ``info --verify``
+found damage); 2 bad input (config, paths, arguments, data) with nothing written;
+3 an unexpected internal error (a bug: the traceback is in the log named on screen);
+130 interrupted.
 
 The family (all print as one line ``labelkit COMMAND: error: MESSAGE`` and exit 2)::
 
@@ -16,7 +18,7 @@ log holding the traceback (``--debug`` prints the traceback instead).
 
 from __future__ import annotations
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 class UsageError(ValueError):

@@ -41,9 +41,21 @@ def read_manifest(stage_dir: str | os.PathLike) -> dict | None:
     if not p.is_file():
         return None
     try:
-        return json.loads(p.read_text())
+        data = json.loads(p.read_text())
     except json.JSONDecodeError as e:
         raise ManifestMismatch(f"{p}: not valid JSON ({e}); remove the folder to rebuild") from None
+    shards = data.get("shards") if isinstance(data, dict) else None
+    if (
+        not isinstance(data, dict)
+        or not isinstance(data.get("stage"), str)
+        or not isinstance(shards, dict)
+        or not all(isinstance(s, dict) for s in shards.values())
+    ):
+        raise ManifestMismatch(
+            f"{p}: not a labelkit manifest (expected an object with 'stage', 'num_shards' "
+            "and 'shards'); remove the folder to rebuild"
+        )
+    return data
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:

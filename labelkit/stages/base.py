@@ -111,6 +111,9 @@ def stage_inputs_hash(stage: ModuleType, inputs: dict[str, str]) -> dict[str, st
 def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     """Plan the stage and create (or check) its manifest. Raises before writing on mismatch."""
     plan = stage.prepare(cfg, out_dir, inputs)
+    for key in stage.STAGE.reads:
+        if key in plan.inputs:
+            check_input_schemas(Path(plan.inputs[key]))
     extra = {k: v for k, v in plan.extra.items() if not k.startswith("_")}
     own = config_hash(cfg)
     upstream = stage_inputs_hash(stage, plan.inputs)
@@ -125,6 +128,18 @@ def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Pat
         lineage=lineage_hash(own, upstream),
     )
     return plan
+
+
+def check_input_schemas(stage_dir: Path) -> None:
+    """Every committed shard of an input folder has this labelkit's schema version
+    (``schemas.io.SchemaVersionError`` otherwise, before anything is written)."""
+    from schemas.io import check_schema
+
+    data = read_manifest(stage_dir) or {}
+    for entry in (data.get("shards") or {}).values():
+        path = Path(stage_dir) / entry.get("file", "")
+        if entry.get("status") == "done" and path.is_file():
+            check_schema(path)
 
 
 def input_shards(stage_dir: Path, expected_stage: str) -> int:

@@ -1,0 +1,156 @@
+"""Every user error is one line and exit 2 with nothing written; an unexpected error is a
+short line and the path of a log with the traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from labelkit.cli import main
+from tests.test_pipeline import tiny_config
+
+
+def labelkit(*args) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("errors")
+    out = tmp / "out"
+    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
+    return out
+
+
+def _one_line_error(capsys, *needles: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    assert len(err.splitlines()) == 1, err
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["--concurrency", "0"], "--concurrency 0: expected an integer >= 1"),
+        (["--samples", "0"], "--samples 0: expected an integer >= 1"),
+        (["--provider", "nope"], "--provider nope: unknown; expected one of offline"),
+        (["--workers", "0"], "--workers 0: expected a number of processes >= 1"),
+    ],
+)
+def test_bad_label_flags(built, tmp_path, capsys, flags, needle):
+    out = tmp_path / "lab"
+    assert labelkit("label", built / "annotate", tiny_config(tmp_path), "--out", out, *flags) == 2
+    _one_line_error(capsys, needle)
+    assert not out.exists()
+
+
+def test_build_workers_zero(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert labelkit("build", tiny_config(tmp_path), "--out", out, "--workers", "0") == 2
+    _one_line_error(capsys, "--workers 0")
+    assert not out.exists()
+
+
+def test_out_that_is_a_file(tmp_path, capsys):
+    out = tmp_path / "file"
+    out.write_text("x")
+    assert labelkit("build", tiny_config(tmp_path), "--out", out) == 2
+    _one_line_error(capsys, "is a file; expected a folder")
+    assert labelkit("generate", tiny_config(tmp_path), "--out", out) == 2
+    _one_line_error(capsys, "is a file")
+    assert out.read_text() == "x"
+
+
+def test_out_that_is_read_only(tmp_path, capsys, monkeypatch):
+    target = tmp_path / "ro"
+    target.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == target else real(p, mode))
+    assert labelkit("generate", tiny_config(tmp_path), "--out", target / "g") == 2
+    _one_line_error(capsys, "is not writable")
+    assert not (target / "g").exists()
+
+
+@pytest.mark.parametrize("content", ["[1, 2]", '{"stage": "annotate", "shards": [1]}', "{"])
+def test_manifest_of_the_wrong_shape(built, tmp_path, capsys, content):
+    ann = tmp_path / "annotate"
+    shutil.copytree(built / "annotate", ann)
+    (ann / "manifest.json").write_text(content)
+    out = tmp_path / "lab"
+    assert labelkit("label", ann, tiny_config(tmp_path), "--out", out) == 2
+    _one_line_error(capsys, "manifest.json")
+    assert not out.exists()
+    assert labelkit("info", ann) == 2
+    _one_line_error(capsys, "manifest.json")
+
+
+@pytest.mark.parametrize(
+    "stage, command",
+    [("generate", "annotate"), ("annotate", "label"), ("label", "aggregate")],
+)
+def test_shard_of_another_schema_version(built, tmp_path, capsys, stage, command):
+    folder = tmp_path / stage
+    shutil.copytree(built / stage, folder)
+    meta_keys = pq.read_schema(folder / "data" / "shard-00000.parquet").metadata
+    key = next(k for k in meta_keys if b"version" in k)
+    table = pq.read_table(folder / "data" / "shard-00000.parquet")
+    meta = dict(table.schema.metadata)
+    meta[key] = b"99.0"
+    pq.write_table(table.replace_schema_metadata(meta), folder / "data" / "shard-00000.parquet")
+    if stage != "generate":  # downstream stages find the folders above through manifests
+        for up in ("generate", "annotate"):
+            if not (tmp_path / up).exists():
+                shutil.copytree(built / up, tmp_path / up)
+    out = tmp_path / "out"
+    rc = labelkit(command, folder, tiny_config(tmp_path), "--out", out)
+    assert rc == 2
+    _one_line_error(capsys, "schema version 99.0")
+    assert not out.exists()
+
+
+def test_wrong_kind_of_folder_for_show_and_train(built, tmp_path, capsys):
+    assert labelkit("show", built / "label", "--out", tmp_path / "x.png") == 2
+    _one_line_error(capsys, "needs a scenes or benchmark folder")
+    assert labelkit("train", built / "annotate", "--out", tmp_path / "run") == 2
+    _one_line_error(capsys, "needs a scenes or benchmark folder")
+    assert not (tmp_path / "run").exists()
+
+
+def test_generate_shard_out_of_range_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "g"
+    assert labelkit("generate", tiny_config(tmp_path), "--out", out, "--shard", "99") == 2
+    _one_line_error(capsys, "--shard 99 is out of range")
+    assert not out.exists()
+
+
+def test_unexpected_error_prints_a_line_and_a_log(tmp_path, capsys, monkeypatch):
+    import labelkit.commands as commands
+
+    def broken(args):
+        raise TypeError("an internal bug")
+
+    monkeypatch.setattr(commands, "cmd_info", broken)
+    monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "logs"))
+    assert labelkit("info", tmp_path) == 3
+    err = capsys.readouterr().err
+    assert "internal error: TypeError: an internal bug" in err and "Traceback" not in err
+    (log,) = (tmp_path / "logs").iterdir()
+    assert "Traceback" in log.read_text() and "an internal bug" in log.read_text()
+    with pytest.raises(TypeError):
+        main(["--debug", "info", str(tmp_path)])
+
+
+def test_damaged_manifest_json_is_not_a_traceback_in_build(built, tmp_path, capsys):
+    out = tmp_path / "copy"
+    shutil.copytree(built, out)
+    (out / "label" / "manifest.json").write_text(json.dumps({"stage": 3}))
+    assert labelkit("build", tiny_config(tmp_path), "--out", out) == 2
+    _one_line_error(capsys, "not a labelkit manifest")
