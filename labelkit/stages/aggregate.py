@@ -7,11 +7,10 @@ folders behind it (no extra arguments). Writes::
     OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png
 
 Splits are made by scene, never by sample, so no rollout state of a validation scene
-is in training: the scene ids are shuffled with ``split_seed`` and, in that order
-(scenes of the common size first, then the shorter last scenes of each difficulty),
-each whole scene goes to ``val`` if it still fits in ``val_samples``. The split is
-therefore exact whenever ``val_samples`` is a multiple of the rollout length, and
-at least one scene always stays in ``train``. Output shard ``k`` is the part of input shard ``i`` in one
+is in training, and they are stratified by difficulty: each difficulty gets its share
+of ``val_samples`` (see ``assign_splits``). The split is exact whenever
+``val_samples`` is a multiple of the rollout length, and at least one scene always
+stays in ``train``. Output shard ``k`` is the part of input shard ``i`` in one
 split; its file keeps the input's index, so the export is a pure function of the
 inputs and the config and reruns are byte-identical.
 
@@ -95,22 +94,75 @@ def stage_inputs(labels_dir: Path) -> dict[str, str]:
     }
 
 
-def assign_splits(scene_samples: dict[str, int], val_samples: int, seed: int) -> dict[str, str]:
-    """scene_id -> split. Deterministic in (scene ids, counts, val_samples, seed)."""
+def assign_splits(
+    scene_samples: dict[str, int],
+    val_samples: int,
+    seed: int,
+    difficulty_of: dict[str, str] | None = None,
+) -> dict[str, str]:
+    """scene_id -> split, stratified by difficulty. Deterministic in its arguments.
+
+    The scene ids are shuffled with ``seed``. Each difficulty gets a quota of the
+    validation samples proportional to its share of all samples (largest remainder, so
+    the quotas add up to ``val_samples``); first, whole scenes of the common rollout
+    length go to ``val`` while they fit their difficulty's quota; then the rest
+    (``val_samples`` minus what was taken) is filled one whole scene at a time, each
+    from the difficulty furthest below its quota that has a scene that fits,
+    common-length scenes before the shorter last scenes. The split is therefore exact whenever ``val_samples`` is a
+    multiple of the rollout length (or the short scenes make up the rest), and at least
+    one scene always stays in ``train``. ``difficulty_of``: scene_id -> difficulty
+    (None: one stratum).
+    """
     scenes = sorted(scene_samples)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5C1]))
     shuffled = [scenes[k] for k in rng.permutation(len(scenes))]
     common = max(scene_samples.values(), default=0)
     shuffled.sort(key=lambda s: scene_samples[s] != common)  # stable: keeps the shuffle
+    stratum = difficulty_of or {}
+    groups: dict[str, list[str]] = defaultdict(list)
+    for scene in shuffled:
+        groups[stratum.get(scene, "")].append(scene)
+    quota = _quotas({g: sum(scene_samples[s] for s in v) for g, v in groups.items()}, val_samples)
     split = {s: "train" for s in scenes}
-    taken = 0
-    for scene in shuffled[: max(0, len(scenes) - 1)]:
-        if taken >= val_samples:
+    taken = dict.fromkeys(groups, 0)
+    budget = [max(0, len(scenes) - 1)]  # scenes that may still go to val
+
+    def take(scene: str, group: str) -> None:
+        split[scene] = "val"
+        taken[group] += scene_samples[scene]
+        budget[0] -= 1
+
+    for group, members in sorted(groups.items()):
+        for scene in members:
+            size = scene_samples[scene]
+            if budget[0] and size == common and taken[group] + size <= quota[group]:
+                take(scene, group)
+    while budget[0]:  # one scene at a time, to the difficulty furthest below its quota
+        left = val_samples - sum(taken.values())
+        fits = {
+            g: next((x for x in v if split[x] == "train" and 0 < scene_samples[x] <= left), None)
+            for g, v in groups.items()
+        }
+        open_groups = sorted(
+            (g for g, x in fits.items() if x), key=lambda g: (taken[g] - quota[g], g)
+        )
+        if not open_groups:
             break
-        if taken + scene_samples[scene] <= val_samples:
-            split[scene] = "val"
-            taken += scene_samples[scene]
+        take(fits[open_groups[0]], open_groups[0])
     return split
+
+
+def _quotas(samples: dict[str, int], val_samples: int) -> dict[str, int]:
+    """val_samples shared in proportion to ``samples`` (largest remainder), capped by them."""
+    total = sum(samples.values())
+    if total == 0:
+        return dict.fromkeys(samples, 0)
+    want = min(val_samples, total)
+    exact = {g: want * n / total for g, n in samples.items()}
+    quota = {g: int(v) for g, v in exact.items()}
+    for g in sorted(exact, key=lambda g: (-(exact[g] - quota[g]), g))[: want - sum(quota.values())]:
+        quota[g] += 1
+    return quota
 
 
 def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
@@ -118,13 +170,15 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
     num_in = input_shards(Path(paths["labels"]), "label")
     per_shard: list[tuple[str, Counter]] = []
     scene_samples: Counter = Counter()
+    difficulty_of: dict[str, str] = {}
     for i in range(num_in):
         table = read_table(require_input(paths["annotated"], i), ["scene_id", "difficulty"])
         scenes = Counter(table.column("scene_id").to_pylist())
         difficulty = table.column("difficulty")[0].as_py() if table.num_rows else "easy"
         per_shard.append((difficulty, scenes))
         scene_samples.update(scenes)
-    split_of = assign_splits(dict(scene_samples), cfg.val_samples, cfg.split_seed)
+        difficulty_of.update(dict.fromkeys(scenes, difficulty))
+    split_of = assign_splits(dict(scene_samples), cfg.val_samples, cfg.split_seed, difficulty_of)
     table = []
     for i, (difficulty, scenes) in enumerate(per_shard):
         for split in SPLITS:
