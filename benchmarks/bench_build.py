@@ -21,6 +21,7 @@ planning every generate shard (``prepare``) for a config with N one-scene shards
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import subprocess
@@ -142,11 +143,51 @@ def bench_plan(num_shards: int) -> None:
     for i in range(g.num_shards()):  # what every shard task does before its work
         g.shard_range(i)
     t_each = time.perf_counter() - t0
+    t_setup, submitted = _setup_until_first_wait(cfgs, tmp / "build")
     print(f"{g.num_shards()} shards, {sum(rows)} samples")
+    print(
+        f"  build setup until the first wait:   {t_setup * 1e3:.1f} ms ({submitted} shards submitted)"
+    )
     print(f"  --plan (load config + plan):        {t_plan * 1e3:.1f} ms")
     print(f"  rows of every shard (prepare):      {t_rows * 1e3:.1f} ms")
     print(f"  every shard's own range, in total:  {t_each * 1e3:.1f} ms")
     shutil.rmtree(tmp, ignore_errors=True)
+
+
+class _Stop(Exception):
+    pass
+
+
+class _CountingExecutor:
+    """Accepts submissions and stops the runner at its first wait (no shard runs)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def submit(self, *args) -> int:
+        self.count += 1
+        return self.count
+
+    def wait_any(self, handles):
+        raise _Stop
+
+
+def _setup_until_first_wait(cfgs, out: Path) -> tuple[float, int]:
+    """Wall time of opening every stage and submitting every ready shard of a build."""
+    from labelkit.build import stage_folders
+    from labelkit.runner import StageRun, run_chain
+    from labelkit.stages.registry import build_stages, spec
+
+    t0 = time.perf_counter()
+    folders = stage_folders(cfgs, out)
+    runs = [
+        StageRun(n, cfgs.sections[n], folders[n], {k: folders[u] for k, u in spec(n).reads.items()})
+        for n in build_stages()
+    ]
+    executor = _CountingExecutor()
+    with contextlib.suppress(_Stop):
+        run_chain(runs, executor, progress=False)
+    return time.perf_counter() - t0, executor.count
 
 
 if __name__ == "__main__":

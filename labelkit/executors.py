@@ -68,6 +68,7 @@ class LocalExecutor:
         self._submitted = 0
         self._queued: list[tuple[Future, tuple]] = []
         self._running: set[Future] = set()
+        self._finished: list[Future] = []  # handles whose result is set, oldest first
         self._lock = threading.Lock()
 
     def _new_pool(self) -> ProcessPoolExecutor:
@@ -107,10 +108,18 @@ class LocalExecutor:
             handle.set_result(ShardResult(args[4], error=f"worker process died: {e}"))
         except Exception as e:
             handle.set_result(ShardResult(args[4], error=f"{type(e).__name__}: {e}"))
+        with self._lock:
+            self._finished.append(handle)
 
-    def wait_any(self, handles: set) -> set:
+    def wait_any(self, handles) -> set:
+        """Finished handles among ``handles`` (any container), waiting for at least one.
+
+        O(finished) per call, not O(len(handles)): a 15,000-shard build stays cheap."""
         while True:
-            done = {h for h in handles if h.done()}
+            with self._lock:
+                done = {h for h in self._finished if h in handles}
+                if done:
+                    self._finished = [h for h in self._finished if h not in done]
             if done:
                 return done
             self._dispatch()

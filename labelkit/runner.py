@@ -133,29 +133,35 @@ def run_chain(
 
     pending: dict[Any, tuple[StageRun, int]] = {}
     submitted: set[tuple[str, int]] = set()
+    readers = {r.name: [d for d in runs if r in upstream_of(d)] for r in runs}
+    wanted = {r.name: set(r.wanted()) for r in runs if r.plan is not None}
 
-    def ready(run: StageRun, i: int) -> bool:
-        return all(i in up.done for up in upstream_of(run))
+    def try_submit(run: StageRun, i: int) -> None:
+        key = (run.name, i)
+        if key in submitted or i in run.done or i not in wanted[run.name]:
+            return
+        if all(i in up.done for up in upstream_of(run)):
+            submitted.add(key)
+            pending[executor.submit(run.name, run.cfg, run.plan, run.out, i)] = (run, i)
 
-    def submit_ready() -> None:
+    def open_gathers() -> None:
         for run in runs:
-            if run.plan is None:
-                ups = upstream_of(run)
-                if not ups or not all(u.complete and not u.failed for u in ups):
-                    continue
-                if any(u.plan is None for u in ups):
-                    continue
+            ups = upstream_of(run)
+            if run.plan is not None or not ups:
+                continue
+            if all(u.plan is not None and u.complete and not u.failed for u in ups):
                 open_run(run, ups[0], progress)
-            for i in run.wanted():
-                key = (run.name, i)
-                if key in submitted or i in run.done or not ready(run, i):
-                    continue
-                submitted.add(key)
-                pending[executor.submit(run.name, run.cfg, run.plan, run.out, i)] = (run, i)
+                wanted[run.name] = set(run.wanted())
+                for i in run.wanted():
+                    try_submit(run, i)
 
-    submit_ready()
+    for run in runs:  # everything ready now; later, only the readers of a committed shard
+        if run.plan is not None:
+            for i in run.wanted():
+                try_submit(run, i)
+    open_gathers()
     while pending:
-        for handle in executor.wait_any(set(pending)):
+        for handle in executor.wait_any(pending):
             run, i = pending.pop(handle)
             result = executor.result(handle)
             result.index = i
@@ -170,7 +176,11 @@ def run_chain(
             run.bar.update(rows[i] if rows and len(rows) == run.plan.num_shards else 1)
             if on_commit is not None:
                 on_commit(run, i)
-        submit_ready()
+            for reader in readers[run.name]:
+                if reader.plan is not None:
+                    try_submit(reader, i)
+            if run.complete:
+                open_gathers()
     for run in runs:
         if run.bar is not None:
             run.bar.close()
