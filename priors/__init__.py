@@ -1,8 +1,9 @@
 """Spatial priors, object attributes and the SPH order: pure numpy geometry.
 
-Imports numpy and ``schemas.records`` only (plus the constants of
-``generators.workspace``, which imports math and numpy): no simulator, network or
-deep-learning library. Entry points:
+Imports numpy and ``schemas.records`` only: no simulator, network or deep-learning
+library. Also the lowest home of what several floors share: ``priors.workspace`` (the
+scene and camera constants), ``priors.rotations`` (quaternions, Euler angles, box
+corners) and ``priors.ranking`` (Kendall tau). Entry points:
 
 - ``compute_priors(objects, ee_pose, cfg) -> ScenePriorResult``: independence and
   local-optimality priors plus the prompt attributes, vectorised over the scene.

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from generators.workspace import SUCTION_CUP_RADIUS
+from priors.workspace import SUCTION_CUP_RADIUS
 from priors import (
     DEFAULT_ISOLATION_THRESHOLD,
     ISOLATION_SAFETY_MARGIN,
