@@ -57,6 +57,7 @@ def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
+    run.plan = plan
     open_run(run, None, progress=True)  # the manifest, and a bar for the chosen shards
     workers = getattr(args, "workers", 1) or 1
     executor = make_executor("local", workers, inline_one=True)

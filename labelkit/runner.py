@@ -74,6 +74,7 @@ class StageRun:
     results: list[ShardResult] = field(default_factory=list)
     bar: Any = None
     card: Path | None = None
+    opened: bool = False
 
     @property
     def failed(self) -> list[ShardResult]:
@@ -89,10 +90,13 @@ class StageRun:
 
 
 def open_run(run: StageRun, upstream: StageRun | None, progress: bool) -> None:
-    """Plan ``run`` (and create its manifest) unless planned; (re)starts its progress bar."""
+    """Plan ``run`` unless planned, create (or check) its manifest, find its committed
+    shards and start its progress bar."""
     run.module = stage_module(run.name)
-    if run.plan is None:
-        run.plan = open_stage(run.module, run.cfg, run.out, run.inputs)
+    if run.opened:
+        return
+    run.plan = open_stage(run.module, run.cfg, run.out, run.inputs, plan=run.plan)
+    run.opened = True
     up_rows = upstream.plan.rows_per_shard if upstream and upstream.plan else []
     if not run.plan.rows_per_shard and len(up_rows) == run.plan.num_shards:
         run.plan.rows_per_shard = list(up_rows)  # shard i holds the samples of shard i
@@ -128,7 +132,7 @@ def run_chain(
 
     for run in runs:
         ups = upstream_of(run)
-        if run.plan is None and (stage_module(run.name).STAGE.sharding != "gather" or not ups):
+        if not run.opened and (stage_module(run.name).STAGE.sharding != "gather" or not ups):
             open_run(run, ups[0] if ups else None, progress)
 
     pending: dict[Any, tuple[StageRun, int]] = {}

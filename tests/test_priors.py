@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from priors.workspace import SUCTION_CUP_RADIUS
 from priors import (
     DEFAULT_ISOLATION_THRESHOLD,
     ISOLATION_SAFETY_MARGIN,
@@ -21,6 +20,7 @@ from priors import (
     prompt_attributes,
     sph_order,
 )
+from priors.workspace import SUCTION_CUP_RADIUS
 from schemas.records import ObjectArrays, ObjectAttributes
 
 REPO = Path(__file__).resolve().parents[1]

@@ -108,9 +108,16 @@ def stage_inputs_hash(stage: ModuleType, inputs: dict[str, str]) -> dict[str, st
     return hashes
 
 
-def open_stage(stage: ModuleType, cfg: Any, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
-    """Plan the stage and create (or check) its manifest. Raises before writing on mismatch."""
-    plan = stage.prepare(cfg, out_dir, inputs)
+def open_stage(
+    stage: ModuleType,
+    cfg: Any,
+    out_dir: Path,
+    inputs: dict[str, Path],
+    plan: StagePlan | None = None,
+) -> StagePlan:
+    """Plan the stage (unless ``plan`` is given) and create (or check) its manifest.
+    Raises before writing on mismatch."""
+    plan = plan or stage.prepare(cfg, out_dir, inputs)
     for key in stage.STAGE.reads:
         if key in plan.inputs:
             check_input_schemas(Path(plan.inputs[key]))
