@@ -29,11 +29,10 @@ def measured_costs(out: Path, build) -> tuple[float, float, str]:
     """(core-s, bytes) per sample from committed generate shards of ``out``, else the config's."""
     data = read_manifest(out / "generate") or {}
     done = [s for s in data.get("shards", {}).values() if s.get("status") == "done"]
-    done = [s for s in done if not s.get("images_dropped")]
     rows = sum(s["rows"] for s in done)
     if rows:
         cpu = sum(s.get("stats", {}).get("cpu_seconds", 0.0) for s in done)
-        size = sum(s["bytes"] for s in done)
+        size = sum(s.get("bytes_with_images", s["bytes"]) for s in done)  # images dropped or not
         return cpu / rows, size / rows, f"measured over {rows} samples in {out}"
     return build.est_core_seconds_per_sample, build.est_bytes_per_sample, "[build] estimate"
 

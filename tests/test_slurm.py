@@ -40,7 +40,7 @@ def test_slurm_recipe_builds_the_same_bytes(tmp_path):
     (bin_dir / "labelkit").write_text(f'#!/bin/sh\nexec {sys.executable} -m labelkit.cli "$@"\n')
     for f in bin_dir.iterdir():
         f.chmod(0o755)
-    cfg = tiny_config(tmp_path)
+    cfg = tiny_config(tmp_path, easy=2, moderate=2)  # two shards: one per difficulty
     env = {
         **os.environ,
         "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
