@@ -169,8 +169,42 @@ def cmd_train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
+    """A checkpoint must be a file written by ``torch.save`` (a zip archive or a pickle)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{flag} {path}: no such file (expected a checkpoint from labelkit train)")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != b"PK\x03\x04" and head[:1] != b"\x80":
+        raise UsageError(f"{flag} {path}: not a checkpoint (expected a file from labelkit train)")
+
+
+def check_policies(policies: list[str] | None) -> None:
+    """``--policy`` names must be registered policies; ``model:CKPT`` must name a checkpoint."""
+    from labelkit.closed_loop.policies import POLICIES, TAKES_ARGUMENT
+
+    for spec in policies or []:
+        name, sep, arg = spec.partition(":")
+        if name not in POLICIES:
+            raise UsageError(
+                f"--policy {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"
+            )
+        if sep and name not in TAKES_ARGUMENT:
+            raise UsageError(f"--policy {spec}: '{name}' takes no argument")
+        if name == "model":
+            check_checkpoint(Path(arg), flag="--policy model:")
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     from labelkit.ordermind.predict import predict
+
+    check_checkpoint(args.checkpoint)
+    if not Path(args.input).exists():
+        raise UsageError(
+            f"{args.input}: no such file or folder (expected benchmark shards or frames)"
+        )
+    check_out(args.out)
 
     result = predict(args.checkpoint, args.input, args.out, device=args.device, limit=args.limit)
     print(result)
@@ -181,6 +215,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from labelkit.closed_loop.config import EvalConfig
     from labelkit.closed_loop.run import run_eval
 
+    check_policies(args.policy)
+    check_out(args.out)
     overrides = list(args.overrides)
     if args.policy:
         overrides.append("policies=" + json.dumps(args.policy))

@@ -154,3 +154,21 @@ def test_damaged_manifest_json_is_not_a_traceback_in_build(built, tmp_path, caps
     (out / "label" / "manifest.json").write_text(json.dumps({"stage": 3}))
     assert labelkit("build", tiny_config(tmp_path), "--out", out) == 2
     _one_line_error(capsys, "not a labelkit manifest")
+
+
+def test_garbage_checkpoint_and_unknown_policy(built, tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_text("garbage")
+    assert labelkit("predict", bad, built / "benchmark", "--out", tmp_path / "p") == 2
+    _one_line_error(capsys, "not a checkpoint")
+    assert (
+        labelkit("predict", tmp_path / "none.pt", built / "benchmark", "--out", tmp_path / "p") == 2
+    )
+    _one_line_error(capsys, "no such file")
+    assert not (tmp_path / "p").exists()
+    pytest.importorskip("pybullet")
+    assert labelkit("eval", "--policy", "nope", "--episodes", "1", "--out", tmp_path / "e") == 2
+    _one_line_error(capsys, "--policy nope: unknown policy; expected one of")
+    assert labelkit("eval", "--policy", f"model:{bad}", "--out", tmp_path / "e") == 2
+    _one_line_error(capsys, "not a checkpoint")
+    assert not (tmp_path / "e").exists()
