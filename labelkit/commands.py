@@ -204,8 +204,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise UsageError(
             f"{args.input}: no such file or folder (expected benchmark shards or frames)"
         )
+    if (Path(args.input) / "manifest.json").is_file():
+        require_samples(args.input, "predict")  # a stage folder: it must hold samples
     check_out(args.out)
-
     result = predict(args.checkpoint, args.input, args.out, device=args.device, limit=args.limit)
     print(result)
     return EXIT_OK

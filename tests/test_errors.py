@@ -165,6 +165,10 @@ def test_garbage_checkpoint_and_unknown_policy(built, tmp_path, capsys):
         labelkit("predict", tmp_path / "none.pt", built / "benchmark", "--out", tmp_path / "p") == 2
     )
     _one_line_error(capsys, "no such file")
+    ckpt = tmp_path / "zip.pt"
+    ckpt.write_bytes(b"PK\x03\x04 not really")
+    assert labelkit("predict", ckpt, built / "label", "--out", tmp_path / "p") == 2
+    _one_line_error(capsys, "needs a scenes or benchmark folder")
     assert not (tmp_path / "p").exists()
     pytest.importorskip("pybullet")
     assert labelkit("eval", "--policy", "nope", "--episodes", "1", "--out", tmp_path / "e") == 2
