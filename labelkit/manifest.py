@@ -2,16 +2,22 @@
 
     {
       "stage": "generate", "labelkit_version": "0.1.0", "schema_version": "1.0",
-      "config": {...}, "config_hash": "…", "renderer": "egl",
-      "inputs": {"scenes": "../scenes"}, "num_shards": 4,
+      "config": {...}, "config_hash": "…", "lineage_hash": "…", "renderer": "egl",
+      "inputs": {"scenes": "../generate"}, "num_shards": 4,
       "shards": {"0": {"file": "data/shard-00000.parquet", "rows": 12, "bytes": …,
                        "sha256": "…", "status": "done", "stats": {...}}}
     }
 
+``config_hash`` hashes the stage's own config section; ``lineage_hash`` adds the lineage
+of the stages it reads (``lineage_hash()``), so it names what the folder holds.
+``inputs`` are relative to the stage folder when they lie in the same build folder
+(``record_path``), so a copied or moved build folder reads its own data.
+
 Several processes (a process pool, a Slurm array) commit shards into one manifest:
 every update takes an exclusive ``flock`` on ``manifest.lock``, re-reads the file,
 changes one entry and replaces the file atomically. A shard counts as committed when
-its entry says ``done`` and its file exists with the recorded size.
+its entry says ``done`` and its file exists with the recorded size; the runner also
+checks its sha256 (``shard_problem``) before trusting it.
 """
 
 from __future__ import annotations
