@@ -47,6 +47,10 @@ def disk_estimate(samples: int, per_bytes: float, shard_samples: int, workers: i
     return bench, bench + meta + in_flight, bench + meta
 
 
+def _size(n: float) -> str:
+    return f"{n / 1e9:.1f} GB" if n >= 1e9 else f"{n / 1e6:.1f} MB"
+
+
 def format_plan(cfgs, out: Path, workers: int | None = None) -> str:
     """The plan of a build config (``cfgs``: ``labelkit.build.StageConfigs``)."""
     from labelkit.stages.label import estimate_cost
@@ -79,16 +83,15 @@ def format_plan(cfgs, out: Path, workers: int | None = None) -> str:
         f"  core-hours    {core_s / 3600:.1f} (generate at {per_sample:.3f} core-s per sample, {source})",
         f"  wall time     {core_s / 3600 / cores:.1f} h on {cores} cores; "
         f"{core_s / 3600 / 64:.2f} h on 64",
-        f"  disk          benchmark {bench / 1e9:.1f} GB ({per_bytes / 1e6:.2f} MB per sample, "
-        f"{source})",
-        f"  disk final    {final / 1e9:.1f} GB ({final / max(bench, 1):.2f}x the benchmark; "
+        f"  disk          benchmark {_size(bench)} ({per_bytes / 1e6:.2f} MB per sample, {source})",
+        f"  disk final    {_size(final)} ({final / max(bench, 1):.2f}x the benchmark; "
         + (
             "generate/ keeps no image bytes once they are in the benchmark)"
             if drop
             else "images in generate/ and in the benchmark; [build] drop_generate_images "
             "= true keeps one copy)"
         ),
-        f"  disk peak     {peak / 1e9:.1f} GB"
+        f"  disk peak     {_size(peak)}"
         + (
             f" (benchmark + metadata + {workers} generate shards being aggregated)"
             if drop
