@@ -141,6 +141,13 @@ def stage_folders(cfgs: StageConfigs, out: Path) -> dict[str, Path]:
     return folders
 
 
+def build_folders(opts: BuildOptions) -> dict[str, Path]:
+    """stage -> the folder ``run_build(opts)`` writes (or reused) for it, e.g.
+    ``build_folders(opts)["aggregate"]`` is the benchmark (``OUT/benchmark`` or
+    ``OUT/benchmark@<hash>``). For callers such as the studies."""
+    return stage_folders(load_stage_configs(opts.config, opts.overrides), opts.out)
+
+
 def _lineage_of(folder: Path) -> str | None:
     data = read_manifest(folder) if folder.is_dir() else None
     if data is None:

@@ -150,3 +150,12 @@ def test_plan_of_a_huge_config_and_the_cap(tmp_path, capsys):
     assert labelkit("build", cfg, "--out", tmp_path / "o", "--plan", "--set", huge) == 2
     assert "samples.easy: 1000000000000 is more than the 10,000,000" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_build_folders_names_the_benchmark_of_a_config(relabelled):
+    from labelkit.build import BuildOptions, build_folders
+
+    tmp, out, _, _ = relabelled
+    assert build_folders(BuildOptions(tiny_config(tmp), out))["aggregate"] == out / "benchmark"
+    other = build_folders(BuildOptions(relabel_config(tmp), out))["aggregate"]
+    assert other.name.startswith("benchmark@") and other.is_dir()
