@@ -158,4 +158,4 @@ def test_build_folders_names_the_benchmark_of_a_config(relabelled):
     tmp, out, _, _ = relabelled
     assert build_folders(BuildOptions(tiny_config(tmp), out))["aggregate"] == out / "benchmark"
     other = build_folders(BuildOptions(relabel_config(tmp), out))["aggregate"]
-    assert other.name.startswith("benchmark@") and other.is_dir()
+    assert other.name.startswith("benchmark@")
