@@ -21,28 +21,52 @@ def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
 
 
-def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
-    from labelkit.stages.base import open_stage, run_stage, select_shards, stage_module
+def check_out(out: Path, flag: str = "--out") -> None:
+    """An output folder must be a folder (or not exist yet) and writable."""
+    import os
 
-    stage = stage_module(stage_name)
-    plan = open_stage(stage, cfg, out, inputs)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{flag} {out}: is a file; expected a folder (or a new path)")
+    parent = out
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"{flag} {out}: {parent} is not writable; choose a writable folder")
+
+
+def check_workers(workers: int | None) -> None:
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: expected a number of processes >= 1")
+
+
+def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
+    """One stage as a chain of one through ``labelkit.runner``."""
+    from labelkit.executors import make_executor
+    from labelkit.runner import StageRun, open_run, run_chain
+    from labelkit.stages.base import select_shards
+    from labelkit.stages.registry import stage_module
+
+    check_out(out)
+    check_workers(getattr(args, "workers", None))
+    run = StageRun(stage_name, cfg, Path(out), inputs)
+    plan = stage_module(stage_name).prepare(cfg, Path(out), inputs)  # nothing written yet
     try:
-        shards = select_shards(
+        run.shards = select_shards(
             plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    summary = run_stage(stage, cfg, plan, out, shards, workers=getattr(args, "workers", 1) or 1)
-    print(summary.format())
-    if summary.failed:
-        return EXIT_FAILED
-    finalize = getattr(stage, "finalize", None)
-    if finalize is not None:
-        from labelkit.manifest import done_shards
-
-        if len(done_shards(out)) == plan.num_shards:
-            print(f"dataset card: {finalize(cfg, plan, out)}")
-    return EXIT_OK
+    run.plan = plan
+    open_run(run, None, progress=True)  # the manifest, and a bar for the chosen shards
+    workers = getattr(args, "workers", 1) or 1
+    executor = make_executor("local", workers, inline_one=True)
+    try:
+        report = run_chain([run], executor)
+    finally:
+        executor.close()
+    print(report.format())
+    return EXIT_FAILED if report.failures else EXIT_OK
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -61,10 +85,36 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     return _run("annotate", cfg, args.out, {"scenes": args.input}, args)
 
 
-def cmd_label(args: argparse.Namespace) -> int:
-    from labelkit.stages.label import LabelStageConfig, apply_flags, print_plan
+def apply_label_flags(cfg, args: argparse.Namespace):
+    """``--provider``, ``--model`` etc. override the ``[label]`` config for every labeller."""
+    from vlm_clients.config import apply_overrides
+    from vlm_clients.providers import PROVIDERS
 
-    cfg = apply_flags(_section(args, LabelStageConfig, "label"), args)
+    known = ["offline", *PROVIDERS]
+    if args.provider is not None and args.provider not in known:
+        raise UsageError(f"--provider {args.provider}: unknown; expected one of {', '.join(known)}")
+    for flag in ("samples", "concurrency"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise UsageError(f"--{flag} {value}: expected an integer >= 1")
+    try:
+        return apply_overrides(
+            cfg,
+            provider=args.provider,
+            base_url=args.base_url,
+            model=args.model,
+            api_key_env=args.api_key_env,
+            samples=args.samples,
+            concurrency=args.concurrency,
+        )
+    except ValueError as e:
+        raise UsageError(f"label flags: {e}") from None
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from labelkit.stages.label import LabelStageConfig, print_plan
+
+    cfg = apply_label_flags(_section(args, LabelStageConfig, "label"), args)
     if args.plan:
         print_plan(cfg, args.input, args.out)
         return EXIT_OK
@@ -92,6 +142,9 @@ def cmd_noise(args: argparse.Namespace) -> int:
 def cmd_build(args: argparse.Namespace) -> int:
     from labelkit.build import BuildOptions, run_build
 
+    check_workers(args.workers)
+    if args.out is not None and not args.plan:
+        check_out(args.out)
     opts = BuildOptions(
         config=args.config,
         out=args.out or Path("out") / Path(args.config).stem,
@@ -109,15 +162,51 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from labelkit.ordermind.train import TrainConfig, train
 
+    require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
     result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
     print(result)
     return EXIT_OK
 
 
+def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
+    """A checkpoint must be a file written by ``torch.save`` (a zip archive or a pickle)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{flag} {path}: no such file (expected a checkpoint from labelkit train)")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != b"PK\x03\x04" and head[:1] != b"\x80":
+        raise UsageError(f"{flag} {path}: not a checkpoint (expected a file from labelkit train)")
+
+
+def check_policies(policies: list[str] | None) -> None:
+    """``--policy`` names must be registered policies; ``model:CKPT`` must name a checkpoint."""
+    from labelkit.closed_loop.policies import POLICIES, TAKES_ARGUMENT
+
+    for spec in policies or []:
+        name, sep, arg = spec.partition(":")
+        if name not in POLICIES:
+            raise UsageError(
+                f"--policy {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"
+            )
+        if sep and name not in TAKES_ARGUMENT:
+            raise UsageError(f"--policy {spec}: '{name}' takes no argument")
+        if name == "model":
+            check_checkpoint(Path(arg), flag="--policy model:")
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     from labelkit.ordermind.predict import predict
 
+    check_checkpoint(args.checkpoint)
+    if not Path(args.input).exists():
+        raise UsageError(
+            f"{args.input}: no such file or folder (expected benchmark shards or frames)"
+        )
+    if (Path(args.input) / "manifest.json").is_file():
+        require_samples(args.input, "predict")  # a stage folder: it must hold samples
+    check_out(args.out)
     result = predict(args.checkpoint, args.input, args.out, device=args.device, limit=args.limit)
     print(result)
     return EXIT_OK
@@ -127,6 +216,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from labelkit.closed_loop.config import EvalConfig
     from labelkit.closed_loop.run import run_eval
 
+    check_policies(args.policy)
+    check_out(args.out)
     overrides = list(args.overrides)
     if args.policy:
         overrides.append("policies=" + json.dumps(args.policy))
@@ -155,12 +246,32 @@ def cmd_cache(args: argparse.Namespace) -> int:
     return run_cache(args)
 
 
+def require_samples(folder: Path, command: str) -> None:
+    """``folder`` must hold sample shards (a generate or benchmark folder), else exit 2."""
+    from schemas.io import check_schema, shard_files
+
+    folder = Path(folder)
+    if not folder.exists():
+        raise UsageError(f"{folder}: no such folder")
+    files = shard_files(folder)
+    try:
+        check_schema(files[0], kind="sample")
+    except Exception as e:
+        raise UsageError(
+            f"{folder}: `labelkit {command}` needs a scenes or benchmark folder ({e})"
+        ) from None
+
+
 def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import render_sample_png
     from schemas.io import iter_samples, read_sample
 
+    require_samples(args.input, "show")
     if args.sample_id:
-        sample = read_sample(args.input, args.sample_id)
+        try:
+            sample = read_sample(args.input, args.sample_id)
+        except KeyError:
+            raise UsageError(f"{args.input}: no sample {args.sample_id!r}") from None
     else:
         sample = next(iter_samples(args.input))
     out = args.out or Path(f"{sample.sample_id}.png")
@@ -179,7 +290,53 @@ def cmd_info(args: argparse.Namespace) -> int:
     )
     if not dirs:
         raise FileNotFoundError(f"{root}: no manifest.json here or in its sub-folders")
-    for d in dirs:
-        print(format_manifest(read_manifest(d), d))
+    manifests = {d: read_manifest(d) for d in dirs}
+    if len(dirs) > 1:
+        print(format_build_folder(root, manifests))
+    for d, data in manifests.items():
+        print(format_manifest(data, d))
+    problems = verify_folders(manifests) if getattr(args, "verify", False) else None
+    if problems is not None:
+        for line in problems:
+            print(f"  damaged: {line}")
+        count = sum(len(m.get("shards") or {}) for m in manifests.values())
+        print("verified: every shard" if not problems else f"{len(problems)} problem(s)",
+              f"({count} shards in {len(manifests)} folders)")  # fmt: skip
     sys.stdout.flush()
-    return EXIT_OK
+    return EXIT_FAILED if problems else EXIT_OK
+
+
+def verify_folders(manifests: dict[Path, dict]) -> list[str]:
+    """One line per committed shard that is missing, of another size, or changed."""
+    from labelkit.manifest import shard_problem
+
+    problems = []
+    for d, data in manifests.items():
+        for key, entry in sorted((data.get("shards") or {}).items(), key=lambda kv: int(kv[0])):
+            if entry.get("status") != "done":
+                continue
+            problem = shard_problem(d, int(key), data)
+            if problem is not None:
+                problems.append(f"{problem} ('{data.get('stage')}' shard {key})")
+    return problems
+
+
+def _reads_of(stage: str | None) -> list[str]:
+    from labelkit.stages.registry import REGISTRY, spec
+
+    return list(spec(stage).reads) if stage in REGISTRY else []
+
+
+def format_build_folder(root: Path, manifests: dict[Path, dict]) -> str:
+    """The stage folders of a build folder, each with its stage and what it reads:
+    ``label@<hash>`` beside ``label`` is a second labelling of the same scenes."""
+    lines = [f"build folder {root}: {len(manifests)} stage folders"]
+    for d, data in manifests.items():
+        inputs = data.get("inputs") or {}
+        keys = _reads_of(data.get("stage"))
+        reads = [Path(inputs[k]).name for k in keys if k in inputs]
+        lines.append(
+            f"  {d.name:<20} {data.get('stage', '?'):<10} lineage {str(data.get('lineage_hash'))[:8]}"
+            + (f"  reads {reads[0]}" if reads else "")
+        )
+    return "\n".join(lines) + "\n"

@@ -20,13 +20,42 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from labelkit.config import ConfigError
+from labelkit.errors import ConfigError
 from labelkit.stages.base import ShardResult, StagePlan, run_shard
 
 
 def worker_init() -> None:
     """One Mesa thread per worker process: the pool provides the parallelism."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+class InlineExecutor:
+    """Runs each shard in this process at submit time (one worker, no pool)."""
+
+    def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> Future:
+        handle: Future = Future()
+        handle.set_result(run_shard(stage, cfg, plan, out, index))
+        return handle
+
+    @staticmethod
+    def wait_any(handles: set) -> set:
+        return {h for h in handles if h.done()}
+
+    @staticmethod
+    def result(handle: Future) -> ShardResult:
+        return handle.result()
+
+    def close(self) -> None:
+        pass
+
+
+def make_executor(kind: str, workers: int, address: str | None = None, **options):
+    """``local`` (a process pool; inline when ``workers == 1`` and ``inline_one``) or ``ray``."""
+    if kind == "ray":
+        return RayExecutor(workers, address, options.get("max_retries", 3))
+    if workers <= 1 and options.get("inline_one", False):
+        return InlineExecutor()
+    return LocalExecutor(workers, options.get("recycle_after", 8))
 
 
 class LocalExecutor:
@@ -39,6 +68,7 @@ class LocalExecutor:
         self._submitted = 0
         self._queued: list[tuple[Future, tuple]] = []
         self._running: set[Future] = set()
+        self._finished: list[Future] = []  # handles whose result is set, oldest first
         self._lock = threading.Lock()
 
     def _new_pool(self) -> ProcessPoolExecutor:
@@ -78,10 +108,18 @@ class LocalExecutor:
             handle.set_result(ShardResult(args[4], error=f"worker process died: {e}"))
         except Exception as e:
             handle.set_result(ShardResult(args[4], error=f"{type(e).__name__}: {e}"))
+        with self._lock:
+            self._finished.append(handle)
 
-    def wait_any(self, handles: set) -> set:
+    def wait_any(self, handles) -> set:
+        """Finished handles among ``handles`` (any container), waiting for at least one.
+
+        O(finished) per call, not O(len(handles)): a 15,000-shard build stays cheap."""
         while True:
-            done = {h for h in handles if h.done()}
+            with self._lock:
+                done = {h for h in self._finished if h in handles}
+                if done:
+                    self._finished = [h for h in self._finished if h not in done]
             if done:
                 return done
             self._dispatch()

@@ -1,5 +1,9 @@
 """``label``: K order labels per sample from VLMs (or the offline labeller) -> ``label/``.
 
+The input is an ``annotate`` folder, or a benchmark folder: then the annotate folder
+behind it (its manifest's ``inputs``) is labelled again, and images come from the
+benchmark when ``generate/`` dropped them (``labelkit.images``).
+
 One output shard per ``annotate`` shard (same index), one row per label
 (``schemas.arrow.LABEL_SCHEMA``). Requests go through ``vlm_clients``: one SQLite
 response cache per output folder (``cache.sqlite`` unless ``cache`` names another
@@ -15,19 +19,17 @@ outputs.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from labelkit.stages.base import StagePlan, input_shards, require_input
+from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
-from schemas.io import iter_rows, read_table
+from schemas.io import read_table
 from schemas.records import ObjectAttributes
-from vlm_clients.config import LabelConfig, apply_overrides
+from vlm_clients.config import LabelConfig
 
-NAME = "label"
 SCHEMA = LABEL_SCHEMA
 
 _ROW_FIELDS = [f.name for f in LABEL_SCHEMA]
@@ -44,17 +46,7 @@ class LabelStageConfig(LabelConfig):
     cache: str = ""
 
 
-def apply_flags(cfg: LabelStageConfig, args: argparse.Namespace) -> LabelStageConfig:
-    """``--provider``, ``--model`` etc. override the config for every labeller."""
-    return apply_overrides(
-        cfg,
-        provider=args.provider,
-        base_url=args.base_url,
-        model=args.model,
-        api_key_env=args.api_key_env,
-        samples=args.samples,
-        concurrency=args.concurrency,
-    )
+STAGE = StageSpec("label", "label", LabelStageConfig, reads={"annotated": "annotate"})
 
 
 def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
@@ -62,14 +54,17 @@ def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
 
 
 def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
-    from labelkit.manifest import read_manifest
+    from labelkit.manifest import manifest_input, read_manifest
 
     annotated = Path(inputs["annotated"])
+    given = read_manifest(annotated) or {}
+    if given.get("stage") == "aggregate":  # a benchmark: relabel the scenes behind it
+        annotated = manifest_input(annotated, "annotated")
     num = input_shards(annotated, "annotate")
-    scenes = read_manifest(annotated)["inputs"]["scenes"]
+    scenes = str(manifest_input(annotated, "scenes"))
     return StagePlan(
         num_shards=num,
-        inputs={"annotated": str(annotated.resolve()), "scenes": scenes},
+        inputs={"annotated": str(annotated.absolute()), "scenes": scenes},
         extra={"_cache": str(cache_path(cfg, out_dir).resolve())},
     )
 
@@ -97,6 +92,7 @@ def attributes_for_prompt(objects: list[dict]) -> list[dict]:
 
 
 def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
+    from labelkit.images import scene_rows
     from schemas.codec import decode_png
     from vlm_clients.labels import make_request
 
@@ -105,9 +101,7 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
     images = {}
     if needs_images:
         cols = ["sample_id", "rgb", "instances"]
-        for row in iter_rows(
-            require_input(plan.inputs["scenes"], index), columns=cols, batch_size=2
-        ):
+        for row in scene_rows(plan.inputs["scenes"], index, columns=cols, batch_size=2):
             images[row["sample_id"]] = (
                 decode_png(row["rgb"], f"{row['sample_id']} rgb"),
                 decode_png(row["instances"], f"{row['sample_id']} instances"),
