@@ -11,6 +11,7 @@ from priors.workspace import (  # noqa: F401
     FLOOR_Z,
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
+    PILE_HEIGHT_M,
     SUCTION_CUP_RADIUS,
     TABLE_HALF_EXTENT,
     TABLE_THICKNESS,

@@ -82,6 +82,7 @@ class CardStats:
     scenes_per_split: dict[str, int] = field(default_factory=dict)
     flagged: int = 0
     excluded: int = 0
+    no_valid_label: int = 0
     labels_total: int = 0
     labels_invalid: int = 0
     sources: dict[str, int] = field(default_factory=dict)
@@ -430,6 +431,7 @@ def _labels_section(stats: CardStats) -> list[str]:
         f"{_fmt(summary['median'])}, p10 {_fmt(summary['p10'])}, p90 {_fmt(summary['p90'])}",
         f"- samples flagged for low agreement (kept, `label_agreement` tells): {stats.flagged}",
         f"- samples excluded for low agreement (not in the files): {stats.excluded}",
+        f"- samples excluded for having no valid label (not in the files): {stats.no_valid_label}",
         "",
         f"![label agreement]({FIGURE_DIR}/{AGREEMENT_FIGURE})",
         "",

@@ -182,13 +182,20 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    from generators.real.errors import RealDataError
     from labelkit import commands
     from schemas.io import SchemaVersionError
 
     handler = getattr(commands, f"cmd_{args.command}")
     try:
         return int(handler(args) or EXIT_OK)
-    except (UsageError, FileNotFoundError, NotADirectoryError, SchemaVersionError) as e:
+    except (
+        UsageError,
+        FileNotFoundError,
+        NotADirectoryError,
+        SchemaVersionError,
+        RealDataError,
+    ) as e:
         print(f"labelkit {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

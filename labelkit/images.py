@@ -31,6 +31,7 @@ from pathlib import Path
 from labelkit.errors import DamagedShard
 from labelkit.manifest import read_manifest, update_manifest
 from schemas.arrow import IMAGE_COLUMNS, SAMPLE_SCHEMA
+from schemas.codec import image_value
 from schemas.io import ShardWriter, iter_rows, sha256_file
 
 log = logging.getLogger("labelkit.images")
@@ -115,7 +116,7 @@ def _write_slim(path: Path):
     """Rewrite a generate shard in place with empty image columns; returns its ShardInfo."""
     rows = []
     for row in iter_rows(path, batch_size=16):
-        rows.append({**row, **dict.fromkeys(IMAGE_COLUMNS, b"")})
+        rows.append({**row, **{c: image_value(b"") for c in IMAGE_COLUMNS}})
     with ShardWriter(path, SAMPLE_SCHEMA) as writer:
         writer.write_rows(rows)
     return writer.info

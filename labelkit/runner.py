@@ -50,6 +50,10 @@ SUMMARY_STATS = (
     "cost_usd",
     "flagged",
     "excluded",
+    "no_valid_label",
+    "frames",
+    "skipped_frames",
+    "ids_out_of_range",
 )
 """Per-shard counters that summaries add up and print when a stage reports them."""
 

@@ -38,8 +38,18 @@ WORKSPACE_MIN_Z = -0.02
 CAMERA_HEIGHT = 1.0
 """Top-down camera optical centre at (0, 0, 1.0) m looking straight down."""
 
-CAMERA_FOV_Y_DEG = 42.0
-"""Vertical field of view; 1024 rows cover about 0.77 m of the table."""
+PILE_HEIGHT_M = 0.35
+"""Design bound (z, metres) on the top of a settled pile. Measured 2026-12-15 on 30
+settled scenes (primitives set, 10 seeds per difficulty): the highest box top was
+0.337 m, the highest top of a box lying inside the workspace 0.302 m."""
+
+CAMERA_FOV_Y_DEG = 57.0
+"""Default vertical field of view (degrees) of the top-down camera: the smallest whole
+degree that keeps the workspace (``WORKSPACE_HALF_EXTENT``) in view up to
+``PILE_HEIGHT_M`` from ``CAMERA_HEIGHT`` (56.6 degrees at 1408 x 1024; checked by
+``generators.sim.config.min_fov_y_deg``). The former 42 degrees saw only +-0.38 m at
+the table and +-0.25 m at the top of a tall pile, so boxes inside the workspace were
+cut by the image border. At 1408 x 1024 it images the table at about 940 px per metre."""
 
 CAMERA_NEAR = 0.05
 CAMERA_FAR = 2.0

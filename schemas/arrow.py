@@ -18,7 +18,8 @@ storage of Hugging Face's ``Image()`` feature, declared in the ``huggingface`` k
 the file metadata (``HF_METADATA_KEY``), so ``datasets`` decodes them as PIL images.
 
 Versions: 1.x stored the PNGs as plain ``binary`` columns; 2.0 wraps them in
-``IMAGE_STRUCT`` (the same PNG bytes). ``python -m schemas.upgrade OLD NEW`` rewrites a
+``IMAGE_STRUCT`` (the same PNG bytes) and gives each object a ``truncated`` flag (the
+image border cuts it; 1.x objects upgrade with ``False``). ``python -m schemas.upgrade OLD NEW`` rewrites a
 1.x folder as 2.0 without decoding any image.
 """
 
@@ -84,6 +85,7 @@ OBJECT_STRUCT = pa.struct(
         ("bbox_2d", _vec(4)),
         ("visible_px", pa.int32()),
         ("visibility", pa.float64()),
+        ("truncated", pa.bool_()),
         ("fit_quality", FIT_QUALITY_STRUCT),
         ("attributes", ATTRIBUTES_STRUCT),
     ]

@@ -86,6 +86,9 @@ class ObjectRecord:
     visible_px: visible pixels of the instance in this image.
     visibility: visible_px / pixels of the object's silhouette when rendered alone
         (1.0 fully visible, 0.0 fully hidden). Real data: mask pixels with depth / mask pixels.
+        Silhouette pixels that fall outside the image count as hidden.
+    truncated: the image border cuts the object's silhouette (sim: part of it projects
+        outside the image; real: the mask touches the image border).
     """
 
     id: int
@@ -98,6 +101,7 @@ class ObjectRecord:
     bbox_2d: tuple[float, float, float, float]
     visible_px: int
     visibility: float
+    truncated: bool = False
     fit_quality: FitQuality | None = None
     attributes: ObjectAttributes | None = None
 
@@ -110,6 +114,7 @@ class ObjectRecord:
         out["id"] = int(self.id)
         out["visible_px"] = int(self.visible_px)
         out["visibility"] = float(self.visibility)
+        out["truncated"] = bool(self.truncated)
         return out
 
     @classmethod
@@ -127,6 +132,7 @@ class ObjectRecord:
             bbox_2d=tuple(float(x) for x in d["bbox_2d"]),
             visible_px=int(d["visible_px"]),
             visibility=float(d["visibility"]),
+            truncated=bool(d.get("truncated", False)),
             fit_quality=None if fq is None else FitQuality(**fq),
             attributes=None if attrs is None else ObjectAttributes(**attrs),
         )

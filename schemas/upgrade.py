@@ -56,8 +56,19 @@ def upgrade_table(table: pa.Table, kind: str) -> pa.Table:
                 ],
                 type=IMAGE_STRUCT,
             )
+        elif field.name == "objects" and col.type != field.type:
+            col = _upgrade_objects(col, field.type)
         columns.append(col.cast(field.type))
     return pa.Table.from_arrays(columns, schema=schema)
+
+
+def _upgrade_objects(col: pa.ChunkedArray, target: pa.DataType) -> pa.ChunkedArray:
+    """1.x ``objects`` lists -> 2.0: each object struct gains ``truncated = False``."""
+    rows = col.to_pylist()
+    for objects in rows:
+        for obj in objects or []:
+            obj.setdefault("truncated", False)
+    return pa.chunked_array([pa.array(rows, type=target)], type=target)
 
 
 def upgrade_file(src: Path, dst: Path) -> None:

@@ -10,6 +10,7 @@ import pytest
 
 from labelkit.cli import main
 from schemas.arrow import IMAGE_COLUMNS
+from schemas.codec import image_bytes
 from schemas.io import iter_rows
 from tests.test_pipeline import digest_tree, tiny_config
 
@@ -109,7 +110,7 @@ def test_one_copy_of_the_images(tmp_path):
     assert digest_tree(slim / "benchmark") == digest_tree(plain / "benchmark")
     assert digest_tree(slim / "annotate") == digest_tree(plain / "annotate")
     for row in iter_rows(slim / "generate", columns=list(IMAGE_COLUMNS)):
-        assert all(row[c] == b"" for c in IMAGE_COLUMNS)
+        assert all(image_bytes(row[c]) == b"" for c in IMAGE_COLUMNS)
     gen = json.loads((slim / "generate" / "manifest.json").read_text())
     assert all(s["images_dropped"] for s in gen["shards"].values())
     size = lambda d: sum(p.stat().st_size for p in d.rglob("*.parquet"))  # noqa: E731

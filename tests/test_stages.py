@@ -103,7 +103,22 @@ def test_label_stage_against_a_loopback_server(annotated: Path, tmp_path, monkey
             assert KEY.encode() not in path.read_bytes(), path
 
 
-def test_missing_key_stops_the_shard_with_a_clear_reason(annotated: Path, tmp_path, capsys):
+def test_missing_key_is_refused_before_anything_is_written(annotated: Path, tmp_path, capsys):
+    with LoopbackServer(api_key=KEY) as srv:
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(CONFIG.format(url=srv.url + "/v1"))
+        out = tmp_path / "label"
+        assert labelkit("label", annotated / "annotate", cfg, "--out", out, "--shard", "0") == 2
+        assert srv.received == 0
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert "LABELKIT_TEST_KEY" in err and err.count("\n") == 1
+
+
+def test_rejected_key_stops_the_shard_with_a_clear_reason(
+    annotated: Path, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setenv("LABELKIT_TEST_KEY", "test-key-that-the-server-rejects")
     with LoopbackServer(api_key=KEY) as srv:
         cfg = tmp_path / "c.toml"
         cfg.write_text(CONFIG.format(url=srv.url + "/v1"))
@@ -111,7 +126,7 @@ def test_missing_key_stops_the_shard_with_a_clear_reason(annotated: Path, tmp_pa
         assert labelkit("label", annotated / "annotate", cfg, "--out", out, "--shard", "0") == 1
         assert srv.received <= 4  # stopped at once: 401 is not retried
     text = capsys.readouterr().out
-    assert "shard 0 failed" in text and "rerun" in text
+    assert "shard 0 failed" in text and "rerun" in text and "401" in text
 
 
 def test_noise_command_flips_the_requested_fraction(tmp_path):

@@ -223,8 +223,6 @@ class LabelConfig:
             self.invalid_policy in INVALID_POLICIES, "invalid_policy", f"one of {INVALID_POLICIES}"
         )
         _require(self.max_reasks >= 0, "max_reasks", "must be >= 0")
-        from vlm_clients.prompt_text import expected_output_tokens
-
         need = expected_output_tokens(self.prompt, BUDGET_OBJECTS)
         for i, lab in enumerate(self.labelers):
             _require(
@@ -271,3 +269,26 @@ def apply_overrides(
     else:
         labelers = [dataclasses.replace(lab, **changes) for lab in cfg.labelers]
     return dataclasses.replace(cfg, labelers=labelers)
+
+
+# Output-token estimate per answer (the reasoning behind it: ``vlm_clients.prompt_text``).
+ANSWER_TOKENS_PER_ID = 4
+ANSWER_TOKENS_OVERHEAD = 16
+REASONING_TOKENS_PER_ID = 30
+REASONING_TOKENS_OVERHEAD = 200
+
+
+def reasoning_mode(prompt: PromptConfig | str | None) -> str:
+    mode = prompt.reasoning if isinstance(prompt, PromptConfig) else (prompt or "none")
+    if mode not in REASONING_MODES:
+        raise ValueError(f"reasoning: one of {REASONING_MODES}, got {mode!r}")
+    return mode
+
+
+def expected_output_tokens(prompt: PromptConfig | str | None, num_objects: int) -> int:
+    """Estimated output tokens of one answer for ``num_objects`` objects (reasoning in ``vlm_clients.prompt_text``)."""
+    n = max(int(num_objects), 0)
+    tokens = ANSWER_TOKENS_OVERHEAD + ANSWER_TOKENS_PER_ID * n
+    if reasoning_mode(prompt) == "step_by_step":
+        tokens += REASONING_TOKENS_OVERHEAD + REASONING_TOKENS_PER_ID * n
+    return tokens

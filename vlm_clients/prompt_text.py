@@ -29,7 +29,13 @@ import hashlib
 import json
 
 from vlm_clients import prompt_image
-from vlm_clients.config import REASONING_MODES, PromptConfig, RenderConfig
+from vlm_clients.config import (  # noqa: F401  (the token estimate is re-exported)
+    REASONING_MODES,
+    PromptConfig,
+    RenderConfig,
+    expected_output_tokens,
+    reasoning_mode,
+)
 
 TEMPLATE_REVISION = 1
 """Bump when the wording below changes in a way the hash alone should not hide."""
@@ -101,10 +107,6 @@ STEP_BY_STEP_TEXT = (
 STEP_BY_STEP_MARKER = "Think step by step"
 """Text that marks a step-by-step prompt (the loopback test server answers in kind)."""
 
-ANSWER_TOKENS_PER_ID = 4
-ANSWER_TOKENS_OVERHEAD = 16
-REASONING_TOKENS_PER_ID = 30
-REASONING_TOKENS_OVERHEAD = 200
 
 REASK_TEXT = (
     "\n\nYour previous answer could not be used: {reason}. Answer again with every id "
@@ -136,13 +138,6 @@ def object_lines(attributes: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _reasoning(prompt: PromptConfig | str | None) -> str:
-    mode = prompt.reasoning if isinstance(prompt, PromptConfig) else (prompt or "none")
-    if mode not in REASONING_MODES:
-        raise ValueError(f"reasoning: one of {REASONING_MODES}, got {mode!r}")
-    return mode
-
-
 def build_prompt_text(
     attributes: list[dict], width: int, height: int, prompt: PromptConfig | str | None = None
 ) -> str:
@@ -159,23 +154,14 @@ def build_prompt_text(
         '"objects":\n' + object_lines(attributes),
         '"output_format": ' + json.dumps(OUTPUT_FORMAT),
     ]
-    if _reasoning(prompt) == "step_by_step":
+    if reasoning_mode(prompt) == "step_by_step":
         sections.append(STEP_BY_STEP_TEXT)
     return "\n\n".join(sections)
 
 
 def system_text(prompt: PromptConfig | str | None = None) -> str:
     """The system prompt of a reasoning mode (``SYSTEM_TEXT`` for ``none``)."""
-    return SYSTEM_TEXT_STEP_BY_STEP if _reasoning(prompt) == "step_by_step" else SYSTEM_TEXT
-
-
-def expected_output_tokens(prompt: PromptConfig | str | None, num_objects: int) -> int:
-    """Estimated output tokens of one answer for ``num_objects`` objects (module docstring)."""
-    n = max(int(num_objects), 0)
-    tokens = ANSWER_TOKENS_OVERHEAD + ANSWER_TOKENS_PER_ID * n
-    if _reasoning(prompt) == "step_by_step":
-        tokens += REASONING_TOKENS_OVERHEAD + REASONING_TOKENS_PER_ID * n
-    return tokens
+    return SYSTEM_TEXT_STEP_BY_STEP if reasoning_mode(prompt) == "step_by_step" else SYSTEM_TEXT
 
 
 def reask_text(reason: str, ids: list[int]) -> str:
@@ -199,7 +185,7 @@ def prompt_version(render: RenderConfig, prompt: PromptConfig | str | None = Non
         "render": dataclasses.asdict(render),
         "drawing": [prompt_image.FONT, prompt_image.TEXT_PAD_PX, prompt_image.FONT_SHRINK],
     }
-    mode = _reasoning(prompt)
+    mode = reasoning_mode(prompt)
     if mode != "none":
         payload["reasoning"] = {
             "mode": mode,

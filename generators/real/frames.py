@@ -299,7 +299,8 @@ def initial_objects(
 ) -> list[ObjectRecord]:
     """One record per listed instance: id, category, bbox_2d, visible_px, visibility; box fields NaN.
 
-    visibility = mask pixels with depth / mask pixels (0 for an empty mask).
+    visibility = mask pixels with depth / mask pixels (0 for an empty mask); truncated =
+    the mask touches the image border (the object may continue outside the frame).
     """
     nan3 = (math.nan,) * 3
     out = []
@@ -320,9 +321,15 @@ def initial_objects(
                 bbox_2d=bbox,
                 visible_px=count,
                 visibility=with_depth / count if count else 0.0,
+                truncated=_touches_border(bbox, instances.labels.shape) if count else False,
             )
         )
     return out
+
+
+def _touches_border(bbox: tuple[float, float, float, float], shape: tuple[int, ...]) -> bool:
+    x0, y0, x1, y1 = bbox
+    return x0 <= 0 or y0 <= 0 or x1 >= shape[1] or y1 >= shape[0]
 
 
 def mask_bbox(mask: np.ndarray) -> tuple[float, float, float, float]:

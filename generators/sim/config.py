@@ -13,9 +13,11 @@ from pathlib import Path
 
 from generators.sim.objects import OBJECT_SETS, find_ycb_meshes
 from generators.workspace import (
+    CAMERA_FOV_Y_DEG,
     CAMERA_HEIGHT,
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
+    PILE_HEIGHT_M,
     WORKSPACE_HALF_EXTENT,
 )
 from schemas.records import DIFFICULTIES
@@ -30,18 +32,8 @@ ROLLOUT_POLICY_NAMES = ("topmost", "random", "sph")
 MAX_IMAGE_SIDE = 8192
 """Largest image side accepted (pybullet's renderers allocate W x H buffers)."""
 
-PILE_HEIGHT_M = 0.35
-"""Design bound (z, metres) on the top of a settled pile. Measured 2026-12-15 on 30
-settled scenes (primitives set, 10 seeds per difficulty): the highest box top was
-0.337 m, the highest top of a box lying inside the workspace 0.302 m."""
-
-FOV_Y_DEG = 57.0
-"""Default vertical field of view (degrees) of the top-down camera: the smallest whole
-degree that keeps the workspace (``WORKSPACE_HALF_EXTENT``) in view up to
-``PILE_HEIGHT_M`` from ``CAMERA_HEIGHT`` (``min_fov_y_deg``: 56.6 degrees at
-1408 x 1024). The former 42 degrees saw only +-0.38 m at the table and +-0.25 m at
-the top of a tall pile, so boxes inside the workspace were cut by the image border.
-At 1408 x 1024 it images the table at about 940 px per metre."""
+FOV_Y_DEG = CAMERA_FOV_Y_DEG
+"""Default vertical field of view (degrees); its home and reasoning: ``priors.workspace``."""
 
 
 def view_half_extents(

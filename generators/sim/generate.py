@@ -183,6 +183,7 @@ def object_records(camera: Camera, scene: SimScene, frame: Frame) -> list[Object
             bbox_2d=tuple(float(x) for x in views[i].bbox_2d),
             visible_px=views[i].visible_px,
             visibility=views[i].visibility,
+            truncated=views[i].truncated,
         )
         for i, obj in enumerate(scene.objects)
     ]

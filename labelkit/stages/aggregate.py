@@ -19,7 +19,8 @@ does not decode never reaches a benchmark.
 
 Low-agreement samples (``fusion.min_agreement``) are flagged (``label_flagged``) or,
 with ``fusion.low_agreement = "exclude"``, left out; either way they are counted in
-the manifest and the card.
+the manifest and the card. A sample of two or more objects with no usable label gets
+no made-up order: it is left out and counted (``no_valid_label``) in both.
 """
 
 from __future__ import annotations
@@ -222,6 +223,9 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
         ids = [o["id"] for o in ann["objects"]]
         fusion = fuse_labels([label_from_dict(d) for d in sample_labels], ids, cfg.fusion)
         counts["samples"] += 1
+        if fusion.num_rankings == 0 and len(ids) > 1:
+            counts["no_valid_label"] += 1  # no order is made up for it: left out, counted
+            continue
         counts["flagged"] += int(fusion.flagged)
         if fusion.excluded:
             counts["excluded"] += 1
@@ -272,9 +276,9 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     stats = collect_card_stats(out_dir)
     manifest = read_manifest(out_dir)
     stats.config_hash = manifest["config_hash"]
-    stats.excluded = sum(
-        int(s.get("stats", {}).get("excluded", 0)) for s in manifest["shards"].values()
-    )
+    shard_stats = [s.get("stats", {}) for s in manifest["shards"].values()]
+    stats.excluded = sum(int(s.get("excluded", 0)) for s in shard_stats)
+    stats.no_valid_label = sum(int(s.get("no_valid_label", 0)) for s in shard_stats)
     example = None
     for sample in iter_samples(out_dir):
         from labelkit.show import render_sample_png

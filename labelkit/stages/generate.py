@@ -224,12 +224,13 @@ def _prepare_real(cfg: GenerateConfig) -> StagePlan:
 
 
 def _real_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
-    from generators.real.frames import RealConfig, import_frames
+    from generators.real.frames import ImportStats, RealConfig, import_shard
     from labelkit.config import from_dict
 
     real_cfg = from_dict(RealConfig, cfg.real, where="[generate.real]")
+    real_stats = ImportStats()
     start = index * cfg.frames_per_shard
-    for k, sample in enumerate(import_frames(Path(cfg.real_dir), real_cfg)):
-        if start <= k < start + cfg.frames_per_shard:
-            yield encode_sample(sample, png_level=cfg.png_level)
-    stats["frames"] = cfg.frames_per_shard
+    frames = import_shard(Path(cfg.real_dir), real_cfg, start, cfg.frames_per_shard, real_stats)
+    for sample in frames:
+        yield encode_sample(sample, png_level=cfg.png_level)
+    stats.update(real_stats.to_dict())

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labelkit.errors import UsageError
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import read_table
@@ -55,7 +56,12 @@ def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
 
 def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     from labelkit.manifest import manifest_input, read_manifest
+    from vlm_clients.engine import MissingCredentials, check_credentials
 
+    try:  # before any request, file or cache is written
+        check_credentials(cfg)
+    except MissingCredentials as e:
+        raise UsageError(str(e)) from None
     annotated = Path(inputs["annotated"])
     given = read_manifest(annotated) or {}
     if given.get("stage") == "aggregate":  # a benchmark: relabel the scenes behind it
@@ -133,12 +139,12 @@ def shard_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     stats.update(
         labels=t.labels, valid=t.valid, invalid=t.invalid, failed=t.failed, sent=t.sent,
         cache_hits=t.cache_hits, input_tokens=t.input_tokens, output_tokens=t.output_tokens,
-        cost_usd=round(t.cost_usd_sent, 6),
+        cost_usd=round(t.cost_usd_sent, 6), no_valid_label=t.no_valid_label,
     )  # fmt: skip
     if not result.complete:
-        why = (
-            "; ".join(f"{k}: {v}" for k, v in result.stopped.items()) or f"{t.failed} labels failed"
-        )
+        stopped = [f"{k} stopped: {v}" for k, v in result.stopped.items()]
+        why = "; ".join([*stopped, result.failure_summary()]).strip("; ")
+        why = why or f"{t.failed} labels failed"
         raise RuntimeError(f"labelling incomplete ({why}); rerun to resume from the cache")
     for row in result.rows:
         d = row.to_dict()
