@@ -58,6 +58,11 @@ TABLE_RGBA = (0.55, 0.42, 0.3, 1.0)
 DARK_PROBABILITY = 0.2
 """Share of boxes coloured near-black (their depth goes missing on a real sensor)."""
 PLACEMENT_TRIES = 200
+SENSOR_FOV_Y_DEG = 42.0
+"""Vertical field of view of the simulated RGB-D sensor: a real camera framed on the
+table (the simulated benchmark camera is wider, ``CAMERA_FOV_Y_DEG``, to keep piles in
+view). At 42 degrees from 1 m the whole image sees the table, so every depth hole in a
+degraded frame comes from the sensor model."""
 
 
 @dataclass
@@ -111,7 +116,7 @@ def render_box_scene(
     ``size_scale`` scales ``BOX_SIZES``: one layer of 60 full-size boxes does not fit the
     drop area, so dense test frames use smaller boxes.
     """
-    k, t_wc = intrinsics(width, height), cam_to_world()
+    k, t_wc = intrinsics(width, height, SENSOR_FOV_Y_DEG), cam_to_world()
     boxes = _place_boxes(num_objects, rng, size_scale)
     colours = [_colour(rng) for _ in boxes]
     rgb, depth, seg = _render(boxes, colours, k, t_wc, width, height)
