@@ -26,6 +26,10 @@ PAPER_INTERVALS = (1, 5, 10)
 """Replanning intervals of the paper's order-stability study (Table 2)."""
 
 
+APPROACHES = ("normal", "vertical")
+SUCCESS_RULES = ("physical", "paper")
+
+
 def _positive(name: str, value: float) -> None:
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -66,9 +70,38 @@ class PickConfig:
     """The stored contact point must stay this close to the cup tip (seal; success test)."""
     contact_distance: float = 1e-3
     """Contacts with ``contactDistance`` at most this count as touching."""
+    approach: str = "normal"
+    """``normal``: the cup approaches the pick face along its normal, its axis (and the
+    end effector's orientation) following the face, as the paper's 6D success test
+    implies. ``vertical``: the cup always descends straight down (the earlier evaluator;
+    kept for comparison)."""
+    max_approach_tilt_deg: float = 60.0
+    """``normal`` approach: the reach limit, the largest angle (degrees) between the
+    approach axis and vertical. A 6-axis arm with a straight suction tool reaches a
+    table-level face tilted up to about 60 degrees without its wrist or forearm hitting
+    the table or the pile; the most upward face of a box is never tilted more than
+    54.7 degrees (arccos(1/sqrt(3))), so with 60 no resting box is out of reach."""
     max_surface_tilt_deg: float = 25.0
-    """``surface_tilt`` when the pick surface normal is further than this from vertical
-    (sim-notes: 20-25 degrees; the upper end, since settled boxes often rest on edges)."""
+    """``vertical`` approach: ``surface_tilt`` when the pick surface normal is further than
+    this from vertical (sim-notes: 20-25 degrees; the upper end, since settled boxes often
+    rest on edges)."""
+    refuse_not_exposed: bool = False
+    """Refuse (``not_exposed``, before any motion) a target whose pick face is covered
+    along the approach axis. Off by default: the pick is attempted physically, the cup
+    meets what lies on top (``contact_other``) or pulls the target out from under others,
+    so ordering mistakes cost success and disturbance as on a robot."""
+    press_depth: float = 0.005
+    """After touching something other than the target the cup keeps pushing this far (m)
+    along the approach before it gives up (a real cup stops on a force threshold, not on
+    first touch)."""
+    success_rule: str = "physical"
+    """``physical``: the suction constraint holds, the target rose at least
+    ``lift_fraction`` of the commanded lift and the stored contact point stays within
+    ``seal_tolerance`` of the cup tip. ``paper``: the seal held through the lift and the
+    end effector (cup tip) is within ``paper_tolerance`` of the object's pose (its
+    centre) at the end of the lift, the paper's 6D test."""
+    paper_tolerance: float = 0.05
+    """Metres; the paper's ``||p_e - p_obj|| < 0.05`` (``success_rule = "paper"``)."""
     rim_rays: int = 8
     """Rays on the cup's rim around the central ray (the exposure test uses 1 + rim_rays)."""
     occluder_tolerance: float = 1e-3
@@ -89,6 +122,7 @@ class PickConfig:
             "lift_height",
             "seal_tolerance",
             "contact_distance",
+            "paper_tolerance",
         ):
             _positive(name, getattr(self, name))
         if self.cup_friction < 0:
@@ -101,6 +135,18 @@ class PickConfig:
             raise ValueError(
                 f"max_surface_tilt_deg must be in (0, 90), got {self.max_surface_tilt_deg!r}"
             )
+        if self.approach not in APPROACHES:
+            raise ValueError(f"approach must be one of {APPROACHES}, got {self.approach!r}")
+        if not 0.0 < self.max_approach_tilt_deg < 90.0:
+            raise ValueError(
+                f"max_approach_tilt_deg must be in (0, 90), got {self.max_approach_tilt_deg!r}"
+            )
+        if self.success_rule not in SUCCESS_RULES:
+            raise ValueError(
+                f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
+            )
+        if self.press_depth < 0:
+            raise ValueError(f"press_depth must be >= 0, got {self.press_depth!r}")
         _positive_int("rim_rays", self.rim_rays)
         if self.occluder_tolerance < 0:
             raise ValueError(f"occluder_tolerance must be >= 0, got {self.occluder_tolerance!r}")
@@ -148,6 +194,10 @@ class EvalConfig:
     ``max_attempts_factor``: attempt cap = factor x objects in the workspace at the start.
     ``max_consecutive_failures``: the episode ends after this many failed attempts in a row.
     ``disturbance_threshold``: displacements (m) below it are settling drift, ignored.
+    ``refusal_move_m`` / ``refusal_turn_deg``: a target refused before any motion is not
+    offered again until its centre moved more than this (m) or it turned more than this
+    (degrees). ``fill_rounds``: generated scenes drop replacements for objects that left
+    the workspace, at most this many rounds, so episodes start with every object in reach.
     ``frames_episodes``: how many episodes per (policy, difficulty) save annotated frames.
     ``vlm``: the labellers the ``vlm`` policy may use (the label stage's config; the
     offline labeller by default); ``vlm_cache``: its SQLite response cache ("" = memory).
@@ -161,6 +211,9 @@ class EvalConfig:
     max_attempts_factor: float = 3.0
     max_consecutive_failures: int = 10
     disturbance_threshold: float = 0.005
+    refusal_move_m: float = 0.005
+    refusal_turn_deg: float = 5.0
+    fill_rounds: int = 12
     workers: int = 1
     frames_episodes: int = 0
     progress: bool = True
@@ -193,6 +246,10 @@ class EvalConfig:
         _positive_int("workers", self.workers)
         _positive("max_attempts_factor", self.max_attempts_factor)
         _positive("disturbance_threshold", self.disturbance_threshold)
+        _positive("refusal_move_m", self.refusal_move_m)
+        _positive("refusal_turn_deg", self.refusal_turn_deg)
+        if not isinstance(self.fill_rounds, int) or self.fill_rounds < 0:
+            raise ValueError(f"fill_rounds must be >= 0, got {self.fill_rounds!r}")
         if not isinstance(self.base_seed, int) or self.base_seed < 0:
             raise ValueError(f"base_seed must be a non-negative integer, got {self.base_seed!r}")
         if not isinstance(self.frames_episodes, int) or self.frames_episodes < 0:

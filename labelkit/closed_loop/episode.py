@@ -7,8 +7,11 @@ Loop (``run_episode``):
 2. A decision: the policy sees an ``Observation`` and returns an order. The loop keeps
    the ids still in the scene, in the policy's order, without repeats.
 3. The robot attempts the first object of the current plan that is still in the scene
-   and has not failed since the last successful pick (a failed target is not retried
-   on an unchanged scene; the next one in the plan is tried instead).
+   and may be offered: a target whose executed attempt failed is not offered again
+   until the next successful pick (the scene has changed); a target **refused** before
+   any motion (``pick.PRECHECK_OUTCOMES``) is not offered again until its own pose
+   changes by more than ``refusal_move_m`` or ``refusal_turn_deg``, so one refusal is
+   counted once per pose, not after every success.
 4. After an attempt that moved the robot the scene settles; objects that fell off the
    table or whose centre left W are residuals (removed); the other objects'
    displacements give the attempt's disturbance.
@@ -96,6 +99,7 @@ class _State:
     plan: list[int] = field(default_factory=list)
     since_plan: int = 0
     failed: set[int] = field(default_factory=set)
+    refused: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     consecutive: int = 0
     attempts: list[dict] = field(default_factory=list)
     plans: list[list[int]] = field(default_factory=list)
@@ -174,20 +178,32 @@ def _loop(ctx: _Context, state: _State, records: list[dict]) -> str:
             return ATTEMPT_CAP
         if state.consecutive >= cfg.max_consecutive_failures:
             return CONSECUTIVE_FAILURES
-        target = _next_target(world, state)
+        target = _next_target(world, state, cfg)
         if target is None or state.since_plan >= cfg.interval or not state.plans:
             _replan(ctx, state, records)
-            target = _next_target(world, state)
+            target = _next_target(world, state, cfg)
             if target is None:
                 return PLAN_EXHAUSTED
         _attempt(world, ctx.cup, cfg, ctx.pose, target, state, records)
 
 
-def _next_target(world: EvalWorld, state: _State) -> int | None:
+def _next_target(world: EvalWorld, state: _State, cfg: EvalConfig) -> int | None:
     for oid in state.plan:
-        if oid in world.objects and oid not in state.failed:
-            return oid
+        if oid not in world.objects or oid in state.failed:
+            continue
+        if oid in state.refused and not _pose_changed(state.refused[oid], world.pose(oid), cfg):
+            continue
+        return oid
     return None
+
+
+def _pose_changed(old: tuple, new: tuple, cfg: EvalConfig) -> bool:
+    """Whether an object moved more than ``refusal_move_m`` or turned more than
+    ``refusal_turn_deg`` between two (centre (3,) m, quat (4,) xyzw) poses."""
+    moved = float(np.linalg.norm(new[0] - old[0]))
+    dot = min(1.0, abs(float(np.dot(new[1], old[1]))))
+    turned = math.degrees(2.0 * math.acos(dot))
+    return moved > cfg.refusal_move_m or turned > cfg.refusal_turn_deg
 
 
 def _replan(ctx: _Context, state: _State, records: list[dict]) -> None:
@@ -212,7 +228,7 @@ def _replan(ctx: _Context, state: _State, records: list[dict]) -> None:
     state.plans.append(plan)
     records.append({"event": "plan", "decision": decision, "plan": plan})
     if frame_sink is not None and obs.frame is not None:
-        frame_sink(decision, obs.frame, plan, _next_target(world, state))
+        frame_sink(decision, obs.frame, plan, _next_target(world, state, cfg))
 
 
 def _clean_plan(raw: list[int], world: EvalWorld) -> list[int]:
@@ -237,6 +253,7 @@ def _attempt(
     records: list[dict],
 ) -> None:
     before = world.positions()
+    target_pose = world.pose(target)
     result = attempt_pick(world, cup, target, pose[:3])
     executed = result.outcome not in PRECHECK_OUTCOMES
     record = _attempt_record(len(state.attempts), result, executed)
@@ -251,6 +268,8 @@ def _attempt(
     if result.success:
         state.failed.clear()
         state.consecutive = 0
+    elif not executed:
+        state.refused[target] = target_pose
     else:
         state.failed.add(target)
         state.consecutive += 1
@@ -287,6 +306,9 @@ def _attempt_record(index: int, result: PickResult, executed: bool) -> dict:
             "touched": result.touched,
             "rise": result.rise,
             "seal_gap": result.seal_gap,
+            "tilt_deg": result.tilt_deg,
+            "covered": result.covered,
+            "ee_to_object": result.ee_to_object,
         }
     )
 

@@ -47,6 +47,26 @@ def box_tops(centers: np.ndarray, quats: np.ndarray, extents: np.ndarray) -> np.
     return np.array(tops, dtype=np.float64).reshape(len(tops))
 
 
+def quat_z_to(direction: np.ndarray) -> np.ndarray:
+    """(4,) float64 xyzw: the shortest rotation taking world +z onto ``direction`` (3,)."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    axis = np.cross([0.0, 0.0, 1.0], d)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0]) if d[2] > 0 else np.array([1.0, 0.0, 0.0, 0.0])
+    angle = math.atan2(s, float(d[2]))
+    return np.append(axis / s * math.sin(angle / 2.0), math.cos(angle / 2.0))
+
+
+def disc_offsets(normal: np.ndarray, radius: float, count: int) -> np.ndarray:
+    """(1 + count, 3) float64 offsets (m): 0, then ``count`` points on a circle of
+    ``radius`` in the plane perpendicular to ``normal`` (3,)."""
+    rot = rotation_matrix(quat_z_to(normal))
+    flat = rim_offsets(radius, count)  # (1 + count, 2)
+    return flat @ rot[:, :2].T
+
+
 def top_face(center: np.ndarray, quat: np.ndarray, extent: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre (3,) m world of the box face whose normal points most upward, and that
     normal's angle from vertical in degrees."""

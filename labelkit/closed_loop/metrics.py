@@ -3,8 +3,15 @@
 Per episode (``EpisodeMetrics``), from the attempts of one episode:
 
 - ``sr``: successful picks / attempts, in percent. An attempt is every time the robot
-  goes for an object, including attempts refused by the checks before moving.
-- ``succ``, ``fail``: successful and failed attempts.
+  goes for an object the policy chose: an **executed** attempt (the robot moved) or a
+  **refusal** (the target was out of reach before any motion: ``surface_tilt``,
+  ``out_of_workspace``, or ``not_exposed`` when that pre-check is on). A refusal counts
+  as one failed attempt, once per target pose: the episode does not offer a refused
+  target again until it moves (the paper counts every chosen pick, and a robot that
+  cannot reach its target has failed that pick; counting it again on every replan of
+  an unchanged object would charge one unreachable object many times).
+- ``succ``, ``fail``: successful and failed attempts (refusals included in ``fail``).
+  ``executed``, ``refusals``: the attempts split by whether the robot moved.
 - ``rc``: objects that left the reachable workspace W *because of the robot's actions*
   (counted after the settle that follows each attempt). ``spill``: objects already out of
   W when the scene finished settling, before the first action; never in ``rc``.
@@ -77,6 +84,8 @@ class EpisodeMetrics:
     fps: float
     attempts: int
     end_reason: str
+    executed: int = 0
+    refusals: int = 0
 
     @property
     def sr(self) -> float:
@@ -114,6 +123,8 @@ def episode_metrics(
         fps=1.0 / median_s if median_s > 0 else math.inf,
         attempts=len(attempts),
         end_reason=end_reason,
+        executed=len(executed),
+        refusals=len(attempts) - len(executed),
     )
 
 

@@ -3,24 +3,36 @@
 Procedure (at the simulation's fixed step; every loop is capped in steps):
 
 1. **Checks before moving** (no simulation). ``out_of_workspace`` if the target's centre
-   is outside W. The pick point is aimed at the centre of the target's most upward box
-   face; 1 + ``rim_rays`` rays are cast straight down, one through the aim point and the
-   others on the cup's rim around it. ``not_exposed`` if the central ray's first hit is
-   not the target, or a rim ray's first hit is another body at or above the central hit
-   (less ``occluder_tolerance``): something would meet the cup before the target does.
-   Rim rays that fall past the target's edge onto something lower are allowed (a narrow
-   face under a wide cup). ``surface_tilt`` if the central hit's normal is more than
-   ``max_surface_tilt_deg`` from vertical. The central hit is the **pick point**.
-2. **Pre-pick**: the cup is placed ``prepick_clearance`` above the pick point and one
-   step is run; any contact is ``collision_at_prepick``.
-3. **Approach** straight down at ``approach_speed`` for at most ``approach_travel``.
-   The first contact decides: only the target -> attach; anything else (another object,
-   the table) -> ``contact_other``; no contact within the travel -> ``no_contact``.
-4. **Attach and lift** at ``lift_speed`` to max(``lift_height``, pile top +
-   ``lift_above_pile``). A seal gap over ``seal_tolerance`` during the lift -> ``dropped``.
-5. **Success test**: the suction constraint still holds, the target rose at least
-   ``lift_fraction`` of the commanded lift, and the stored contact point on the target's
-   surface is within ``seal_tolerance`` of the cup tip. The object is then removed.
+   is outside W. The **pick point** is the centre of the target's most upward box face.
+   The **approach axis** is that face's normal (``PickConfig.approach = "normal"``, a 6D
+   approach: the cup's axis, and so the end effector's orientation, follows the face) or
+   world +z (``"vertical"``). ``surface_tilt`` if the axis would be further from vertical
+   than the reach limit (``max_approach_tilt_deg``; ``max_surface_tilt_deg`` for the
+   vertical cup, whose seal fails on tilted faces). These are the only refusals by
+   default: they depend on the target's own pose alone.
+2. **Cover test**: 1 + ``rim_rays`` rays are cast along the axis onto the face, one
+   through the pick point and the others on the cup's rim around it. A ray whose first
+   hit is another body at or above the face plane (less ``occluder_tolerance``) means
+   something lies between the cup and the face. With ``refuse_not_exposed`` that is a
+   ``not_exposed`` refusal; by default the pick goes ahead physically and the rays only
+   place the pre-pick pose beyond what covers the face (so the cup never starts inside
+   a body).
+3. **Pre-pick**: the cup, oriented along the axis, is placed ``prepick_clearance`` (or
+   just beyond the highest cover) from the pick point along the axis; one step is run;
+   any contact is ``collision_at_prepick``.
+4. **Approach** along the axis at ``approach_speed``, for at most the pre-pick distance
+   plus ``approach_travel - prepick_clearance``. The first contact decides: only the
+   target -> attach; anything else (a cover, a neighbour, the table) -> the cup keeps
+   pushing ``press_depth`` further, as a real cup does until its force threshold, and
+   the attempt is ``contact_other``; no contact within the travel -> ``no_contact``.
+5. **Attach and lift** straight up at ``lift_speed`` to max(``lift_height``, pile top +
+   ``lift_above_pile``); pulling a target out from under others drags them physically.
+   A seal gap over ``seal_tolerance`` during the lift -> ``dropped``.
+6. **Success test** (``success_rule``): ``physical``: the suction constraint still holds,
+   the target rose at least ``lift_fraction`` of the commanded lift, and the stored
+   contact point on the target's surface is within ``seal_tolerance`` of the cup tip.
+   ``paper``: the seal held and the cup tip is within ``paper_tolerance`` (0.05 m) of
+   the target's pose (its centre) at the end of the lift. The object is then removed.
 
 The cup then returns to its park pose (the end effector's start) by teleporting, so the
 next observation sees the robot at its start pose.
@@ -36,7 +48,7 @@ import numpy as np
 from generators.sim.scene import TIME_STEP
 from generators.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
 from labelkit.closed_loop.config import PickConfig
-from labelkit.closed_loop.geometry import rim_offsets, top_face
+from labelkit.closed_loop.geometry import disc_offsets, quat_z_to, rotation_matrix
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import EvalWorld
 
@@ -61,8 +73,13 @@ OUTCOMES = (
 PRECHECK_OUTCOMES = (NOT_EXPOSED, SURFACE_TILT, OUT_OF_WORKSPACE)
 """Failures decided before the robot moves: the scene is untouched, nothing to settle."""
 
-RAY_START_ABOVE_PILE = 0.05
-"""Rays start this far (m) above the pile top and end this far below the table top."""
+RAY_LENGTH = 1.0
+"""Cover rays start this far (m) from the pick face along the approach axis..."""
+RAY_BEYOND = 0.05
+"""...and end this far (m) behind the face."""
+
+PREPICK_GAP = 0.01
+"""The pre-pick tip is at least this far (m) beyond the highest cover of the face."""
 
 TABLE_BODY = -1
 """Object id used in ``PickResult.touched`` for the table (and any non-object body)."""
@@ -77,6 +94,10 @@ class PickResult:
     rise: how far (m) the target's centre rose during the lift (0 if not lifted).
     seal_gap: contact point to cup tip (m) at the end of the lift (inf if not attached).
     steps: simulation steps the attempt ran.
+    tilt_deg: angle (degrees) between the approach axis and vertical (normal approach)
+    or of the pick face (vertical approach). covered: the cover rays found something
+    between the cup and the face. ee_to_object: cup tip to the target's centre (m) at the
+    end of the lift (inf if not lifted), the paper's success distance.
     """
 
     target: int
@@ -86,6 +107,9 @@ class PickResult:
     touched: list[int] = field(default_factory=list)
     rise: float = 0.0
     seal_gap: float = float("inf")
+    tilt_deg: float = 0.0
+    covered: bool = False
+    ee_to_object: float = float("inf")
 
     @property
     def success(self) -> bool:
@@ -100,44 +124,79 @@ def in_workspace(point: np.ndarray) -> bool:
 
 
 @dataclass
-class _Exposure:
+class Approach:
+    """The pre-motion plan of one attempt (step 1-2 of the module docs).
+
+    outcome: a refusal code, or None to go. point: (3,) m world, the pick point (NaN
+    when out of the workspace). axis: (3,) unit vector, world, from the face out along
+    the approach. tilt_deg: the axis's (or, vertical cup, the face's) angle from
+    vertical. standoff: pre-pick distance (m) of the tip from the point along the axis.
+    covered: a cover ray's first hit was another body above the face plane.
+    """
+
     outcome: str | None
     point: np.ndarray
-    tilt_deg: float
+    axis: np.ndarray
+    tilt_deg: float = 0.0
+    standoff: float = 0.0
+    covered: bool = False
 
 
-def check_exposure(world: EvalWorld, target: int, cfg: PickConfig) -> _Exposure:
-    """The pre-motion checks (step 1 of the module docs); ``outcome`` None means go."""
+def plan_approach(world: EvalWorld, target: int, cfg: PickConfig) -> Approach:
+    """The pre-motion checks and the approach geometry (steps 1-2 of the module docs)."""
     center, quat = world.pose(target)
-    nan = np.full(3, np.nan)
+    up = np.array([0.0, 0.0, 1.0])
     if not in_workspace(center):
-        return _Exposure(OUT_OF_WORKSPACE, nan, 0.0)
-    aim, _ = top_face(center, quat, world.objects[target].extent)
-    hits = _cast_down(world, aim[:2], cfg)
-    body = world.objects[target].body_id
-    if hits[0][0] != body:
-        return _Exposure(NOT_EXPOSED, nan, 0.0)
-    point = np.array(hits[0][3])
-    for hit in hits[1:]:
-        if hit[0] not in (body, -1) and hit[3][2] >= point[2] - cfg.occluder_tolerance:
-            return _Exposure(NOT_EXPOSED, point, 0.0)
-    normal_z = abs(float(hits[0][4][2]))
-    tilt = math.degrees(math.acos(min(1.0, normal_z)))
-    if tilt > cfg.max_surface_tilt_deg:
-        return _Exposure(SURFACE_TILT, point, tilt)
-    return _Exposure(None, point, tilt)
+        return Approach(OUT_OF_WORKSPACE, np.full(3, np.nan), up)
+    point, normal = _pick_face(center, quat, world.objects[target].extent)
+    tilt = math.degrees(math.acos(min(1.0, float(normal[2]))))
+    if cfg.approach == "normal":
+        axis, limit = normal, cfg.max_approach_tilt_deg
+    else:
+        axis, limit = up, cfg.max_surface_tilt_deg
+    if tilt > limit:
+        return Approach(SURFACE_TILT, point, axis, tilt)
+    covers = _cover_heights(world, target, point, axis, cfg)
+    covered = bool(covers)
+    if covered and cfg.refuse_not_exposed:
+        return Approach(NOT_EXPOSED, point, axis, tilt, covered=True)
+    standoff = max([cfg.prepick_clearance] + [h + PREPICK_GAP for h in covers])
+    return Approach(None, point, axis, tilt, standoff, covered)
 
 
-def _cast_down(world: EvalWorld, xy: np.ndarray, cfg: PickConfig) -> list:
-    """First hits of vertical rays through ``xy`` and the cup rim around it.
+def _pick_face(
+    center: np.ndarray, quat: np.ndarray, extent: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (3,) m world and outward unit normal (3,) of the box face most upward."""
+    rot = rotation_matrix(quat)
+    k = int(np.argmax(np.abs(rot[2])))
+    normal = rot[:, k] * (1.0 if rot[2, k] >= 0 else -1.0)
+    return np.asarray(center) + normal * float(extent[k]) / 2.0, normal
 
-    rayTestBatch tuples: 0 = body id (-1 none), 3 = hit position (m), 4 = hit normal.
+
+def _cover_heights(
+    world: EvalWorld, target: int, point: np.ndarray, axis: np.ndarray, cfg: PickConfig
+) -> list[float]:
+    """Heights (m, along ``axis`` above the face plane) of the other bodies that the
+    cover rays meet first; empty when the face is clear under the whole cup.
+
+    The central ray must reach the target; a rim ray may pass the target's edge onto
+    something below the face plane (a narrow face under a wide cup).
+    rayTestBatch tuples: 0 = body id (-1 none), 3 = hit position (m).
     """
-    top = world.pile_top() + RAY_START_ABOVE_PILE
-    offsets = rim_offsets(cfg.cup_radius, cfg.rim_rays) + xy
-    starts = [[x, y, top] for x, y in offsets]
-    ends = [[x, y, -RAY_START_ABOVE_PILE] for x, y in offsets]
-    return list(world.client.rayTestBatch(starts, ends))
+    offsets = disc_offsets(axis, cfg.cup_radius, cfg.rim_rays) + point  # (1 + R, 3)
+    starts = offsets + axis * RAY_LENGTH
+    ends = offsets - axis * RAY_BEYOND
+    hits = world.client.rayTestBatch(starts.tolist(), ends.tolist())
+    body = world.objects[target].body_id
+    heights = []
+    for k, hit in enumerate(hits):
+        if hit[0] in (body, -1):
+            continue
+        height = float(np.dot(np.asarray(hit[3]) - point, axis))
+        if k == 0 or height >= -cfg.occluder_tolerance:
+            heights.append(max(height, 0.0))
+    return heights
 
 
 def attempt_pick(world: EvalWorld, cup: SuctionCup, target: int, park: np.ndarray) -> PickResult:
@@ -146,10 +205,12 @@ def attempt_pick(world: EvalWorld, cup: SuctionCup, target: int, park: np.ndarra
     On success the target is removed from ``world``. The caller settles the scene.
     """
     cfg = cup.cfg
-    exposure = check_exposure(world, target, cfg)
-    if exposure.outcome is not None:
-        return PickResult(target, exposure.outcome, exposure.point)
-    result = _execute(world, cup, target, exposure.point, world.pile_top())
+    plan = plan_approach(world, target, cfg)
+    if plan.outcome is not None:
+        return PickResult(target, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
+                          covered=plan.covered)  # fmt: skip
+    result = _execute(world, cup, target, plan, world.pile_top())
+    result.tilt_deg, result.covered = plan.tilt_deg, plan.covered
     cup.release()
     cup.teleport(park)
     if result.success:
@@ -158,21 +219,22 @@ def attempt_pick(world: EvalWorld, cup: SuctionCup, target: int, park: np.ndarra
 
 
 def _execute(
-    world: EvalWorld, cup: SuctionCup, target: int, point: np.ndarray, pile_top: float
+    world: EvalWorld, cup: SuctionCup, target: int, plan: Approach, pile_top: float
 ) -> PickResult:
-    """Pre-pick, approach, attach and lift (steps 2-5); the cup may still hold the target."""
+    """Pre-pick, approach, attach and lift (steps 3-6); the cup may still hold the target."""
     cfg = cup.cfg
     c = world.client
-    dt = TIME_STEP
-    tip = point + np.array([0.0, 0.0, cfg.prepick_clearance])
-    cup.teleport(tip)
+    point, axis = plan.point, plan.axis
+    tip = point + axis * plan.standoff
+    cup.teleport(tip, quat_z_to(axis))
     c.stepSimulation()
     steps = 1
     if cup.touching():
         return PickResult(target, COLLISION_AT_PREPICK, point, steps, _ids(world, cup.touching()))
-    step_down = cfg.approach_speed * dt
-    for _ in range(math.ceil(cfg.approach_travel / step_down)):
-        tip = tip - np.array([0.0, 0.0, step_down])
+    step = cfg.approach_speed * TIME_STEP
+    travel = plan.standoff + cfg.approach_travel - cfg.prepick_clearance
+    for _ in range(math.ceil(travel / step)):
+        tip = tip - axis * step
         cup.command(tip)
         c.stepSimulation()
         steps += 1
@@ -184,9 +246,21 @@ def _execute(
     body = world.objects[target].body_id
     touched = _ids(world, touching)
     if touching != {body}:
+        steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, CONTACT_OTHER, point, steps, touched)
     cup.attach(body)
-    return _lift(world, cup, target, point, pile_top, steps, touched, dt)
+    return _lift(world, cup, target, point, pile_top, steps, touched)
+
+
+def _press_on(cup: SuctionCup, tip: np.ndarray, axis: np.ndarray, cfg: PickConfig) -> int:
+    """Keep pushing ``press_depth`` along the approach after a wrong contact; steps run."""
+    step = cfg.approach_speed * TIME_STEP
+    n = math.ceil(cfg.press_depth / step) if cfg.press_depth > 0 else 0
+    for _ in range(n):
+        tip = tip - axis * step
+        cup.command(tip)
+        cup.client.stepSimulation()
+    return n
 
 
 def _lift(
@@ -197,7 +271,6 @@ def _lift(
     pile_top: float,
     steps: int,
     touched: list[int],
-    dt: float,
 ) -> PickResult:
     cfg = cup.cfg
     c = world.client
@@ -205,7 +278,7 @@ def _lift(
     tip = cup.tip()
     goal = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
     commanded = max(goal - tip[2], 0.0)
-    step_up = cfg.lift_speed * dt
+    step_up = cfg.lift_speed * TIME_STEP
     for _ in range(math.ceil(commanded / step_up)):
         tip = np.array([tip[0], tip[1], min(tip[2] + step_up, goal)])
         cup.command(tip)
@@ -214,13 +287,17 @@ def _lift(
         if cup.seal_gap() > cfg.seal_tolerance:
             rise = float(world.pose(target)[0][2]) - start_z
             return PickResult(target, DROPPED, point, steps, touched, rise, cup.seal_gap())
-    rise = float(world.pose(target)[0][2]) - start_z
+    centre = world.pose(target)[0]
+    rise = float(centre[2]) - start_z
     gap = cup.seal_gap()
-    ok = (
-        cup.held is not None and rise >= cfg.lift_fraction * commanded and gap <= cfg.seal_tolerance
-    )
+    ee_to_object = float(np.linalg.norm(cup.tip() - centre))
+    held = cup.held is not None and gap <= cfg.seal_tolerance
+    if cfg.success_rule == "paper":
+        ok = held and ee_to_object < cfg.paper_tolerance
+    else:
+        ok = held and rise >= cfg.lift_fraction * commanded
     outcome = SUCCESS if ok else DROPPED
-    return PickResult(target, outcome, point, steps, touched, rise, gap)
+    return PickResult(target, outcome, point, steps, touched, rise, gap, ee_to_object=ee_to_object)
 
 
 def _ids(world: EvalWorld, bodies: set[int]) -> list[int]:

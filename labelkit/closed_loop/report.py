@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from labelkit.closed_loop.metrics import TABLE_FIELDS, EpisodeMetrics, MetricSummary, summarize
 
-EXTRA_FIELDS = ("spill", "left", "attempts")
+EXTRA_FIELDS = ("spill", "left", "attempts", "executed", "refusals")
 """Per-episode counts reported beside the paper's columns (see ``metrics``)."""
 
 _MD_COLUMNS = (
@@ -28,6 +28,7 @@ _MD_COLUMNS = (
     ("sr", "SR (%) ↑"),
     ("ld", "LD ↓"),
     ("fps", "FPS ↑"),
+    ("refusals", "Refusals"),
     ("left", "Left"),
     ("spill", "Spill"),
 )
@@ -44,6 +45,8 @@ class ResultRow:
     seconds_per_episode: float
     values: dict[str, MetricSummary] = field(default_factory=dict)
     end_reasons: dict[str, int] = field(default_factory=dict)
+    protocol: dict = field(default_factory=dict)
+    """How the numbers were made: ``success_rule``, ``approach``, ``interval``."""
 
     def to_json(self) -> dict:
         out: dict = {"policy": self.policy, "difficulty": self.difficulty}
@@ -56,6 +59,7 @@ class ResultRow:
             seconds_per_episode=_finite(self.seconds_per_episode),
             end_reasons=self.end_reasons,
         )
+        out.update(self.protocol)
         return out
 
 
@@ -79,8 +83,15 @@ def aggregate(
 
 
 def markdown(rows: list[ResultRow]) -> str:
-    """One Markdown table per difficulty, in the order the rows first name them."""
+    """One Markdown table per difficulty, in the order the rows first name them, under a
+    line saying how the numbers were made (success rule, approach, interval)."""
     out = []
+    if rows and rows[0].protocol:
+        p = rows[0].protocol
+        out.append(
+            f"success rule: {p.get('success_rule')}, approach: {p.get('approach')}, "
+            f"replanning interval: {p.get('interval')}\n"
+        )
     for difficulty in dict.fromkeys(r.difficulty for r in rows):
         out.append(f"### {difficulty}\n")
         header = ["Policy", "Privilege", *(title for _, title in _MD_COLUMNS), "Episodes"]

@@ -108,6 +108,8 @@ def run_one(
             "scene_seed": seed,
             "interval": cfg.interval,
             "renderer": client.renderer,
+            "success_rule": cfg.pick.success_rule,
+            "approach": cfg.pick.approach,
         }
         sink = None
         if task.frames and out_dir is not None:
@@ -147,7 +149,8 @@ def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = 
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scenes = scenes if scenes is not None else GeneratedScenes(cfg.scene, cfg.base_seed)
+    if scenes is None:
+        scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds)
     for name in cfg.policies:  # fail fast on an unknown or unavailable policy
         make_policy(name, cfg)
     _write_config(cfg, out)
@@ -181,21 +184,26 @@ def _run_tasks(cfg: EvalConfig, scenes: SceneSource, tasks: list[EpisodeTask], o
 
 def _rows(cfg: EvalConfig, summaries: dict[EpisodeTask, EpisodeSummary]) -> list[ResultRow]:
     rows = []
+    protocol = {
+        "success_rule": cfg.pick.success_rule,
+        "approach": cfg.pick.approach,
+        "interval": cfg.interval,
+    }
     for policy in cfg.policies:
         for difficulty in cfg.difficulties:
             group = [
                 s for t, s in summaries.items() if t.policy == policy and t.difficulty == difficulty
             ]
             group.sort(key=lambda s: s.task.episode)
-            rows.append(
-                aggregate(
-                    policy,
-                    difficulty,
-                    group[0].privileged,
-                    [s.metrics for s in group],
-                    [s.seconds for s in group],
-                )
+            row = aggregate(
+                policy,
+                difficulty,
+                group[0].privileged,
+                [s.metrics for s in group],
+                [s.seconds for s in group],
             )
+            row.protocol = dict(protocol)
+            rows.append(row)
     return rows
 
 

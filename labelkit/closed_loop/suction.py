@@ -12,7 +12,10 @@ relative pose on contact (``maxForce = attach_force``). The contact point is sto
 the target's frame: if it drifts more than ``seal_tolerance`` from the tip the seal is
 broken and the object is dropped.
 
-Frames: world, z up, metres; the cup always points straight down (identity rotation).
+Frames: world, z up, metres. The cup's own z axis points from its tip up through its
+body; its orientation is an xyzw quaternion (identity: pointing straight down). For a 6D
+approach the caller orients it so its axis follows the pick face's normal
+(``geometry.quat_z_to``); the drive constraint then holds position and orientation.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from generators.bullet import BulletClient
 from labelkit.closed_loop.config import PickConfig
+from labelkit.closed_loop.geometry import rotation_matrix
 
 IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)
 
@@ -32,6 +36,7 @@ class SuctionCup:
         """Create the cup with its tip at ``tip`` (3,) metres, world."""
         self.client = client
         self.cfg = cfg
+        self.quat = IDENTITY_QUAT
         shape = client.createCollisionShape(
             client.GEOM_CYLINDER, radius=cfg.cup_radius, height=cfg.cup_height
         )
@@ -64,7 +69,9 @@ class SuctionCup:
         self._contact_local: np.ndarray | None = None
 
     def _centre(self, tip: np.ndarray) -> np.ndarray:
-        return np.asarray(tip, dtype=np.float64) + np.array([0.0, 0.0, self.cfg.cup_height / 2.0])
+        """(3,) m, world: the body centre when the tip is at ``tip`` with ``self.quat``."""
+        axis = rotation_matrix(np.asarray(self.quat))[:, 2]
+        return np.asarray(tip, dtype=np.float64) + axis * self.cfg.cup_height / 2.0
 
     def tip(self) -> np.ndarray:
         """(3,) float64, metres, world: the centre of the cup's bottom face now."""
@@ -75,18 +82,21 @@ class SuctionCup:
         return np.array(offset)
 
     def command(self, tip: np.ndarray) -> None:
-        """Move the drive constraint's target to ``tip`` (3,) m, world; takes effect on step."""
+        """Move the drive constraint's target to ``tip`` (3,) m, world, keeping the cup's
+        orientation ``self.quat``; takes effect on the next step."""
         self.client.changeConstraint(
             self._drive,
             jointChildPivot=[float(x) for x in tip],
-            jointChildFrameOrientation=IDENTITY_QUAT,
+            jointChildFrameOrientation=list(self.quat),
             maxForce=self.cfg.drive_force,
         )
 
-    def teleport(self, tip: np.ndarray) -> None:
-        """Place the cup (no sweep) with its tip at ``tip`` (3,) m, world, at rest."""
+    def teleport(self, tip: np.ndarray, quat=IDENTITY_QUAT) -> None:
+        """Place the cup (no sweep) with its tip at ``tip`` (3,) m, world, oriented by
+        ``quat`` (4,) xyzw, at rest."""
+        self.quat = tuple(float(q) for q in quat)
         self.client.resetBasePositionAndOrientation(
-            self.body_id, list(self._centre(tip)), IDENTITY_QUAT
+            self.body_id, list(self._centre(tip)), list(self.quat)
         )
         self.client.resetBaseVelocity(self.body_id, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
         self.command(tip)
