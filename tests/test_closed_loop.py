@@ -16,7 +16,7 @@ from generators.sim.config import SimConfig
 from labelkit.closed_loop.config import EvalConfig, PickConfig, SimSettings
 from labelkit.closed_loop.episode import CLEARED, run_episode
 from labelkit.closed_loop.metrics import levenshtein, summarize
-from labelkit.closed_loop.pick import NOT_EXPOSED, SUCCESS
+from labelkit.closed_loop.pick import CONTACT_OTHER, NOT_EXPOSED, SUCCESS
 from labelkit.closed_loop.policies import POLICIES, make_policy
 from labelkit.closed_loop.run import EpisodeTask, run_eval, run_one
 from labelkit.closed_loop.scenes import BoxScenes, stacked_boxes
@@ -83,7 +83,10 @@ def test_covered_box_fails_first_and_succeeds_after_its_cover() -> None:
     first = _attempts(under_first)[0]
     assert first["target"] == 1
     assert first["outcome"] != SUCCESS or first["od_cm"] > 0.0
-    assert first["outcome"] == NOT_EXPOSED  # the cover hides box 1's face from the cup
+    assert first["outcome"] == CONTACT_OTHER  # the cup meets the cover, not box 1
+    assert first["executed"] and first["covered"]
+    refusing = _cfg(pick=PickConfig(lift_height=0.25, refuse_not_exposed=True))
+    assert _attempts(_episode(scene, FixedOrder([1, 2]), refusing))[0]["outcome"] == NOT_EXPOSED
 
     cover_first = _episode(scene, FixedOrder([2, 1]))
     outcomes = [(a["target"], a["outcome"]) for a in _attempts(cover_first)]

@@ -28,6 +28,7 @@ PAPER_INTERVALS = (1, 5, 10)
 
 APPROACHES = ("normal", "vertical")
 SUCCESS_RULES = ("physical", "paper")
+WRONG_CONTACT = ("lift", "stop")
 
 
 def _positive(name: str, value: float) -> None:
@@ -90,10 +91,15 @@ class PickConfig:
     along the approach axis. Off by default: the pick is attempted physically, the cup
     meets what lies on top (``contact_other``) or pulls the target out from under others,
     so ordering mistakes cost success and disturbance as on a robot."""
+    on_wrong_contact: str = "lift"
+    """What the cup does when it first touches one other object instead of the target
+    (``contact_other``): ``lift``: suction seals on what closed the cup, as a real cup
+    does, lifts it like a pick and lets it go at the top (the wrong object falls back on
+    the scene: the ordering mistake costs disturbance); ``stop``: push ``press_depth``
+    further and retreat. Touching the table or several bodies at once always stops."""
     press_depth: float = 0.005
-    """After touching something other than the target the cup keeps pushing this far (m)
-    along the approach before it gives up (a real cup stops on a force threshold, not on
-    first touch)."""
+    """``stop``: after a wrong contact the cup keeps pushing this far (m) along the
+    approach before it retreats (a real cup stops on a force threshold)."""
     success_rule: str = "physical"
     """``physical``: the suction constraint holds, the target rose at least
     ``lift_fraction`` of the commanded lift and the stored contact point stays within
@@ -144,6 +150,10 @@ class PickConfig:
         if self.success_rule not in SUCCESS_RULES:
             raise ValueError(
                 f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
+            )
+        if self.on_wrong_contact not in WRONG_CONTACT:
+            raise ValueError(
+                f"on_wrong_contact must be one of {WRONG_CONTACT}, got {self.on_wrong_contact!r}"
             )
         if self.press_depth < 0:
             raise ValueError(f"press_depth must be >= 0, got {self.press_depth!r}")

@@ -22,9 +22,12 @@ Procedure (at the simulation's fixed step; every loop is capped in steps):
    any contact is ``collision_at_prepick``.
 4. **Approach** along the axis at ``approach_speed``, for at most the pre-pick distance
    plus ``approach_travel - prepick_clearance``. The first contact decides: only the
-   target -> attach; anything else (a cover, a neighbour, the table) -> the cup keeps
-   pushing ``press_depth`` further, as a real cup does until its force threshold, and
-   the attempt is ``contact_other``; no contact within the travel -> ``no_contact``.
+   target -> attach; anything else (a cover, a neighbour, the table) -> the attempt is
+   ``contact_other``: with ``on_wrong_contact = "lift"`` (default) and one other object
+   touched, suction seals on it (a real cup grips whatever closes it), lifts it as in
+   step 5 and lets it go at the top, so it falls back on the scene; otherwise (the
+   table, several bodies, or ``"stop"``) the cup pushes ``press_depth`` further and
+   retreats. No contact within the travel -> ``no_contact``.
 5. **Attach and lift** straight up at ``lift_speed`` to max(``lift_height``, pile top +
    ``lift_above_pile``); pulling a target out from under others drags them physically.
    A seal gap over ``seal_tolerance`` during the lift -> ``dropped``.
@@ -246,6 +249,12 @@ def _execute(
     body = world.objects[target].body_id
     touched = _ids(world, touching)
     if touching != {body}:
+        other = world.object_of_body(next(iter(touching)))
+        if cfg.on_wrong_contact == "lift" and len(touching) == 1 and other is not None:
+            cup.attach(next(iter(touching)))
+            wrong = _lift(world, cup, other, point, pile_top, steps, touched)
+            cup.release()  # the wrong object falls back on the scene
+            return PickResult(target, CONTACT_OTHER, point, wrong.steps, touched, wrong.rise)
         steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, CONTACT_OTHER, point, steps, touched)
     cup.attach(body)
