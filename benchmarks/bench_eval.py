@@ -3,12 +3,13 @@
     .venv/bin/python benchmarks/bench_eval.py                      # the full suite
     .venv/bin/python benchmarks/bench_eval.py --episodes 3 --difficulty easy
 
-Runs ``labelkit.closed_loop.run_eval`` (interval 1, the default ``SimConfig`` scenes,
-held-out base seed) and prints one Markdown table: our SR / RC / OD / Succ / Fail / LD /
-FPS (mean ± std over episodes) and seconds per episode, with the paper's numbers beside
-ours. The random policy is the in-run baseline the others are compared with (SR
-difference in points). Non-image policies render nothing, so the render size only
-matters for frames.
+Runs ``labelkit.closed_loop.run_eval`` (the default protocol: 6D approach, covered picks
+attempted physically, every object in reach at the start, physical success rule; the
+default ``SimConfig`` scenes, held-out base seed) and prints one Markdown table: our SR /
+RC / OD / Succ / Fail / LD / FPS (mean ± std over episodes), refusals and seconds per
+episode, with the paper's numbers per difficulty beside ours. The random policy is the
+in-run baseline the others are compared with (SR difference in points). Non-image
+policies render nothing, so the render size only matters for frames.
 """
 
 from __future__ import annotations
@@ -26,12 +27,14 @@ PAPER_SR = {
     ("random", "easy"): 75.50,
     ("random", "moderate"): 75.58,
     ("random", "hard"): 68.88,
+    ("sph", "moderate"): 96.3,
 }
-"""The paper's closed-loop SR (%): GT+random per difficulty (noise table); GT+SPH is
-reported only pooled over difficulties, 96.3% at interval 1 (order-stability table)."""
+"""The paper's closed-loop SR (%) per difficulty: GT+random from its label-noise table;
+GT+SPH only on moderate, from its order-stability table (Table 2), whose interval-1 rows
+equal the moderate column of its Table 1 (so 96.3 % is moderate, not pooled)."""
 
-PAPER_SPH_POOLED = 96.3
-PAPER_SPH_LD = 1.5
+PAPER_SPH_TABLE2 = {1: (1.5, 96.3), 5: (5.2, 85.5), 10: (7.5, 85.5)}
+"""Interval -> the paper's GT+SPH (LD, SR %) on moderate scenes (Table 2)."""
 
 
 def _args() -> argparse.Namespace:
@@ -45,10 +48,11 @@ def _args() -> argparse.Namespace:
     return p.parse_args()
 
 
-def _paper(policy: str, difficulty: str) -> str:
-    if policy == "sph":
-        return f"{PAPER_SPH_POOLED} (pooled), LD {PAPER_SPH_LD}"
-    sr = PAPER_SR.get((policy, difficulty))
+def _paper(policy: str, difficulty: str, interval: int) -> str:
+    if policy == "sph" and difficulty == "moderate" and interval in PAPER_SPH_TABLE2:
+        ld, sr = PAPER_SPH_TABLE2[interval]
+        return f"{sr:.1f} (LD {ld})"
+    sr = PAPER_SR.get((policy, difficulty)) if interval == 1 else None
     return "—" if sr is None else f"{sr:.1f}"
 
 
@@ -60,7 +64,7 @@ def main() -> None:
         episodes=args.episodes,
         interval=args.interval,
         workers=args.workers,
-        scene=SimConfig(width=176, height=128),
+        scene=SimConfig(width=352, height=256),
     )
     out = args.out or Path(tempfile.mkdtemp(prefix="bench-eval-"))
     t0 = time.perf_counter()
@@ -68,17 +72,19 @@ def main() -> None:
     wall = time.perf_counter() - t0
     baseline = {r.difficulty: r.values["sr"].mean for r in report.rows if r.policy == "random"}
     print(f"\nclosed-loop suite, {datetime.date.today()}, interval {cfg.interval}, "
-          f"{cfg.episodes} episodes per cell, {cfg.workers} workers, {wall:.0f} s wall; logs in {out}\n")  # fmt: skip
+          f"{cfg.episodes} episodes per cell, {cfg.workers} workers, {wall:.0f} s wall; logs in {out}")  # fmt: skip
+    print(f"success rule {cfg.pick.success_rule}, approach {cfg.pick.approach}\n")
     print("| difficulty | policy | SR (%) | ΔSR vs random | paper SR | RC | left | OD (cm) "
-          "| Succ | Fail | LD | FPS (median-based) | s / episode |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| Succ | Fail | refusals | LD | FPS (median-based) | s / episode |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in report.rows:
         v = r.values
         delta = v["sr"].mean - baseline[r.difficulty] if r.difficulty in baseline else float("nan")
         print(
             f"| {r.difficulty} | {r.policy} | {v['sr'].format()} | {delta:+.1f} | "
-            f"{_paper(r.policy, r.difficulty)} | {v['rc'].format()} | {v['left'].format()} | "
-            f"{v['od'].format(2)} | {v['succ'].format()} | {v['fail'].format()} | "
+            f"{_paper(r.policy, r.difficulty, cfg.interval)} | {v['rc'].format()} | "
+            f"{v['left'].format()} | {v['od'].format(2)} | {v['succ'].format()} | "
+            f"{v['fail'].format()} | {v['refusals'].mean:.1f} | "
             f"{v['ld'].format(2)} | {v['fps'].mean:.0f} | {r.seconds_per_episode:.1f} |"
         )
 

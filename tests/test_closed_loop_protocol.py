@@ -263,3 +263,44 @@ class _FakeRow:
 class _FakeReport:
     def __init__(self, interval: int) -> None:
         self.rows = [_FakeRow(interval)]
+
+
+def test_renders_print_no_vendor_line() -> None:
+    # In a child process, as from the CLI: pytest's fd capture hides sys.stdout's fd.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "from generators.bullet import BulletClient\n"
+        "from generators.sim.config import SimConfig\n"
+        "from labelkit.closed_loop.observation import render\n"
+        "from labelkit.closed_loop.world import BoxSpec, build_box_world\n"
+        "with BulletClient('auto') as c:\n"
+        "    w = build_box_world(c, [BoxSpec(1, (0, 0, 0.02), (0.1, 0.1, 0.04))], SimConfig())\n"
+        "    for _ in range(3):\n"
+        "        render(w, 64, 48, 42.0)\n"
+        "print('done')\n"
+    )
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-500:]
+    assert done.stdout == "done\n"
+    assert "ven =" not in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"approach": "sideways"}, "approach"),
+        ({"max_approach_tilt_deg": 95.0}, "max_approach_tilt_deg"),
+        ({"success_rule": "lenient"}, "success_rule"),
+        ({"on_wrong_contact": "ignore"}, "on_wrong_contact"),
+        ({"press_depth": -0.01}, "press_depth"),
+    ],
+)
+def test_pick_config_rejects_bad_protocol_fields(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        PickConfig(**kwargs)
