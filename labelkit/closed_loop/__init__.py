@@ -4,20 +4,28 @@ The protocol of the OrderMind paper's simulation experiments, so any ordering po
 be compared on the same scenes:
 
 - **Scenes**: generated from held-out seeds per difficulty (``scenes.GeneratedScenes``),
-  identical for every policy.
+  identical for every policy, starting with every object in reach: objects that settle
+  outside W are replaced by drops inside it (``EvalConfig.fill_rounds``), so an episode
+  starts with exactly 24 / 36 / 60 objects and ``spill`` 0.
 - **Robot**: a floating suction cup (``suction.SuctionCup``) starting and parking at
   ``generators.workspace.ee_start_pose`` (above the image's bottom-right corner).
 - **Episode** (``episode.run_episode``): the policy sees an ``Observation`` (rendered RGB-D
   when it reads images, camera intrinsics and pose, the end-effector pose, and the
   ground-truth boxes for privileged policies) and returns an order; the robot attempts
   the first object; the scene settles; the policy replans every ``interval`` attempts.
-- **Pick** (``pick.attempt_pick``): step-capped checks, descent, attach on contact,
-  lift, success test, removal; each attempt has an outcome code.
+- **Pick** (``pick.attempt_pick``): step-capped checks, a 6D approach along the picked
+  face's normal (``PickConfig.approach``; ``vertical`` for the top-down cup), attach on
+  contact, lift, success test, removal; each attempt has an outcome code. A covered
+  target is attempted physically: the cup meets the cover (and by default seals on it,
+  lifts it and lets it fall) or pulls the target out from under others.
 
 Metrics (``metrics``; per episode, then mean ± std over episodes):
 
-- **SR** (%) = successful picks / attempts. Every attempt counts, also those refused
-  before moving (``not_exposed``, ``surface_tilt``, ``out_of_workspace``).
+- **SR** (%) = successful picks / attempts. An attempt is an executed pick or a
+  refusal before moving (``surface_tilt``: beyond the reach limit, ``out_of_workspace``,
+  and ``not_exposed`` when ``refuse_not_exposed`` is on). A refused target is not
+  offered again until its pose changes (5 mm / 5 degrees), so each refusal counts as
+  one failed attempt once per pose. ``executed`` and ``refusals`` are reported apart.
 - **Succ. Num. / Fail Num.**: successful / failed attempts.
 - **RC**: objects whose centre left the reachable workspace W (``|x|, |y| <=
   WORKSPACE_HALF_EXTENT``, ``z >= WORKSPACE_MIN_Z``) or fell off the table, after the
@@ -35,13 +43,15 @@ Metrics (``metrics``; per episode, then mean ± std over episodes):
   is about K).
 - **FPS**: 1 / median wall time of the policy's ``plan`` call (decisions per second).
 
-**Success test.** The paper accepts a pick when the end effector is within 0.05 m of the
-object pose. That pose is the box *centre*, which for a tall box (a cracker box standing
-on end is 0.21 m tall) lies about 0.1 m below the top face the cup holds: a perfect
-pick fails the test (measured: 23% of real successful lifts would). We instead require
-that the suction constraint still holds after the lift, the object rose at least 80% of
-the commanded lift, and the **pick point on the object's surface** (the contact point
-stored at attach time, in the object's frame) is within 1 cm of the cup tip.
+**Success test** (``PickConfig.success_rule``). The paper accepts a pick when the end
+effector is within 0.05 m of the object pose (``"paper"``, available). That pose is the
+box *centre*, which for a tall box (a cracker box standing on end is 0.21 m tall) lies
+about 0.1 m below the top face the cup holds: a perfect pick fails the test (measured:
+23% of real successful lifts would). By default (``"physical"``) we instead require that
+the suction constraint still holds after the lift, the object rose at least 80% of the
+commanded lift, and the **pick point on the object's surface** (the contact point stored
+at attach time, in the object's frame) is within 1 cm of the cup tip. Results name the
+rule (``results.json`` rows, the ``start`` record of each log).
 
 **Determinism.** Physics uses a fixed step, ``deterministicOverlappingPairs=1``, a fixed
 body creation order and step-capped loops (never wall-clock), and the planner draws from
