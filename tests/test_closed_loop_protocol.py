@@ -245,6 +245,7 @@ def test_replanning_study_writes_table_two_and_reuses_cells(tmp_path, monkeypatc
     table = json.loads((tmp_path / "out" / "replanning.json").read_text())
     assert [r["Interval"] for r in table["rows"]] == [1, 2]
     assert table["rows"][1]["SR easy (%)"] == 80.0
+    assert table["rows"][1]["LD tail easy"] is None  # a cell without it still tabulates
     for name in ("replanning.md", "replanning.csv", "replanning.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     assert replanning.main(args) == 0
@@ -304,3 +305,13 @@ def test_renders_print_no_vendor_line() -> None:
 def test_pick_config_rejects_bad_protocol_fields(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         PickConfig(**kwargs)
+
+
+def test_ld_tail_ignores_objects_picked_between_plans() -> None:
+    from labelkit.closed_loop.metrics import episode_metrics, plan_tail
+
+    assert plan_tail([5, 6, 7, 8, 9], [7, 8, 9]) == [7, 8, 9]
+    plans = [[5, 6, 7, 8, 9], [7, 9, 8]]
+    m = episode_metrics([], plans, [0.01], n0=5, spill=0, end_reason="cleared")
+    assert m.ld == 4.0  # two deletions (the picks) and two substitutions (the swap)
+    assert m.ld_tail == 2.0  # [7, 8, 9] -> [7, 9, 8]

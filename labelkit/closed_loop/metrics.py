@@ -24,6 +24,12 @@ Per episode (``EpisodeMetrics``), from the attempts of one episode:
   drift 0.3-2.8 mm); averaged over the episode's executed attempts.
 - ``ld``: mean Levenshtein distance between consecutive plans (id sequences, as the
   policy returned them, so removed objects count as deletions).
+- ``ld_tail``: the reshuffling part of LD alone: mean Levenshtein distance between the
+  previous plan less the objects gone since (picked or removed, in its order) and the
+  new plan. At interval K, ``ld`` is at least about K (K picks are deletions), while
+  ``ld_tail`` is 0 for a policy that keeps its order. The paper's Table 2 does not say
+  which it reports; its LD of 7.5 at interval 10 is below the ``ld`` floor, so
+  ``ld_tail`` may be the closer comparison.
 - ``fps``: decisions per second = 1 / median wall time of the policy's ``plan`` call.
 """
 
@@ -86,6 +92,7 @@ class EpisodeMetrics:
     end_reason: str
     executed: int = 0
     refusals: int = 0
+    ld_tail: float = 0.0
 
     @property
     def sr(self) -> float:
@@ -110,6 +117,7 @@ def episode_metrics(
     succ = sum(a["outcome"] == "success" for a in attempts)
     executed = [a["od_cm"] for a in attempts if a["executed"]]
     lds = [levenshtein(p, q) for p, q in zip(plans, plans[1:], strict=False)]
+    tails = [levenshtein(plan_tail(p, q), q) for p, q in zip(plans, plans[1:], strict=False)]
     median_s = float(np.median(plan_seconds)) if plan_seconds else math.nan
     return EpisodeMetrics(
         n0=n0,
@@ -125,7 +133,15 @@ def episode_metrics(
         end_reason=end_reason,
         executed=len(executed),
         refusals=len(attempts) - len(executed),
+        ld_tail=float(np.mean(tails)) if tails else 0.0,
     )
+
+
+def plan_tail(previous: Sequence[int], new: Sequence[int]) -> list[int]:
+    """The previous plan's ids still offered in ``new`` (the scene's objects then), in
+    the previous plan's order."""
+    present = set(new)
+    return [oid for oid in previous if oid in present]
 
 
 TABLE_FIELDS = ("sr", "rc", "od", "succ", "fail", "ld", "fps")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from labelkit.closed_loop.metrics import TABLE_FIELDS, EpisodeMetrics, MetricSummary, summarize
 
-EXTRA_FIELDS = ("spill", "left", "attempts", "executed", "refusals")
+EXTRA_FIELDS = ("spill", "left", "attempts", "executed", "refusals", "ld_tail")
 """Per-episode counts reported beside the paper's columns (see ``metrics``)."""
 
 _MD_COLUMNS = (

@@ -118,7 +118,7 @@ def replanning_table(
     """Rows interval x policy; per difficulty LD and SR (means over episodes)."""
     columns = ["Interval", "Framework", "Privilege"]
     for d in cfg.difficulties:
-        columns += [f"LD {d}", f"SR {d} (%)"]
+        columns += [f"LD {d}", f"LD tail {d}", f"SR {d} (%)"]
     columns += ["Paper LD", "Paper SR (%)"]
     rows = []
     for k in intervals:
@@ -126,12 +126,16 @@ def replanning_table(
             first = cells[policy, k, cfg.difficulties[0]]
             row: list[object] = [k, _framework(policy), "yes" if first["privileged"] else "no"]
             for d in cfg.difficulties:
-                row += [cells[policy, k, d]["ld"], cells[policy, k, d]["sr"]]
+                cell = cells[policy, k, d]
+                row += [cell["ld"], cell.get("ld_tail"), cell["sr"]]
             paper = PAPER_TABLE2.get((policy, k))
             row += [paper[0], paper[1]] if paper else [None, None]
             rows.append(row)
     episodes = cfg.episodes
     notes = [
+        "LD: Levenshtein distance between consecutive plans (picks between replans count "
+        "as deletions); LD tail: the same with the objects gone since removed from the "
+        "previous plan (reshuffling only).",
         f"{episodes} episodes per cell; means over episodes. Success rule "
         f"`{cfg.pick.success_rule}`, approach `{cfg.pick.approach}`.",
         f"The paper's Table 2 GT+SPH figures are its {PAPER_DIFFICULTY} column (its "
