@@ -3,8 +3,15 @@
 Per episode (``EpisodeMetrics``), from the attempts of one episode:
 
 - ``sr``: successful picks / attempts, in percent. An attempt is every time the robot
-  goes for an object, including attempts refused by the checks before moving.
-- ``succ``, ``fail``: successful and failed attempts.
+  goes for an object the policy chose: an **executed** attempt (the robot moved) or a
+  **refusal** (the target was out of reach before any motion: ``surface_tilt``,
+  ``out_of_workspace``, or ``not_exposed`` when that pre-check is on). A refusal counts
+  as one failed attempt, once per target pose: the episode does not offer a refused
+  target again until it moves (the paper counts every chosen pick, and a robot that
+  cannot reach its target has failed that pick; counting it again on every replan of
+  an unchanged object would charge one unreachable object many times).
+- ``succ``, ``fail``: successful and failed attempts (refusals included in ``fail``).
+  ``executed``, ``refusals``: the attempts split by whether the robot moved.
 - ``rc``: objects that left the reachable workspace W *because of the robot's actions*
   (counted after the settle that follows each attempt). ``spill``: objects already out of
   W when the scene finished settling, before the first action; never in ``rc``.
@@ -17,6 +24,12 @@ Per episode (``EpisodeMetrics``), from the attempts of one episode:
   drift 0.3-2.8 mm); averaged over the episode's executed attempts.
 - ``ld``: mean Levenshtein distance between consecutive plans (id sequences, as the
   policy returned them, so removed objects count as deletions).
+- ``ld_tail``: the reshuffling part of LD alone: mean Levenshtein distance between the
+  previous plan less the objects gone since (picked or removed, in its order) and the
+  new plan. At interval K, ``ld`` is at least about K (K picks are deletions), while
+  ``ld_tail`` is 0 for a policy that keeps its order. The paper's Table 2 does not say
+  which it reports; its LD of 7.5 at interval 10 is below the ``ld`` floor, so
+  ``ld_tail`` may be the closer comparison.
 - ``fps``: decisions per second = 1 / median wall time of the policy's ``plan`` call.
 """
 
@@ -77,6 +90,9 @@ class EpisodeMetrics:
     fps: float
     attempts: int
     end_reason: str
+    executed: int = 0
+    refusals: int = 0
+    ld_tail: float = 0.0
 
     @property
     def sr(self) -> float:
@@ -101,6 +117,7 @@ def episode_metrics(
     succ = sum(a["outcome"] == "success" for a in attempts)
     executed = [a["od_cm"] for a in attempts if a["executed"]]
     lds = [levenshtein(p, q) for p, q in zip(plans, plans[1:], strict=False)]
+    tails = [levenshtein(plan_tail(p, q), q) for p, q in zip(plans, plans[1:], strict=False)]
     median_s = float(np.median(plan_seconds)) if plan_seconds else math.nan
     return EpisodeMetrics(
         n0=n0,
@@ -114,7 +131,17 @@ def episode_metrics(
         fps=1.0 / median_s if median_s > 0 else math.inf,
         attempts=len(attempts),
         end_reason=end_reason,
+        executed=len(executed),
+        refusals=len(attempts) - len(executed),
+        ld_tail=float(np.mean(tails)) if tails else 0.0,
     )
+
+
+def plan_tail(previous: Sequence[int], new: Sequence[int]) -> list[int]:
+    """The previous plan's ids still offered in ``new`` (the scene's objects then), in
+    the previous plan's order."""
+    present = set(new)
+    return [oid for oid in previous if oid in present]
 
 
 TABLE_FIELDS = ("sr", "rc", "od", "succ", "fail", "ld", "fps")
