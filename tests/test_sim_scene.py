@@ -263,7 +263,7 @@ def test_bad_scene_inputs(primitives):
 
 
 def test_roll_pitch_yaw_matches_pybullet_and_survives_gimbal_lock():
-    from generators.sim.generate import roll_pitch_yaw
+    from priors.rotations import roll_pitch_yaw
 
     rng = np.random.default_rng(0)
     quats = rng.standard_normal((20, 4))

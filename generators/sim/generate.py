@@ -14,7 +14,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
@@ -23,6 +22,7 @@ from generators.sim.render import Camera, Frame, object_views, render
 from generators.sim.rollout import ROLLOUT_POLICIES
 from generators.sim.scene import SimScene, build_scene
 from generators.workspace import ee_start_pose
+from priors.rotations import roll_pitch_yaw
 from schemas.records import DIFFICULTIES, ObjectRecord, Sample, sample_id_for, scene_id_for
 
 SOURCE = "sim"
@@ -187,22 +187,6 @@ def object_records(camera: Camera, scene: SimScene, frame: Frame) -> list[Object
         )
         for i, obj in enumerate(scene.objects)
     ]
-
-
-def roll_pitch_yaw(quats: np.ndarray) -> np.ndarray:
-    """quats (N, 4) xyzw -> (N, 3) radians roll, pitch, yaw with R = Rz(yaw) Ry(pitch) Rx(roll).
-
-    pybullet's ``getEulerFromQuaternion`` convention (extrinsic x, y, z), in float64; at
-    gimbal lock (pitch = +-90 deg) yaw is set to 0 and roll carries the rotation.
-    """
-    r = Rotation.from_quat(np.asarray(quats, dtype=np.float64).reshape(-1, 4)).as_matrix()
-    pitch = np.arcsin(np.clip(-r[:, 2, 0], -1.0, 1.0))
-    regular = np.hypot(r[:, 0, 0], r[:, 1, 0]) > 1e-9
-    roll = np.where(
-        regular, np.arctan2(r[:, 2, 1], r[:, 2, 2]), np.arctan2(-r[:, 1, 2], r[:, 1, 1])
-    )
-    yaw = np.where(regular, np.arctan2(r[:, 1, 0], r[:, 0, 0]), 0.0)
-    return np.stack([roll, pitch, yaw], axis=1)
 
 
 def _tuple(a: np.ndarray) -> tuple[float, ...]:

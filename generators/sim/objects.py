@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from priors.rotations import CORNER_SIGNS
 from schemas.records import SIM_CATEGORIES
 
 YCB_BOXES: dict[str, tuple[tuple[float, float, float], float]] = {
@@ -135,8 +136,7 @@ def box_inertia(extent: np.ndarray, mass: float) -> np.ndarray:
 
 def box_corners(extent: np.ndarray) -> np.ndarray:
     """(8, 3) float64 corners of a box centred at the origin; extent (3,) full edges, metres."""
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    return 0.5 * signs * np.asarray(extent, dtype=np.float64)
+    return 0.5 * CORNER_SIGNS * np.asarray(extent, dtype=np.float64)
 
 
 # --- primitives ----------------------------------------------------------------------------

@@ -21,8 +21,8 @@ from generators.bullet import quiet_stdout
 from generators.sim.render import Camera, Frame
 from generators.sim.render import render as render_scene
 from generators.workspace import cam_to_world, intrinsics
-from labelkit.closed_loop.geometry import box_corners, euler_xyz
 from labelkit.closed_loop.world import EvalObject, EvalWorld
+from priors.rotations import box_corners, roll_pitch_yaw
 from schemas.records import ObjectArrays, ObjectRecord, Sample
 
 
@@ -140,7 +140,7 @@ def _record(
         category=objects.categories[i] if objects.categories else "unknown",
         center_world=tuple(float(x) for x in center),
         quat_world=tuple(float(x) for x in quat),
-        euler_world=euler_xyz(quat),
+        euler_world=tuple(float(v) for v in roll_pitch_yaw(quat)),
         extent=tuple(float(x) for x in objects.extents[i]),
         center_cam=tuple(float(x) for x in (world_to_cam @ np.append(center, 1.0))[:3]),
         bbox_2d=bbox,
@@ -151,7 +151,7 @@ def _record(
 
 def _silhouette_px(obs, center, quat, extent, world_to_cam) -> float:
     """Pixel area of the convex hull of the box's 8 projected corners."""
-    corners = box_corners(center, quat, extent)  # (8, 3) m, world
+    corners = box_corners(center, quat, extent)[0]  # (8, 3) m, world
     cam = (world_to_cam[:3, :3] @ corners.T).T + world_to_cam[:3, 3]  # (8, 3) m, camera
     uv = (obs.intrinsics @ (cam / cam[:, 2:3]).T).T[:, :2].astype(np.float32)
     return float(cv2.contourArea(cv2.convexHull(uv)))

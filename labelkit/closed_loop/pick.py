@@ -51,9 +51,10 @@ import numpy as np
 from generators.sim.scene import TIME_STEP
 from generators.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
 from labelkit.closed_loop.config import PickConfig
-from labelkit.closed_loop.geometry import disc_offsets, quat_z_to, rotation_matrix
+from labelkit.closed_loop.geometry import disc_offsets, quat_z_to
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import EvalWorld
+from priors.rotations import quat_to_matrix
 
 SUCCESS = "success"
 NOT_EXPOSED = "not_exposed"
@@ -171,7 +172,7 @@ def _pick_face(
     center: np.ndarray, quat: np.ndarray, extent: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centre (3,) m world and outward unit normal (3,) of the box face most upward."""
-    rot = rotation_matrix(quat)
+    rot = quat_to_matrix(quat)
     k = int(np.argmax(np.abs(rot[2])))
     normal = rot[:, k] * (1.0 if rot[2, k] >= 0 else -1.0)
     return np.asarray(center) + normal * float(extent[k]) / 2.0, normal

@@ -24,7 +24,7 @@ import numpy as np
 
 from generators.bullet import BulletClient
 from labelkit.closed_loop.config import PickConfig
-from labelkit.closed_loop.geometry import rotation_matrix
+from priors.rotations import quat_to_matrix
 
 IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)
 
@@ -70,7 +70,7 @@ class SuctionCup:
 
     def _centre(self, tip: np.ndarray) -> np.ndarray:
         """(3,) m, world: the body centre when the tip is at ``tip`` with ``self.quat``."""
-        axis = rotation_matrix(np.asarray(self.quat))[:, 2]
+        axis = quat_to_matrix(np.asarray(self.quat))[:, 2]
         return np.asarray(tip, dtype=np.float64) + axis * self.cfg.cup_height / 2.0
 
     def tip(self) -> np.ndarray:
