@@ -100,25 +100,12 @@ class BulletClient:
             return attr
         bound = _bind(attr, self._id)
         if name == "getCameraImage" and self.renderer == RENDERER_EGL:
-            bound = self._quiet_first_call(name, bound)
+            bound = _quiet(bound)
         # Cached on the instance: hot loops (settling calls getBaseVelocity per body per
         # step) then skip re-binding; ``close`` drops the cache with the connection.
         self.__dict__[name] = bound
         self._bound_names.append(name)
         return bound
-
-    def _quiet_first_call(self, name: str, fn: Callable) -> Callable:
-        """The EGL plugin prints its GL vendor on the first render of a client: silence it,
-        then replace the wrapper by the plain bound call."""
-
-        @functools.wraps(fn)
-        def first(*args: Any, **kwargs: Any) -> Any:
-            with quiet_stdout():
-                out = fn(*args, **kwargs)
-            self.__dict__[name] = fn
-            return out
-
-        return first
 
     def close(self) -> None:
         for name in self.__dict__.pop("_bound_names", []):
@@ -141,6 +128,19 @@ class BulletClient:
     def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
         with contextlib.suppress(Exception):
             self.close()
+
+
+def _quiet(fn: Callable) -> Callable:
+    """``fn`` with C-level stdout silenced: the EGL plugin prints its GL vendor
+    ("ven = ...") on early renders of a client, not only the first (a few microseconds
+    per call, against tens of milliseconds per render)."""
+
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        with quiet_stdout():
+            return fn(*args, **kwargs)
+
+    return call
 
 
 def _bind(fn: Callable, client_id: int) -> Callable:

@@ -292,3 +292,19 @@ def test_manifest_records_renderer_and_inputs(built: Path):
     assert gen["renderer"] == "tiny"
     ann = json.loads((built / "annotate" / "manifest.json").read_text())
     assert ann["inputs"]["scenes"] == "../generate"  # relative: the folder can move
+
+
+def test_build_with_egl_prints_no_vendor_line(tmp_path):
+    """The EGL plugin's C-level prints ("ven = ...") never reach a user's terminal."""
+    import os
+    import subprocess
+    import sys
+
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    cfg = tiny_config(tmp_path, easy=2, moderate=0, renderer="auto")
+    cmd = [sys.executable, "-m", "labelkit.cli", "build", str(cfg), "--out", str(tmp_path / "o")]
+    done = subprocess.run([*cmd, "--workers", "1"], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-500:]
+    assert "build summary" in done.stdout
+    assert "ven =" not in done.stdout + done.stderr

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from generators.bullet import quiet_stdout
 from generators.sim.render import Camera, Frame
 from generators.sim.render import render as render_scene
 from generators.workspace import cam_to_world, intrinsics
@@ -60,10 +59,7 @@ def render(world: EvalWorld, width: int, height: int, fov_y_deg: float) -> Frame
     with the generator's renderer (same matrices, same pixels as the dataset's images)."""
     camera = Camera.top_down(width, height, fov_y_deg)
     view = _RenderView(list(world.objects.values()), (world.table_id,))
-    # The EGL plugin prints its GL vendor ("ven = ...") from C on a client's early
-    # renders (the second one, measured), past BulletClient's first-call guard.
-    with quiet_stdout():
-        return render_scene(world.client, camera, view)
+    return render_scene(world.client, camera, view)  # BulletClient silences EGL's prints
 
 
 def observe(
