@@ -22,11 +22,12 @@ import cv2
 import numpy as np
 import torch
 
-from labelkit.ordermind.data import CenterNetTargets
+from labelkit.ordermind.data import CenterNetTargets, to_device
 from labelkit.ordermind.geometry import box_corners_np, matrix_to_quat_np, quat_to_matrix_np
 from labelkit.ordermind.matching import hungarian_match
 from labelkit.ordermind.metrics import DetectionAccumulator, kendall_tau, top1_agreement
-from labelkit.ordermind.train import load_checkpoint
+from labelkit.ordermind.objects import ObjectBatches, ObjectTable
+from labelkit.ordermind.train import Validation, load_checkpoint
 from schemas.codec import decode_png
 from schemas.io import iter_samples
 from schemas.records import DEPTH_SCALE, ObjectRecord, Sample
@@ -79,13 +80,16 @@ class Predictor:
 
     @torch.no_grad()
     def predict_sample(self, sample: Sample) -> Prediction:
-        small = resize_sample(sample, self.cfg.data.scale) if not self.privileged else sample
-        arrays = self.targets(small)
-        batch = {
-            k: torch.as_tensor(v)[None].to(self.device)
-            for k, v in arrays.items()
-            if k != "sample_id"
-        }
+        if self.privileged:  # boxes only: no image is converted
+            table = ObjectTable.from_samples([sample], self.categories)
+            batch = to_device(table.batch(np.array([0]), max(len(sample.objects), 1)), self.device)
+        else:
+            arrays = self.targets(resize_sample(sample, self.cfg.data.scale))
+            batch = {
+                k: torch.as_tensor(v)[None].to(self.device)
+                for k, v in arrays.items()
+                if k != "sample_id"
+            }
         t0 = time.perf_counter()
         if self.privileged:
             boxes = self._privileged(batch, sample)
@@ -286,6 +290,42 @@ def evaluate(
         map50=math.nan if predictor.privileged else acc.map(),
         fps=1.0 / float(np.median(secs)) if secs else math.nan,
     )
+
+
+@torch.no_grad()
+def order_agreement(
+    model, table: ObjectTable, device: torch.device | str = "cpu", limit: int | None = None
+) -> Validation:
+    """Mean Kendall tau and top-1 of a privileged model's orders on ``table`` (boxes only)."""
+    was_training = model.training
+    model.eval()
+    taus, tops = [], []
+    n = len(table) if limit is None else min(limit, len(table))
+    for b in ObjectBatches(table, 64, model.cfg.max_objects, 0, shuffle=False):
+        if len(taus) >= n:
+            break
+        b = to_device(b, device)
+        scores = model(b["obj_center_world"], b["obj_extent"], b["obj_rot_world"],
+                       b["obj_class"], b["obj_mask"], b["ee_pose"]).float().cpu().numpy()  # fmt: skip
+        ids, ranks, counts = (
+            b["obj_id"].cpu().numpy(),
+            b["obj_rank"].cpu().numpy(),
+            b["obj_mask"].sum(1),
+        )
+        for i in range(min(len(scores), n - len(taus))):
+            k = int(counts[i])
+            pred = ids[i, :k][np.argsort(-scores[i, :k], kind="stable")]
+            ranked = np.flatnonzero(ranks[i, :k] >= 0)
+            ref = ids[i, :k][ranked[np.argsort(ranks[i, :k][ranked])]]
+            taus.append(kendall_tau(pred.tolist(), ref.tolist()))
+            tops.append(top1_agreement(pred.tolist(), ref.tolist()))
+    model.train(was_training)
+    return Validation(len(taus), _nanmean(taus), _nanmean(tops))
+
+
+def _nanmean(values: list[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else math.nan
 
 
 def matched_order(pred: Prediction, sample: Sample) -> list[int]:

@@ -27,10 +27,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from labelkit.config import from_dict, to_dict
+from labelkit.errors import UsageError
 from labelkit.ordermind.data import DataConfig, make_dataset, make_loader, to_device
 from labelkit.ordermind.loss import detection_losses, order_loss
 from labelkit.ordermind.matching import DEFAULT_MAX_DISTANCE, ranks_for_detections
 from labelkit.ordermind.model import OrderMindConfig, build_model, decode_boxes
+from labelkit.ordermind.objects import ObjectBatches, ObjectTable, require_rows
+from schemas.io import shard_files
 from schemas.records import Sample
 from schemas.torch_dataset import StreamingBenchmark
 
@@ -45,7 +48,8 @@ class TrainConfig:
     """One training run. ``size`` picks the preset, ``model_overrides`` replaces preset fields.
 
     detector_epochs / end_to_end_epochs: the paper's 50 + 10 (the detector stage is
-    skipped for the privileged variant). amp: ``auto`` = bf16 (or fp16) on CUDA, off on
+    skipped for the privileged variant). validate / val_samples: after training, measure
+    Kendall tau and top-1 on (at most this many rows of) the val split. amp: ``auto`` = bf16 (or fp16) on CUDA, off on
     CPU; compile: ``auto`` = ``torch.compile`` the backbone on CUDA only.
     """
 
@@ -76,6 +80,8 @@ class TrainConfig:
     compile: Literal["auto", "on", "off"] = "auto"
     checkpoint_every: int = 1000
     progress: bool = True
+    validate: bool = True
+    val_samples: int = 512
 
     def __post_init__(self) -> None:
         for name in ("lr", "order_weight", "match_distance", "grad_clip"):
@@ -86,6 +92,8 @@ class TrainConfig:
         for name in ("detector_epochs", "end_to_end_epochs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.val_samples < 1:
+            raise ValueError(f"val_samples must be >= 1, got {self.val_samples}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         unknown = set(self.detection_weights) - {"heatmap", "offset", "depth", "log_size", "rot6"}
@@ -107,12 +115,55 @@ class TrainConfig:
 
 
 @dataclass
+class Validation:
+    """Order agreement of a trained model with the consensus on the val split (means)."""
+
+    samples: int
+    kendall_tau: float
+    top1: float
+
+
+@dataclass
 class TrainResult:
+    """What a run did; ``str()`` is the summary a person reads (``labelkit train`` prints it).
+
+    losses: the total loss of every step of this call; final: the mean loss parts of the
+    last epoch logged (``loss``, ``order``, detection heads); seconds: wall time of this
+    call's steps; validation: None when the benchmark has no val rows.
+    """
+
     run_dir: Path
     steps: int
     last_checkpoint: Path | None
     losses: list[float]
     metrics_csv: Path
+    variant: str = "privileged"
+    size: str = "mini"
+    final: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+    samples_per_s: float = 0.0
+    validation: Validation | None = None
+
+    def __str__(self) -> str:
+        rate = f", {self.samples_per_s:.0f} samples/s" if self.samples_per_s else ""
+        lines = [
+            f"trained OrderMind {self.size} ({self.variant}): {self.steps} steps in all, "
+            f"{len(self.losses)} in this run ({self.seconds:.0f} s{rate})"
+        ]
+        if self.final:
+            parts = ", ".join(f"{k} {v:.4f}" for k, v in self.final.items())
+            lines.append(f"  final losses  {parts}")
+        lines.append(f"  checkpoint    {self.last_checkpoint or '(none written)'}")
+        lines.append(f"  metrics       {self.metrics_csv}")
+        v = self.validation
+        if v is None:
+            lines.append("  validation    no val rows in this benchmark")
+        else:
+            lines.append(
+                f"  validation    {v.samples} val samples: Kendall tau {v.kendall_tau:.3f}, "
+                f"top-1 {v.top1:.3f}"
+            )
+        return "\n".join(lines)
 
 
 @dataclass
@@ -190,20 +241,20 @@ def train(
     device: str = "cpu",
     resume: bool = True,
 ) -> TrainResult:
-    """Train on a benchmark export (or in-memory samples) into ``out_dir``.
+    """Train on a benchmark export's train split (or in-memory samples) into ``out_dir``.
 
     Resumes from ``out_dir/last.pt`` when it exists (and ``resume``); stops after
     ``max_steps`` optimizer steps in total (checkpointing there) or at the end of the
-    last stage.
+    last stage, then measures Kendall tau and top-1 on the val split. Raises
+    ``UsageError`` (before writing anything) when there is no train row.
     """
-    run_dir = Path(out_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     dev = torch.device(device)
     set_determinism(cfg.seed, dev)
+    loader, dataset, n_rows = make_train_data(benchmark_dir, cfg)
+    run_dir = Path(out_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(cfg.model_config()).to(dev)
-    dataset = make_dataset(benchmark_dir, cfg.data, cfg.seed, train=True)
-    loader = make_loader(dataset, cfg.data, cfg.seed, shuffle=True)
-    steps_per_epoch = math.ceil(len(dataset) / cfg.data.batch_size)
+    steps_per_epoch = math.ceil(n_rows / cfg.data.batch_size)
     state, ckpt = RunState(), None
     if resume and (run_dir / LAST_CHECKPOINT).is_file():
         ckpt = torch.load(run_dir / LAST_CHECKPOINT, map_location=dev, weights_only=False)
@@ -215,8 +266,12 @@ def train(
     losses: list[float] = []
     logger = MetricsLog(run_dir / METRICS_CSV)
     stages = cfg.stage_epochs()
-    bar = tqdm(total=max_steps, disable=not cfg.progress, desc="train", dynamic_ncols=True)
+    total = sum(e for _, e in stages) * steps_per_epoch
+    total = min(total, max_steps) if max_steps is not None else total
+    bar = tqdm(total=total, initial=min(state.step, total), disable=not cfg.progress,
+               desc="train", unit="step", dynamic_ncols=True)  # fmt: skip
     last = run_dir / LAST_CHECKPOINT if ckpt is not None else None
+    t0 = time.perf_counter()
     while state.stage < len(stages):
         stage, epochs = stages[state.stage]
         opt, sched, scaler = make_optimizer(model, cfg, epochs * steps_per_epoch, dev)
@@ -228,14 +283,91 @@ def train(
                              max_steps, losses, logger, run_dir, bar)  # fmt: skip
             if not done:
                 last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
-                bar.close()
-                return TrainResult(run_dir, state.step, last, losses, logger.path)
+                break
             state.epoch, state.consumed, state.next_stream = state.epoch + 1, {}, 0
             last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
-        state.stage, state.epoch, state.stage_step = state.stage + 1, 0, 0
-        last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+        else:
+            state.stage, state.epoch, state.stage_step = state.stage + 1, 0, 0
+            last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+            continue
+        break
+    seconds = time.perf_counter() - t0
     bar.close()
-    return TrainResult(run_dir, state.step, last, losses, logger.path)
+    result = TrainResult(
+        run_dir, state.step, last, losses, logger.path, variant=cfg.variant, size=cfg.size,
+        final=logger.last_parts, seconds=seconds,
+        samples_per_s=len(losses) * cfg.data.batch_size / seconds if losses else 0.0,
+    )  # fmt: skip
+    if cfg.validate:
+        result.validation = validate(model, benchmark_dir, cfg, dev, last)
+    return result
+
+
+def make_train_data(source, cfg: TrainConfig):
+    """(loader, dataset, rows) of the train split; ``UsageError`` when it has no row.
+
+    Privileged: an ``ObjectBatches`` over the boxes alone (no image is read). Vision: the
+    benchmark's ``data/train`` folder streamed with decoded images (a folder without
+    split sub-folders is read whole).
+    """
+    if cfg.variant == "privileged":
+        if isinstance(source, (str, os.PathLike)):
+            table = ObjectTable.from_benchmark(source, "train", cfg.data.categories)
+        else:
+            table = ObjectTable.from_samples(source, cfg.data.categories)
+        require_rows(table, source if isinstance(source, (str, os.PathLike)) else "samples",
+                     "train")  # fmt: skip
+        loader = ObjectBatches(table, cfg.data.batch_size, cfg.data.max_objects, cfg.seed, True)
+        return loader, None, len(table)
+    if isinstance(source, (str, os.PathLike)):
+        source = split_folder(source, "train")
+        if count_rows(source, "train") == 0:
+            raise UsageError(f"{source}: the benchmark has no 'train' rows; nothing to train on")
+    elif not source:
+        raise UsageError("train: no samples given; nothing to train on")
+    dataset = make_dataset(source, cfg.data, cfg.seed, train=True)
+    return make_loader(dataset, cfg.data, cfg.seed, shuffle=True), dataset, len(dataset)
+
+
+def split_folder(path: str | os.PathLike, split: str) -> Path:
+    """``PATH/data/SPLIT`` of a benchmark export when it exists, else ``PATH`` itself."""
+    p = Path(path)
+    sub = p / "data" / split
+    return sub if sub.is_dir() else p
+
+
+def count_rows(path: str | os.PathLike, split: str) -> int:
+    """Rows of ``split`` under ``path`` (reads the ``split`` column only); 0 if no shard."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    try:
+        files = shard_files(path)
+    except FileNotFoundError:
+        return 0
+    col = [pq.read_table(f, columns=["split"]).column("split") for f in files]
+    return sum(int(pc.sum(pc.equal(c, split)).as_py() or 0) for c in col)
+
+
+@torch.no_grad()
+def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Path | None):
+    """Kendall tau and top-1 on the val split (at most ``cfg.val_samples``); None if none."""
+    if not isinstance(source, (str, os.PathLike)):
+        return None
+    if cfg.variant == "privileged":
+        table = ObjectTable.from_benchmark(source, "val", cfg.data.categories)
+        if len(table) == 0:
+            return None
+        from labelkit.ordermind.predict import order_agreement
+
+        return order_agreement(model, table, dev, cfg.val_samples)
+    val_dir = split_folder(source, "val")
+    if val_dir == Path(source) or checkpoint is None or count_rows(val_dir, "val") == 0:
+        return None
+    from labelkit.ordermind.predict import evaluate
+
+    ev = evaluate(checkpoint, val_dir, device=str(dev), limit=cfg.val_samples)
+    return Validation(ev.samples, ev.kendall_tau, ev.top1)
 
 
 def run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev, max_steps,
@@ -275,6 +407,7 @@ def run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev
         return True
     elapsed = time.perf_counter() - t0
     row = {k: v / max(n_batches, 1) for k, v in sums.items()}
+    logger.last_parts = {k: row[k] for k in sums}
     row.update(stage=stage, epoch=state.epoch, step=state.step, lr=sched.get_last_lr()[0],
                samples_per_s=n_samples / max(elapsed, 1e-9))  # fmt: skip
     logger.write(row)
@@ -282,7 +415,9 @@ def run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev
 
 
 def set_data_position(loader, dataset, state: RunState, num_workers: int) -> None:
-    if isinstance(dataset, StreamingBenchmark):
+    if isinstance(loader, ObjectBatches):
+        loader.set_epoch(state.epoch, start=state.consumed.get(0, 0))
+    elif isinstance(dataset, StreamingBenchmark):
         dataset.set_epoch(state.epoch, skip=state.consumed, phase=state.next_stream)
     else:
         dataset.set_epoch(state.epoch)
@@ -396,6 +531,7 @@ class MetricsLog:
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self.last_parts: dict[str, float] = {}
         try:
             from torch.utils.tensorboard import SummaryWriter
 
