@@ -40,6 +40,20 @@ class OrderMindConfig:
     head only). Encoder: ``stage_channels`` / ``stage_blocks`` at strides 4, 8, 16, 32.
     ``memory_size``: (rows, cols) the visual features F are average-pooled to before the
     cross-attention. ``depth_mean`` / ``depth_std`` (metres) normalise the depth channel.
+
+    Ordering-head inputs are normalised before the first layer: positions (world centres,
+    centres in the end-effector frame, distances) are divided by ``position_scale``
+    (metres per unit) and log extents are centred on ``log_extent_mean`` (log metres),
+    so that the few-centimetre differences that decide "on top of" and "isolated" reach
+    the network at order 1.
+
+    Ablation switches (the paper's Table 5, on by default):
+    ``spatial_graph`` (SCU, spatial context understanding): the kNN graph and the
+    robot-relative embedding; off, objects are embedded from their own attributes only.
+    ``priority_tokens`` (TPS, temporal priority structuring): the global token G and the
+    self- / cross-attention blocks; off, scores are read from the object embeddings
+    directly. The third switch (SPOL, labels with the spatial priors) is a training
+    setting: ``TrainConfig.label_order``.
     """
 
     variant: Literal["vision", "privileged"] = "vision"
@@ -59,6 +73,10 @@ class OrderMindConfig:
     dropout: float = 0.0
     depth_mean: float = 0.9
     depth_std: float = 0.1
+    position_scale: float = 0.1
+    log_extent_mean: float = -2.8
+    spatial_graph: bool = True
+    priority_tokens: bool = True
 
     def __post_init__(self) -> None:
         positive = ("num_classes", "stem_channels", "neck_channels", "head_channels", "d_model")
@@ -79,6 +97,8 @@ class OrderMindConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.depth_std <= 0:
             raise ValueError(f"depth_std must be > 0, got {self.depth_std}")
+        if self.position_scale <= 0:
+            raise ValueError(f"position_scale must be > 0, got {self.position_scale}")
         self.stage_channels = tuple(self.stage_channels)
         self.stage_blocks = tuple(self.stage_blocks)
         self.memory_size = tuple(self.memory_size)
@@ -258,18 +278,35 @@ class PriorityBlock(nn.Module):
 
 
 class OrderHead(nn.Module):
-    """Object boxes (+ visual tokens) + end-effector pose -> one priority score per object."""
+    """Object boxes (+ visual tokens) + end-effector pose -> one priority score per object.
+
+    Modules present depend on the ablation switches: ``robot`` and ``graph`` only with
+    ``spatial_graph``, ``blocks`` (empty otherwise) only with ``priority_tokens``.
+    """
 
     def __init__(self, cfg: OrderMindConfig) -> None:
         super().__init__()
         d = cfg.d_model
+        self.cfg = cfg
         self.attr = mlp(ATTR_DIM + cfg.num_classes, d)
-        self.robot = mlp(ROBOT_DIM, d)
-        self.graph = SpatialGraph(d, cfg.knn_k)
+        self.robot = mlp(ROBOT_DIM, d) if cfg.spatial_graph else None
+        self.graph = SpatialGraph(d, cfg.knn_k) if cfg.spatial_graph else None
+        layers = cfg.order_layers if cfg.priority_tokens else 0
         self.blocks = nn.ModuleList(
-            PriorityBlock(d, cfg.n_heads, cfg.dropout) for _ in range(cfg.order_layers)
+            PriorityBlock(d, cfg.n_heads, cfg.dropout) for _ in range(layers)
         )
         self.score = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
+
+    def embed(self, centers, extents, rots, class_probs, mask, ee_pose) -> torch.Tensor:
+        """Object tokens Q (B, K, d) from normalised attributes (+ robot-relative, + kNN graph)."""
+        s = self.cfg.position_scale
+        log_ext = torch.log(extents.clamp_min(1e-3)) - self.cfg.log_extent_mean
+        attrs = torch.cat([centers / s, log_ext, matrix_to_rot6(rots), class_probs], dim=-1)
+        q = self.attr(attrs)
+        if self.graph is not None:
+            rel = robot_relative(centers, rots, ee_pose)
+            q = q + self.robot(torch.cat([rel[..., :4] / s, rel[..., 4:]], dim=-1))
+        return q
 
     def forward(
         self,
@@ -289,21 +326,23 @@ class OrderHead(nn.Module):
         visual (B, K, d) tokens at the objects; memory (B, L, d) the visual features F.
         Without ``memory`` (privileged) the cross-attention reads [G, Q].
         """
-        log_ext = torch.log(extents.clamp_min(1e-3))
-        q = self.attr(torch.cat([centers, log_ext, matrix_to_rot6(rots), class_probs], dim=-1))
-        q = q + self.robot(robot_relative(centers, rots, ee_pose))
+        q = self.embed(centers, extents, rots, class_probs, mask, ee_pose)
         if visual is not None:
             q = q + visual
-        q = self.graph(q, centers, mask)
-        g = q.masked_fill(~mask[..., None], float("-inf")).amax(dim=1, keepdim=True)  # (B, 1, d)
-        g = torch.where(torch.isfinite(g), g, torch.zeros_like(g))
-        mem, mem_pad = (
-            (q, ~mask)
-            if memory is None
-            else (memory, torch.zeros_like(memory[..., 0], dtype=torch.bool))
-        )
-        for block in self.blocks:
-            q, g = block(q, g, mem, ~mask, mem_pad)
+        if self.graph is not None:
+            q = self.graph(q, centers, mask)
+        if len(self.blocks):
+            g = q.masked_fill(~mask[..., None], float("-inf")).amax(
+                dim=1, keepdim=True
+            )  # (B, 1, d)
+            g = torch.where(torch.isfinite(g), g, torch.zeros_like(g))
+            mem, mem_pad = (
+                (q, ~mask)
+                if memory is None
+                else (memory, torch.zeros_like(memory[..., 0], dtype=torch.bool))
+            )
+            for block in self.blocks:
+                q, g = block(q, g, mem, ~mask, mem_pad)
         return self.score(q).squeeze(-1)  # (B, K)
 
 
@@ -331,7 +370,10 @@ class OrderMind(nn.Module):
         self.backbone = Backbone(cfg)
         self.heads = DenseHeads(cfg)
         self.token_proj = nn.Linear(cfg.neck_channels, cfg.d_model)
-        self.memory_proj = nn.Linear(cfg.neck_channels, cfg.d_model)
+        # F is read only by the cross-attention, absent without the priority tokens (TPS)
+        self.memory_proj = (
+            nn.Linear(cfg.neck_channels, cfg.d_model) if cfg.priority_tokens else None
+        )
         self.order_head = OrderHead(cfg)
 
     def normalise(self, image: torch.Tensor) -> torch.Tensor:
@@ -356,9 +398,10 @@ class OrderMind(nn.Module):
     def order(self, dense: dict, boxes: dict, ee_pose: torch.Tensor) -> torch.Tensor:
         """Priority scores (B, K) for objects at flat stride-4 cells ``boxes['ind']`` (B, K)."""
         visual = self.token_proj(gather_cells(dense["features"], boxes["ind"]))  # (B, K, d)
+        memory = self.memory(dense["features"]) if self.memory_proj is not None else None
         return self.order_head(
             boxes["center_world"], boxes["extent"], boxes["rot_world"], boxes["class_probs"],
-            boxes["mask"], ee_pose, visual=visual, memory=self.memory(dense["features"]),
+            boxes["mask"], ee_pose, visual=visual, memory=memory,
         )  # fmt: skip
 
     def forward(

@@ -47,6 +47,10 @@ STAGES = ("detector", "end_to_end")
 class TrainConfig:
     """One training run. ``size`` picks the preset, ``model_overrides`` replaces preset fields.
 
+    label_order: the order the model learns: ``consensus`` (the benchmark's labels, made
+    with the spatial priors) or ``distance`` (planar distance to the end effector, nearest
+    first: the order without the priors' isolation and topmost criteria; the SPOL-off
+    row of the ablation study, Table 5).
     detector_epochs / end_to_end_epochs: the paper's 50 + 10 (the detector stage is
     skipped for the privileged variant). validate / val_samples: after training, measure
     Kendall tau and top-1 on (at most this many rows of) the val split. amp: ``auto`` = bf16 (or fp16) on CUDA, off on
@@ -62,6 +66,7 @@ class TrainConfig:
     order_weight: float = 5.0
     order_loss_reduction: Literal["mean", "sum"] = "mean"
     order_tokens: Literal["detections", "gt"] = "detections"
+    label_order: Literal["consensus", "distance"] = "consensus"
     match_distance: float = DEFAULT_MAX_DISTANCE
     detection_weights: dict[str, float] = field(
         default_factory=lambda: {
@@ -201,9 +206,20 @@ def gt_boxes(batch: dict, num_classes: int) -> dict:
     }
 
 
+def distance_ranks(batch: dict) -> torch.Tensor:
+    """(B, M) int64 ranks by planar distance of each centre to the end effector (-1 kept)."""
+    d = (batch["obj_center_world"][..., :2] - batch["ee_pose"][:, None, :2]).norm(dim=-1)
+    valid = batch["obj_rank"] >= 0
+    d = torch.where(valid, d, torch.full_like(d, float("inf")))
+    ranks = d.argsort(dim=1, stable=True).argsort(dim=1)
+    return torch.where(valid, ranks, -1)
+
+
 def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torch.Tensor, dict]:
     """Total loss and its parts (floats) for one batch; ``stage`` in ``STAGES``."""
     mcfg = model.cfg
+    if cfg.label_order == "distance":
+        batch = {**batch, "obj_rank": distance_ranks(batch)}
     if mcfg.variant == "privileged":
         scores = model(
             batch["obj_center_world"], batch["obj_extent"], batch["obj_rot_world"],
