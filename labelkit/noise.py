@@ -17,6 +17,18 @@ which makes the result exactly uniform over the permutations with D inversions.
 r = 0 keeps the ranking, r = 0.5 is on average as far as a random shuffle, r = 1
 reverses it. Rankings of fewer than two ids are returned unchanged.
 
+Two readings of the paper's "randomly perturbs a fraction r of pairwise orders"
+(``NoiseConfig.mode``):
+
+- ``flip`` (above): the chosen pairs are reversed. D = round(r P) discordant pairs;
+  tau = 1 - 2r, so r = 0.5 is already a full shuffle and r = 0.7 anti-correlated
+  (tau = -0.4): a model trained on it would pick *worse* than random.
+- ``randomize`` (the default): the chosen M = round(r P) pairs are re-drawn at random,
+  so each comes out reversed with probability 1/2: D ~ Binomial(M, 1/2) discordant
+  pairs, then a ranking uniform among those at distance D. E[tau] = 1 - r, so r = 0.7
+  keeps a little signal (tau ~ 0.3) and r = 1 is a full shuffle. This is the reading
+  that fits the paper's Table 3, where r = 0.7 lands near GT+random rather than below it.
+
 Reproducibility: every function takes an explicit ``np.random.Generator``;
 ``sample_rng(seed, sample_id)`` derives a per-sample generator from the noise seed and
 the sample id, so a sample's noise does not depend on shard layout or processing order.
@@ -42,6 +54,7 @@ from labelkit.fusion import (
 from schemas.records import Label
 
 NOISE_TARGETS = ("labels", "order")
+NOISE_MODES = ("randomize", "flip")
 
 MAX_ITEMS = 150
 """Longest ranking the sampler supports: its float64 counts span up to ~1e260."""
@@ -56,11 +69,15 @@ class NoiseConfig:
     target: ``"labels"`` perturbs every label ranking and re-fuses the consensus (the
         paper's study: noise in the VLM labels); ``"order"`` perturbs the consensus
         order itself and refits its scores from the perturbed order alone.
+    mode: ``randomize`` re-draws each chosen pair at random (default; r = 0.7 is near a
+        random order) or ``flip`` reverses each chosen pair (r = 0.5 is a shuffle); see
+        the module docstring.
     """
 
     ratio: float = 0.0
     seed: int = 0
     target: str = "labels"
+    mode: str = "randomize"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.ratio) and 0.0 <= self.ratio <= 1.0):
@@ -69,6 +86,8 @@ class NoiseConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed!r}")
         if self.target not in NOISE_TARGETS:
             raise ValueError(f"target must be one of {NOISE_TARGETS}, got {self.target!r}")
+        if self.mode not in NOISE_MODES:
+            raise ValueError(f"mode must be one of {NOISE_MODES}, got {self.mode!r}")
 
 
 def num_pairs(n: int) -> int:
@@ -132,25 +151,35 @@ def perturb_ranking(
     ratio: float,
     rng: np.random.Generator,
     sampler: InversionSampler | None = None,
+    mode: str = "flip",
 ) -> list[int]:
-    """The ranking with exactly ``flips_for_ratio(len(ranking), ratio)`` pairs flipped.
+    """The ranking with ``flips_for_ratio(len(ranking), ratio)`` pairs perturbed.
 
     ranking: ids, first pick first (distinct). sampler: a reusable
-    ``InversionSampler(len(ranking))``; built here when None.
+    ``InversionSampler(len(ranking))``; built here when None. mode ``flip``: exactly
+    that many pairs reversed; ``randomize``: that many pairs re-drawn, each reversed
+    with probability 1/2 (see the module docstring).
     """
     n = len(ranking)
     if not 0.0 <= ratio <= 1.0:
         raise ValueError(f"ratio must lie in [0, 1], got {ratio!r}")
+    if mode not in NOISE_MODES:
+        raise ValueError(f"mode must be one of {NOISE_MODES}, got {mode!r}")
     if n < 2:
         return [int(x) for x in ranking]
     if sampler is None or sampler.n != n:
         sampler = InversionSampler(n)
-    perm = sampler.sample(flips_for_ratio(n, ratio), rng)
+    chosen = flips_for_ratio(n, ratio)
+    discordant = chosen if mode == "flip" else int(rng.binomial(chosen, 0.5))
+    perm = sampler.sample(discordant, rng)
     return [int(ranking[j]) for j in perm]
 
 
 def perturb_rankings(
-    rankings: Sequence[Sequence[int]], ratio: float, rng: np.random.Generator
+    rankings: Sequence[Sequence[int]],
+    ratio: float,
+    rng: np.random.Generator,
+    mode: str = "flip",
 ) -> list[list[int]]:
     """``perturb_ranking`` over a batch, in order, sharing samplers per length."""
     samplers: dict[int, InversionSampler] = {}
@@ -159,7 +188,7 @@ def perturb_rankings(
         n = len(ranking)
         if n >= 2 and n not in samplers:
             samplers[n] = InversionSampler(n)
-        out.append(perturb_ranking(ranking, ratio, rng, samplers.get(n)))
+        out.append(perturb_ranking(ranking, ratio, rng, samplers.get(n), mode))
     return out
 
 
@@ -188,9 +217,11 @@ class NoisyLabels:
     consensus_discordance: float
 
 
-def perturb_labels(labels: Sequence[Label], ratio: float, rng: np.random.Generator) -> list[Label]:
+def perturb_labels(
+    labels: Sequence[Label], ratio: float, rng: np.random.Generator, mode: str = "flip"
+) -> list[Label]:
     """Copies of ``labels`` with each ranking perturbed (other fields unchanged)."""
-    rankings = perturb_rankings([lab.ranking for lab in labels], ratio, rng)
+    rankings = perturb_rankings([lab.ranking for lab in labels], ratio, rng, mode)
     return [replace(lab, ranking=r) for lab, r in zip(labels, rankings, strict=True)]
 
 
@@ -223,11 +254,12 @@ def apply_noise(
     perturbed ``order`` (fused as a single ranking so scores stay PL log-strengths).
     """
     if noise.target == "labels":
-        new_labels = perturb_labels(labels, noise.ratio, rng)
+        new_labels = perturb_labels(labels, noise.ratio, rng, noise.mode)
         result = fuse_labels(new_labels, ids, fusion)
     else:
         new_labels = list(labels)
-        result = _refit_order(perturb_ranking(order, noise.ratio, rng), labels, ids, fusion)
+        noisy = perturb_ranking(order, noise.ratio, rng, mode=noise.mode)
+        result = _refit_order(noisy, labels, ids, fusion)
     return NoisyLabels(
         labels=new_labels,
         fusion=result,

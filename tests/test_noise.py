@@ -119,7 +119,7 @@ def test_perturb_labels_keeps_other_fields():
 def test_apply_noise_to_labels_refuses_consensus():
     ids = list(range(1, 16))
     labels = _labels([ids, ids, ids])
-    noise = NoiseConfig(ratio=0.2, seed=4, target="labels")
+    noise = NoiseConfig(ratio=0.2, seed=4, target="labels", mode="flip")
     out = apply_noise(labels, ids, ids, noise, FusionConfig(), sample_rng(4, "s"))
     assert all(discordant_fraction(ids, lab.ranking) == pytest.approx(0.2) for lab in out.labels)
     assert sorted(out.fusion.order) == ids
@@ -130,7 +130,7 @@ def test_apply_noise_to_labels_refuses_consensus():
 def test_apply_noise_to_order_flips_exactly_that_fraction():
     ids = list(range(1, 16))
     labels = _labels([ids, ids])
-    noise = NoiseConfig(ratio=0.5, seed=0, target="order")
+    noise = NoiseConfig(ratio=0.5, seed=0, target="order", mode="flip")
     out = apply_noise(labels, ids, ids, noise, FusionConfig(), np.random.default_rng(0))
     assert out.labels == labels
     expected = flips_for_ratio(15, 0.5) / num_pairs(15)
@@ -138,7 +138,35 @@ def test_apply_noise_to_order_flips_exactly_that_fraction():
     assert out.fusion.agreement == pytest.approx(1.0 - 2.0 * expected)
 
 
-@pytest.mark.parametrize(("field", "value"), [("ratio", 1.5), ("seed", -1), ("target", "x")])
+def test_randomize_mode_redraws_the_chosen_pairs():
+    n, ratio = 40, 0.7
+    ranking = list(range(n))
+    rng = np.random.default_rng(3)
+    fractions = [
+        discordant_fraction(ranking, perturb_ranking(ranking, ratio, rng, mode="randomize"))
+        for _ in range(200)
+    ]
+    chosen = flips_for_ratio(n, ratio) / num_pairs(n)
+    assert np.mean(fractions) == pytest.approx(chosen / 2, abs=0.01)  # tau ~ 1 - r = 0.3
+    assert np.std(fractions) > 0  # D is drawn, not fixed
+    full = [discordant_fraction(ranking, perturb_ranking(ranking, 1.0, rng, mode="randomize"))
+            for _ in range(50)]  # fmt: skip
+    assert np.mean(full) == pytest.approx(0.5, abs=0.02)  # r = 1 is a shuffle
+
+
+def test_default_mode_is_randomize_and_flip_is_kept():
+    assert NoiseConfig().mode == "randomize"
+    ids = list(range(1, 21))
+    out = apply_noise(_labels([ids]), ids, ids, NoiseConfig(ratio=0.7, target="order"),
+                      FusionConfig(), np.random.default_rng(0))  # fmt: skip
+    flipped = apply_noise(_labels([ids]), ids, ids, NoiseConfig(ratio=0.7, target="order", mode="flip"),
+                          FusionConfig(), np.random.default_rng(0))  # fmt: skip
+    assert out.consensus_discordance < 0.5 < flipped.consensus_discordance
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("ratio", 1.5), ("seed", -1), ("target", "x"), ("mode", "swap")]
+)
 def test_noise_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         NoiseConfig(**{field: value})
