@@ -23,11 +23,15 @@ Two readings of the paper's "randomly perturbs a fraction r of pairwise orders"
 - ``flip`` (above): the chosen pairs are reversed. D = round(r P) discordant pairs;
   tau = 1 - 2r, so r = 0.5 is already a full shuffle and r = 0.7 anti-correlated
   (tau = -0.4): a model trained on it would pick *worse* than random.
-- ``randomize`` (the default): the chosen M = round(r P) pairs are re-drawn at random,
+- ``randomize`` (the default of ``labelkit study noise``): the chosen M = round(r P) pairs are re-drawn at random,
   so each comes out reversed with probability 1/2: D ~ Binomial(M, 1/2) discordant
   pairs, then a ranking uniform among those at distance D. E[tau] = 1 - r, so r = 0.7
   keeps a little signal (tau ~ 0.3) and r = 1 is a full shuffle. This is the reading
   that fits the paper's Table 3, where r = 0.7 lands near GT+random rather than below it.
+
+``NoiseConfig.mode`` defaults to ``flip`` so that ``labelkit noise --ratio r`` keeps its
+documented meaning (exactly that fraction of pairs flipped); the noise study passes
+its ``--mode`` (default ``randomize``).
 
 Reproducibility: every function takes an explicit ``np.random.Generator``;
 ``sample_rng(seed, sample_id)`` derives a per-sample generator from the noise seed and
@@ -69,15 +73,15 @@ class NoiseConfig:
     target: ``"labels"`` perturbs every label ranking and re-fuses the consensus (the
         paper's study: noise in the VLM labels); ``"order"`` perturbs the consensus
         order itself and refits its scores from the perturbed order alone.
-    mode: ``randomize`` re-draws each chosen pair at random (default; r = 0.7 is near a
-        random order) or ``flip`` reverses each chosen pair (r = 0.5 is a shuffle); see
-        the module docstring.
+    mode: ``flip`` reverses each chosen pair (r = 0.5 is a shuffle; the ``labelkit noise``
+        default) or ``randomize`` re-draws each chosen pair at random (r = 0.7 is near a
+        random order; the noise study's default); see the module docstring.
     """
 
     ratio: float = 0.0
     seed: int = 0
     target: str = "labels"
-    mode: str = "randomize"
+    mode: str = "flip"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.ratio) and 0.0 <= self.ratio <= 1.0):

@@ -154,10 +154,11 @@ def test_randomize_mode_redraws_the_chosen_pairs():
     assert np.mean(full) == pytest.approx(0.5, abs=0.02)  # r = 1 is a shuffle
 
 
-def test_default_mode_is_randomize_and_flip_is_kept():
-    assert NoiseConfig().mode == "randomize"
+def test_randomize_at_07_is_near_random_and_flip_is_anti_correlated():
+    assert NoiseConfig().mode == "flip"  # `labelkit noise --ratio r` flips exactly r
     ids = list(range(1, 21))
-    out = apply_noise(_labels([ids]), ids, ids, NoiseConfig(ratio=0.7, target="order"),
+    cfg = NoiseConfig(ratio=0.7, target="order", mode="randomize")
+    out = apply_noise(_labels([ids]), ids, ids, cfg,
                       FusionConfig(), np.random.default_rng(0))  # fmt: skip
     flipped = apply_noise(_labels([ids]), ids, ids, NoiseConfig(ratio=0.7, target="order", mode="flip"),
                           FusionConfig(), np.random.default_rng(0))  # fmt: skip
