@@ -15,6 +15,7 @@ from labelkit.ordermind.model import (  # noqa: E402
     SpatialGraph,
     count_parameters,
     decode_boxes,
+    edge_geometry,
     robot_relative,
 )
 
@@ -77,7 +78,9 @@ def test_spatial_graph_takes_max_over_nearest_neighbours_only():
     f = torch.randn(1, 3, 4)
     centers = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [5.0, 0, 0]]])
     out = g(f, centers, torch.ones(1, 3, dtype=torch.bool))
-    edge01 = g.edge(torch.cat([f[:, 0], f[:, 1] - f[:, 0]], -1))
+    geom = torch.cat([centers, torch.zeros_like(centers), centers[..., 2:], centers[..., 2:]], -1)
+    g_01 = g.edge_geom(edge_geometry(geom[:, 0], geom[:, 1], g.scale))
+    edge01 = g.edge[1](g.edge[0](torch.cat([f[:, 0], f[:, 1] - f[:, 0]], -1)) + g_01)
     torch.testing.assert_close(out[:, 0], g.norm(f[:, 0] + edge01))
     alone = g(f, centers, torch.tensor([[True, False, False]]))  # no valid neighbour
     torch.testing.assert_close(alone[:, 0], g.norm(f[:, 0]))

@@ -28,7 +28,9 @@ from schemas.records import SIM_CATEGORIES
 STRIDE = 4
 """Output stride of the dense heads (CenterNet): one heatmap cell per 4 x 4 input pixels."""
 
-ATTR_DIM = 3 + 3 + 6  # world centre, log extent, world rot6 (+ class probabilities)
+ATTR_DIM = 3 + 3 + 6 + 5  # centre, log extent, rot6, box geometry (+ class probabilities)
+GEOM_DIM = 3 + 3 + 2  # centre, world-axis half extents, top and bottom z (metres)
+EDGE_DIM = 3 + 1 + 2 + 2  # offset, planar distance, footprint gaps x y, top / bottom heights
 ROBOT_DIM = 3 + 1 + 6  # centre in the end-effector frame, its distance, relative rot6
 
 
@@ -215,28 +217,72 @@ def mlp(c_in: int, d: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(c_in, d), nn.GELU(), nn.Linear(d, d))
 
 
-class SpatialGraph(nn.Module):
-    """kNN graph over object centres: f_i + max_j Linear(concat(f_i, f_j - f_i)) (Eq. 1)."""
+def box_geometry(centers: torch.Tensor, extents: torch.Tensor, rots: torch.Tensor) -> torch.Tensor:
+    """(B, K, 8) metres, world: centre (3), half extents of the world-axis-aligned box
+    around the object (3), its top and bottom z. The same for every symmetric
+    equivalent of a box's rotation (``|R| e / 2`` does not see axis sign flips)."""
+    half = (rots.abs() @ (extents[..., None] / 2)).squeeze(-1)  # (B, K, 3)
+    z = centers[..., 2:3]
+    return torch.cat([centers, half, z + half[..., 2:3], z - half[..., 2:3]], dim=-1)
 
-    def __init__(self, d: int, k: int) -> None:
+
+def edge_geometry(geom_i: torch.Tensor, geom_j: torch.Tensor, scale: float) -> torch.Tensor:
+    """(..., 8) from ``box_geometry`` of i and its neighbour j -> (..., EDGE_DIM), units of
+    ``scale`` metres: offset p_j - p_i, planar distance, the gaps between the footprints
+    along world x and y (0 when they overlap), top_j - top_i and bottom_j - top_i (> 0:
+    j lies above i's top)."""
+    off = geom_j[..., :3] - geom_i[..., :3]
+    gap = (off[..., :2].abs() - geom_i[..., 3:5] - geom_j[..., 3:5]).clamp_min(0.0)
+    tops = torch.stack([geom_j[..., 6] - geom_i[..., 6], geom_j[..., 7] - geom_i[..., 6]], -1)
+    planar = off[..., :2].norm(dim=-1, keepdim=True)
+    return torch.cat([off, planar, gap, tops], dim=-1) / scale
+
+
+class SpatialGraph(nn.Module):
+    """kNN graph over object centres: f_i + max_j Linear(concat(f_i, f_j - f_i, g_ij)) (Eq. 1).
+
+    g_ij (``edge_geometry``) is the geometry of the edge (offset, footprint gaps, relative
+    heights): the paper's edges "encode geometric proximity", and the embedded f_j - f_i
+    alone carries it only through a learned non-linear map, which 200 training scenes do
+    not pin down (val Kendall tau 0.3 without it, BENCHMARKS.md). The edge layer is one
+    ``Linear(2d, d)`` with weight [W1 | W2], evaluated as (W1 - W2) f_i + W2 f_j + b: the
+    same function, with the products taken once per object instead of once per edge.
+    """
+
+    def __init__(self, d: int, k: int, position_scale: float = 0.1) -> None:
         super().__init__()
-        self.k = k
-        self.edge = nn.Sequential(nn.Linear(2 * d, d), nn.GELU())
+        self.k, self.scale = k, position_scale
+        self.edge = nn.Sequential(nn.Linear(2 * d, d), nn.GELU())  # applied factorised below
+        self.edge_geom = nn.Linear(EDGE_DIM, d, bias=False)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, f: torch.Tensor, centers: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """f (B, K, d), centers (B, K, 3) metres world, mask (B, K) bool -> (B, K, d)."""
+    def forward(
+        self,
+        f: torch.Tensor,
+        centers: torch.Tensor,
+        mask: torch.Tensor,
+        geom: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """f (B, K, d), centers (B, K, 3) metres world, mask (B, K) bool, geom (B, K, 8)
+        ``box_geometry`` (None: centres only, zero extents) -> (B, K, d)."""
         B, K, d = f.shape
         k = min(self.k, K - 1)
         if k < 1:
             return f
+        if geom is None:
+            z = centers[..., 2:3]
+            geom = torch.cat([centers, torch.zeros_like(centers), z, z], dim=-1)
         dist = torch.cdist(centers.float(), centers.float())  # (B, K, K)
         invalid = ~mask[:, None, :] | torch.eye(K, dtype=torch.bool, device=f.device)[None]
         dist = dist.masked_fill(invalid, float("inf"))
         nd, idx = dist.topk(k, dim=-1, largest=False)  # (B, K, k)
-        f_j = torch.gather(f[:, None].expand(B, K, K, d), 2, idx[..., None].expand(B, K, k, d))
-        f_i = f[:, :, None].expand(B, K, k, d)
-        e = self.edge(torch.cat([f_i, f_j - f_i], dim=-1))  # (B, K, k, d)
+        lin = self.edge[0]
+        w1, w2 = lin.weight[:, :d], lin.weight[:, d:]  # (d, d) each
+        own = F.linear(f, w1 - w2, lin.bias)  # (B, K, d): (W1 - W2) f_i + b
+        other = F.linear(f, w2).reshape(B * K, d)  # W2 f_j
+        flat = idx + torch.arange(B, device=f.device)[:, None, None] * K  # (B, K, k) rows
+        g_ij = edge_geometry(geom[:, :, None], geom.reshape(B * K, -1)[flat], self.scale)
+        e = self.edge[1](own[:, :, None] + other[flat] + self.edge_geom(g_ij))  # (B, K, k, d)
         e = e.masked_fill(~torch.isfinite(nd)[..., None], float("-inf")).amax(dim=2)  # (B, K, d)
         e = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
         return self.norm(f + e)
@@ -290,7 +336,7 @@ class OrderHead(nn.Module):
         self.cfg = cfg
         self.attr = mlp(ATTR_DIM + cfg.num_classes, d)
         self.robot = mlp(ROBOT_DIM, d) if cfg.spatial_graph else None
-        self.graph = SpatialGraph(d, cfg.knn_k) if cfg.spatial_graph else None
+        self.graph = SpatialGraph(d, cfg.knn_k, cfg.position_scale) if cfg.spatial_graph else None
         layers = cfg.order_layers if cfg.priority_tokens else 0
         self.blocks = nn.ModuleList(
             PriorityBlock(d, cfg.n_heads, cfg.dropout) for _ in range(layers)
@@ -301,8 +347,10 @@ class OrderHead(nn.Module):
         """Object tokens Q (B, K, d) from normalised attributes (+ robot-relative, + kNN graph)."""
         s = self.cfg.position_scale
         log_ext = torch.log(extents.clamp_min(1e-3)) - self.cfg.log_extent_mean
-        attrs = torch.cat([centers / s, log_ext, matrix_to_rot6(rots), class_probs], dim=-1)
-        q = self.attr(attrs)
+        geom = box_geometry(centers, extents, rots)[..., 3:]  # half extents, top, bottom z
+        flat = rots[..., 2, :].abs().amax(dim=-1, keepdim=True)  # cos of the tilt (1 = flat)
+        attrs = [centers / s, log_ext, matrix_to_rot6(rots), geom[..., :4] / s, flat, class_probs]
+        q = self.attr(torch.cat(attrs, dim=-1))
         if self.graph is not None:
             rel = robot_relative(centers, rots, ee_pose)
             q = q + self.robot(torch.cat([rel[..., :4] / s, rel[..., 4:]], dim=-1))
@@ -330,7 +378,7 @@ class OrderHead(nn.Module):
         if visual is not None:
             q = q + visual
         if self.graph is not None:
-            q = self.graph(q, centers, mask)
+            q = self.graph(q, centers, mask, box_geometry(centers, extents, rots))
         if len(self.blocks):
             g = q.masked_fill(~mask[..., None], float("-inf")).amax(
                 dim=1, keepdim=True

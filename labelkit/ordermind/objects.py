@@ -183,16 +183,26 @@ def _ranks(ids: np.ndarray, offsets: np.ndarray, orders: list[list[int]]) -> np.
 class ObjectBatches:
     """Training batches over an ``ObjectTable``; iterate one epoch after ``set_epoch``.
 
-    The order of an epoch is a permutation seeded by ``(seed, epoch)`` (identity when
-    not ``shuffle``); ``set_epoch(epoch, start)`` skips the first ``start`` rows of it,
-    so a resumed run sees the batches the uninterrupted run would have seen.
+    An epoch's row order is fixed by ``(seed, epoch)``: a permutation (identity when not
+    ``shuffle``), cut into windows of ``bucket`` batches, each window sorted by object
+    count and cut into batches, and the full batches shuffled; a short last batch stays
+    last. Batches of similar counts pad less (the mixes of 24 and 60 objects would
+    otherwise pad every batch to 60). ``set_epoch(epoch, start)`` skips the first
+    ``start`` rows of that order, so a resumed run sees the batches the uninterrupted run
+    would have seen.
     """
 
     def __init__(
-        self, table: ObjectTable, batch_size: int, max_objects: int, seed: int, shuffle: bool
+        self,
+        table: ObjectTable,
+        batch_size: int,
+        max_objects: int,
+        seed: int,
+        shuffle: bool,
+        bucket: int = 16,
     ) -> None:
         self.table, self.batch_size, self.max_objects = table, batch_size, max_objects
-        self.seed, self.shuffle = seed, shuffle
+        self.seed, self.shuffle, self.bucket = seed, shuffle, bucket
         self.epoch, self.start = 0, 0
 
     def __len__(self) -> int:
@@ -201,12 +211,25 @@ class ObjectBatches:
     def set_epoch(self, epoch: int, start: int = 0) -> None:
         self.epoch, self.start = int(epoch), int(start)
 
+    def epoch_order(self) -> np.ndarray:
+        """(S,) int64 row indices of this epoch, batch after batch."""
+        n, bs = len(self.table), self.batch_size
+        if not self.shuffle:
+            return np.arange(n)
+        rng = np.random.default_rng([self.seed, self.epoch])
+        order = rng.permutation(n)
+        counts = self.table.counts
+        window = bs * max(self.bucket, 1)
+        for lo in range(0, n, window):
+            chunk = order[lo : lo + window]
+            order[lo : lo + window] = chunk[np.argsort(counts[chunk], kind="stable")]
+        full = n // bs
+        batches = order[: full * bs].reshape(full, bs)[rng.permutation(full)]
+        return np.concatenate([batches.reshape(-1), order[full * bs :]])
+
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
-        n = len(self.table)
-        order = np.arange(n)
-        if self.shuffle:
-            order = np.random.default_rng([self.seed, self.epoch]).permutation(n)
-        for i in range(self.start, n, self.batch_size):
+        order = self.epoch_order()
+        for i in range(self.start, len(order), self.batch_size):
             yield self.table.batch(order[i : i + self.batch_size], self.max_objects)
 
 

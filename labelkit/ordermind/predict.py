@@ -218,6 +218,18 @@ def annotate(sample: Sample, pred: Prediction) -> np.ndarray:
     return img
 
 
+class PredictResult(list):
+    """The JSON paths written by ``predict`` (a list); ``str()`` is "N predictions in DIR"."""
+
+    def __init__(self, out_dir: Path) -> None:
+        super().__init__()
+        self.out_dir = out_dir
+
+    def __str__(self) -> str:
+        noun = "prediction" if len(self) == 1 else "predictions"
+        return f"{len(self)} {noun} in {self.out_dir}"
+
+
 def predict(
     checkpoint: str | os.PathLike,
     input_path: str | os.PathLike,
@@ -225,12 +237,12 @@ def predict(
     device: str = "cpu",
     limit: int | None = None,
     images: bool = True,
-) -> list[Path]:
+) -> PredictResult:
     """Write ``<sample_id>.json`` (and ``.png`` when ``images``) per input frame; returns the JSON paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     predictor = Predictor(checkpoint, device)
-    written = []
+    written = PredictResult(out)
     for i, sample in enumerate(iter_inputs(input_path)):
         if limit is not None and i >= limit:
             break

@@ -53,7 +53,11 @@ class TrainConfig:
     row of the ablation study, Table 5).
     detector_epochs / end_to_end_epochs: the paper's 50 + 10 (the detector stage is
     skipped for the privileged variant). validate / val_samples: after training, measure
-    Kendall tau and top-1 on (at most this many rows of) the val split. amp: ``auto`` = bf16 (or fp16) on CUDA, off on
+    Kendall tau and top-1 on (at most this many rows of) the val split. cpu_threads:
+    torch intra-op threads when training on CPU (0 = torch's default, one per core); 1
+    by default because OpenMP threads spin-wait when the cores are shared: on the 2-core
+    dev VM at load 5 a privileged step took 3.6 s with 2 threads and 0.37 s with 1
+    (BENCHMARKS.md). amp: ``auto`` = bf16 (or fp16) on CUDA, off on
     CPU; compile: ``auto`` = ``torch.compile`` the backbone on CUDA only.
     """
 
@@ -87,6 +91,7 @@ class TrainConfig:
     progress: bool = True
     validate: bool = True
     val_samples: int = 512
+    cpu_threads: int = 1
 
     def __post_init__(self) -> None:
         for name in ("lr", "order_weight", "match_distance", "grad_clip"):
@@ -97,6 +102,8 @@ class TrainConfig:
         for name in ("detector_epochs", "end_to_end_epochs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.cpu_threads < 0:
+            raise ValueError(f"cpu_threads must be >= 0, got {self.cpu_threads}")
         if self.val_samples < 1:
             raise ValueError(f"val_samples must be >= 1, got {self.val_samples}")
         if self.checkpoint_every < 1:
@@ -266,6 +273,8 @@ def train(
     """
     dev = torch.device(device)
     set_determinism(cfg.seed, dev)
+    if dev.type == "cpu" and cfg.cpu_threads > 0:
+        torch.set_num_threads(cfg.cpu_threads)
     loader, dataset, n_rows = make_train_data(benchmark_dir, cfg)
     run_dir = Path(out_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,50 @@
+"""``labelkit study loss-weight CONFIG --out DIR``: the order-loss weight, the paper's Table 11.
+
+Trains the first variant of ``[study] variants`` once per weight of ``[study]
+loss_weights`` (default 3, 5, 7, 10; ``TrainConfig.order_weight``) and evaluates each in
+closed loop on ``[study] ablation_difficulty`` (default moderate). Writes
+``DIR/table11.{md,csv,json,png}``.
+
+The weight balances the order loss against the detection losses, so it only matters
+for the vision variant: the privileged model has the order loss alone, and AdamW is
+invariant to a constant loss scale (up to its epsilon and gradient clipping), so its
+rows differ by little more than run-to-run noise. The table says so in a note.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from labelkit.errors import EXIT_OK
+from labelkit.studies.main import build_benchmark, cell_text, eval_cell, load_study, train_cell
+from labelkit.studies.report import Table, plot_series, write_table
+
+
+def main(args: argparse.Namespace) -> int:
+    study = load_study(args)
+    s = study.settings
+    variant, difficulty = s.variants[0], s.ablation_difficulty
+    bench = build_benchmark(study)
+    rows, sr = [], []
+    for w in s.loss_weights:
+        key = f"weight-{w:g}-{variant}"
+        trained = train_cell(study, key, study.train_config(variant, order_weight=float(w)), bench)
+        ev = eval_cell(study, f"model-{key}", f"model:{trained['checkpoint']}", [difficulty])
+        row = ev["rows"].get(difficulty)
+        rows.append([f"{w:g}", cell_text(row, "rc"), cell_text(row, "od"), cell_text(row, "sr")])
+        sr.append(float("nan") if not row or row.get("sr") is None else row["sr"])
+    notes = [f"OrderMind ({variant}) on {difficulty} scenes."]
+    if variant == "privileged":
+        notes.append(
+            "privileged model: the order loss is its only loss, so its weight only rescales "
+            "the gradient, which AdamW normalises away; expect equal rows up to noise."
+        )
+    table = Table(
+        "Table 11: order-loss weight", ["Weight", "RC ↓", "OD (cm) ↓", "SR (%) ↑"], rows, notes
+    )
+    paths = write_table(study.out, "table11", table)
+    plot = plot_series(study.out / "table11.png", "order-loss weight", "weight", "SR (%)",
+                       [f"{w:g}" for w in s.loss_weights], {difficulty: sr})  # fmt: skip
+    print(table.markdown())
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    return EXIT_OK

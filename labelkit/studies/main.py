@@ -1,0 +1,294 @@
+"""``labelkit study main CONFIG --out DIR``: build, train, closed loop; the paper's Table 1.
+
+One config holds everything (``configs/study-cpu.toml``): the build sections
+(``[generate]`` .. ``[build]``, handed to ``labelkit build`` as they are), ``[train]``
+(``TrainConfig``), ``[eval]`` (``EvalConfig``) and ``[study]`` (``StudySettings``).
+
+Steps, each reusing its finished output on rerun:
+
+1. build the benchmark into ``DIR/build`` (``labelkit.build.run_build``; finished shards
+   are skipped);
+2. train each variant of ``[study] variants`` into ``DIR/runs/<variant>`` (cell
+   ``train-<variant>``; an interrupted run resumes from its ``last.pt``);
+3. evaluate GT+SPH, GT+random, distance and every trained model in closed loop into
+   ``DIR/eval/<name>`` (cells ``eval-<name>``);
+4. write ``DIR/table1.{md,csv,json}`` and ``DIR/table1.png`` (SR per difficulty).
+
+The helpers here (config loading, build, train and eval cells, row formatting) are
+shared by the other model studies (noise, loss-weight, ablation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from labelkit.config import ConfigError, apply_override, from_dict, load_toml
+from labelkit.errors import EXIT_OK, UsageError
+from labelkit.studies.report import Table, cached_cell, plot_series, write_table
+
+BUILD_SECTIONS = ("generate", "annotate", "label", "aggregate", "build")
+KNOWN_SECTIONS = (*BUILD_SECTIONS, "train", "eval", "study")
+BASELINES = {"sph": "GT+SPH", "random": "GT+random", "distance": "GT+distance"}
+"""Closed-loop baseline policies and their names in the paper's tables."""
+
+
+@dataclass
+class StudySettings:
+    """The ``[study]`` section.
+
+    variants: models of the main study, ``privileged`` and / or ``vision``.
+    vision_train: ``[train]`` keys replaced for the vision variant (its own scale,
+    batch size, epochs). max_steps: cap on each training run's optimizer steps
+    (0 = the full schedule of ``[train]``). device: torch device for training.
+    noise_ratios / noise_mode / noise_target / noise_seed: the noise study (Table 3);
+    mode ``randomize`` (default) re-draws each chosen pair, ``flip`` reverses it
+    (``labelkit.noise``). loss_weights: the loss-weight study (Table 11).
+    ablation_difficulty: the difficulty of Tables 5 and 11 (the paper: moderate).
+    """
+
+    variants: list[str] = field(default_factory=lambda: ["privileged"])
+    vision_train: dict[str, Any] = field(default_factory=dict)
+    max_steps: int = 0
+    device: str = "cpu"
+    noise_ratios: list[float] = field(default_factory=lambda: [0.0, 0.1, 0.2, 0.5, 0.7])
+    noise_mode: str = "randomize"
+    noise_target: str = "labels"
+    noise_seed: int = 0
+    loss_weights: list[float] = field(default_factory=lambda: [3.0, 5.0, 7.0, 10.0])
+    ablation_difficulty: str = "moderate"
+
+    def __post_init__(self) -> None:
+        bad = [v for v in self.variants if v not in ("privileged", "vision")]
+        if bad or not self.variants:
+            raise ValueError(f"variants: expected 'privileged' and / or 'vision', got {bad}")
+        if self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
+        if self.noise_mode not in ("randomize", "flip"):
+            raise ValueError(f"noise_mode must be 'randomize' or 'flip', got {self.noise_mode!r}")
+
+
+@dataclass
+class Study:
+    """One study run: its folder, the raw config tables and the parsed sections."""
+
+    out: Path
+    config_path: Path
+    data: dict
+    settings: StudySettings
+    workers: int | None
+
+    def train_config(self, variant: str = "privileged", **changes):
+        """``[train]`` for ``variant`` (vision: with ``vision_train``), plus ``changes``."""
+        from labelkit.ordermind.train import TrainConfig
+
+        data = json.loads(json.dumps(self.data.get("train", {})))  # deep copy
+        data["variant"] = variant
+        if variant == "vision":
+            for key, value in self.settings.vision_train.items():
+                apply_override(data, f"{key}={_toml_value(value)}")
+        for key, value in changes.items():
+            apply_override(data, f"{key}={_toml_value(value)}")
+        return from_dict(TrainConfig, data, where=f"{self.config_path} [train]")
+
+    def eval_config(self, policies: list[str], difficulties: list[str] | None = None):
+        from labelkit.closed_loop.config import EvalConfig
+
+        data = json.loads(json.dumps(self.data.get("eval", {})))
+        data["policies"] = policies
+        if difficulties is not None:
+            data["difficulties"] = difficulties
+        if self.workers:
+            data["workers"] = self.workers
+        return from_dict(EvalConfig, data, where=f"{self.config_path} [eval]")
+
+    @property
+    def benchmark(self) -> Path:
+        return self.out / "build" / "benchmark"
+
+
+def load_study(args: argparse.Namespace) -> Study:
+    """The study of ``args.config`` (with ``args.overrides``); ``UsageError`` when unusable."""
+    if args.config is None:
+        raise UsageError(f"study {args.name}: a CONFIG is needed (e.g. configs/study-cpu.toml)")
+    data = load_toml(args.config)
+    for item in getattr(args, "overrides", None) or []:
+        apply_override(data, item)
+    unknown = sorted(set(data) - set(KNOWN_SECTIONS))
+    if unknown:
+        raise ConfigError(
+            f"{args.config}: unknown section [{unknown[0]}]; expected {', '.join(KNOWN_SECTIONS)}"
+        )
+    settings = from_dict(StudySettings, data.get("study", {}), where=f"{args.config} [study]")
+    study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None))
+    study.train_config()  # fail now, not after the build, on a bad [train] section
+    study.eval_config(["sph"])
+    return study
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def build_benchmark(study: Study) -> Path:
+    """Run ``labelkit build`` on the config's build sections into ``DIR/build``."""
+    from labelkit.build import BuildOptions, run_build
+
+    study.out.mkdir(parents=True, exist_ok=True)
+    path = study.out / "build.toml"
+    text = to_toml({k: study.data[k] for k in BUILD_SECTIONS if k in study.data})
+    path.write_text(f"# written by labelkit study from {study.config_path}\n{text}")
+    opts = BuildOptions(config=path, out=study.out / "build", workers=study.workers)
+    code = run_build(opts)
+    if code != EXIT_OK:
+        raise RuntimeError(f"build of {path} failed (exit {code}); see its summary above")
+    return study.benchmark
+
+
+def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
+    """Train ``cfg`` on ``benchmark`` into ``DIR/runs/<key>`` once; the cell's result."""
+
+    def compute() -> dict:
+        from labelkit.ordermind.model import count_parameters
+        from labelkit.ordermind.train import load_checkpoint, train
+
+        max_steps = study.settings.max_steps or None
+        result = train(benchmark, study.out / "runs" / key, cfg, max_steps=max_steps,
+                       device=study.settings.device)  # fmt: skip
+        print(result)
+        model, _ = load_checkpoint(result.last_checkpoint)
+        v = result.validation
+        return {
+            "checkpoint": str(result.last_checkpoint),
+            "steps": result.steps,
+            "seconds": result.seconds,
+            "samples_per_s": result.samples_per_s,
+            "final": result.final,
+            "parameters": count_parameters(model),
+            "val_samples": v.samples if v else 0,
+            "val_kendall_tau": _finite(v.kendall_tau) if v else None,
+            "val_top1": _finite(v.top1) if v else None,
+        }
+
+    return cached_cell(study.out, f"train-{key}", compute)
+
+
+def eval_cell(study: Study, key: str, policy: str, difficulties: list[str] | None = None) -> dict:
+    """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once."""
+
+    def compute() -> dict:
+        from labelkit.closed_loop.run import run_eval
+
+        report = run_eval(study.eval_config([policy], difficulties), study.out / "eval" / key)
+        print(report)
+        return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
+
+    return cached_cell(study.out, f"eval-{key}", compute)
+
+
+# ----------------------------------------------------------------------------- table
+
+
+def cell_text(row: dict | None, name: str, digits: int = 1) -> str:
+    """``mean ± std`` of metric ``name`` in a ``ResultRow.to_json()`` dict ('' if absent)."""
+    if not row or row.get(name) is None:
+        return ""
+    std = row.get(f"{name}_std")
+    mean = f"{row[name]:.{digits}f}"
+    return mean if std is None else f"{mean} ± {std:.{digits}f}"
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def table1(study: Study, evals: dict[str, dict], trained: dict[str, dict]) -> Table:
+    """The paper's Table 1 layout: per difficulty RC, OD, SR, then #Param. and FPS."""
+    difficulties = study.eval_config(["sph"]).difficulties
+    columns = ["Framework", "Privilege"]
+    for d in difficulties:
+        columns += [f"{d} RC ↓", f"{d} OD (cm) ↓", f"{d} SR (%) ↑"]
+    columns += ["#Param.", "FPS", "val tau", "val top-1"]
+    rows = []
+    for name, cell in evals.items():
+        per = cell["rows"]
+        first = next(iter(per.values()), {})
+        model = trained.get(name)
+        row: list[object] = [name, "yes" if first.get("privileged") else "no"]
+        for d in difficulties:
+            row += [cell_text(per.get(d), m) for m in ("rc", "od", "sr")]
+        params = f"{model['parameters'] / 1e6:.2f}M" if model else ""
+        fps = first.get("fps")
+        tau = model.get("val_kendall_tau") if model else None
+        top1 = model.get("val_top1") if model else None
+        row += [params, "" if fps is None else f"{fps:.1f}",
+                "" if tau is None else f"{tau:.3f}", "" if top1 is None else f"{top1:.3f}"]  # fmt: skip
+        rows.append(row)
+    eval_cfg = study.eval_config(["sph"])
+    notes = [
+        f"{eval_cfg.episodes} episodes per difficulty, replanning every {eval_cfg.interval} "
+        f"pick(s); mean ± std over episodes. GT+ rows plan on ground-truth boxes.",
+        f"config: {study.config_path}",
+    ]
+    return Table("Table 1: manipulation performance in simulation", columns, rows, notes)
+
+
+def write_sr_plot(path: Path, title: str, table_x: list, series: dict[str, list[float]]) -> Path:
+    return plot_series(path, title, "policy", "SR (%)", table_x, series)
+
+
+def main(args: argparse.Namespace) -> int:
+    study = load_study(args)
+    bench = build_benchmark(study)
+    trained: dict[str, dict] = {}
+    names: dict[str, str] = {}
+    for variant in study.settings.variants:
+        cell = train_cell(study, variant, study.train_config(variant), bench)
+        trained[f"OrderMind ({variant})"] = cell
+        names[f"OrderMind ({variant})"] = f"model:{cell['checkpoint']}"
+    evals = {label: eval_cell(study, policy, policy) for policy, label in BASELINES.items()}
+    for label, policy in names.items():
+        evals[label] = eval_cell(study, "model-" + label.split("(")[1].rstrip(")"), policy)
+    table = table1(study, evals, trained)
+    paths = write_table(study.out, "table1", table, extra={"train": trained, "eval": evals})
+    difficulties = study.eval_config(["sph"]).difficulties
+    series = {
+        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
+    }
+    plot = write_sr_plot(study.out / "table1.png", "closed-loop success rate",
+                         list(evals), series)  # fmt: skip
+    print(table.markdown())
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    return EXIT_OK
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
+# ----------------------------------------------------------------------------- TOML
+
+
+def to_toml(data: dict) -> str:
+    """Top-level tables of ``data`` as ``name = {inline table}`` lines (valid TOML 1.0)."""
+    return "".join(f"{key} = {_toml_value(value)}\n" for key, value in data.items())
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        items = ", ".join(f"{json.dumps(str(k))} = {_toml_value(v)}" for k, v in value.items())
+        return "{" + items + "}"
+    raise ConfigError(f"cannot write {type(value).__name__} {value!r} as TOML")

@@ -1,0 +1,105 @@
+"""``labelkit study noise CONFIG --out DIR [--mode randomize|flip]``: the paper's Table 3.
+
+For each ratio of ``[study] noise_ratios`` (default 0, 0.1, 0.2, 0.5, 0.7) a noisy copy
+of the benchmark is made with the ``noise`` stage (``DIR/noise/<mode>-<ratio>``; ratio 0
+is the clean benchmark), a model of the first variant of ``[study] variants`` is trained
+on it, and evaluated in closed loop; GT+random is the reference row.
+
+``--mode`` (default ``[study] noise_mode``, itself ``randomize``): ``randomize`` re-draws
+each chosen pair of every label's ranking at random (E[tau] = 1 - r, so 0.7 keeps little
+order: the reading that fits the paper's "0.7 degenerates into a random policy");
+``flip`` reverses each chosen pair (0.5 is already a shuffle, 0.7 anti-correlated).
+``noise_target = "labels"`` (default) noises the VLM labels and re-fuses the consensus,
+as the paper does; ``"order"`` noises the consensus itself. Writes
+``DIR/table3.{md,csv,json,png}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from labelkit.errors import EXIT_OK, UsageError
+from labelkit.studies.main import (
+    Study,
+    build_benchmark,
+    cell_text,
+    eval_cell,
+    load_study,
+    train_cell,
+)
+from labelkit.studies.report import Table, plot_series, write_table
+
+
+def noisy_benchmark(study: Study, bench: Path, ratio: float, mode: str) -> Path:
+    """The benchmark with label noise ``ratio`` (``mode``), made once by the noise stage."""
+    if ratio == 0:
+        return bench
+    from labelkit.manifest import done_shards
+    from labelkit.noise import NoiseConfig
+    from labelkit.stages.base import open_stage, run_stage, select_shards, stage_module
+    from labelkit.stages.noise import NoiseStageConfig, finalize
+
+    s = study.settings
+    out = study.out / "noise" / f"{mode}-{ratio:g}"
+    cfg = NoiseStageConfig(
+        NoiseConfig(ratio=ratio, seed=s.noise_seed, target=s.noise_target, mode=mode)
+    )
+    stage = stage_module("noise")
+    plan = open_stage(stage, cfg, out, {"benchmark": bench})
+    summary = run_stage(stage, cfg, plan, out, select_shards(plan.num_shards, None, None),
+                        workers=study.workers or 1)  # fmt: skip
+    if summary.failed:
+        raise RuntimeError(f"noise stage into {out} failed: {summary.format()}")
+    if len(done_shards(out)) == plan.num_shards and not (out / "README.md").is_file():
+        finalize(cfg, plan, out)
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    study = load_study(args)
+    s = study.settings
+    mode = args.mode or s.noise_mode
+    if mode not in ("randomize", "flip"):
+        raise UsageError(f"study noise: --mode {mode!r}; expected randomize or flip")
+    variant = s.variants[0]
+    bench = build_benchmark(study)
+    difficulties = study.eval_config(["sph"]).difficulties
+    cells = {}
+    for ratio in s.noise_ratios:
+        data = noisy_benchmark(study, bench, ratio, mode)
+        key = f"noise-{mode}-{ratio:g}-{variant}"
+        trained = train_cell(study, key, study.train_config(variant), data)
+        cells[ratio] = (trained, eval_cell(study, f"model-{key}", f"model:{trained['checkpoint']}"))
+    reference = eval_cell(study, "random", "random")
+    columns = ["Noise Ratio", "Privilege", *(f"SR-{d} (%) ↑" for d in difficulties), "val tau"]
+    rows: list[list[object]] = []
+    for ratio, (trained, ev) in cells.items():
+        tau = trained.get("val_kendall_tau")
+        rows.append([f"{ratio:g}", "no" if variant == "vision" else "boxes",
+                     *(cell_text(ev["rows"].get(d), "sr") for d in difficulties),
+                     "" if tau is None else f"{tau:.3f}"])  # fmt: skip
+    rows.append(
+        ["GT+random", "yes", *(cell_text(reference["rows"].get(d), "sr") for d in difficulties), ""]
+    )
+    notes = [
+        f"mode {mode}, target {s.noise_target}, seed {s.noise_seed}; model: OrderMind ({variant}); "
+        "val tau is measured against the (noisy) labels of each benchmark's val split.",
+    ]
+    table = Table("Table 3: success rate under simulated label noise", columns, rows, notes)
+    extra = {"mode": mode, "cells": {f"{r:g}": {"train": t, "eval": e} for r, (t, e) in cells.items()},
+             "reference": reference}  # fmt: skip
+    paths = write_table(study.out, "table3", table, extra=extra)
+    series = {f"SR {d}": [_sr(e, d) for _, e in cells.values()] for d in difficulties}
+    series.update({f"GT+random {d}": [_sr(reference, d)] * len(cells) for d in difficulties})
+    plot = plot_series(study.out / "table3.png", f"label noise ({mode})", "noise ratio", "SR (%)",
+                       [f"{r:g}" for r in cells], series)  # fmt: skip
+    print(table.markdown())
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    return EXIT_OK
+
+
+def _sr(cell: dict, difficulty: str) -> float:
+    v = cell["rows"].get(difficulty, {}).get("sr")
+    return math.nan if v is None else float(v)

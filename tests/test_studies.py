@@ -1,0 +1,60 @@
+"""The model studies end to end on a tiny recipe: build, train, closed loop, tables; reruns reuse cells."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("pybullet")
+
+from labelkit.cli import main  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "study-tiny.toml"
+
+
+def labelkit(*args) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def study_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("study")
+    assert labelkit("study", "main", CONFIG, "--out", out) == 0
+    return out
+
+
+def test_main_study_writes_table1_in_every_format(study_dir, capsys):
+    for ext in ("md", "csv", "json", "png"):
+        assert (study_dir / f"table1.{ext}").is_file()
+    rows = json.loads((study_dir / "table1.json").read_text())["rows"]
+    assert [r["Framework"] for r in rows] == [
+        "GT+SPH", "GT+random", "GT+distance", "OrderMind (privileged)",
+    ]  # fmt: skip
+    assert rows[-1]["easy SR (%) ↑"] != "" and rows[-1]["val tau"] != ""
+    cells = sorted(p.name for p in (study_dir / "cells").glob("*.json"))
+    assert "train-privileged.json" in cells and "eval-model-privileged.json" in cells
+
+
+def test_rerun_reuses_every_cell(study_dir, capsys):
+    before = {p.name: p.stat().st_mtime_ns for p in (study_dir / "cells").glob("*.json")}
+    assert labelkit("study", "main", CONFIG, "--out", study_dir) == 0
+    after = {p.name: p.stat().st_mtime_ns for p in (study_dir / "cells").glob("*.json")}
+    assert after == before
+    out = capsys.readouterr().out
+    assert "TrainResult(" not in out and "Table 1" in out
+
+
+def test_noise_study_trains_per_ratio_with_gt_random_reference(study_dir):
+    assert labelkit("study", "noise", CONFIG, "--out", study_dir, "--mode", "flip") == 0
+    rows = json.loads((study_dir / "table3.json").read_text())["rows"]
+    assert [r["Noise Ratio"] for r in rows] == ["0", "0.7", "GT+random"]
+    assert (study_dir / "noise" / "flip-0.7" / "manifest.json").is_file()
+    assert (study_dir / "cells" / "eval-random.json").is_file()  # shared with the main study
+
+
+def test_study_rejects_a_bad_study_section(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(CONFIG.read_text().replace('variants = ["privileged"]', 'variants = ["tiny"]'))
+    assert labelkit("study", "main", cfg, "--out", tmp_path / "o") == 2
+    assert not (tmp_path / "o").exists()
