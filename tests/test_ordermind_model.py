@@ -16,6 +16,7 @@ from labelkit.ordermind.model import (  # noqa: E402
     count_parameters,
     decode_boxes,
     edge_geometry,
+    neighbourhood_context,
     robot_relative,
 )
 
@@ -81,9 +82,13 @@ def test_spatial_graph_takes_max_over_nearest_neighbours_only():
     geom = torch.cat([centers, torch.zeros_like(centers), centers[..., 2:], centers[..., 2:]], -1)
     g_01 = g.edge_geom(edge_geometry(geom[:, 0], geom[:, 1], g.scale))
     edge01 = g.edge[1](g.edge[0](torch.cat([f[:, 0], f[:, 1] - f[:, 0]], -1)) + g_01)
-    torch.testing.assert_close(out[:, 0], g.norm(f[:, 0] + edge01))
+    e01 = edge_geometry(geom[:, 0], geom[:, 1], g.scale)  # (1, EDGE_DIM)
+    one = torch.ones(1, 1, 1, dtype=torch.bool)
+    ctx = g.context(neighbourhood_context(e01[:, None, None], one, g.scale))[:, 0]  # (1, 4)
+    torch.testing.assert_close(out[:, 0], g.norm(f[:, 0] + edge01 + ctx))
     alone = g(f, centers, torch.tensor([[True, False, False]]))  # no valid neighbour
-    torch.testing.assert_close(alone[:, 0], g.norm(f[:, 0]))
+    empty = g.context(torch.tensor([[4.0, -4.0, 0.0]]))
+    torch.testing.assert_close(alone[:, 0], g.norm(f[:, 0] + empty))
 
 
 def test_robot_relative_features_in_end_effector_frame():

@@ -31,6 +31,7 @@ STRIDE = 4
 ATTR_DIM = 3 + 3 + 6 + 5  # centre, log extent, rot6, box geometry (+ class probabilities)
 GEOM_DIM = 3 + 3 + 2  # centre, world-axis half extents, top and bottom z (metres)
 EDGE_DIM = 3 + 1 + 2 + 2  # offset, planar distance, footprint gaps x y, top / bottom heights
+CONTEXT_DIM = 3  # nearest footprint gap, highest overlapping neighbour, neighbours above
 ROBOT_DIM = 3 + 1 + 6  # centre in the end-effector frame, its distance, relative rot6
 
 
@@ -217,6 +218,17 @@ def mlp(c_in: int, d: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(c_in, d), nn.GELU(), nn.Linear(d, d))
 
 
+def canonical_world_rotation(rots: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) box rotations (world) -> the axis-sign-flip twin with box z pointing up
+    (non-negative world z) and then box x towards +world x: one rotation per physical box,
+    so that the network cannot tell apart (or memorise) the simulator's arbitrary twin."""
+    one = torch.ones_like(rots[..., 0, :1])
+    s_z = torch.where(rots[..., 2, 2:3] < 0, -one, one)  # (..., 1): flip box z and y
+    rots = rots * torch.cat([one, s_z, s_z], dim=-1)[..., None, :]
+    s_x = torch.where(rots[..., 0, 0:1] < 0, -one, one)  # flip box x and y
+    return rots * torch.cat([s_x, s_x, one], dim=-1)[..., None, :]
+
+
 def box_geometry(centers: torch.Tensor, extents: torch.Tensor, rots: torch.Tensor) -> torch.Tensor:
     """(B, K, 8) metres, world: centre (3), half extents of the world-axis-aligned box
     around the object (3), its top and bottom z. The same for every symmetric
@@ -238,6 +250,20 @@ def edge_geometry(geom_i: torch.Tensor, geom_j: torch.Tensor, scale: float) -> t
     return torch.cat([off, planar, gap, tops], dim=-1) / scale
 
 
+def neighbourhood_context(g_ij: torch.Tensor, valid: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, K, CONTEXT_DIM) max / min pooled edge geometry, units of ``scale`` metres:
+    the nearest footprint gap (the isolation prior's distance), the highest bottom of a
+    neighbour whose footprint overlaps (> 0: something lies on top; the topmost prior),
+    and the fraction of neighbours that overlap and reach above the object's top - 1 cm.
+    g_ij (B, K, k, EDGE_DIM) from ``edge_geometry``; valid (B, K, k) bool."""
+    big = torch.full_like(g_ij[..., 0], 4.0)
+    gap = torch.where(valid, g_ij[..., 4:6].norm(dim=-1), big).amin(dim=-1)
+    overlap = valid & (g_ij[..., 4] <= 0) & (g_ij[..., 5] <= 0)
+    above = torch.where(overlap, g_ij[..., 7], -big).amax(dim=-1)
+    n_above = (overlap & (g_ij[..., 7] > -0.01 / scale)).float().mean(dim=-1)
+    return torch.stack([gap.clamp(max=4.0), above.clamp(-4.0, 4.0), n_above], dim=-1)
+
+
 class SpatialGraph(nn.Module):
     """kNN graph over object centres: f_i + max_j Linear(concat(f_i, f_j - f_i, g_ij)) (Eq. 1).
 
@@ -254,6 +280,7 @@ class SpatialGraph(nn.Module):
         self.k, self.scale = k, position_scale
         self.edge = nn.Sequential(nn.Linear(2 * d, d), nn.GELU())  # applied factorised below
         self.edge_geom = nn.Linear(EDGE_DIM, d, bias=False)
+        self.context = nn.Linear(CONTEXT_DIM, d)
         self.norm = nn.LayerNorm(d)
 
     def forward(
@@ -283,9 +310,10 @@ class SpatialGraph(nn.Module):
         flat = idx + torch.arange(B, device=f.device)[:, None, None] * K  # (B, K, k) rows
         g_ij = edge_geometry(geom[:, :, None], geom.reshape(B * K, -1)[flat], self.scale)
         e = self.edge[1](own[:, :, None] + other[flat] + self.edge_geom(g_ij))  # (B, K, k, d)
-        e = e.masked_fill(~torch.isfinite(nd)[..., None], float("-inf")).amax(dim=2)  # (B, K, d)
+        valid = torch.isfinite(nd)  # (B, K, k)
+        e = e.masked_fill(~valid[..., None], float("-inf")).amax(dim=2)  # (B, K, d)
         e = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
-        return self.norm(f + e)
+        return self.norm(f + e + self.context(neighbourhood_context(g_ij, valid, self.scale)))
 
 
 class PriorityBlock(nn.Module):
@@ -346,6 +374,7 @@ class OrderHead(nn.Module):
     def embed(self, centers, extents, rots, class_probs, mask, ee_pose) -> torch.Tensor:
         """Object tokens Q (B, K, d) from normalised attributes (+ robot-relative, + kNN graph)."""
         s = self.cfg.position_scale
+        rots = canonical_world_rotation(rots)
         log_ext = torch.log(extents.clamp_min(1e-3)) - self.cfg.log_extent_mean
         geom = box_geometry(centers, extents, rots)[..., 3:]  # half extents, top, bottom z
         flat = rots[..., 2, :].abs().amax(dim=-1, keepdim=True)  # cos of the tilt (1 = flat)

@@ -1,0 +1,186 @@
+"""One-shot GPU check of the reference OrderMind; writes one JSON file (``scripts/gpu-check.sh``).
+
+Records, on the first CUDA device (``--smoke``: on CPU at toy sizes, for tests):
+
+- ``inference``: mini and full FPS at 1408 x 1024, bf16 autocast, batch 1, backbone
+  compiled (the paper: 21.3 and 5.6 FPS on an RTX 4090), median of timed iterations;
+- ``train``: vision-model training samples/s at batch 24 (random images at
+  ``--train-scale`` of 1408 x 1024, bf16, one optimizer step per batch);
+- ``vision_training``: a short detector-stage run on synthetic boxes
+  (``labelkit.ordermind.synthetic``) with the real trainer: the detection loss of the
+  first and last logged steps, and whether it fell.
+
+Every section is timed and guarded: an error (out of memory, a compile failure) is
+written into the JSON instead of ending the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import tempfile
+import time
+import traceback
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from generators import workspace
+from labelkit.ordermind.model import OrderMind, OrderMindConfig, count_parameters
+
+TOY = dict(stem_channels=8, stage_channels=(8, 16, 16, 32), stage_blocks=(1, 1, 1, 1),
+           neck_channels=16, head_channels=16, d_model=32, n_heads=4, order_layers=1,
+           memory_size=(2, 3), max_objects=16)  # fmt: skip
+
+
+def sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def median_seconds(fn, dev: torch.device, warmup: int, iters: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(iters):
+        sync(dev)
+        t0 = time.perf_counter()
+        fn()
+        sync(dev)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def camera(b: int, w: int, h: int, dev: torch.device) -> tuple:
+    k = torch.tensor(workspace.intrinsics(w, h), dtype=torch.float32, device=dev).expand(b, 3, 3)
+    t = torch.tensor(workspace.cam_to_world(), dtype=torch.float32, device=dev).expand(b, 4, 4)
+    ee = torch.tensor(workspace.ee_start_pose(w, h), dtype=torch.float32, device=dev).expand(b, 7)
+    return ee, k, t
+
+
+def model_for(size: str, smoke: bool, dev: torch.device) -> OrderMind:
+    torch.manual_seed(0)
+    cfg = OrderMindConfig(**TOY) if smoke else OrderMindConfig.preset(size)
+    model = OrderMind(cfg).to(dev)
+    if dev.type == "cuda":
+        model.backbone.compile()
+    return model
+
+
+def inference(args, dev: torch.device, amp) -> dict:
+    w, h = (64, 48) if args.smoke else (workspace.IMAGE_WIDTH, workspace.IMAGE_HEIGHT)
+    out = {"width": w, "height": h, "dtype": "bf16" if dev.type == "cuda" else "fp32"}
+    for size in ("mini", "full"):
+        model = model_for(size, args.smoke, dev).eval()
+        image = torch.rand(1, 4, h, w, device=dev)
+        ee, k, t = camera(1, w, h, dev)
+
+        def run(model=model, image=image, ee=ee, k=k, t=t):
+            return model(image, ee, k, t)
+
+        with torch.no_grad(), amp():
+            s = median_seconds(run, dev, args.warmup, args.iters)
+        out[size] = {"fps": 1.0 / s, "params": count_parameters(model)}
+    out["paper_fps_rtx4090"] = {"mini": 21.3, "full": 5.6}
+    return out
+
+
+def train_rate(args, dev: torch.device, amp) -> dict:
+    scale = 1.0 if args.smoke else args.train_scale
+    w = 64 if args.smoke else round(workspace.IMAGE_WIDTH * scale)
+    h = 48 if args.smoke else round(workspace.IMAGE_HEIGHT * scale)
+    batch = 4 if args.smoke else 24
+    model = model_for("mini", args.smoke, dev).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
+    image = torch.rand(batch, 4, h, w, device=dev)
+    ee, k, t = camera(batch, w, h, dev)
+
+    def step() -> None:
+        with amp():
+            dense = model.dense(image)
+            out = model(image, ee, k, t)
+            loss = out["scores"].float().square().mean()
+            loss = loss + sum(dense[n].float().mean() for n in ("heatmap", "offset", "depth"))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    s = median_seconds(step, dev, 2, args.train_iters)
+    return {"batch": batch, "width": w, "height": h, "samples_per_s": batch / s}
+
+
+def vision_training(args, dev: torch.device) -> dict:
+    from labelkit.ordermind import TrainConfig, train
+    from labelkit.ordermind.data import DataConfig
+    from labelkit.ordermind.synthetic import synthetic_sample
+
+    w, h, n = (64, 48, 12) if args.smoke else (352, 256, 240)
+    rng = np.random.default_rng(0)
+    samples = [synthetic_sample(rng, w, h, 8, i) for i in range(n)]
+    overrides = TOY if args.smoke else {}
+    data = DataConfig(scale=1.0, batch_size=4 if args.smoke else 24, max_objects=16)
+    cfg = TrainConfig(variant="vision", model_overrides=overrides, data=data, lr=1e-3,
+                      detector_epochs=args.vision_epochs, end_to_end_epochs=0, progress=False,
+                      validate=False)  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = train(samples, Path(tmp) / "run", cfg, device=str(dev))
+        seconds = time.perf_counter() - t0
+    first, last = float(np.mean(res.losses[:3])), float(np.mean(res.losses[-3:]))
+    return {"steps": res.steps, "seconds": seconds, "loss_first3": first, "loss_last3": last,
+            "fell": last < first, "final": res.final}  # fmt: skip
+
+
+def guarded(name: str, fn) -> dict:
+    t0 = time.perf_counter()
+    try:
+        out = fn()
+    except Exception as e:  # noqa: BLE001 - recorded in the JSON, the other checks go on
+        out = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=3)}
+    out["wall_s"] = time.perf_counter() - t0
+    print(f"{name}: {json.dumps(out, default=str)[:300]}", flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    ap.add_argument("--smoke", action="store_true", help="CPU, toy sizes (a test of the script)")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--train-iters", type=int, default=10)
+    ap.add_argument("--train-scale", type=float, default=0.5)
+    ap.add_argument("--vision-epochs", type=int, default=8)
+    args = ap.parse_args()
+    if args.smoke:
+        args.warmup, args.iters, args.train_iters, args.vision_epochs = 1, 2, 2, 2
+    dev = torch.device("cpu" if args.smoke or not torch.cuda.is_available() else "cuda")
+    if dev.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+    amp = (
+        (lambda: torch.autocast("cuda", dtype=torch.bfloat16))
+        if dev.type == "cuda"
+        else nullcontext
+    )
+    report = {
+        "device": torch.cuda.get_device_name()
+        if dev.type == "cuda"
+        else platform.processor() or "cpu",
+        "torch": torch.__version__,
+        "smoke": args.smoke,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    report["inference"] = guarded("inference", lambda: inference(args, dev, amp))
+    report["train"] = guarded("train", lambda: train_rate(args, dev, amp))
+    report["vision_training"] = guarded("vision_training", lambda: vision_training(args, dev))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1, default=str) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

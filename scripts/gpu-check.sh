@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# OrderMind on one GPU, in one JSON file (< 10 min on an H100):
+#   inference FPS of mini and full at 1408 x 1024, bf16, batch 1 (paper: 21.3 / 5.6 on a 4090),
+#   vision training samples/s at batch 24, and a short vision training whose detection loss falls.
+#
+#   scripts/gpu-check.sh [OUT.json]            # on a CUDA machine
+#   scripts/gpu-check.sh --smoke [OUT.json]    # on CPU at toy sizes (tests the script)
+#
+# Copy the JSON's figures into BENCHMARKS.md (model section) with the machine and date.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+smoke=()
+if [[ "${1:-}" == "--smoke" ]]; then smoke=(--smoke); shift; fi
+out="${1:-out/gpu-check.json}"
+python="${PYTHON:-.venv/bin/python}"
+[[ -x "$python" ]] || python="$(command -v python3)"
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
+timeout 590 "$python" benchmarks/bench_gpu_check.py --out "$out" "${smoke[@]}"
