@@ -79,7 +79,8 @@ def test_spatial_graph_takes_max_over_nearest_neighbours_only():
     f = torch.randn(1, 3, 4)
     centers = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [5.0, 0, 0]]])
     out = g(f, centers, torch.ones(1, 3, dtype=torch.bool))
-    geom = torch.cat([centers, torch.zeros_like(centers), centers[..., 2:], centers[..., 2:]], -1)
+    z, zeros = centers[..., 2:], torch.zeros(1, 3, 9)
+    geom = torch.cat([centers, zeros[..., :3], z, z, zeros[..., :6]], -1)  # points: no extent
     g_01 = g.edge_geom(edge_geometry(geom[:, 0], geom[:, 1], g.scale))
     edge01 = g.edge[1](g.edge[0](torch.cat([f[:, 0], f[:, 1] - f[:, 0]], -1)) + g_01)
     e01 = edge_geometry(geom[:, 0], geom[:, 1], g.scale)  # (1, EDGE_DIM)

@@ -29,8 +29,8 @@ STRIDE = 4
 """Output stride of the dense heads (CenterNet): one heatmap cell per 4 x 4 input pixels."""
 
 ATTR_DIM = 3 + 3 + 6 + 5  # centre, log extent, rot6, box geometry (+ class probabilities)
-GEOM_DIM = 3 + 3 + 2  # centre, world-axis half extents, top and bottom z (metres)
-EDGE_DIM = 3 + 1 + 2 + 2  # offset, planar distance, footprint gaps x y, top / bottom heights
+GEOM_DIM = 3 + 3 + 2 + 6  # centre, world-axis half extents, top / bottom z, footprint generators
+EDGE_DIM = 3 + 1 + 2 + 2  # offset, planar distance, footprint gap / separation, top / bottom
 CONTEXT_DIM = 3  # nearest footprint gap, highest overlapping neighbour, neighbours above
 ROBOT_DIM = 3 + 1 + 6  # centre in the end-effector frame, its distance, relative rot6
 
@@ -230,37 +230,58 @@ def canonical_world_rotation(rots: torch.Tensor) -> torch.Tensor:
 
 
 def box_geometry(centers: torch.Tensor, extents: torch.Tensor, rots: torch.Tensor) -> torch.Tensor:
-    """(B, K, 8) metres, world: centre (3), half extents of the world-axis-aligned box
-    around the object (3), its top and bottom z. The same for every symmetric
-    equivalent of a box's rotation (``|R| e / 2`` does not see axis sign flips)."""
-    half = (rots.abs() @ (extents[..., None] / 2)).squeeze(-1)  # (B, K, 3)
+    """(B, K, GEOM_DIM) metres, world: centre (3), half extents of the world-axis-aligned
+    box around the object (3), its top and bottom z, and the three half axes of the box
+    projected on the table (3 x 2: the generators of its footprint, a zonotope). The same
+    for every symmetric twin of a box's rotation (up to generator signs, which no use of
+    them sees)."""
+    axes = rots * (extents[..., None, :] / 2)  # (B, K, 3 xyz, 3 axes): half-axis vectors
+    half = axes.abs().sum(dim=-1)  # (B, K, 3)
     z = centers[..., 2:3]
-    return torch.cat([centers, half, z + half[..., 2:3], z - half[..., 2:3]], dim=-1)
+    gen = axes[..., :2, :].transpose(-1, -2).flatten(-2)  # (B, K, 6)
+    return torch.cat([centers, half, z + half[..., 2:3], z - half[..., 2:3], gen], dim=-1)
+
+
+def footprint_separation(geom_i: torch.Tensor, geom_j: torch.Tensor) -> torch.Tensor:
+    """(...,) metres: the largest separation of the two footprints along the six edge
+    normals of the zonotopes (separating-axis theorem): > 0 exactly when the footprints
+    are disjoint (then it is a lower bound of their distance), <= 0 when they overlap."""
+    geom_i, geom_j = torch.broadcast_tensors(geom_i, geom_j)
+    gi = geom_i[..., 8:14].unflatten(-1, (3, 2))  # (..., 3, 2) generators
+    gj = geom_j[..., 8:14].unflatten(-1, (3, 2))
+    normals = torch.cat([gi, gj], dim=-2).flip(-1) * torch.tensor([-1.0, 1.0], device=gi.device)
+    length = normals.norm(dim=-1)  # (..., 6)
+    support = (normals[..., :, None, :] * torch.cat([gi, gj], dim=-2)[..., None, :, :]).sum(-1)
+    reach = support[..., :3].abs().sum(-1) + support[..., 3:].abs().sum(-1)  # (..., 6)
+    d = (geom_j[..., None, :2] - geom_i[..., None, :2]) * normals  # (..., 6, 2)
+    sep = (d.sum(-1).abs() - reach) / length.clamp_min(1e-9)
+    sep = torch.where(length > 1e-6, sep, torch.full_like(sep, -1.0))  # degenerate axis
+    return sep.amax(dim=-1)
 
 
 def edge_geometry(geom_i: torch.Tensor, geom_j: torch.Tensor, scale: float) -> torch.Tensor:
-    """(..., 8) from ``box_geometry`` of i and its neighbour j -> (..., EDGE_DIM), units of
-    ``scale`` metres: offset p_j - p_i, planar distance, the gaps between the footprints
-    along world x and y (0 when they overlap), top_j - top_i and bottom_j - top_i (> 0:
-    j lies above i's top)."""
+    """(..., GEOM_DIM) from ``box_geometry`` of i and its neighbour j -> (..., EDGE_DIM),
+    units of ``scale`` metres: offset p_j - p_i, planar distance, the footprint gap
+    (``footprint_separation`` clamped at 0) and the signed separation, top_j - top_i and
+    bottom_j - top_i (> 0: j lies above i's top)."""
     off = geom_j[..., :3] - geom_i[..., :3]
-    gap = (off[..., :2].abs() - geom_i[..., 3:5] - geom_j[..., 3:5]).clamp_min(0.0)
+    sep = footprint_separation(geom_i, geom_j)[..., None]
     tops = torch.stack([geom_j[..., 6] - geom_i[..., 6], geom_j[..., 7] - geom_i[..., 6]], -1)
     planar = off[..., :2].norm(dim=-1, keepdim=True)
-    return torch.cat([off, planar, gap, tops], dim=-1) / scale
+    return torch.cat([off, planar, sep.clamp_min(0.0), sep, tops], dim=-1) / scale
 
 
 def neighbourhood_context(g_ij: torch.Tensor, valid: torch.Tensor, scale: float) -> torch.Tensor:
-    """(B, K, CONTEXT_DIM) max / min pooled edge geometry, units of ``scale`` metres:
-    the nearest footprint gap (the isolation prior's distance), the highest bottom of a
-    neighbour whose footprint overlaps (> 0: something lies on top; the topmost prior),
-    and the fraction of neighbours that overlap and reach above the object's top - 1 cm.
-    g_ij (B, K, k, EDGE_DIM) from ``edge_geometry``; valid (B, K, k) bool."""
+    """(B, K, CONTEXT_DIM) pooled edge geometry, units of ``scale`` metres: the nearest
+    footprint gap (the isolation prior's distance), the highest top of a neighbour whose
+    footprint overlaps, relative to the object's top (> 0: something reaches above it;
+    the topmost prior), and the fraction of neighbours that overlap and rise more than
+    1 cm above its top. g_ij (B, K, k, EDGE_DIM) from ``edge_geometry``; valid (B, K, k)."""
     big = torch.full_like(g_ij[..., 0], 4.0)
-    gap = torch.where(valid, g_ij[..., 4:6].norm(dim=-1), big).amin(dim=-1)
-    overlap = valid & (g_ij[..., 4] <= 0) & (g_ij[..., 5] <= 0)
-    above = torch.where(overlap, g_ij[..., 7], -big).amax(dim=-1)
-    n_above = (overlap & (g_ij[..., 7] > -0.01 / scale)).float().mean(dim=-1)
+    gap = torch.where(valid, g_ij[..., 4], big).amin(dim=-1)
+    overlap = valid & (g_ij[..., 5] <= 0)
+    above = torch.where(overlap, g_ij[..., 6], -big).amax(dim=-1)
+    n_above = (overlap & (g_ij[..., 6] > 0.01 / scale)).float().mean(dim=-1)
     return torch.stack([gap.clamp(max=4.0), above.clamp(-4.0, 4.0), n_above], dim=-1)
 
 
@@ -296,9 +317,18 @@ class SpatialGraph(nn.Module):
         k = min(self.k, K - 1)
         if k < 1:
             return f
-        if geom is None:
+        if geom is None:  # points: zero extents
             z = centers[..., 2:3]
-            geom = torch.cat([centers, torch.zeros_like(centers), z, z], dim=-1)
+            geom = torch.cat(
+                [
+                    centers,
+                    torch.zeros_like(centers),
+                    z,
+                    z,
+                    torch.zeros_like(centers).repeat(1, 1, 2),
+                ],
+                dim=-1,
+            )
         dist = torch.cdist(centers.float(), centers.float())  # (B, K, K)
         invalid = ~mask[:, None, :] | torch.eye(K, dtype=torch.bool, device=f.device)[None]
         dist = dist.masked_fill(invalid, float("inf"))
@@ -376,7 +406,7 @@ class OrderHead(nn.Module):
         s = self.cfg.position_scale
         rots = canonical_world_rotation(rots)
         log_ext = torch.log(extents.clamp_min(1e-3)) - self.cfg.log_extent_mean
-        geom = box_geometry(centers, extents, rots)[..., 3:]  # half extents, top, bottom z
+        geom = box_geometry(centers, extents, rots)[..., 3:8]  # half extents, top, bottom z
         flat = rots[..., 2, :].abs().amax(dim=-1, keepdim=True)  # cos of the tilt (1 = flat)
         attrs = [centers / s, log_ext, matrix_to_rot6(rots), geom[..., :4] / s, flat, class_probs]
         q = self.attr(torch.cat(attrs, dim=-1))
