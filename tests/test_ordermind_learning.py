@@ -85,9 +85,11 @@ def test_batches_resume_mid_epoch_and_pad_to_the_batch_maximum(bench):
 
 def test_train_command_prints_a_summary_not_a_repr(bench, tmp_path, capsys):
     conf = tmp_path / "t.toml"
-    conf.write_text('variant = "privileged"\nend_to_end_epochs = 1\nprogress = false\n'
-                    'model_overrides = { d_model = 32, n_heads = 4, order_layers = 1 }\n'
-                    "[data]\nbatch_size = 24\n")  # fmt: skip
+    conf.write_text(
+        '[train]\nvariant = "privileged"\nend_to_end_epochs = 1\nprogress = false\n'
+        "model_overrides = { d_model = 32, n_heads = 4, order_layers = 1 }\n"
+        "[train.data]\nbatch_size = 24\n"
+    )
     assert main(["train", str(bench), str(conf), "--out", str(tmp_path / "r")]) == 0
     out = capsys.readouterr().out
     assert "TrainResult(" not in out and "PosixPath(" not in out and "[" not in out
