@@ -66,6 +66,7 @@ class TrainConfig:
     model_overrides: dict[str, Any] = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     lr: float = 2e-4
+    warmup_fraction: float = 0.0
     weight_decay: float = 0.01
     order_weight: float = 5.0
     order_loss_reduction: Literal["mean", "sum"] = "mean"
@@ -97,6 +98,8 @@ class TrainConfig:
         for name in ("lr", "order_weight", "match_distance", "grad_clip"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.warmup_fraction < 1.0:
+            raise ValueError(f"warmup_fraction must be in [0, 1), got {self.warmup_fraction}")
         if self.weight_decay < 0:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         for name in ("detector_epochs", "end_to_end_epochs"):
@@ -476,12 +479,17 @@ def maybe_compile(model, cfg: TrainConfig, device: torch.device) -> None:
 
 
 def make_optimizer(model, cfg: TrainConfig, total_steps: int, device: torch.device):
-    """AdamW and a per-stage cosine schedule over ``total_steps`` (the paper's settings)."""
+    """AdamW and a per-stage cosine schedule over ``total_steps`` (the paper's settings),
+    after a linear warm-up over ``warmup_fraction`` of them (0 = none, the paper)."""
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     horizon = max(total_steps, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, horizon) / horizon))
-    )
+    warm = cfg.warmup_fraction * horizon
+
+    def factor(s: int) -> float:
+        ramp = min(1.0, (s + 1) / warm) if warm > 0 else 1.0
+        return ramp * 0.5 * (1.0 + math.cos(math.pi * min(s, horizon) / horizon))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     fp16 = amp_dtype(cfg, device) == torch.float16
     scaler = torch.amp.GradScaler(device.type, enabled=fp16)
     return opt, sched, scaler
