@@ -15,6 +15,8 @@ from labelkit.ordermind.model import (  # noqa: E402
     SpatialGraph,
     count_parameters,
     decode_boxes,
+    edge_geometry,
+    neighbourhood_context,
     robot_relative,
 )
 
@@ -77,10 +79,17 @@ def test_spatial_graph_takes_max_over_nearest_neighbours_only():
     f = torch.randn(1, 3, 4)
     centers = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [5.0, 0, 0]]])
     out = g(f, centers, torch.ones(1, 3, dtype=torch.bool))
-    edge01 = g.edge(torch.cat([f[:, 0], f[:, 1] - f[:, 0]], -1))
-    torch.testing.assert_close(out[:, 0], g.norm(f[:, 0] + edge01))
+    z, zeros = centers[..., 2:], torch.zeros(1, 3, 9)
+    geom = torch.cat([centers, zeros[..., :3], z, z, zeros[..., :6]], -1)  # points: no extent
+    g_01 = g.edge_geom(edge_geometry(geom[:, 0], geom[:, 1], g.scale))
+    edge01 = g.edge[1](g.edge[0](torch.cat([f[:, 0], f[:, 1] - f[:, 0]], -1)) + g_01)
+    e01 = edge_geometry(geom[:, 0], geom[:, 1], g.scale)  # (1, EDGE_DIM)
+    one = torch.ones(1, 1, 1, dtype=torch.bool)
+    ctx = g.context(neighbourhood_context(e01[:, None, None], one, g.scale))[:, 0]  # (1, 4)
+    torch.testing.assert_close(out[:, 0], g.norm(f[:, 0] + edge01 + ctx))
     alone = g(f, centers, torch.tensor([[True, False, False]]))  # no valid neighbour
-    torch.testing.assert_close(alone[:, 0], g.norm(f[:, 0]))
+    empty = g.context(torch.tensor([[4.0, -4.0, 0.0]]))
+    torch.testing.assert_close(alone[:, 0], g.norm(f[:, 0] + empty))
 
 
 def test_robot_relative_features_in_end_effector_frame():

@@ -28,7 +28,10 @@ from schemas.records import SIM_CATEGORIES
 STRIDE = 4
 """Output stride of the dense heads (CenterNet): one heatmap cell per 4 x 4 input pixels."""
 
-ATTR_DIM = 3 + 3 + 6  # world centre, log extent, world rot6 (+ class probabilities)
+ATTR_DIM = 3 + 3 + 6 + 5  # centre, log extent, rot6, box geometry (+ class probabilities)
+GEOM_DIM = 3 + 3 + 2 + 6  # centre, world-axis half extents, top / bottom z, footprint generators
+EDGE_DIM = 3 + 1 + 2 + 2  # offset, planar distance, footprint gap / separation, top / bottom
+CONTEXT_DIM = 3  # nearest footprint gap, highest overlapping neighbour, neighbours above
 ROBOT_DIM = 3 + 1 + 6  # centre in the end-effector frame, its distance, relative rot6
 
 
@@ -40,6 +43,20 @@ class OrderMindConfig:
     head only). Encoder: ``stage_channels`` / ``stage_blocks`` at strides 4, 8, 16, 32.
     ``memory_size``: (rows, cols) the visual features F are average-pooled to before the
     cross-attention. ``depth_mean`` / ``depth_std`` (metres) normalise the depth channel.
+
+    Ordering-head inputs are normalised before the first layer: positions (world centres,
+    centres in the end-effector frame, distances) are divided by ``position_scale``
+    (metres per unit) and log extents are centred on ``log_extent_mean`` (log metres),
+    so that the few-centimetre differences that decide "on top of" and "isolated" reach
+    the network at order 1.
+
+    Ablation switches (the paper's Table 5, on by default):
+    ``spatial_graph`` (SCU, spatial context understanding): the kNN graph and the
+    robot-relative embedding; off, objects are embedded from their own attributes only.
+    ``priority_tokens`` (TPS, temporal priority structuring): the global token G and the
+    self- / cross-attention blocks; off, scores are read from the object embeddings
+    directly. The third switch (SPOL, labels with the spatial priors) is a training
+    setting: ``TrainConfig.label_order``.
     """
 
     variant: Literal["vision", "privileged"] = "vision"
@@ -59,6 +76,10 @@ class OrderMindConfig:
     dropout: float = 0.0
     depth_mean: float = 0.9
     depth_std: float = 0.1
+    position_scale: float = 0.1
+    log_extent_mean: float = -2.8
+    spatial_graph: bool = True
+    priority_tokens: bool = True
 
     def __post_init__(self) -> None:
         positive = ("num_classes", "stem_channels", "neck_channels", "head_channels", "d_model")
@@ -79,6 +100,8 @@ class OrderMindConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.depth_std <= 0:
             raise ValueError(f"depth_std must be > 0, got {self.depth_std}")
+        if self.position_scale <= 0:
+            raise ValueError(f"position_scale must be > 0, got {self.position_scale}")
         self.stage_channels = tuple(self.stage_channels)
         self.stage_blocks = tuple(self.stage_blocks)
         self.memory_size = tuple(self.memory_size)
@@ -195,31 +218,132 @@ def mlp(c_in: int, d: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(c_in, d), nn.GELU(), nn.Linear(d, d))
 
 
-class SpatialGraph(nn.Module):
-    """kNN graph over object centres: f_i + max_j Linear(concat(f_i, f_j - f_i)) (Eq. 1)."""
+def canonical_world_rotation(rots: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) box rotations (world) -> the axis-sign-flip twin with box z pointing up
+    (non-negative world z) and then box x towards +world x: one rotation per physical box,
+    so that the network cannot tell apart (or memorise) the simulator's arbitrary twin."""
+    one = torch.ones_like(rots[..., 0, :1])
+    s_z = torch.where(rots[..., 2, 2:3] < 0, -one, one)  # (..., 1): flip box z and y
+    rots = rots * torch.cat([one, s_z, s_z], dim=-1)[..., None, :]
+    s_x = torch.where(rots[..., 0, 0:1] < 0, -one, one)  # flip box x and y
+    return rots * torch.cat([s_x, s_x, one], dim=-1)[..., None, :]
 
-    def __init__(self, d: int, k: int) -> None:
+
+def box_geometry(centers: torch.Tensor, extents: torch.Tensor, rots: torch.Tensor) -> torch.Tensor:
+    """(B, K, GEOM_DIM) metres, world: centre (3), half extents of the world-axis-aligned
+    box around the object (3), its top and bottom z, and the three half axes of the box
+    projected on the table (3 x 2: the generators of its footprint, a zonotope). The same
+    for every symmetric twin of a box's rotation (up to generator signs, which no use of
+    them sees)."""
+    axes = rots * (extents[..., None, :] / 2)  # (B, K, 3 xyz, 3 axes): half-axis vectors
+    half = axes.abs().sum(dim=-1)  # (B, K, 3)
+    z = centers[..., 2:3]
+    gen = axes[..., :2, :].transpose(-1, -2).flatten(-2)  # (B, K, 6)
+    return torch.cat([centers, half, z + half[..., 2:3], z - half[..., 2:3], gen], dim=-1)
+
+
+def footprint_separation(geom_i: torch.Tensor, geom_j: torch.Tensor) -> torch.Tensor:
+    """(...,) metres: the largest separation of the two footprints along the six edge
+    normals of the zonotopes (separating-axis theorem): > 0 exactly when the footprints
+    are disjoint (then it is a lower bound of their distance), <= 0 when they overlap."""
+    geom_i, geom_j = torch.broadcast_tensors(geom_i, geom_j)
+    gi = geom_i[..., 8:14].unflatten(-1, (3, 2))  # (..., 3, 2) generators
+    gj = geom_j[..., 8:14].unflatten(-1, (3, 2))
+    normals = torch.cat([gi, gj], dim=-2).flip(-1) * torch.tensor([-1.0, 1.0], device=gi.device)
+    length = normals.norm(dim=-1)  # (..., 6)
+    support = (normals[..., :, None, :] * torch.cat([gi, gj], dim=-2)[..., None, :, :]).sum(-1)
+    reach = support[..., :3].abs().sum(-1) + support[..., 3:].abs().sum(-1)  # (..., 6)
+    d = (geom_j[..., None, :2] - geom_i[..., None, :2]) * normals  # (..., 6, 2)
+    sep = (d.sum(-1).abs() - reach) / length.clamp_min(1e-9)
+    sep = torch.where(length > 1e-6, sep, torch.full_like(sep, -1.0))  # degenerate axis
+    return sep.amax(dim=-1)
+
+
+def edge_geometry(geom_i: torch.Tensor, geom_j: torch.Tensor, scale: float) -> torch.Tensor:
+    """(..., GEOM_DIM) from ``box_geometry`` of i and its neighbour j -> (..., EDGE_DIM),
+    units of ``scale`` metres: offset p_j - p_i, planar distance, the footprint gap
+    (``footprint_separation`` clamped at 0) and the signed separation, top_j - top_i and
+    bottom_j - top_i (> 0: j lies above i's top)."""
+    off = geom_j[..., :3] - geom_i[..., :3]
+    sep = footprint_separation(geom_i, geom_j)[..., None]
+    tops = torch.stack([geom_j[..., 6] - geom_i[..., 6], geom_j[..., 7] - geom_i[..., 6]], -1)
+    planar = off[..., :2].norm(dim=-1, keepdim=True)
+    return torch.cat([off, planar, sep.clamp_min(0.0), sep, tops], dim=-1) / scale
+
+
+def neighbourhood_context(g_ij: torch.Tensor, valid: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, K, CONTEXT_DIM) pooled edge geometry, units of ``scale`` metres: the nearest
+    footprint gap (the isolation prior's distance), the highest top of a neighbour whose
+    footprint overlaps, relative to the object's top (> 0: something reaches above it;
+    the topmost prior), and the fraction of neighbours that overlap and rise more than
+    1 cm above its top. g_ij (B, K, k, EDGE_DIM) from ``edge_geometry``; valid (B, K, k)."""
+    big = torch.full_like(g_ij[..., 0], 4.0)
+    gap = torch.where(valid, g_ij[..., 4], big).amin(dim=-1)
+    overlap = valid & (g_ij[..., 5] <= 0)
+    above = torch.where(overlap, g_ij[..., 6], -big).amax(dim=-1)
+    n_above = (overlap & (g_ij[..., 6] > 0.01 / scale)).float().mean(dim=-1)
+    return torch.stack([gap.clamp(max=4.0), above.clamp(-4.0, 4.0), n_above], dim=-1)
+
+
+class SpatialGraph(nn.Module):
+    """kNN graph over object centres: f_i + max_j Linear(concat(f_i, f_j - f_i, g_ij)) (Eq. 1).
+
+    g_ij (``edge_geometry``) is the geometry of the edge (offset, footprint gaps, relative
+    heights): the paper's edges "encode geometric proximity", and the embedded f_j - f_i
+    alone carries it only through a learned non-linear map, which 200 training scenes do
+    not pin down (val Kendall tau 0.3 without it, BENCHMARKS.md). The edge layer is one
+    ``Linear(2d, d)`` with weight [W1 | W2], evaluated as (W1 - W2) f_i + W2 f_j + b: the
+    same function, with the products taken once per object instead of once per edge.
+    """
+
+    def __init__(self, d: int, k: int, position_scale: float = 0.1) -> None:
         super().__init__()
-        self.k = k
-        self.edge = nn.Sequential(nn.Linear(2 * d, d), nn.GELU())
+        self.k, self.scale = k, position_scale
+        self.edge = nn.Sequential(nn.Linear(2 * d, d), nn.GELU())  # applied factorised below
+        self.edge_geom = nn.Linear(EDGE_DIM, d, bias=False)
+        self.context = nn.Linear(CONTEXT_DIM, d)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, f: torch.Tensor, centers: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """f (B, K, d), centers (B, K, 3) metres world, mask (B, K) bool -> (B, K, d)."""
+    def forward(
+        self,
+        f: torch.Tensor,
+        centers: torch.Tensor,
+        mask: torch.Tensor,
+        geom: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """f (B, K, d), centers (B, K, 3) metres world, mask (B, K) bool, geom (B, K, 8)
+        ``box_geometry`` (None: centres only, zero extents) -> (B, K, d)."""
         B, K, d = f.shape
         k = min(self.k, K - 1)
         if k < 1:
             return f
+        if geom is None:  # points: zero extents
+            z = centers[..., 2:3]
+            geom = torch.cat(
+                [
+                    centers,
+                    torch.zeros_like(centers),
+                    z,
+                    z,
+                    torch.zeros_like(centers).repeat(1, 1, 2),
+                ],
+                dim=-1,
+            )
         dist = torch.cdist(centers.float(), centers.float())  # (B, K, K)
         invalid = ~mask[:, None, :] | torch.eye(K, dtype=torch.bool, device=f.device)[None]
         dist = dist.masked_fill(invalid, float("inf"))
         nd, idx = dist.topk(k, dim=-1, largest=False)  # (B, K, k)
-        f_j = torch.gather(f[:, None].expand(B, K, K, d), 2, idx[..., None].expand(B, K, k, d))
-        f_i = f[:, :, None].expand(B, K, k, d)
-        e = self.edge(torch.cat([f_i, f_j - f_i], dim=-1))  # (B, K, k, d)
-        e = e.masked_fill(~torch.isfinite(nd)[..., None], float("-inf")).amax(dim=2)  # (B, K, d)
+        lin = self.edge[0]
+        w1, w2 = lin.weight[:, :d], lin.weight[:, d:]  # (d, d) each
+        own = F.linear(f, w1 - w2, lin.bias)  # (B, K, d): (W1 - W2) f_i + b
+        other = F.linear(f, w2).reshape(B * K, d)  # W2 f_j
+        flat = idx + torch.arange(B, device=f.device)[:, None, None] * K  # (B, K, k) rows
+        g_ij = edge_geometry(geom[:, :, None], geom.reshape(B * K, -1)[flat], self.scale)
+        e = self.edge[1](own[:, :, None] + other[flat] + self.edge_geom(g_ij))  # (B, K, k, d)
+        valid = torch.isfinite(nd)  # (B, K, k)
+        e = e.masked_fill(~valid[..., None], float("-inf")).amax(dim=2)  # (B, K, d)
         e = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
-        return self.norm(f + e)
+        return self.norm(f + e + self.context(neighbourhood_context(g_ij, valid, self.scale)))
 
 
 class PriorityBlock(nn.Module):
@@ -258,18 +382,38 @@ class PriorityBlock(nn.Module):
 
 
 class OrderHead(nn.Module):
-    """Object boxes (+ visual tokens) + end-effector pose -> one priority score per object."""
+    """Object boxes (+ visual tokens) + end-effector pose -> one priority score per object.
+
+    Modules present depend on the ablation switches: ``robot`` and ``graph`` only with
+    ``spatial_graph``, ``blocks`` (empty otherwise) only with ``priority_tokens``.
+    """
 
     def __init__(self, cfg: OrderMindConfig) -> None:
         super().__init__()
         d = cfg.d_model
+        self.cfg = cfg
         self.attr = mlp(ATTR_DIM + cfg.num_classes, d)
-        self.robot = mlp(ROBOT_DIM, d)
-        self.graph = SpatialGraph(d, cfg.knn_k)
+        self.robot = mlp(ROBOT_DIM, d) if cfg.spatial_graph else None
+        self.graph = SpatialGraph(d, cfg.knn_k, cfg.position_scale) if cfg.spatial_graph else None
+        layers = cfg.order_layers if cfg.priority_tokens else 0
         self.blocks = nn.ModuleList(
-            PriorityBlock(d, cfg.n_heads, cfg.dropout) for _ in range(cfg.order_layers)
+            PriorityBlock(d, cfg.n_heads, cfg.dropout) for _ in range(layers)
         )
         self.score = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
+
+    def embed(self, centers, extents, rots, class_probs, mask, ee_pose) -> torch.Tensor:
+        """Object tokens Q (B, K, d) from normalised attributes (+ robot-relative, + kNN graph)."""
+        s = self.cfg.position_scale
+        rots = canonical_world_rotation(rots)
+        log_ext = torch.log(extents.clamp_min(1e-3)) - self.cfg.log_extent_mean
+        geom = box_geometry(centers, extents, rots)[..., 3:8]  # half extents, top, bottom z
+        flat = rots[..., 2, :].abs().amax(dim=-1, keepdim=True)  # cos of the tilt (1 = flat)
+        attrs = [centers / s, log_ext, matrix_to_rot6(rots), geom[..., :4] / s, flat, class_probs]
+        q = self.attr(torch.cat(attrs, dim=-1))
+        if self.graph is not None:
+            rel = robot_relative(centers, rots, ee_pose)
+            q = q + self.robot(torch.cat([rel[..., :4] / s, rel[..., 4:]], dim=-1))
+        return q
 
     def forward(
         self,
@@ -289,21 +433,23 @@ class OrderHead(nn.Module):
         visual (B, K, d) tokens at the objects; memory (B, L, d) the visual features F.
         Without ``memory`` (privileged) the cross-attention reads [G, Q].
         """
-        log_ext = torch.log(extents.clamp_min(1e-3))
-        q = self.attr(torch.cat([centers, log_ext, matrix_to_rot6(rots), class_probs], dim=-1))
-        q = q + self.robot(robot_relative(centers, rots, ee_pose))
+        q = self.embed(centers, extents, rots, class_probs, mask, ee_pose)
         if visual is not None:
             q = q + visual
-        q = self.graph(q, centers, mask)
-        g = q.masked_fill(~mask[..., None], float("-inf")).amax(dim=1, keepdim=True)  # (B, 1, d)
-        g = torch.where(torch.isfinite(g), g, torch.zeros_like(g))
-        mem, mem_pad = (
-            (q, ~mask)
-            if memory is None
-            else (memory, torch.zeros_like(memory[..., 0], dtype=torch.bool))
-        )
-        for block in self.blocks:
-            q, g = block(q, g, mem, ~mask, mem_pad)
+        if self.graph is not None:
+            q = self.graph(q, centers, mask, box_geometry(centers, extents, rots))
+        if len(self.blocks):
+            g = q.masked_fill(~mask[..., None], float("-inf")).amax(
+                dim=1, keepdim=True
+            )  # (B, 1, d)
+            g = torch.where(torch.isfinite(g), g, torch.zeros_like(g))
+            mem, mem_pad = (
+                (q, ~mask)
+                if memory is None
+                else (memory, torch.zeros_like(memory[..., 0], dtype=torch.bool))
+            )
+            for block in self.blocks:
+                q, g = block(q, g, mem, ~mask, mem_pad)
         return self.score(q).squeeze(-1)  # (B, K)
 
 
@@ -331,7 +477,10 @@ class OrderMind(nn.Module):
         self.backbone = Backbone(cfg)
         self.heads = DenseHeads(cfg)
         self.token_proj = nn.Linear(cfg.neck_channels, cfg.d_model)
-        self.memory_proj = nn.Linear(cfg.neck_channels, cfg.d_model)
+        # F is read only by the cross-attention, absent without the priority tokens (TPS)
+        self.memory_proj = (
+            nn.Linear(cfg.neck_channels, cfg.d_model) if cfg.priority_tokens else None
+        )
         self.order_head = OrderHead(cfg)
 
     def normalise(self, image: torch.Tensor) -> torch.Tensor:
@@ -356,9 +505,10 @@ class OrderMind(nn.Module):
     def order(self, dense: dict, boxes: dict, ee_pose: torch.Tensor) -> torch.Tensor:
         """Priority scores (B, K) for objects at flat stride-4 cells ``boxes['ind']`` (B, K)."""
         visual = self.token_proj(gather_cells(dense["features"], boxes["ind"]))  # (B, K, d)
+        memory = self.memory(dense["features"]) if self.memory_proj is not None else None
         return self.order_head(
             boxes["center_world"], boxes["extent"], boxes["rot_world"], boxes["class_probs"],
-            boxes["mask"], ee_pose, visual=visual, memory=self.memory(dense["features"]),
+            boxes["mask"], ee_pose, visual=visual, memory=memory,
         )  # fmt: skip
 
     def forward(
