@@ -42,29 +42,21 @@ def check_workers(workers: int | None) -> None:
 
 def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
     """One stage as a chain of one through ``labelkit.runner``."""
-    from labelkit.executors import make_executor
-    from labelkit.runner import StageRun, open_run, run_chain
+    from labelkit.runner import run_one
     from labelkit.stages.base import select_shards
     from labelkit.stages.registry import stage_module
 
     check_out(out)
     check_workers(getattr(args, "workers", None))
-    run = StageRun(stage_name, cfg, Path(out), inputs)
-    plan = stage_module(stage_name).prepare(cfg, Path(out), inputs)  # nothing written yet
+    num_shards = stage_module(stage_name).prepare(cfg, Path(out), inputs).num_shards
     try:
-        run.shards = select_shards(
-            plan.num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
+        shards = select_shards(
+            num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    run.plan = plan
-    open_run(run, None, progress=True)  # the manifest, and a bar for the chosen shards
     workers = getattr(args, "workers", 1) or 1
-    executor = make_executor("local", workers, inline_one=True)
-    try:
-        report = run_chain([run], executor)
-    finally:
-        executor.close()
+    report = run_one(stage_name, cfg, Path(out), inputs, shards=shards, workers=workers)
     print(report.format())
     return EXIT_FAILED if report.failures else EXIT_OK
 

@@ -120,6 +120,34 @@ def open_run(run: StageRun, upstream: StageRun | None, progress: bool) -> None:
     )
 
 
+def run_one(
+    stage_name: str,
+    cfg,
+    out: Path,
+    inputs: dict[str, Path],
+    shards: list[int] | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> RunReport:
+    """One stage as a chain of one, on the local pool (in-process for one worker).
+
+    ``shards``: the shard indices to run (None: all of them); the stage's ``finalize``
+    runs once every shard is committed.
+    """
+    from labelkit.executors import make_executor
+
+    run = StageRun(stage_name, cfg, Path(out), inputs)
+    run.plan = stage_module(stage_name).prepare(cfg, Path(out), inputs)  # nothing written yet
+    if shards is not None:
+        run.shards = shards
+    open_run(run, None, progress=progress)  # the manifest, and a bar for the chosen shards
+    executor = make_executor("local", workers, inline_one=True)
+    try:
+        return run_chain([run], executor, progress=progress)
+    finally:
+        executor.close()
+
+
 def run_chain(
     runs: list[StageRun],
     executor,
@@ -148,7 +176,12 @@ def run_chain(
         key = (run.name, i)
         if key in submitted or i in run.done or i not in wanted[run.name]:
             return
-        if all(i in up.done for up in upstream_of(run)):
+        ups = upstream_of(run)
+        if stage_module(run.name).STAGE.sharding == "gather":
+            ready = all(up.complete and not up.failed for up in ups)  # shard i reads them all
+        else:
+            ready = all(i in up.done for up in ups)  # shard i reads shard i of each input
+        if ready:
             submitted.add(key)
             pending[executor.submit(run.name, run.cfg, run.plan, run.out, i)] = (run, i)
 

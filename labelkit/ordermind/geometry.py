@@ -13,18 +13,15 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-BOX_CORNER_SIGNS = np.array(
-    [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64
-)
+from priors import rotations
+
+BOX_CORNER_SIGNS = rotations.CORNER_SIGNS
 """(8, 3): the corners of a unit box as signs of its half extents."""
 
 
 def quat_to_matrix_np(quats: np.ndarray) -> np.ndarray:
-    """(N, 4) xyzw -> (N, 3, 3) float64 rotation matrices."""
-    q = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
-    if len(q) == 0:
-        return np.zeros((0, 3, 3))
-    return Rotation.from_quat(q).as_matrix()
+    """(N, 4) xyzw -> (N, 3, 3) float64 rotation matrices (``priors.rotations``)."""
+    return rotations.quat_to_matrix(np.asarray(quats, dtype=np.float64).reshape(-1, 4))
 
 
 def matrix_to_quat_np(mats: np.ndarray) -> np.ndarray:
@@ -86,7 +83,4 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
 
 def box_corners_np(centers: np.ndarray, extents: np.ndarray, rots: np.ndarray) -> np.ndarray:
     """Corners (N, 8, 3) of boxes: centers (N, 3), full extents (N, 3), rots (N, 3, 3), one frame."""
-    half = 0.5 * np.asarray(extents).reshape(-1, 1, 3) * BOX_CORNER_SIGNS[None]  # (N, 8, 3)
-    return np.einsum("nij,nkj->nki", np.asarray(rots).reshape(-1, 3, 3), half) + np.asarray(
-        centers
-    ).reshape(-1, 1, 3)
+    return rotations.box_corners(centers, np.asarray(rots).reshape(-1, 3, 3), extents)

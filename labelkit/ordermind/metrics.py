@@ -13,23 +13,9 @@ import cv2
 import numpy as np
 
 from labelkit.ordermind.geometry import box_corners_np
+from priors.ranking import kendall_tau  # noqa: F401  (the one Kendall tau; re-exported)
 
 IOU_THRESHOLD = 0.5
-
-
-def kendall_tau(predicted: Sequence[int], reference: Sequence[int]) -> float:
-    """Kendall tau-a between two orders (ids, first first) over the ids both contain.
-
-    1 = same order, -1 = reversed; NaN when fewer than two ids are shared.
-    """
-    pos = {int(i): r for r, i in enumerate(predicted)}
-    ref = [int(i) for i in reference if int(i) in pos]
-    n = len(ref)
-    if n < 2:
-        return float("nan")
-    p = np.array([pos[i] for i in ref])  # predicted positions, in reference order
-    concordant = np.sign(p[None, :] - p[:, None])[np.triu_indices(n, 1)]
-    return float(concordant.sum() / (n * (n - 1) / 2))
 
 
 def top1_agreement(predicted: Sequence[int], reference: Sequence[int]) -> float:

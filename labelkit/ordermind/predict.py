@@ -22,12 +22,13 @@ import cv2
 import numpy as np
 import torch
 
+from labelkit.ordermind.checkpoint import load_checkpoint
 from labelkit.ordermind.data import CenterNetTargets, to_device
 from labelkit.ordermind.geometry import box_corners_np, matrix_to_quat_np, quat_to_matrix_np
 from labelkit.ordermind.matching import hungarian_match
 from labelkit.ordermind.metrics import DetectionAccumulator, kendall_tau, top1_agreement
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable
-from labelkit.ordermind.train import Validation, load_checkpoint
+from labelkit.ordermind.train_config import Validation
 from schemas.codec import decode_png
 from schemas.io import iter_samples
 from schemas.records import DEPTH_SCALE, ObjectRecord, Sample

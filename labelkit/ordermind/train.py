@@ -20,122 +20,26 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from labelkit.config import from_dict, to_dict
+from labelkit.config import to_dict
 from labelkit.errors import UsageError
-from labelkit.ordermind.data import DataConfig, make_dataset, make_loader, to_device
+from labelkit.ordermind.checkpoint import CHECKPOINT_FORMAT, load_checkpoint  # noqa: F401
+from labelkit.ordermind.data import make_dataset, make_loader, to_device
 from labelkit.ordermind.loss import detection_losses, order_loss
-from labelkit.ordermind.matching import DEFAULT_MAX_DISTANCE, ranks_for_detections
-from labelkit.ordermind.model import OrderMindConfig, build_model, decode_boxes
+from labelkit.ordermind.matching import ranks_for_detections
+from labelkit.ordermind.model import build_model, decode_boxes
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable, require_rows
+from labelkit.ordermind.train_config import TrainConfig, Validation  # noqa: F401  (re-exported)
 from schemas.io import shard_files
 from schemas.records import Sample
 from schemas.torch_dataset import StreamingBenchmark
 
-CHECKPOINT_FORMAT = 1
 LAST_CHECKPOINT = "last.pt"
 METRICS_CSV = "metrics.csv"
-STAGES = ("detector", "end_to_end")
-
-
-@dataclass
-class TrainConfig:
-    """One training run. ``size`` picks the preset, ``model_overrides`` replaces preset fields.
-
-    label_order: the order the model learns: ``consensus`` (the benchmark's labels, made
-    with the spatial priors) or ``distance`` (planar distance to the end effector, nearest
-    first: the order without the priors' isolation and topmost criteria; the SPOL-off
-    row of the ablation study, Table 5).
-    detector_epochs / end_to_end_epochs: the paper's 50 + 10 (the detector stage is
-    skipped for the privileged variant). validate / val_samples: after training, measure
-    Kendall tau and top-1 on (at most this many rows of) the val split. cpu_threads:
-    torch intra-op threads when training on CPU (0 = torch's default, one per core); 1
-    by default because OpenMP threads spin-wait when the cores are shared: on the 2-core
-    dev VM at load 5 a privileged step took 3.6 s with 2 threads and 0.37 s with 1
-    (BENCHMARKS.md). amp: ``auto`` = bf16 (or fp16) on CUDA, off on
-    CPU; compile: ``auto`` = ``torch.compile`` the backbone on CUDA only.
-    """
-
-    size: Literal["mini", "full"] = "mini"
-    variant: Literal["vision", "privileged"] = "vision"
-    model_overrides: dict[str, Any] = field(default_factory=dict)
-    data: DataConfig = field(default_factory=DataConfig)
-    lr: float = 2e-4
-    warmup_fraction: float = 0.0
-    weight_decay: float = 0.01
-    order_weight: float = 5.0
-    order_loss_reduction: Literal["mean", "sum"] = "mean"
-    order_tokens: Literal["detections", "gt"] = "detections"
-    label_order: Literal["consensus", "distance"] = "consensus"
-    match_distance: float = DEFAULT_MAX_DISTANCE
-    detection_weights: dict[str, float] = field(
-        default_factory=lambda: {
-            "heatmap": 1.0,
-            "offset": 1.0,
-            "depth": 1.0,
-            "log_size": 1.0,
-            "rot6": 1.0,
-        }
-    )
-    detector_epochs: int = 50
-    end_to_end_epochs: int = 10
-    grad_clip: float = 10.0
-    seed: int = 0
-    amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
-    compile: Literal["auto", "on", "off"] = "auto"
-    checkpoint_every: int = 1000
-    progress: bool = True
-    validate: bool = True
-    val_samples: int = 512
-    cpu_threads: int = 1
-
-    def __post_init__(self) -> None:
-        for name in ("lr", "order_weight", "match_distance", "grad_clip"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 <= self.warmup_fraction < 1.0:
-            raise ValueError(f"warmup_fraction must be in [0, 1), got {self.warmup_fraction}")
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
-        for name in ("detector_epochs", "end_to_end_epochs"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.cpu_threads < 0:
-            raise ValueError(f"cpu_threads must be >= 0, got {self.cpu_threads}")
-        if self.val_samples < 1:
-            raise ValueError(f"val_samples must be >= 1, got {self.val_samples}")
-        if self.checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
-        unknown = set(self.detection_weights) - {"heatmap", "offset", "depth", "log_size", "rot6"}
-        if unknown:
-            raise ValueError(f"detection_weights: unknown head {sorted(unknown)[0]!r}")
-        try:
-            self.model_config()
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"model_overrides: {e}") from None
-
-    def model_config(self) -> OrderMindConfig:
-        return OrderMindConfig.preset(self.size, variant=self.variant, **self.model_overrides)
-
-    def stage_epochs(self) -> list[tuple[str, int]]:
-        stages = [("detector", self.detector_epochs), ("end_to_end", self.end_to_end_epochs)]
-        if self.variant == "privileged":
-            stages = stages[1:]
-        return [(s, e) for s, e in stages if e > 0]
-
-
-@dataclass
-class Validation:
-    """Order agreement of a trained model with the consensus on the val split (means)."""
-
-    samples: int
-    kendall_tau: float
-    top1: float
 
 
 @dataclass
@@ -542,21 +446,6 @@ def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
             f"the checkpoint in this run folder was trained with another config (differs in: "
             f"{', '.join(diff)}); use a new --out folder or the same config"
         )
-
-
-def load_checkpoint(
-    path: str | os.PathLike, device: str = "cpu"
-) -> tuple[torch.nn.Module, TrainConfig]:
-    """The model (eval mode) and the training config stored in a checkpoint."""
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"{path}: checkpoint format {ckpt.get('format')}, expected {CHECKPOINT_FORMAT}"
-        )
-    cfg = from_dict(TrainConfig, ckpt["train_config"], where=str(path))
-    model = build_model(from_dict(OrderMindConfig, ckpt["model_config"], where=str(path)))
-    model.load_state_dict(ckpt["model"])
-    return model.to(device).eval(), cfg
 
 
 class MetricsLog:

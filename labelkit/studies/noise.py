@@ -36,24 +36,18 @@ def noisy_benchmark(study: Study, bench: Path, ratio: float, mode: str) -> Path:
     """The benchmark with label noise ``ratio`` (``mode``), made once by the noise stage."""
     if ratio == 0:
         return bench
-    from labelkit.manifest import done_shards
     from labelkit.noise import NoiseConfig
-    from labelkit.stages.base import open_stage, run_stage, select_shards, stage_module
-    from labelkit.stages.noise import NoiseStageConfig, finalize
+    from labelkit.runner import run_one
+    from labelkit.stages.noise import NoiseStageConfig
 
     s = study.settings
     out = study.out / "noise" / f"{mode}-{ratio:g}"
     cfg = NoiseStageConfig(
         NoiseConfig(ratio=ratio, seed=s.noise_seed, target=s.noise_target, mode=mode)
     )
-    stage = stage_module("noise")
-    plan = open_stage(stage, cfg, out, {"benchmark": bench})
-    summary = run_stage(stage, cfg, plan, out, select_shards(plan.num_shards, None, None),
-                        workers=study.workers or 1)  # fmt: skip
-    if summary.failed:
-        raise RuntimeError(f"noise stage into {out} failed: {summary.format()}")
-    if len(done_shards(out)) == plan.num_shards and not (out / "README.md").is_file():
-        finalize(cfg, plan, out)
+    report = run_one("noise", cfg, out, {"benchmark": bench}, workers=study.workers or 1)
+    if report.failures:
+        raise RuntimeError(f"noise stage into {out} failed:\n{report.format()}")
     return out
 
 
