@@ -30,34 +30,9 @@ from labelkit.closed_loop.run import run_eval
 from labelkit.closed_loop.scenes import BoxScenes, GeneratedScenes
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import BoxSpec, build_box_world
+from tests.test_closed_loop import PUDDING, FixedOrder, _cfg
 
-PUDDING = (0.113, 0.0897, 0.0383)  # a YCB pudding box lying flat, metres
 PARK = np.array([0.3, -0.3, 0.5])
-
-
-def _cfg(**kw) -> EvalConfig:
-    base = dict(
-        policies=["height"],
-        difficulties=["easy"],
-        episodes=1,
-        progress=False,
-        scene=SimConfig(width=64, height=48, renderer="tiny"),
-        pick=PickConfig(lift_height=0.25),
-    )
-    base.update(kw)
-    return EvalConfig(**base)
-
-
-class FixedOrder:
-    name = "fixed"
-    privileged = True
-    uses_image = False
-
-    def __init__(self, order: list[int]) -> None:
-        self.order = order
-
-    def plan(self, obs, rng) -> list[int]:
-        return list(self.order)
 
 
 def _tilted(angle_deg: float) -> list[BoxSpec]:
