@@ -124,6 +124,14 @@ def init_manifest(
                     f"output of config {data.get('config_hash')}, not '{stage}' of config "
                     f"{config_hash}. Use another --out folder, or delete this one to rebuild."
                 )
+            made = str(data.get("schema_version", ""))
+            if made.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+                raise ManifestMismatch(
+                    f"{manifest_path(stage_dir)}: this folder was written with schema {made}, "
+                    f"this labelkit writes {SCHEMA_VERSION}; resuming would mix the two. "
+                    "Delete the folder to rebuild (or upgrade a finished benchmark with "
+                    "python -m schemas.upgrade OLD NEW)."
+                )
             if not same_lineage:
                 raise ManifestMismatch(
                     f"{manifest_path(stage_dir)}: this folder holds '{stage}' made from other "

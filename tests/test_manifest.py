@@ -44,3 +44,19 @@ def test_concurrent_commits(tmp_path):
     assert not shard_done(tmp_path, 3)
     text = format_manifest(read_manifest(tmp_path), tmp_path)
     assert "shards           8 done / 8" in text
+
+
+def test_resuming_a_folder_of_another_schema_major_is_refused(tmp_path):
+    import json
+
+    from labelkit.errors import ManifestMismatch
+    from labelkit.manifest import init_manifest, manifest_path
+
+    init_manifest(tmp_path, "generate", {"a": 1}, "h1", 2)
+    path = manifest_path(tmp_path)
+    data = json.loads(path.read_text())
+    data["schema_version"] = "1.0"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ManifestMismatch, match="schema 1.0"):
+        init_manifest(tmp_path, "generate", {"a": 1}, "h1", 2)
+    assert json.loads(path.read_text())["schema_version"] == "1.0"  # nothing rewritten
