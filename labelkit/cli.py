@@ -102,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path, help="a benchmark folder")
     p.add_argument("--ratio", type=float, required=True)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--mode",
+        choices=("flip", "randomize"),
+        default="flip",
+        help="flip reverses each chosen pair; randomize re-draws it (the noise study's reading)",
+    )
     p.add_argument("--out", type=Path, required=True)
 
     p = sub.add_parser("build", help="all stages of a config, shard by shard, resumable")

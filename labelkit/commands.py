@@ -125,7 +125,7 @@ def cmd_noise(args: argparse.Namespace) -> int:
     from labelkit.stages.noise import NoiseStageConfig
 
     try:
-        cfg = NoiseStageConfig(noise=NoiseConfig(ratio=args.ratio, seed=args.seed))
+        cfg = NoiseStageConfig(noise=NoiseConfig(ratio=args.ratio, seed=args.seed, mode=args.mode))
     except ValueError as e:
         raise UsageError(str(e)) from None
     return _run("noise", cfg, args.out, {"benchmark": args.input}, args)

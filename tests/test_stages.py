@@ -152,3 +152,13 @@ def test_noise_command_flips_the_requested_fraction(tmp_path):
             if n > 1:
                 moved.append((1 - kendall_tau(a.ranking, b.ranking)) / 2)
     assert moved and all(abs(m - 0.2) < 0.05 for m in moved)
+    redrawn = tmp_path / "redrawn"
+    args = ("--ratio", "0.2", "--seed", "1", "--mode", "randomize", "--out", redrawn)
+    assert labelkit("noise", out / "benchmark", *args) == 0
+    moved = [
+        (1 - kendall_tau(a.ranking, b.ranking)) / 2
+        for s in iter_samples(redrawn, images=False)
+        for a, b in zip(clean[s.sample_id].labels, s.labels, strict=True)
+        if len(a.ranking) > 1
+    ]
+    assert moved and sum(moved) / len(moved) < 0.15  # about half the chosen pairs come back
