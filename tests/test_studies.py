@@ -33,7 +33,8 @@ def test_main_study_writes_table1_in_every_format(study_dir, capsys):
     ]  # fmt: skip
     assert rows[-1]["easy SR (%) ↑"] != "" and rows[-1]["val tau"] != ""
     cells = sorted(p.name for p in (study_dir / "cells").glob("*.json"))
-    assert "train-privileged.json" in cells and "eval-model-privileged.json" in cells
+    assert any(c.startswith("train-privileged-") for c in cells)
+    assert any(c.startswith("eval-model-privileged-") for c in cells)
 
 
 def test_rerun_reuses_every_cell(study_dir, capsys):
@@ -45,12 +46,22 @@ def test_rerun_reuses_every_cell(study_dir, capsys):
     assert "TrainResult(" not in out and "Table 1" in out
 
 
+def test_changed_eval_settings_make_new_cells(study_dir):
+    before = {p.name for p in (study_dir / "cells").glob("eval-*.json")}
+    args = ("--out", study_dir, "--set", "eval.max_attempts_factor=4.0")
+    assert labelkit("study", "main", CONFIG, *args) == 0
+    after = {p.name for p in (study_dir / "cells").glob("eval-*.json")}
+    assert len(after - before) == len(before)  # every policy again, under a new key
+    trains = list((study_dir / "cells").glob("train-*.json"))
+    assert len(trains) == 1  # [train] unchanged: the model is reused
+
+
 def test_noise_study_trains_per_ratio_with_gt_random_reference(study_dir):
     assert labelkit("study", "noise", CONFIG, "--out", study_dir, "--mode", "flip") == 0
     rows = json.loads((study_dir / "table3.json").read_text())["rows"]
     assert [r["Noise Ratio"] for r in rows] == ["0", "0.7", "GT+random"]
     assert (study_dir / "noise" / "flip-0.7" / "manifest.json").is_file()
-    assert (study_dir / "cells" / "eval-random.json").is_file()  # shared with the main study
+    assert len(list((study_dir / "cells").glob("eval-random-*.json"))) >= 1  # shared with main
 
 
 def test_study_rejects_a_bad_study_section(tmp_path):

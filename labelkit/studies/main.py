@@ -21,13 +21,14 @@ shared by the other model studies (noise, loss-weight, ablation).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labelkit.config import ConfigError, apply_override, from_dict, load_toml
+from labelkit.config import ConfigError, apply_override, from_dict, load_toml, to_dict
 from labelkit.errors import EXIT_OK, UsageError
 from labelkit.studies.report import Table, cached_cell, plot_series, write_table
 
@@ -173,20 +174,35 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
             "val_top1": _finite(v.top1) if v else None,
         }
 
-    return cached_cell(study.out, f"train-{key}", compute)
+    lineage = json.loads((benchmark / "manifest.json").read_text()).get("lineage_hash", "")
+    return cached_cell(study.out, f"train-{key}-{settings_hash(to_dict(cfg), lineage)}", compute)
 
 
 def eval_cell(study: Study, key: str, policy: str, difficulties: list[str] | None = None) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once."""
 
+    cfg = study.eval_config([policy], difficulties)
+
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval
 
-        report = run_eval(study.eval_config([policy], difficulties), study.out / "eval" / key)
+        report = run_eval(cfg, study.out / "eval" / key)
         print(report)
         return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
 
-    return cached_cell(study.out, f"eval-{key}", compute)
+    protocol = {k: v for k, v in to_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
+    return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
+
+
+RUN_ONLY_EVAL_FIELDS = ("workers", "progress", "frames_episodes")
+"""``[eval]`` fields that do not change results: a cell made with other values is reused."""
+
+
+def settings_hash(*parts: object) -> str:
+    """8 hex digits naming the settings a cell was made with (part of its key), so a
+    changed ``[train]`` or ``[eval]`` section, or another benchmark, makes a new cell."""
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
 
 
 # ----------------------------------------------------------------------------- table
