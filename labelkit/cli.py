@@ -14,9 +14,11 @@ from pathlib import Path
 from labelkit import __version__
 from labelkit.errors import (
     EXIT_BAD_INPUT,
+    EXIT_FAILED,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    StepFailed,
     UsageError,
 )
 
@@ -153,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
 
     p = sub.add_parser("study", help="a paper study as one resumable command (tables and plot)")
-    p.add_argument("name", help="main | noise | replanning | loss-weight | ablation | labels")
+    p.add_argument("name", help="main | noise | replanning | loss-weight | ablation")
     p.add_argument("config", nargs="?", type=Path, help="TOML config of the study")
     p.add_argument("--out", type=Path, required=True, help="study folder (cells are reused)")
     p.add_argument("--mode", help="study-specific variant, e.g. noise --mode flip")
@@ -204,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     ) as e:
         print(f"labelkit {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except StepFailed as e:
+        print(f"labelkit {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print(f"labelkit {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -229,6 +229,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     from labelkit.studies import run_study
 
+    check_workers(args.workers)
+    if args.mode is not None and args.name not in ("noise",):
+        raise UsageError(f"study {args.name}: --mode is for the noise study, got {args.mode!r}")
     return run_study(args)
 
 

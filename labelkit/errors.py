@@ -35,3 +35,8 @@ class ManifestMismatch(UsageError):
 
 class DamagedShard(UsageError):
     """A shard file is missing or its bytes no longer match its manifest entry."""
+
+
+class StepFailed(RuntimeError):
+    """A step ran but some of its shards failed (their summary was printed above); the
+    CLI prints the one-line message and exits 1, and a rerun resumes the step."""

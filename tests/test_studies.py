@@ -60,7 +60,7 @@ def test_noise_study_trains_per_ratio_with_gt_random_reference(study_dir):
     assert labelkit("study", "noise", CONFIG, "--out", study_dir, "--mode", "flip") == 0
     rows = json.loads((study_dir / "table3.json").read_text())["rows"]
     assert [r["Noise Ratio"] for r in rows] == ["0", "0.7", "GT+random"]
-    assert (study_dir / "noise" / "flip-0.7" / "manifest.json").is_file()
+    assert len(list((study_dir / "noise").glob("flip-0.7-*/manifest.json"))) == 1
     assert len(list((study_dir / "cells").glob("eval-random-*.json"))) >= 1  # shared with main
 
 
@@ -69,3 +69,17 @@ def test_study_rejects_a_bad_study_section(tmp_path):
     cfg.write_text(CONFIG.read_text().replace('variants = ["privileged"]', 'variants = ["tiny"]'))
     assert labelkit("study", "main", cfg, "--out", tmp_path / "o") == 2
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [(("--workers", "0"), "--workers 0"), (("--mode", "flip"), "--mode is for the noise study")],
+)
+def test_study_flags_are_checked_before_any_work(tmp_path, capsys, extra, needle):
+    assert labelkit("study", "main", CONFIG, "--out", tmp_path / "o", *extra) == 2
+    assert needle in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_unknown_study_is_one_line(tmp_path, capsys):
+    assert labelkit("study", "labels", CONFIG, "--out", tmp_path / "o") == 2
+    assert "expected one of main, noise" in capsys.readouterr().err

@@ -442,7 +442,7 @@ def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
     saved.pop("progress", None), now.pop("progress", None)
     if saved != now:
         diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        raise ValueError(
+        raise UsageError(
             f"the checkpoint in this run folder was trained with another config (differs in: "
             f"{', '.join(diff)}); use a new --out folder or the same config"
         )

@@ -19,7 +19,6 @@ STUDIES = {
     "replanning": "labelkit.studies.replanning",
     "loss-weight": "labelkit.studies.loss_weight",
     "ablation": "labelkit.studies.ablation",
-    "labels": "labelkit.studies.labels",
 }
 
 
@@ -29,10 +28,4 @@ def run_study(args: argparse.Namespace) -> int:
         raise UsageError(
             f"study: unknown study {args.name!r}; expected one of {', '.join(STUDIES)}"
         )
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name != module:
-            raise
-        raise UsageError(f"study: {args.name!r} is not available in this version") from None
-    return int(mod.main(args) or 0)
+    return int(importlib.import_module(module).main(args) or 0)

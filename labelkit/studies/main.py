@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from labelkit.config import ConfigError, apply_override, from_dict, load_toml, to_dict
-from labelkit.errors import EXIT_OK, UsageError
+from labelkit.errors import EXIT_OK, StepFailed, UsageError
 from labelkit.studies.report import Table, cached_cell, plot_series, write_table
 
 BUILD_SECTIONS = ("generate", "annotate", "label", "aggregate", "build")
@@ -145,19 +145,24 @@ def build_benchmark(study: Study) -> Path:
     opts = BuildOptions(config=path, out=study.out / "build", workers=study.workers)
     code = run_build(opts)
     if code != EXIT_OK:
-        raise RuntimeError(f"build of {path} failed (exit {code}); see its summary above")
+        raise StepFailed(f"build of {path} failed (exit {code}); see its summary above")
     return study.benchmark
 
 
 def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
-    """Train ``cfg`` on ``benchmark`` into ``DIR/runs/<key>`` once; the cell's result."""
+    """Train ``cfg`` on ``benchmark`` into ``DIR/runs/<key>-<hash>`` once; the cell's result.
+
+    The hash names the train settings, ``[study] max_steps`` and the benchmark's lineage,
+    so a changed recipe trains a new model beside the old one."""
+    lineage = json.loads((benchmark / "manifest.json").read_text()).get("lineage_hash", "")
+    max_steps = study.settings.max_steps or None
+    name = f"{key}-{settings_hash(to_dict(cfg), lineage, max_steps)}"
 
     def compute() -> dict:
         from labelkit.ordermind.model import count_parameters
         from labelkit.ordermind.train import load_checkpoint, train
 
-        max_steps = study.settings.max_steps or None
-        result = train(benchmark, study.out / "runs" / key, cfg, max_steps=max_steps,
+        result = train(benchmark, study.out / "runs" / name, cfg, max_steps=max_steps,
                        device=study.settings.device)  # fmt: skip
         print(result)
         model, _ = load_checkpoint(result.last_checkpoint)
@@ -174,8 +179,7 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
             "val_top1": _finite(v.top1) if v else None,
         }
 
-    lineage = json.loads((benchmark / "manifest.json").read_text()).get("lineage_hash", "")
-    return cached_cell(study.out, f"train-{key}-{settings_hash(to_dict(cfg), lineage)}", compute)
+    return cached_cell(study.out, f"train-{name}", compute)
 
 
 def eval_cell(study: Study, key: str, policy: str, difficulties: list[str] | None = None) -> dict:

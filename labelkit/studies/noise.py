@@ -17,16 +17,18 @@ as the paper does; ``"order"`` noises the consensus itself. Writes
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 
-from labelkit.errors import EXIT_OK, UsageError
+from labelkit.errors import EXIT_OK, StepFailed, UsageError
 from labelkit.studies.main import (
     Study,
     build_benchmark,
     cell_text,
     eval_cell,
     load_study,
+    settings_hash,
     train_cell,
 )
 from labelkit.studies.report import Table, plot_series, write_table
@@ -41,13 +43,16 @@ def noisy_benchmark(study: Study, bench: Path, ratio: float, mode: str) -> Path:
     from labelkit.stages.noise import NoiseStageConfig
 
     s = study.settings
-    out = study.out / "noise" / f"{mode}-{ratio:g}"
+    lineage = json.loads((bench / "manifest.json").read_text()).get("lineage_hash", "")
+    tag = settings_hash(s.noise_seed, s.noise_target, lineage)
+    out = study.out / "noise" / f"{mode}-{ratio:g}-{tag}"
     cfg = NoiseStageConfig(
         NoiseConfig(ratio=ratio, seed=s.noise_seed, target=s.noise_target, mode=mode)
     )
     report = run_one("noise", cfg, out, {"benchmark": bench}, workers=study.workers or 1)
     if report.failures:
-        raise RuntimeError(f"noise stage into {out} failed:\n{report.format()}")
+        print(report.format())
+        raise StepFailed(f"noise stage into {out} failed; rerun the study to resume it")
     return out
 
 
