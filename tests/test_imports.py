@@ -78,8 +78,6 @@ def _cycle() -> list[str] | None:
         colour[m] = 1
         stack.append(m)
         for t in sorted(GRAPH[m]):
-            if t.startswith(m + ".") or m.startswith(t + "."):
-                continue  # a package and its own sub-modules
             if colour.get(t) == 1:
                 return stack[stack.index(t) :] + [t]
             if colour.get(t) is None:

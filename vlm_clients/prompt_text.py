@@ -28,7 +28,6 @@ import dataclasses
 import hashlib
 import json
 
-from vlm_clients import prompt_image
 from vlm_clients.config import (  # noqa: F401  (the token estimate is re-exported)
     REASONING_MODES,
     PromptConfig,
@@ -36,6 +35,7 @@ from vlm_clients.config import (  # noqa: F401  (the token estimate is re-export
     expected_output_tokens,
     reasoning_mode,
 )
+from vlm_clients.prompt_image import FONT, FONT_SHRINK, TEXT_PAD_PX
 
 TEMPLATE_REVISION = 1
 """Bump when the wording below changes in a way the hash alone should not hide."""
@@ -183,7 +183,7 @@ def prompt_version(render: RenderConfig, prompt: PromptConfig | str | None = Non
         "reask": REASK_TEXT,
         "decimals": FLOAT_DECIMALS,
         "render": dataclasses.asdict(render),
-        "drawing": [prompt_image.FONT, prompt_image.TEXT_PAD_PX, prompt_image.FONT_SHRINK],
+        "drawing": [FONT, TEXT_PAD_PX, FONT_SHRINK],
     }
     mode = reasoning_mode(prompt)
     if mode != "none":
