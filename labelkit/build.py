@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from labelkit.config import ConfigError, apply_override, config_hash, from_dict, load_toml, to_dict
-from labelkit.errors import ManifestMismatch
+from labelkit.errors import ManifestMismatch, UsageError
 from labelkit.manifest import lineage_hash, read_manifest
 from labelkit.stages.registry import build_stages, spec
 
@@ -174,6 +174,18 @@ def _check_root(cfgs: StageConfigs, opts: BuildOptions) -> None:
     )
 
 
+def _check_physics_source(cfgs: StageConfigs, config: Path) -> None:
+    """The physics labeller needs simulated scenes: refuse a real-frame build up front."""
+    generate, label = cfgs.sections.get("generate"), cfgs.sections.get("label")
+    physical = [lab.name for lab in getattr(label, "labelers", []) if lab.physical]
+    if physical and getattr(generate, "source", "sim") != "sim":
+        raise UsageError(
+            f'{config}: [label] labeller {physical[0]!r} has provider = "physics", which '
+            f"tries picks in simulation, but [generate] source = {generate.source!r}; the "
+            "physics labeller works on simulated scenes only"
+        )
+
+
 def run_build(opts: BuildOptions) -> int:
     """Build (or resume, or extend) ``opts.out`` from ``opts.config``; returns the exit code."""
     from labelkit.executors import make_executor
@@ -188,6 +200,7 @@ def run_build(opts: BuildOptions) -> int:
         raise ConfigError(
             f"--stages: unknown stage {bad[0]!r}; expected some of {', '.join(order)}"
         )
+    _check_physics_source(cfgs, opts.config)
     if opts.plan_only:
         print(format_plan(cfgs, opts.out))
         return 0

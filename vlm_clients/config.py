@@ -14,6 +14,9 @@ from dataclasses import dataclass, field
 
 OFFLINE_PROVIDER = "offline"
 """Provider name of the simulated Plackett-Luce labeller (no network)."""
+PHYSICS_PROVIDER = "physics"
+"""Provider name of the physics labeller (``labelkit.physics``): it tries the picks of a
+simulated sample in PyBullet; no network, no model, one deterministic ranking per sample."""
 
 STRUCTURED_MODES = ("none", "json_object", "json_schema")
 REASONING_MODES = ("none", "step_by_step")
@@ -133,6 +136,8 @@ class LabelerConfig:
     concurrency: requests in flight at once; rpm / tpm: client-side limits (0 = none).
     pl_temperature: offline labeller only; Plackett-Luce temperature of the noisy
         rankings around the reference order (0 = the reference itself).
+    ``provider = "physics"`` (``PHYSICS_PROVIDER``) is run by the label stage itself, not
+    by this package; it needs ``samples = 1`` (its ranking is deterministic).
     """
 
     name: str = "offline"
@@ -179,14 +184,29 @@ class LabelerConfig:
             "must be an environment variable NAME (letters, digits, _), not a key",
         )
         _require(
-            self.provider == OFFLINE_PROVIDER or bool(self.model),
+            not self.needs_network or bool(self.model),
             "model",
             "required for network providers",
+        )
+        _require(
+            not self.physical or self.samples == 1,
+            "samples",
+            "the physics labeller gives one deterministic ranking per sample; set samples = 1",
         )
 
     @property
     def simulated(self) -> bool:
+        """The offline labeller (its labels are marked ``simulated``)."""
         return self.provider == OFFLINE_PROVIDER
+
+    @property
+    def physical(self) -> bool:
+        """The physics labeller (tried picks in simulation)."""
+        return self.provider == PHYSICS_PROVIDER
+
+    @property
+    def needs_network(self) -> bool:
+        return not (self.simulated or self.physical)
 
 
 @dataclass
@@ -226,13 +246,15 @@ class LabelConfig:
         need = expected_output_tokens(self.prompt, BUDGET_OBJECTS)
         for i, lab in enumerate(self.labelers):
             _require(
-                lab.simulated or self.prompt.reasoning == "none" or lab.structured_output == "none",
+                not lab.needs_network
+                or self.prompt.reasoning == "none"
+                or lab.structured_output == "none",
                 f"labelers[{i}].structured_output",
                 f"{lab.structured_output!r} forces a JSON-only answer, which leaves no room for "
                 'the reasoning of prompt.reasoning="step_by_step"; set structured_output = "none"',
             )
             _require(
-                lab.simulated or lab.max_tokens >= need,
+                not lab.needs_network or lab.max_tokens >= need,
                 f"labelers[{i}].max_tokens",
                 f"{lab.max_tokens} is below the ~{need} output tokens a "
                 f"prompt.reasoning={self.prompt.reasoning!r} answer for {BUDGET_OBJECTS} objects "

@@ -108,31 +108,11 @@ def generate_scene_samples(
     garbage collection after ``itertools.islice``).
     """
     stats = stats if stats is not None else GenerationStats()
-    specs = tuple(specs) if specs is not None else load_object_set(cfg.object_set, cfg.mesh_dir)
-    num_objects = cfg.num_objects(difficulty)
-    policy = ROLLOUT_POLICIES[cfg.rollout_policy]
     camera = Camera.top_down(cfg.width, cfg.height, cfg.fov_y_deg)
     ee_pose = ee_start_pose(cfg.width, cfg.height, cfg.fov_y_deg)
-    scene_rng, rollout_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)
-    )
     with BulletClient(renderer=cfg.renderer) as client:
         stats.renderer = client.renderer
-        with stats.timed("physics_scene"):
-            scene = build_scene(client, cfg, num_objects, scene_rng, specs=specs)
-        stats.scenes += 1
-        _count_losses(stats, scene, 0, 0)
-        scene.settle_speed, scene.hold_steps = cfg.rollout_settle_speed, cfg.rollout_hold_steps
-        for step in range(cfg.states_per_scene):
-            if step > 0:
-                fallen, timeouts = len(scene.fallen), scene.settle_timeouts
-                with stats.timed("physics_rollout"):
-                    scene.remove(policy(scene, ee_pose, rollout_rng))
-                    scene.settle(cfg.max_settle_steps)
-                    scene.remove_fallen()
-                _count_losses(stats, scene, fallen, timeouts)
-            if not scene.objects:
-                break
+        for step, scene in rollout_states(client, cfg, difficulty, seed, stats, specs):
             with stats.timed("render"):
                 frame = render(client, camera, scene)
             with stats.timed("records"):
@@ -155,6 +135,47 @@ def generate_scene_samples(
                 ee_pose=ee_pose.copy(),
                 objects=objects,
             )
+
+
+def rollout_states(
+    client: BulletClient,
+    cfg: SimConfig,
+    difficulty: str,
+    seed: int,
+    stats: GenerationStats | None = None,
+    specs: Sequence[ObjectSpec] | None = None,
+) -> Iterator[tuple[int, SimScene]]:
+    """Yield (step, scene) for each rollout state of one scene, built in ``client``.
+
+    The physics of ``generate_scene_samples`` without the rendering: the same (cfg,
+    difficulty, seed) gives the same states bit for bit, so a consumer (the physics
+    labeller) rebuilds the exact scene of any stored sample from its seed and step.
+    ``client``: fresh, without bodies. The scene is live: a consumer must not step or
+    change it between yields (copy its poses instead).
+    """
+    stats = stats if stats is not None else GenerationStats()
+    specs = tuple(specs) if specs is not None else load_object_set(cfg.object_set, cfg.mesh_dir)
+    policy = ROLLOUT_POLICIES[cfg.rollout_policy]
+    ee_pose = ee_start_pose(cfg.width, cfg.height, cfg.fov_y_deg)
+    scene_rng, rollout_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)
+    )
+    with stats.timed("physics_scene"):
+        scene = build_scene(client, cfg, cfg.num_objects(difficulty), scene_rng, specs=specs)
+    stats.scenes += 1
+    _count_losses(stats, scene, 0, 0)
+    scene.settle_speed, scene.hold_steps = cfg.rollout_settle_speed, cfg.rollout_hold_steps
+    for step in range(cfg.states_per_scene):
+        if step > 0:
+            fallen, timeouts = len(scene.fallen), scene.settle_timeouts
+            with stats.timed("physics_rollout"):
+                scene.remove(policy(scene, ee_pose, rollout_rng))
+                scene.settle(cfg.max_settle_steps)
+                scene.remove_fallen()
+            _count_losses(stats, scene, fallen, timeouts)
+        if not scene.objects:
+            break
+        yield step, scene
 
 
 def _count_losses(stats: GenerationStats, scene: SimScene, fallen: int, timeouts: int) -> None:

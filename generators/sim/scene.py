@@ -227,7 +227,7 @@ def build_scene(
     specs = tuple(specs) if specs is not None else load_object_set(cfg.object_set, cfg.mesh_dir)
     _configure_physics(client, cfg)
     static_ids = _add_table_and_floor(client)
-    shapes = _ShapeLibrary(client, specs)
+    shapes = ShapeLibrary(client, specs)
     scene = SimScene(
         client=client,
         objects=[],
@@ -250,7 +250,7 @@ def build_scene(
 
 def _drop_waves(
     scene: SimScene,
-    shapes: _ShapeLibrary,
+    shapes: ShapeLibrary,
     specs: Sequence[ObjectSpec],
     cfg: SimConfig,
     count: int,
@@ -302,12 +302,19 @@ def _static_box(client: BulletClient, half: tuple[float, float, float], z: float
     return client.createMultiBody(0.0, col, vis, basePosition=(0.0, 0.0, z))
 
 
-class _ShapeLibrary:
+class ShapeLibrary:
     """Collision / visual shapes and textures of each spec, created once per client and
-    shared by every body of that category (EGL uploads a mesh texture once, not per body)."""
+    shared by every body of that category (EGL uploads a mesh texture once, not per body).
 
-    def __init__(self, client: BulletClient, specs: Sequence[ObjectSpec]) -> None:
+    visuals: False creates collision shapes only (visual -1, no texture): for worlds that
+    are simulated but never rendered (the physics labeller's trials).
+    """
+
+    def __init__(
+        self, client: BulletClient, specs: Sequence[ObjectSpec], visuals: bool = True
+    ) -> None:
         self._client = client
+        self._visuals = visuals
         # Textures reach pybullet as image files: written to a temporary folder that only
         # lives while they load.
         with tempfile.TemporaryDirectory(prefix="labelkit-tex-") as tmp:
@@ -326,6 +333,8 @@ class _ShapeLibrary:
             col = c.createCollisionShape(c.GEOM_BOX, halfExtents=half)
         else:
             col = c.createCollisionShape(c.GEOM_MESH, vertices=spec.collision.vertices.tolist())
+        if not self._visuals:
+            return col, -1, -1
         if spec.visual.mesh is None:
             vis = c.createVisualShape(c.GEOM_BOX, halfExtents=half, rgbaColor=spec.visual.rgba)
         else:
@@ -346,7 +355,7 @@ class _ShapeLibrary:
 
 def _spawn_wave(
     scene: SimScene,
-    shapes: _ShapeLibrary,
+    shapes: ShapeLibrary,
     wave: list[ObjectSpec],
     first_index: int,
     rng: np.random.Generator,

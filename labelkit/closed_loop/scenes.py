@@ -111,7 +111,7 @@ def fill_workspace(scene, cfg: SimConfig, specs, count: int, rng, rounds: int) -
 
 
 def _fill_rounds(scene, cfg: SimConfig, specs, count: int, rng, rounds: int) -> int:
-    from generators.sim.scene import SimObject, _ShapeLibrary
+    from generators.sim.scene import ShapeLibrary, SimObject
 
     shapes = None
     next_index = max((o.spawn_index for o in scene.objects), default=0) + len(scene.fallen)
@@ -126,7 +126,7 @@ def _fill_rounds(scene, cfg: SimConfig, specs, count: int, rng, rounds: int) -> 
         missing = count - len(scene.objects)
         if missing <= 0 or used == rounds:
             return used
-        shapes = shapes or _ShapeLibrary(scene.client, specs)
+        shapes = shapes or ShapeLibrary(scene.client, specs)
         for start in range(0, missing, FILL_WAVE):
             wave = [
                 specs[k] for k in rng.integers(0, len(specs), size=min(FILL_WAVE, missing - start))

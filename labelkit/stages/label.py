@@ -19,12 +19,14 @@ outputs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from labelkit.errors import UsageError
+from labelkit.physics.config import PhysicsConfig
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import read_table
@@ -42,9 +44,29 @@ class LabelStageConfig(LabelConfig):
 
     cache: SQLite response cache path; empty = ``<label folder>/cache.sqlite``. Point
     several builds at one file to share paid answers between them.
+    physics: the ``[label.physics]`` settings of a ``provider = "physics"`` labeller
+    (``labelkit.physics``); it labels simulated samples only.
     """
 
     cache: str = ""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if isinstance(self.physics, dict):
+            self.physics = PhysicsConfig(**self.physics)
+
+    def vlm_config(self) -> LabelConfig | None:
+        """The labellers this package's engine runs (all but ``physics``), or None."""
+        vlm = [lab for lab in self.labelers if not lab.physical]
+        if not vlm:
+            return None
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(LabelConfig)}
+        return LabelConfig(**{**fields, "labelers": vlm})
+
+    @property
+    def physics_labelers(self) -> list:
+        return [lab for lab in self.labelers if lab.physical]
 
 
 STAGE = StageSpec("label", "label", LabelStageConfig, reads={"annotated": "annotate"})
@@ -58,8 +80,10 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
     from labelkit.manifest import manifest_input, read_manifest
     from vlm_clients.engine import MissingCredentials, check_credentials
 
+    vlm = cfg.vlm_config()
     try:  # before any request, file or cache is written
-        check_credentials(cfg)
+        if vlm is not None:
+            check_credentials(vlm)
     except MissingCredentials as e:
         raise UsageError(str(e)) from None
     annotated = Path(inputs["annotated"])
@@ -68,11 +92,36 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
         annotated = manifest_input(annotated, "annotated")
     num = input_shards(annotated, "annotate")
     scenes = str(manifest_input(annotated, "scenes"))
+    extra = {"_cache": str(cache_path(cfg, out_dir).resolve())}
+    if cfg.physics_labelers:
+        extra.update(_physics_inputs(cfg, Path(scenes), annotated))
     return StagePlan(
         num_shards=num,
         inputs={"annotated": str(annotated.absolute()), "scenes": scenes},
-        extra={"_cache": str(cache_path(cfg, out_dir).resolve())},
+        extra=extra,
     )
+
+
+def _physics_inputs(cfg: LabelStageConfig, scenes: Path, annotated: Path) -> dict:
+    """The generator and priors settings the physics labeller rebuilds scenes with (from
+    the generate and annotate manifests); real frames are refused."""
+    from labelkit.config import from_dict
+    from labelkit.manifest import read_manifest
+    from labelkit.stages.annotate import AnnotateConfig
+    from labelkit.stages.generate import GenerateConfig
+
+    gen = read_manifest(scenes) or {}
+    gen_cfg = from_dict(GenerateConfig, gen.get("config") or {}, where=f"{scenes}/manifest.json")
+    name = cfg.physics_labelers[0].name
+    if gen_cfg.source != "sim":
+        raise UsageError(
+            f"[label] labeller {name!r}: the physics labeller tries picks in simulation and "
+            f"works on simulated scenes only; {scenes} holds {gen_cfg.source} frames "
+            "(remove the physics labeller for real data)"
+        )
+    ann = read_manifest(annotated) or {}
+    ann_cfg = from_dict(AnnotateConfig, ann.get("config") or {}, where=f"{annotated}/manifest.json")
+    return {"_sim": gen_cfg.sim, "_priors": ann_cfg.priors}
 
 
 def attributes_for_prompt(objects: list[dict]) -> list[dict]:
@@ -102,6 +151,9 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
     from schemas.codec import decode_png
     from vlm_clients.labels import make_request
 
+    cfg = cfg.vlm_config() if isinstance(cfg, LabelStageConfig) else cfg
+    if cfg is None:
+        return []
     annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
     needs_images = any(not lab.simulated for lab in cfg.labelers)
     images = {}
@@ -131,10 +183,35 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
 
 
 def shard_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
+    rows = list(_vlm_rows(cfg, plan, index, stats))
+    yield from rows
+    if cfg.physics_labelers:
+        yield from _physics_rows(cfg, plan, index, rows, stats)
+
+
+def _physics_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, rows: list, stats: dict):
+    from labelkit.physics.labeller import physics_rows
+
+    annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
+    others: dict[str, list[list[int]]] = {}
+    for row in rows:
+        if row["valid"]:
+            others.setdefault(row["sample_id"], []).append(list(row["ranking"]))
+    for lab in cfg.physics_labelers:
+        yield from physics_rows(
+            lab.name, cfg.physics, plan.extra["_sim"], plan.extra["_priors"], annotations,
+            others, stats,
+        )  # fmt: skip
+
+
+def _vlm_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     from vlm_clients.engine import label_requests
 
+    vlm = cfg.vlm_config()
+    if vlm is None:
+        return
     requests = build_requests(cfg, plan, index)
-    result = label_requests(requests, cfg, Path(plan.extra["_cache"]), progress=False)
+    result = label_requests(requests, vlm, Path(plan.extra["_cache"]), progress=False)
     t = result.totals
     stats.update(
         labels=t.labels, valid=t.valid, invalid=t.invalid, failed=t.failed, sent=t.sent,
@@ -177,6 +254,8 @@ def estimate_cost(
         tokens_out = expected_output_tokens(cfg.prompt, 40)
     requests, cost = 0, 0.0
     for lab in cfg.labelers:
+        if lab.physical:
+            continue  # no requests: its cost is core-seconds (``labelkit.plan``)
         n = samples * lab.samples
         requests += n
         cost += (
@@ -184,7 +263,7 @@ def estimate_cost(
             * (tokens_in * lab.price_input_per_mtok + tokens_out * lab.price_output_per_mtok)
             / 1e6
         )
-    return CostEstimate(requests, cost, all(lab.simulated for lab in cfg.labelers))
+    return CostEstimate(requests, cost, all(not lab.needs_network for lab in cfg.labelers))
 
 
 def print_plan(cfg: LabelStageConfig, annotated: Path, out_dir: Path) -> None:
@@ -192,14 +271,18 @@ def print_plan(cfg: LabelStageConfig, annotated: Path, out_dir: Path) -> None:
     from vlm_clients.engine import plan as plan_requests
 
     stage_plan = prepare(cfg, out_dir, {"annotated": annotated})
+    vlm = cfg.vlm_config()
     total = None
-    for i in range(stage_plan.num_shards):
+    for i in range(stage_plan.num_shards if vlm is not None else 0):
         summary = plan_requests(
-            build_requests(cfg, stage_plan, i), cfg, Path(stage_plan.extra["_cache"])
+            build_requests(cfg, stage_plan, i), vlm, Path(stage_plan.extra["_cache"])
         )
         total = summary if total is None else _add(total, summary)
+    for lab in cfg.physics_labelers:
+        print(f"label plan: {lab.name!s} tries picks in simulation (no requests, no cost)")
     if total is None:
-        print("nothing to label")
+        if vlm is not None:
+            print("nothing to label")
         return
     print(
         f"label plan: {total.labels} labels, {total.cached} cached, {total.to_send} to send, "
