@@ -50,11 +50,15 @@ class AggregateConfig:
     val_samples: samples in the validation split (whole scenes; the paper: 1,500).
     split_seed: seed of the scene shuffle that picks validation scenes.
     fusion: Plackett-Luce settings (``labelkit.fusion.FusionConfig``).
+    labelers: names of the labellers whose labels enter the benchmark (and its
+        consensus); empty = all. One label folder can so give several benchmarks, e.g.
+        offline-only, physics-only and fused (``labelkit study labels``).
     """
 
     val_samples: int = 1500
     split_seed: int = 0
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    labelers: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.val_samples < 0:
@@ -207,8 +211,10 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
         for r in read_table(require_input(plan.inputs["annotated"], i)).to_pylist()
     }
     labels: dict[str, list] = defaultdict(list)
+    keep = set(cfg.labelers)
     for r in read_table(require_input(plan.inputs["labels"], i)).to_pylist():
-        labels[r.pop("sample_id")].append(r)
+        if not keep or r["labeler"] in keep:
+            labels[r.pop("sample_id")].append(r)
     counts = Counter()
     for row in scene_rows(plan.inputs["scenes"], i, batch_size=4):
         if split_of[row["scene_id"]] != split:

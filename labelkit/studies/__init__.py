@@ -19,6 +19,7 @@ STUDIES = {
     "replanning": "labelkit.studies.replanning",
     "loss-weight": "labelkit.studies.loss_weight",
     "ablation": "labelkit.studies.ablation",
+    "labels": "labelkit.studies.labels",
 }
 
 

@@ -50,6 +50,8 @@ class StudySettings:
     mode ``randomize`` (default) re-draws each chosen pair, ``flip`` reverses it
     (``labelkit.noise``). loss_weights: the loss-weight study (Table 11).
     ablation_difficulty: the difficulty of Tables 5 and 11 (the paper: moderate).
+    label_sets: the labels study: benchmark name -> the ``[label]`` labellers whose labels
+    it keeps (empty: all of them, fused).
     """
 
     variants: list[str] = field(default_factory=lambda: ["privileged"])
@@ -62,6 +64,9 @@ class StudySettings:
     noise_seed: int = 0
     loss_weights: list[float] = field(default_factory=lambda: [3.0, 5.0, 7.0, 10.0])
     ablation_difficulty: str = "moderate"
+    label_sets: dict[str, list[str]] = field(
+        default_factory=lambda: {"offline": ["offline"], "physics": ["physics"], "fused": []}
+    )
 
     def __post_init__(self) -> None:
         bad = [v for v in self.variants if v not in ("privileged", "vision")]

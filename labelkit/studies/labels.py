@@ -1,0 +1,136 @@
+"""``labelkit study labels CONFIG --out DIR``: what physics-verified labels teach a model.
+
+The config's ``[label]`` names an offline (or VLM) labeller and a ``provider =
+"physics"`` labeller, so one build labels the same scenes both ways
+(``configs/study-labels.toml``). Then, for each entry of ``[study] label_sets``
+(default: ``offline`` = the offline labels alone, ``physics`` = the physics labels
+alone, ``fused`` = all of them, with ``[aggregate.fusion]`` weights):
+
+1. the aggregate stage makes a benchmark of those labels from the build's label folder
+   (``DIR/bench/<set>-<hash>``; ``[aggregate] labelers``), same scenes, same split;
+2. the first model variant of ``[study] variants`` is trained on it;
+3. it is evaluated in closed loop, beside GT+SPH and GT+random.
+
+Writes ``DIR/labels.{md,csv,json,png}``: RC, OD and SR per difficulty, with each model's
+val Kendall tau and top-1 against its own benchmark's consensus. Every step reuses its
+finished output on rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from labelkit.config import from_dict
+from labelkit.errors import EXIT_OK, StepFailed, UsageError
+from labelkit.studies.main import (
+    Study,
+    build_benchmark,
+    cell_text,
+    eval_cell,
+    load_study,
+    settings_hash,
+    train_cell,
+)
+from labelkit.studies.report import Table, plot_series, write_table
+
+BASELINES = {"sph": "GT+SPH", "random": "GT+random"}
+
+
+def label_benchmark(study: Study, name: str, labelers: list[str]) -> Path:
+    """The benchmark of the build's scenes with only ``labelers``' labels (all if empty)."""
+    from labelkit.manifest import manifest_input
+    from labelkit.runner import run_one
+    from labelkit.stages.aggregate import AggregateConfig
+
+    labels = manifest_input(study.benchmark, "labels")
+    data = json.loads(json.dumps(study.data.get("aggregate", {})))
+    data["labelers"] = list(labelers)
+    weights = data.get("fusion", {}).get("weights")
+    if labelers and weights:  # weights of labellers left out change nothing: not in the key
+        data["fusion"]["weights"] = {k: v for k, v in weights.items() if k in labelers}
+    cfg = from_dict(AggregateConfig, data, where=f"{study.config_path} [aggregate]")
+    lineage = json.loads((Path(labels) / "manifest.json").read_text()).get("lineage_hash", "")
+    out = study.out / "bench" / f"{name}-{settings_hash(data, lineage)}"
+    report = run_one("aggregate", cfg, out, {"labels": Path(labels)}, workers=study.workers or 1)
+    if report.failures:
+        print(report.format())
+        raise StepFailed(f"aggregate into {out} failed; rerun the study to resume it")
+    return out
+
+
+def check_labelers(study: Study) -> None:
+    """Every label set names labellers of ``[label]``; the build has a physics labeller."""
+    names = [lab.get("name", "offline") for lab in study.data.get("label", {}).get("labelers", [])]
+    providers = [
+        lab.get("provider", "offline") for lab in study.data.get("label", {}).get("labelers", [])
+    ]
+    if "physics" not in providers:
+        raise UsageError(
+            f'{study.config_path}: study labels needs a [[label.labelers]] with provider = "physics"'
+        )
+    for set_name, members in study.settings.label_sets.items():
+        unknown = [m for m in members if m not in names]
+        if unknown:
+            raise UsageError(
+                f"{study.config_path}: [study] label_sets.{set_name} names {unknown[0]!r}, "
+                f"which is not a labeller of [label] ({', '.join(names)})"
+            )
+
+
+def main(args: argparse.Namespace) -> int:
+    study = load_study(args)
+    check_labelers(study)
+    build_benchmark(study)
+    variant = study.settings.variants[0]
+    trained: dict[str, dict] = {}
+    evals = {label: eval_cell(study, policy, policy) for policy, label in BASELINES.items()}
+    for name, members in study.settings.label_sets.items():
+        bench = label_benchmark(study, name, members)
+        cell = train_cell(study, f"labels-{name}-{variant}", study.train_config(variant), bench)
+        label = f"OrderMind ({name} labels)"
+        trained[label] = cell
+        evals[label] = eval_cell(study, f"model-labels-{name}", f"model:{cell['checkpoint']}")
+    table = labels_table(study, evals, trained)
+    paths = write_table(study.out, "labels", table, extra={"train": trained, "eval": evals})
+    difficulties = study.eval_config(["sph"]).difficulties
+    series = {
+        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
+    }
+    plot = plot_series(study.out / "labels.png", "closed-loop SR by training labels", "policy",
+                       "SR (%)", list(evals), series)  # fmt: skip
+    print(table.markdown())
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    return EXIT_OK
+
+
+def labels_table(study: Study, evals: dict[str, dict], trained: dict[str, dict]) -> Table:
+    eval_cfg = study.eval_config(["sph"])
+    columns = ["Policy"]
+    for d in eval_cfg.difficulties:
+        columns += [f"{d} RC ↓", f"{d} OD (cm) ↓", f"{d} SR (%) ↑"]
+    columns += ["val tau", "val top-1"]
+    rows = []
+    for name, cell in evals.items():
+        row: list[object] = [name]
+        for d in eval_cfg.difficulties:
+            row += [cell_text(cell["rows"].get(d), m) for m in ("rc", "od", "sr")]
+        model = trained.get(name) or {}
+        for key in ("val_kendall_tau", "val_top1"):
+            v = model.get(key)
+            row.append("" if v is None else f"{v:.3f}")
+        rows.append(row)
+    notes = [
+        f"{eval_cfg.episodes} episodes per difficulty, replanning every {eval_cfg.interval} "
+        "pick(s); mean ± std over episodes. Models: the same scenes and split, labelled by "
+        "the offline labeller, the physics labeller, or both fused; val tau / top-1 are "
+        "against each model's own benchmark consensus.",
+        f"config: {study.config_path}",
+    ]
+    return Table("Order labels: offline vs physics vs fused", columns, rows, notes)
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
