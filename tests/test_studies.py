@@ -83,3 +83,48 @@ def test_study_flags_are_checked_before_any_work(tmp_path, capsys, extra, needle
 def test_unknown_study_is_one_line(tmp_path, capsys):
     assert labelkit("study", "labels", CONFIG, "--out", tmp_path / "o") == 2
     assert "expected one of main, noise" in capsys.readouterr().err
+
+
+PHYSICS_LABELER = """
+[[label.labelers]]
+name = "physics"
+provider = "physics"
+samples = 1
+
+[label.physics]
+top_m = 1
+random_m = 1
+audit_k = 1
+"""
+
+
+def test_labels_study_trains_on_offline_physics_and_fused_labels(tmp_path, capsys):
+    cfg = tmp_path / "study-labels-tiny.toml"
+    cfg.write_text(CONFIG.read_text() + PHYSICS_LABELER)
+    out = tmp_path / "labels"
+    assert labelkit("study", "labels", cfg, "--out", out) == 0
+    rows = json.loads((out / "labels.json").read_text())["rows"]
+    assert [r["Policy"] for r in rows] == [
+        "GT+SPH", "GT+random", "OrderMind (offline labels)", "OrderMind (physics labels)",
+        "OrderMind (fused labels)",
+    ]  # fmt: skip
+    assert all(r["easy SR (%) ↑"] != "" for r in rows)
+    benches = sorted(p.name.split("-")[0] for p in (out / "bench").iterdir())
+    assert benches == ["fused", "offline", "physics"]
+    import pyarrow.parquet as pq
+
+    for bench in (out / "bench").iterdir():
+        kept = {
+            lab["labeler"]
+            for f in bench.rglob("shard-*.parquet")
+            for labels in pq.read_table(f, columns=["labels"]).column("labels").to_pylist()
+            for lab in labels
+        }
+        want = {"offline": {"offline"}, "physics": {"physics"}, "fused": {"offline", "physics"}}
+        assert kept == want[bench.name.split("-")[0]]
+    assert (out / "labels.png").is_file()
+
+
+def test_labels_study_needs_a_physics_labeller(tmp_path, capsys):
+    assert labelkit("study", "labels", CONFIG, "--out", tmp_path / "x") == 2
+    assert 'provider = "physics"' in capsys.readouterr().err
