@@ -1,4 +1,5 @@
-"""``labelkit build --plan``: shards, samples, core-hours, disk and VLM cost, running nothing.
+"""``labelkit build --plan``: shards, samples, core-hours, disk, VLM cost and the physics
+labeller's core-hours, running nothing.
 
 Disk model (bytes per sample ``b``: generate's rows, images included; ``m``: everything
 else the build keeps per sample, i.e. annotate and label rows and, with
@@ -35,6 +36,50 @@ def measured_costs(out: Path, build) -> tuple[float, float, str]:
         size = sum(s.get("bytes_with_images", s["bytes"]) for s in done)  # images dropped or not
         return cpu / rows, size / rows, f"measured over {rows} samples in {out}"
     return build.est_core_seconds_per_sample, build.est_bytes_per_sample, "[build] estimate"
+
+
+PHYSICS_TRIAL_CORE_S = {"easy": 0.35, "moderate": 0.55, "hard": 0.9}
+"""Core-seconds of one simulated pick (build the world, pick, settle) per difficulty;
+measured by ``benchmarks/bench_physics_labels.py`` (BENCHMARKS.md)."""
+PHYSICS_REPLAY_CORE_S = {"easy": 0.1, "moderate": 0.25, "hard": 0.5}
+"""Core-seconds per sample of rebuilding its scene from the seed (amortised over the
+rollout), per difficulty; measured likewise."""
+
+
+def physics_trials(physics) -> float:
+    """Expected simulated picks per sample of a ``PhysicsConfig``: the candidates and the
+    audited first picks (about half of them are new), times the depth of a greedy search."""
+    per_state = physics.top_m + physics.random_m + 0.5 * physics.audit_k
+    return per_state * (physics.depth if physics.search == "greedy" else 1)
+
+
+def physics_costs(cfgs, out: Path) -> tuple[dict[str, float], str] | None:
+    """Core-s per sample of the physics labeller per difficulty, or None without one.
+
+    Measured per trial over committed label shards of ``out`` when there are any, else
+    the constants above; either way scaled by ``physics_trials``.
+    """
+    label = cfgs.label
+    if not any(lab.physical for lab in label.labelers):
+        return None
+    trials = physics_trials(label.physics)
+    per_trial, source = dict(PHYSICS_TRIAL_CORE_S), "estimate"
+    measured = _measured_trial_cost(out)
+    if measured is not None:
+        per_trial = dict.fromkeys(per_trial, measured[0])
+        source = f"measured over {measured[1]} trials in {out}"
+    return {d: PHYSICS_REPLAY_CORE_S[d] + trials * per_trial[d] for d in per_trial}, source
+
+
+def _measured_trial_cost(out: Path) -> tuple[float, int] | None:
+    cpu = trials = 0.0
+    for folder in sorted(Path(out).glob("label*")):
+        data = read_manifest(folder) or {}
+        for shard in data.get("shards", {}).values():
+            stats = shard.get("stats", {})
+            cpu += float(stats.get("physics_cpu_s", 0.0))
+            trials += int(stats.get("physics_trials", 0))
+    return (cpu / trials, int(trials)) if trials else None
 
 
 def disk_estimate(samples: int, per_bytes: float, shard_samples: int, workers: int, drop: bool):
@@ -99,4 +144,13 @@ def format_plan(cfgs, out: Path, workers: int | None = None) -> str:
         ),
         f"  VLM requests  {cost.requests} ({cost.describe()})",
     ]
+    physics = physics_costs(cfgs, out)
+    if physics is not None:
+        per, why = physics
+        core = sum(n * per[d] for d, n in per_difficulty.items())
+        lines.append(
+            f"  physics       {core / 3600:.1f} core-hours ("
+            + ", ".join(f"{d} {per[d]:.1f}" for d in per_difficulty)
+            + f" core-s per sample; {why}); {core / 3600 / cores:.1f} h on {cores} cores"
+        )
     return "\n".join(lines)

@@ -199,3 +199,13 @@ def test_real_frames_are_refused_with_exit_2(tmp_path: Path):
     assert run.returncode == 2
     assert "physics labeller works on simulated scenes only" in run.stderr
     assert "Traceback" not in run.stderr and not out.exists()
+
+
+def test_plan_counts_the_physics_core_seconds(tmp_path: Path):
+    cfg = tmp_path / "physics.toml"
+    cfg.write_text(CONFIG.format(source=""))
+    run = _labelkit("build", str(cfg), "--out", str(tmp_path / "out"), "--plan")
+    assert run.returncode == 0, run.stderr
+    line = next(x for x in run.stdout.splitlines() if x.strip().startswith("physics"))
+    assert "core-hours" in line and "easy" in line and "core-s per sample" in line
+    assert not (tmp_path / "out").exists()
