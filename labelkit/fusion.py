@@ -20,6 +20,16 @@ events" of all rankings (one event per ranking position: a winner and its choice
   chain), with the chain built by one matrix product per iteration and a warm start
   from mean rank.
 
+Labeller weights (``FusionConfig.weights``, TOML ``[aggregate.fusion] weights =
+{ physics = 5.0 }``): labeller name -> weight (> 0, finite; names not listed weigh 1).
+The fit maximises a *weighted likelihood*: every choice event of a ranking adds its
+log-likelihood times its labeller's weight, in both estimators (``map``: the objective,
+gradient and Hessian terms; ``ilsr``: the event's Markov-chain rates). This is not a
+repeat count (no rounding, any real weight works), but an integer weight w gives the
+same fit as the labeller's ranking listed w times. Unit weights give bit-identical
+results to a fit without weights. ``agreement`` and the low-agreement verdict stay
+unweighted: every used ranking counts once there.
+
 Partial rankings (``FusionConfig.partial``):
 
 - ``"prefix"`` (default): a ranking that lists k < N ids is a top-k prefix; each listed
@@ -49,7 +59,7 @@ and the export stage leaves it out and counts it. Nothing is dropped silently.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,6 +104,8 @@ class FusionConfig:
     max_iter, tol: iteration cap and convergence tolerance (``map``: largest Newton
         step in log-strength; ``ilsr``: mean absolute change of the centred
         log-strengths, choix's test). Not converging raises ``RuntimeError``.
+    weights: labeller name (``Label.labeler``) -> weight of its rankings in the
+        weighted likelihood (module docstring); > 0 and finite, unlisted names 1.0.
     """
 
     estimator: str = "map"
@@ -105,6 +117,7 @@ class FusionConfig:
     use_invalid_labels: bool = False
     max_iter: int = 100
     tol: float = 1e-8
+    weights: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_choice("estimator", self.estimator, ESTIMATORS)
@@ -119,6 +132,12 @@ class FusionConfig:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter!r}")
         if not (math.isfinite(self.tol) and self.tol > 0.0):
             raise ValueError(f"tol must be a finite number > 0, got {self.tol!r}")
+        for name, weight in self.weights.items():
+            if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
+                raise ValueError(
+                    f"weights.{name} must be a finite number > 0 (a labeller's weight), "
+                    f"got {weight!r}"
+                )
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -168,17 +187,17 @@ def _is_usable(ranking: Sequence[int], num_ids: int, partial: str) -> bool:
 
 
 def _scene_scores(
-    used: list[list[int]], ids: list[int], cfg: FusionConfig
+    used: list[list[int]], ids: list[int], cfg: FusionConfig, weights: list[float] | None
 ) -> tuple[np.ndarray, int]:
     """Scores (N,) aligned with ``ids`` and iterations, with unmentioned items handled."""
     index_of = {x: i for i, x in enumerate(ids)}
     if cfg.partial == "prefix":
-        scores, iterations = fit_strengths([[index_of[x] for x in r] for r in used], len(ids), cfg)
-        return scores, iterations
+        index_rankings = [[index_of[x] for x in r] for r in used]
+        return fit_strengths(index_rankings, len(ids), cfg, weights)
     mentioned = sorted({index_of[x] for r in used for x in r})
     sub_index = {item: k for k, item in enumerate(mentioned)}
     sub_scores, iterations = fit_strengths(
-        [[sub_index[index_of[x]] for x in r] for r in used], len(mentioned), cfg
+        [[sub_index[index_of[x]] for x in r] for r in used], len(mentioned), cfg, weights
     )
     scores = np.zeros(len(ids))
     if mentioned:
@@ -212,22 +231,34 @@ def _verdict(agreement: float, num_used: int, num_ids: int, cfg: FusionConfig) -
     return False, ""
 
 
-def fuse(rankings: Sequence[Sequence[int]], ids: Sequence[int], cfg: FusionConfig) -> FusionResult:
+def fuse(
+    rankings: Sequence[Sequence[int]],
+    ids: Sequence[int],
+    cfg: FusionConfig,
+    weights: Sequence[float] | None = None,
+) -> FusionResult:
     """Fuse K rankings of a scene's objects into a consensus order and PL scores.
 
     rankings: K lists of object ids, first pick first (full, partial, or K = 1).
     ids: the scene's N object ids (distinct); ``scores`` are aligned with it.
+    weights: (K,) weight of each ranking in the weighted likelihood (> 0, finite), or
+        None for all 1 (``fuse_labels`` passes its labellers' ``cfg.weights``).
     """
     id_list = [int(x) for x in ids]
     if len(set(id_list)) != len(id_list):
         raise ValueError("ids must be distinct")
+    if weights is not None and len(weights) != len(rankings):
+        raise ValueError(f"weights: expected one per ranking ({len(rankings)}), got {len(weights)}")
     cleaned = clean_rankings(rankings, id_list)
     usable = [_is_usable(r, len(id_list), cfg.partial) for r in cleaned]
     used = [r for r, ok in zip(cleaned, usable, strict=True) if ok]
+    used_weights = (
+        None if weights is None else [float(w) for w, ok in zip(weights, usable, strict=True) if ok]
+    )
     num_repaired = sum(
         1 for r, raw, ok in zip(cleaned, rankings, usable, strict=True) if ok and len(r) != len(raw)
     )
-    scores, iterations = _scene_scores(used, id_list, cfg)
+    scores, iterations = _scene_scores(used, id_list, cfg, used_weights)
     tie_key = np.arange(len(id_list), dtype=np.float64) if cfg.tie_break == "input" else None
     order = consensus_order(scores, id_list, tie_key)
     agreement = agreement_to(used, order)
@@ -252,10 +283,20 @@ def fuse(rankings: Sequence[Sequence[int]], ids: Sequence[int], cfg: FusionConfi
 
 def fuse_labels(labels: Sequence[Label], ids: Sequence[int], cfg: FusionConfig) -> FusionResult:
     """``fuse`` over a sample's labels: valid ones, plus invalid partial ones if
-    ``cfg.use_invalid_labels``. ``invalid_fraction`` counts labels marked invalid or
-    not usable, over all labels."""
-    chosen = [lab.ranking for lab in labels if lab.valid or cfg.use_invalid_labels]
-    result = fuse(chosen, ids, cfg)
+    ``cfg.use_invalid_labels``, each weighted by ``cfg.weights[label.labeler]`` (1.0
+    when not listed). ``invalid_fraction`` counts labels marked invalid or not usable,
+    over all labels."""
+    chosen = [lab for lab in labels if lab.valid or cfg.use_invalid_labels]
+    weights = _label_weights(chosen, cfg.weights)
+    result = fuse([lab.ranking for lab in chosen], ids, cfg, weights)
     if labels:
         result.invalid_fraction = (len(labels) - result.num_rankings) / len(labels)
     return result
+
+
+def _label_weights(labels: Sequence[Label], weights: Mapping[str, float]) -> list[float] | None:
+    """Each label's weight from its labeller's name; None when every one is 1."""
+    if not weights:
+        return None
+    out = [float(weights.get(lab.labeler, 1.0)) for lab in labels]
+    return None if all(w == 1.0 for w in out) else out
