@@ -3,7 +3,8 @@
 The export stage fills a ``CardStats`` (``CardStatsBuilder`` accumulates it one sample at
 a time, so nothing holds the dataset in memory) and calls ``write_card``. The card says
 what the benchmark is, its counts per split and difficulty, object and category counts,
-the labellers and prompt versions, label agreement statistics and how to load the data
+the labellers and prompt versions, label agreement statistics (overall and by
+labeller), the physics audit when a physics labeller ran, and how to load the data
 (pyarrow.dataset, labelkit's readers and torch Dataset, Hugging Face ``datasets``,
 DuckDB). Its YAML front matter lists the Parquet files per split in the Hugging Face
 ``configs`` form, so ``datasets.load_dataset(BENCHMARK_DIR)`` finds them, and declares
@@ -14,7 +15,9 @@ as pictures (16-bit depth and instance PNGs decode to PIL mode ``I;16``, values 
 Figures go to ``figures/``: the histogram of objects per sample and of label agreement
 (matplotlib's Agg canvas when matplotlib imports, else drawn with cv2) and, when given,
 an example sample with its pick order drawn (``labelkit.draw.render_order_png``). The
-same stats give byte-identical files (no dates or library versions are written).
+agreement by labeller and the physics audit (``labelkit.audit``) are also written as
+``label_audit.json`` beside the card, which ``labelkit info`` reads. The same stats give
+byte-identical files (no dates or library versions are written).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labelkit.audit import AUDIT_FILE, agreement_table, audit_json_text, audit_summary, audit_table
 from labelkit.card_figures import (  # noqa: F401  (figure names are part of the card's API)
     FIGURE_SIZE_PX,
     Histogram,
@@ -176,6 +180,39 @@ def _labels_section(stats: CardStats) -> list[str]:
         "",
         f"![label agreement]({FIGURE_DIR}/{AGREEMENT_FIGURE})",
         "",
+    ] + _audit_sections(stats)
+
+
+def _audit_sections(stats: CardStats) -> list[str]:
+    audit = stats.label_audit
+    if audit is None:
+        return []
+    lines = [
+        "### Agreement by labeller",
+        "",
+        "Kendall tau of each valid ranking to the sample's consensus `order`, averaged",
+        "over the rankings where it is defined (two or more ids in common).",
+        "",
+        *agreement_table(audit),
+        "",
+    ]
+    if not audit.has_physics:
+        return lines
+    return lines + [
+        "### Physics audit",
+        "",
+        "The physics labeller tried picks in simulation from each sim sample's own state.",
+        "For each labeller's valid rankings and for the consensus, the first `audit_k` picks",
+        "(from the physics row) are checked against those outcomes: a pick is bad when it",
+        "failed or disturbed the others (moved beyond the threshold, fell, left the",
+        "workspace). *mean bad in first k*: bad picks per ranking; *bad / failed /",
+        "disturbing*: shares of the picks with an outcome; *coverage*: picks with an outcome",
+        "over k per ranking.",
+        "",
+        f"{audit_summary(audit)}.",
+        "",
+        *audit_table(audit),
+        "",
     ]
 
 
@@ -273,6 +310,8 @@ def write_card(
     )
     if example_png is not None:
         _write_bytes(figures / EXAMPLE_FIGURE, example_png)
+    if stats.label_audit is not None:
+        _write_bytes(out / AUDIT_FILE, audit_json_text(stats.label_audit).encode("utf-8"))
     card = out / CARD_NAME
     _write_bytes(card, render_card(stats, example_png is not None).encode("utf-8"))
     return card

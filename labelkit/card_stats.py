@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labelkit.audit import LabelAudit
 from schemas.records import Label
 
 
@@ -28,6 +29,8 @@ class CardStats:
     data_globs: split -> glob of its Parquet files relative to the benchmark folder, for
         the Hugging Face ``configs`` block; when empty, ``split_glob`` is filled in for
         every split in ``counts``.
+    label_audit: agreement by labeller and the physics audit (``labelkit.audit``), or
+        None when not computed (the card then leaves both tables out).
     """
 
     counts: dict[str, int]
@@ -49,6 +52,7 @@ class CardStats:
     split_glob: str = "data/{split}/**/*.parquet"
     default_glob: str = "data/**/*.parquet"
     package_version: str = ""
+    label_audit: LabelAudit | None = None
 
     def __post_init__(self) -> None:
         self.objects_per_sample = np.asarray(self.objects_per_sample, dtype=np.int64).reshape(-1)
@@ -109,6 +113,8 @@ class CardStatsBuilder:
     labels_invalid: int = 0
     flagged: int = 0
     excluded: int = 0
+    label_audit: LabelAudit = field(default_factory=LabelAudit)
+    audited: bool = False
 
     def add(
         self,
@@ -120,8 +126,10 @@ class CardStatsBuilder:
         labels: Sequence[Label],
         agreement: float,
         flagged: bool = False,
+        order: Sequence[int] | None = None,
     ) -> None:
-        """Count one exported sample (its objects' categories, its labels)."""
+        """Count one exported sample (its objects' categories, its labels); with its
+        consensus ``order`` (ids, first pick first), also in the label audit."""
         key = f"{split}/{difficulty}"
         self.counts[key] = self.counts.get(key, 0) + 1
         self.scene_ids.setdefault(split, set()).add(scene_id)
@@ -137,6 +145,9 @@ class CardStatsBuilder:
         self.labels_total += len(labels)
         self.labels_invalid += sum(1 for lab in labels if not lab.valid)
         self.flagged += bool(flagged)
+        if order is not None:
+            self.audited = True
+            self.label_audit.add_sample(source, labels, order)
 
     def add_excluded(self, count: int = 1) -> None:
         """Count samples left out for low agreement."""
@@ -166,4 +177,5 @@ class CardStatsBuilder:
             sources=dict(sorted(self.sources.items())),
             data_globs=data_globs or {},
             package_version=package_version,
+            label_audit=self.label_audit if self.audited else None,
         )

@@ -290,6 +290,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(format_build_folder(root, manifests))
     for d, data in manifests.items():
         print(format_manifest(data, d))
+        audit_text = _label_audit_text(d)
+        if audit_text:
+            print(audit_text)
     problems = verify_folders(manifests) if getattr(args, "verify", False) else None
     if problems is not None:
         for line in problems:
@@ -299,6 +302,18 @@ def cmd_info(args: argparse.Namespace) -> int:
               f"({count} shards in {len(manifests)} folders)")  # fmt: skip
     sys.stdout.flush()
     return EXIT_FAILED if problems else EXIT_OK
+
+
+def _label_audit_text(folder: Path) -> str:
+    """Agreement by labeller and the physics audit of a benchmark folder, from the
+    ``label_audit.json`` its card wrote ("" when it has none; one line when unreadable)."""
+    from labelkit.audit import format_label_audit, read_label_audit
+
+    try:
+        audit = read_label_audit(folder)
+    except ValueError as e:
+        return f"  label audit      {e}"
+    return "" if audit is None else format_label_audit(audit)
 
 
 def verify_folders(manifests: dict[Path, dict]) -> list[str]:

@@ -289,8 +289,10 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
 
 
 def collect_card_stats(out_dir: Path):
-    """Counts for the card from the export itself (non-image columns only)."""
+    """Counts for the card from the export itself (non-image columns only), with the
+    agreement by labeller and the physics audit (``labelkit.audit``)."""
     from labelkit import __version__
+    from labelkit.audit import LabelAudit
     from labelkit.card import CardStats
     from schemas.arrow import SCHEMA_VERSION
 
@@ -301,6 +303,7 @@ def collect_card_stats(out_dir: Path):
     scenes: dict[str, set] = defaultdict(set)
     flagged = labels_total = labels_invalid = 0
     sources: Counter = Counter()
+    audit = LabelAudit()
     cols = [
         "split",
         "difficulty",
@@ -310,6 +313,7 @@ def collect_card_stats(out_dir: Path):
         "labels",
         "label_agreement",
         "label_flagged",
+        "order",
     ]
     for row in iter_rows(out_dir, columns=cols, batch_size=256):
         counts[(row["split"], row["difficulty"])] += 1
@@ -327,6 +331,7 @@ def collect_card_stats(out_dir: Path):
                 + (" simulated" if lab["simulated"] else "")
             )
             versions.add(lab["prompt_version"])
+        audit.add_sample(row["source"], [label_from_dict(d) for d in row["labels"]], row["order"])
     return CardStats(
         counts={f"{s}/{d}": n for (s, d), n in sorted(counts.items())},
         scenes_per_split={s: len(v) for s, v in sorted(scenes.items())},
@@ -341,4 +346,5 @@ def collect_card_stats(out_dir: Path):
         sources=dict(sorted(sources.items())),
         schema_version=SCHEMA_VERSION,
         package_version=__version__,
+        label_audit=audit,
     )
