@@ -172,10 +172,15 @@ def fit_map(
     value, probs = _log_posterior(theta, events, alpha)
     eye = np.eye(n)
     for iteration in range(1, max_iter + 1):
-        weighted = _weighted_rows(probs, events)  # (E, N)
-        expected = weighted.sum(axis=0)  # (N,) expected (weighted) wins
+        if events.weights is None:
+            expected = probs.sum(axis=0)  # (N,) expected wins
+            outer = probs.T @ probs  # (N, N)
+        else:  # sqrt-weighted rows keep the symmetric A.T @ A product
+            expected = events.weights @ probs
+            root = probs * np.sqrt(events.weights)[:, None]  # (E, N)
+            outer = root.T @ root
         grad = events.wins - expected - 2.0 * alpha * theta
-        neg_hess = np.diag(expected) - weighted.T @ probs + 2.0 * alpha * eye  # (N, N) SPD
+        neg_hess = np.diag(expected) - outer + 2.0 * alpha * eye  # (N, N) SPD
         step = np.linalg.solve(neg_hess, grad)
         scale = 1.0
         for _ in range(_MAX_HALVINGS):
