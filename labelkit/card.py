@@ -174,6 +174,7 @@ def _labels_section(stats: CardStats) -> list[str]:
         f"- label agreement (mean Kendall tau of each label to the consensus) over "
         f"{int(summary['defined'])} samples: mean {_fmt(summary['mean'])}, median "
         f"{_fmt(summary['median'])}, p10 {_fmt(summary['p10'])}, p90 {_fmt(summary['p90'])}",
+        *_weights_line(stats),
         f"- samples flagged for low agreement (kept, `label_agreement` tells): {stats.flagged}",
         f"- samples excluded for low agreement (not in the files): {stats.excluded}",
         f"- samples excluded for having no valid label (not in the files): {stats.no_valid_label}",
@@ -181,6 +182,18 @@ def _labels_section(stats: CardStats) -> list[str]:
         f"![label agreement]({FIGURE_DIR}/{AGREEMENT_FIGURE})",
         "",
     ] + _audit_sections(stats)
+
+
+def _weights_line(stats: CardStats) -> list[str]:
+    """The fusion weights, each labeller named that has no valid label marked."""
+    if not stats.fusion_weights:
+        return []
+    seen = stats.label_audit.agreement if stats.label_audit is not None else None
+    parts = []
+    for name, weight in sorted(stats.fusion_weights.items()):
+        unused = seen is not None and name not in seen
+        parts.append(f"`{name}` {weight:g}" + (" (no valid label by this name)" if unused else ""))
+    return ["- fusion weights (weighted likelihood; other labellers 1): " + ", ".join(parts)]
 
 
 def _audit_sections(stats: CardStats) -> list[str]:

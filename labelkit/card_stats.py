@@ -31,6 +31,7 @@ class CardStats:
         every split in ``counts``.
     label_audit: agreement by labeller and the physics audit (``labelkit.audit``), or
         None when not computed (the card then leaves both tables out).
+    fusion_weights: labeller name -> its weight in the fusion (``FusionConfig.weights``).
     """
 
     counts: dict[str, int]
@@ -53,6 +54,7 @@ class CardStats:
     default_glob: str = "data/**/*.parquet"
     package_version: str = ""
     label_audit: LabelAudit | None = None
+    fusion_weights: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.objects_per_sample = np.asarray(self.objects_per_sample, dtype=np.int64).reshape(-1)

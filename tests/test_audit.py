@@ -230,3 +230,13 @@ def test_info_says_when_the_audit_file_is_damaged(tmp_path, capsys):
     (tmp_path / AUDIT_FILE).write_text("{not json")
     assert cmd_info(argparse.Namespace(input=str(tmp_path), verify=False)) == 0
     assert "unreadable label audit" in capsys.readouterr().out
+
+
+def test_card_lists_fusion_weights_and_unknown_names(tmp_path):
+    builder = CardStatsBuilder()
+    builder.add("train", "easy", "s0", "sim", ["sugar_box"] * 2,
+                [vlm("a", [1, 2]), physics(RAW, [1, 2])], 1.0, order=[1, 2])  # fmt: skip
+    stats = builder.finish(SCHEMA_VERSION, "x")
+    stats.fusion_weights = {"physics": 5.0, "Physics": 2.0}
+    text = write_card(tmp_path, stats, None, figure_backend="cv2").read_text()
+    assert "`Physics` 2 (no valid label by this name), `physics` 5" in text

@@ -4,7 +4,8 @@ Reads a ``label`` folder and, through the manifests, the ``annotate`` and ``gene
 folders behind it (no extra arguments). Writes::
 
     OUT/data/<split>/<difficulty>/shard-XXXXX.parquet   SAMPLE_SCHEMA, one row per sample
-    OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png
+    OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png,
+    OUT/label_audit.json (agreement by labeller, physics audit: ``labelkit.audit``)
 
 Splits are made by scene, never by sample, so no rollout state of a validation scene
 is in training, and they are stratified by difficulty: each difficulty gets its share
@@ -265,7 +266,8 @@ def check_images(row: dict, scenes: str, index: int) -> None:
 
 
 def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
-    """Write ``splits.json`` and the dataset card (``README.md`` + figures)."""
+    """Write ``splits.json`` and the dataset card (``README.md``, figures and
+    ``label_audit.json``)."""
     from labelkit.card import write_card
     from labelkit.manifest import read_manifest
     from schemas.io import iter_samples
@@ -276,6 +278,7 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     stats = collect_card_stats(out_dir)
     manifest = read_manifest(out_dir)
     stats.config_hash = manifest["config_hash"]
+    stats.fusion_weights = dict(cfg.fusion.weights)
     shard_stats = [s.get("stats", {}) for s in manifest["shards"].values()]
     stats.excluded = sum(int(s.get("excluded", 0)) for s in shard_stats)
     stats.no_valid_label = sum(int(s.get("no_valid_label", 0)) for s in shard_stats)
