@@ -4,7 +4,8 @@ Reads a ``label`` folder and, through the manifests, the ``annotate`` and ``gene
 folders behind it (no extra arguments). Writes::
 
     OUT/data/<split>/<difficulty>/shard-XXXXX.parquet   SAMPLE_SCHEMA, one row per sample
-    OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png
+    OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png,
+    OUT/label_audit.json (agreement by labeller, physics audit: ``labelkit.audit``)
 
 Splits are made by scene, never by sample, so no rollout state of a validation scene
 is in training, and they are stratified by difficulty: each difficulty gets its share
@@ -271,7 +272,8 @@ def check_images(row: dict, scenes: str, index: int) -> None:
 
 
 def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
-    """Write ``splits.json`` and the dataset card (``README.md`` + figures)."""
+    """Write ``splits.json`` and the dataset card (``README.md``, figures and
+    ``label_audit.json``)."""
     from labelkit.card import write_card
     from labelkit.manifest import read_manifest
     from schemas.io import iter_samples
@@ -282,6 +284,7 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     stats = collect_card_stats(out_dir)
     manifest = read_manifest(out_dir)
     stats.config_hash = manifest["config_hash"]
+    stats.fusion_weights = dict(cfg.fusion.weights)
     shard_stats = [s.get("stats", {}) for s in manifest["shards"].values()]
     stats.excluded = sum(int(s.get("excluded", 0)) for s in shard_stats)
     stats.no_valid_label = sum(int(s.get("no_valid_label", 0)) for s in shard_stats)
@@ -295,8 +298,10 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
 
 
 def collect_card_stats(out_dir: Path):
-    """Counts for the card from the export itself (non-image columns only)."""
+    """Counts for the card from the export itself (non-image columns only), with the
+    agreement by labeller and the physics audit (``labelkit.audit``)."""
     from labelkit import __version__
+    from labelkit.audit import LabelAudit
     from labelkit.card import CardStats
     from schemas.arrow import SCHEMA_VERSION
 
@@ -307,6 +312,7 @@ def collect_card_stats(out_dir: Path):
     scenes: dict[str, set] = defaultdict(set)
     flagged = labels_total = labels_invalid = 0
     sources: Counter = Counter()
+    audit = LabelAudit()
     cols = [
         "split",
         "difficulty",
@@ -316,6 +322,7 @@ def collect_card_stats(out_dir: Path):
         "labels",
         "label_agreement",
         "label_flagged",
+        "order",
     ]
     for row in iter_rows(out_dir, columns=cols, batch_size=256):
         counts[(row["split"], row["difficulty"])] += 1
@@ -333,6 +340,7 @@ def collect_card_stats(out_dir: Path):
                 + (" simulated" if lab["simulated"] else "")
             )
             versions.add(lab["prompt_version"])
+        audit.add_sample(row["source"], [label_from_dict(d) for d in row["labels"]], row["order"])
     return CardStats(
         counts={f"{s}/{d}": n for (s, d), n in sorted(counts.items())},
         scenes_per_split={s: len(v) for s, v in sorted(scenes.items())},
@@ -347,4 +355,5 @@ def collect_card_stats(out_dir: Path):
         sources=dict(sorted(sources.items())),
         schema_version=SCHEMA_VERSION,
         package_version=__version__,
+        label_audit=audit,
     )
