@@ -82,9 +82,12 @@ def apply_label_flags(cfg, args: argparse.Namespace):
     from vlm_clients.config import apply_overrides
     from vlm_clients.providers import PROVIDERS
 
-    known = ["offline", *PROVIDERS]
+    known = ["offline", "physics", *PROVIDERS]
     if args.provider is not None and args.provider not in known:
         raise UsageError(f"--provider {args.provider}: unknown; expected one of {', '.join(known)}")
+    samples = args.samples
+    if args.provider == "physics" and samples is None:
+        samples = 1  # one deterministic ranking per sample
     for flag in ("samples", "concurrency"):
         value = getattr(args, flag)
         if value is not None and value < 1:
@@ -96,7 +99,7 @@ def apply_label_flags(cfg, args: argparse.Namespace):
             base_url=args.base_url,
             model=args.model,
             api_key_env=args.api_key_env,
-            samples=args.samples,
+            samples=samples,
             concurrency=args.concurrency,
         )
     except ValueError as e:

@@ -51,6 +51,8 @@ SUMMARY_STATS = (
     "flagged",
     "excluded",
     "no_valid_label",
+    "physics_samples",
+    "physics_trials",
     "frames",
     "skipped_frames",
     "ids_out_of_range",
