@@ -189,6 +189,10 @@ def test_build_stores_physics_outcomes_in_the_label_rows(tmp_path: Path):
     bench = pq.read_table(next((out / "benchmark" / "data").rglob("*.parquet")), columns=["labels"])
     labelers = {lab["labeler"] for labels in bench.column("labels").to_pylist() for lab in labels}
     assert labelers == {"offline", "physics"}
+    card = (out / "benchmark" / "README.md").read_text()
+    assert "### Physics audit" in card and "| offline |" in card
+    audit = json.loads((out / "benchmark" / "label_audit.json").read_text())
+    assert "offline" in json.dumps(audit)
 
 
 def test_real_frames_are_refused_with_exit_2(tmp_path: Path):
