@@ -68,13 +68,39 @@ def masked_l1(
     ).clamp_min(1.0)
 
 
-def detection_losses(dense: dict, batch: dict) -> dict[str, torch.Tensor]:
-    """Per-head losses from ``dense`` (model.dense) and the targets of ``data.CenterNetTargets``."""
+def rot6_loss(
+    pred_map: torch.Tensor,
+    ind: torch.Tensor,
+    mask: torch.Tensor,
+    target: torch.Tensor,
+    sign_free: bool = True,
+) -> torch.Tensor:
+    """L1 of the rot6 head read at cells ``ind`` (B, M) against ``target`` (B, M, 6), mean
+    over masked objects and the 6 components.
+
+    ``sign_free``: each 3-vector column is compared with the nearer of +target and
+    -target. The four sign pairs of the two columns are the four axis-flip twins of one
+    box (``model.OrderMindConfig.rot6_sign_free``), so every twin scores the same loss.
+    """
+    if not sign_free:
+        return masked_l1(pred_map, ind, mask, target)
+    pred = gather_cells(pred_map, ind).unflatten(-1, (2, 3))  # (B, M, 2 columns, 3)
+    t = target.unflatten(-1, (2, 3))
+    err = torch.minimum((pred - t).abs().sum(-1), (pred + t).abs().sum(-1))  # (B, M, 2)
+    m = mask[..., None].float()
+    return (err * m).sum() / (m.sum() * 6).clamp_min(1.0)
+
+
+def detection_losses(
+    dense: dict, batch: dict, rot6_sign_free: bool = True
+) -> dict[str, torch.Tensor]:
+    """Per-head losses from ``dense`` (model.dense) and the targets of ``data.CenterNetTargets``;
+    ``rot6_sign_free`` as ``rot6_loss``."""
     ind, m = batch["det_ind"], batch["det_mask"]
     return {
         "heatmap": focal_heatmap_loss(dense["heatmap"].float(), batch["heatmap"]),
         "offset": masked_l1(dense["offset"].float(), ind, m, batch["det_offset"]),
         "depth": masked_l1(dense["depth"].float(), ind, m, batch["det_depth"]),
         "log_size": masked_l1(dense["log_size"].float(), ind, m, batch["det_log_size"]),
-        "rot6": masked_l1(dense["rot6"].float(), ind, m, batch["det_rot6"]),
+        "rot6": rot6_loss(dense["rot6"].float(), ind, m, batch["det_rot6"], rot6_sign_free),
     }

@@ -57,6 +57,15 @@ class OrderMindConfig:
     self- / cross-attention blocks; off, scores are read from the object embeddings
     directly. The third switch (SPOL, labels with the spatial priors) is a training
     setting: ``TrainConfig.label_order``.
+
+    ``rot6_sign_free`` (vision): the rot6 head is read up to the signs of its two columns.
+    Flipping two axes of a box gives the same box, and its four twins are exactly the four
+    sign pairs of (column 0, column 1), so the rot6 loss takes, per column, the nearer of
+    +/- the target (``loss.rot6_loss``). Off, the head regresses the one canonical twin of
+    ``geometry.canonical_box_rotation``, whose choice jumps where a box axis crosses the
+    image's vertical or the table plane: the L1 target is discontinuous there and the head
+    learns the average of the two sides (the rot6 loss of the CPU smoke recipe then stays
+    near 0.35). The paper says "L1 box losses" and nothing on the symmetry.
     """
 
     variant: Literal["vision", "privileged"] = "vision"
@@ -80,6 +89,7 @@ class OrderMindConfig:
     log_extent_mean: float = -2.8
     spatial_graph: bool = True
     priority_tokens: bool = True
+    rot6_sign_free: bool = True
 
     def __post_init__(self) -> None:
         positive = ("num_classes", "stem_channels", "neck_channels", "head_channels", "d_model")

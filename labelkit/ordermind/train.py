@@ -78,9 +78,10 @@ class TrainResult:
         if v is None:
             lines.append("  validation    no val rows in this benchmark")
         else:
+            bev = "" if math.isnan(v.map50) else f", BEV mAP@50 {v.map50:.3f}"
             lines.append(
                 f"  validation    {v.samples} val samples: Kendall tau {v.kendall_tau:.3f}, "
-                f"top-1 {v.top1:.3f}"
+                f"top-1 {v.top1:.3f}{bev}"
             )
         return "\n".join(lines)
 
@@ -142,7 +143,7 @@ def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torc
         lo = order_loss(scores.float(), batch["obj_rank"], cfg.order_loss_reduction)
         return cfg.order_weight * lo, {"order": lo.detach().item()}
     dense = model.dense(batch["image"])
-    parts = detection_losses(dense, batch)
+    parts = detection_losses(dense, batch, mcfg.rot6_sign_free)
     total = sum(cfg.detection_weights.get(k, 1.0) * v for k, v in parts.items())
     if stage == "end_to_end":
         if cfg.order_tokens == "gt":
@@ -299,7 +300,7 @@ def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Pat
     from labelkit.ordermind.predict import evaluate
 
     ev = evaluate(checkpoint, val_dir, device=str(dev), limit=cfg.val_samples)
-    return Validation(ev.samples, ev.kendall_tau, ev.top1)
+    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50)
 
 
 def run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev, max_steps,

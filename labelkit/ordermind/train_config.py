@@ -6,6 +6,7 @@ a config without importing the training loop.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -104,8 +105,10 @@ class TrainConfig:
 
 @dataclass
 class Validation:
-    """Order agreement of a trained model with the consensus on the val split (means)."""
+    """Order agreement of a trained model with the consensus on the val split (means), and
+    for the vision variant its bird's-eye detection mAP at IoU 0.5 (NaN: privileged)."""
 
     samples: int
     kendall_tau: float
     top1: float
+    map50: float = math.nan
