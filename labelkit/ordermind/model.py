@@ -64,8 +64,9 @@ class OrderMindConfig:
     +/- the target (``loss.rot6_loss``). Off, the head regresses the one canonical twin of
     ``geometry.canonical_box_rotation``, whose choice jumps where a box axis crosses the
     image's vertical or the table plane: the L1 target is discontinuous there and the head
-    learns the average of the two sides (the rot6 loss of the CPU smoke recipe then stays
-    near 0.35). The paper says "L1 box losses" and nothing on the symmetry.
+    learns the average of the two sides (configs/vision-smoke.toml: final rot6 loss 0.333
+    against 0.272, val BEV mAP@50 0.45 against 0.56). The paper says "L1 box losses" and
+    nothing on the symmetry.
     """
 
     variant: Literal["vision", "privileged"] = "vision"
