@@ -30,8 +30,8 @@ TINY = dict(
     head_channels=8, d_model=16, n_heads=2, order_layers=1, knn_k=2, memory_size=(2, 2),
     max_objects=64, score_threshold=0.01,
 )  # fmt: skip
-"""A vision model of a few thousand parameters; the low threshold makes the barely trained
-heatmap report detections, so the policy plans real ids."""
+"""A vision model of 28 k parameters; after 120 steps its heatmap peaks stay low, so the
+threshold is low too and the policy still names (and plans) the objects it sees."""
 
 
 TINY_BUILD = """
