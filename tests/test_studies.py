@@ -81,7 +81,7 @@ def test_study_flags_are_checked_before_any_work(tmp_path, capsys, extra, needle
 
 
 def test_unknown_study_is_one_line(tmp_path, capsys):
-    assert labelkit("study", "labels", CONFIG, "--out", tmp_path / "o") == 2
+    assert labelkit("study", "label", CONFIG, "--out", tmp_path / "o") == 2
     assert "expected one of main, noise" in capsys.readouterr().err
 
 
@@ -128,3 +128,16 @@ def test_labels_study_trains_on_offline_physics_and_fused_labels(tmp_path, capsy
 def test_labels_study_needs_a_physics_labeller(tmp_path, capsys):
     assert labelkit("study", "labels", CONFIG, "--out", tmp_path / "x") == 2
     assert 'provider = "physics"' in capsys.readouterr().err
+
+
+def test_a_changed_aggregate_section_trains_on_the_new_benchmark(study_dir):
+    import argparse
+
+    from labelkit.studies.main import build_benchmark, load_study
+
+    args = argparse.Namespace(name="main", config=CONFIG, out=study_dir,
+                              overrides=["aggregate.split_seed=7"], workers=None)  # fmt: skip
+    study = load_study(args)
+    bench = build_benchmark(study)
+    assert bench.name.startswith("benchmark@") and (bench / "manifest.json").is_file()
+    assert study.benchmark == bench

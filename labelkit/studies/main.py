@@ -112,9 +112,13 @@ class Study:
             data["workers"] = self.workers
         return from_dict(EvalConfig, data, where=f"{self.config_path} [eval]")
 
+    built: Path | None = None
+    """The benchmark folder ``build_benchmark`` made (``benchmark@<hash>`` when the
+    ``[aggregate]`` section changed since an earlier build into the same folder)."""
+
     @property
     def benchmark(self) -> Path:
-        return self.out / "build" / "benchmark"
+        return self.built or self.out / "build" / "benchmark"
 
 
 def load_study(args: argparse.Namespace) -> Study:
@@ -151,6 +155,9 @@ def build_benchmark(study: Study) -> Path:
     code = run_build(opts)
     if code != EXIT_OK:
         raise StepFailed(f"build of {path} failed (exit {code}); see its summary above")
+    from labelkit.build import load_stage_configs, stage_folders
+
+    study.built = stage_folders(load_stage_configs(path, []), opts.out)["aggregate"]
     return study.benchmark
 
 
