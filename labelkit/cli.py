@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
 
     p = sub.add_parser("study", help="a paper study as one resumable command (tables and plot)")
-    p.add_argument("name", help="main | noise | replanning | loss-weight | ablation")
+    p.add_argument("name", help="main | noise | replanning | loss-weight | ablation | labels")
     p.add_argument("config", nargs="?", type=Path, help="TOML config of the study")
     p.add_argument("--out", type=Path, required=True, help="study folder (cells are reused)")
     p.add_argument("--mode", help="study-specific variant, e.g. noise --mode flip")
