@@ -189,6 +189,7 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
             "val_samples": v.samples if v else 0,
             "val_kendall_tau": _finite(v.kendall_tau) if v else None,
             "val_top1": _finite(v.top1) if v else None,
+            "val_map50": _finite(getattr(v, "map50", None)) if v else None,
         }
 
     return cached_cell(study.out, f"train-{name}", compute)
@@ -243,7 +244,7 @@ def table1(study: Study, evals: dict[str, dict], trained: dict[str, dict]) -> Ta
     columns = ["Framework", "Privilege"]
     for d in difficulties:
         columns += [f"{d} RC ↓", f"{d} OD (cm) ↓", f"{d} SR (%) ↑"]
-    columns += ["#Param.", "FPS", "val tau", "val top-1"]
+    columns += ["#Param.", "FPS", "val tau", "val top-1", "val mAP@50"]
     rows = []
     for name, cell in evals.items():
         per = cell["rows"]
@@ -256,8 +257,10 @@ def table1(study: Study, evals: dict[str, dict], trained: dict[str, dict]) -> Ta
         fps = first.get("fps")
         tau = model.get("val_kendall_tau") if model else None
         top1 = model.get("val_top1") if model else None
+        map50 = model.get("val_map50") if model else None
         row += [params, "" if fps is None else f"{fps:.1f}",
-                "" if tau is None else f"{tau:.3f}", "" if top1 is None else f"{top1:.3f}"]  # fmt: skip
+                "" if tau is None else f"{tau:.3f}", "" if top1 is None else f"{top1:.3f}",
+                "" if map50 is None else f"{map50:.3f}"]  # fmt: skip
         rows.append(row)
     eval_cfg = study.eval_config(["sph"])
     notes = [
