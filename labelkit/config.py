@@ -186,10 +186,42 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+HASH_IF_SET = {"labelkit_hash_if_set": True}
+"""``dataclasses.field(metadata=HASH_IF_SET)``: a field that enters ``config_hash`` only
+when it differs from its default. Fields added to a section after builds were made with
+it carry this mark, so upgrading labelkit keeps those builds' folders (and their paid
+labels) valid: a new field changes a section's hash only once someone sets it."""
+
+
 def config_hash(cfg: Any) -> str:
-    """sha256 of the canonical JSON of a config: equal configs, equal hashes."""
-    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
+    """sha256 of the canonical JSON of a config: equal configs, equal hashes (fields
+    marked ``HASH_IF_SET`` are left out while at their default)."""
+    blob = json.dumps(_hashed(cfg), sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _hashed(cfg: Any) -> Any:
+    if not dataclasses.is_dataclass(cfg):
+        if isinstance(cfg, dict):
+            return {str(k): _hashed(v) for k, v in cfg.items()}
+        if isinstance(cfg, (list, tuple)):
+            return [_hashed(v) for v in cfg]
+        return to_dict(cfg)
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.metadata.get("labelkit_hash_if_set") and to_dict(value) == to_dict(_default(f)):
+            continue
+        out[f.name] = _hashed(value)
+    return out
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
 
 
 def _deep_copy(d: Any) -> Any:

@@ -64,6 +64,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labelkit.config import HASH_IF_SET
 from labelkit.plackett_luce import (  # noqa: F401  (re-exported: one import for callers)
     ChoiceEvents,
     build_events,
@@ -117,7 +118,7 @@ class FusionConfig:
     use_invalid_labels: bool = False
     max_iter: int = 100
     tol: float = 1e-8
-    weights: dict[str, float] = field(default_factory=dict)
+    weights: dict[str, float] = field(default_factory=dict, metadata=HASH_IF_SET)
 
     def __post_init__(self) -> None:
         _check_choice("estimator", self.estimator, ESTIMATORS)

@@ -74,3 +74,38 @@ def test_hash_is_stable_and_sensitive():
     b.inner.width = 65
     assert config_hash(a) != config_hash(b)
     assert to_dict(a)["inner"] == {"width": 64, "renderer": "auto"}
+
+
+def test_fields_marked_hash_if_set_change_the_hash_only_when_set():
+    import dataclasses
+
+    from labelkit.config import HASH_IF_SET, config_hash
+
+    @dataclasses.dataclass
+    class Old:
+        a: int = 1
+
+    @dataclasses.dataclass
+    class New:
+        a: int = 1
+        added: list = dataclasses.field(default_factory=list, metadata=HASH_IF_SET)
+
+    assert config_hash(New()) == config_hash(Old())
+    assert config_hash(New(added=["x"])) != config_hash(Old())
+    assert config_hash(New(a=2)) == config_hash(Old(a=2))
+
+
+def test_new_sections_keep_the_hash_of_builds_made_before_them():
+    from labelkit.config import config_hash, to_dict
+    from labelkit.stages.aggregate import AggregateConfig
+    from labelkit.stages.label import LabelStageConfig
+
+    for cfg, added in ((LabelStageConfig(), "physics"), (AggregateConfig(), "labelers")):
+        before = {k: v for k, v in to_dict(cfg).items() if k != added}
+        if added == "labelers":
+            before["fusion"] = {k: v for k, v in before["fusion"].items() if k != "weights"}
+        import hashlib
+        import json
+
+        blob = json.dumps(before, sort_keys=True, separators=(",", ":")).encode()
+        assert config_hash(cfg) == hashlib.sha256(blob).hexdigest()[:16]

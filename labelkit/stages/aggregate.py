@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labelkit.config import HASH_IF_SET
 from labelkit.fusion import FusionConfig, fuse_labels
 from labelkit.images import scene_rows
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
@@ -59,7 +60,7 @@ class AggregateConfig:
     val_samples: int = 1500
     split_seed: int = 0
     fusion: FusionConfig = field(default_factory=FusionConfig)
-    labelers: list[str] = field(default_factory=list)
+    labelers: list[str] = field(default_factory=list, metadata=HASH_IF_SET)
 
     def __post_init__(self) -> None:
         if self.val_samples < 0:

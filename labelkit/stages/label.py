@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labelkit.config import HASH_IF_SET
 from labelkit.errors import UsageError
 from labelkit.physics.config import PhysicsConfig
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
@@ -49,7 +50,7 @@ class LabelStageConfig(LabelConfig):
     """
 
     cache: str = ""
-    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig, metadata=HASH_IF_SET)
 
     def __post_init__(self) -> None:
         super().__post_init__()
