@@ -7,7 +7,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from labelkit.ordermind.loss import focal_heatmap_loss, order_loss  # noqa: E402
+from labelkit.ordermind.loss import (  # noqa: E402
+    first_pick_loss,
+    focal_heatmap_loss,
+    order_loss,
+    order_terms,
+)
 from labelkit.ordermind.matching import hungarian_match  # noqa: E402
 from labelkit.ordermind.metrics import (  # noqa: E402
     DetectionAccumulator,
@@ -67,6 +72,69 @@ def test_order_loss_without_pairs_is_zero_with_gradient():
     loss = order_loss(s, torch.tensor([[0, -1, -1], [-1, -1, -1]]))
     loss.backward()
     assert loss.item() == 0.0 and s.grad is not None
+
+
+def test_first_pick_loss_is_the_cross_entropy_of_the_first_pick_on_hand_values():
+    s = torch.tensor([[2.0, 0.5, -1.0, 7.0], [0.0, 1.0, 3.0, 0.0]])
+    ranks = torch.tensor([[2, 4, 1, -1], [-1, -1, 5, -1]])  # places 1, 2, 0; image 1: no pair
+    want = math.log(sum(math.exp(v) for v in (2.0, 0.5, -1.0))) - (-1.0)
+    assert first_pick_loss(s, ranks).item() == pytest.approx(want, rel=1e-6)
+    # k = 2: mean of the first place over all three and the second over the last two
+    second = math.log(math.exp(2.0) + math.exp(0.5)) - 2.0
+    assert first_pick_loss(s, ranks, k=2).item() == pytest.approx((want + second) / 2, rel=1e-6)
+    # k past the last informative place changes nothing
+    assert first_pick_loss(s, ranks, k=9).item() == pytest.approx((want + second) / 2, rel=1e-6)
+
+
+def test_first_pick_loss_prefers_scores_with_the_first_pick_on_top():
+    ranks = torch.tensor([[1, 0, 2, 3]])
+    on_top = first_pick_loss(torch.tensor([[2.0, 3.0, 1.0, 0.0]]), ranks).item()
+    second = first_pick_loss(torch.tensor([[3.0, 2.0, 1.0, 0.0]]), ranks).item()
+    assert on_top < second
+    torch.manual_seed(0)
+    s = torch.randn(1, 6, requires_grad=True)
+    ranks = torch.tensor([[3, 0, 5, 1, 4, 2]])
+    opt = torch.optim.SGD([s], lr=0.5)
+    for _ in range(50):
+        loss = first_pick_loss(s, ranks)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert int(torch.argmax(s[0])) == 1
+
+
+def test_first_pick_loss_counts_tied_first_picks_together_and_needs_a_pair():
+    s = torch.tensor([[1.0, 1.0, 0.0]])
+    want = math.log(2 * math.e + 1.0) - math.log(2 * math.e)
+    assert first_pick_loss(s, torch.tensor([[0, 0, 1]])).item() == pytest.approx(want, rel=1e-6)
+    z = torch.zeros(1, 3, requires_grad=True)
+    loss = first_pick_loss(z, torch.tensor([[-1, 0, -1]]))
+    loss.backward()
+    assert loss.item() == 0.0 and z.grad is not None
+    with pytest.raises(ValueError, match="k must be"):
+        first_pick_loss(z, torch.tensor([[0, 1, 2]]), k=0)
+
+
+def test_order_terms_is_the_paper_loss_at_weight_zero_and_adds_the_first_pick_term():
+    s = torch.tensor([[0.3, 1.2, -0.4, 2.0]])
+    ranks = torch.tensor([[0, 2, 1, 3]])
+    total, parts = order_terms(s, ranks, "mean")
+    assert set(parts) == {"order"} and total.item() == order_loss(s, ranks).item()
+    total, parts = order_terms(s, ranks, "mean", first_pick_weight=0.5, first_pick_k=2)
+    want = order_loss(s, ranks).item() + 0.5 * first_pick_loss(s, ranks, 2).item()
+    assert set(parts) == {"order", "first_pick"}
+    assert total.item() == pytest.approx(want, rel=1e-6)
+
+
+def test_train_config_first_pick_fields_default_to_the_paper_loss_and_are_checked():
+    from labelkit.ordermind.train_config import TrainConfig
+
+    cfg = TrainConfig()
+    assert cfg.first_pick_weight == 0.0 and cfg.first_pick_k == 1
+    with pytest.raises(ValueError, match="first_pick_weight"):
+        TrainConfig(first_pick_weight=-1.0)
+    with pytest.raises(ValueError, match="first_pick_k"):
+        TrainConfig(first_pick_k=0)
 
 
 def test_focal_loss_is_small_for_confident_correct_maps():

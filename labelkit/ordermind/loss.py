@@ -10,6 +10,20 @@ divides each image's sum by its total pair weight, which keeps the loss on the s
 scale for 24- and 60-object scenes so that the paper's weight of 5 against the
 detection losses does not depend on the scene size (the paper does not say how it
 normalises).
+
+First-pick term (labelkit's addition, not in the paper; ``TrainConfig.first_pick_weight``,
+0 by default = the paper's loss exactly). Eq. 3 weights a pair by log(1 + rank gap), so
+the first-vs-second pair gets the least weight and the first pick is learnt last. The
+top-k ListMLE term
+
+    L_fp = (1/k') sum_{i<k'} [ logsumexp_{m: r_m >= i} s_m - logsumexp_{m: r_m = i} s_m ]
+
+scores the k first picks directly: each is a softmax cross-entropy of the object at
+place i against the objects not yet picked (k = 1: the consensus first pick against all
+of the image's ranked objects). r is the place among the image's ranked objects
+(0 = the smallest rank present, so a vision image whose first pick was not detected
+learns its first matched object); tied ranks share a place and all count as a target.
+k' = the places of the first k that the image has (at most its object count - 1).
 """
 
 from __future__ import annotations
@@ -45,6 +59,61 @@ def order_loss(
     if not has_pairs.any():
         return scores.sum() * 0.0
     return per_image[has_pairs].mean()
+
+
+def first_pick_loss(scores: torch.Tensor, ranks: torch.Tensor, k: int = 1) -> torch.Tensor:
+    """Top-k ListMLE (k = 1: softmax cross-entropy of the first pick), see the module doc.
+
+    scores (B, K) float, ranks (B, K) int64 with -1 = not ranked -> scalar loss, the mean
+    over images with at least two ranked objects of the mean over their first k places
+    (0 with a gradient when no image has two).
+    """
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    valid = ranks >= 0
+    o = ranks.float()
+    # place = how many ranked objects of the image come strictly before this one
+    smaller = (o[:, None, :] < o[:, :, None]) & valid[:, None, :]  # (B, m, n): n before m
+    place = torch.where(valid, smaller.sum(dim=2), -1)  # (B, K)
+    s = scores.float()
+    neg = torch.finfo(s.dtype).min
+    has_pairs = valid.sum(dim=1) >= 2
+    total = torch.zeros_like(s[:, 0])
+    count = torch.zeros_like(s[:, 0])
+    for i in range(k):
+        target, pool = place == i, valid & (place >= i)
+        used = has_pairs & target.any(dim=1) & (pool.sum(dim=1) >= 2)
+        if not used.any():
+            continue
+        lse_pool = torch.logsumexp(torch.where(pool, s, neg), dim=1)
+        lse_target = torch.logsumexp(torch.where(target, s, neg), dim=1)
+        total = total + torch.where(used, lse_pool - lse_target, torch.zeros_like(total))
+        count = count + used.float()
+    used_images = count > 0
+    if not used_images.any():
+        return scores.sum() * 0.0
+    return (total[used_images] / count[used_images]).mean()
+
+
+def order_terms(
+    scores: torch.Tensor,
+    ranks: torch.Tensor,
+    reduction: Literal["mean", "sum"] = "mean",
+    first_pick_weight: float = 0.0,
+    first_pick_k: int = 1,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The order objective (before ``order_weight``) and its parts, for the trainer.
+
+    Returns (order_loss + first_pick_weight * first_pick_loss, {"order": .., "first_pick":
+    ..}); the first-pick part is computed (and reported) only when its weight is > 0, so
+    weight 0 is the paper's loss exactly.
+    """
+    parts = {"order": order_loss(scores, ranks, reduction)}
+    total = parts["order"]
+    if first_pick_weight > 0:
+        parts["first_pick"] = first_pick_loss(scores, ranks, first_pick_k)
+        total = total + first_pick_weight * parts["first_pick"]
+    return total, parts
 
 
 def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

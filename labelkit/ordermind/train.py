@@ -29,7 +29,7 @@ from labelkit.config import to_dict
 from labelkit.errors import UsageError
 from labelkit.ordermind.checkpoint import CHECKPOINT_FORMAT, load_checkpoint  # noqa: F401
 from labelkit.ordermind.data import make_dataset, make_loader, to_device
-from labelkit.ordermind.loss import detection_losses, order_loss
+from labelkit.ordermind.loss import detection_losses, order_terms
 from labelkit.ordermind.matching import ranks_for_detections
 from labelkit.ordermind.model import build_model, decode_boxes
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable, require_rows
@@ -132,6 +132,7 @@ def distance_ranks(batch: dict) -> torch.Tensor:
 def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torch.Tensor, dict]:
     """Total loss and its parts (floats) for one batch; ``stage`` in ``STAGES``."""
     mcfg = model.cfg
+    order_args = (cfg.order_loss_reduction, cfg.first_pick_weight, cfg.first_pick_k)
     if cfg.label_order == "distance":
         batch = {**batch, "obj_rank": distance_ranks(batch)}
     if mcfg.variant == "privileged":
@@ -139,8 +140,8 @@ def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torc
             batch["obj_center_world"], batch["obj_extent"], batch["obj_rot_world"],
             batch["obj_class"], batch["obj_mask"], batch["ee_pose"],
         )  # fmt: skip
-        lo = order_loss(scores.float(), batch["obj_rank"], cfg.order_loss_reduction)
-        return cfg.order_weight * lo, {"order": lo.detach().item()}
+        lo, parts = order_terms(scores.float(), batch["obj_rank"], *order_args)
+        return cfg.order_weight * lo, {k: v.detach().item() for k, v in parts.items()}
     dense = model.dense(batch["image"])
     parts = detection_losses(dense, batch)
     total = sum(cfg.detection_weights.get(k, 1.0) * v for k, v in parts.items())
@@ -155,8 +156,9 @@ def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torc
             boxes["mask"] = boxes["score"] >= mcfg.score_threshold
             ranks, _ = ranks_for_detections(boxes, batch, cfg.match_distance)
         scores = model.order(dense, boxes, batch["ee_pose"])
-        parts["order"] = order_loss(scores.float(), ranks, cfg.order_loss_reduction)
-        total = total + cfg.order_weight * parts["order"]
+        lo, order_parts = order_terms(scores.float(), ranks, *order_args)
+        parts.update(order_parts)
+        total = total + cfg.order_weight * lo
     return total, {k: v.detach().item() for k, v in parts.items()}
 
 

@@ -32,6 +32,11 @@ class TrainConfig:
     dev VM at load 5 a privileged step took 3.6 s with 2 threads and 0.37 s with 1
     (BENCHMARKS.md). amp: ``auto`` = bf16 (or fp16) on CUDA, off on
     CPU; compile: ``auto`` = ``torch.compile`` the backbone on CUDA only.
+    first_pick_weight / first_pick_k: labelkit's addition to the paper's order loss (0 =
+    the paper's loss exactly): the order term becomes order_weight * (pairwise loss +
+    first_pick_weight * top-k ListMLE of the first first_pick_k picks), see
+    ``loss.first_pick_loss``; it makes the first pick, which Eq. 3 weights least,
+    count on its own.
     """
 
     size: Literal["mini", "full"] = "mini"
@@ -43,6 +48,8 @@ class TrainConfig:
     weight_decay: float = 0.01
     order_weight: float = 5.0
     order_loss_reduction: Literal["mean", "sum"] = "mean"
+    first_pick_weight: float = 0.0
+    first_pick_k: int = 1
     order_tokens: Literal["detections", "gt"] = "detections"
     label_order: Literal["consensus", "distance"] = "consensus"
     match_distance: float = DEFAULT_MAX_DISTANCE
@@ -78,6 +85,10 @@ class TrainConfig:
         for name in ("detector_epochs", "end_to_end_epochs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.first_pick_weight < 0:
+            raise ValueError(f"first_pick_weight must be >= 0, got {self.first_pick_weight}")
+        if self.first_pick_k < 1:
+            raise ValueError(f"first_pick_k must be >= 1, got {self.first_pick_k}")
         if self.cpu_threads < 0:
             raise ValueError(f"cpu_threads must be >= 0, got {self.cpu_threads}")
         if self.val_samples < 1:
