@@ -172,3 +172,23 @@ def test_bev_map_perfect_shifted_and_average_precision():
     acc.add(shifted, boxes)
     assert acc.map() == 0.0
     assert average_precision(np.array([0.9, 0.8]), np.array([True, False]), 2) == pytest.approx(0.5)
+
+
+def test_compute_loss_adds_the_first_pick_term_only_when_weighted():
+    from labelkit.ordermind.model import OrderMindConfig, PrivilegedOrderMind
+    from labelkit.ordermind.objects import ObjectTable
+    from labelkit.ordermind.synthetic import synthetic_sample
+    from labelkit.ordermind.train import TrainConfig, compute_loss
+
+    samples = [synthetic_sample(np.random.default_rng(i), 64, 48, 6, i) for i in range(2)]
+    b = ObjectTable.from_samples(samples).batch(np.arange(2), 10)
+    tiny = dict(d_model=32, n_heads=4, order_layers=1, knn_k=3, max_objects=10)
+    torch.manual_seed(0)
+    model = PrivilegedOrderMind(OrderMindConfig(variant="privileged", **tiny)).eval()
+    base = dict(variant="privileged", model_overrides=tiny)
+    paper, parts = compute_loss(model, b, TrainConfig(**base), "end_to_end")
+    assert set(parts) == {"order"} and paper.item() == pytest.approx(5.0 * parts["order"])
+    cfg = TrainConfig(**base, first_pick_weight=0.5)
+    total, parts = compute_loss(model, b, cfg, "end_to_end")
+    assert set(parts) == {"order", "first_pick"} and parts["first_pick"] > 0
+    assert total.item() == pytest.approx(5.0 * (parts["order"] + 0.5 * parts["first_pick"]))
