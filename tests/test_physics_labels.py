@@ -213,3 +213,10 @@ def test_plan_counts_the_physics_core_seconds(tmp_path: Path):
     line = next(x for x in run.stdout.splitlines() if x.strip().startswith("physics"))
     assert "core-hours" in line and "easy" in line and "core-s per sample" in line
     assert not (tmp_path / "out").exists()
+
+
+def test_greedy_ranking_keeps_objects_a_pick_knocked_away():
+    from labelkit.physics.rank import _complete
+
+    assert _complete([3, 1], [1, 2, 3, 4]) == [3, 1, 2, 4]
+    assert _complete([], [2, 1]) == [2, 1]

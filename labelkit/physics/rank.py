@@ -23,7 +23,9 @@ in SPH order until one does.
   worse first pick than one nobody tried. Cost: one trial per candidate.
 - ``greedy``: the best successful candidate is picked, the search continues from the
   settled state it leaves, ``depth`` times; the remaining objects follow in the order a
-  one-step ranking of the last state gives. Cost: about ``depth`` times one-step. The
+  one-step ranking of the last state gives, and objects an earlier pick knocked off the
+  table or out of the workspace come last (SPH order). ``untried`` in the stored
+  outcomes is the last state's. Cost: about ``depth`` times one-step. The
   labels of the two agree on the first pick; greedy grounds later positions too, at
   ``depth`` times the cost (measured in BENCHMARKS.md).
 
@@ -157,15 +159,21 @@ def rank_state(
         tried += step.tried
         best = next((t for t in _by_utility(step.tried, current_order) if t.trial.success), None)
         if best is None or depth == cfg.depth - 1 or best.trial.after is None:
-            rest = [i for i in step.ranking if i not in chosen]
-            return PhysicsRanking(chosen + rest, tried, step.untried)
+            ranking = chosen + [i for i in step.ranking if i not in chosen]
+            return PhysicsRanking(_complete(ranking, order), tried, step.untried)
         chosen.append(best.trial.target)
         current = best.trial.after
         if not current.bodies:
             break
         current_order = sph(current)
-    missing = [i for i in order if i not in chosen]
-    return PhysicsRanking(chosen + missing, tried, [])
+    return PhysicsRanking(_complete(chosen, order), tried, [])
+
+
+def _complete(ranking: list[int], order: list[int]) -> list[int]:
+    """``ranking`` followed by the ids of ``order`` it lacks (in SPH order): objects that a
+    greedy pick knocked off the table or out of the workspace are still ranked, last."""
+    seen = set(ranking)
+    return ranking + [i for i in order if i not in seen]
 
 
 def _one_step(
