@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -40,6 +41,43 @@ the stored sample's boxes."""
 
 class ReplayMismatch(RuntimeError):
     """A rebuilt scene does not match the stored sample (another simulator build?)."""
+
+
+def plan_extra(cfg, scenes: Path, annotated: Path) -> dict:
+    """The label stage's plan entries: the generator settings scenes are rebuilt with and
+    the priors of the SPH order (from the generate and annotate manifests). Real frames
+    are refused (``UsageError``), before anything is written."""
+    from labelkit.config import from_dict
+    from labelkit.errors import UsageError
+    from labelkit.manifest import read_manifest
+    from labelkit.stages.annotate import AnnotateConfig
+    from labelkit.stages.generate import GenerateConfig
+
+    gen = read_manifest(scenes) or {}
+    gen_cfg = from_dict(GenerateConfig, gen.get("config") or {}, where=f"{scenes}/manifest.json")
+    if gen_cfg.source != "sim":
+        name = next(lab.name for lab in cfg.labelers if lab.physical)
+        raise UsageError(
+            f"[label] labeller {name!r}: the physics labeller tries picks in simulation and "
+            f"works on simulated scenes only; {scenes} holds {gen_cfg.source} frames "
+            "(remove the physics labeller for real data)"
+        )
+    ann = read_manifest(annotated) or {}
+    ann_cfg = from_dict(AnnotateConfig, ann.get("config") or {}, where=f"{annotated}/manifest.json")
+    return {"_sim": gen_cfg.sim, "_priors": ann_cfg.priors}
+
+
+def label_rows(labeler, cfg, plan, annotations: Sequence[dict], earlier: Sequence[dict], stats):
+    """The label stage's hook: this labeller's rows for one shard; ``earlier``: the rows
+    of the labellers that ran before (their valid rankings' first picks are audited)."""
+    others: dict[str, list[list[int]]] = {}
+    for row in earlier:
+        if row["valid"]:
+            others.setdefault(row["sample_id"], []).append(list(row["ranking"]))
+    yield from physics_rows(
+        labeler.name, cfg.physics, plan.extra["_sim"], plan.extra["_priors"], annotations,
+        others, stats,
+    )  # fmt: skip
 
 
 def physics_rows(

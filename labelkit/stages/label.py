@@ -11,6 +11,10 @@ file), so a rerun or a resumed build sends only what is missing. With no labelle
 configured the offline labeller is used: it needs no network and marks every label
 ``simulated``.
 
+Labellers that need no network and run inside this stage (the physics labeller,
+``labelkit.physics``) are registered in ``LOCAL_LABELERS``, one line each; they run
+after the others, so they can see their rankings.
+
 A shard whose provider stopped (quota, auth, Retry-After beyond the limit) or whose
 labels did not all come back fails, and is redone, from the cache, by the next run.
 API keys are read from the environment by the clients and never reach this module's
@@ -58,19 +62,29 @@ class LabelStageConfig(LabelConfig):
             self.physics = PhysicsConfig(**self.physics)
 
     def vlm_config(self) -> LabelConfig | None:
-        """The labellers this package's engine runs (all but ``physics``), or None."""
-        vlm = [lab for lab in self.labelers if not lab.physical]
+        """The labellers ``vlm_clients`` runs (all but ``LOCAL_LABELERS``), or None."""
+        vlm = [lab for lab in self.labelers if lab.provider not in LOCAL_LABELERS]
         if not vlm:
             return None
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(LabelConfig)}
         return LabelConfig(**{**fields, "labelers": vlm})
 
     @property
-    def physics_labelers(self) -> list:
-        return [lab for lab in self.labelers if lab.physical]
+    def local_labelers(self) -> list:
+        """The labellers this stage runs itself (``LOCAL_LABELERS``), in config order."""
+        return [lab for lab in self.labelers if lab.provider in LOCAL_LABELERS]
 
 
 STAGE = StageSpec("label", "label", LabelStageConfig, reads={"annotated": "annotate"})
+
+LOCAL_LABELERS: dict[str, str] = {
+    "physics": "labelkit.physics.labeller",
+}
+"""provider -> module of a labeller this stage runs itself, one line each (the others go
+through ``vlm_clients``). The module defines ``plan_extra(cfg, scenes, annotated) ->
+dict`` (checked before anything is written; merged into the stage plan's ``extra``) and
+``label_rows(labeler, cfg, plan, annotations, earlier, stats)``: the label rows of one
+shard, given the shard's annotate rows and the rows of the labellers that ran before."""
 
 
 def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
@@ -94,8 +108,8 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
     num = input_shards(annotated, "annotate")
     scenes = str(manifest_input(annotated, "scenes"))
     extra = {"_cache": str(cache_path(cfg, out_dir).resolve())}
-    if cfg.physics_labelers:
-        extra.update(_physics_inputs(cfg, Path(scenes), annotated))
+    for provider in dict.fromkeys(lab.provider for lab in cfg.local_labelers):
+        extra.update(_local(provider).plan_extra(cfg, Path(scenes), annotated))
     return StagePlan(
         num_shards=num,
         inputs={"annotated": str(annotated.absolute()), "scenes": scenes},
@@ -103,26 +117,10 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
     )
 
 
-def _physics_inputs(cfg: LabelStageConfig, scenes: Path, annotated: Path) -> dict:
-    """The generator and priors settings the physics labeller rebuilds scenes with (from
-    the generate and annotate manifests); real frames are refused."""
-    from labelkit.config import from_dict
-    from labelkit.manifest import read_manifest
-    from labelkit.stages.annotate import AnnotateConfig
-    from labelkit.stages.generate import GenerateConfig
+def _local(provider: str):
+    import importlib
 
-    gen = read_manifest(scenes) or {}
-    gen_cfg = from_dict(GenerateConfig, gen.get("config") or {}, where=f"{scenes}/manifest.json")
-    name = cfg.physics_labelers[0].name
-    if gen_cfg.source != "sim":
-        raise UsageError(
-            f"[label] labeller {name!r}: the physics labeller tries picks in simulation and "
-            f"works on simulated scenes only; {scenes} holds {gen_cfg.source} frames "
-            "(remove the physics labeller for real data)"
-        )
-    ann = read_manifest(annotated) or {}
-    ann_cfg = from_dict(AnnotateConfig, ann.get("config") or {}, where=f"{annotated}/manifest.json")
-    return {"_sim": gen_cfg.sim, "_priors": ann_cfg.priors}
+    return importlib.import_module(LOCAL_LABELERS[provider])
 
 
 def attributes_for_prompt(objects: list[dict]) -> list[dict]:
@@ -186,23 +184,13 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
 def shard_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     rows = list(_vlm_rows(cfg, plan, index, stats))
     yield from rows
-    if cfg.physics_labelers:
-        yield from _physics_rows(cfg, plan, index, rows, stats)
-
-
-def _physics_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, rows: list, stats: dict):
-    from labelkit.physics.labeller import physics_rows
-
+    if not cfg.local_labelers:
+        return
     annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
-    others: dict[str, list[list[int]]] = {}
-    for row in rows:
-        if row["valid"]:
-            others.setdefault(row["sample_id"], []).append(list(row["ranking"]))
-    for lab in cfg.physics_labelers:
-        yield from physics_rows(
-            lab.name, cfg.physics, plan.extra["_sim"], plan.extra["_priors"], annotations,
-            others, stats,
-        )  # fmt: skip
+    for lab in cfg.local_labelers:
+        local = list(_local(lab.provider).label_rows(lab, cfg, plan, annotations, rows, stats))
+        rows += local
+        yield from local
 
 
 def _vlm_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
@@ -279,8 +267,8 @@ def print_plan(cfg: LabelStageConfig, annotated: Path, out_dir: Path) -> None:
             build_requests(cfg, stage_plan, i), vlm, Path(stage_plan.extra["_cache"])
         )
         total = summary if total is None else _add(total, summary)
-    for lab in cfg.physics_labelers:
-        print(f"label plan: {lab.name!s} tries picks in simulation (no requests, no cost)")
+    for lab in cfg.local_labelers:
+        print(f"label plan: {lab.name} ({lab.provider}) runs here: no requests, no cost")
     if total is None:
         if vlm is not None:
             print("nothing to label")
