@@ -32,7 +32,7 @@ from generators.bullet import BulletClient, to_pb_quat
 from generators.sim.config import SimConfig
 from generators.sim.objects import CollisionSpec, ObjectSpec, VisualSpec
 from generators.sim.scene import ShapeLibrary, SimScene
-from labelkit.closed_loop.metrics import disturbance_cm
+from labelkit.closed_loop.metrics import displacements, disturbance_cm
 from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, attempt_pick
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import BoxSpec, EvalObject, EvalWorld, add_table, configure_physics
@@ -184,14 +184,10 @@ def try_pick(
         outside = [i for i in world.outside_workspace() if i not in outside_before]
         for oid in outside:
             world.remove(oid)
-        moved = [
-            float(np.linalg.norm(after[i] - p))
-            for i, p in before.items()
-            if i != target and i in after
-        ]
-        trial.moved_sum_m = float(sum(moved))
-        trial.moved_max_m = float(max(moved, default=0.0))
-        trial.od_cm = disturbance_cm(dict(enumerate(moved)), cfg.disturbance_threshold)
+        moved = displacements(before, after, exclude=target)
+        trial.moved_sum_m = float(sum(moved.values()))
+        trial.moved_max_m = float(max(moved.values(), default=0.0))
+        trial.od_cm = disturbance_cm(moved, cfg.disturbance_threshold)
         trial.fell = sorted(int(i) for i in settle.fallen)
         trial.left_workspace = sorted(int(i) for i in outside)
         trial.steps += settle.steps
