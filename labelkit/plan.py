@@ -38,12 +38,10 @@ def measured_costs(out: Path, build) -> tuple[float, float, str]:
     return build.est_core_seconds_per_sample, build.est_bytes_per_sample, "[build] estimate"
 
 
-PHYSICS_TRIAL_CORE_S = {"easy": 0.35, "moderate": 0.55, "hard": 0.9}
-"""Core-seconds of one simulated pick (build the world, pick, settle) per difficulty;
-measured by ``benchmarks/bench_physics_labels.py`` (BENCHMARKS.md)."""
-PHYSICS_REPLAY_CORE_S = {"easy": 0.1, "moderate": 0.25, "hard": 0.5}
-"""Core-seconds per sample of rebuilding its scene from the seed (amortised over the
-rollout), per difficulty; measured likewise."""
+PHYSICS_TRIAL_CORE_S = {"easy": 0.33, "moderate": 0.63, "hard": 1.10}
+"""Core-seconds per simulated pick (build the world, pick, settle), the scene's rebuild
+from its seed included, per difficulty: ``benchmarks/bench_physics_labels.py``'s core-s
+per sample over its trials per sample at the default settings (BENCHMARKS.md)."""
 
 
 def physics_trials(physics) -> float:
@@ -68,7 +66,7 @@ def physics_costs(cfgs, out: Path) -> tuple[dict[str, float], str] | None:
     if measured is not None:
         per_trial = dict.fromkeys(per_trial, measured[0])
         source = f"measured over {measured[1]} trials in {out}"
-    return {d: PHYSICS_REPLAY_CORE_S[d] + trials * per_trial[d] for d in per_trial}, source
+    return {d: trials * per_trial[d] for d in per_trial}, source
 
 
 def _measured_trial_cost(out: Path) -> tuple[float, int] | None:
