@@ -63,11 +63,12 @@ def label_benchmark(study: Study, name: str, labelers: list[str]) -> Path:
 
 def check_labelers(study: Study) -> None:
     """Every label set names labellers of ``[label]``; the build has a physics labeller."""
-    names = [lab.get("name", "offline") for lab in study.data.get("label", {}).get("labelers", [])]
-    providers = [
-        lab.get("provider", "offline") for lab in study.data.get("label", {}).get("labelers", [])
-    ]
-    if "physics" not in providers:
+    from labelkit.stages.label import LabelStageConfig
+
+    where = f"{study.config_path} [label]"
+    label = from_dict(LabelStageConfig, study.data.get("label", {}), where=where)
+    names = [lab.name for lab in label.labelers]
+    if not any(lab.physical for lab in label.labelers):
         raise UsageError(
             f'{study.config_path}: study labels needs a [[label.labelers]] with provider = "physics"'
         )
