@@ -2,6 +2,16 @@
 
     .venv/bin/python benchmarks/bench_eval.py                      # the full suite
     .venv/bin/python benchmarks/bench_eval.py --episodes 3 --difficulty easy
+    .venv/bin/python benchmarks/bench_eval.py --profile --difficulty hard   # where time goes
+    .venv/bin/python benchmarks/bench_eval.py --compare --policy sph --policy random
+
+``--profile`` runs one episode per difficulty and policy under
+``labelkit.closed_loop.profile.PhaseProfiler``, once with the earlier settings
+(``LEGACY_PICK`` / ``LEGACY_SIM``) and once with the current ones, and prints the physics
+steps, step seconds and Python seconds per phase, the cost of a step against the number
+of bodies, and the CPU ratio. ``--compare`` runs the whole suite with both settings on
+the same held-out seeds and prints, per difficulty and policy, SR, OD, failure causes,
+physics steps and CPU seconds per episode before and after.
 
 Runs ``labelkit.closed_loop.run_eval`` (the default protocol: 6D approach, covered picks
 attempted physically, every object in reach at the start, physical success rule; the
@@ -15,13 +25,19 @@ policies render nothing, so the render size only matters for frames.
 from __future__ import annotations
 
 import argparse
+import collections
+import dataclasses
 import datetime
+import json
+import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
 
 from generators.sim.config import SimConfig
 from labelkit.closed_loop import EvalConfig, run_eval
+from labelkit.closed_loop.config import LEGACY_EVAL, LEGACY_PICK, LEGACY_SIM
 
 PAPER_SR = {
     ("random", "easy"): 75.50,
@@ -45,7 +61,117 @@ def _args() -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--interval", type=int, default=1)
     p.add_argument("--out", type=Path, help="keep the logs here (default: a temp folder)")
+    p.add_argument("--profile", action="store_true", help="per-phase profile, before / after")
+    p.add_argument("--compare", action="store_true", help="suite before / after, same seeds")
+    p.add_argument("--episode", type=int, default=0, help="--profile: the episode index")
     return p.parse_args()
+
+
+def legacy(cfg: EvalConfig) -> EvalConfig:
+    """``cfg`` with the evaluator's settings from before its speed work."""
+    return dataclasses.replace(
+        cfg,
+        **LEGACY_EVAL,
+        pick=dataclasses.replace(cfg.pick, **LEGACY_PICK),
+        sim=dataclasses.replace(cfg.sim, **LEGACY_SIM),
+    )
+
+
+def profile(args: argparse.Namespace) -> None:
+    from labelkit.closed_loop.profile import PhaseProfiler
+    from labelkit.closed_loop.run import EpisodeTask, run_one
+    from labelkit.closed_loop.scenes import GeneratedScenes
+
+    print(f"closed-loop profile, {datetime.date.today()}, episode {args.episode}, "
+          f"load average {os.getloadavg()[0]:.2f}")  # fmt: skip
+    for difficulty in args.difficulty or ["hard"]:
+        for policy in args.policy or ["sph"]:
+            cpu = {}
+            for label, cfg in (("before", legacy(_cfg(args))), ("after", _cfg(args))):
+                cache = tempfile.mkdtemp(prefix="bench-eval-scenes-") if cfg.scene_cache else ""
+                scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds, cache)
+                prof = PhaseProfiler()
+                c0 = time.process_time()
+                with prof.patched():
+                    result, _ = run_one(cfg, scenes, EpisodeTask(policy, difficulty, args.episode, False), None)  # fmt: skip
+                cpu[label] = time.process_time() - c0
+                m = result.metrics
+                print(
+                    f"\n#### {difficulty}, {policy}, {label}: SR {m.sr:.1f} %, OD {m.od:.2f} cm\n"
+                )
+                print(prof.table(cpu[label]))
+                print()
+                print(prof.step_cost_table())
+            print(f"\n{difficulty} {policy}: {cpu['before']:.1f} -> {cpu['after']:.1f} CPU-s, "
+                  f"{cpu['before'] / cpu['after']:.2f}x cheaper")  # fmt: skip
+
+
+def _outcomes(out: Path, policy: str, difficulty: str) -> tuple[collections.Counter, list[int]]:
+    """Attempt outcomes and physics steps per episode from a run's episode logs."""
+    from labelkit.closed_loop.run import policy_slug
+
+    counts: collections.Counter = collections.Counter()
+    steps = []
+    for log in sorted((out / "episodes" / policy_slug(policy) / difficulty).glob("*.jsonl")):
+        n = 0
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            if r["event"] == "start":
+                n += r.get("settle_steps", 0)
+            if r["event"] == "attempt":
+                n += r["steps"] + r["settle_steps"]
+                counts[r["outcome"]] += 1
+        steps.append(n)
+    return counts, steps
+
+
+def compare(args: argparse.Namespace) -> None:
+    out = args.out or Path(tempfile.mkdtemp(prefix="bench-eval-compare-"))
+    cfg = _cfg(args)
+    reports = {}
+    walls = {}
+    for label, c in (("before", legacy(cfg)), ("after", cfg)):
+        t0 = time.perf_counter()
+        reports[label] = {(r.policy, r.difficulty): r for r in run_eval(c, out / label).rows}
+        walls[label] = time.perf_counter() - t0
+    print(f"\nclosed-loop before / after, {datetime.date.today()}, {cfg.episodes} episodes per "
+          f"cell, {cfg.workers} workers, load average {os.getloadavg()[0]:.2f}; wall "
+          f"{walls['before']:.0f} s / {walls['after']:.0f} s; logs in {out}\n")  # fmt: skip
+    print("| difficulty | policy | SR before | SR after | ΔSR | OD before | OD after | OD ratio "
+          "| failures before | failures after | steps / ep before | after | CPU-s / ep before "
+          "| after | CPU ratio |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for key, b in reports["before"].items():
+        a = reports["after"][key]
+        fb, sb = _outcomes(out / "before", *key)
+        fa, sa = _outcomes(out / "after", *key)
+        sr_b, sr_a = b.values["sr"].mean, a.values["sr"].mean
+        od_b, od_a = b.values["od"].mean, a.values["od"].mean
+        print(
+            f"| {key[1]} | {key[0]} | {b.values['sr'].format()} | {a.values['sr'].format()} | "
+            f"{sr_a - sr_b:+.1f} | {od_b:.2f} | {od_a:.2f} | {od_a / od_b if od_b else float('nan'):.2f} | "
+            f"{_causes(fb)} | {_causes(fa)} | {statistics.median(sb):.0f} | "
+            f"{statistics.median(sa):.0f} | {b.cpu_seconds_per_episode:.1f} | "
+            f"{a.cpu_seconds_per_episode:.1f} | "
+            f"{b.cpu_seconds_per_episode / a.cpu_seconds_per_episode:.2f}x |"
+        )
+
+
+def _causes(counts: collections.Counter) -> str:
+    fails = {k: v for k, v in counts.items() if k != "success"}
+    return ", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "none"
+
+
+def _cfg(args: argparse.Namespace) -> EvalConfig:
+    return EvalConfig(
+        policies=args.policy or ["sph", "random", "distance"],
+        difficulties=args.difficulty or ["easy", "moderate", "hard"],
+        episodes=args.episodes,
+        interval=args.interval,
+        workers=args.workers,
+        scene=SimConfig(width=352, height=256),
+        progress=True,
+    )
 
 
 def _paper(policy: str, difficulty: str, interval: int) -> str:
@@ -58,14 +184,11 @@ def _paper(policy: str, difficulty: str, interval: int) -> str:
 
 def main() -> None:
     args = _args()
-    cfg = EvalConfig(
-        policies=args.policy or ["sph", "random", "distance"],
-        difficulties=args.difficulty or ["easy", "moderate", "hard"],
-        episodes=args.episodes,
-        interval=args.interval,
-        workers=args.workers,
-        scene=SimConfig(width=352, height=256),
-    )
+    if args.profile:
+        return profile(args)
+    if args.compare:
+        return compare(args)
+    cfg = _cfg(args)
     out = args.out or Path(tempfile.mkdtemp(prefix="bench-eval-"))
     t0 = time.perf_counter()
     report = run_eval(cfg, out)

@@ -91,17 +91,18 @@ def _covered() -> list[BoxSpec]:
             BoxSpec(2, (0.04, 0.0, 0.06), (0.12, 0.05, 0.03), lean, mass=0.2)]  # fmt: skip
 
 
-def test_covered_object_chosen_by_a_policy_is_attempted_and_disturbs_its_cover() -> None:
+def test_covered_object_chosen_by_a_policy_is_attempted_and_lifts_its_cover() -> None:
     pick = PickConfig(lift_height=0.25)
     result, before, after = _pick_once(_covered(), 1, pick, settle_steps=240)
     assert result.outcome == CONTACT_OTHER and result.covered
     assert result.touched == [2] and result.steps > 0  # the robot moved: no free refusal
     assert result.rise > 0.1  # suction sealed on the cover and lifted it...
-    assert np.linalg.norm(after[2] - before[2]) > 0.005  # ...and it fell somewhere else
+    assert after[2][2] < before[2][2] + 0.02  # ...and let it go: it fell back on the scene
+    # (where it lands is chaotic: a box dropped from 18 cm on a box may stay or slide off)
     episode = _run(_covered(), FixedOrder([1, 2]), _cfg(sim=SimSettings()))
     first = [r for r in episode.records if r["event"] == "attempt"][0]
     assert first["target"] == 1 and first["executed"] and first["outcome"] == CONTACT_OTHER
-    assert first["od_cm"] >= 0.5
+    assert first["touched"] == [2] and first["rise"] > 0.1
     # The optional pre-check refuses the same pick without motion.
     refusing = PickConfig(lift_height=0.25, refuse_not_exposed=True)
     refused, _, _ = _pick_once(_covered(), 1, refusing, settle_steps=240)

@@ -269,6 +269,13 @@ def _drop_waves(
     return spawned
 
 
+def add_static_scene(client: BulletClient, cfg: SimConfig) -> tuple[int, int]:
+    """The generator's physics settings, table and floor in a fresh ``client``; (table,
+    floor) body ids. For worlds rebuilt from a pose snapshot (the eval's scene cache)."""
+    _configure_physics(client, cfg)
+    return _add_table_and_floor(client)
+
+
 def _configure_physics(client: BulletClient, cfg: SimConfig) -> None:
     client.setPhysicsEngineParameter(
         fixedTimeStep=TIME_STEP,

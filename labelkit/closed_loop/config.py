@@ -29,6 +29,7 @@ PAPER_INTERVALS = (1, 5, 10)
 APPROACHES = ("normal", "vertical")
 SUCCESS_RULES = ("physical", "paper")
 WRONG_CONTACT = ("lift", "stop")
+LIFT_MODES = ("clear", "full")
 
 
 def _positive(name: str, value: float) -> None:
@@ -56,15 +57,42 @@ class PickConfig:
     """maxForce of the world constraint that drives the cup (holds cup + heaviest box)."""
     attach_force: float = 50.0
     """maxForce of the suction constraint, about 10x the heaviest object's weight."""
-    prepick_clearance: float = 0.10
-    """The cup is placed this far above the ray-cast pick point before descending."""
+    prepick_clearance: float = 0.03
+    """The cup is placed this far (m) from the pick point along the approach axis (or just
+    beyond what covers the face) before its guarded approach. A suction arm makes its
+    free-space move fast, to a pre-grasp pose a few centimetres off the surface, and only
+    the last stretch slowly under force or vacuum sensing; the free-space move is not
+    simulated (the cup is placed), so only this stretch costs steps. 0.03 m is the
+    guarded stretch; the earlier 0.10 m (about 240 steps per pick at 0.10 m/s, a quarter
+    of an episode's physics) gives the same contacts, as the cup meets nothing before the
+    face (BENCHMARKS.md, "Closed-loop speed")."""
     approach_speed: float = 0.10
-    approach_travel: float = 0.13
-    """Longest descent before the attempt is ``no_contact``."""
+    """m/s along the approach axis: the guarded approach of a suction arm, slow enough that
+    the cup's impact does not push the target."""
+    approach_travel: float = 0.06
+    """Longest descent (m) from a ``prepick_clearance`` standoff before the attempt is
+    ``no_contact``: the cup may go ``approach_travel - prepick_clearance`` (3 cm) past the
+    expected face. Keep the difference when changing ``prepick_clearance`` (0.13 with the
+    earlier 0.10)."""
     lift_speed: float = 0.25
+    """m/s, straight up: a loaded suction arm's careful lift (industrial arms move a held
+    part at 0.25-1 m/s)."""
     lift_height: float = 0.45
     """Lift target: max(lift_height, pile top + lift_above_pile), world z."""
     lift_above_pile: float = 0.15
+    lift_mode: str = "clear"
+    """``clear``: the lift is simulated until the held object hangs free
+    (``clear_hold_steps`` steps touching nothing but the cup, and nothing above it in its
+    column up to the lift's target); from there the rest of the lift is free motion at
+    constant speed with constant loads, which cannot change the outcome, so it is not
+    stepped: a target is judged there, and a wrongly gripped object is moved to the
+    lift's top at the lift's speed and let go, as in the full lift. ``full``: every step
+    of the lift to its target height is simulated (the earlier evaluator, for
+    comparison)."""
+    clear_margin: float = 0.005
+    """``clear`` lift: the overhead rays start this far (m) above the held object's top."""
+    clear_hold_steps: int = 6
+    """``clear`` lift: consecutive steps (25 ms) without any contact but the cup's."""
     lift_fraction: float = 0.8
     """Success needs the target to rise at least this fraction of the commanded lift."""
     seal_tolerance: float = 0.01
@@ -155,11 +183,27 @@ class PickConfig:
             raise ValueError(
                 f"on_wrong_contact must be one of {WRONG_CONTACT}, got {self.on_wrong_contact!r}"
             )
+        if self.lift_mode not in LIFT_MODES:
+            raise ValueError(f"lift_mode must be one of {LIFT_MODES}, got {self.lift_mode!r}")
+        if self.clear_margin < 0:
+            raise ValueError(f"clear_margin must be >= 0, got {self.clear_margin!r}")
+        _positive_int("clear_hold_steps", self.clear_hold_steps)
+        if self.approach_travel <= self.prepick_clearance:
+            raise ValueError(
+                f"approach_travel ({self.approach_travel!r}) must exceed prepick_clearance "
+                f"({self.prepick_clearance!r}): the cup must be able to reach the face"
+            )
         if self.press_depth < 0:
             raise ValueError(f"press_depth must be >= 0, got {self.press_depth!r}")
         _positive_int("rim_rays", self.rim_rays)
         if self.occluder_tolerance < 0:
             raise ValueError(f"occluder_tolerance must be >= 0, got {self.occluder_tolerance!r}")
+
+
+LEGACY_PICK = {"prepick_clearance": 0.10, "approach_travel": 0.13, "lift_mode": "full"}
+"""``PickConfig`` fields of the evaluator before its speed settings (a 10 cm guarded
+approach, every step of the lift simulated): ``--set pick.KEY=VALUE`` each, or
+``pick = {...}``, to compare (``benchmarks/bench_eval.py --compare``)."""
 
 
 @dataclass
@@ -169,12 +213,24 @@ class SimSettings:
     Settling: at least ``settle_min_steps``, then until every object's linear speed has
     stayed below ``settle_speed`` (m/s) for ``settle_hold_steps`` consecutive steps,
     capped at ``settle_max_steps`` (a capped settle is logged as ``settle_timeout``).
+
+    ``settle_min_steps`` defaults to the hold: the rest test alone decides when the scene
+    is still. The earlier fixed minimum of 240 steps (1 s) made every settle, and so every
+    physics-label trial, at least a second long, although a pick that moved nothing leaves
+    a scene at rest within the hold (BENCHMARKS.md, "Closed-loop speed": the same success
+    rates and disturbance with 24 and 240).
     """
 
-    settle_min_steps: int = 240
+    settle_min_steps: int = 24
     settle_hold_steps: int = 24
     settle_max_steps: int = 1200
-    settle_speed: float = 1e-3
+    settle_speed: float = 2e-3
+    """m/s. A settled pile of this engine creeps at 0.3-2.8 mm/s (median about 1 mm/s,
+    ``shared/docs/sim-notes.md``), so a rest test at 1 mm/s (the earlier value) waits for
+    the numerical creep to dip, up to the cap, on hard piles: 159 steps per settle on
+    average against 48 at 2 mm/s, on the same episode. At 2 mm/s held for 24 steps an
+    object moves at most 0.2 mm during the hold, 25 times less than the disturbance
+    threshold (5 mm)."""
 
     def __post_init__(self) -> None:
         _positive("settle_speed", self.settle_speed)
@@ -189,6 +245,14 @@ class SimSettings:
                 "settle_max_steps must be >= settle_min_steps + settle_hold_steps, got "
                 f"{self.settle_max_steps} < {self.settle_min_steps + self.settle_hold_steps}"
             )
+
+
+LEGACY_SIM = {"settle_min_steps": 240, "settle_speed": 1e-3}
+"""``SimSettings`` fields of the evaluator before its speed settings (every settle at
+least 1 s, at rest below 1 mm/s)."""
+
+LEGACY_EVAL = {"scene_cache": False}
+"""``EvalConfig`` fields before the speed settings: every episode builds its scene."""
 
 
 @dataclass
@@ -232,6 +296,10 @@ class EvalConfig:
     scene: SimConfig = field(default_factory=SimConfig)
     vlm: LabelConfig = field(default_factory=LabelConfig)
     vlm_cache: str = ""
+    scene_cache: bool = True
+    """Keep each built scene as a pose snapshot in ``OUT/scenes`` and start every episode
+    of that scene (every policy, interval and rerun) from it
+    (``labelkit.closed_loop.scenes``); false: build the scene for every episode."""
 
     def __post_init__(self) -> None:
         if isinstance(self.pick, dict):

@@ -30,12 +30,15 @@ Procedure (at the simulation's fixed step; every loop is capped in steps):
    retreats. No contact within the travel -> ``no_contact``.
 5. **Attach and lift** straight up at ``lift_speed`` to max(``lift_height``, pile top +
    ``lift_above_pile``); pulling a target out from under others drags them physically.
-   A seal gap over ``seal_tolerance`` during the lift -> ``dropped``.
+   A seal gap over ``seal_tolerance`` during the lift -> ``dropped``. With
+   ``lift_mode = "clear"`` (default) the lift is stepped only until the target hangs free
+   above the pile; the rest of it is free motion that cannot change the outcome.
 6. **Success test** (``success_rule``): ``physical``: the suction constraint still holds,
-   the target rose at least ``lift_fraction`` of the commanded lift, and the stored
-   contact point on the target's surface is within ``seal_tolerance`` of the cup tip.
-   ``paper``: the seal held and the cup tip is within ``paper_tolerance`` (0.05 m) of
-   the target's pose (its centre) at the end of the lift. The object is then removed.
+   the target rose at least ``lift_fraction`` of the commanded lift (or, ``clear`` lift,
+   hangs free above the pile), and the stored contact point on the target's surface is
+   within ``seal_tolerance`` of the cup tip. ``paper``: the seal held and the cup tip is
+   within ``paper_tolerance`` (0.05 m) of the target's pose (its centre) at the end of
+   the lift. The object is then removed.
 
 The cup then returns to its park pose (the end effector's start) by teleporting, so the
 next observation sees the robot at its start pose.
@@ -252,8 +255,12 @@ def _execute(
     if touching != {body}:
         other = world.object_of_body(next(iter(touching)))
         if cfg.on_wrong_contact == "lift" and len(touching) == 1 and other is not None:
-            cup.attach(next(iter(touching)))
+            grip = next(iter(touching))
+            cup.attach(grip)
             wrong = _lift(world, cup, other, point, pile_top, steps, touched)
+            if cfg.lift_mode == "clear" and wrong.outcome == SUCCESS:
+                top = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
+                wrong.rise += _hoist(world, cup, grip, top)
             cup.release()  # the wrong object falls back on the scene
             return PickResult(target, CONTACT_OTHER, point, wrong.steps, touched, wrong.rise)
         steps += _press_on(cup, tip, axis, cfg)
@@ -282,6 +289,14 @@ def _lift(
     steps: int,
     touched: list[int],
 ) -> PickResult:
+    """Lift the held ``target`` straight up (step 5) and judge it (step 6).
+
+    With ``lift_mode = "clear"`` the stepping stops once the target hangs free above the
+    pile (``_Clearance``) and the success test reads that moment: under the physical
+    rule a target held while it hangs free is lifted (it has left everything it rested
+    on), whatever fraction of the full lift that took; the paper's rule measures the cup
+    tip to the centre, which the rest of a free lift would not change.
+    """
     cfg = cup.cfg
     c = world.client
     start_z = float(world.pose(target)[0][2])
@@ -289,6 +304,8 @@ def _lift(
     goal = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
     commanded = max(goal - tip[2], 0.0)
     step_up = cfg.lift_speed * TIME_STEP
+    clearance = _Clearance(world, target, cup, goal) if cfg.lift_mode == "clear" else None
+    freed = False
     for _ in range(math.ceil(commanded / step_up)):
         tip = np.array([tip[0], tip[1], min(tip[2] + step_up, goal)])
         cup.command(tip)
@@ -297,6 +314,9 @@ def _lift(
         if cup.seal_gap() > cfg.seal_tolerance:
             rise = float(world.pose(target)[0][2]) - start_z
             return PickResult(target, DROPPED, point, steps, touched, rise, cup.seal_gap())
+        if clearance is not None and clearance.free():
+            freed = True
+            break
     centre = world.pose(target)[0]
     rise = float(centre[2]) - start_z
     gap = cup.seal_gap()
@@ -305,9 +325,71 @@ def _lift(
     if cfg.success_rule == "paper":
         ok = held and ee_to_object < cfg.paper_tolerance
     else:
-        ok = held and rise >= cfg.lift_fraction * commanded
+        ok = held and (freed or rise >= cfg.lift_fraction * commanded)
     outcome = SUCCESS if ok else DROPPED
     return PickResult(target, outcome, point, steps, touched, rise, gap, ee_to_object=ee_to_object)
+
+
+class _Clearance:
+    """Whether a held object hangs free with nothing above it (the ``clear`` lift's stop).
+
+    Free: for ``clear_hold_steps`` consecutive steps it touches nothing but the cup, and
+    a grid of ``CLEAR_RAYS`` x ``CLEAR_RAYS`` vertical rays over its axis-aligned
+    footprint, cast from ``clear_margin`` above its top up to the lift's target, meets no
+    other object first (the cup, above it, may be met). Moving straight up from there,
+    it can touch nothing: objects that rested on it would still touch it, and anything
+    it could hit on the way lies in that column.
+    """
+
+    def __init__(self, world: EvalWorld, target: int, cup: SuctionCup, goal: float) -> None:
+        self.client = world.client
+        self.body = world.objects[target].body_id
+        self.cup = cup.body_id
+        self.cfg = cup.cfg
+        self.goal = goal
+        self.calm = 0
+
+    def free(self) -> bool:
+        c = self.client
+        others = [p for p in c.getContactPoints(bodyA=self.body) if p[2] != self.cup]
+        if others:
+            self.calm = 0
+            return False
+        self.calm += 1
+        if self.calm < self.cfg.clear_hold_steps:
+            return False
+        lo, hi = c.getAABB(self.body)
+        u = (np.arange(CLEAR_RAYS) + 0.5) / CLEAR_RAYS
+        xs = lo[0] + u * (hi[0] - lo[0])
+        ys = lo[1] + u * (hi[1] - lo[1])
+        z0 = hi[2] + self.cfg.clear_margin
+        z1 = max(self.goal + (hi[2] - lo[2]), z0 + 1e-3)
+        starts = [[x, y, z0] for x in xs for y in ys]
+        ends = [[x, y, z1] for x in xs for y in ys]
+        # rayTestBatch tuples: index 0 = the first body hit (-1 none)
+        return all(h[0] in (-1, self.cup, self.body) for h in c.rayTestBatch(starts, ends))
+
+
+CLEAR_RAYS = 5
+"""Rays per side of the ``clear`` lift's overhead test (25 rays; the smallest box side,
+3 cm, is wider than their spacing on a footprint up to 15 cm across)."""
+
+
+def _hoist(world: EvalWorld, cup: SuctionCup, body: int, goal: float) -> float:
+    """Carry the cup and the object it holds straight up to z = ``goal`` (tip) without
+    stepping, moving up at ``lift_speed`` (what the rest of a free lift would leave);
+    returns the height (m) added."""
+    c = world.client
+    dz = goal - float(cup.tip()[2])
+    if dz <= 0:
+        return 0.0
+    velocity = [0.0, 0.0, cup.cfg.lift_speed]
+    for b in (cup.body_id, body):
+        pos, quat = c.getBasePositionAndOrientation(b)
+        c.resetBasePositionAndOrientation(b, [pos[0], pos[1], pos[2] + dz], quat)
+        c.resetBaseVelocity(b, velocity, [0.0, 0.0, 0.0])
+    cup.command(cup.tip())
+    return dz
 
 
 def _ids(world: EvalWorld, bodies: set[int]) -> list[int]:

@@ -47,6 +47,8 @@ class ResultRow:
     end_reasons: dict[str, int] = field(default_factory=dict)
     protocol: dict = field(default_factory=dict)
     """How the numbers were made: ``success_rule``, ``approach``, ``interval``."""
+    cpu_seconds_per_episode: float = math.nan
+    """Median CPU seconds of one episode's process (scene build included)."""
 
     def to_json(self) -> dict:
         out: dict = {"policy": self.policy, "difficulty": self.difficulty}
@@ -57,6 +59,7 @@ class ResultRow:
             episodes=self.episodes,
             privileged=self.privileged,
             seconds_per_episode=_finite(self.seconds_per_episode),
+            cpu_seconds_per_episode=_finite(self.cpu_seconds_per_episode),
             end_reasons=self.end_reasons,
         )
         out.update(self.protocol)
@@ -69,8 +72,10 @@ def aggregate(
     privileged: bool,
     metrics: list[EpisodeMetrics],
     seconds: list[float],
+    cpu_seconds: list[float] | None = None,
 ) -> ResultRow:
-    """One row from the episodes' metrics and wall seconds per episode (median kept)."""
+    """One row from the episodes' metrics and wall (and CPU) seconds per episode (medians
+    kept)."""
     values = {
         name: summarize([float(getattr(m, name)) for m in metrics])
         for name in TABLE_FIELDS + EXTRA_FIELDS
@@ -79,7 +84,10 @@ def aggregate(
     for m in metrics:
         reasons[m.end_reason] = reasons.get(m.end_reason, 0) + 1
     median_s = statistics.median(seconds) if seconds else math.nan
-    return ResultRow(policy, difficulty, len(metrics), privileged, median_s, values, reasons)
+    cpu = statistics.median(cpu_seconds) if cpu_seconds else math.nan
+    row = ResultRow(policy, difficulty, len(metrics), privileged, median_s, values, reasons)
+    row.cpu_seconds_per_episode = cpu
+    return row
 
 
 def markdown(rows: list[ResultRow]) -> str:

@@ -51,12 +51,14 @@ class EpisodeTask:
 
 @dataclass
 class EpisodeSummary:
-    """What a worker sends back: metrics, wall seconds, and whether the policy is privileged."""
+    """What a worker sends back: metrics, wall and CPU seconds (the worker process's own,
+    scene build included), and whether the policy is privileged."""
 
     task: EpisodeTask
     metrics: EpisodeMetrics
     seconds: float
     privileged: bool
+    cpu_seconds: float = float("nan")
 
 
 @dataclass
@@ -126,9 +128,10 @@ def run_one(
 def _worker(
     cfg: EvalConfig, scenes: SceneSource, task: EpisodeTask, out_dir: Path
 ) -> EpisodeSummary:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result, privileged = run_one(cfg, scenes, task, out_dir)
-    return EpisodeSummary(task, result.metrics, time.perf_counter() - t0, privileged)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return EpisodeSummary(task, result.metrics, wall, privileged, cpu)
 
 
 def tasks_of(cfg: EvalConfig) -> list[EpisodeTask]:
@@ -150,7 +153,8 @@ def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if scenes is None:
-        scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds)
+        cache = str(out / "scenes") if cfg.scene_cache else ""
+        scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds, cache)
     for name in cfg.policies:  # fail fast on an unknown or unavailable policy
         make_policy(name, cfg)
     _write_config(cfg, out)
@@ -201,6 +205,7 @@ def _rows(cfg: EvalConfig, summaries: dict[EpisodeTask, EpisodeSummary]) -> list
                 group[0].privileged,
                 [s.metrics for s in group],
                 [s.seconds for s in group],
+                [s.cpu_seconds for s in group],
             )
             row.protocol = dict(protocol)
             rows.append(row)

@@ -11,11 +11,27 @@ the same scenes because a scene is a pure function of (source, difficulty, episo
   settle outside the workspace W are taken out and replaced by drops inside it
   (``fill_workspace``), round after round, before the first action.
 - ``BoxScenes``: fixed lists of ``BoxSpec`` (the known-answer tests).
+
+**Scene cache.** Building a generated scene (drops, settles, refills) costs about as
+much physics as a third of a hard episode, and every policy, interval and rerun of an
+evaluation uses the same scenes. With a ``cache_dir`` the built scene is stored once as
+a pose snapshot (``<cache_dir>/<difficulty>/ep00000-<key>.npz``: each object's category,
+centre and quaternion in creation order; the key hashes the scene config, the seed and
+``fill_rounds``), and every episode, the first one included, starts from that snapshot
+rebuilt in a fresh client (about 25 ms). So all policies of a run, and all later runs,
+start from the same bodies at the same poses, at rest. A snapshot rebuilt this way is not
+the bit-for-bit continuation of the build (velocities and the contact solver's warm
+start are not stored), so ``EvalConfig.scene_cache = false`` gives the earlier direct
+build for comparison.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -61,6 +77,8 @@ class GeneratedScenes:
     scene: SimConfig
     base_seed: int
     fill_rounds: int = 0
+    cache_dir: str = ""
+    """Where built scenes are kept as pose snapshots ("" = no cache: build every time)."""
 
     def seed(self, difficulty: str, episode: int) -> int:
         from generators.sim.generate import scene_seed
@@ -68,6 +86,63 @@ class GeneratedScenes:
         return int(scene_seed(self.base_seed, difficulty, episode))
 
     def build(self, client: BulletClient, difficulty: str, episode: int) -> EvalWorld:
+        if not self.cache_dir:
+            return self._build(client, difficulty, episode)
+        path = self.snapshot_path(difficulty, episode)
+        if not path.exists():
+            with BulletClient("tiny") as scratch:
+                world = self._build(scratch, difficulty, episode)
+                _write_snapshot(path, world, self._key(difficulty, episode))
+        return self._restore(client, path, self._key(difficulty, episode))
+
+    def _key(self, difficulty: str, episode: int) -> str:
+        from labelkit.config import to_dict
+
+        fields = to_dict(self.scene)
+        for name in ("width", "height", "renderer", "png_level"):  # rendering only
+            fields.pop(name, None)
+        blob = json.dumps(
+            [fields, self.base_seed, self.fill_rounds, difficulty, episode], sort_keys=True
+        )
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def snapshot_path(self, difficulty: str, episode: int) -> Path:
+        key = self._key(difficulty, episode)
+        return Path(self.cache_dir) / difficulty / f"ep{episode:05d}-{key}.npz"
+
+    def _restore(self, client: BulletClient, path: Path, key: str) -> EvalWorld:
+        """The snapshot's objects, numbered 1..N in creation order, at rest, in ``client``
+        (the generator's table, floor, physics settings and shapes, visuals included)."""
+        from generators.sim.objects import load_object_set
+        from generators.sim.scene import ShapeLibrary, add_static_scene
+
+        with np.load(path, allow_pickle=False) as data:
+            if str(data["key"]) != key:
+                raise ValueError(f"{path}: scene snapshot of another config (key mismatch)")
+            categories = [str(c) for c in data["categories"]]
+            centres, quats = data["centers"], data["quats"]
+        specs = {
+            s.category: s
+            for s in load_object_set(self.scene.object_set, self.scene.mesh_dir or None)
+        }
+        table = add_static_scene(client, self.scene)[0]
+        shapes = ShapeLibrary(client, list(specs.values()))
+        objects = []
+        for number, (category, centre, quat) in enumerate(
+            zip(categories, centres, quats, strict=True), start=1
+        ):
+            spec = specs[category]
+            col, vis, texture = shapes.shapes(spec)
+            body = client.createMultiBody(
+                spec.mass, col, vis, basePosition=centre.tolist(), baseOrientation=to_pb_quat(quat)
+            )
+            client.changeDynamics(body, -1, localInertiaDiagonal=spec.inertia.tolist())
+            if texture >= 0:
+                client.changeVisualShape(body, -1, textureUniqueId=texture)
+            objects.append(EvalObject(body, number, category, np.asarray(spec.extent), spec.mass))
+        return EvalWorld(client, table, objects)
+
+    def _build(self, client: BulletClient, difficulty: str, episode: int) -> EvalWorld:
         from generators.sim.objects import load_object_set
         from generators.sim.scene import build_scene
 
@@ -84,6 +159,23 @@ class GeneratedScenes:
         for number, o in enumerate(sim_scene.objects, start=1):
             o.object_id = number
         return EvalWorld(client, sim_scene.static_ids[0], objects)
+
+
+def _write_snapshot(path: Path, world: EvalWorld, key: str) -> None:
+    """The world's objects (creation order) as a pose snapshot, written atomically."""
+    ids = world.ids
+    poses = [world.pose(i) for i in ids]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with tmp.open("wb") as f:
+        np.savez(
+            f,
+            key=np.array(key),
+            categories=np.array([world.objects[i].category for i in ids]),
+            centers=np.array([p for p, _ in poses], dtype=np.float64).reshape(len(ids), 3),
+            quats=np.array([q for _, q in poses], dtype=np.float64).reshape(len(ids), 4),
+        )
+    tmp.replace(path)
 
 
 def _outside(position, margin: float = 0.0) -> bool:

@@ -119,14 +119,6 @@ class EvalWorld:
         obj = self.objects.pop(object_id)
         self.client.removeBody(obj.body_id)
 
-    def max_speed(self) -> float:
-        """Largest linear speed (m/s) over the objects; 0 for an empty scene."""
-        speeds = [
-            float(np.linalg.norm(self.client.getBaseVelocity(o.body_id)[0]))
-            for o in self.objects.values()
-        ]
-        return max(speeds, default=0.0)
-
     def remove_fallen(self) -> dict[int, np.ndarray]:
         """Remove objects that fell off the table (centre below ``FALLEN_Z`` or outside the
         table's square, as the generator decides); returns id -> last centre (3,) m."""
@@ -136,16 +128,48 @@ class EvalWorld:
         return fallen
 
     def settle(self, sim: SimSettings) -> SettleResult:
-        """Step until at rest (see ``SimSettings``), removing objects that fall off the table."""
+        """Step until at rest (see ``SimSettings``), removing objects that fall off the table.
+
+        Each step reads every pose once (the fall test) and the velocities only until one
+        object is found moving, starting with the one that moved last: the same decisions
+        as testing every object's speed, with a fraction of the queries.
+        """
         fallen: dict[int, np.ndarray] = {}
         calm = 0
-        for step in range(1, sim.settle_max_steps + 1):
-            self.client.stepSimulation()
-            fallen.update(self.remove_fallen())
-            calm = calm + 1 if self.max_speed() < sim.settle_speed else 0
-            if step >= sim.settle_min_steps and calm >= sim.settle_hold_steps:
-                return SettleResult(steps=step, timeout=False, fallen=fallen)
+        limit_sq = sim.settle_speed**2
+        step = self.client.stepSimulation
+        moving: list[int] = []  # the body found moving at the last step, tested first
+        for n in range(1, sim.settle_max_steps + 1):
+            step()
+            fallen.update(self._remove_off_table())
+            calm = calm + 1 if self._all_slow(limit_sq, moving) else 0
+            if n >= sim.settle_min_steps and calm >= sim.settle_hold_steps:
+                return SettleResult(steps=n, timeout=False, fallen=fallen)
         return SettleResult(steps=sim.settle_max_steps, timeout=True, fallen=fallen)
+
+    def _remove_off_table(self) -> dict[int, np.ndarray]:
+        """``remove_fallen`` with plain floats (the settle's per-step test)."""
+        get_pose = self.client.getBasePositionAndOrientation
+        out = [
+            (oid, p) for oid, o in self.objects.items() if _off_table(p := get_pose(o.body_id)[0])
+        ]
+        for oid, _ in out:
+            self.remove(oid)
+        return {oid: np.array(p) for oid, p in out}
+
+    def _all_slow(self, limit_sq: float, moving: list[int]) -> bool:
+        """Whether every object's linear speed is below the limit (squared, m^2/s^2)."""
+        get_velocity = self.client.getBaseVelocity
+        bodies = [o.body_id for o in self.objects.values()]
+        if moving and moving[0] in bodies:
+            bodies.remove(moving[0])
+            bodies.insert(0, moving[0])
+        for body in bodies:
+            v = get_velocity(body)[0]
+            if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] >= limit_sq:
+                moving[:] = [body]
+                return False
+        return True
 
     def outside_workspace(self) -> list[int]:
         """Ids of objects whose centre left the reachable workspace W (residual test).
@@ -164,8 +188,9 @@ class EvalWorld:
         return max(tops, default=0.0)
 
 
-def _off_table(p: np.ndarray) -> bool:
-    return bool(p[2] < FALLEN_Z or max(abs(p[0]), abs(p[1])) > TABLE_HALF_EXTENT)
+def _off_table(p) -> bool:
+    """Whether a centre (3,) m, world, is below ``FALLEN_Z`` or outside the table's square."""
+    return bool(p[2] < FALLEN_Z or abs(p[0]) > TABLE_HALF_EXTENT or abs(p[1]) > TABLE_HALF_EXTENT)
 
 
 def configure_physics(client: BulletClient, scene: SimConfig) -> None:
