@@ -477,3 +477,115 @@ class StreamingBenchmark(IterableDataset):
                     item.update(stream=stream, position=position)
                     yield item
                 position += 1
+
+
+class GlobalBatches(IterableDataset):
+    """Training batches in an order that does not depend on processes or workers.
+
+    The epoch's rows: row groups permuted by ``(seed, epoch)``, the rows of each group
+    by ``(seed, epoch, group start)`` (the order ``StreamingBenchmark`` yields with one
+    rank and one worker; identity when not ``shuffle``). Global batch i is rows
+    ``[i * batch_size, (i + 1) * batch_size)`` of it. Rank r of ``world_size`` takes
+    rows ``[r * n // world_size, (r + 1) * n // world_size)`` of each global batch of n
+    rows (a process reads the row groups that hold its rows and decodes only those), and
+    DataLoader worker w of K the global batches i with ``(i - first) % K == w``, which
+    the DataLoader's round robin hands back in order. So the same seed gives the same
+    global batches on 1 or N processes, with 0 or K workers, and a run can resume on
+    another number of processes.
+
+    Items are collated batches (use ``DataLoader(..., batch_size=None)``) with, besides
+    the transform's keys, ``batch_rows`` (the global batch's row count) and
+    ``empty_share`` (True: this rank's share was empty and the batch holds the global
+    batch's first row as a weight-0 stand-in, so that every process takes every step).
+    ``set_epoch(epoch, start)`` starts at row ``start`` of the epoch's order (a multiple
+    of ``batch_size``: the rows consumed before a checkpoint).
+
+    ``source``: a benchmark or cache folder (or file), or a list of ``Sample`` (each its
+    own group of one row, so its order is ``permutation(len(source))`` by ``(seed,
+    epoch)``).
+    """
+
+    def __init__(
+        self,
+        source: str | os.PathLike | Sequence[Sample],
+        batch_size: int,
+        transform: Transform | None = None,
+        augment: Augment | None = None,
+        scale: float | None = None,
+        seed: int = 0,
+        shuffle: bool = True,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} not in [0, world_size={world_size})")
+        self.samples: list[Sample] | None = None
+        stored = 1.0
+        if isinstance(source, (str, os.PathLike)):
+            self.groups = list_row_groups(source)
+            stored = source_scale(source)
+        else:
+            self.samples = list(source)
+            self.groups = [RowGroup("", i, 1, i) for i in range(len(self.samples))]
+        self.pipeline = _Pipeline(transform, augment, scale, seed, stored)
+        self.batch_size, self.seed, self.shuffle = batch_size, seed, shuffle
+        self.rank, self.world_size = rank, world_size
+        self.start = 0
+        self._reader = _Reader()
+        self._last: tuple[int, list] = (-1, [])
+
+    @property
+    def rows(self) -> int:
+        return sum(g.rows for g in self.groups)
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.pipeline.epoch, self.start = int(epoch), int(start)
+
+    def __len__(self) -> int:
+        """Global batches left in this epoch (each process yields one per global batch)."""
+        return -(-max(self.rows - self.start, 0) // self.batch_size)
+
+    def epoch_order(self) -> np.ndarray:
+        """(rows, 2) int64: (group index, row in group) of the epoch's rows, in order."""
+        idx = np.arange(len(self.groups))
+        if self.shuffle:
+            idx = np.random.default_rng([self.seed, self.pipeline.epoch]).permutation(len(idx))
+        parts = []
+        for g in idx:
+            group = self.groups[g]
+            rows = np.arange(group.rows)
+            if self.shuffle and group.rows > 1:
+                rows = np.random.default_rng(
+                    [self.seed, self.pipeline.epoch, group.start]
+                ).permutation(group.rows)
+            parts.append(np.stack([np.full(group.rows, g), rows], axis=1))
+        return np.concatenate(parts) if parts else np.zeros((0, 2), np.int64)
+
+    def _item(self, g: int, i: int) -> dict:
+        group = self.groups[g]
+        if self.samples is not None:
+            sample = self.samples[g]
+        else:
+            if self._last[0] != g:
+                self._last = (g, self._reader.rows(group))
+            sample = _decode(self._last[1][i])
+        return self.pipeline(sample, group.start + int(i))
+
+    def __iter__(self) -> Iterator[dict]:
+        from torch.utils.data import default_collate
+
+        info = get_worker_info()
+        worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        order, bs, w = self.epoch_order(), self.batch_size, self.world_size
+        for k, i in enumerate(range(self.start, len(order), bs)):
+            if k % num_workers != worker:
+                continue
+            rows = order[i : i + bs]
+            lo, hi = self.rank * len(rows) // w, (self.rank + 1) * len(rows) // w
+            mine = rows[lo:hi] if hi > lo else rows[:1]
+            batch = default_collate([self._item(int(g), int(j)) for g, j in mine])
+            batch.update(batch_rows=len(rows), empty_share=hi == lo)
+            yield batch

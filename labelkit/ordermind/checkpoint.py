@@ -13,6 +13,11 @@ from labelkit.ordermind.train_config import TrainConfig
 CHECKPOINT_FORMAT = 1
 
 
+def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
+    """The raw contents of a checkpoint (the trainer's resume reads it through this)."""
+    return torch.load(path, map_location=device, weights_only=False)
+
+
 def load_checkpoint(
     path: str | os.PathLike, device: str = "cpu"
 ) -> tuple[torch.nn.Module, TrainConfig]:

@@ -24,16 +24,35 @@ of the image's ranked objects). r is the place among the image's ranked objects
 (0 = the smallest rank present, so a vision image whose first pick was not detected
 learns its first matched object); tied ranks share a place and all count as a target.
 k' = the places of the first k that the image has (at most its object count - 1).
+
+Every batch loss is a mean over the batch's items (images, positive cells, matched
+objects). The ``*_sums`` functions return it as a ``BatchSum`` (the sum over the items,
+their count), so that data-parallel training can divide each process's sum by the count
+of the whole global batch (``labelkit.ordermind.distributed``): the result then equals
+the loss of one process on the same global batch, not a mean of per-process means.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
 
 from labelkit.ordermind.model import gather_cells
+
+
+class BatchSum(NamedTuple):
+    """A batch loss as ``total`` (scalar, differentiable: the sum over the batch's items)
+    and ``count`` (scalar float, no gradient: how many items); its value is
+    ``total / max(count, floor)``."""
+
+    total: torch.Tensor
+    count: torch.Tensor
+    floor: float = 1.0
+
+    def mean(self) -> torch.Tensor:
+        return self.total / self.count.clamp_min(self.floor)
 
 
 def order_loss(
@@ -44,6 +63,13 @@ def order_loss(
     Images with fewer than two ranked objects contribute nothing (the loss is 0 when
     no image has a pair).
     """
+    return order_loss_sums(scores, ranks, reduction).mean()
+
+
+def order_loss_sums(
+    scores: torch.Tensor, ranks: torch.Tensor, reduction: Literal["mean", "sum"] = "mean"
+) -> BatchSum:
+    """``order_loss`` as the sum of its per-image losses over the images with a pair."""
     valid = ranks >= 0
     o = ranks.float()
     before = (o[:, :, None] < o[:, None, :]) & valid[:, :, None] & valid[:, None, :]  # (B, j, k)
@@ -56,9 +82,8 @@ def order_loss(
         per_image = per_image / w.sum(dim=(1, 2)).clamp_min(1e-12)
     elif reduction != "sum":
         raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
-    if not has_pairs.any():
-        return scores.sum() * 0.0
-    return per_image[has_pairs].mean()
+    total = torch.where(has_pairs, per_image, torch.zeros_like(per_image)).sum()
+    return BatchSum(total + scores.sum() * 0.0, has_pairs.sum().float())
 
 
 def first_pick_loss(scores: torch.Tensor, ranks: torch.Tensor, k: int = 1) -> torch.Tensor:
@@ -68,6 +93,11 @@ def first_pick_loss(scores: torch.Tensor, ranks: torch.Tensor, k: int = 1) -> to
     over images with at least two ranked objects of the mean over their first k places
     (0 with a gradient when no image has two).
     """
+    return first_pick_sums(scores, ranks, k).mean()
+
+
+def first_pick_sums(scores: torch.Tensor, ranks: torch.Tensor, k: int = 1) -> BatchSum:
+    """``first_pick_loss`` as the sum of its per-image losses over the images it uses."""
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     valid = ranks >= 0
@@ -90,9 +120,8 @@ def first_pick_loss(scores: torch.Tensor, ranks: torch.Tensor, k: int = 1) -> to
         total = total + torch.where(used, lse_pool - lse_target, torch.zeros_like(total))
         count = count + used.float()
     used_images = count > 0
-    if not used_images.any():
-        return scores.sum() * 0.0
-    return (total[used_images] / count[used_images]).mean()
+    per_image = torch.where(used_images, total / count.clamp_min(1.0), torch.zeros_like(total))
+    return BatchSum(per_image.sum() + scores.sum() * 0.0, used_images.sum().float())
 
 
 def order_terms(
@@ -108,33 +137,57 @@ def order_terms(
     ..}); the first-pick part is computed (and reported) only when its weight is > 0, so
     weight 0 is the paper's loss exactly.
     """
-    parts = {"order": order_loss(scores, ranks, reduction)}
-    total = parts["order"]
+    sums, weights = order_sums(scores, ranks, reduction, first_pick_weight, first_pick_k)
+    parts = {k: v.mean() for k, v in sums.items()}
+    return sum(weights[k] * parts[k] for k in parts), parts
+
+
+def order_sums(
+    scores: torch.Tensor,
+    ranks: torch.Tensor,
+    reduction: Literal["mean", "sum"] = "mean",
+    first_pick_weight: float = 0.0,
+    first_pick_k: int = 1,
+) -> tuple[dict[str, BatchSum], dict[str, float]]:
+    """``order_terms`` as ({part: BatchSum}, {part: its weight in the order objective})."""
+    sums = {"order": order_loss_sums(scores, ranks, reduction)}
+    weights = {"order": 1.0}
     if first_pick_weight > 0:
-        parts["first_pick"] = first_pick_loss(scores, ranks, first_pick_k)
-        total = total + first_pick_weight * parts["first_pick"]
-    return total, parts
+        sums["first_pick"] = first_pick_sums(scores, ranks, first_pick_k)
+        weights["first_pick"] = first_pick_weight
+    return sums, weights
 
 
 def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """CenterNet's penalty-reduced focal loss; logits, target (B, C, h, w), target peaks = 1."""
+    return focal_heatmap_sums(logits, target).mean()
+
+
+def focal_heatmap_sums(logits: torch.Tensor, target: torch.Tensor) -> BatchSum:
+    """``focal_heatmap_loss`` as (the sum over cells, the count of peak cells)."""
     pos = target.eq(1).float()
     log_p, log_1mp = F.logsigmoid(logits), F.logsigmoid(-logits)
     p = logits.sigmoid()
     pos_loss = -((1 - p) ** 2) * log_p * pos
     neg_loss = -((1 - target) ** 4) * p**2 * log_1mp * (1 - pos)
-    return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp_min(1.0)
+    return BatchSum(pos_loss.sum() + neg_loss.sum(), pos.sum())
 
 
 def masked_l1(
     pred_map: torch.Tensor, ind: torch.Tensor, mask: torch.Tensor, target: torch.Tensor
 ) -> torch.Tensor:
     """L1 between the head map read at cells ``ind`` (B, M) and ``target`` (B, M, D), mean over masked objects."""
+    return masked_l1_sums(pred_map, ind, mask, target).mean()
+
+
+def masked_l1_sums(
+    pred_map: torch.Tensor, ind: torch.Tensor, mask: torch.Tensor, target: torch.Tensor
+) -> BatchSum:
+    """``masked_l1`` as (the sum of absolute errors, masked objects x D)."""
     pred = gather_cells(pred_map, ind)  # (B, M, D)
     m = mask[..., None].float()
-    return (F.l1_loss(pred, target, reduction="none") * m).sum() / (
-        m.sum() * pred.shape[-1]
-    ).clamp_min(1.0)
+    err = (F.l1_loss(pred, target, reduction="none") * m).sum()
+    return BatchSum(err, m.sum() * pred.shape[-1])
 
 
 def rot6_loss(
@@ -151,13 +204,24 @@ def rot6_loss(
     -target. The four sign pairs of the two columns are the four axis-flip twins of one
     box (``model.OrderMindConfig.rot6_sign_free``), so every twin scores the same loss.
     """
+    return rot6_sums(pred_map, ind, mask, target, sign_free).mean()
+
+
+def rot6_sums(
+    pred_map: torch.Tensor,
+    ind: torch.Tensor,
+    mask: torch.Tensor,
+    target: torch.Tensor,
+    sign_free: bool = True,
+) -> BatchSum:
+    """``rot6_loss`` as (the sum of absolute errors, masked objects x 6)."""
     if not sign_free:
-        return masked_l1(pred_map, ind, mask, target)
+        return masked_l1_sums(pred_map, ind, mask, target)
     pred = gather_cells(pred_map, ind).unflatten(-1, (2, 3))  # (B, M, 2 columns, 3)
     t = target.unflatten(-1, (2, 3))
     err = torch.minimum((pred - t).abs().sum(-1), (pred + t).abs().sum(-1))  # (B, M, 2)
     m = mask[..., None].float()
-    return (err * m).sum() / (m.sum() * 6).clamp_min(1.0)
+    return BatchSum((err * m).sum(), m.sum() * 6)
 
 
 def detection_losses(
@@ -165,11 +229,16 @@ def detection_losses(
 ) -> dict[str, torch.Tensor]:
     """Per-head losses from ``dense`` (model.dense) and the targets of ``data.CenterNetTargets``;
     ``rot6_sign_free`` as ``rot6_loss``."""
+    return {k: v.mean() for k, v in detection_sums(dense, batch, rot6_sign_free).items()}
+
+
+def detection_sums(dense: dict, batch: dict, rot6_sign_free: bool = True) -> dict[str, BatchSum]:
+    """``detection_losses`` as a ``BatchSum`` per head."""
     ind, m = batch["det_ind"], batch["det_mask"]
     return {
-        "heatmap": focal_heatmap_loss(dense["heatmap"].float(), batch["heatmap"]),
-        "offset": masked_l1(dense["offset"].float(), ind, m, batch["det_offset"]),
-        "depth": masked_l1(dense["depth"].float(), ind, m, batch["det_depth"]),
-        "log_size": masked_l1(dense["log_size"].float(), ind, m, batch["det_log_size"]),
-        "rot6": rot6_loss(dense["rot6"].float(), ind, m, batch["det_rot6"], rot6_sign_free),
+        "heatmap": focal_heatmap_sums(dense["heatmap"].float(), batch["heatmap"]),
+        "offset": masked_l1_sums(dense["offset"].float(), ind, m, batch["det_offset"]),
+        "depth": masked_l1_sums(dense["depth"].float(), ind, m, batch["det_depth"]),
+        "log_size": masked_l1_sums(dense["log_size"].float(), ind, m, batch["det_log_size"]),
+        "rot6": rot6_sums(dense["rot6"].float(), ind, m, batch["det_rot6"], rot6_sign_free),
     }

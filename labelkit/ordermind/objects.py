@@ -190,6 +190,13 @@ class ObjectBatches:
     otherwise pad every batch to 60). ``set_epoch(epoch, start)`` skips the first
     ``start`` rows of that order, so a resumed run sees the batches the uninterrupted run
     would have seen.
+
+    rank / world_size (data-parallel training): ``batch_size`` is the global batch and
+    the order does not depend on the number of processes; each yields its share of every
+    global batch (``distributed.share``), padded to the share's own largest scene. Every
+    batch carries ``batch_rows`` (the global batch's row count, an int) and
+    ``empty_share`` (True: the share had no row and holds the global batch's first row
+    as a weight-0 stand-in).
     """
 
     def __init__(
@@ -200,9 +207,14 @@ class ObjectBatches:
         seed: int,
         shuffle: bool,
         bucket: int = 16,
+        rank: int = 0,
+        world_size: int = 1,
     ) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} not in [0, world_size={world_size})")
         self.table, self.batch_size, self.max_objects = table, batch_size, max_objects
         self.seed, self.shuffle, self.bucket = seed, shuffle, bucket
+        self.rank, self.world_size = rank, world_size
         self.epoch, self.start = 0, 0
 
     def __len__(self) -> int:
@@ -228,9 +240,15 @@ class ObjectBatches:
         return np.concatenate([batches.reshape(-1), order[full * bs :]])
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        from labelkit.ordermind.distributed import share
+
         order = self.epoch_order()
         for i in range(self.start, len(order), self.batch_size):
-            yield self.table.batch(order[i : i + self.batch_size], self.max_objects)
+            rows = order[i : i + self.batch_size]
+            lo, hi = share(len(rows), self.world_size, self.rank)
+            mine = rows[lo:hi] if hi > lo else rows[:1]
+            batch = self.table.batch(mine, self.max_objects)
+            yield {**batch, "batch_rows": len(rows), "empty_share": hi == lo}
 
 
 def require_rows(table: ObjectTable, source: str | os.PathLike, split: str | None) -> None:

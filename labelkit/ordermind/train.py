@@ -7,13 +7,22 @@
 
 A checkpoint (``RUN_DIR/last.pt`` and ``RUN_DIR/step-XXXXXXX.pt``) holds the config,
 model, optimizer, scheduler, AMP scaler, torch RNG state and the data position
-(stage, epoch, rows consumed per stream), so a resumed run takes the very batch and
-the very step that the uninterrupted run would have taken.
+(stage, epoch, rows of the epoch's order consumed), so a resumed run takes the very
+batch and the very step that the uninterrupted run would have taken. It holds tensors
+and plain Python values only (``torch.load(weights_only=True)`` reads it).
+
+Data-parallel (``labelkit train --nproc N``, see ``distributed``): ``data.batch_size``
+is the global batch and the epoch's order does not depend on the number of processes,
+so N processes take the same steps as one, and a run resumes on any number of
+processes at the same step. Rank 0 alone writes the run folder: checkpoints,
+``metrics.csv`` (per epoch), ``steps.csv`` (the loss of every step) and
+``summary.json`` (what ``TrainResult`` prints, written at the end).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import time
@@ -27,28 +36,40 @@ from tqdm import tqdm
 
 from labelkit.config import to_dict
 from labelkit.errors import UsageError
-from labelkit.ordermind.checkpoint import CHECKPOINT_FORMAT, load_checkpoint  # noqa: F401
-from labelkit.ordermind.data import make_dataset, make_loader, to_device
-from labelkit.ordermind.loss import detection_losses, order_terms
+from labelkit.ordermind import distributed
+from labelkit.ordermind.checkpoint import (  # noqa: F401
+    CHECKPOINT_FORMAT,
+    load_checkpoint,
+    read_checkpoint,
+)
+from labelkit.ordermind.data import CenterNetTargets, to_device
+from labelkit.ordermind.distributed import Dist, GlobalLoss
+from labelkit.ordermind.loss import BatchSum, detection_sums, order_sums
 from labelkit.ordermind.matching import ranks_for_detections
 from labelkit.ordermind.model import build_model, decode_boxes
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable, require_rows
 from labelkit.ordermind.train_config import TrainConfig, Validation  # noqa: F401  (re-exported)
 from schemas.io import shard_files
 from schemas.records import Sample
-from schemas.torch_dataset import StreamingBenchmark
+from schemas.torch_dataset import GlobalBatches
 
 LAST_CHECKPOINT = "last.pt"
 METRICS_CSV = "metrics.csv"
+STEPS_CSV = "steps.csv"
+SUMMARY_JSON = "summary.json"
+RUNTIME_FIELDS = ("progress", "data.num_workers", "cpu_threads")
+"""Config fields a run may change on resume: they do not change a step's result."""
 
 
 @dataclass
 class TrainResult:
     """What a run did; ``str()`` is the summary a person reads (``labelkit train`` prints it).
 
-    losses: the total loss of every step of this call; final: the mean loss parts of the
-    last epoch logged (``loss``, ``order``, detection heads); seconds: wall time of this
-    call's steps; validation: None when the benchmark has no val rows.
+    losses: the total loss of every step of this call (of the global batch); final: the
+    mean loss parts of the last epoch logged (``loss``, ``order``, detection heads);
+    seconds: wall time of this call's steps; samples_per_s: global batch rows per second;
+    world_size: the processes that trained; validation: None when the benchmark has no
+    val rows (or on a rank other than 0, which does not validate).
     """
 
     run_dir: Path
@@ -62,12 +83,14 @@ class TrainResult:
     seconds: float = 0.0
     samples_per_s: float = 0.0
     validation: Validation | None = None
+    world_size: int = 1
 
     def __str__(self) -> str:
         rate = f", {self.samples_per_s:.0f} samples/s" if self.samples_per_s else ""
+        procs = f" on {self.world_size} processes" if self.world_size > 1 else ""
         lines = [
             f"trained OrderMind {self.size} ({self.variant}): {self.steps} steps in all, "
-            f"{len(self.losses)} in this run ({self.seconds:.0f} s{rate})"
+            f"{len(self.losses)} in this run{procs} ({self.seconds:.0f} s{rate})"
         ]
         if self.final:
             parts = ", ".join(f"{k} {v:.4f}" for k, v in self.final.items())
@@ -85,10 +108,64 @@ class TrainResult:
             )
         return "\n".join(lines)
 
+    def to_json(self) -> dict:
+        """The summary as plain data (``summary.json``; the per-step losses are in steps.csv)."""
+        v = self.validation
+        return {
+            "run_dir": str(self.run_dir),
+            "steps": self.steps,
+            "steps_this_run": len(self.losses),
+            "last_checkpoint": str(self.last_checkpoint) if self.last_checkpoint else None,
+            "metrics_csv": str(self.metrics_csv),
+            "variant": self.variant,
+            "size": self.size,
+            "final": self.final,
+            "seconds": self.seconds,
+            "samples_per_s": self.samples_per_s,
+            "world_size": self.world_size,
+            "validation": None if v is None else {k: _json_float(x) for k, x in vars(v).items()},
+        }
+
+
+def _json_float(x):
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
+def read_summary(run_dir: str | os.PathLike) -> TrainResult:
+    """The ``TrainResult`` rank 0 wrote to ``RUN_DIR/summary.json`` (its losses from
+    steps.csv: the steps of the run that wrote the summary)."""
+    path = Path(run_dir) / SUMMARY_JSON
+    data = json.loads(path.read_text())
+    v = data.get("validation")
+    val = None
+    if v is not None:
+        val = Validation(**{k: math.nan if x is None else x for k, x in v.items()})
+    losses = [loss for _, loss in read_steps(run_dir)][-data["steps_this_run"] :]
+    last = data["last_checkpoint"]
+    return TrainResult(
+        Path(data["run_dir"]), data["steps"], Path(last) if last else None,
+        losses if data["steps_this_run"] else [], Path(data["metrics_csv"]),
+        variant=data["variant"], size=data["size"], final=data["final"],
+        seconds=data["seconds"], samples_per_s=data["samples_per_s"], validation=val,
+        world_size=data["world_size"],
+    )  # fmt: skip
+
+
+def read_steps(run_dir: str | os.PathLike) -> list[tuple[int, float]]:
+    """(step, loss) of every step in ``RUN_DIR/steps.csv``, in order."""
+    path = Path(run_dir) / STEPS_CSV
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
+
 
 @dataclass
 class RunState:
-    """Where a run is: the data position is rows consumed per stream in this epoch."""
+    """Where a run is: ``consumed[0]`` is the rows of this epoch's order consumed
+    (global batches, whatever the number of processes). ``next_stream`` and streams
+    other than 0 belong to the per-worker stream order of earlier labelkit versions,
+    which a resume refuses."""
 
     stage: int = 0
     epoch: int = 0
@@ -132,6 +209,16 @@ def distance_ranks(batch: dict) -> torch.Tensor:
 
 def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torch.Tensor, dict]:
     """Total loss and its parts (floats) for one batch; ``stage`` in ``STAGES``."""
+    sums, weights = loss_sums(model, batch, cfg, stage)
+    parts = {k: v.mean() for k, v in sums.items()}
+    total = sum(weights[k] * parts[k] for k in parts)
+    return total, {k: v.detach().item() for k, v in parts.items()}
+
+
+def loss_sums(
+    model, batch: dict, cfg: TrainConfig, stage: str
+) -> tuple[dict[str, BatchSum], dict[str, float]]:
+    """The loss parts of one batch as ``BatchSum`` and each part's weight in the total."""
     mcfg = model.cfg
     order_args = (cfg.order_loss_reduction, cfg.first_pick_weight, cfg.first_pick_k)
     if cfg.label_order == "distance":
@@ -141,11 +228,11 @@ def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torc
             batch["obj_center_world"], batch["obj_extent"], batch["obj_rot_world"],
             batch["obj_class"], batch["obj_mask"], batch["ee_pose"],
         )  # fmt: skip
-        lo, parts = order_terms(scores.float(), batch["obj_rank"], *order_args)
-        return cfg.order_weight * lo, {k: v.detach().item() for k, v in parts.items()}
+        sums, w = order_sums(scores.float(), batch["obj_rank"], *order_args)
+        return sums, {k: cfg.order_weight * v for k, v in w.items()}
     dense = model.dense(batch["image"])
-    parts = detection_losses(dense, batch, mcfg.rot6_sign_free)
-    total = sum(cfg.detection_weights.get(k, 1.0) * v for k, v in parts.items())
+    sums = detection_sums(dense, batch, mcfg.rot6_sign_free)
+    weights = {k: cfg.detection_weights.get(k, 1.0) for k in sums}
     if stage == "end_to_end":
         if cfg.order_tokens == "gt":
             boxes = gt_boxes(batch, mcfg.num_classes)
@@ -157,10 +244,22 @@ def compute_loss(model, batch: dict, cfg: TrainConfig, stage: str) -> tuple[torc
             boxes["mask"] = boxes["score"] >= mcfg.score_threshold
             ranks, _ = ranks_for_detections(boxes, batch, cfg.match_distance)
         scores = model.order(dense, boxes, batch["ee_pose"])
-        lo, order_parts = order_terms(scores.float(), ranks, *order_args)
-        parts.update(order_parts)
-        total = total + cfg.order_weight * lo
-    return total, {k: v.detach().item() for k, v in parts.items()}
+        osums, w = order_sums(scores.float(), ranks, *order_args)
+        sums.update(osums)
+        weights.update({k: cfg.order_weight * v for k, v in w.items()})
+    return sums, weights
+
+
+class LossModule(torch.nn.Module):
+    """``loss_sums`` of ``model`` as a module's forward, for DistributedDataParallel
+    (whose gradient hooks need the step to run through a wrapped forward)."""
+
+    def __init__(self, model: torch.nn.Module, cfg: TrainConfig) -> None:
+        super().__init__()
+        self.model, self.cfg = model, cfg
+
+    def forward(self, batch: dict, stage: str):
+        return loss_sums(self.model, batch, self.cfg, stage)
 
 
 # ----------------------------------------------------------------------------- run
@@ -180,32 +279,46 @@ def train(
     ``max_steps`` optimizer steps in total (checkpointing there) or at the end of the
     last stage, then measures Kendall tau and top-1 on the val split. Raises
     ``UsageError`` (before writing anything) when there is no train row.
+
+    Under an initialised process group (``labelkit train --nproc N``) every process
+    calls this: each trains on its share of every global batch of ``data.batch_size``
+    rows, rank 0 alone writes ``out_dir`` and validates.
     """
-    dev = torch.device(device)
+    d = distributed.current(device)
+    dev = d.device
     set_determinism(cfg.seed, dev)
     if dev.type == "cpu" and cfg.cpu_threads > 0:
         torch.set_num_threads(cfg.cpu_threads)
-    loader, dataset, n_rows = make_train_data(benchmark_dir, cfg)
+    if cfg.data.batch_size < d.world_size:
+        raise UsageError(
+            f"data.batch_size {cfg.data.batch_size}: the global batch must hold at least one "
+            f"row per process ({d.world_size})"
+        )
+    loader, dataset, n_rows = make_train_data(benchmark_dir, cfg, d)
     run_dir = Path(out_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if d.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(cfg.model_config()).to(dev)
     steps_per_epoch = math.ceil(n_rows / cfg.data.batch_size)
     state, ckpt = RunState(), None
     if resume and (run_dir / LAST_CHECKPOINT).is_file():
-        ckpt = torch.load(run_dir / LAST_CHECKPOINT, map_location=dev, weights_only=False)
+        ckpt = read_checkpoint(run_dir / LAST_CHECKPOINT, dev)
         check_same_config(ckpt, cfg)
         model.load_state_dict(ckpt["model"])
-        state = RunState(**ckpt["state"])
-        state.consumed = {int(k): v for k, v in state.consumed.items()}
+        state = run_state(ckpt, run_dir / LAST_CHECKPOINT)
+    model = distributed.sync_batch_norm(model, d)
     maybe_compile(model, cfg, dev)
+    step = Step(distributed.wrap(LossModule(model, cfg), d), GlobalLoss(d))
     losses: list[float] = []
-    logger = MetricsLog(run_dir / METRICS_CSV)
+    logger = MetricsLog(run_dir / METRICS_CSV, enabled=d.main)
+    steps_log = StepsLog(run_dir / STEPS_CSV, state.step, enabled=d.main)
     stages = cfg.stage_epochs()
     total = sum(e for _, e in stages) * steps_per_epoch
     total = min(total, max_steps) if max_steps is not None else total
-    bar = tqdm(total=total, initial=min(state.step, total), disable=not cfg.progress,
+    bar = tqdm(total=total, initial=min(state.step, total), disable=not (cfg.progress and d.main),
                desc="train", unit="step", dynamic_ncols=True)  # fmt: skip
     last = run_dir / LAST_CHECKPOINT if ckpt is not None else None
+    saver = Saver(run_dir, d, cfg)
     t0 = time.perf_counter()
     while state.stage < len(stages):
         stage, epochs = stages[state.stage]
@@ -213,38 +326,67 @@ def train(
         if ckpt is not None:  # mid-stage: continue its optimizer; at a stage start: a fresh one
             restore_optimizer(ckpt, opt, sched, scaler, dev, state.stage_step > 0)
             ckpt = None
+        run = EpochRun(model, step, loader, dataset, cfg, stage, opt, sched, scaler, dev,
+                       losses, logger, steps_log, saver, bar)  # fmt: skip
         while state.epoch < epochs:
-            done = run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev,
-                             max_steps, losses, logger, run_dir, bar)  # fmt: skip
+            done = run_epoch(run, state, max_steps)
             if not done:
-                last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+                last = saver.save(model, opt, sched, scaler, state)
                 break
             state.epoch, state.consumed, state.next_stream = state.epoch + 1, {}, 0
-            last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+            last = saver.save(model, opt, sched, scaler, state)
         else:
             state.stage, state.epoch, state.stage_step = state.stage + 1, 0, 0
-            last = save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state)
+            last = saver.save(model, opt, sched, scaler, state)
             continue
         break
     seconds = time.perf_counter() - t0
     bar.close()
+    steps_log.close()
+    rows = sum(steps_log.rows_this_run)
     result = TrainResult(
         run_dir, state.step, last, losses, logger.path, variant=cfg.variant, size=cfg.size,
         final=logger.last_parts, seconds=seconds,
-        samples_per_s=len(losses) * cfg.data.batch_size / seconds if losses else 0.0,
+        samples_per_s=rows / seconds if losses else 0.0, world_size=d.world_size,
     )  # fmt: skip
-    if cfg.validate:
-        result.validation = validate(model, benchmark_dir, cfg, dev, last)
+    if d.main:
+        if cfg.validate:
+            result.validation = validate(model, benchmark_dir, cfg, dev, last)
+        write_summary(run_dir, result)
     return result
 
 
-def make_train_data(source, cfg: TrainConfig):
+def run_state(ckpt: dict, path: Path) -> RunState:
+    """The ``RunState`` stored in a checkpoint; ``UsageError`` for a data position this
+    version cannot continue exactly (the per-worker streams of earlier versions)."""
+    state = RunState(**ckpt["state"])
+    state.consumed = {int(k): int(v) for k, v in state.consumed.items()}
+    if state.next_stream != 0 or any(k != 0 for k in state.consumed):
+        raise UsageError(
+            f"{path}: its data position is per DataLoader worker (an earlier labelkit's stream "
+            "order), which this version cannot continue exactly; train into a new --out folder"
+        )
+    return state
+
+
+def write_summary(run_dir: Path, result: TrainResult) -> Path:
+    """``RUN_DIR/summary.json`` (temp file, then rename)."""
+    path = run_dir / SUMMARY_JSON
+    tmp = run_dir / f".{SUMMARY_JSON}.tmp"
+    tmp.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def make_train_data(source, cfg: TrainConfig, d: Dist | None = None):
     """(loader, dataset, rows) of the train split; ``UsageError`` when it has no row.
 
-    Privileged: an ``ObjectBatches`` over the boxes alone (no image is read). Vision: the
-    benchmark's ``data/train`` folder streamed with decoded images (a folder without
-    split sub-folders is read whole).
+    Privileged: an ``ObjectBatches`` over the boxes alone (no image is read). Vision: a
+    ``GlobalBatches`` over the benchmark's (or cache's) ``data/train`` folder, images
+    decoded in the DataLoader's workers (a folder without split sub-folders is read
+    whole). Both yield this process's share (``d``) of every global batch.
     """
+    d = d or Dist()
     if cfg.variant == "privileged":
         if isinstance(source, (str, os.PathLike)):
             table = ObjectTable.from_benchmark(source, "train", cfg.data.categories)
@@ -252,7 +394,8 @@ def make_train_data(source, cfg: TrainConfig):
             table = ObjectTable.from_samples(source, cfg.data.categories)
         require_rows(table, source if isinstance(source, (str, os.PathLike)) else "samples",
                      "train")  # fmt: skip
-        loader = ObjectBatches(table, cfg.data.batch_size, cfg.data.max_objects, cfg.seed, True)
+        loader = ObjectBatches(table, cfg.data.batch_size, cfg.data.max_objects, cfg.seed, True,
+                               rank=d.rank, world_size=d.world_size)  # fmt: skip
         return loader, None, len(table)
     if isinstance(source, (str, os.PathLike)):
         source = split_folder(source, "train")
@@ -260,8 +403,15 @@ def make_train_data(source, cfg: TrainConfig):
             raise UsageError(f"{source}: the benchmark has no 'train' rows; nothing to train on")
     elif not source:
         raise UsageError("train: no samples given; nothing to train on")
-    dataset = make_dataset(source, cfg.data, cfg.seed, train=True)
-    return make_loader(dataset, cfg.data, cfg.seed, shuffle=True), dataset, len(dataset)
+    dataset = GlobalBatches(
+        source, cfg.data.batch_size, CenterNetTargets(cfg.data), cfg.data.augment,
+        cfg.data.scale, cfg.seed, shuffle=True, rank=d.rank, world_size=d.world_size,
+    )  # fmt: skip
+    g = torch.Generator().manual_seed(cfg.seed)  # worker seeds: never the global torch RNG
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=None, num_workers=cfg.data.num_workers, generator=g
+    )
+    return loader, dataset, dataset.rows
 
 
 def split_folder(path: str | os.PathLike, split: str) -> Path:
@@ -305,65 +455,98 @@ def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Pat
     return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50)
 
 
-def run_epoch(model, loader, dataset, cfg, stage, state, opt, sched, scaler, dev, max_steps,
-              losses, logger, run_dir, bar) -> bool:  # fmt: skip
+@dataclass
+class Step:
+    """One optimizer step's loss: ``module`` (``LossModule``, in DDP when distributed)
+    gives the batch's ``BatchSum`` parts, ``reduce`` (``GlobalLoss``) the global loss."""
+
+    module: torch.nn.Module
+    reduce: GlobalLoss
+
+    def __call__(self, batch: dict, stage: str, empty: bool):
+        sums, weights = self.module(batch, stage)
+        return self.reduce(sums, weights, empty)
+
+
+@dataclass
+class EpochRun:
+    """What ``run_epoch`` needs for the epochs of one stage."""
+
+    model: torch.nn.Module
+    step: Step
+    loader: object
+    dataset: object
+    cfg: TrainConfig
+    stage: str
+    opt: torch.optim.Optimizer
+    sched: object
+    scaler: object
+    dev: torch.device
+    losses: list
+    logger: MetricsLog
+    steps_log: StepsLog
+    saver: Saver
+    bar: object
+
+
+def run_epoch(run: EpochRun, state: RunState, max_steps: int | None) -> bool:
     """Train until the epoch ends (True) or ``max_steps`` is reached (False)."""
-    set_data_position(loader, dataset, state, cfg.data.num_workers)
-    model.train()
+    cfg, dev = run.cfg, run.dev
+    set_data_position(run.loader, run.dataset, state)
+    run.model.train()
     sums: dict[str, float] = {}
     n_batches, n_samples, t0 = 0, 0, time.perf_counter()
     dtype = amp_dtype(cfg, dev)
     if max_steps is not None and state.step >= max_steps:
         return False
-    for batch in loader:
+    for batch in run.loader:
+        rows, empty = int(batch.pop("batch_rows")), bool(batch.pop("empty_share"))
         batch = to_device(batch, dev)
         ctx = torch.autocast(dev.type, dtype=dtype) if dtype is not None else nullcontext()
         with ctx:
-            loss, parts = compute_loss(model, batch, cfg, stage)
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        scaler.step(opt)
-        scaler.update()
-        sched.step()
-        advance_position(state, batch, cfg.data.num_workers)
-        losses.append(loss.item())
-        for k, v in {"loss": loss.item(), **parts}.items():
+            loss, value, parts = run.step(batch, run.stage, empty)
+        run.opt.zero_grad(set_to_none=True)
+        run.scaler.scale(loss).backward()
+        run.scaler.unscale_(run.opt)
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
+        run.scaler.step(run.opt)
+        run.scaler.update()
+        run.sched.step()
+        advance_position(state, rows)
+        run.losses.append(value)
+        run.steps_log.write(state, run.stage, value, run.sched.get_last_lr()[0], rows)
+        for k, v in {"loss": value, **parts}.items():
             sums[k] = sums.get(k, 0.0) + v
-        n_batches, n_samples = n_batches + 1, n_samples + len(batch["ee_pose"])
-        bar.update(1)
-        bar.set_postfix(stage=stage, epoch=state.epoch, loss=f"{loss.item():.4f}")
+        n_batches, n_samples = n_batches + 1, n_samples + rows
+        run.bar.update(1)
+        run.bar.set_postfix(stage=run.stage, epoch=state.epoch, loss=f"{value:.4f}")
         if state.step % cfg.checkpoint_every == 0:
-            save_checkpoint(run_dir, model, opt, sched, scaler, cfg, state, keep_step=True)
+            run.saver.save(run.model, run.opt, run.sched, run.scaler, state, keep_step=True)
         if max_steps is not None and state.step >= max_steps:
             return False
     if n_batches == 0:  # resumed exactly at the end of an epoch
         return True
     elapsed = time.perf_counter() - t0
     row = {k: v / max(n_batches, 1) for k, v in sums.items()}
-    logger.last_parts = {k: row[k] for k in sums}
-    row.update(stage=stage, epoch=state.epoch, step=state.step, lr=sched.get_last_lr()[0],
+    run.logger.last_parts = {k: row[k] for k in sums}
+    row.update(stage=run.stage, epoch=state.epoch, step=state.step,
+               lr=run.sched.get_last_lr()[0],
                samples_per_s=n_samples / max(elapsed, 1e-9))  # fmt: skip
-    logger.write(row)
+    run.logger.write(row)
     return True
 
 
-def set_data_position(loader, dataset, state: RunState, num_workers: int) -> None:
+def set_data_position(loader, dataset, state: RunState) -> None:
+    start = state.consumed.get(0, 0)
     if isinstance(loader, ObjectBatches):
-        loader.set_epoch(state.epoch, start=state.consumed.get(0, 0))
-    elif isinstance(dataset, StreamingBenchmark):
-        dataset.set_epoch(state.epoch, skip=state.consumed, phase=state.next_stream)
+        loader.set_epoch(state.epoch, start=start)
     else:
-        dataset.set_epoch(state.epoch)
-        loader.sampler.set_epoch(state.epoch, start=state.consumed.get(0, 0))
+        dataset.set_epoch(state.epoch, start=start)
 
 
-def advance_position(state: RunState, batch: dict, num_workers: int) -> None:
-    n = len(batch["ee_pose"])
-    stream = int(batch["stream"][0]) if "stream" in batch else 0
-    state.consumed[stream] = state.consumed.get(stream, 0) + n
-    state.next_stream = (stream + 1) % max(num_workers, 1)
+def advance_position(state: RunState, rows: int) -> None:
+    """One step of a global batch of ``rows`` rows."""
+    state.consumed[0] = state.consumed.get(0, 0) + rows
     state.step += 1
     state.stage_step += 1
 
@@ -414,10 +597,27 @@ def restore_optimizer(
         torch.cuda.set_rng_state(ckpt["cuda_rng"], device)
 
 
+class Saver:
+    """Writes checkpoints on rank 0 (the other ranks get the path and write nothing)."""
+
+    def __init__(self, run_dir: Path, d: Dist, cfg: TrainConfig) -> None:
+        self.run_dir, self.d, self.cfg = run_dir, d, cfg
+
+    def save(self, model, opt, sched, scaler, state: RunState, keep_step: bool = False) -> Path:
+        if not self.d.main:
+            return self.run_dir / LAST_CHECKPOINT
+        return save_checkpoint(self.run_dir, model, opt, sched, scaler, self.cfg, state,
+                               keep_step, self.d.world_size)  # fmt: skip
+
+
 def save_checkpoint(
-    run_dir: Path, model, opt, sched, scaler, cfg, state: RunState, keep_step: bool = False
-) -> Path:
-    """Write ``last.pt`` atomically (and ``step-XXXXXXX.pt`` when ``keep_step``)."""
+    run_dir: Path, model, opt, sched, scaler, cfg, state: RunState, keep_step: bool = False,
+    world_size: int = 1,
+) -> Path:  # fmt: skip
+    """Write ``last.pt`` atomically (and ``step-XXXXXXX.pt`` when ``keep_step``).
+
+    Tensors and plain Python values only. ``world_size`` (the processes that trained
+    it) is a record: a resume on any number of processes takes the same next batch."""
     payload = {
         "format": CHECKPOINT_FORMAT,
         "train_config": to_dict(cfg),
@@ -428,7 +628,8 @@ def save_checkpoint(
         "scaler": scaler.state_dict(),
         "torch_rng": torch.get_rng_state(),
         "cuda_rng": torch.cuda.get_rng_state() if torch.cuda.is_available() else None,
-        "state": vars(state).copy(),
+        "state": {**vars(state), "consumed": dict(state.consumed)},
+        "world_size": int(world_size),
     }
     last = run_dir / LAST_CHECKPOINT
     tmp = run_dir / f".{LAST_CHECKPOINT}.tmp"
@@ -440,9 +641,9 @@ def save_checkpoint(
 
 
 def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
-    saved = dict(ckpt["train_config"])
-    now = to_dict(cfg)
-    saved.pop("progress", None), now.pop("progress", None)
+    saved, now = _flat(ckpt["train_config"]), _flat(to_dict(cfg))
+    for key in RUNTIME_FIELDS:
+        saved.pop(key, None), now.pop(key, None)
     if saved != now:
         diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
         raise UsageError(
@@ -451,12 +652,69 @@ def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
         )
 
 
-class MetricsLog:
-    """Per-epoch metrics appended to a CSV (and TensorBoard when it is installed)."""
+def _flat(cfg: dict, prefix: str = "") -> dict:
+    """{"data.batch_size": 4, ...}: nested config tables as dotted keys (model_overrides
+    and detection_weights stay whole values)."""
+    out = {}
+    for k, v in cfg.items():
+        if isinstance(v, dict) and k == "data":
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
+
+class StepsLog:
+    """``steps.csv``: step, stage, epoch, loss (of the global batch), lr, rows per step.
+
+    Opened at ``resume_step``: rows after it (steps redone after a crash) are dropped
+    first, so the file holds each step once."""
+
+    FIELDS = ("step", "stage", "epoch", "loss", "lr", "rows")
+
+    def __init__(self, path: Path, resume_step: int, enabled: bool = True) -> None:
+        self.path, self.enabled = path, enabled
+        self.rows_this_run: list[int] = []
+        self._f = None
+        if not enabled:
+            return
+        kept = []
+        if path.is_file():
+            with open(path, newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.FIELDS)
+            w.writeheader()
+            w.writerows(kept)
+        os.replace(tmp, path)
+        self._f = open(path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=self.FIELDS)
+
+    def write(self, state: RunState, stage: str, loss: float, lr: float, rows: int) -> None:
+        self.rows_this_run.append(rows)
+        if self._f is None:
+            return
+        self._w.writerow({"step": state.step, "stage": stage, "epoch": state.epoch,
+                          "loss": repr(loss), "lr": repr(lr), "rows": rows})  # fmt: skip
+        self._f.flush()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+class MetricsLog:
+    """Per-epoch metrics appended to a CSV (and TensorBoard when it is installed);
+    ``enabled=False`` (ranks other than 0) keeps ``last_parts`` and writes nothing."""
+
+    def __init__(self, path: Path, enabled: bool = True) -> None:
+        self.path, self.enabled = path, enabled
         self.last_parts: dict[str, float] = {}
+        self.tb = None
+        if not enabled:
+            return
         try:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -465,6 +723,8 @@ class MetricsLog:
             self.tb = None
 
     def write(self, row: dict) -> None:
+        if not self.enabled:
+            return
         keys = ["stage", "epoch", "step", "lr", "samples_per_s", "loss", "heatmap", "offset",
                 "depth", "log_size", "rot6", "order"]  # fmt: skip
         new = not self.path.exists()
