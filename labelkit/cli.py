@@ -134,6 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, metrics.csv)")
     p.add_argument("--max-steps", type=int)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--nproc",
+        type=int,
+        help="data-parallel processes (starts torchrun --nproc-per-node N; one GPU each on "
+        "cuda); data.batch_size stays the global batch",
+    )
     _add_common(p)
 
     p = sub.add_parser("predict", help="boxes, scores and order from a checkpoint")
@@ -160,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="study folder (cells are reused)")
     p.add_argument("--mode", help="study-specific variant, e.g. noise --mode flip")
     p.add_argument("--workers", type=int, help="worker processes (default: the study's config)")
+    p.add_argument(
+        "--nproc", type=int, help="data-parallel processes for each training cell (torchrun)"
+    )
     _add_common(p)
 
     p = sub.add_parser("cache", help="decoded, resized training arrays for fast loading")

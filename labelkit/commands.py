@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from labelkit.config import load_config
-from labelkit.errors import EXIT_FAILED, EXIT_OK, UsageError
+from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
 from labelkit.manifest import format_manifest, read_manifest
 
 
@@ -155,13 +155,93 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """Train in this process, or (``--nproc N``, N > 1) start N through torchrun.
+
+    Under torchrun every process runs this command: each joins the process group, trains
+    its share, and rank 0 prints the summary."""
+    from labelkit.ordermind import distributed
     from labelkit.ordermind.train import TrainConfig, train
 
+    nproc = getattr(args, "nproc", None)
+    if nproc is not None and nproc < 1:
+        raise UsageError(f"--nproc {nproc}: expected a number of processes >= 1")
     require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
-    result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
-    print(result)
+    check_out(args.out)
+    if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():
+        check_nproc(nproc, cfg.data.batch_size, args.device)
+        return launch_training(nproc, train_argv(args), Path(args.out))
+    import torch.distributed as dist
+
+    joined = distributed.init_from_env(args.device)
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    try:
+        result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
+    except RuntimeError as e:
+        if not (joined and distributed.is_communication_error(e)):
+            raise
+        raise StepFailed(distributed.lost_process_message(e, rank)) from None
+    finally:
+        if joined:
+            distributed.shutdown()
+    if rank == 0:
+        print(result)
     return EXIT_OK
+
+
+def check_nproc(nproc: int, batch_size: int, device: str) -> None:
+    """``--nproc N`` needs a global batch of at least N rows, and N GPUs on cuda."""
+    if batch_size < nproc:
+        raise UsageError(
+            f"--nproc {nproc}: data.batch_size is {batch_size}; the global batch must hold at "
+            "least one row per process"
+        )
+    if device.startswith("cuda"):
+        import torch
+
+        have = torch.cuda.device_count()
+        if have < nproc:
+            raise UsageError(f"--nproc {nproc}: {have} CUDA device(s) visible; one per process")
+
+
+def train_argv(args: argparse.Namespace) -> list[str]:
+    """The ``train`` arguments of ``args`` for the processes torchrun starts (no --nproc)."""
+    argv = ["train", str(args.input)]
+    if args.config is not None:
+        argv.append(str(args.config))
+    argv += ["--out", str(args.out), "--device", args.device]
+    if args.max_steps is not None:
+        argv += ["--max-steps", str(args.max_steps)]
+    for item in args.overrides:
+        argv += ["--set", item]
+    return argv
+
+
+def launch_training(nproc: int, argv: list[str], out: Path) -> int:
+    """Run ``argv`` on ``nproc`` processes; ``StepFailed`` (exit 1) when one failed."""
+    from labelkit.ordermind import distributed
+
+    code = distributed.launch(nproc, argv)
+    if code == 0:
+        return EXIT_OK
+    where = checkpoint_step(out / "last.pt")
+    raise StepFailed(
+        f"training on {nproc} processes stopped (torchrun exit {code}; the failing process "
+        f"and its error are reported above); {where}; rerun the same command to resume"
+    )
+
+
+def checkpoint_step(path: Path) -> str:
+    """'OUT/last.pt holds step S' (or says there is none yet)."""
+    if not path.is_file():
+        return f"no checkpoint was written yet ({path})"
+    from labelkit.ordermind.checkpoint import read_checkpoint
+
+    try:
+        step = read_checkpoint(path)["state"]["step"]
+    except Exception as e:  # a damaged file: say so, the rerun will too
+        return f"{path} could not be read ({type(e).__name__})"
+    return f"{path} holds step {step}"
 
 
 def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:

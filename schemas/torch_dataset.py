@@ -485,9 +485,9 @@ class GlobalBatches(IterableDataset):
     The epoch's rows: row groups permuted by ``(seed, epoch)``, the rows of each group
     by ``(seed, epoch, group start)`` (the order ``StreamingBenchmark`` yields with one
     rank and one worker; identity when not ``shuffle``). Global batch i is rows
-    ``[i * batch_size, (i + 1) * batch_size)`` of it. Rank r of ``world_size`` takes
-    rows ``[r * n // world_size, (r + 1) * n // world_size)`` of each global batch of n
-    rows (a process reads the row groups that hold its rows and decodes only those), and
+    ``[i * batch_size, (i + 1) * batch_size)`` of it. Rank r of ``world_size`` (W) takes
+    rows ``[ceil(r n / W), ceil((r + 1) n / W))`` of each global batch of n rows (a
+    process reads the row groups that hold its rows and decodes only those), and
     DataLoader worker w of K the global batches i with ``(i - first) % K == w``, which
     the DataLoader's round robin hands back in order. So the same seed gives the same
     global batches on 1 or N processes, with 0 or K workers, and a run can resume on
@@ -584,7 +584,7 @@ class GlobalBatches(IterableDataset):
             if k % num_workers != worker:
                 continue
             rows = order[i : i + bs]
-            lo, hi = self.rank * len(rows) // w, (self.rank + 1) * len(rows) // w
+            lo, hi = -(-self.rank * len(rows) // w), -(-(self.rank + 1) * len(rows) // w)
             mine = rows[lo:hi] if hi > lo else rows[:1]
             batch = default_collate([self._item(int(g), int(j)) for g, j in mine])
             batch.update(batch_rows=len(rows), empty_share=hi == lo)

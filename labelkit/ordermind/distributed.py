@@ -10,8 +10,8 @@ What makes N processes train like one (``tests/test_ordermind_ddp.py``):
 - ``data.batch_size`` is the **global** batch. Every process computes the same epoch
   order of rows (seeded by ``(seed, epoch)``, independent of the number of processes),
   cuts it into global batches and takes its share of each (``share``): rank r of W takes
-  rows ``[r * n // W, (r + 1) * n // W)`` of a batch of n rows, so the per-process batch
-  is ``batch_size / W`` (shares differ by one row when W does not divide it).
+  rows ``[ceil(r n / W), ceil((r + 1) n / W))`` of a batch of n rows, so the per-process
+  batch is ``batch_size / W`` (shares differ by one row when W does not divide it).
 - Each loss is a mean over the batch's items (``loss.BatchSum``); ``GlobalLoss`` divides
   each process's sum by the item count of the whole global batch (one ``all_reduce`` of
   the counts), and DistributedDataParallel averages the gradients, so the gradient is
@@ -27,6 +27,9 @@ What makes N processes train like one (``tests/test_ordermind_ddp.py``):
 from __future__ import annotations
 
 import os
+import re
+import subprocess
+import sys
 from dataclasses import dataclass
 
 import torch
@@ -93,8 +96,10 @@ def shutdown() -> None:
 
 
 def share(n: int, world_size: int, rank: int) -> tuple[int, int]:
-    """The rows [lo, hi) of a global batch of ``n`` rows that ``rank`` of ``world_size`` trains."""
-    return rank * n // world_size, (rank + 1) * n // world_size
+    """The rows [lo, hi) of a global batch of ``n`` rows that ``rank`` of ``world_size``
+    trains: ``[ceil(rank * n / world_size), ceil((rank + 1) * n / world_size))``, so that
+    the shares differ by at most one row and an empty one falls on the last ranks."""
+    return -(-rank * n // world_size), -(-(rank + 1) * n // world_size)
 
 
 class GlobalLoss:
@@ -121,35 +126,56 @@ class GlobalLoss:
             counts = torch.zeros_like(counts)
         if self.d.active:
             dist.all_reduce(counts)
-        values = [t / c.clamp_min(sums[k].floor) for t, c, k in zip(totals, counts, names)]
-        local = sum(weights[k] * v for k, v in zip(names, values))
+        values = [
+            t / c.clamp_min(sums[k].floor) for t, c, k in zip(totals, counts, names, strict=True)
+        ]
+        local = sum(weights[k] * v for k, v in zip(names, values, strict=True))
         logged = torch.stack([v.detach().float() for v in values])
         if self.d.active:
             dist.all_reduce(logged)
-        parts = dict(zip(names, logged.tolist()))
+        parts = dict(zip(names, logged.tolist(), strict=True))
         total = sum(weights[k] * parts[k] for k in names)
         return local * self.d.world_size, float(total), parts
+
+
+class _SumOverProcesses(torch.autograd.Function):
+    """y = the sum of x over the processes of ``group``; the gradient is summed likewise
+    (each process's loss depends on every process's x through y)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, group) -> torch.Tensor:
+        ctx.group = group
+        y = x.clone()
+        dist.all_reduce(y, group=group)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        g = grad.clone()
+        dist.all_reduce(g, group=ctx.group)
+        return g, None
 
 
 class GlobalBatchNorm2d(nn.BatchNorm2d):
     """BatchNorm2d whose training statistics are those of the global batch, over gloo.
 
     The per-channel sums and sums of squares (float64, so the variance does not lose
-    digits to cancellation) and the element count are summed over the processes with
-    ``torch.distributed.nn.functional.all_reduce``, which carries the gradient back to
-    every process. Eval mode, and one process, are plain BatchNorm2d. The running
-    statistics are updated as BatchNorm2d does (momentum, unbiased variance).
+    digits to cancellation) and the element count are summed over the processes of
+    ``group`` (its own process group, so that these collectives never interleave with
+    DistributedDataParallel's gradient buckets), with the gradient carried back to every
+    process. Eval mode, and one process, are plain BatchNorm2d. The running statistics
+    are updated as BatchNorm2d does (momentum, unbiased variance).
     """
+
+    group = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or not (dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
         xd = x.double()
         n = torch.tensor([x.numel() // x.shape[1]], dtype=torch.float64, device=x.device)
         stats = torch.cat([xd.sum(dim=(0, 2, 3)), (xd * xd).sum(dim=(0, 2, 3)), n])
-        stats = all_reduce(stats)
+        stats = _SumOverProcesses.apply(stats, self.group)
         c = x.shape[1]
         count = stats[2 * c]
         mean = stats[:c] / count
@@ -157,15 +183,16 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
-                m = self.momentum if self.momentum is not None else 1.0 / float(
-                    self.num_batches_tracked
+                m = (
+                    self.momentum
+                    if self.momentum is not None
+                    else 1.0 / float(self.num_batches_tracked)
                 )
                 unbiased = var * count / (count - 1).clamp_min(1.0)
                 self.running_mean.mul_(1 - m).add_(mean.to(self.running_mean.dtype), alpha=m)
                 self.running_var.mul_(1 - m).add_(unbiased.to(self.running_var.dtype), alpha=m)
         inv = torch.rsqrt(var + self.eps)
-        y = (xd - mean[None, :, None, None]) * inv[None, :, None, None]
-        y = y.to(x.dtype)
+        y = ((xd - mean[None, :, None, None]) * inv[None, :, None, None]).to(x.dtype)
         if self.affine:
             y = y * self.weight[None, :, None, None] + self.bias[None, :, None, None]
         return y
@@ -177,27 +204,73 @@ def sync_batch_norm(model: nn.Module, d: Dist) -> nn.Module:
         return model
     if d.device.type == "cuda":
         return nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    for name, child in model.named_children():
+    if any(isinstance(m, nn.BatchNorm2d) for m in model.modules()):
+        _replace_batch_norm(model, dist.new_group())  # every rank creates the group
+    return model
+
+
+def _replace_batch_norm(module: nn.Module, group) -> None:
+    for name, child in module.named_children():
         if isinstance(child, nn.BatchNorm2d) and not isinstance(child, GlobalBatchNorm2d):
             new = GlobalBatchNorm2d(child.num_features, child.eps, child.momentum, child.affine,
                                     child.track_running_stats)  # fmt: skip
             new.load_state_dict(child.state_dict())
-            new.to(next(child.buffers(), torch.empty(0)).device)
-            setattr(model, name, new)
+            new.to(child.weight.device if child.affine else child.running_mean.device)
+            new.group = group
+            setattr(module, name, new)
         else:
-            sync_batch_norm(child, d)
-    return model
+            _replace_batch_norm(child, group)
 
 
-def wrap(module: nn.Module, d: Dist) -> nn.Module:
+def wrap(module: nn.Module, d: Dist, find_unused: bool) -> nn.Module:
     """``module`` in DistributedDataParallel under a process group (else itself).
 
-    ``find_unused_parameters``: the detector stage leaves the ordering head unused, and
-    a process whose batch has no matched detection may leave parts of it unused too.
+    ``find_unused``: some parameters may get no gradient in a step (the vision model's
+    ordering head in the detector stage, or on a process whose batch has no matched
+    detection); it costs a graph traversal per step, so the privileged model, which uses
+    every parameter, goes without.
     """
     if not d.active:
         return module
     from torch.nn.parallel import DistributedDataParallel
 
     ids = [d.device.index] if d.device.type == "cuda" else None
-    return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
+    return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=find_unused)
+
+
+def torchrun_command(nproc: int, argv: list[str]) -> list[str]:
+    """``torchrun --standalone --nproc-per-node N -m labelkit ARGV`` with this Python.
+
+    ``--standalone``: one node, a rendezvous on a free local port (so that two runs on
+    one machine do not collide). Several nodes: run torchrun yourself with
+    ``--nnodes``, ``--rdzv-endpoint`` and the same ``-m labelkit train ...``.
+    """
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone",
+            f"--nproc-per-node={nproc}", "-m", "labelkit", *argv]  # fmt: skip
+
+
+def launch(nproc: int, argv: list[str]) -> int:
+    """Run ``torchrun_command`` and wait; its exit code (0 when every process succeeded).
+
+    torchrun stops every process when one fails (an exception, a kill -9) and exits
+    non-zero; the processes' own output and torchrun's report stay on the terminal.
+    """
+    return subprocess.call(torchrun_command(nproc, argv))
+
+
+_COMMUNICATION = re.compile(r"gloo|nccl|connection|socket|peer|process ?group|timed? ?out", re.I)
+
+
+def is_communication_error(error: BaseException) -> bool:
+    """A collective failed: torch's ``DistError``, or gloo's plain RuntimeError
+    ("Read error ...: Connection reset by peer") when another process died."""
+    return isinstance(error, dist.DistError) or bool(_COMMUNICATION.search(str(error)))
+
+
+def lost_process_message(error: BaseException, rank: int) -> str:
+    """The one line a process prints when a collective fails because another one died."""
+    first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+    return (
+        f"training process {rank}: another training process stopped ({first[:160]}); "
+        "rerun the same command to resume from the run folder's last.pt"
+    )

@@ -36,14 +36,13 @@ from tqdm import tqdm
 
 from labelkit.config import to_dict
 from labelkit.errors import UsageError
-from labelkit.ordermind import distributed
 from labelkit.ordermind.checkpoint import (  # noqa: F401
     CHECKPOINT_FORMAT,
     load_checkpoint,
     read_checkpoint,
 )
 from labelkit.ordermind.data import CenterNetTargets, to_device
-from labelkit.ordermind.distributed import Dist, GlobalLoss
+from labelkit.ordermind.distributed import Dist, GlobalLoss, current, sync_batch_norm, wrap
 from labelkit.ordermind.loss import BatchSum, detection_sums, order_sums
 from labelkit.ordermind.matching import ranks_for_detections
 from labelkit.ordermind.model import build_model, decode_boxes
@@ -284,7 +283,7 @@ def train(
     calls this: each trains on its share of every global batch of ``data.batch_size``
     rows, rank 0 alone writes ``out_dir`` and validates.
     """
-    d = distributed.current(device)
+    d = current(device)
     dev = d.device
     set_determinism(cfg.seed, dev)
     if dev.type == "cpu" and cfg.cpu_threads > 0:
@@ -306,9 +305,10 @@ def train(
         check_same_config(ckpt, cfg)
         model.load_state_dict(ckpt["model"])
         state = run_state(ckpt, run_dir / LAST_CHECKPOINT)
-    model = distributed.sync_batch_norm(model, d)
+    model = sync_batch_norm(model, d)
     maybe_compile(model, cfg, dev)
-    step = Step(distributed.wrap(LossModule(model, cfg), d), GlobalLoss(d))
+    wrapped = wrap(LossModule(model, cfg), d, find_unused=cfg.variant == "vision")
+    step = Step(wrapped, GlobalLoss(d))
     losses: list[float] = []
     logger = MetricsLog(run_dir / METRICS_CSV, enabled=d.main)
     steps_log = StepsLog(run_dir / STEPS_CSV, state.step, enabled=d.main)
@@ -342,7 +342,6 @@ def train(
         break
     seconds = time.perf_counter() - t0
     bar.close()
-    steps_log.close()
     rows = sum(steps_log.rows_this_run)
     result = TrainResult(
         run_dir, state.step, last, losses, logger.path, variant=cfg.variant, size=cfg.size,
@@ -422,10 +421,18 @@ def split_folder(path: str | os.PathLike, split: str) -> Path:
 
 
 def count_rows(path: str | os.PathLike, split: str) -> int:
-    """Rows of ``split`` under ``path`` (reads the ``split`` column only); 0 if no shard."""
+    """Rows of ``split`` under ``path`` (reads the ``split`` column only); 0 if no shard.
+
+    A training cache folder (``labelkit cache``) counts the rows of its files under
+    ``path`` (its ``data/<split>`` folder holds that split alone)."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
+    from schemas.cache import is_cache
+    from schemas.torch_dataset import list_row_groups
+
+    if is_cache(path):
+        return sum(g.rows for g in list_row_groups(path))
     try:
         files = shard_files(path)
     except FileNotFoundError:
@@ -675,7 +682,6 @@ class StepsLog:
     def __init__(self, path: Path, resume_step: int, enabled: bool = True) -> None:
         self.path, self.enabled = path, enabled
         self.rows_this_run: list[int] = []
-        self._f = None
         if not enabled:
             return
         kept = []
@@ -688,21 +694,22 @@ class StepsLog:
             w.writeheader()
             w.writerows(kept)
         os.replace(tmp, path)
-        self._f = open(path, "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=self.FIELDS)
 
     def write(self, state: RunState, stage: str, loss: float, lr: float, rows: int) -> None:
         self.rows_this_run.append(rows)
-        if self._f is None:
+        if not self.enabled:
             return
-        self._w.writerow({"step": state.step, "stage": stage, "epoch": state.epoch,
-                          "loss": repr(loss), "lr": repr(lr), "rows": rows})  # fmt: skip
-        self._f.flush()
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.FIELDS).writerow(
+                {
+                    "step": state.step,
+                    "stage": stage,
+                    "epoch": state.epoch,
+                    "loss": repr(loss),
+                    "lr": repr(lr),
+                    "rows": rows,
+                }  # fmt: skip
+            )
 
 
 class MetricsLog:
