@@ -303,3 +303,28 @@ def _rank_process(root: int, local_rank: int) -> int:
         if f"LOCAL_RANK={local_rank}".encode() in env:
             return pid
     raise AssertionError(f"no process with LOCAL_RANK={local_rank} under {root}")
+
+
+@pytest.mark.slow
+def test_study_training_cell_on_two_processes_equals_one(bench, tmp_path, capsys):
+    import json
+    import shutil
+
+    from labelkit.studies.main import Study, StudySettings, train_cell
+
+    b = tmp_path / "bench"
+    shutil.copytree(bench, b)
+    (b / "manifest.json").write_text(json.dumps({"lineage_hash": "test"}))
+    settings = StudySettings(max_steps=4)
+    cfg = privileged_cfg()
+    cells = {}
+    for nproc in (None, 2):
+        study = Study(tmp_path / f"study-{nproc}", tmp_path / "s.toml", {}, settings, None,
+                      nproc=nproc)  # fmt: skip
+        cells[nproc] = train_cell(study, "privileged", cfg, b)
+    one, two = cells[None], cells[2]
+    assert one["steps"] == two["steps"] == 4
+    assert Path(two["checkpoint"]).is_file() and "study-2" in two["checkpoint"]
+    assert rel(two["final"]["loss"], one["final"]["loss"]) < 1e-5
+    run = Path(two["checkpoint"]).parent
+    assert rel([x for _, x in read_steps(run)], train(b, tmp_path / "ref", cfg, 4).losses) < 1e-5

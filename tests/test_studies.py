@@ -73,7 +73,11 @@ def test_study_rejects_a_bad_study_section(tmp_path):
 
 @pytest.mark.parametrize(
     ("extra", "needle"),
-    [(("--workers", "0"), "--workers 0"), (("--mode", "flip"), "--mode is for the noise study")],
+    [
+        (("--workers", "0"), "--workers 0"),
+        (("--mode", "flip"), "--mode is for the noise study"),
+        (("--nproc", "0"), "--nproc 0"),
+    ],
 )
 def test_study_flags_are_checked_before_any_work(tmp_path, capsys, extra, needle):
     assert labelkit("study", "main", CONFIG, "--out", tmp_path / "o", *extra) == 2

@@ -112,6 +112,9 @@ class Study:
             data["workers"] = self.workers
         return from_dict(EvalConfig, data, where=f"{self.config_path} [eval]")
 
+    nproc: int | None = None
+    """Data-parallel processes for each training cell (``--nproc``; None or 1: in this process)."""
+
     built: Path | None = None
     """The benchmark folder ``build_benchmark`` made (``benchmark@<hash>`` when the
     ``[aggregate]`` section changed since an earlier build into the same folder)."""
@@ -134,7 +137,11 @@ def load_study(args: argparse.Namespace) -> Study:
             f"{args.config}: unknown section [{unknown[0]}]; expected {', '.join(KNOWN_SECTIONS)}"
         )
     settings = from_dict(StudySettings, data.get("study", {}), where=f"{args.config} [study]")
-    study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None))
+    nproc = getattr(args, "nproc", None)
+    if nproc is not None and nproc < 1:
+        raise UsageError(f"--nproc {nproc}: expected a number of processes >= 1")
+    study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None),
+                  nproc=nproc)  # fmt: skip
     study.train_config()  # fail now, not after the build, on a bad [train] section
     study.eval_config(["sph"])
     return study
@@ -174,9 +181,12 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
         from labelkit.ordermind.model import count_parameters
         from labelkit.ordermind.train import load_checkpoint, train
 
-        result = train(benchmark, study.out / "runs" / name, cfg, max_steps=max_steps,
-                       device=study.settings.device)  # fmt: skip
-        print(result)
+        run = study.out / "runs" / name
+        if study.nproc is not None and study.nproc > 1:
+            result = train_on_processes(study, cfg, benchmark, run, max_steps)
+        else:
+            result = train(benchmark, run, cfg, max_steps=max_steps, device=study.settings.device)
+            print(result)
         model, _ = load_checkpoint(result.last_checkpoint)
         v = result.validation
         return {
@@ -193,6 +203,36 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
         }
 
     return cached_cell(study.out, f"train-{name}", compute)
+
+
+def train_on_processes(study: Study, cfg, benchmark: Path, run: Path, max_steps: int | None):
+    """``labelkit train --nproc N`` on ``cfg`` (written to ``RUN/train.toml``); the
+    ``TrainResult`` that its rank 0 wrote to ``RUN/summary.json``."""
+    import subprocess
+    import sys
+
+    from labelkit.ordermind.train import read_summary
+
+    run.mkdir(parents=True, exist_ok=True)
+    toml = run / "train.toml"
+    toml.write_text(to_toml({"train": _without_none(to_dict(cfg))}))
+    cmd = [sys.executable, "-m", "labelkit", "train", str(benchmark), str(toml), "--out", str(run),
+           "--nproc", str(study.nproc), "--device", study.settings.device]  # fmt: skip
+    if max_steps is not None:
+        cmd += ["--max-steps", str(max_steps)]
+    code = subprocess.call(cmd)
+    if code != EXIT_OK:
+        raise StepFailed(
+            f"training cell {run.name} on {study.nproc} processes failed (exit {code})"
+        )
+    return read_summary(run)
+
+
+def _without_none(data):
+    """``data`` without None values (TOML has no null; those fields default to None)."""
+    if isinstance(data, dict):
+        return {k: _without_none(v) for k, v in data.items() if v is not None}
+    return data
 
 
 def eval_cell(study: Study, key: str, policy: str, difficulties: list[str] | None = None) -> dict:
