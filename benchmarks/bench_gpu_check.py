@@ -8,7 +8,12 @@ Records, on the first CUDA device (``--smoke``: on CPU at toy sizes, for tests):
   ``--train-scale`` of 1408 x 1024, bf16, one optimizer step per batch);
 - ``vision_training``: a short detector-stage run on synthetic boxes
   (``labelkit.ordermind.synthetic``) with the real trainer: the detection loss of the
-  first and last logged steps, and whether it fell.
+  first and last logged steps, and whether it fell;
+- ``data_parallel``: ``labelkit train`` samples/s of the vision mini on synthetic shards
+  at one process and at every visible GPU (``--nproc N``, NCCL), the same global batch
+  of 24, steady state (``train.steady_rate``: after 5 warm-up steps), backbone not
+  compiled (compilation would take longer than the timed steps); with one GPU, the
+  one-process figure only. ``--smoke``: 1 and 2 CPU processes over gloo.
 
 Every section is timed and guarded: an error (out of memory, a compile failure) is
 written into the JSON instead of ending the run.
@@ -135,6 +140,87 @@ def vision_training(args, dev: torch.device) -> dict:
             "fell": last < first, "final": res.final}  # fmt: skip
 
 
+DP_TOML = """\
+[train]
+variant = "vision"
+lr = 1e-3
+detector_epochs = {epochs}
+end_to_end_epochs = 0
+compile = "off"
+progress = false
+validate = false
+checkpoint_every = 100000
+model_overrides = {overrides}
+
+[train.data]
+scale = 1.0
+batch_size = {batch}
+max_objects = 16
+"""
+
+
+def data_parallel(args, dev: torch.device) -> dict:
+    """Trainer samples/s at 1 process and at all visible GPUs (smoke: 1 and 2 on CPU)."""
+    import os
+    import subprocess
+    import sys
+
+    from labelkit.ordermind.synthetic import synthetic_sample
+    from labelkit.ordermind.train import read_summary, steady_rate
+    from schemas.arrow import SAMPLE_SCHEMA
+    from schemas.codec import encode_sample
+    from schemas.io import ShardWriter
+
+    world = 2 if args.smoke else torch.cuda.device_count()
+    w, h, n, batch, epochs = (64, 48, 24, 4, 2) if args.smoke else (352, 256, 480, 24, 3)
+    overrides = "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in TOY.items()) + " }"
+    out: dict = {"global_batch": batch, "width": w, "height": h, "samples": n,
+                 "device": "cpu (gloo)" if args.smoke else "cuda (nccl)"}  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        bench = Path(tmp) / "bench"
+        rng = np.random.default_rng(0)
+        path = bench / "data" / "train" / "easy" / "shard-00000.parquet"
+        with ShardWriter(path, SAMPLE_SCHEMA) as writer:
+            writer.write_rows(encode_sample(synthetic_sample(rng, w, h, 8, i)) for i in range(n))
+        toml = Path(tmp) / "train.toml"
+        toml.write_text(DP_TOML.format(epochs=epochs, batch=batch,
+                                       overrides=overrides if args.smoke else "{}"))  # fmt: skip
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+        for nproc in sorted({1, world}):
+            run = Path(tmp) / f"run-{nproc}"
+            workers = 0 if args.smoke else max(1, min(4, (os.cpu_count() or 2) // nproc - 1))
+            cmd = [sys.executable, "-m", "labelkit", "train", str(bench), str(toml), "--out",
+                   str(run), "--device", "cpu" if args.smoke else "cuda",
+                   "--set", f"data.num_workers={workers}"]  # fmt: skip
+            if nproc > 1:
+                cmd += ["--nproc", str(nproc)]
+            t0 = time.perf_counter()
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=400)
+            key = f"nproc_{nproc}"
+            if done.returncode != 0:
+                out[key] = {"error": done.stderr.strip()[-800:]}
+                continue
+            res = read_summary(run)
+            out[key] = {"samples_per_s": steady_rate(run), "samples_per_s_all_steps":
+                        res.samples_per_s, "per_process_batch": batch / nproc,
+                        "num_workers": workers, "steps": res.steps,
+                        "final_loss": res.final.get("loss"),
+                        "wall_s": time.perf_counter() - t0}  # fmt: skip
+    one, many = out.get("nproc_1", {}), out.get(f"nproc_{world}", {})
+    if world > 1 and "samples_per_s" in one and "samples_per_s" in many:
+        out["speedup"] = many["samples_per_s"] / one["samples_per_s"]
+        out["processes"] = world
+    elif world <= 1:
+        out["note"] = f"{world} GPU visible: no multi-process figure"
+    return out
+
+
+def _toml(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(str(x) for x in v) + "]"
+    return str(v)
+
+
 def guarded(name: str, fn) -> dict:
     t0 = time.perf_counter()
     try:
@@ -155,6 +241,7 @@ def main() -> None:
     ap.add_argument("--train-iters", type=int, default=10)
     ap.add_argument("--train-scale", type=float, default=0.5)
     ap.add_argument("--vision-epochs", type=int, default=8)
+    ap.add_argument("--sections", help="comma-separated subset of the sections (default: all)")
     args = ap.parse_args()
     if args.smoke:
         args.warmup, args.iters, args.train_iters, args.vision_epochs = 1, 2, 2, 2
@@ -174,11 +261,22 @@ def main() -> None:
         "smoke": args.smoke,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    report["inference"] = guarded("inference", lambda: inference(args, dev, amp))
-    report["train"] = guarded("train", lambda: train_rate(args, dev, amp))
-    report["vision_training"] = guarded("vision_training", lambda: vision_training(args, dev))
+    sections = {
+        "inference": lambda: inference(args, dev, amp),
+        "train": lambda: train_rate(args, dev, amp),
+        "vision_training": lambda: vision_training(args, dev),
+        "data_parallel": lambda: data_parallel(args, dev),
+    }
+    if args.sections:
+        wanted = args.sections.split(",")
+        unknown = sorted(set(wanted) - set(sections))
+        if unknown:
+            ap.error(f"--sections: unknown {unknown}; expected some of {', '.join(sections)}")
+        sections = {k: v for k, v in sections.items() if k in wanted}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1, default=str) + "\n")
+    for name, fn in sections.items():  # the file is rewritten after each: a timeout keeps the rest
+        report[name] = guarded(name, fn)
+        args.out.write_text(json.dumps(report, indent=1, default=str) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -13,14 +13,30 @@ pytest.importorskip("torch")
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def gpu_check_smoke(out: Path, *extra: str) -> dict:
+    env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}
+    subprocess.run([str(ROOT / "scripts" / "gpu-check.sh"), "--smoke", str(out), *extra],
+                   env=env, check=True, capture_output=True, timeout=300)  # fmt: skip
+    return json.loads(out.read_text())
+
+
 def test_gpu_check_smoke_writes_every_section(tmp_path):
     out = tmp_path / "gpu.json"
-    env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}
-    subprocess.run([str(ROOT / "scripts" / "gpu-check.sh"), "--smoke", str(out)], env=env,
-                   check=True, capture_output=True, timeout=300)  # fmt: skip
-    report = json.loads(out.read_text())
+    report = gpu_check_smoke(out, "--sections", "inference,train,vision_training")
     assert report["smoke"] is True
     for section in ("inference", "train", "vision_training"):
         assert "error" not in report[section], report[section]
     assert report["inference"]["mini"]["fps"] > 0 and report["train"]["samples_per_s"] > 0
     assert report["vision_training"]["steps"] > 0
+
+
+@pytest.mark.slow
+def test_gpu_check_smoke_data_parallel_runs_one_and_two_processes(tmp_path):
+    report = gpu_check_smoke(tmp_path / "gpu.json", "--sections", "data_parallel")
+    dp = report["data_parallel"]
+    assert "error" not in dp and "inference" not in report
+    for key in ("nproc_1", "nproc_2"):
+        assert "error" not in dp[key], dp[key]
+        assert dp[key]["samples_per_s"] > 0 and dp[key]["steps"] == 12
+    assert dp["nproc_2"]["per_process_batch"] == 2 and dp["processes"] == 2
+    assert abs(dp["nproc_2"]["final_loss"] - dp["nproc_1"]["final_loss"]) < 1e-4

@@ -152,11 +152,31 @@ def read_summary(run_dir: str | os.PathLike) -> TrainResult:
 
 def read_steps(run_dir: str | os.PathLike) -> list[tuple[int, float]]:
     """(step, loss) of every step in ``RUN_DIR/steps.csv``, in order."""
+    return [(int(r["step"]), float(r["loss"])) for r in read_step_rows(run_dir)]
+
+
+def read_step_rows(run_dir: str | os.PathLike) -> list[dict]:
+    """The rows of ``RUN_DIR/steps.csv`` as dicts of strings (none when it is missing)."""
     path = Path(run_dir) / STEPS_CSV
     if not path.is_file():
         return []
     with open(path, newline="") as f:
-        return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
+        return list(csv.DictReader(f))
+
+
+def steady_rate(run_dir: str | os.PathLike, skip: int = 5) -> float:
+    """Global rows per second over the last call's steps after its first ``skip``
+    (warm-up: allocation, cuDNN autotuning, compilation), from ``steps.csv``; NaN when
+    there are too few."""
+    rows = read_step_rows(run_dir)
+    starts = [i for i in range(1, len(rows))
+              if float(rows[i]["seconds"]) < float(rows[i - 1]["seconds"])]  # fmt: skip
+    rows = rows[starts[-1] if starts else 0 :]  # a resumed call's clock starts again
+    if len(rows) <= skip + 1:
+        return math.nan
+    t = float(rows[-1]["seconds"]) - float(rows[skip]["seconds"])
+    n = sum(int(r["rows"]) for r in rows[skip + 1 :])
+    return n / t if t > 0 else math.nan
 
 
 @dataclass
@@ -672,16 +692,18 @@ def _flat(cfg: dict, prefix: str = "") -> dict:
 
 
 class StepsLog:
-    """``steps.csv``: step, stage, epoch, loss (of the global batch), lr, rows per step.
+    """``steps.csv``: step, stage, epoch, loss (of the global batch), lr, rows per step,
+    and seconds (wall time from the start of the call that ran the step to its end).
 
     Opened at ``resume_step``: rows after it (steps redone after a crash) are dropped
     first, so the file holds each step once."""
 
-    FIELDS = ("step", "stage", "epoch", "loss", "lr", "rows")
+    FIELDS = ("step", "stage", "epoch", "loss", "lr", "rows", "seconds")
 
     def __init__(self, path: Path, resume_step: int, enabled: bool = True) -> None:
         self.path, self.enabled = path, enabled
         self.rows_this_run: list[int] = []
+        self.t0 = time.perf_counter()
         if not enabled:
             return
         kept = []
@@ -699,17 +721,10 @@ class StepsLog:
         self.rows_this_run.append(rows)
         if not self.enabled:
             return
+        row = dict(step=state.step, stage=stage, epoch=state.epoch, loss=repr(loss), lr=repr(lr),
+                   rows=rows, seconds=f"{time.perf_counter() - self.t0:.4f}")  # fmt: skip
         with open(self.path, "a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.FIELDS).writerow(
-                {
-                    "step": state.step,
-                    "stage": stage,
-                    "epoch": state.epoch,
-                    "loss": repr(loss),
-                    "lr": repr(lr),
-                    "rows": rows,
-                }  # fmt: skip
-            )
+            csv.DictWriter(f, fieldnames=self.FIELDS).writerow(row)
 
 
 class MetricsLog:
