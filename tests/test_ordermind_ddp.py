@@ -184,6 +184,17 @@ def test_two_processes_train_like_one_and_resume_on_another_count(bench, tmp_pat
     assert ckpt["state"]["step"] == 5 and ckpt["world_size"] == 2
 
 
+def test_with_dropout_a_resume_on_the_same_processes_is_exact(bench, tmp_path):
+    """Each process keeps its own RNG stream (dropout masks); last.pt holds all of them."""
+    overrides = dict(d_model=32, n_heads=4, order_layers=1, knn_k=3, max_objects=8, dropout=0.3)
+    cfg = privileged_cfg(model_overrides=overrides)
+    straight, _ = train_on_ranks(2, tmp_path, bench, tmp_path / "a", cfg, 5)
+    train_on_ranks(2, tmp_path, bench, tmp_path / "b", cfg, 3)
+    resumed, steps = train_on_ranks(2, tmp_path, bench, tmp_path / "b", cfg, 5)
+    assert steps == 5 and resumed == straight[3:]
+    assert len(torch.load(tmp_path / "b" / "last.pt", weights_only=True)["rank_rng"]) == 2
+
+
 def test_vision_on_a_cache_two_processes_match_one(bench, tmp_path):
     cache = tmp_path / "cache"
     assert main(["cache", str(bench), "--scale", "1.0", "--out", str(cache)]) == 0

@@ -317,7 +317,9 @@ def train(
     run_dir = Path(out_dir)
     if d.main:
         run_dir.mkdir(parents=True, exist_ok=True)
-    model = build_model(cfg.model_config()).to(dev)
+    model = build_model(cfg.model_config()).to(dev)  # the same initial weights everywhere
+    if d.rank > 0:
+        seed_rank(cfg.seed, d.rank, 0)
     steps_per_epoch = math.ceil(n_rows / cfg.data.batch_size)
     state, ckpt = RunState(), None
     if resume and (run_dir / LAST_CHECKPOINT).is_file():
@@ -345,6 +347,7 @@ def train(
         opt, sched, scaler = make_optimizer(model, cfg, epochs * steps_per_epoch, dev)
         if ckpt is not None:  # mid-stage: continue its optimizer; at a stage start: a fresh one
             restore_optimizer(ckpt, opt, sched, scaler, dev, state.stage_step > 0)
+            restore_rng(ckpt, d, cfg.seed, state.step)
             ckpt = None
         run = EpochRun(model, step, loader, dataset, cfg, stage, opt, sched, scaler, dev,
                        losses, logger, steps_log, saver, bar)  # fmt: skip
@@ -619,9 +622,49 @@ def restore_optimizer(
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         scaler.load_state_dict(ckpt["scaler"])
-    torch.set_rng_state(ckpt["torch_rng"])
-    if device.type == "cuda" and ckpt.get("cuda_rng") is not None:
-        torch.cuda.set_rng_state(ckpt["cuda_rng"], device)
+
+
+def restore_rng(ckpt: dict, d: Dist, seed: int, step: int) -> None:
+    """This process's torch RNG (dropout masks) as it was at the checkpoint.
+
+    Every process's state is in ``rank_rng``; on another number of processes than
+    saved it, rank 0 takes the saved rank 0's state and the other ranks a stream seeded
+    by (seed, rank, step) (``seed_rank``)."""
+    ranks = ckpt.get("rank_rng") or []
+    if len(ranks) == d.world_size:
+        cpu, cuda = ranks[d.rank]["torch"], ranks[d.rank]["cuda"]
+    elif d.rank == 0:
+        cpu, cuda = ckpt["torch_rng"], ckpt.get("cuda_rng")
+    else:
+        seed_rank(seed, d.rank, step)
+        return
+    torch.set_rng_state(cpu)
+    if d.device.type == "cuda" and cuda is not None:
+        torch.cuda.set_rng_state(cuda, d.device)
+
+
+def seed_rank(seed: int, rank: int, step: int) -> None:
+    """Seed rank > 0's torch RNG from (seed, rank, step): processes draw different
+    dropout masks (rank 0 keeps the stream of a one-process run)."""
+    import numpy as np
+
+    value = int(np.random.SeedSequence([seed, rank, step]).generate_state(1)[0])
+    torch.manual_seed(value)
+    if torch.cuda.is_available():
+        torch.cuda.manual_seed(value)
+
+
+def rank_rng_states(d: Dist) -> list[dict]:
+    """Every process's torch (and CUDA) RNG state, gathered on every process."""
+    mine = {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state(d.device) if d.device.type == "cuda" else None,
+    }
+    if not d.active:
+        return [mine]
+    out: list = [None] * d.world_size
+    torch.distributed.all_gather_object(out, mine)
+    return out
 
 
 class Saver:
@@ -631,20 +674,22 @@ class Saver:
         self.run_dir, self.d, self.cfg = run_dir, d, cfg
 
     def save(self, model, opt, sched, scaler, state: RunState, keep_step: bool = False) -> Path:
+        rng = rank_rng_states(self.d)  # every process takes part
         if not self.d.main:
             return self.run_dir / LAST_CHECKPOINT
         return save_checkpoint(self.run_dir, model, opt, sched, scaler, self.cfg, state,
-                               keep_step, self.d.world_size)  # fmt: skip
+                               keep_step, self.d.world_size, rng)  # fmt: skip
 
 
 def save_checkpoint(
     run_dir: Path, model, opt, sched, scaler, cfg, state: RunState, keep_step: bool = False,
-    world_size: int = 1,
+    world_size: int = 1, rank_rng: list[dict] | None = None,
 ) -> Path:  # fmt: skip
     """Write ``last.pt`` atomically (and ``step-XXXXXXX.pt`` when ``keep_step``).
 
     Tensors and plain Python values only. ``world_size`` (the processes that trained
-    it) is a record: a resume on any number of processes takes the same next batch."""
+    it) is a record: a resume on any number of processes takes the same next batch.
+    ``rank_rng``: each process's RNG state (``rank_rng_states``)."""
     payload = {
         "format": CHECKPOINT_FORMAT,
         "train_config": to_dict(cfg),
@@ -657,6 +702,7 @@ def save_checkpoint(
         "cuda_rng": torch.cuda.get_rng_state() if torch.cuda.is_available() else None,
         "state": {**vars(state), "consumed": dict(state.consumed)},
         "world_size": int(world_size),
+        "rank_rng": rank_rng if rank_rng is not None else rank_rng_states(Dist()),
     }
     last = run_dir / LAST_CHECKPOINT
     tmp = run_dir / f".{LAST_CHECKPOINT}.tmp"
