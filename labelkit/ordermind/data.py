@@ -29,6 +29,10 @@ class DataConfig:
     """How benchmark rows become training batches.
 
     scale: image downscale factor in (0, 1] (1 = the benchmark's 1408 x 1024);
+    batch_size: the global batch: with N data-parallel processes (``labelkit train
+    --nproc N``) each trains batch_size / N rows of every step;
+    num_workers: DataLoader worker processes per training process (the batches do not
+    depend on it);
     max_objects: padded object slots per image (hard scenes have 60);
     min_visible_px: objects with fewer visible pixels get no detection target
     (they still keep their rank for the privileged model).
