@@ -172,6 +172,9 @@ def test_two_processes_train_like_one_and_resume_on_another_count(bench, tmp_pat
     straight = train(bench, tmp_path / "one", cfg, max_steps=5).losses
     two, steps = train_on_ranks(2, tmp_path, bench, tmp_path / "two", cfg, 5)
     assert steps == 5 and rel(two, straight) < 1e-5
+    names = sorted(f.name for f in (tmp_path / "two").iterdir())
+    assert names == sorted(f.name for f in (tmp_path / "one").iterdir())
+    assert [s for s, _ in read_steps(tmp_path / "two")] == [1, 2, 3, 4, 5]  # one writer
     # started on 2 processes, resumed on 1 (and the other way): the same next steps
     train_on_ranks(2, tmp_path, bench, tmp_path / "a", cfg, 3)
     resumed = train(bench, tmp_path / "a", cfg, max_steps=5)
