@@ -165,7 +165,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     nproc = getattr(args, "nproc", None)
     if nproc is not None and nproc < 1:
         raise UsageError(f"--nproc {nproc}: expected a number of processes >= 1")
-    require_samples(args.input, "train")
+    from schemas.cache import is_cache
+
+    if not is_cache(args.input):  # a training cache (labelkit cache) is checked when read
+        require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
     check_out(args.out)
     if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():

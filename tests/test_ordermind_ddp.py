@@ -51,6 +51,20 @@ batch_size = 4
 max_objects = 8
 """
 
+VISION_TOML = """\
+[train]
+variant = "vision"
+progress = false
+validate = false
+model_overrides = { stem_channels = 8, stage_channels = [8, 16, 16, 32], neck_channels = 16, \
+head_channels = 16, d_model = 32, n_heads = 4, order_layers = 1, knn_k = 3, max_objects = 8 }
+
+[train.data]
+scale = 1.0
+batch_size = 4
+max_objects = 8
+"""
+
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
@@ -205,6 +219,21 @@ def test_vision_on_a_cache_two_processes_match_one(bench, tmp_path):
     one = train(cache, tmp_path / "one", cfg, max_steps=4).losses
     two, _ = train_on_ranks(2, tmp_path, cache, tmp_path / "two", cfg, 4)
     assert rel(two, one) < 1e-4
+
+
+def test_the_train_command_reads_a_cache_folder(bench, tmp_path, capsys):
+    cache = tmp_path / "cache"
+    assert main(["cache", str(bench), "--scale", "1.0", "--out", str(cache)]) == 0
+    vision = tmp_path / "v.toml"
+    vision.write_text(VISION_TOML)
+    assert main(["train", str(cache), str(vision), "--out", str(tmp_path / "v"),
+                 "--max-steps", "1"]) == 0  # fmt: skip
+    assert "1 steps in all" in capsys.readouterr().out
+    privileged = tmp_path / "p.toml"
+    privileged.write_text(PRIVILEGED_TOML.format(epochs=1, every=1000))
+    assert main(["train", str(cache), str(privileged), "--out", str(tmp_path / "p")]) == 2
+    assert "train the privileged model on the benchmark" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
 
 
 def test_an_empty_share_counts_for_nothing(bench, tmp_path):

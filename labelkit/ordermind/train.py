@@ -410,6 +410,13 @@ def make_train_data(source, cfg: TrainConfig, d: Dist | None = None):
     """
     d = d or Dist()
     if cfg.variant == "privileged":
+        from schemas.cache import is_cache
+
+        if isinstance(source, (str, os.PathLike)) and is_cache(source):
+            raise UsageError(
+                f"{source}: a training cache holds the vision model's images; train the "
+                "privileged model on the benchmark folder (it reads no image)"
+            )
         if isinstance(source, (str, os.PathLike)):
             table = ObjectTable.from_benchmark(source, "train", cfg.data.categories)
         else:
