@@ -192,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     from generators.real.errors import RealDataError
     from labelkit import commands
+    from schemas.errors import DataError
     from schemas.io import SchemaVersionError
 
     handler = getattr(commands, f"cmd_{args.command}")
@@ -203,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         NotADirectoryError,
         SchemaVersionError,
         RealDataError,
+        DataError,
     ) as e:
         print(f"labelkit {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT

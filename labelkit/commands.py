@@ -296,10 +296,12 @@ def cmd_info(args: argparse.Namespace) -> int:
         audit_text = _label_audit_text(d)
         if audit_text:
             print(audit_text)
-    problems = verify_folders(manifests) if getattr(args, "verify", False) else None
+    verify = getattr(args, "verify", False)
+    problems = [f"damaged: {p}" for p in verify_folders(manifests)] if verify else None
     if problems is not None:
+        problems += [f"unlisted: {p}" for p in unlisted_in(manifests)]
         for line in problems:
-            print(f"  damaged: {line}")
+            print(f"  {line}")
         count = sum(len(m.get("shards") or {}) for m in manifests.values())
         print("verified: every shard" if not problems else f"{len(problems)} problem(s)",
               f"({count} shards in {len(manifests)} folders)")  # fmt: skip
@@ -332,6 +334,18 @@ def verify_folders(manifests: dict[Path, dict]) -> list[str]:
             if problem is not None:
                 problems.append(f"{problem} ('{data.get('stage')}' shard {key})")
     return problems
+
+
+def unlisted_in(manifests: dict[Path, dict]) -> list[str]:
+    """One line per file under a stage folder's ``data/`` that its manifest does not list
+    (readers never read such a file; a copy or an output written inside the folder)."""
+    from schemas.io import unlisted_files
+
+    return [
+        f"{f}: not listed in {d / 'manifest.json'} (readers ignore it; remove it)"
+        for d in manifests
+        for f in unlisted_files(d)
+    ]
 
 
 def _reads_of(stage: str | None) -> list[str]:

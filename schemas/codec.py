@@ -14,6 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from schemas.errors import DataError, InvalidOrder
 from schemas.records import DEPTH_SCALE, Label, ObjectRecord, Sample
 
 PNG_LEVEL = 1
@@ -23,7 +24,7 @@ strategy 46 ms / 0.77 MB, level 3 57 ms / 0.73 MB, level 0 42 ms / 4.33 MB. PNG 
 lossless whatever the level, so decoders never care."""
 
 
-class DecodeError(ValueError):
+class DecodeError(DataError):
     """A stored image could not be decoded; the message names the sample and the column."""
 
 
@@ -156,6 +157,7 @@ def decode_row(row: dict, images: bool = True) -> Sample:
         rgb = np.zeros((0, 0, 3), np.uint8)
         depth = np.zeros((0, 0), np.float32)
         instances = np.zeros((0, 0), np.uint16)
+    objects = [ObjectRecord.from_dict(o) for o in row.get("objects") or []]
     return Sample(
         sample_id=sid,
         scene_id=row["scene_id"],
@@ -170,11 +172,45 @@ def decode_row(row: dict, images: bool = True) -> Sample:
         intrinsics=np.asarray(row["intrinsics"], dtype=np.float64).reshape(3, 3),
         cam_to_world=np.asarray(row["cam_to_world"], dtype=np.float64).reshape(4, 4),
         ee_pose=np.asarray(row["ee_pose"], dtype=np.float64).reshape(7),
-        objects=[ObjectRecord.from_dict(o) for o in row.get("objects") or []],
+        objects=objects,
         labels=[label_from_dict(lb) for lb in row.get("labels") or []],
-        order=[int(x) for x in row.get("order") or []],
+        order=check_order(row.get("order") or [], [o.id for o in objects], sid),
         order_scores=[float(x) for x in row.get("order_scores") or []],
         label_agreement=float(row["label_agreement"])
         if row.get("label_agreement") is not None
         else float("nan"),
     )
+
+
+def check_order(order: list, ids: list, where: str) -> list[int]:
+    """``order`` as ints after checking it is a permutation of the object ``ids``.
+
+    An empty order (a sample not aggregated yet) passes. Anything else must name every
+    object id exactly once: a damaged file (one bit flipped in the ``order`` column)
+    decodes to an order with one id twice and another missing, and is refused with
+    ``InvalidOrder`` naming ``where`` (the sample id, or the file and sample).
+    """
+    out = [int(x) for x in order]
+    if out and (len(out) != len(ids) or set(out) != {int(i) for i in ids}):
+        seen, dup = set(), None
+        for x in out:
+            if x in seen:
+                dup = x
+                break
+            seen.add(x)
+        missing = sorted({int(i) for i in ids} - set(out))[:3]
+        extra = sorted(set(out) - {int(i) for i in ids})[:3]
+        detail = ", ".join(
+            part
+            for part in (
+                f"id {dup} twice" if dup is not None else "",
+                f"missing {missing}" if missing else "",
+                f"unknown ids {extra}" if extra else "",
+            )
+            if part
+        )
+        raise InvalidOrder(
+            f"{where}: stored order is not a permutation of the sample's {len(ids)} object ids "
+            f"({detail or f'{len(out)} entries'}); the file is damaged: rebuild or restore it"
+        )
+    return out

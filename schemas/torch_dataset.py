@@ -32,14 +32,15 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow.parquet as pq
+import pyarrow as pa
 import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
 from schemas.cache import CacheFile, cache_files, is_cache, resize_sample
 from schemas.codec import decode_row
-from schemas.io import open_dataset
+from schemas.errors import DamagedFile
+from schemas.io import open_dataset, parquet_file
 from schemas.records import SIM_CATEGORIES, ObjectRecord, Sample
 
 Transform = Callable[[Sample], dict]
@@ -247,7 +248,7 @@ def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
                 start += 1
         return groups
     for f in open_dataset(path, kind="sample").files:
-        meta = pq.ParquetFile(f).metadata
+        meta = parquet_file(f).metadata
         for i in range(meta.num_row_groups):
             rows = meta.row_group(i).num_rows
             groups.append(RowGroup(f, i, rows, start))
@@ -278,12 +279,20 @@ class _Reader:
 
     def rows(self, group: RowGroup) -> list:
         if group.file.endswith(".parquet"):
-            return pq.ParquetFile(group.file).read_row_group(group.index).to_pylist()
+            return read_row_group(group.file, group.index)
         f = self._files.pop(group.file, None) or CacheFile(group.file)
         self._files[group.file] = f
         while len(self._files) > OPEN_CACHE_FILES:
             self._files.popitem(last=False)
         return [_CachedRow(f, group.index)]
+
+
+def read_row_group(file: str, index: int) -> list[dict]:
+    """Rows of one row group, page checksums verified (``DamagedFile`` names the file)."""
+    try:
+        return parquet_file(file).read_row_group(index).to_pylist()
+    except (pa.ArrowInvalid, OSError) as e:
+        raise DamagedFile(f"{file}: damaged Parquet data in row group {index} ({e})") from None
 
 
 def _decode(row: dict | _CachedRow) -> Sample:

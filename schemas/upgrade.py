@@ -9,11 +9,21 @@ under ``OLD_DIR`` into the same path under ``NEW_DIR`` with the same rows and th
 PNG bytes (nothing is decoded), copies every other file, updates ``manifest.json``
 (schema version, each shard's bytes and sha256) and adds the ``dataset_info`` block to
 a dataset card's front matter. ``OLD_DIR`` is never modified.
+
+``OLD_DIR`` is a shared file like any dataset, so the upgrade reads only what it knows:
+``OLD_DIR`` must be a labelkit stage folder (a ``manifest.json`` with a ``stage`` and
+its ``shards``); the Parquet files copied are exactly those the manifest lists, plus
+the card (``README.md``), ``splits.json``, ``label_audit.json`` and the card's
+``figures/*.png``. Every other file (a response cache, a stray file) stays behind.
+A symlink anywhere under ``OLD_DIR`` is refused, never followed (files are opened with
+``O_NOFOLLOW``), and the new files are created with the default permissions of the
+user who runs the upgrade. ``NEW_DIR`` may not lie inside ``OLD_DIR``.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import shutil
@@ -36,6 +46,14 @@ from schemas.io import UPGRADABLE_MAJORS, ShardWriter, sha256_file
 
 MANIFEST = "manifest.json"
 CARD = "README.md"
+METADATA_FILES = ("splits.json", "label_audit.json")
+"""Other files of a benchmark folder that are copied as they are."""
+FIGURES = "figures"
+"""The card's figures: ``FIGURES/*.png`` are copied as they are."""
+
+
+class UpgradeError(ValueError):
+    """``OLD_DIR`` is not a stage folder this upgrade reads, or holds a symlink."""
 
 
 def upgrade_table(table: pa.Table, kind: str) -> pa.Table:
@@ -77,7 +95,7 @@ def upgrade_file(src: Path, dst: Path) -> None:
     found = meta.get(SCHEMA_VERSION_KEY, b"").decode() or "none"
     kind = meta.get(TABLE_KIND_KEY, b"").decode()
     if found.split(".")[0] == SCHEMA_VERSION.split(".")[0]:
-        shutil.copyfile(src, dst)
+        dst.write_bytes(_read_bytes(src))
         return
     if found.split(".")[0] not in UPGRADABLE_MAJORS or kind not in SCHEMAS:
         raise ValueError(
@@ -91,7 +109,7 @@ def upgrade_file(src: Path, dst: Path) -> None:
 
 
 def _upgrade_manifest(old: Path, new: Path) -> None:
-    data = json.loads(old.read_text())
+    data = json.loads(_read_bytes(old).decode("utf-8"))
     data["schema_version"] = SCHEMA_VERSION
     for entry in (data.get("shards") or {}).values():
         f = new.parent / entry.get("file", "")
@@ -125,31 +143,94 @@ def _old_version(lines: list[str]) -> str:
 
 
 def upgrade_folder(old_dir: str | os.PathLike, new_dir: str | os.PathLike) -> int:
-    """Upgrade every file of ``old_dir`` into ``new_dir`` (must not exist); returns shards."""
+    """Upgrade the stage folder ``old_dir`` into ``new_dir`` (must not exist); returns shards."""
     old, new = Path(old_dir), Path(new_dir)
     if not old.is_dir():
         raise FileNotFoundError(f"{old}: not a folder")
     if new.exists():
         raise FileExistsError(f"{new}: already exists; choose a new folder")
+    if new.resolve().is_relative_to(old.resolve()):
+        raise UpgradeError(f"{new}: lies inside {old}; choose a folder outside the input")
+    files = known_files(old)
     shards = 0
-    manifests = []
-    for src in sorted(old.rglob("*")):
-        if src.is_dir() or src.name.startswith("."):
-            continue
-        dst = new / src.relative_to(old)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.suffix == ".parquet":
-            upgrade_file(src, dst)
-            shards += 1
-        elif src.name == MANIFEST:
-            manifests.append((src, dst))
-        elif src.name == CARD:
-            dst.write_text(upgrade_card(src.read_text()))
-        else:
-            shutil.copyfile(src, dst)
-    for src, dst in manifests:  # after the shards, whose sizes and hashes they record
-        _upgrade_manifest(src, dst)
+    try:
+        for rel in files:
+            src, dst = old / rel, new / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if src.suffix == ".parquet":
+                upgrade_file(src, dst)
+                shards += 1
+            elif rel == CARD:
+                dst.write_text(upgrade_card(_read_bytes(src).decode("utf-8")))
+            elif rel != MANIFEST:
+                dst.write_bytes(_read_bytes(src))
+        _upgrade_manifest(old / MANIFEST, new / MANIFEST)  # last: it records the shards
+    except BaseException:
+        shutil.rmtree(new, ignore_errors=True)  # nothing half-written
+        raise
     return shards
+
+
+def known_files(old: Path) -> list[str]:
+    """The files of stage folder ``old`` that the upgrade copies, relative to it.
+
+    Raises ``UpgradeError`` when ``old`` has no labelkit manifest, when the manifest
+    names a file outside the folder, or when any path under ``old`` is a symlink.
+    """
+    for root, dirs, names in os.walk(old, followlinks=False):
+        for name in dirs + names:
+            if os.path.islink(os.path.join(root, name)):
+                raise UpgradeError(
+                    f"{os.path.join(root, name)}: is a symlink; the upgrade never follows "
+                    "links (copy the real files into the folder)"
+                )
+    manifest = old / MANIFEST
+    try:
+        data = json.loads(_read_bytes(manifest).decode("utf-8"))
+    except FileNotFoundError:
+        raise UpgradeError(
+            f"{old}: not a labelkit stage folder (no {MANIFEST}); give a stage or benchmark folder"
+        ) from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UpgradeError(f"{manifest}: not a labelkit manifest ({e})") from None
+    shards = data.get("shards") if isinstance(data, dict) else None
+    if (
+        not isinstance(data, dict)
+        or not isinstance(data.get("stage"), str)
+        or not isinstance(shards, dict)
+    ):
+        raise UpgradeError(
+            f"{manifest}: not a labelkit manifest (expected an object with 'stage' and 'shards')"
+        )
+    files = [MANIFEST]
+    for key, entry in sorted(shards.items(), key=lambda kv: str(kv[0])):
+        if not isinstance(entry, dict) or entry.get("status", "done") != "done":
+            continue
+        rel = entry.get("file")
+        p = Path(str(rel))
+        if not isinstance(rel, str) or p.is_absolute() or ".." in p.parts or p.suffix != ".parquet":
+            raise UpgradeError(f"{manifest}: shard {key} names the file {rel!r}; expected data/...")
+        if not (old / p).is_file():
+            raise UpgradeError(f"{old / p}: listed in the manifest (shard {key}) but missing")
+        files.append(str(p))
+    for name in (CARD, *METADATA_FILES):
+        if (old / name).is_file():
+            files.append(name)
+    if (old / FIGURES).is_dir():
+        files += sorted(f"{FIGURES}/{f.name}" for f in (old / FIGURES).glob("*.png") if f.is_file())
+    return files
+
+
+def _read_bytes(path: Path) -> bytes:
+    """The bytes of ``path``, refusing a symlink at the last component (``O_NOFOLLOW``)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise UpgradeError(f"{path}: is a symlink; the upgrade never follows links") from None
+        raise
+    with os.fdopen(fd, "rb") as f:
+        return f.read()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,8 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         n = upgrade_folder(args.old_dir, args.new_dir)
-    except (FileNotFoundError, FileExistsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (FileNotFoundError, FileExistsError, ValueError, OSError) as e:
+        print(f"python -m schemas.upgrade: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     print(f"upgraded {n} Parquet files to schema {SCHEMA_VERSION}: {args.new_dir}")
     return 0

@@ -114,10 +114,10 @@ def test_old_export_is_refused_with_the_upgrade_command_then_upgraded(tmp_path):
     _downgrade(shard)
     with pytest.raises(SchemaVersionError, match="schemas.upgrade"):
         check_schema(shard)
+    files = ["data/train/easy/shard-00000.parquet", "data/val/easy/shard-00000.parquet"]
+    shards = {str(i): {"file": f, "status": "done"} for i, f in enumerate(files)}
     (old / "manifest.json").write_text(
-        json.dumps(
-            {"schema_version": "1.0", "shards": {"0": {"file": str(shard.relative_to(old))}}}
-        )
+        json.dumps({"stage": "aggregate", "schema_version": "1.0", "shards": shards})
     )
     card = (old / "README.md").read_text()  # as 1.0 wrote it: no dataset_info block
     head, rest = card.split("dataset_info:", 1)

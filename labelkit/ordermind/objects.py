@@ -21,12 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
 from labelkit.errors import UsageError
 from labelkit.ordermind.geometry import quat_to_matrix_np
-from schemas.io import check_schema, shard_files
+from schemas.codec import check_order
+from schemas.io import check_schema, read_parquet, shard_files
 from schemas.records import SIM_CATEGORIES, Sample
 
 COLUMNS = ("sample_id", "split", "ee_pose", "objects", "order")
@@ -73,7 +73,7 @@ class ObjectTable:
         parts = []
         for f in shard_files(path):
             check_schema(f)
-            t = pq.read_table(f, columns=list(COLUMNS))
+            t = read_parquet(f, columns=list(COLUMNS))
             if split is not None:
                 t = t.filter(pa.compute.equal(t.column("split"), split))
             if t.num_rows:
@@ -104,7 +104,7 @@ class ObjectTable:
             extent=vec("extent", 3),
             rot=quat_to_matrix_np(vec("quat_world", 4).astype(np.float64)).astype(np.float32),
             cls=np.array([cat_index.get(c, -1) for c in names], np.int64),
-            rank=_ranks(ids, offsets, orders),
+            rank=_ranks(ids, offsets, orders, t.column("sample_id").to_pylist()),
             ids=ids,
             ee_pose=np.asarray(t.column("ee_pose").to_pylist(), np.float32).reshape(-1, 7),
         )
@@ -168,11 +168,19 @@ class ObjectTable:
         }
 
 
-def _ranks(ids: np.ndarray, offsets: np.ndarray, orders: list[list[int]]) -> np.ndarray:
-    """(T,) int64: each object's position in its sample's order (-1 = absent)."""
+def _ranks(
+    ids: np.ndarray, offsets: np.ndarray, orders: list[list[int]], names: list[str] | None = None
+) -> np.ndarray:
+    """(T,) int64: each object's position in its sample's order (-1 = absent).
+
+    With ``names`` (the sample ids of rows read from files), every non-empty order is
+    checked to be a permutation of its sample's object ids (``InvalidOrder`` if not).
+    """
     rank = np.full(len(ids), -1, np.int64)
     for s, order in enumerate(orders):
         lo, hi = int(offsets[s]), int(offsets[s + 1])
+        if names is not None:
+            check_order(order or [], ids[lo:hi].tolist(), names[s])
         if not order or hi == lo:
             continue
         pos = {int(i): r for r, i in enumerate(order)}

@@ -27,7 +27,11 @@ from tqdm import tqdm
 
 from labelkit.config import to_dict
 from labelkit.errors import UsageError
-from labelkit.ordermind.checkpoint import CHECKPOINT_FORMAT, load_checkpoint  # noqa: F401
+from labelkit.ordermind.checkpoint import (  # noqa: F401  (load_checkpoint re-exported)
+    CHECKPOINT_FORMAT,
+    load_checkpoint,
+    read_checkpoint,
+)
 from labelkit.ordermind.data import make_dataset, make_loader, to_device
 from labelkit.ordermind.loss import detection_losses, order_terms
 from labelkit.ordermind.matching import ranks_for_detections
@@ -192,7 +196,7 @@ def train(
     steps_per_epoch = math.ceil(n_rows / cfg.data.batch_size)
     state, ckpt = RunState(), None
     if resume and (run_dir / LAST_CHECKPOINT).is_file():
-        ckpt = torch.load(run_dir / LAST_CHECKPOINT, map_location=dev, weights_only=False)
+        ckpt = read_checkpoint(run_dir / LAST_CHECKPOINT, dev)
         check_same_config(ckpt, cfg)
         model.load_state_dict(ckpt["model"])
         state = RunState(**ckpt["state"])

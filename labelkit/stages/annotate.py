@@ -87,9 +87,9 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
 
 
 def _is_real(path: Path) -> bool:
-    import pyarrow.parquet as pq
+    from schemas.io import parquet_file, shard_files
 
-    pf = pq.ParquetFile(path)
+    pf = parquet_file(shard_files(path)[0] if Path(path).is_dir() else path)
     if pf.metadata.num_rows == 0:
         return False
     return pf.read_row_group(0, columns=["source"]).column(0)[0].as_py() == "real"
