@@ -82,12 +82,21 @@ def cmd_cache(args: argparse.Namespace) -> int:
     """Write (or finish) the cache; returns the exit code (0 done, 1 shards failed)."""
     bench, out = Path(args.input), Path(args.out)
     scale, codec = _check_args(args, bench)
+    from labelkit.commands import check_out
+
+    check_out(out, reads=[bench])
+    stage = (read_manifest(bench) or {}).get("stage")
+    if stage == CACHE_STAGE:
+        raise UsageError(
+            f"{bench}: is a training cache already; give the benchmark folder it was made from"
+        )
     shards = source_shards(bench)
     try:
         for file, _ in shards:
             check_schema(bench / file, "sample")
     except (SchemaVersionError, OSError) as e:
         raise UsageError(str(e)) from None
+    shard_files(bench)  # every listed shard against its manifest's sha256, before writing
     bench_manifest = read_manifest(bench) or {}
     config = {
         "scale": scale,

@@ -21,11 +21,13 @@ def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
 
 
-def check_out(out: Path, flag: str = "--out") -> None:
-    """An output folder must be a folder (or not exist yet) and writable."""
+def check_out(out: Path, flag: str = "--out", reads: tuple | list = ()) -> None:
+    """An output folder must be a folder (or not exist yet), writable, named in UTF-8,
+    and outside every folder the command reads (``check_not_inside``)."""
     import os
 
     out = Path(out)
+    check_utf8(out, flag)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{flag} {out}: is a file; expected a folder (or a new path)")
     parent = out
@@ -33,6 +35,40 @@ def check_out(out: Path, flag: str = "--out") -> None:
         parent = parent.parent
     if not os.access(parent, os.W_OK):
         raise UsageError(f"{flag} {out}: {parent} is not writable; choose a writable folder")
+    check_not_inside(out, reads, flag)
+
+
+def check_utf8(path: Path, flag: str) -> None:
+    """Refuse a path that is not valid UTF-8 (manifests and logs record paths as text)."""
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        raise UsageError(
+            f"{flag} {ascii(str(path))}: the path is not valid UTF-8; choose a UTF-8 name"
+        ) from None
+
+
+def check_not_inside(out: Path, reads, flag: str = "--out") -> None:
+    """Refuse an output equal to or inside any folder (or file) the command reads, or
+    equal to the build folder of a stage folder it reads: readers of that input would
+    then meet the output's files (symlinks are resolved first)."""
+    import os
+
+    o = Path(os.path.realpath(out))
+    for r in reads:
+        if r is None:
+            continue
+        check_utf8(Path(r), "input")
+        rr = Path(os.path.realpath(r))
+        if o == rr or rr in o.parents:
+            raise UsageError(
+                f"{flag} {out}: lies inside the input {r}; choose a folder outside every input"
+            )
+        if (rr / "manifest.json").is_file() and o == rr.parent:
+            raise UsageError(
+                f"{flag} {out}: is the build folder that holds the input {r}; choose a "
+                "folder outside it (or a new stage folder beside the input)"
+            )
 
 
 def check_workers(workers: int | None) -> None:
@@ -46,7 +82,7 @@ def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
     from labelkit.stages.base import select_shards
     from labelkit.stages.registry import stage_module
 
-    check_out(out)
+    check_out(out, reads=[*inputs.values(), getattr(args, "from_real", None)])
     check_workers(getattr(args, "workers", None))
     num_shards = stage_module(stage_name).prepare(cfg, Path(out), inputs).num_shards
     try:
@@ -157,11 +193,61 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from labelkit.ordermind.train import TrainConfig, train
 
+    if args.max_steps is not None and args.max_steps <= 0:
+        raise UsageError(f"--max-steps {args.max_steps}: expected a number of steps >= 1")
+    check_device(args.device)
+    check_out(args.out, reads=[args.input, args.config])
     require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
+    check_max_objects(args.input, cfg)
     result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
     print(result)
     return EXIT_OK
+
+
+def check_device(device: str, flag: str = "--device") -> None:
+    """``device`` must name a torch device this machine has (``cpu``, ``cuda``, ``cuda:1``)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise UsageError(
+            f"{flag} {device}: not a torch device; expected cpu, cuda or cuda:N"
+        ) from None
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise UsageError(f"{flag} {device}: no CUDA device on this machine; use --device cpu")
+        if dev.index is not None and dev.index >= count:
+            raise UsageError(f"{flag} {device}: this machine has {count} CUDA device(s)")
+    elif dev.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise UsageError(f"{flag} {device}: MPS is not available here; use --device cpu")
+    elif dev.type != "cpu":
+        raise UsageError(f"{flag} {device}: expected cpu, cuda or cuda:N")
+
+
+def check_max_objects(bench: Path, cfg) -> None:
+    """Refuse a ``[train] data.max_objects`` below the benchmark's largest object count
+    (found from the ``objects`` list lengths, before anything is written)."""
+    import pyarrow.compute as pc
+
+    from schemas.io import read_parquet, shard_files
+
+    most = 0
+    for f in shard_files(bench):
+        col = read_parquet(f, columns=["objects"]).column("objects")
+        if len(col):
+            most = max(most, int(pc.max(pc.list_value_length(col)).as_py() or 0))
+    limit = cfg.data.max_objects
+    model_limit = cfg.model_config().max_objects
+    if most > min(limit, model_limit):
+        key = "data.max_objects" if limit <= model_limit else "model_overrides.max_objects"
+        raise UsageError(
+            f"[train] {key} = {min(limit, model_limit)}: {bench} has samples with {most} "
+            f"objects; set it to at least {most}"
+        )
 
 
 def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
@@ -191,6 +277,11 @@ def check_policies(policies: list[str] | None) -> None:
             check_checkpoint(Path(arg), flag="--policy model:")
 
 
+def model_checkpoints(policies: list[str] | None) -> list[Path]:
+    """The checkpoint files that ``--policy model:CKPT`` entries name."""
+    return [Path(p.partition(":")[2]) for p in policies or [] if p.startswith("model:")]
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     from labelkit.ordermind.predict import predict
 
@@ -201,7 +292,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         )
     if (Path(args.input) / "manifest.json").is_file():
         require_samples(args.input, "predict")  # a stage folder: it must hold samples
-    check_out(args.out)
+    check_device(args.device)
+    check_out(args.out, reads=[args.input, args.checkpoint])
+    if args.limit is not None and args.limit < 1:
+        raise UsageError(f"--limit {args.limit}: expected a number of samples >= 1")
     result = predict(args.checkpoint, args.input, args.out, device=args.device, limit=args.limit)
     print(result)
     return EXIT_OK
@@ -209,10 +303,13 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from labelkit.closed_loop.config import EvalConfig
-    from labelkit.closed_loop.run import run_eval
+    from labelkit.closed_loop.run import check_episodes, run_eval
 
+    if args.episodes is not None:
+        check_episodes(args.episodes, "--episodes")
     check_policies(args.policy)
-    check_out(args.out)
+    check_workers(args.workers)
+    check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
     overrides = list(args.overrides)
     if args.policy:
         overrides.append("policies=" + json.dumps(args.policy))
@@ -224,6 +321,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.frames is not None:
         overrides.append(f"frames_episodes={args.frames}")
     cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
+    check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
     report = run_eval(cfg, args.out)
     print(report)
     return EXIT_OK
@@ -264,6 +362,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import render_sample_png
     from schemas.io import iter_samples, read_sample
 
+    if args.out is not None:
+        check_utf8(args.out, "--out")
+        if args.out.is_dir():
+            raise UsageError(f"--out {args.out}: is a folder; expected the path of a PNG file")
+        check_not_inside(args.out, [args.input])
     require_samples(args.input, "show")
     if args.sample_id:
         try:
@@ -273,8 +376,9 @@ def cmd_show(args: argparse.Namespace) -> int:
     else:
         sample = next(iter_samples(args.input))
     out = args.out or Path(f"{sample.sample_id}.png")
+    png = render_sample_png(sample)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(render_sample_png(sample))
+    out.write_bytes(png)
     print(f"wrote {out}")
     return EXIT_OK
 

@@ -20,7 +20,8 @@ import json
 import multiprocessing
 import re
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, as_completed, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from labelkit.closed_loop.metrics import EpisodeMetrics
 from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
 from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
+from labelkit.errors import UsageError
 from schemas.records import DIFFICULTIES
 
 PLANNER_STREAM = 1
@@ -131,14 +133,25 @@ def _worker(
     return EpisodeSummary(task, result.metrics, time.perf_counter() - t0, privileged)
 
 
-def tasks_of(cfg: EvalConfig) -> list[EpisodeTask]:
-    """Every episode of the run, in report order."""
-    return [
-        EpisodeTask(p, d, e, frames=e < cfg.frames_episodes)
-        for p in cfg.policies
-        for d in cfg.difficulties
-        for e in range(cfg.episodes)
-    ]
+MAX_EPISODES = 100_000
+"""Most episodes per (policy, difficulty) one run accepts, as builds bound their samples
+(a hard episode costs about a CPU-minute: 100,000 are some 1,800 core-hours)."""
+
+
+def check_episodes(episodes: int, flag: str = "episodes") -> None:
+    if episodes > MAX_EPISODES:
+        raise UsageError(
+            f"{flag} {episodes}: more than the {MAX_EPISODES:,} episodes per policy and "
+            "difficulty one run accepts; split the evaluation into several runs"
+        )
+
+
+def tasks_of(cfg: EvalConfig) -> Iterator[EpisodeTask]:
+    """Every episode of the run, in report order, made one at a time (never all in memory)."""
+    for p in cfg.policies:
+        for d in cfg.difficulties:
+            for e in range(cfg.episodes):
+                yield EpisodeTask(p, d, e, frames=e < cfg.frames_episodes)
 
 
 def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = None) -> EvalReport:
@@ -147,6 +160,7 @@ def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = 
     scenes: defaults to ``GeneratedScenes(cfg.scene, cfg.base_seed)``; tests pass
     hand-built ``BoxScenes``.
     """
+    check_episodes(cfg.episodes)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if scenes is None:
@@ -155,7 +169,7 @@ def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = 
         make_policy(name, cfg)
     _write_config(cfg, out)
     tasks = tasks_of(cfg)
-    summaries = _run_tasks(cfg, scenes, tasks, out)
+    summaries = _run_tasks(cfg, scenes, tasks, out)  # tasks: a lazy iterator
     rows = _rows(cfg, summaries)
     (out / "results.md").write_text(markdown(rows))
     (out / "results.csv").write_text(csv_text(rows))
@@ -163,9 +177,12 @@ def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = 
     return EvalReport(rows, out)
 
 
-def _run_tasks(cfg: EvalConfig, scenes: SceneSource, tasks: list[EpisodeTask], out: Path) -> dict:
+def _run_tasks(
+    cfg: EvalConfig, scenes: SceneSource, tasks: Iterable[EpisodeTask], out: Path
+) -> dict:
     done: dict[EpisodeTask, EpisodeSummary] = {}
-    bar = tqdm(total=len(tasks), desc="eval episodes", unit="ep", disable=not cfg.progress)
+    total = len(cfg.policies) * len(cfg.difficulties) * cfg.episodes
+    bar = tqdm(total=total, desc="eval episodes", unit="ep", disable=not cfg.progress)
     with bar:
         if cfg.workers == 1:
             for task in tasks:
@@ -174,12 +191,22 @@ def _run_tasks(cfg: EvalConfig, scenes: SceneSource, tasks: list[EpisodeTask], o
         else:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx) as pool:
-                futures = [pool.submit(_worker, cfg, scenes, t, out) for t in tasks]
-                for future in as_completed(futures):
-                    summary = future.result()
+                for summary in _windowed(pool, cfg, scenes, tasks, out, 4 * cfg.workers):
                     done[summary.task] = summary
                     bar.update(1)
     return done
+
+
+def _windowed(pool, cfg, scenes, tasks: Iterable[EpisodeTask], out: Path, window: int):
+    """Summaries as they finish, with at most ``window`` episodes submitted at a time."""
+    pending = set()
+    for task in tasks:
+        pending.add(pool.submit(_worker, cfg, scenes, task, out))
+        if len(pending) >= window:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            yield from (f.result() for f in finished)
+    for future in as_completed(pending):
+        yield future.result()
 
 
 def _rows(cfg: EvalConfig, summaries: dict[EpisodeTask, EpisodeSummary]) -> list[ResultRow]:
