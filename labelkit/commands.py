@@ -275,6 +275,9 @@ def check_policies(policies: list[str] | None) -> None:
             raise UsageError(f"--policy {spec}: '{name}' takes no argument")
         if name == "model":
             check_checkpoint(Path(arg), flag="--policy model:")
+            from labelkit.ordermind.checkpoint import load_checkpoint
+
+            load_checkpoint(arg)  # refused (weights only, the right kind) before any write
 
 
 def model_checkpoints(policies: list[str] | None) -> list[Path]:

@@ -47,7 +47,12 @@ def read_manifest(stage_dir: str | os.PathLike) -> dict | None:
     if not p.is_file():
         return None
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ManifestMismatch(
+            f"{p}: not a labelkit manifest (binary data, not UTF-8 JSON); remove the folder "
+            "to rebuild"
+        ) from None
     except json.JSONDecodeError as e:
         raise ManifestMismatch(f"{p}: not valid JSON ({e}); remove the folder to rebuild") from None
     shards = data.get("shards") if isinstance(data, dict) else None

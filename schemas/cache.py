@@ -150,10 +150,11 @@ def find_cache_root(path: str | os.PathLike) -> Path | None:
         manifest = candidate / MANIFEST
         if manifest.is_file():
             try:
-                data = json.loads(manifest.read_text())
-            except json.JSONDecodeError:
+                data = json.loads(manifest.read_bytes().decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError):
                 return None
-            return candidate if data.get("stage") == CACHE_STAGE else None
+            is_cache = isinstance(data, dict) and data.get("stage") == CACHE_STAGE
+            return candidate if is_cache else None
     return None
 
 

@@ -240,9 +240,9 @@ def predict(
     images: bool = True,
 ) -> PredictResult:
     """Write ``<sample_id>.json`` (and ``.png`` when ``images``) per input frame; returns the JSON paths."""
+    predictor = Predictor(checkpoint, device)  # a bad checkpoint is refused before any write
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    predictor = Predictor(checkpoint, device)
     written = PredictResult(out)
     for i, sample in enumerate(iter_inputs(input_path)):
         if limit is not None and i >= limit:

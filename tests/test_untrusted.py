@@ -1,0 +1,317 @@
+"""Untrusted inputs stay harmless: checkpoints and side-file pickles never run code or
+allocate what they name, the upgrade never follows a symlink, readers verify what they
+read, no output lands inside an input, and counts are bounded."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from labelkit.cli import main
+from schemas.arrow import SAMPLE_SCHEMA
+from schemas.codec import encode_sample
+from schemas.errors import DamagedFile, InvalidOrder
+from schemas.io import ShardWriter, iter_samples, shard_path
+from tests.test_errors import _one_line_error
+from tests.test_pipeline import tiny_config
+
+
+def labelkit(*args) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("untrusted")
+    out = tmp / "out"
+    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
+    return out
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+class _RunsCode:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _evil_checkpoint(tmp_path: Path) -> tuple[Path, Path]:
+    torch = pytest.importorskip("torch")
+    marker = tmp_path / "owned"
+    path = tmp_path / "evil.pt"
+    torch.save({"format": 1, "train_config": {}, "payload": _RunsCode(marker)}, path)
+    return path, marker
+
+
+def test_a_code_running_checkpoint_never_runs(built, tmp_path, capsys):
+    from labelkit.errors import UsageError
+    from labelkit.ordermind.checkpoint import load_checkpoint
+
+    ckpt, marker = _evil_checkpoint(tmp_path)
+    with pytest.raises(UsageError, match="refused"):
+        load_checkpoint(ckpt)
+    assert labelkit("predict", ckpt, built / "benchmark", "--out", tmp_path / "p") == 2
+    _one_line_error(capsys, "evil.pt", "refused")
+    assert not (tmp_path / "p").exists()
+    pytest.importorskip("pybullet")
+    assert labelkit("eval", "--policy", f"model:{ckpt}", "--out", tmp_path / "e") == 2
+    _one_line_error(capsys, "evil.pt", "refused")
+    assert not marker.exists() and not (tmp_path / "e").exists()
+
+
+def test_a_checkpoint_of_the_wrong_kind_is_one_line(built, tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    for name, value in [
+        ("list.pt", [1, 2, 3]),
+        ("weights.pt", {"layer.weight": torch.zeros(2)}),
+        ("shapes.pt", {"format": 1, "train_config": {}, "model_config": {}, "model": {"x": 1}}),
+    ]:
+        torch.save(value, tmp_path / name)
+        assert (
+            labelkit("predict", tmp_path / name, built / "benchmark", "--out", tmp_path / "p") == 2
+        )
+        _one_line_error(capsys, name)
+    assert not (tmp_path / "p").exists()
+
+
+# ----------------------------------------------------------------------------- side-file pickles
+
+
+class _Bomb:
+    """Pickles as numpy's own ``_reconstruct`` naming 200 million elements."""
+
+    def __reduce__(self):
+        from numpy._core.multiarray import _reconstruct
+
+        return (_reconstruct, (np.ndarray, (200_000_000,), b"b"), None)
+
+
+def test_the_pickle_bomb_is_refused_within_50_mb(tmp_path):
+    from generators.real.errors import RealDataError
+    from generators.real.readers import read_intrinsics
+    from generators.real.safe_pickle import UnsafePickleError, load_restricted
+
+    data = pickle.dumps({"intrinsics": _Bomb()}, protocol=2)
+    assert len(data) < 1000
+    state = (1, (200_000_000,), np.dtype("f8"), False, b"")
+    staged = pickle.dumps({"intrinsics": _Staged(state)}, protocol=4)  # the shape in the state
+    tracemalloc.start()
+    try:
+        for blob in (data, staged):
+            with pytest.raises(UnsafePickleError, match="elements"):
+                load_restricted(blob)
+        (tmp_path / "meta_data.pkl").write_bytes(data)
+        with pytest.raises(RealDataError, match="elements"):
+            read_intrinsics(tmp_path / "meta_data.pkl", "00")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 50e6, peak
+
+
+class _Staged:
+    def __init__(self, state) -> None:
+        self.state = state
+
+    def __reduce__(self):
+        from numpy._core.multiarray import _reconstruct
+
+        return (_reconstruct, (np.ndarray, (0,), b"b"), self.state)
+
+
+def test_genuine_side_files_still_read(assets):
+    from generators.real.readers import read_ee_pose, read_intrinsics, read_pose
+
+    meta = assets / "real" / "m2t2-published" / "00" / "meta_data.pkl"
+    assert read_intrinsics(meta, "00").k.shape == (3, 3)
+    assert read_pose(meta, "00").shape == (4, 4)
+    assert read_ee_pose(meta, "00").shape == (7,)
+
+
+# ----------------------------------------------------------------------------- upgrade
+
+
+def test_the_upgrade_never_follows_a_symlink(built, tmp_path, capsys):
+    from schemas.upgrade import main as upgrade
+
+    old = _copy(built / "benchmark", tmp_path / "old")
+    secret = tmp_path / "secret.txt"
+    secret.write_text("root only")
+    secret.chmod(0o600)
+    (old / "figures" / "leak.png").symlink_to(secret)
+    assert upgrade([str(old), str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "symlink" in err and "leak.png" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "new").exists()
+
+
+def test_the_upgrade_refuses_a_folder_that_is_not_a_stage_folder(tmp_path, capsys):
+    from schemas.upgrade import main as upgrade
+
+    etc = tmp_path / "etc"
+    etc.mkdir()
+    (etc / "passwd").write_text("x")
+    assert upgrade([str(etc), str(tmp_path / "new")]) == 2
+    assert "not a labelkit stage folder" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+
+
+def test_the_upgrade_copies_only_the_files_it_knows(built, tmp_path):
+    from schemas.upgrade import upgrade_folder
+
+    old = _copy(built / "benchmark", tmp_path / "old")
+    (old / "notes.txt").write_text("stray")
+    (old / "data" / "planted.parquet").write_bytes((old / "manifest.json").read_bytes())
+    assert upgrade_folder(old, tmp_path / "new") == 3
+    new_files = {str(p.relative_to(tmp_path / "new")) for p in (tmp_path / "new").rglob("*")}
+    assert "notes.txt" not in new_files and "data/planted.parquet" not in new_files
+    assert {"README.md", "manifest.json", "splits.json"} <= new_files
+    assert len(list(iter_samples(tmp_path / "new"))) == 6
+
+
+def test_the_upgrade_refuses_an_output_inside_its_input(built, tmp_path, capsys):
+    from schemas.upgrade import main as upgrade
+
+    old = _copy(built / "benchmark", tmp_path / "old")
+    assert upgrade([str(old), str(old / "data" / "up")]) == 2
+    assert "inside" in capsys.readouterr().err
+    assert not (old / "data" / "up").exists()
+
+
+# ----------------------------------------------------------------------------- readers verify
+
+
+def _flip_order_bit(path: Path) -> None:
+    """Flip one bit inside the first data page of the ``order`` column (same size)."""
+    meta = pq.ParquetFile(path).metadata
+    col = next(
+        meta.row_group(0).column(i)
+        for i in range(meta.num_columns)
+        if meta.row_group(0).column(i).path_in_schema.startswith("order")
+    )
+    offset = col.data_page_offset + col.total_compressed_size - 3
+    raw = bytearray(path.read_bytes())
+    raw[offset] ^= 0x10
+    path.write_bytes(bytes(raw))
+
+
+def test_a_bit_flip_in_order_is_caught_by_cache_and_train(built, tmp_path, capsys):
+    bench = _copy(built / "benchmark", tmp_path / "bench")
+    shard = bench / "data" / "train" / "easy" / "shard-00001.parquet"
+    size = shard.stat().st_size
+    _flip_order_bit(shard)
+    assert shard.stat().st_size == size
+    assert labelkit("cache", bench, "--out", tmp_path / "cache") == 2
+    _one_line_error(capsys, "shard-00001.parquet", "sha256")
+    assert not (tmp_path / "cache").exists()
+    pytest.importorskip("torch")
+    assert labelkit("train", bench, "--out", tmp_path / "run", "--max-steps", "1") == 2
+    _one_line_error(capsys, "shard-00001.parquet", "sha256")
+    assert not (tmp_path / "run").exists()
+    assert labelkit("show", bench, "--out", tmp_path / "x.png") == 2
+    _one_line_error(capsys, "shard-00001.parquet")
+
+
+def test_a_bit_flip_without_a_manifest_fails_the_page_checksum(built, tmp_path):
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    shard = loose / "shard.parquet"
+    shutil.copy(built / "benchmark" / "data" / "train" / "easy" / "shard-00001.parquet", shard)
+    _flip_order_bit(shard)
+    with pytest.raises(DamagedFile, match="shard.parquet"):
+        list(iter_samples(loose))
+
+
+def test_an_order_that_is_not_a_permutation_is_refused(tmp_path, capsys):
+    from labelkit.ordermind.synthetic import synthetic_sample
+
+    pytest.importorskip("torch")
+    rng = np.random.default_rng(0)
+    sample = synthetic_sample(rng, 32, 24, 4, 0)
+    ids = [o.id for o in sample.objects]
+    sample.order = [ids[0], ids[0], *ids[2:]]  # one id twice, one missing
+    with ShardWriter(shard_path(tmp_path / "b", 0), SAMPLE_SCHEMA) as w:
+        w.write_rows([encode_sample(sample)])
+    with pytest.raises(InvalidOrder, match="permutation"):
+        list(iter_samples(tmp_path / "b"))
+    from labelkit.ordermind.objects import ObjectTable
+
+    with pytest.raises(InvalidOrder, match=sample.sample_id):
+        ObjectTable.from_benchmark(tmp_path / "b", None)
+    assert labelkit("cache", tmp_path / "b", "--out", tmp_path / "c") == 1
+    assert "shard 0 failed" in capsys.readouterr().out
+
+
+def test_readers_read_only_listed_files_and_info_names_the_rest(built, tmp_path, capsys):
+    bench = _copy(built / "benchmark", tmp_path / "bench")
+    extra = bench / "data" / "train" / "easy" / "shard-00099.parquet"
+    shutil.copy(bench / "data" / "train" / "easy" / "shard-00001.parquet", extra)
+    assert len(list(iter_samples(bench))) == 6
+    assert labelkit("info", bench, "--verify") == 1
+    out = capsys.readouterr().out
+    assert "unlisted:" in out and "shard-00099.parquet" in out
+
+
+# ----------------------------------------------------------------------------- outputs, counts
+
+
+@pytest.mark.parametrize("sub", ["data", ".", "data/train"])
+def test_noise_out_inside_its_input_is_refused(built, tmp_path, capsys, sub):
+    bench = _copy(built / "benchmark", tmp_path / "bench")
+    before = sorted(str(p) for p in bench.rglob("*"))
+    out = bench / sub
+    assert labelkit("noise", bench, "--ratio", "0.1", "--out", out) == 2
+    _one_line_error(capsys, "inside the input")
+    assert sorted(str(p) for p in bench.rglob("*")) == before
+
+
+def test_an_output_that_is_the_build_folder_is_refused(built, tmp_path, capsys):
+    root = _copy(built, tmp_path / "out")
+    assert labelkit("annotate", root / "generate", tiny_config(tmp_path), "--out", root) == 2
+    _one_line_error(capsys, "build folder")
+    assert labelkit("cache", root / "benchmark", "--out", root / "benchmark" / "c") == 2
+    _one_line_error(capsys, "inside the input")
+
+
+def test_eval_episodes_beyond_the_bound_is_refused_at_once(tmp_path, capsys):
+    pytest.importorskip("pybullet")
+    assert labelkit("eval", "--episodes", "100000000000", "--out", tmp_path / "e") == 2
+    _one_line_error(capsys, "--episodes 100000000000", "100,000")
+    assert not (tmp_path / "e").exists()
+
+
+def test_eval_tasks_are_made_lazily():
+    pytest.importorskip("pybullet")
+    from labelkit.closed_loop.config import EvalConfig
+    from labelkit.closed_loop.run import tasks_of
+
+    tasks = tasks_of(EvalConfig(episodes=100_000))
+    assert next(tasks).episode == 0 and not isinstance(tasks, list)
+
+
+def test_manifest_with_binary_garbage_is_one_line(built, tmp_path, capsys):
+    bench = _copy(built / "benchmark", tmp_path / "bench")
+    (bench / "manifest.json").write_bytes(bytes(range(256)) * 4)
+    assert labelkit("info", bench) == 2
+    _one_line_error(capsys, "manifest.json")
+    assert labelkit("show", bench, "--out", tmp_path / "x.png") == 2
+    _one_line_error(capsys, "manifest.json")
+    assert labelkit("cache", bench, "--out", tmp_path / "c") == 2
+    _one_line_error(capsys, "manifest.json")
+    assert not (tmp_path / "c").exists()
