@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from pathlib import Path
@@ -56,13 +57,28 @@ def load_config(
         data = source
     else:
         data = load_toml(source)
+    check_finite(data, where)
     if section is not None:
         data = data.get(section, {})
         where = f"{where} [{section}]"
     data = _deep_copy(data)
     for item in overrides or []:
         apply_override(data, item)
+    check_finite(data, f"{where} (with --set)" if overrides else where)
     return from_dict(cls, data, where=where)
+
+
+def check_finite(data: Any, where: str, key: str = "") -> None:
+    """Refuse ``nan`` and ``inf`` anywhere in a config (TOML allows both; no labelkit
+    setting means either, and a NaN slips through every ``<=`` check)."""
+    if isinstance(data, float) and not math.isfinite(data):
+        raise ConfigError(f"{where}: {key or 'value'} = {data}; expected a finite number")
+    if isinstance(data, dict):
+        for k, v in data.items():
+            check_finite(v, where, f"{key}.{k}" if key else str(k))
+    elif isinstance(data, (list, tuple)):
+        for i, v in enumerate(data):
+            check_finite(v, where, f"{key}[{i}]")
 
 
 def apply_override(data: dict, item: str) -> None:
@@ -91,6 +107,8 @@ def from_dict(cls: type[T], data: dict, where: str = "<config>", prefix: str = "
         raise ConfigError(
             f"{where}: {prefix or 'config'} must be a table, got {type(data).__name__}"
         )
+    if not prefix:
+        check_finite(data, where)
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))

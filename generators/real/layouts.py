@@ -122,6 +122,8 @@ class FrameConfig:
     categories_path: str | None = None
     depth_scale: float | None = None
     """Metres per unit of a 16-bit depth PNG (1e-3 for millimetres)."""
+    npy_depth_scale: float = 1.0
+    """Metres per unit of a float ``.npy`` depth (1.0: metres; 1e-3 for millimetres)."""
     mask_format: str | None = None
     id_min: int | None = None
     id_max: int | None = None
@@ -163,6 +165,8 @@ class FrameConfig:
             raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise ValueError(f"depth_scale must be > 0, got {self.depth_scale!r}")
+        if not self.npy_depth_scale > 0:
+            raise ValueError(f"npy_depth_scale must be > 0, got {self.npy_depth_scale!r}")
         if not self.min_mask_px > 0:
             raise ValueError(f"min_mask_px must be > 0, got {self.min_mask_px!r}")
         if self.min_objects < 0 or self.scene_index_offset < 0 or self.min_image_px < 1:

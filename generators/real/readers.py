@@ -18,6 +18,7 @@ and which file is at fault. Conventions at this boundary:
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,10 +52,22 @@ def read_rgb(path: Path, frame: str) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def read_depth(path: Path, frame: str, scale: float) -> np.ndarray:
-    """(H, W) float32 metres, 0 = missing, from a 16-bit PNG (x ``scale``) or a ``.npy`` in metres."""
+MM_MEDIAN_M = 20.0
+"""A depth whose median valid value exceeds this many "metres" is almost surely in
+millimetres (a tabletop camera sees 0.3-2 m): the reader warns and names the setting."""
+
+
+def read_depth(path: Path, frame: str, scale: float, npy_scale: float = 1.0) -> np.ndarray:
+    """(H, W) float32 metres, 0 = missing, from a 16-bit PNG (x ``scale``) or a ``.npy``
+    (x ``npy_scale``, 1.0 = metres already).
+
+    Warns (``generators.real`` logger) when the median valid depth is above
+    ``MM_MEDIAN_M``: the values are then millimetres read as metres, and every pixel
+    would end up beyond the stored depth range (missing).
+    """
     if path.suffix.lower() == ".npy":
-        depth = _load_npy(path, frame, "depth")
+        depth = _load_npy(path, frame, "depth") * np.float64(npy_scale)
+        setting = "[generate.real] npy_depth_scale = 0.001"
     else:
         raw = _imread(path, frame, "depth", cv2.IMREAD_UNCHANGED)
         if raw.ndim != 2 or raw.dtype != np.uint16:
@@ -64,7 +77,16 @@ def read_depth(path: Path, frame: str, scale: float) -> np.ndarray:
                 "single-channel 16-bit PNG (an 8-bit PNG is usually a visualisation)",
             )
         depth = raw.astype(np.float64) * scale
-    return clean_depth(depth, frame, path.name)
+        setting = "[generate.real] depth_scale = 0.001"
+    depth = clean_depth(depth, frame, path.name)
+    median = float(np.median(depth[depth > 0]))
+    if median > MM_MEDIAN_M:
+        logging.getLogger("generators.real").warning(
+            "frame %r: depth %s has a median of %.4g m, which looks like millimetres read "
+            "as metres; set %s (for millimetres) in the config",
+            frame, path.name, median, setting,
+        )  # fmt: skip
+    return depth
 
 
 def clean_depth(depth: np.ndarray, frame: str, name: str) -> np.ndarray:

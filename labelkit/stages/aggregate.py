@@ -33,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from labelkit.config import HASH_IF_SET
+from labelkit.config import HASH_IF_SET, ConfigError
 from labelkit.fusion import FusionConfig, fuse_labels
 from labelkit.images import scene_rows
+from labelkit.manifest import read_manifest
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict
@@ -174,6 +175,7 @@ def _quotas(samples: dict[str, int], val_samples: int) -> dict[str, int]:
 
 def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     paths = stage_inputs(Path(inputs["labels"]))
+    check_labelers(cfg, Path(paths["labels"]))
     num_in = input_shards(Path(paths["labels"]), "label")
     per_shard: list[tuple[str, Counter]] = []
     scene_samples: Counter = Counter()
@@ -198,6 +200,21 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
         rows_per_shard=[n for *_, n in table],
         extra={"_table": table, "_split_of": split_of},
     )
+
+
+def check_labelers(cfg: AggregateConfig, labels_dir: Path) -> None:
+    """Every ``[aggregate] labelers`` name must be a labeller of the label folder (a typo
+    would otherwise keep no label at all and give an empty benchmark)."""
+    if not cfg.labelers:
+        return
+    config = (read_manifest(labels_dir) or {}).get("config") or {}
+    known = [d.get("name") for d in config.get("labelers") or [] if isinstance(d, dict)]
+    unknown = [name for name in cfg.labelers if name not in known]
+    if known and unknown:
+        raise ConfigError(
+            f"[aggregate] labelers: {unknown[0]!r} matches no labeller of {labels_dir} "
+            f"(it has: {', '.join(str(k) for k in known)})"
+        )
 
 
 def shard_file(plan: StagePlan, index: int) -> str:

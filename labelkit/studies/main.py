@@ -24,11 +24,19 @@ import argparse
 import hashlib
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labelkit.config import ConfigError, apply_override, from_dict, load_toml, to_dict
+from labelkit.config import (
+    ConfigError,
+    apply_override,
+    check_finite,
+    from_dict,
+    load_toml,
+    to_dict,
+)
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
 from labelkit.studies.report import Table, cached_cell, plot_series, write_table
 
@@ -76,6 +84,24 @@ class StudySettings:
             raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
         if self.noise_mode not in ("randomize", "flip"):
             raise ValueError(f"noise_mode must be 'randomize' or 'flip', got {self.noise_mode!r}")
+        from labelkit.noise import NoiseConfig
+        from schemas.records import DIFFICULTIES
+
+        for i, ratio in enumerate(self.noise_ratios):  # checked now, not after a build
+            try:
+                NoiseConfig(ratio=ratio, seed=self.noise_seed, mode=self.noise_mode,
+                            target=self.noise_target)  # fmt: skip
+            except ValueError as e:
+                raise ValueError(f"noise_ratios[{i}] = {ratio}: {e}") from None
+        if not self.noise_ratios:
+            raise ValueError("noise_ratios must name at least one ratio")
+        bad_w = [w for w in self.loss_weights if not w > 0]
+        if bad_w or not self.loss_weights:
+            raise ValueError(f"loss_weights must be > 0 (at least one), got {self.loss_weights}")
+        if self.ablation_difficulty not in DIFFICULTIES:
+            raise ValueError(
+                f"ablation_difficulty must be one of {DIFFICULTIES}, got {self.ablation_difficulty!r}"
+            )
 
 
 @dataclass
@@ -133,7 +159,27 @@ def load_study(args: argparse.Namespace) -> Study:
         raise ConfigError(
             f"{args.config}: unknown section [{unknown[0]}]; expected {', '.join(KNOWN_SECTIONS)}"
         )
-    settings = from_dict(StudySettings, data.get("study", {}), where=f"{args.config} [study]")
+    check_finite(data, str(args.config))
+    if "study" not in data:
+        raise ConfigError(
+            f"{args.config}: no [study] section; a study config names its settings there "
+            "(an empty [study] runs the defaults; see configs/study-cpu.toml)"
+        )
+    settings = from_dict(StudySettings, data["study"], where=f"{args.config} [study]")
+    missing = [name for name in ("train", "eval") if name not in data]
+    if missing:
+        print(
+            f"labelkit study {args.name}: warning: {args.config} has no "
+            + " and no ".join(f"[{m}]" for m in missing)
+            + " section: running the defaults of "
+            + " and ".join({"train": "TrainConfig (the paper's schedule)",
+                            "eval": "EvalConfig (20 episodes per cell)"}[m] for m in missing)
+            + "; add the section to choose",
+            file=sys.stderr,
+        )  # fmt: skip
+    from labelkit.commands import check_device
+
+    check_device(settings.device, f"{args.config} [study] device")
     study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None))
     study.train_config()  # fail now, not after the build, on a bad [train] section
     study.eval_config(["sph"])
