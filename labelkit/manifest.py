@@ -263,7 +263,7 @@ def done_shards(stage_dir: str | os.PathLike, verify: bool = False) -> set[int]:
 
 def shard_problem(stage_dir: str | os.PathLike, index: int, data: dict | None = None) -> str | None:
     """Why committed shard ``index`` cannot be used (missing, size, sha256), or None."""
-    from schemas.io import sha256_file
+    from schemas.io import cached_sha256
 
     data = data if data is not None else read_manifest(stage_dir) or {}
     entry = data.get("shards", {}).get(str(index))
@@ -274,7 +274,7 @@ def shard_problem(stage_dir: str | os.PathLike, index: int, data: dict | None = 
         return f"{path}: missing"
     if path.stat().st_size != entry["bytes"]:
         return f"{path}: {path.stat().st_size} bytes, the manifest says {entry['bytes']}"
-    if entry.get("sha256") and sha256_file(path) != entry["sha256"]:
+    if entry.get("sha256") and cached_sha256(path) != entry["sha256"]:
         return f"{path}: sha256 does not match the manifest (the file was changed or damaged)"
     return None
 

@@ -271,6 +271,16 @@ _VERIFIED: dict[tuple[str, int, int], str] = {}
 hashed once per process however many readers open it, and again once it changes."""
 
 
+def cached_sha256(path: str | os.PathLike) -> str:
+    """``sha256_file(path)``, computed once per process for a given size and mtime."""
+    st = os.stat(path)
+    key = (os.path.realpath(path), st.st_size, st.st_mtime_ns)
+    got = _VERIFIED.get(key)
+    if got is None:
+        got = _VERIFIED[key] = sha256_file(path)
+    return got
+
+
 def verify_listed(path: Path, entry: dict) -> None:
     """Check one listed shard's size and sha256 against its manifest entry (cached)."""
     try:
@@ -285,14 +295,7 @@ def verify_listed(path: Path, entry: dict) -> None:
             f"{path}: {st.st_size} bytes, the manifest says {want_size} (truncated or changed); "
             "rebuild the stage or restore the file"
         )
-    if not want_sha:
-        return
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
-    got = _VERIFIED.get(key)
-    if got is None:
-        got = sha256_file(path)
-        _VERIFIED[key] = got
-    if got != want_sha:
+    if want_sha and cached_sha256(path) != want_sha:
         raise DamagedFile(
             f"{path}: sha256 does not match the manifest (the file was changed or damaged); "
             "rebuild the stage or restore the file"

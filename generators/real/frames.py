@@ -210,9 +210,7 @@ def load_frame(
             f"{cfg.pattern('depth' if files.depth is None else 'intrinsics')!r}; provide a "
             "depth image and a JSON / YAML file with fx, fy, cx, cy (or a 3x3 K)",
         )
-    depth = readers.read_depth(
-        files.depth, frame, cfg.resolved_depth_scale(), cfg.npy_depth_scale
-    )
+    depth = readers.read_depth(files.depth, frame, cfg.resolved_depth_scale(), cfg.npy_depth_scale)
     height, width = depth.shape
     _check_size(frame, width, height, cfg.min_image_px)
     k = scale_intrinsics(readers.read_intrinsics(files.intrinsics, frame), (width, height), frame)

@@ -139,14 +139,22 @@ def open_stage(
 
 def check_input_schemas(stage_dir: Path) -> None:
     """Every committed shard of an input folder has this labelkit's schema version
-    (``schemas.io.SchemaVersionError`` otherwise, before anything is written)."""
+    (``schemas.io.SchemaVersionError`` otherwise, before anything is written).
+
+    A shard that no longer matches its manifest (truncated, changed) is skipped here: a
+    build redoes it before any reader opens it, and a lone stage's reader refuses it
+    with one line (``schemas.errors.DamagedFile``)."""
+    from labelkit.manifest import shard_problem
     from schemas.io import check_schema
 
     data = read_manifest(stage_dir) or {}
-    for entry in (data.get("shards") or {}).values():
+    for key, entry in (data.get("shards") or {}).items():
         path = Path(stage_dir) / entry.get("file", "")
-        if entry.get("status") == "done" and path.is_file():
-            check_schema(path)
+        if entry.get("status") != "done" or not path.is_file():
+            continue
+        if str(key).isdigit() and shard_problem(stage_dir, int(key), data) is not None:
+            continue
+        check_schema(path)
 
 
 def input_shards(stage_dir: Path, expected_stage: str) -> int:
