@@ -68,8 +68,9 @@ def _check_args(args: argparse.Namespace, bench: Path) -> tuple[float, str]:
         raise UsageError(f"--scale: expected a factor in (0, 1], got {args.scale}")
     if codec not in CODECS:
         raise UsageError(f"--codec: expected one of {', '.join(CODECS)}, got {codec}")
-    if (getattr(args, "workers", 1) or 1) < 1:
-        raise UsageError(f"--workers: expected >= 1, got {args.workers}")
+    workers = getattr(args, "workers", 1)
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: expected a number of processes >= 1")
     return scale, codec
 
 

@@ -315,3 +315,141 @@ def test_manifest_with_binary_garbage_is_one_line(built, tmp_path, capsys):
     assert labelkit("cache", bench, "--out", tmp_path / "c") == 2
     _one_line_error(capsys, "manifest.json")
     assert not (tmp_path / "c").exists()
+
+
+# ----------------------------------------------------------------------------- bad input: exit 2
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_a_truncated_shard_is_one_line_naming_the_file(built, tmp_path, capsys):
+    bench = _copy(built / "benchmark", tmp_path / "bench")
+    shard = bench / "data" / "val" / "easy" / "shard-00000.parquet"
+    _truncate(shard)
+    for args in (
+        ["show", bench, "--out", tmp_path / "x.png"],
+        ["cache", bench, "--out", tmp_path / "c"],
+        ["info", bench, "--verify"],
+    ):
+        rc = labelkit(*args)
+        if args[0] == "info":
+            assert rc == 1 and "shard-00000.parquet" in capsys.readouterr().out
+            continue
+        assert rc == 2, args
+        _one_line_error(capsys, "shard-00000.parquet")
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    shutil.copy(shard, loose / "s.parquet")  # no manifest: the reader names the file too
+    assert labelkit("show", loose, "--out", tmp_path / "y.png") == 2
+    _one_line_error(capsys, "s.parquet")
+    assert not (tmp_path / "c").exists()
+
+
+def test_build_repairs_a_truncated_generate_shard(built, tmp_path, capsys):
+    out = _copy(built, tmp_path / "out")
+    shard = out / "generate" / "data" / "shard-00000.parquet"
+    good = shard.read_bytes()
+    _truncate(shard)
+    assert labelkit("build", tiny_config(tmp_path), "--out", out, "--workers", "1") == 0
+    assert shard.read_bytes() == good
+    assert labelkit("info", out, "--verify") == 0
+
+
+def test_a_cache_of_a_cache_and_file_outs_are_one_line(built, tmp_path, capsys):
+    cache = tmp_path / "cache"
+    assert labelkit("cache", built / "benchmark", "--out", cache) == 0
+    capsys.readouterr()
+    assert labelkit("cache", cache, "--out", tmp_path / "c2") == 2
+    _one_line_error(capsys, "is a training cache already")
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert labelkit("cache", built / "benchmark", "--out", a_file) == 2
+    _one_line_error(capsys, "is a file")
+    assert labelkit("show", built / "benchmark", "--out", tmp_path) == 2
+    _one_line_error(capsys, "is a folder")
+    pytest.importorskip("torch")
+    assert labelkit("train", built / "benchmark", "--out", a_file) == 2
+    _one_line_error(capsys, "is a file")
+    assert a_file.read_text() == "x" and not (tmp_path / "c2").exists()
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["--set", "lr=nan"], "lr = nan"),
+        (["--set", "data.max_objects=2"], "max_objects = 2"),
+        (["--device", "bogus"], "--device bogus"),
+        (["--max-steps", "-3"], "--max-steps -3"),
+        (["--max-steps", "0"], "--max-steps 0"),
+    ],
+)
+def test_bad_train_settings_are_refused_before_writing(built, tmp_path, capsys, flags, needle):
+    pytest.importorskip("torch")
+    run = tmp_path / "run"
+    assert labelkit("train", built / "benchmark", "--out", run, *flags) == 2
+    _one_line_error(capsys, needle)
+    assert not run.exists()
+
+
+def test_infinity_anywhere_in_a_config_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(tiny_config(tmp_path).read_text() + "\n[aggregate.fusion]\nalpha = inf\n")
+    assert labelkit("build", cfg, "--out", tmp_path / "o") == 2
+    _one_line_error(capsys, "inf", "finite")
+    assert not (tmp_path / "o").exists()
+
+
+def test_study_settings_are_checked_before_the_build(tmp_path, capsys):
+    repo = Path(__file__).resolve().parents[1]
+    cfg = repo / "configs" / "study-tiny.toml"
+    out = tmp_path / "s"
+    assert labelkit("study", "noise", cfg, "--out", out, "--set", "study.noise_ratios=[0, 1.7]") == 2
+    _one_line_error(capsys, "noise_ratios[1] = 1.7")
+    no_study = tmp_path / "no-study.toml"
+    no_study.write_text(cfg.read_text().split("[study]")[0])
+    assert labelkit("study", "main", no_study, "--out", out) == 2
+    _one_line_error(capsys, "no [study] section")
+    assert not out.exists()
+
+
+def test_an_unknown_labeller_in_aggregate_is_named(built, tmp_path, capsys):
+    out = tmp_path / "b"
+    cfg = tmp_path / "a.toml"
+    cfg.write_text('[aggregate]\nlabelers = ["typo"]\n')
+    assert labelkit("aggregate", built / "label", cfg, "--out", out) == 2
+    _one_line_error(capsys, "'typo' matches no labeller", "offline")
+    assert not out.exists()
+
+
+def test_workers_zero_is_refused_by_every_command(built, tmp_path, capsys):
+    for args in (
+        ["cache", built / "benchmark", "--out", tmp_path / "c", "--workers", "0"],
+        ["annotate", built / "generate", "--out", tmp_path / "a", "--workers", "0"],
+        ["study", "main", tmp_path / "x.toml", "--out", tmp_path / "s", "--workers", "0"],
+    ):
+        assert labelkit(*args) == 2, args
+        _one_line_error(capsys, "--workers")
+    pytest.importorskip("pybullet")
+    assert labelkit("eval", "--workers", "0", "--out", tmp_path / "e") == 2
+    _one_line_error(capsys, "--workers 0")
+    assert not any((tmp_path / n).exists() for n in ("c", "a", "s", "e"))
+
+
+def test_an_out_path_that_is_not_utf8_is_one_line(tmp_path, capsys):
+    out = str(tmp_path) + "/bad-\udcff"
+    assert labelkit("generate", tiny_config(tmp_path), "--out", out) == 2
+    _one_line_error(capsys, "not valid UTF-8")
+    assert [p.name for p in tmp_path.iterdir()] == ["tiny.toml"]
+
+
+def test_a_millimetre_depth_npy_is_warned_about(tmp_path, caplog):
+    from generators.real.readers import read_depth
+
+    np.save(tmp_path / "depth.npy", np.full((4, 4), 812.0, np.float32))
+    with caplog.at_level("WARNING", logger="generators.real"):
+        depth = read_depth(tmp_path / "depth.npy", "00", 1e-3)
+    assert "npy_depth_scale = 0.001" in caplog.text and depth.max() == 812.0
+    np.testing.assert_allclose(read_depth(tmp_path / "depth.npy", "00", 1e-3, 1e-3), 0.812)
