@@ -34,6 +34,7 @@ from labelkit.manifest import (
     record_failure,
     shard_done,
 )
+from labelkit.orphans import exit_with_parent
 from schemas.cache import (
     CACHE_STAGE,
     CODECS,
@@ -126,7 +127,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
     t0, failed = time.perf_counter(), []
     workers = min(getattr(args, "workers", 1) or 1, max(len(todo), 1))
     with (
-        ProcessPoolExecutor(max_workers=workers) as pool,
+        ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent) as pool,
         tqdm(total=len(todo), desc="cache", unit="shard") as bar,
     ):
         futures = {

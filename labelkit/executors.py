@@ -21,12 +21,15 @@ from pathlib import Path
 from typing import Any
 
 from labelkit.errors import ConfigError
+from labelkit.orphans import exit_with_parent
 from labelkit.stages.base import ShardResult, StagePlan, run_shard
 
 
 def worker_init() -> None:
-    """One Mesa thread per worker process: the pool provides the parallelism."""
+    """One Mesa thread per worker process: the pool provides the parallelism. The
+    worker ends when its parent dies (``labelkit.orphans``)."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
+    exit_with_parent()
 
 
 class InlineExecutor:

@@ -37,6 +37,7 @@ from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
 from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
 from labelkit.errors import UsageError
+from labelkit.orphans import exit_with_parent
 from schemas.records import DIFFICULTIES
 
 PLANNER_STREAM = 1
@@ -190,7 +191,9 @@ def _run_tasks(
                 bar.update(1)
         else:
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(
+                max_workers=cfg.workers, mp_context=ctx, initializer=exit_with_parent
+            ) as pool:
                 for summary in _windowed(pool, cfg, scenes, tasks, out, 4 * cfg.workers):
                     done[summary.task] = summary
                     bar.update(1)
