@@ -23,7 +23,7 @@ from labelkit.errors import (
 )
 
 LOG_DIR_ENV = "LABELKIT_LOG_DIR"
-"""Where tracebacks of unexpected errors go (default: ``<tmp>/labelkit-logs``)."""
+"""Where tracebacks of unexpected errors go (default: the per-user ``log_dir()``)."""
 
 
 def _add_common(p: argparse.ArgumentParser, config_optional: bool = True) -> None:
@@ -184,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -216,8 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except Exception as e:
         if args.debug:
-            raise
-        log = _write_traceback(args.command)
+            import traceback
+
+            print(_redact(traceback.format_exc()), file=sys.stderr, end="")
+            return EXIT_INTERNAL
+        log = _write_traceback(args.command, argv)
         print(
             f"labelkit {args.command}: internal error: {type(e).__name__}: {_one_line(e)}\n"
             f"  the traceback is in {log} (or rerun with --debug); please report it",
@@ -227,21 +231,60 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line, credentials in URLs redacted, printable."""
     text = str(e).strip() or type(e).__name__
-    return " ".join(text.split())
+    text = _redact(" ".join(text.split()))
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
 
 
-def _write_traceback(command: str) -> Path:
-    """Write the current exception's traceback to a new log file; returns its path."""
+def _redact(text: str) -> str:
+    from vlm_clients.urls import redact_urls
+
+    return redact_urls(text)
+
+
+def log_dir() -> Path:
+    """The per-user folder of traceback logs, mode 0700: ``$LABELKIT_LOG_DIR``, else
+    ``$XDG_STATE_HOME/labelkit/logs`` (``~/.local/state/labelkit/logs``), else (no
+    writable home) ``<tmp>/labelkit-logs-<uid>`` once it is checked to be this user's
+    own folder and not a link."""
     import os
     import tempfile
+
+    if os.environ.get(LOG_DIR_ENV):
+        return Path(os.environ[LOG_DIR_ENV])
+    state = os.environ.get("XDG_STATE_HOME") or os.path.join(
+        os.path.expanduser("~"), ".local", "state"
+    )
+    candidates = [Path(state) / "labelkit" / "logs",
+                  Path(tempfile.gettempdir()) / f"labelkit-logs-{os.getuid()}"]  # fmt: skip
+    for folder in candidates:
+        try:
+            folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+            st = os.lstat(folder)
+        except OSError:
+            continue
+        if not folder.is_symlink() and st.st_uid == os.getuid():
+            os.chmod(folder, 0o700)
+            return folder
+    raise OSError("no private folder for the traceback log; set LABELKIT_LOG_DIR")
+
+
+def _write_traceback(command: str, argv: list[str] | None = None) -> Path:
+    """Write the current exception's traceback (credentials in URLs redacted) to a new
+    log file of mode 0600 in ``log_dir()``; returns its path."""
+    import os
     import time
     import traceback
 
-    folder = Path(os.environ.get(LOG_DIR_ENV) or Path(tempfile.gettempdir()) / "labelkit-logs")
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = log_dir()
+    folder.mkdir(parents=True, exist_ok=True, mode=0o700)
     path = folder / f"labelkit-{command}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
-    path.write_text(f"labelkit {' '.join(sys.argv[1:])}\n\n{traceback.format_exc()}")
+    words = sys.argv[1:] if argv is None else argv
+    text = _redact(f"labelkit {' '.join(words)}\n\n{traceback.format_exc()}")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8", errors="backslashreplace") as f:
+        f.write(text)
     return path
 
 

@@ -144,8 +144,9 @@ def test_unexpected_error_prints_a_line_and_a_log(tmp_path, capsys, monkeypatch)
     assert "internal error: TypeError: an internal bug" in err and "Traceback" not in err
     (log,) = (tmp_path / "logs").iterdir()
     assert "Traceback" in log.read_text() and "an internal bug" in log.read_text()
-    with pytest.raises(TypeError):
-        main(["--debug", "info", str(tmp_path)])
+    assert oct(log.stat().st_mode & 0o777) == "0o600"
+    assert main(["--debug", "info", str(tmp_path)]) == 3  # the traceback on screen, exit 3
+    assert "Traceback" in capsys.readouterr().err
 
 
 def test_damaged_manifest_json_is_not_a_traceback_in_build(built, tmp_path, capsys):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -59,10 +60,8 @@ def _kill_parent_then_wait(args: list[str], tmp_path: Path, workers: int = 2) ->
         if proc.poll() is None:
             proc.kill()
     for pid in left:  # clean up what the test itself started before failing
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     return left
 
 

@@ -406,7 +406,9 @@ def test_study_settings_are_checked_before_the_build(tmp_path, capsys):
     repo = Path(__file__).resolve().parents[1]
     cfg = repo / "configs" / "study-tiny.toml"
     out = tmp_path / "s"
-    assert labelkit("study", "noise", cfg, "--out", out, "--set", "study.noise_ratios=[0, 1.7]") == 2
+    assert (
+        labelkit("study", "noise", cfg, "--out", out, "--set", "study.noise_ratios=[0, 1.7]") == 2
+    )
     _one_line_error(capsys, "noise_ratios[1] = 1.7")
     no_study = tmp_path / "no-study.toml"
     no_study.write_text(cfg.read_text().split("[study]")[0])
@@ -453,3 +455,73 @@ def test_a_millimetre_depth_npy_is_warned_about(tmp_path, caplog):
         depth = read_depth(tmp_path / "depth.npy", "00", 1e-3)
     assert "npy_depth_scale = 0.001" in caplog.text and depth.max() == 812.0
     np.testing.assert_allclose(read_depth(tmp_path / "depth.npy", "00", 1e-3, 1e-3), 0.812)
+
+
+# ----------------------------------------------------------------------------- secrets and logs
+
+KEY = "sk-test-0123456789abcdef"
+
+
+def _files_holding(root: Path, needle: str) -> list[Path]:
+    return [p for p in root.rglob("*") if p.is_file() and needle.encode() in p.read_bytes()]
+
+
+@pytest.mark.parametrize(
+    "url", [f"http://user:{KEY}@127.0.0.1:9/v1", f"http://127.0.0.1:9/v1?key={KEY}"]
+)
+def test_a_key_in_base_url_is_refused_and_written_nowhere(
+    built, tmp_path, capsys, url, monkeypatch
+):
+    monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "logs"))
+    out = tmp_path / "lab"
+    args = ["label", built / "annotate", "--out", out, "--provider", "openai", "--model", "m",
+            "--base-url", url]  # fmt: skip
+    assert labelkit(*args) == 2
+    captured = capsys.readouterr()
+    assert KEY not in captured.out + captured.err
+    assert "api_key_env" in captured.err and len(captured.err.strip().splitlines()) == 1
+    cfg = tmp_path / "l.toml"
+    cfg.write_text(
+        f'[label]\n[[label.labelers]]\nname = "x"\nprovider = "openai"\nmodel = "m"\n'
+        f'base_url = "{url}"\n'
+    )
+    assert labelkit("label", built / "annotate", cfg, "--out", out) == 2
+    captured = capsys.readouterr()
+    assert KEY not in captured.out + captured.err and "api_key_env" in captured.err
+    assert not out.exists() and not (tmp_path / "logs").exists()
+    assert _files_holding(tmp_path, KEY) == [cfg]  # only the file the user wrote
+
+
+def test_the_internal_error_log_is_private_and_redacted(tmp_path, capsys, monkeypatch):
+    import labelkit.commands as commands
+
+    url = f"https://api.example.com/v1?api_key={KEY}"
+
+    def broken(args):
+        raise RuntimeError(f"could not reach {url}")
+
+    monkeypatch.setattr(commands, "cmd_info", broken)
+    monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "logs"))
+    assert main(["info", str(tmp_path), "--verify"]) == 3
+    err = capsys.readouterr().err
+    assert KEY not in err and "api_key=***" in err
+    (log,) = (tmp_path / "logs").iterdir()
+    assert log.stat().st_mode & 0o777 == 0o600
+    assert KEY not in log.read_text() and "api_key=***" in log.read_text()
+    monkeypatch.delenv("LABELKIT_LOG_DIR")
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    assert main(["info", str(tmp_path)]) == 3
+    folder = tmp_path / "state" / "labelkit" / "logs"
+    assert folder.stat().st_mode & 0o777 == 0o700 and len(list(folder.iterdir())) == 1
+    assert main(["--debug", "info", str(tmp_path)]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" in err and KEY not in err
+
+
+def test_redact_urls_keeps_what_is_not_secret():
+    from vlm_clients.urls import redact_urls, url_credential
+
+    text = f"GET http://u:{KEY}@h:80/v1/x?model=m&key={KEY}&n=2 failed"
+    assert redact_urls(text) == "GET http://***@h:80/v1/x?model=m&key=***&n=2 failed"
+    assert url_credential("http://localhost:11434/v1?model=x") is None
+    assert url_credential(f"https://h/v1?Token={KEY}") == "query parameter 'Token'"

@@ -12,6 +12,8 @@ import dataclasses
 import re
 from dataclasses import dataclass, field
 
+from vlm_clients.urls import url_credential
+
 OFFLINE_PROVIDER = "offline"
 """Provider name of the simulated Plackett-Luce labeller (no network)."""
 PHYSICS_PROVIDER = "physics"
@@ -178,6 +180,13 @@ class LabelerConfig:
         _require(self.rpm >= 0, "rpm", "must be >= 0")
         _require(self.tpm >= 0, "tpm", "must be >= 0")
         _require(self.pl_temperature >= 0, "pl_temperature", "must be >= 0")
+        credential = url_credential(self.base_url)
+        _require(
+            credential is None,
+            "base_url",
+            f"holds a credential ({credential}); never put a key in a URL: store it in an "
+            "environment variable and name that variable with api_key_env",
+        )
         _require(
             self.api_key_env == "" or _ENV_NAME.fullmatch(self.api_key_env) is not None,
             "api_key_env",
