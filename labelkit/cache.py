@@ -84,7 +84,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
     """Write (or finish) the cache; returns the exit code (0 done, 1 shards failed)."""
     bench, out = Path(args.input), Path(args.out)
     scale, codec = _check_args(args, bench)
-    from labelkit.commands import check_out
+    from labelkit.checks import check_out
 
     check_out(out, reads=[bench])
     stage = (read_manifest(bench) or {}).get("stage")

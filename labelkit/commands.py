@@ -12,6 +12,13 @@ import json
 import sys
 from pathlib import Path
 
+from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-exported)
+    check_device,
+    check_not_inside,
+    check_out,
+    check_utf8,
+    check_workers,
+)
 from labelkit.config import load_config
 from labelkit.errors import EXIT_FAILED, EXIT_OK, UsageError
 from labelkit.manifest import format_manifest, read_manifest
@@ -19,61 +26,6 @@ from labelkit.manifest import format_manifest, read_manifest
 
 def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
-
-
-def check_out(out: Path, flag: str = "--out", reads: tuple | list = ()) -> None:
-    """An output folder must be a folder (or not exist yet), writable, named in UTF-8,
-    and outside every folder the command reads (``check_not_inside``)."""
-    import os
-
-    out = Path(out)
-    check_utf8(out, flag)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{flag} {out}: is a file; expected a folder (or a new path)")
-    parent = out
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{flag} {out}: {parent} is not writable; choose a writable folder")
-    check_not_inside(out, reads, flag)
-
-
-def check_utf8(path: Path, flag: str) -> None:
-    """Refuse a path that is not valid UTF-8 (manifests and logs record paths as text)."""
-    try:
-        str(path).encode("utf-8")
-    except UnicodeEncodeError:
-        raise UsageError(
-            f"{flag} {ascii(str(path))}: the path is not valid UTF-8; choose a UTF-8 name"
-        ) from None
-
-
-def check_not_inside(out: Path, reads, flag: str = "--out") -> None:
-    """Refuse an output equal to or inside any folder (or file) the command reads, or
-    equal to the build folder of a stage folder it reads: readers of that input would
-    then meet the output's files (symlinks are resolved first)."""
-    import os
-
-    o = Path(os.path.realpath(out))
-    for r in reads:
-        if r is None:
-            continue
-        check_utf8(Path(r), "input")
-        rr = Path(os.path.realpath(r))
-        if o == rr or rr in o.parents:
-            raise UsageError(
-                f"{flag} {out}: lies inside the input {r}; choose a folder outside every input"
-            )
-        if (rr / "manifest.json").is_file() and o == rr.parent:
-            raise UsageError(
-                f"{flag} {out}: is the build folder that holds the input {r}; choose a "
-                "folder outside it (or a new stage folder beside the input)"
-            )
-
-
-def check_workers(workers: int | None) -> None:
-    if workers is not None and workers < 1:
-        raise UsageError(f"--workers {workers}: expected a number of processes >= 1")
 
 
 def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
@@ -203,29 +155,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train(args.input, args.out, cfg, max_steps=args.max_steps, device=args.device)
     print(result)
     return EXIT_OK
-
-
-def check_device(device: str, flag: str = "--device") -> None:
-    """``device`` must name a torch device this machine has (``cpu``, ``cuda``, ``cuda:1``)."""
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        raise UsageError(
-            f"{flag} {device}: not a torch device; expected cpu, cuda or cuda:N"
-        ) from None
-    if dev.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise UsageError(f"{flag} {device}: no CUDA device on this machine; use --device cpu")
-        if dev.index is not None and dev.index >= count:
-            raise UsageError(f"{flag} {device}: this machine has {count} CUDA device(s)")
-    elif dev.type == "mps":
-        if not torch.backends.mps.is_available():
-            raise UsageError(f"{flag} {device}: MPS is not available here; use --device cpu")
-    elif dev.type != "cpu":
-        raise UsageError(f"{flag} {device}: expected cpu, cuda or cuda:N")
 
 
 def check_max_objects(bench: Path, cfg) -> None:

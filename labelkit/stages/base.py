@@ -141,10 +141,11 @@ def check_input_schemas(stage_dir: Path) -> None:
     """Every committed shard of an input folder has this labelkit's schema version
     (``schemas.io.SchemaVersionError`` otherwise, before anything is written).
 
-    A shard that no longer matches its manifest (truncated, changed) is skipped here: a
-    build redoes it before any reader opens it, and a lone stage's reader refuses it
-    with one line (``schemas.errors.DamagedFile``)."""
+    A shard that cannot be read as Parquet and no longer matches its manifest (a
+    truncated file) is skipped here: a build redoes it before any reader opens it, and
+    a lone stage's reader refuses it with one line (``schemas.errors.DamagedFile``)."""
     from labelkit.manifest import shard_problem
+    from schemas.errors import DamagedFile
     from schemas.io import check_schema
 
     data = read_manifest(stage_dir) or {}
@@ -152,9 +153,11 @@ def check_input_schemas(stage_dir: Path) -> None:
         path = Path(stage_dir) / entry.get("file", "")
         if entry.get("status") != "done" or not path.is_file():
             continue
-        if str(key).isdigit() and shard_problem(stage_dir, int(key), data) is not None:
-            continue
-        check_schema(path)
+        try:
+            check_schema(path)
+        except DamagedFile:
+            if not str(key).isdigit() or shard_problem(stage_dir, int(key), data) is None:
+                raise
 
 
 def input_shards(stage_dir: Path, expected_stage: str) -> int:

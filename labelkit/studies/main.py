@@ -177,7 +177,7 @@ def load_study(args: argparse.Namespace) -> Study:
             + "; add the section to choose",
             file=sys.stderr,
         )  # fmt: skip
-    from labelkit.commands import check_device
+    from labelkit.checks import check_device
 
     check_device(settings.device, f"{args.config} [study] device")
     study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None))
