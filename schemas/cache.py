@@ -44,7 +44,7 @@ from schemas.arrow import (
     TABLE_KIND_KEY,
 )
 from schemas.codec import decode_row, encode_sample_fields, quantise_depth
-from schemas.io import ShardInfo, _relative_to_stage, iter_rows, sha256_file
+from schemas.io import ShardInfo, _relative_to_stage, iter_rows, sha256_file, verify_listed
 from schemas.records import Sample
 
 CACHE_STAGE = "cache"
@@ -188,9 +188,11 @@ def read_cache_manifest(root: Path) -> dict:
     return data
 
 
-def cache_files(path: str | os.PathLike) -> tuple[list[Path], float]:
+def cache_files(path: str | os.PathLike, verify: bool = True) -> tuple[list[Path], float]:
     """The cache files under ``path`` (a cache folder or one of its ``data`` subfolders),
-    in manifest order, and the cache's scale. Checks that the cache is complete."""
+    in manifest order, and the cache's scale. Checks that the cache is complete and
+    (``verify``) each file's sha256 against the manifest, once per process
+    (``schemas.io.verify_listed``; ``DamagedFile`` names a changed file)."""
     root = find_cache_root(path)
     if root is None:
         raise CacheError(f"{path}: not inside a cache folder (no cache manifest.json)")
@@ -201,6 +203,10 @@ def cache_files(path: str | os.PathLike) -> tuple[list[Path], float]:
         for _, e in sorted(data["shards"].items(), key=lambda kv: int(kv[0]))
         if want == root or want in (root / e["file"]).resolve().parents
     ]
+    if verify:
+        entries = {str(root / e["file"]): e for e in data["shards"].values()}
+        for f in files:
+            verify_listed(f, entries[str(f)])
     return files, float(data["scale"])
 
 
