@@ -10,6 +10,12 @@ process by this tree and by ``--baseline`` (a checkout of the code before the
 change, e.g. ``git archive COMMIT | tar -x -C OLD_TREE``), alternating rounds so both
 see the same machine load. It also times building the dataset (where the sha256 of
 every file is checked) and reports the ratio of the medians.
+
+On a shared machine the wall rates move by more than the effect, so ``--micro``
+also measures the verification work itself in process CPU, in one process,
+alternating: reading every row group with and without page-checksum verification,
+decoding the rows (``decode_row``, which validates orders) against the same decode
+without the order check, and hashing the files (once per process), each per sample.
 """
 
 from __future__ import annotations
@@ -56,7 +62,12 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=32)
     p.add_argument("--scale", type=float, default=0.5)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--micro", action="store_true", help="also the CPU cost per sample")
+    p.add_argument("--micro-only", action="store_true", help="only that (needs --bench)")
     args = p.parse_args()
+    if args.micro_only:
+        micro(args.bench)
+        return
     sys.path.insert(0, str(HERE))
     from bench_export import CONFIG, run
 
@@ -91,6 +102,56 @@ def main() -> None:
         mb, mv = statistics.median(base), statistics.median(ver)
         print(f"| {case} | {mb:.1f} ({', '.join(f'{x:.1f}' for x in base)}) | {mv:.1f} "
               f"({', '.join(f'{x:.1f}' for x in ver)}) | {mv / mb:.3f} | {ob:.2f} / {ov:.2f} |")  # fmt: skip
+    if args.micro:
+        micro(bench)
+
+
+def micro(bench: Path, reps: int = 5) -> None:
+    """Process CPU ms per sample of each verification step (see the module docstring)."""
+    import time
+
+    import pyarrow.parquet as pq
+
+    import schemas.codec as codec
+    from schemas.io import sha256_file, shard_files
+
+    files = shard_files(bench)
+    n = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+
+    def read(verify: bool) -> list:
+        rows = []
+        for f in files:
+            pf = pq.ParquetFile(f, page_checksum_verification=verify)
+            for i in range(pf.num_row_groups):
+                rows += pf.read_row_group(i).to_pylist()
+        return rows
+
+    def timed(fn) -> float:
+        t0 = time.process_time()
+        fn()
+        return time.process_time() - t0
+
+    rows = read(False)
+    real_check = codec.check_order
+    plain = lambda order, ids, where: [int(x) for x in order]  # noqa: E731
+    t = {k: [] for k in ("read", "read+crc", "decode", "decode+order", "sha256")}
+    for _ in range(reps):
+        t["read"].append(timed(lambda: read(False)))
+        t["read+crc"].append(timed(lambda: read(True)))
+        codec.check_order = plain
+        t["decode"].append(timed(lambda: [codec.decode_row(r) for r in rows]))
+        codec.check_order = real_check
+        t["decode+order"].append(timed(lambda: [codec.decode_row(r) for r in rows]))
+        t["sha256"].append(timed(lambda: [sha256_file(f) for f in files]))
+    med = {k: 1e3 * statistics.median(v) / n for k, v in t.items()}
+    print(
+        f"\nprocess CPU per sample ({n} samples, median of {reps}; load {os.getloadavg()[0]:.1f})"
+    )
+    print("| step | ms per sample |\n|---|---|")
+    for k, v in med.items():
+        print(f"| {k} | {v:.3f} |")
+    print(f"| page checksums (read+crc - read) | {med['read+crc'] - med['read']:.3f} |")
+    print(f"| order check (decode+order - decode) | {med['decode+order'] - med['decode']:.3f} |")
 
 
 if __name__ == "__main__":
