@@ -263,6 +263,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from labelkit.studies import run_study
 
     check_workers(args.workers)
+    check_out(args.out, reads=[args.config])
     if args.mode is not None and args.name not in ("noise",):
         raise UsageError(f"study {args.name}: --mode is for the noise study, got {args.mode!r}")
     return run_study(args)

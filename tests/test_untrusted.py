@@ -444,6 +444,9 @@ def test_an_out_path_that_is_not_utf8_is_one_line(tmp_path, capsys):
     out = str(tmp_path) + "/bad-\udcff"
     assert labelkit("generate", tiny_config(tmp_path), "--out", out) == 2
     _one_line_error(capsys, "not valid UTF-8")
+    study = Path(__file__).resolve().parents[1] / "configs" / "study-tiny.toml"
+    assert labelkit("study", "main", study, "--out", out) == 2
+    _one_line_error(capsys, "not valid UTF-8")
     assert [p.name for p in tmp_path.iterdir()] == ["tiny.toml"]
 
 
