@@ -289,10 +289,28 @@ def test_an_output_that_is_the_build_folder_is_refused(built, tmp_path, capsys):
     _one_line_error(capsys, "inside the input")
 
 
-def test_eval_episodes_beyond_the_bound_is_refused_at_once(tmp_path, capsys):
+def test_eval_episodes_beyond_the_bound_is_refused_at_once(tmp_path):
+    """In a child process capped at 4 GB of address space and 120 s, so that a labelkit
+    without the bound fails this test instead of filling the machine's memory."""
+    import resource
+    import subprocess
+    import sys
+
     pytest.importorskip("pybullet")
-    assert labelkit("eval", "--episodes", "100000000000", "--out", tmp_path / "e") == 2
-    _one_line_error(capsys, "--episodes 100000000000", "100,000")
+
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(
+        [sys.executable, "-m", "labelkit.cli", "eval", "--episodes", "100000000000",
+         "--out", str(tmp_path / "e")],
+        cwd=repo, env={**os.environ, "PYTHONPATH": str(repo)}, preexec_fn=cap,
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr[-500:]
+    err = proc.stderr.strip()
+    assert len(err.splitlines()) == 1 and "--episodes 100000000000" in err and "100,000" in err
     assert not (tmp_path / "e").exists()
 
 
