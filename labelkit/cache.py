@@ -34,6 +34,7 @@ from labelkit.manifest import (
     record_failure,
     shard_done,
 )
+from labelkit.orphans import exit_with_parent
 from schemas.cache import (
     CACHE_STAGE,
     CODECS,
@@ -68,8 +69,9 @@ def _check_args(args: argparse.Namespace, bench: Path) -> tuple[float, str]:
         raise UsageError(f"--scale: expected a factor in (0, 1], got {args.scale}")
     if codec not in CODECS:
         raise UsageError(f"--codec: expected one of {', '.join(CODECS)}, got {codec}")
-    if (getattr(args, "workers", 1) or 1) < 1:
-        raise UsageError(f"--workers: expected >= 1, got {args.workers}")
+    workers = getattr(args, "workers", 1)
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: expected a number of processes >= 1")
     return scale, codec
 
 
@@ -82,12 +84,21 @@ def cmd_cache(args: argparse.Namespace) -> int:
     """Write (or finish) the cache; returns the exit code (0 done, 1 shards failed)."""
     bench, out = Path(args.input), Path(args.out)
     scale, codec = _check_args(args, bench)
+    from labelkit.checks import check_out
+
+    check_out(out, reads=[bench])
+    stage = (read_manifest(bench) or {}).get("stage")
+    if stage == CACHE_STAGE:
+        raise UsageError(
+            f"{bench}: is a training cache already; give the benchmark folder it was made from"
+        )
     shards = source_shards(bench)
     try:
         for file, _ in shards:
             check_schema(bench / file, "sample")
     except (SchemaVersionError, OSError) as e:
         raise UsageError(str(e)) from None
+    shard_files(bench)  # every listed shard against its manifest's sha256, before writing
     bench_manifest = read_manifest(bench) or {}
     config = {
         "scale": scale,
@@ -116,7 +127,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
     t0, failed = time.perf_counter(), []
     workers = min(getattr(args, "workers", 1) or 1, max(len(todo), 1))
     with (
-        ProcessPoolExecutor(max_workers=workers) as pool,
+        ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent) as pool,
         tqdm(total=len(todo), desc="cache", unit="shard") as bar,
     ):
         futures = {

@@ -12,6 +12,13 @@ import json
 import sys
 from pathlib import Path
 
+from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-exported)
+    check_device,
+    check_not_inside,
+    check_out,
+    check_utf8,
+    check_workers,
+)
 from labelkit.config import load_config
 from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
 from labelkit.manifest import format_manifest, read_manifest
@@ -21,32 +28,13 @@ def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
 
 
-def check_out(out: Path, flag: str = "--out") -> None:
-    """An output folder must be a folder (or not exist yet) and writable."""
-    import os
-
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{flag} {out}: is a file; expected a folder (or a new path)")
-    parent = out
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{flag} {out}: {parent} is not writable; choose a writable folder")
-
-
-def check_workers(workers: int | None) -> None:
-    if workers is not None and workers < 1:
-        raise UsageError(f"--workers {workers}: expected a number of processes >= 1")
-
-
 def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
     """One stage as a chain of one through ``labelkit.runner``."""
     from labelkit.runner import run_one
     from labelkit.stages.base import select_shards
     from labelkit.stages.registry import stage_module
 
-    check_out(out)
+    check_out(out, reads=[*inputs.values(), getattr(args, "from_real", None)])
     check_workers(getattr(args, "workers", None))
     num_shards = stage_module(stage_name).prepare(cfg, Path(out), inputs).num_shards
     try:
@@ -165,12 +153,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     nproc = getattr(args, "nproc", None)
     if nproc is not None and nproc < 1:
         raise UsageError(f"--nproc {nproc}: expected a number of processes >= 1")
+    if args.max_steps is not None and args.max_steps <= 0:
+        raise UsageError(f"--max-steps {args.max_steps}: expected a number of steps >= 1")
+    check_device(args.device)
+    check_out(args.out, reads=[args.input, args.config])
     from schemas.cache import is_cache
 
-    if not is_cache(args.input):  # a training cache (labelkit cache) is checked when read
+    cached = is_cache(args.input)
+    if not cached:  # a training cache (labelkit cache) is checked when read
         require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
-    check_out(args.out)
+    if not cached:
+        check_max_objects(args.input, cfg)
     if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():
         check_nproc(nproc, cfg.data.batch_size, args.device)
         return launch_training(nproc, train_argv(args), Path(args.out))
@@ -247,6 +241,28 @@ def checkpoint_step(path: Path) -> str:
     return f"{path} holds step {step}"
 
 
+def check_max_objects(bench: Path, cfg) -> None:
+    """Refuse a ``[train] data.max_objects`` below the benchmark's largest object count
+    (found from the ``objects`` list lengths, before anything is written)."""
+    import pyarrow.compute as pc
+
+    from schemas.io import read_parquet, shard_files
+
+    most = 0
+    for f in shard_files(bench):
+        col = read_parquet(f, columns=["objects"]).column("objects")
+        if len(col):
+            most = max(most, int(pc.max(pc.list_value_length(col)).as_py() or 0))
+    limit = cfg.data.max_objects
+    model_limit = cfg.model_config().max_objects
+    if most > min(limit, model_limit):
+        key = "data.max_objects" if limit <= model_limit else "model_overrides.max_objects"
+        raise UsageError(
+            f"[train] {key} = {min(limit, model_limit)}: {bench} has samples with {most} "
+            f"objects; set it to at least {most}"
+        )
+
+
 def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
     """A checkpoint must be a file written by ``torch.save`` (a zip archive or a pickle)."""
     path = Path(path)
@@ -272,6 +288,14 @@ def check_policies(policies: list[str] | None) -> None:
             raise UsageError(f"--policy {spec}: '{name}' takes no argument")
         if name == "model":
             check_checkpoint(Path(arg), flag="--policy model:")
+            from labelkit.ordermind.checkpoint import load_checkpoint
+
+            load_checkpoint(arg)  # refused (weights only, the right kind) before any write
+
+
+def model_checkpoints(policies: list[str] | None) -> list[Path]:
+    """The checkpoint files that ``--policy model:CKPT`` entries name."""
+    return [Path(p.partition(":")[2]) for p in policies or [] if p.startswith("model:")]
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
@@ -284,7 +308,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         )
     if (Path(args.input) / "manifest.json").is_file():
         require_samples(args.input, "predict")  # a stage folder: it must hold samples
-    check_out(args.out)
+    check_device(args.device)
+    check_out(args.out, reads=[args.input, args.checkpoint])
+    if args.limit is not None and args.limit < 1:
+        raise UsageError(f"--limit {args.limit}: expected a number of samples >= 1")
     result = predict(args.checkpoint, args.input, args.out, device=args.device, limit=args.limit)
     print(result)
     return EXIT_OK
@@ -292,10 +319,13 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from labelkit.closed_loop.config import EvalConfig
-    from labelkit.closed_loop.run import run_eval
+    from labelkit.closed_loop.run import check_episodes, run_eval
 
+    if args.episodes is not None:
+        check_episodes(args.episodes, "--episodes")
     check_policies(args.policy)
-    check_out(args.out)
+    check_workers(args.workers)
+    check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
     overrides = list(args.overrides)
     if args.policy:
         overrides.append("policies=" + json.dumps(args.policy))
@@ -307,6 +337,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.frames is not None:
         overrides.append(f"frames_episodes={args.frames}")
     cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
+    check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
     report = run_eval(cfg, args.out)
     print(report)
     return EXIT_OK
@@ -316,6 +347,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from labelkit.studies import run_study
 
     check_workers(args.workers)
+    check_out(args.out, reads=[args.config])
     if args.mode is not None and args.name not in ("noise",):
         raise UsageError(f"study {args.name}: --mode is for the noise study, got {args.mode!r}")
     return run_study(args)
@@ -347,6 +379,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import render_sample_png
     from schemas.io import iter_samples, read_sample
 
+    if args.out is not None:
+        check_utf8(args.out, "--out")
+        if args.out.is_dir():
+            raise UsageError(f"--out {args.out}: is a folder; expected the path of a PNG file")
+        check_not_inside(args.out, [args.input])
     require_samples(args.input, "show")
     if args.sample_id:
         try:
@@ -356,8 +393,9 @@ def cmd_show(args: argparse.Namespace) -> int:
     else:
         sample = next(iter_samples(args.input))
     out = args.out or Path(f"{sample.sample_id}.png")
+    png = render_sample_png(sample)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(render_sample_png(sample))
+    out.write_bytes(png)
     print(f"wrote {out}")
     return EXIT_OK
 
@@ -379,10 +417,12 @@ def cmd_info(args: argparse.Namespace) -> int:
         audit_text = _label_audit_text(d)
         if audit_text:
             print(audit_text)
-    problems = verify_folders(manifests) if getattr(args, "verify", False) else None
+    verify = getattr(args, "verify", False)
+    problems = [f"damaged: {p}" for p in verify_folders(manifests)] if verify else None
     if problems is not None:
+        problems += [f"unlisted: {p}" for p in unlisted_in(manifests)]
         for line in problems:
-            print(f"  damaged: {line}")
+            print(f"  {line}")
         count = sum(len(m.get("shards") or {}) for m in manifests.values())
         print("verified: every shard" if not problems else f"{len(problems)} problem(s)",
               f"({count} shards in {len(manifests)} folders)")  # fmt: skip
@@ -415,6 +455,18 @@ def verify_folders(manifests: dict[Path, dict]) -> list[str]:
             if problem is not None:
                 problems.append(f"{problem} ('{data.get('stage')}' shard {key})")
     return problems
+
+
+def unlisted_in(manifests: dict[Path, dict]) -> list[str]:
+    """One line per file under a stage folder's ``data/`` that its manifest does not list
+    (readers never read such a file; a copy or an output written inside the folder)."""
+    from schemas.io import unlisted_files
+
+    return [
+        f"{f}: not listed in {d / 'manifest.json'} (readers ignore it; remove it)"
+        for d in manifests
+        for f in unlisted_files(d)
+    ]
 
 
 def _reads_of(stage: str | None) -> list[str]:
