@@ -1,7 +1,7 @@
 # The two commands of the README, plus helpers.
 SHELL := /bin/bash
 PY := .venv/bin/python
-EXTRAS := dev,torch,real,ray
+EXTRAS := dev,torch,real,ray,viz
 
 .PHONY: demo test test-all fmt setup
 

@@ -107,6 +107,34 @@ class BulletClient:
         self._bound_names.append(name)
         return bound
 
+    def on_step(self, callback: Callable[[int], None] | None, every: int = 1) -> None:
+        """Call ``callback(n)`` after every ``every``-th ``stepSimulation`` of this client,
+        ``n`` being the steps run since it was installed; ``None`` removes it.
+
+        The hook replaces the cached bound ``stepSimulation`` of this instance, so code
+        that looks the method up on the client (``client.stepSimulation()``) sees it;
+        without a hook the method is the plain bound pybullet call and costs nothing.
+        """
+        self.__dict__.pop("stepSimulation", None)
+        if callback is None:
+            return
+        if not (isinstance(every, int) and every > 0):
+            raise ValueError(f"every must be a positive integer, got {every!r}")
+        step = _bind(pybullet.stepSimulation, self._id)
+        count = 0
+
+        def stepped(*args: Any, **kwargs: Any) -> Any:
+            nonlocal count
+            out = step(*args, **kwargs)
+            count += 1
+            if count % every == 0:
+                callback(count)
+            return out
+
+        self.__dict__["stepSimulation"] = stepped
+        if "stepSimulation" not in self._bound_names:
+            self._bound_names.append("stepSimulation")
+
     def close(self) -> None:
         for name in self.__dict__.pop("_bound_names", []):
             self.__dict__.pop(name, None)

@@ -151,6 +151,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interval", type=int, help="replan every K picks (1, 5, 10)")
     p.add_argument("--workers", type=int)
     p.add_argument("--frames", type=int, help="write plan-annotated frames of the first N episodes")
+    p.add_argument(
+        "--record",
+        action="store_true",
+        help="write a Rerun recording (.rrd) per episode ([eval.record], viz extra)",
+    )
     p.add_argument("--out", type=Path, required=True)
     _add_common(p)
 
@@ -172,6 +177,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path, help="a scenes or benchmark folder")
     p.add_argument("sample_id", nargs="?", help="default: the first sample")
     p.add_argument("--out", type=Path, help="PNG path (default: SAMPLE_ID.png)")
+
+    p = sub.add_parser(
+        "view", help="a Rerun recording (.rrd) of a stage folder's samples in 3D (viz extra)"
+    )
+    p.add_argument("input", type=Path, help="a generate, annotate, label or benchmark folder")
+    p.add_argument("sample_ids", nargs="*", metavar="SAMPLE_ID", help="default: every sample")
+    p.add_argument("--out", type=Path, help="the .rrd file (default: DIR.rrd beside the folder)")
+    p.add_argument("--spawn", action="store_true", help="open the native viewer when installed")
+    p.add_argument(
+        "--point-stride", type=int, default=2, help="point cloud: every N-th pixel (default 2)"
+    )
+    p.add_argument(
+        "--max-depth", type=float, default=0.0, help="point cloud: drop depth beyond M metres"
+    )
 
     p = sub.add_parser("info", help="print a stage folder's manifest readably")
     p.add_argument("input", type=Path)

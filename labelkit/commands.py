@@ -223,7 +223,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
             overrides.append(f"{name}={getattr(args, name)}")
     if args.frames is not None:
         overrides.append(f"frames_episodes={args.frames}")
+    if args.record:
+        overrides.append("record.enabled=true")
     cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
+    if cfg.record.enabled:
+        from labelkit.viz import require_rerun
+
+        require_rerun("eval --record")  # exit 2 with the install command, before any episode
     report = run_eval(cfg, args.out)
     print(report)
     return EXIT_OK
@@ -276,6 +282,24 @@ def cmd_show(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(render_sample_png(sample))
     print(f"wrote {out}")
+    return EXIT_OK
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from labelkit.viz.config import ViewConfig
+    from labelkit.viz.samples import default_out, spawn_viewer, write_view
+
+    try:
+        cfg = ViewConfig(point_stride=args.point_stride, max_points_depth_m=args.max_depth)
+    except ValueError as e:
+        raise UsageError(f"view: {e}") from None
+    out = args.out or default_out(args.input)
+    if out.suffix != ".rrd":
+        raise UsageError(f"--out {out}: expected a .rrd file name")
+    summary = write_view(args.input, args.sample_ids, out, cfg)
+    print(summary)
+    if args.spawn:
+        print(spawn_viewer(summary.path))
     return EXIT_OK
 
 

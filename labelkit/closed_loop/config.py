@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 from generators.sim.config import SimConfig
 from generators.workspace import SUCTION_CUP_RADIUS
+from labelkit.viz.config import RecordConfig
 from schemas.records import DIFFICULTIES
 from vlm_clients.config import LabelConfig
 
@@ -232,6 +233,8 @@ class EvalConfig:
     scene: SimConfig = field(default_factory=SimConfig)
     vlm: LabelConfig = field(default_factory=LabelConfig)
     vlm_cache: str = ""
+    record: RecordConfig = field(default_factory=RecordConfig)
+    """``[eval.record]``: Rerun recordings of episodes (``labelkit.viz.episode``)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.pick, dict):
@@ -242,6 +245,8 @@ class EvalConfig:
             self.scene = SimConfig(**self.scene)
         if isinstance(self.vlm, dict):
             self.vlm = LabelConfig(**self.vlm)
+        if isinstance(self.record, dict):
+            self.record = RecordConfig(**self.record)
         if not self.policies or not all(isinstance(p, str) and p for p in self.policies):
             raise ValueError(f"policies must be a non-empty list of names, got {self.policies!r}")
         if len(set(self.policies)) != len(self.policies):

@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -52,6 +53,9 @@ from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, PickResult, attempt_pic
 from labelkit.closed_loop.policies import Policy
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import EvalWorld
+
+if TYPE_CHECKING:
+    from labelkit.viz.episode import EpisodeRecorder
 
 CLEARED = "cleared"
 ATTEMPT_CAP = "attempt_cap"
@@ -114,26 +118,32 @@ def run_episode(
     header: dict,
     scene_key: str,
     frame_sink: FrameSink | None = None,
+    recorder: EpisodeRecorder | None = None,
 ) -> EpisodeResult:
     """Run one episode on ``world`` (freshly built, not yet settled with the cup).
 
     rng: the planner's generator (only policies draw from it). header: fields copied into
     the ``start`` record (policy, difficulty, episode, seed, ...). scene_key: names the
-    scene in observations (``<difficulty>-e<episode>``).
+    scene in observations (``<difficulty>-e<episode>``). recorder: optional Rerun
+    recording (``labelkit.viz.episode``); it only reads the simulation.
     """
     pose = start_pose()
     cup = SuctionCup(world.client, cfg.pick, pose[:3])
+    if recorder is not None:
+        recorder.begin(world, cup)
     start = _initial_settle(world, cfg)
     records = [{"event": "start", **header, **start}]
     n0 = len(world.objects)
     state = _State()
-    ctx = _Context(world, cup, policy, cfg, rng, pose, scene_key, frame_sink)
+    ctx = _Context(world, cup, policy, cfg, rng, pose, scene_key, frame_sink, recorder)
     reason = _loop(ctx, state, records)
     metrics = episode_metrics(
         state.attempts, state.plans, state.plan_seconds, n0, start["spill"], reason
     )
     summary = {k: v for k, v in metrics.to_dict().items() if k != "fps"}
     records.append({"event": "end", **_jsonable(summary)})
+    if recorder is not None:
+        recorder.end(records[-1])
     return EpisodeResult(records, metrics, state.plan_seconds)
 
 
@@ -166,6 +176,7 @@ class _Context:
     pose: np.ndarray
     scene_key: str
     frame_sink: FrameSink | None
+    recorder: EpisodeRecorder | None = None
 
 
 def _loop(ctx: _Context, state: _State, records: list[dict]) -> str:
@@ -185,6 +196,8 @@ def _loop(ctx: _Context, state: _State, records: list[dict]) -> str:
             if target is None:
                 return PLAN_EXHAUSTED
         _attempt(world, ctx.cup, cfg, ctx.pose, target, state, records)
+        if ctx.recorder is not None:
+            ctx.recorder.on_attempt(state.attempts[-1], world, state.attempts)
 
 
 def _next_target(world: EvalWorld, state: _State, cfg: EvalConfig) -> int | None:
@@ -227,6 +240,8 @@ def _replan(ctx: _Context, state: _State, records: list[dict]) -> None:
     state.since_plan = 0
     state.plans.append(plan)
     records.append({"event": "plan", "decision": decision, "plan": plan})
+    if ctx.recorder is not None:
+        ctx.recorder.on_plan(decision, plan, getattr(policy, "believed_boxes", None))
     if frame_sink is not None and obs.frame is not None:
         frame_sink(decision, obs.frame, plan, _next_target(world, state, cfg))
 

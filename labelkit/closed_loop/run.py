@@ -6,6 +6,7 @@ Output folder::
     OUT/episodes/<policy>/<difficulty>/ep00000.jsonl       deterministic episode log
     OUT/episodes/<policy>/<difficulty>/ep00000.timing.json policy wall times (s), FPS
     OUT/frames/<policy>/<difficulty>/ep00000/d000.png      optional, plan drawn on frames
+    OUT/recordings/<policy>/<difficulty>/ep00000.rrd       optional, Rerun ([eval.record])
     OUT/results.md, results.csv, results.json     one row per (policy, difficulty)
 
 Each episode runs in its own pybullet client, in the main process when ``workers`` is 1,
@@ -35,6 +36,7 @@ from labelkit.closed_loop.metrics import EpisodeMetrics
 from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
 from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
+from labelkit.viz.episode import recorder_for
 from schemas.records import DIFFICULTIES
 
 PLANNER_STREAM = 1
@@ -93,6 +95,14 @@ def episode_path(out_dir: Path, task: EpisodeTask) -> Path:
     )
 
 
+def recording_path(out_dir: Path | None, task: EpisodeTask) -> Path | None:
+    """``OUT/recordings/<policy>/<difficulty>/ep00000.rrd`` (``[eval.record]``)."""
+    if out_dir is None:
+        return None
+    name = f"ep{task.episode:05d}.rrd"
+    return out_dir / "recordings" / policy_slug(task.policy) / task.difficulty / name
+
+
 def run_one(
     cfg: EvalConfig, scenes: SceneSource, task: EpisodeTask, out_dir: Path | None
 ) -> tuple[EpisodeResult, bool]:
@@ -117,7 +127,8 @@ def run_one(
             sink = FrameWriter(folder / f"ep{task.episode:05d}")
         rng = planner_rng(cfg.base_seed, task.difficulty, task.episode)
         key = f"{task.difficulty}-e{task.episode:05d}"
-        result = run_episode(world, policy, cfg, rng, header, key, sink)
+        with recorder_for(cfg.record, task.episode, recording_path(out_dir, task), header) as rec:
+            result = run_episode(world, policy, cfg, rng, header, key, sink, rec)
     if out_dir is not None:
         result.write(episode_path(out_dir, task))
     return result, bool(policy.privileged)

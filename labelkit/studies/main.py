@@ -211,7 +211,7 @@ def eval_cell(study: Study, key: str, policy: str, difficulties: list[str] | Non
     return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
 
 
-RUN_ONLY_EVAL_FIELDS = ("workers", "progress", "frames_episodes")
+RUN_ONLY_EVAL_FIELDS = ("workers", "progress", "frames_episodes", "record")
 """``[eval]`` fields that do not change results: a cell made with other values is reused."""
 
 

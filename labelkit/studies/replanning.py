@@ -39,7 +39,15 @@ moderate column of its Table 1 appendix, so these compare with our moderate cell
 
 PAPER_DIFFICULTY = "moderate"
 
-_RUN_ONLY = ("policies", "difficulties", "interval", "workers", "progress", "frames_episodes")
+_RUN_ONLY = (
+    "policies",
+    "difficulties",
+    "interval",
+    "workers",
+    "progress",
+    "frames_episodes",
+    "record",
+)
 """EvalConfig fields that do not change a cell's numbers (or are set per cell)."""
 
 

@@ -1,0 +1,267 @@
+"""``labelkit eval --record``: one Rerun recording (``.rrd``) per closed-loop episode.
+
+The episode loop (``labelkit.closed_loop.episode.run_episode``) takes an optional
+``EpisodeRecorder`` and calls it at four points; with none, nothing here runs:
+
+- ``begin(world, cup)`` before the first settle: the objects' classes (colour, id and
+  category), the start poses, and a step hook on the world's client
+  (``BulletClient.on_step``) that calls ``on_step`` every ``RecordConfig.every_steps``
+  physics steps;
+- ``on_plan(decision, plan, believed)`` at each replan;
+- ``on_attempt(record, world, attempts)`` when an attempt's record is complete (after
+  its settle);
+- ``end(record)`` with the episode's ``end`` record.
+
+Two timelines: ``step`` (physics steps since the episode began, subsampled) and
+``attempt`` (the attempt index; the attempt in progress while it runs). Entities:
+
+- ``world/objects``: every object's box (centre, extent, rotation), labelled with its
+  id and its rank in the current plan (``#k``), at every recorded step and at each
+  attempt's end;
+- ``world/cup``: the cup's tip (a disc of the cup's radius) at every recorded step;
+  ``world/cup/path``: the tip's path during the current attempt; ``world/pick_point``:
+  the attempt's pick point, coloured by outcome;
+- ``world/believed``: the boxes the policy believed, beside the true ones, when the
+  policy exposes them (an attribute ``believed_boxes``: ``ObjectArrays``, world frame);
+- ``episode/attempts``: one text-log entry per attempt (target, outcome, the cause's
+  details: OD, objects moved and residuals); ``episode/plans``: one entry per replan;
+  ``episode/summary``: the end record as a document;
+- ``metrics/sr`` (success rate so far, %), ``metrics/od_cm`` (mean OD so far over
+  executed attempts, cm), ``metrics/attempt_od_cm`` and ``metrics/objects_left``:
+  scalars on the ``attempt`` timeline.
+
+The recorder only reads the simulation (poses, the cup's tip); it draws from no random
+generator and writes nothing into the episode's records, so an episode's JSONL log is
+byte-identical with and without it (tested). The file is written under a temporary
+name and renamed by ``close``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from generators.bullet import from_pb_quat
+from labelkit.show import _colour
+from labelkit.viz import APPLICATION_ID, require_rerun
+from labelkit.viz.config import RecordConfig
+
+STEP_TIMELINE = "step"
+ATTEMPT_TIMELINE = "attempt"
+SUCCESS_COLOUR = (40, 200, 80)
+FAILURE_COLOUR = (220, 40, 40)
+REFUSAL_COLOUR = (150, 150, 150)
+BELIEVED_COLOUR = (80, 160, 255)
+CUP_COLOUR = (60, 60, 70)
+
+
+class EpisodeRecorder:
+    """Streams one episode to ``path`` (module docs). Use as a context manager or call
+    ``close`` (``discard`` drops a recording whose episode failed)."""
+
+    def __init__(self, path: Path, cfg: RecordConfig, header: dict) -> None:
+        self.rr = require_rerun("eval --record")
+        self.path = Path(path)
+        self.cfg = cfg
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        name = f"{header.get('policy')}-{header.get('difficulty')}-e{header.get('episode')}"
+        self.rec = self.rr.RecordingStream(APPLICATION_ID, recording_id=f"eval-{name}")
+        self.rec.set_log_time_enabled(False)
+        self.rec.save(self._tmp)
+        self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        header_text = "\n".join(f"- {k}: {v}" for k, v in sorted(header.items()))
+        self.rec.log(
+            "episode/header",
+            self.rr.TextDocument(f"# {name}\n\n{header_text}\n", media_type="text/markdown"),
+            static=True,
+        )
+        self._world = None
+        self._cup = None
+        self._step = 0
+        self._attempt = 0
+        self._rank: dict[int, int] = {}
+        self._path: list[np.ndarray] = []
+        self._closed = False
+
+    # -- the four hooks -------------------------------------------------------------
+
+    def begin(self, world, cup) -> None:
+        """Before the first settle: classes, start poses, and the step hook."""
+        rr = self.rr
+        classes = [
+            rr.AnnotationInfo(id=int(oid), label=f"{oid} {o.category}", color=_colour(oid))
+            for oid, o in world.objects.items()
+        ]
+        self.rec.log("world", rr.AnnotationContext(classes), static=True)
+        self._world, self._cup = world, cup
+        self._set_time()
+        self._log_objects()
+        world.client.on_step(self.on_step, every=self.cfg.every_steps)
+
+    def on_step(self, count: int) -> None:
+        """Every ``every_steps`` physics steps: the boxes and the cup's tip."""
+        self._step = count
+        self._set_time()
+        self._log_objects()
+        tip = self._cup.tip()
+        self._path.append(tip)
+        rr = self.rr
+        self.rec.log(
+            "world/cup",
+            rr.Points3D([tip], radii=[self._cup.cfg.cup_radius], colors=[CUP_COLOUR]),
+        )
+        if len(self._path) > 1:
+            self.rec.log("world/cup/path", rr.LineStrips3D([np.array(self._path)], radii=0.001))
+
+    def on_plan(self, decision: int, plan: Sequence[int], believed=None) -> None:
+        """At a replan: the plan's ranks go on the boxes; the plan text; believed boxes."""
+        rr = self.rr
+        self._rank = {int(oid): k for k, oid in enumerate(plan, start=1)}
+        self._set_time()
+        self._log_objects()
+        self.rec.log(
+            "episode/plans",
+            rr.TextLog(f"decision {decision}: " + " -> ".join(map(str, plan)), level="INFO"),
+        )
+        if believed is not None:
+            self.rec.log(
+                "world/believed",
+                rr.Boxes3D(
+                    centers=believed.centers,
+                    half_sizes=believed.extents / 2.0,
+                    quaternions=believed.quats,
+                    colors=[BELIEVED_COLOUR] * len(believed.ids),
+                    labels=[f"{int(i)} (believed)" for i in believed.ids],
+                ),
+            )
+
+    def on_attempt(self, record: dict, world, attempts: Sequence[dict]) -> None:
+        """An attempt's end (its settle done): the entry, the pick point, the scalars."""
+        rr = self.rr
+        self._set_time()
+        self._log_objects()
+        outcome = record["outcome"]
+        colour = (
+            SUCCESS_COLOUR
+            if outcome == "success"
+            else (FAILURE_COLOUR if record["executed"] else REFUSAL_COLOUR)
+        )
+        if record.get("pick_point") is not None:
+            self.rec.log(
+                "world/pick_point",
+                rr.Points3D(
+                    [record["pick_point"]],
+                    radii=0.006,
+                    colors=[colour],
+                    labels=[f"{record['target']}: {outcome}"],
+                ),  # fmt: skip
+            )
+        self.rec.log(
+            "episode/attempts",
+            rr.TextLog(attempt_text(record), level="INFO" if outcome == "success" else "WARN"),
+        )
+        succ = sum(a["outcome"] == "success" for a in attempts)
+        executed = [a["od_cm"] for a in attempts if a["executed"]]
+        self.rec.log("metrics/sr", rr.Scalars(100.0 * succ / len(attempts)))
+        self.rec.log("metrics/od_cm", rr.Scalars(float(np.mean(executed)) if executed else 0.0))
+        self.rec.log("metrics/attempt_od_cm", rr.Scalars(float(record["od_cm"])))
+        self.rec.log("metrics/objects_left", rr.Scalars(float(len(world.objects))))
+        self._attempt = len(attempts)  # the next attempt's index, from here on
+        self._path = []
+
+    def end(self, record: dict) -> None:
+        """The episode's end record, as a document and a last text-log entry."""
+        rr = self.rr
+        self._set_time()
+        text = "\n".join(f"- {k}: {v}" for k, v in sorted(record.items()) if k != "event")
+        self.rec.log(
+            "episode/summary", rr.TextDocument(f"# end\n\n{text}\n", media_type="text/markdown")
+        )
+
+    # -- file -------------------------------------------------------------------------
+
+    def close(self) -> Path:
+        """Remove the step hook, finish the file and rename it into place."""
+        if self._closed:
+            return self.path
+        self._closed = True
+        if self._world is not None:
+            self._world.client.on_step(None)
+        self.rec.flush()
+        self.rec.disconnect()
+        self._tmp.replace(self.path)
+        return self.path
+
+    def discard(self) -> None:
+        """Drop the recording (the episode failed): nothing is left at ``path``."""
+        if not self._closed:
+            self._closed = True
+            if self._world is not None:
+                self._world.client.on_step(None)
+            self.rec.disconnect()
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> EpisodeRecorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.discard()
+
+    # -- helpers ----------------------------------------------------------------------
+
+    def _set_time(self) -> None:
+        self.rec.set_time(STEP_TIMELINE, sequence=self._step)
+        self.rec.set_time(ATTEMPT_TIMELINE, sequence=self._attempt)
+
+    def _log_objects(self) -> None:
+        world = self._world
+        ids = list(world.objects)
+        n = len(ids)
+        centers = np.empty((n, 3), dtype=np.float64)
+        quats = np.empty((n, 4), dtype=np.float64)
+        halves = np.empty((n, 3), dtype=np.float64)
+        client = world.client
+        for k, oid in enumerate(ids):
+            obj = world.objects[oid]
+            pos, quat = client.getBasePositionAndOrientation(obj.body_id)
+            centers[k] = pos
+            quats[k] = from_pb_quat(quat)
+            halves[k] = obj.extent
+        halves /= 2.0
+        labels = [f"{oid} #{self._rank[oid]}" if oid in self._rank else str(oid) for oid in ids]
+        self.rec.log(
+            "world/objects",
+            self.rr.Boxes3D(
+                centers=centers, half_sizes=halves, quaternions=quats, class_ids=ids, labels=labels
+            ),
+        )
+
+
+def attempt_text(record: dict) -> str:
+    """One line per attempt: index, target, outcome and what the attempt did."""
+    parts = [f"attempt {record['attempt']}: object {record['target']} -> {record['outcome']}"]
+    if not record["executed"]:
+        parts.append("refused before any motion")
+    else:
+        parts.append(f"OD {float(record['od_cm']):.2f} cm, {record['moved']} moved")
+        if record.get("residuals"):
+            parts.append("residuals " + ", ".join(map(str, record["residuals"])))
+        if record.get("touched"):
+            parts.append("touched " + ", ".join(map(str, record["touched"])))
+    return "; ".join(parts)
+
+
+def recorder_for(cfg: RecordConfig, episode: int, path: Path | None, header: dict):
+    """A context manager giving an ``EpisodeRecorder`` writing ``path`` when ``cfg``
+    records episode ``episode`` (and ``path`` is set), else ``None`` at no cost."""
+    if path is None or not cfg.records(episode):
+        return contextlib.nullcontext(None)
+    return EpisodeRecorder(path, cfg, header)
