@@ -19,8 +19,8 @@ Two timelines: ``step`` (physics steps since the episode began, subsampled) and
   id and its rank in the current plan (``#k``), at every recorded step and at each
   attempt's end;
 - ``world/cup``: the cup's tip (a disc of the cup's radius) at every recorded step;
-  ``world/cup/path``: the tip's path during the current attempt; ``world/pick_point``:
-  the attempt's pick point, coloured by outcome;
+  ``world/cup/path``: the tip's path during each attempt (at its end);
+  ``world/pick_point``: the attempt's pick point, coloured by outcome;
 - ``world/believed``: the boxes the policy believed, beside the true ones, when the
   policy exposes them (an attribute ``believed_boxes``: ``ObjectArrays``, world frame);
 - ``episode/attempts``: one text-log entry per attempt (target, outcome, the cause's
@@ -30,7 +30,9 @@ Two timelines: ``step`` (physics steps since the episode began, subsampled) and
   executed attempts, cm), ``metrics/attempt_od_cm`` and ``metrics/objects_left``:
   scalars on the ``attempt`` timeline.
 
-The recorder only reads the simulation (poses, the cup's tip); it draws from no random
+Step rows are buffered and sent as columns (``send_columns``: one call per entity per
+attempt, not one ``log`` per row), which keeps the recorder's cost to a few per cent of
+an episode's CPU time (BENCHMARKS.md). The recorder only reads the simulation (poses, the cup's tip); it draws from no random
 generator and writes nothing into the episode's records, so an episode's JSONL log is
 byte-identical with and without it (tested). The file is written under a temporary
 name and renamed by ``close``.
@@ -41,11 +43,11 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from generators.bullet import from_pb_quat
 from labelkit.show import _colour
 from labelkit.viz import APPLICATION_ID, require_rerun
 from labelkit.viz.config import RecordConfig
@@ -57,6 +59,26 @@ FAILURE_COLOUR = (220, 40, 40)
 REFUSAL_COLOUR = (150, 150, 150)
 BELIEVED_COLOUR = (80, 160, 255)
 CUP_COLOUR = (60, 60, 70)
+
+
+FLUSH_ROWS = 2000
+"""Buffered step rows are sent once this many have gathered (or at the next event)."""
+
+
+@dataclass
+class _Rows:
+    """Step rows waiting to be sent as columns: per row its times, object count and tip;
+    per object of each row its id, box (centre, xyzw quaternion, full extent) and label."""
+
+    steps: list[int] = field(default_factory=list)
+    attempts: list[int] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    tips: list[np.ndarray] = field(default_factory=list)
+    ids: list[int] = field(default_factory=list)
+    centers: list = field(default_factory=list)
+    quats: list = field(default_factory=list)
+    halves: list = field(default_factory=list)
+    labels: list[str] = field(default_factory=list)
 
 
 class EpisodeRecorder:
@@ -86,6 +108,7 @@ class EpisodeRecorder:
         self._attempt = 0
         self._rank: dict[int, int] = {}
         self._path: list[np.ndarray] = []
+        self._rows = _Rows()
         self._closed = False
 
     # -- the four hooks -------------------------------------------------------------
@@ -99,31 +122,29 @@ class EpisodeRecorder:
         ]
         self.rec.log("world", rr.AnnotationContext(classes), static=True)
         self._world, self._cup = world, cup
-        self._set_time()
-        self._log_objects()
+        self.rec.log(
+            "world/cup",
+            rr.Points3D.from_fields(radii=[cup.cfg.cup_radius], colors=[CUP_COLOUR]),
+            static=True,
+        )
+        self._sample()
         world.client.on_step(self.on_step, every=self.cfg.every_steps)
 
     def on_step(self, count: int) -> None:
-        """Every ``every_steps`` physics steps: the boxes and the cup's tip."""
+        """Every ``every_steps`` physics steps: the boxes and the cup's tip (buffered)."""
         self._step = count
-        self._set_time()
-        self._log_objects()
-        tip = self._cup.tip()
-        self._path.append(tip)
-        rr = self.rr
-        self.rec.log(
-            "world/cup",
-            rr.Points3D([tip], radii=[self._cup.cfg.cup_radius], colors=[CUP_COLOUR]),
-        )
-        if len(self._path) > 1:
-            self.rec.log("world/cup/path", rr.LineStrips3D([np.array(self._path)], radii=0.001))
+        self._sample()
+        if len(self._rows.steps) >= FLUSH_ROWS:
+            self._flush()
 
     def on_plan(self, decision: int, plan: Sequence[int], believed=None) -> None:
         """At a replan: the plan's ranks go on the boxes; the plan text; believed boxes."""
         rr = self.rr
+        self._flush()  # rows so far carry the previous plan's ranks
         self._rank = {int(oid): k for k, oid in enumerate(plan, start=1)}
+        self._sample()
+        self._flush()
         self._set_time()
-        self._log_objects()
         self.rec.log(
             "episode/plans",
             rr.TextLog(f"decision {decision}: " + " -> ".join(map(str, plan)), level="INFO"),
@@ -143,8 +164,11 @@ class EpisodeRecorder:
     def on_attempt(self, record: dict, world, attempts: Sequence[dict]) -> None:
         """An attempt's end (its settle done): the entry, the pick point, the scalars."""
         rr = self.rr
+        self._sample()
+        self._flush()
         self._set_time()
-        self._log_objects()
+        if len(self._path) > 1:
+            self.rec.log("world/cup/path", rr.LineStrips3D([np.array(self._path)], radii=0.001))
         outcome = record["outcome"]
         colour = (
             SUCCESS_COLOUR
@@ -177,6 +201,7 @@ class EpisodeRecorder:
     def end(self, record: dict) -> None:
         """The episode's end record, as a document and a last text-log entry."""
         rr = self.rr
+        self._flush()
         self._set_time()
         text = "\n".join(f"- {k}: {v}" for k, v in sorted(record.items()) if k != "event")
         self.rec.log(
@@ -192,6 +217,7 @@ class EpisodeRecorder:
         self._closed = True
         if self._world is not None:
             self._world.client.on_step(None)
+        self._flush()
         self.rec.flush()
         self.rec.disconnect()
         self._tmp.replace(self.path)
@@ -221,28 +247,48 @@ class EpisodeRecorder:
         self.rec.set_time(STEP_TIMELINE, sequence=self._step)
         self.rec.set_time(ATTEMPT_TIMELINE, sequence=self._attempt)
 
-    def _log_objects(self) -> None:
-        world = self._world
+    def _sample(self) -> None:
+        """Buffer one row: every object's box pose and the cup's tip, now."""
+        world, rows = self._world, self._rows
         ids = list(world.objects)
-        n = len(ids)
-        centers = np.empty((n, 3), dtype=np.float64)
-        quats = np.empty((n, 4), dtype=np.float64)
-        halves = np.empty((n, 3), dtype=np.float64)
         client = world.client
-        for k, oid in enumerate(ids):
+        for oid in ids:
             obj = world.objects[oid]
             pos, quat = client.getBasePositionAndOrientation(obj.body_id)
-            centers[k] = pos
-            quats[k] = from_pb_quat(quat)
-            halves[k] = obj.extent
-        halves /= 2.0
-        labels = [f"{oid} #{self._rank[oid]}" if oid in self._rank else str(oid) for oid in ids]
-        self.rec.log(
-            "world/objects",
-            self.rr.Boxes3D(
-                centers=centers, half_sizes=halves, quaternions=quats, class_ids=ids, labels=labels
-            ),
-        )
+            rows.centers.append(pos)
+            rows.quats.append(quat)  # pybullet's order is xyzw, the records' order
+            rows.halves.append(obj.extent)
+        rank = self._rank
+        rows.labels += [f"{oid} #{rank[oid]}" if oid in rank else str(oid) for oid in ids]
+        rows.ids += ids
+        rows.lengths.append(len(ids))
+        rows.steps.append(self._step)
+        rows.attempts.append(self._attempt)
+        tip = self._cup.tip()
+        rows.tips.append(tip)
+        self._path.append(tip)
+
+    def _flush(self) -> None:
+        """Send the buffered rows as columns (one call per entity, not one per row)."""
+        rows = self._rows
+        if not rows.steps:
+            return
+        rr = self.rr
+        indexes = [
+            rr.TimeColumn(STEP_TIMELINE, sequence=rows.steps),
+            rr.TimeColumn(ATTEMPT_TIMELINE, sequence=rows.attempts),
+        ]
+        boxes = rr.Boxes3D.columns(
+            centers=np.asarray(rows.centers, dtype=np.float64).reshape(-1, 3),
+            half_sizes=np.asarray(rows.halves, dtype=np.float64).reshape(-1, 3) / 2.0,
+            quaternions=np.asarray(rows.quats, dtype=np.float64).reshape(-1, 4),
+            class_ids=np.asarray(rows.ids, dtype=np.uint16),
+            labels=rows.labels,
+        ).partition(rows.lengths)
+        self.rec.send_columns("world/objects", indexes=indexes, columns=boxes)
+        tips = rr.Points3D.columns(positions=np.asarray(rows.tips, dtype=np.float64))
+        self.rec.send_columns("world/cup", indexes=indexes, columns=tips)
+        self._rows = _Rows()
 
 
 def attempt_text(record: dict) -> str:
