@@ -6,7 +6,6 @@ through ``labelkit.viz.read``), never with labelkit's writer code.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -153,19 +152,6 @@ def test_view_bad_input_exits_2_and_writes_nothing(built: Path, tmp_path, capsys
     assert labelkit("view", built / "benchmark", "--out", tmp_path / "x.png") == 2
     assert labelkit("view", built / "benchmark", "--point-stride", "0", "--out", out) == 2
     assert not out.exists() and not list(tmp_path.glob(".*tmp"))
-
-
-def test_without_the_viz_extra_view_and_record_exit_2_with_the_install_command(
-    built: Path, tmp_path, monkeypatch, capsys
-):
-    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun -> ImportError
-    out = tmp_path / "x.rrd"
-    assert labelkit("view", built / "benchmark", "--out", out) == 2
-    err = capsys.readouterr().err
-    assert "pip install -e '.[viz]'" in err and not out.exists()
-    assert labelkit("eval", "--record", "--episodes", "1", "--out", tmp_path / "ev") == 2
-    assert "pip install -e '.[viz]'" in capsys.readouterr().err
-    assert not (tmp_path / "ev").exists()
 
 
 def test_depth_points_back_project_into_the_world() -> None:

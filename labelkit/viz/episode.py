@@ -95,6 +95,7 @@ class EpisodeRecorder:
         self.rec = self.rr.RecordingStream(APPLICATION_ID, recording_id=f"eval-{name}")
         self.rec.set_log_time_enabled(False)
         self.rec.save(self._tmp)
+        self.rec.send_blueprint(episode_blueprint())
         self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         header_text = "\n".join(f"- {k}: {v}" for k, v in sorted(header.items()))
         self.rec.log(
@@ -289,6 +290,31 @@ class EpisodeRecorder:
         tips = rr.Points3D.columns(positions=np.asarray(rows.tips, dtype=np.float64))
         self.rec.send_columns("world/cup", indexes=indexes, columns=tips)
         self._rows = _Rows()
+
+
+def episode_blueprint():
+    """The default layout: the 3D scene beside the attempt log over the metrics."""
+    import rerun.blueprint as rrb
+
+    from labelkit.viz.samples import EYE_POSITION, EYE_TARGET
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(
+                origin="world",
+                name="scene",
+                eye_controls=rrb.EyeControls3D(
+                    position=EYE_POSITION, look_target=EYE_TARGET, eye_up=(0.0, 0.0, 1.0)
+                ),
+            ),
+            rrb.Vertical(
+                rrb.TextLogView(origin="episode", name="attempts and plans"),
+                rrb.TimeSeriesView(origin="metrics", name="SR, OD, objects left"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
 
 
 def attempt_text(record: dict) -> str:

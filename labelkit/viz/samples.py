@@ -108,6 +108,7 @@ def write_view(
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"view-{folder.resolve().name}")
     rec.set_log_time_enabled(False)  # one timeline, ``sample``: no wall clock in the file
     rec.save(tmp)
+    rec.send_blueprint(view_blueprint())
     samples = objects = 0
     try:
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -122,6 +123,35 @@ def write_view(
     finally:
         tmp.unlink(missing_ok=True)
     return ViewSummary(out, samples, objects, out.stat().st_size, time.perf_counter() - t0)
+
+
+EYE_POSITION = (0.85, -0.95, 0.85)
+"""Where the 3D view's eye starts (m, world): above the table's front right corner,
+looking at the pile (``EYE_TARGET``) rather than the whole point cloud, floor included."""
+EYE_TARGET = (0.0, 0.0, 0.05)
+
+
+def view_blueprint():
+    """The default layout: the 3D scene, beside the camera's images over the sample page."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(
+                origin="world",
+                name="scene",
+                eye_controls=rrb.EyeControls3D(
+                    position=EYE_POSITION, look_target=EYE_TARGET, eye_up=(0.0, 0.0, 1.0)
+                ),
+            ),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="world/camera", name="camera"),
+                rrb.TextDocumentView(origin="sample", name="sample"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
 
 
 def spawn_viewer(path: Path) -> str:
