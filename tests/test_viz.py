@@ -283,3 +283,40 @@ def test_bullet_step_hook_counts_and_goes_away() -> None:
         client.on_step(None)
         client.stepSimulation()
     assert calls == [3, 6]
+
+
+class _Believing:
+    """A privileged test policy that also exposes the boxes it believed (shifted 2 cm)."""
+
+    name = "believing"
+    privileged = True
+    uses_image = False
+
+    def plan(self, obs, rng) -> list[int]:
+        import dataclasses
+
+        self.believed_boxes = dataclasses.replace(
+            obs.objects, centers=obs.objects.centers + [0.02, 0.0, 0.0]
+        )
+        return [int(i) for i in obs.objects.ids]
+
+
+def test_believed_boxes_are_drawn_beside_the_true_ones(tmp_path) -> None:
+    from labelkit.closed_loop.episode import run_episode
+    from labelkit.closed_loop.world import BoxSpec, build_box_world
+    from labelkit.viz.episode import EpisodeRecorder
+
+    cfg, _ = _eval_cfg()
+    specs = [BoxSpec(i + 1, (-0.1 + 0.2 * i, 0.1, 0.02), (0.113, 0.0897, 0.0383)) for i in range(2)]
+    path = tmp_path / "b.rrd"
+    with BulletClient("tiny") as client, EpisodeRecorder(path, cfg.record, {"policy": "b"}) as rec:
+        world = build_box_world(client, specs, cfg.scene)
+        result = run_episode(world, _Believing(), cfg, np.random.default_rng(0), {}, "e", None, rec)
+    assert result.metrics.succ == 2
+    believed = timeline_values(path, "/world/believed", "Boxes3D:centers", "attempt")
+    truth = timeline_values(path, "/world/objects", "Boxes3D:centers", "attempt")
+    assert len(believed) == 2 and len(believed[0][1]) == 2  # one plan per pick, both boxes
+    first_truth = next(v for t, v in truth if t == 0)
+    np.testing.assert_allclose(
+        np.array(believed[0][1])[:, 0], np.array(first_truth)[:, 0] + 0.02, atol=1e-3
+    )
