@@ -149,6 +149,8 @@ def test_view_bad_input_exits_2_and_writes_nothing(built: Path, tmp_path, capsys
     err = capsys.readouterr().err
     assert "no sample 'sim-easy-s9999999-t00'" in err and "Traceback" not in err
     assert labelkit("view", tmp_path / "missing", "--out", out) == 2
+    assert labelkit("view", built, "--out", out) == 2  # a build folder, not a stage folder
+    assert "give one of its stage folders" in capsys.readouterr().err
     assert labelkit("view", built / "benchmark", "--out", tmp_path / "x.png") == 2
     assert labelkit("view", built / "benchmark", "--point-stride", "0", "--out", out) == 2
     assert not out.exists() and not list(tmp_path.glob(".*tmp"))

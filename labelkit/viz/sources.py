@@ -52,6 +52,13 @@ def table_kind(folder: Path) -> str:
     folder = Path(folder)
     if not folder.exists():
         raise UsageError(f"{folder}: no such folder")
+    stages = sorted(p.parent.name for p in folder.glob("*/manifest.json"))
+    if stages and not (folder / "manifest.json").is_file():
+        raise UsageError(
+            f"{folder}: a build folder; give one of its stage folders, e.g. "
+            f"{folder / ('benchmark' if 'benchmark' in stages else stages[0])} "
+            f"(it holds: {', '.join(stages)})"
+        )
     files = shard_files(folder)
     schema = check_schema(files[0])
     kind = (schema.metadata or {}).get(b"labelkit.table", b"").decode()
