@@ -8,6 +8,11 @@ default protocol, 352 x 256, nothing rendered) alternately without and with
 the process CPU time (every thread: Rerun encodes and writes on its own threads) and
 the wall time, the ratio recorded / plain (median over pairs), whether the JSONL log
 bytes are identical, and the recording's size. Prints the load average beside it.
+
+On a shared machine the pair's difference is within its noise, so the recorder's own
+work is also timed directly: the CPU time of the episode's thread inside the
+recorder's hooks (``time.thread_time``; Rerun's encoder and file threads are not in
+it, but are in the process CPU time above).
 """
 
 from __future__ import annotations
@@ -25,6 +30,25 @@ from labelkit.closed_loop import EvalConfig
 from labelkit.closed_loop.run import EpisodeTask, recording_path, run_one
 from labelkit.closed_loop.scenes import GeneratedScenes
 from labelkit.viz.config import RecordConfig
+from labelkit.viz.episode import EpisodeRecorder
+
+HOOKS = ("__init__", "begin", "on_step", "on_plan", "on_attempt", "end", "close")
+hook_seconds: dict[str, float] = {}
+
+
+def _timed(name, fn):
+    def call(*args, **kwargs):
+        t0 = time.thread_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            hook_seconds[name] = hook_seconds.get(name, 0.0) + time.thread_time() - t0
+
+    return call
+
+
+for _name in HOOKS:
+    setattr(EpisodeRecorder, _name, _timed(_name, getattr(EpisodeRecorder, _name)))
 
 
 def _args() -> argparse.Namespace:
@@ -60,13 +84,17 @@ def main() -> None:
     rows, same = [], True
     for k in range(args.pairs):
         cpu_p, wall_p, log_p = _run(plain, task, out / f"plain{k}")
+        hook_seconds.clear()
         cpu_r, wall_r, log_r = _run(recorded, task, out / f"rec{k}")
+        hooks = sum(hook_seconds.values())
+        parts = ", ".join(f"{n} {v:.2f}" for n, v in sorted(hook_seconds.items()))
         same &= log_p == log_r
         size = recording_path(out / f"rec{k}", task).stat().st_size
         rows.append((cpu_p, cpu_r, wall_p, wall_r, size))
         print(f"pair {k}: plain {cpu_p:.1f} CPU-s / {wall_p:.1f} s wall, recorded "
               f"{cpu_r:.1f} CPU-s / {wall_r:.1f} s wall ({cpu_r / cpu_p:.3f}x CPU), "
-              f"{size / 1e6:.1f} MB", flush=True)  # fmt: skip
+              f"{size / 1e6:.1f} MB; recorder hooks {hooks:.2f} CPU-s = "
+              f"{100 * hooks / cpu_r:.1f} % of the recorded run ({parts})", flush=True)  # fmt: skip
     ratio = statistics.median(r[1] / r[0] for r in rows)
     wall_ratio = statistics.median(r[3] / r[2] for r in rows)
     attempts = log_p.count(b'"event": "attempt"')

@@ -27,13 +27,14 @@ class RecordConfig:
     episodes: record only the first this many episodes of each (policy, difficulty)
         cell; 0 records every episode.
     every_steps: on the ``step`` timeline, every object's box pose and the cup's tip are
-        logged once per this many physics steps (the subsampling; 240 steps = 1 s at
-        the evaluator's fixed step). The ``attempt`` timeline is never subsampled.
+        logged once per this many physics steps (the subsampling: 20 steps = 12 rows per
+        simulated second at the evaluator's 240 Hz; about 2-3 % of an episode's CPU
+        time, BENCHMARKS.md). The ``attempt`` timeline is never subsampled.
     """
 
     enabled: bool = False
     episodes: int = 0
-    every_steps: int = 10
+    every_steps: int = 20
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):

@@ -41,12 +41,14 @@ name and renamed by ``close``.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pybullet
 
 from labelkit.show import _colour
 from labelkit.viz import APPLICATION_ID, require_rerun
@@ -66,19 +68,27 @@ FLUSH_ROWS = 2000
 
 
 @dataclass
+class _Layout:
+    """The object set of a run of rows: bodies, ids (N,) uint16, box half sizes (N, 3) m
+    and labels (id and plan rank); ``key`` = (ids, plan version)."""
+
+    key: tuple
+    bodies: list[int]
+    ids: np.ndarray
+    halves: np.ndarray
+    labels: list[str]
+
+
+@dataclass
 class _Rows:
-    """Step rows waiting to be sent as columns: per row its times, object count and tip;
-    per object of each row its id, box (centre, xyzw quaternion, full extent) and label."""
+    """Step rows waiting to be sent as columns: per row its times, the cup's tip, the
+    objects' (centre (3,) m, xyzw quaternion) poses and the layout they follow."""
 
     steps: list[int] = field(default_factory=list)
     attempts: list[int] = field(default_factory=list)
-    lengths: list[int] = field(default_factory=list)
     tips: list[np.ndarray] = field(default_factory=list)
-    ids: list[int] = field(default_factory=list)
-    centers: list = field(default_factory=list)
-    quats: list = field(default_factory=list)
-    halves: list = field(default_factory=list)
-    labels: list[str] = field(default_factory=list)
+    poses: list[list] = field(default_factory=list)
+    layouts: list[_Layout] = field(default_factory=list)
 
 
 class EpisodeRecorder:
@@ -110,6 +120,8 @@ class EpisodeRecorder:
         self._rank: dict[int, int] = {}
         self._path: list[np.ndarray] = []
         self._rows = _Rows()
+        self._plan_version = 0
+        self._layout_cache: _Layout | None = None
         self._closed = False
 
     # -- the four hooks -------------------------------------------------------------
@@ -123,6 +135,12 @@ class EpisodeRecorder:
         ]
         self.rec.log("world", rr.AnnotationContext(classes), static=True)
         self._world, self._cup = world, cup
+        # The per-step pose query, bound in C to this world's own client: the same call
+        # as ``world.client.getBasePositionAndOrientation`` without its Python wrapper
+        # (most of the recorder's cost is this call, once per object per recorded step).
+        self._pose = functools.partial(
+            pybullet.getBasePositionAndOrientation, physicsClientId=world.client.client_id
+        )
         self.rec.log(
             "world/cup",
             rr.Points3D.from_fields(radii=[cup.cfg.cup_radius], colors=[CUP_COLOUR]),
@@ -143,6 +161,7 @@ class EpisodeRecorder:
         rr = self.rr
         self._flush()  # rows so far carry the previous plan's ranks
         self._rank = {int(oid): k for k, oid in enumerate(plan, start=1)}
+        self._plan_version += 1
         self._sample()
         self._flush()
         self._set_time()
@@ -248,21 +267,28 @@ class EpisodeRecorder:
         self.rec.set_time(STEP_TIMELINE, sequence=self._step)
         self.rec.set_time(ATTEMPT_TIMELINE, sequence=self._attempt)
 
+    def _layout(self) -> _Layout:
+        """The current object set with the plan's ranks (rebuilt only when either changes)."""
+        world = self._world
+        key = (tuple(world.objects), self._plan_version)
+        if self._layout_cache is None or self._layout_cache.key != key:
+            ids, rank = key[0], self._rank
+            self._layout_cache = _Layout(
+                key=key,
+                bodies=[world.objects[oid].body_id for oid in ids],
+                ids=np.asarray(ids, dtype=np.uint16),
+                halves=np.array([world.objects[oid].extent for oid in ids]).reshape(-1, 3) / 2.0,
+                labels=[f"{oid} #{rank[oid]}" if oid in rank else str(oid) for oid in ids],
+            )
+        return self._layout_cache
+
     def _sample(self) -> None:
         """Buffer one row: every object's box pose and the cup's tip, now."""
-        world, rows = self._world, self._rows
-        ids = list(world.objects)
-        client = world.client
-        for oid in ids:
-            obj = world.objects[oid]
-            pos, quat = client.getBasePositionAndOrientation(obj.body_id)
-            rows.centers.append(pos)
-            rows.quats.append(quat)  # pybullet's order is xyzw, the records' order
-            rows.halves.append(obj.extent)
-        rank = self._rank
-        rows.labels += [f"{oid} #{rank[oid]}" if oid in rank else str(oid) for oid in ids]
-        rows.ids += ids
-        rows.lengths.append(len(ids))
+        layout = self._layout()
+        pose = self._pose
+        rows = self._rows
+        rows.poses.append([pose(b) for b in layout.bodies])  # xyzw quaternions, as records
+        rows.layouts.append(layout)
         rows.steps.append(self._step)
         rows.attempts.append(self._attempt)
         tip = self._cup.tip()
@@ -279,13 +305,14 @@ class EpisodeRecorder:
             rr.TimeColumn(STEP_TIMELINE, sequence=rows.steps),
             rr.TimeColumn(ATTEMPT_TIMELINE, sequence=rows.attempts),
         ]
+        poses = [p for row in rows.poses for p in row]
         boxes = rr.Boxes3D.columns(
-            centers=np.asarray(rows.centers, dtype=np.float64).reshape(-1, 3),
-            half_sizes=np.asarray(rows.halves, dtype=np.float64).reshape(-1, 3) / 2.0,
-            quaternions=np.asarray(rows.quats, dtype=np.float64).reshape(-1, 4),
-            class_ids=np.asarray(rows.ids, dtype=np.uint16),
-            labels=rows.labels,
-        ).partition(rows.lengths)
+            centers=np.array([c for c, _ in poses], dtype=np.float64).reshape(-1, 3),
+            half_sizes=np.concatenate([lay.halves for lay in rows.layouts]),
+            quaternions=np.array([q for _, q in poses], dtype=np.float64).reshape(-1, 4),
+            class_ids=np.concatenate([lay.ids for lay in rows.layouts]),
+            labels=[text for lay in rows.layouts for text in lay.labels],
+        ).partition([len(lay.bodies) for lay in rows.layouts])
         self.rec.send_columns("world/objects", indexes=indexes, columns=boxes)
         tips = rr.Points3D.columns(positions=np.asarray(rows.tips, dtype=np.float64))
         self.rec.send_columns("world/cup", indexes=indexes, columns=tips)
