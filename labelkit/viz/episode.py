@@ -32,10 +32,10 @@ Two timelines: ``step`` (physics steps since the episode began, subsampled) and
 
 Step rows are buffered and sent as columns (``send_columns``: one call per entity per
 attempt, not one ``log`` per row), which keeps the recorder's cost to a few per cent of
-an episode's CPU time (BENCHMARKS.md). The recorder only reads the simulation (poses, the cup's tip); it draws from no random
-generator and writes nothing into the episode's records, so an episode's JSONL log is
-byte-identical with and without it (tested). The file is written under a temporary
-name and renamed by ``close``.
+an episode's CPU time (BENCHMARKS.md). The recorder only reads the simulation (poses,
+the cup's tip); it draws from no random generator and writes nothing into the
+episode's records, so an episode's JSONL log is byte-identical with and without it
+(tested). The file is written under a temporary name and renamed by ``close``.
 """
 
 from __future__ import annotations
