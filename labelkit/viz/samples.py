@@ -34,6 +34,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -156,7 +157,8 @@ def view_blueprint():
 
 def spawn_viewer(path: Path) -> str:
     """Open ``path`` in the native Rerun viewer when one is installed; what happened."""
-    exe = shutil.which("rerun")
+    beside = Path(sys.executable).parent / "rerun"  # the venv's, when not on PATH
+    exe = shutil.which("rerun") or (str(beside) if beside.is_file() else None)
     if exe is None:
         return "no `rerun` viewer on PATH; open the file on https://app.rerun.io"
     subprocess.Popen(  # detached: the viewer outlives this command
