@@ -322,3 +322,22 @@ def test_believed_boxes_are_drawn_beside_the_true_ones(tmp_path) -> None:
     np.testing.assert_allclose(
         np.array(believed[0][1])[:, 0], np.array(first_truth)[:, 0] + 0.02, atol=1e-3
     )
+
+
+def test_spawn_opens_the_file_in_the_viewer_on_path(tmp_path, monkeypatch) -> None:
+    import time
+
+    from labelkit.viz.samples import spawn_viewer
+
+    marker = tmp_path / "opened"
+    fake = tmp_path / "bin" / "rerun"
+    fake.parent.mkdir()
+    fake.write_text(f'#!/bin/sh\necho "$1" > {marker}\n')
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", str(fake.parent))
+    assert spawn_viewer(tmp_path / "x.rrd").startswith("opened")
+    for _ in range(100):
+        if marker.exists() and marker.read_text().strip():
+            break
+        time.sleep(0.05)
+    assert marker.read_text().strip() == str(tmp_path / "x.rrd")
