@@ -299,7 +299,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     summary = write_view(args.input, args.sample_ids, out, cfg)
     print(summary)
     if args.spawn:
-        print(spawn_viewer(summary.path))
+        print(spawn_viewer(summary.path)[0])
     return EXIT_OK
 
 

@@ -325,7 +325,7 @@ def test_believed_boxes_are_drawn_beside_the_true_ones(tmp_path) -> None:
 
 
 def test_spawn_opens_the_file_in_the_viewer_on_path(tmp_path, monkeypatch) -> None:
-    import time
+    import sys
 
     from labelkit.viz.samples import spawn_viewer
 
@@ -335,9 +335,12 @@ def test_spawn_opens_the_file_in_the_viewer_on_path(tmp_path, monkeypatch) -> No
     fake.write_text(f'#!/bin/sh\necho "$1" > {marker}\n')
     fake.chmod(0o755)
     monkeypatch.setenv("PATH", str(fake.parent))
-    assert spawn_viewer(tmp_path / "x.rrd").startswith("opened")
-    for _ in range(100):
-        if marker.exists() and marker.read_text().strip():
-            break
-        time.sleep(0.05)
+    text, proc = spawn_viewer(tmp_path / "x.rrd")
+    assert text.startswith("opened") and proc.wait(timeout=30) == 0
     assert marker.read_text().strip() == str(tmp_path / "x.rrd")
+    monkeypatch.setenv("PATH", str(tmp_path / "nothing"))
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "python"))
+    assert spawn_viewer(tmp_path / "x.rrd") == (
+        "no `rerun` viewer on PATH; open the file on https://app.rerun.io",
+        None,
+    )

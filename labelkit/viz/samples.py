@@ -155,20 +155,21 @@ def view_blueprint():
     )
 
 
-def spawn_viewer(path: Path) -> str:
-    """Open ``path`` in the native Rerun viewer when one is installed; what happened."""
+def spawn_viewer(path: Path) -> tuple[str, subprocess.Popen | None]:
+    """Open ``path`` in the native Rerun viewer when one is installed: what happened, and
+    the viewer's process (None when there is no viewer)."""
     beside = Path(sys.executable).parent / "rerun"  # the venv's, when not on PATH
     exe = shutil.which("rerun") or (str(beside) if beside.is_file() else None)
     if exe is None:
-        return "no `rerun` viewer on PATH; open the file on https://app.rerun.io"
-    subprocess.Popen(  # detached: the viewer outlives this command
+        return "no `rerun` viewer on PATH; open the file on https://app.rerun.io", None
+    proc = subprocess.Popen(  # detached: the viewer outlives this command
         [exe, str(path)],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
-    return f"opened {path} in {exe}"
+    return f"opened {path} in {exe}", proc
 
 
 def log_sample(
