@@ -344,3 +344,14 @@ def test_spawn_opens_the_file_in_the_viewer_on_path(tmp_path, monkeypatch) -> No
         "no `rerun` viewer on PATH; open the file on https://app.rerun.io",
         None,
     )
+
+
+def test_recording_settings_do_not_change_study_cells() -> None:
+    from labelkit.config import to_dict
+    from labelkit.studies.main import RUN_ONLY_EVAL_FIELDS, settings_hash
+    from labelkit.studies.replanning import config_digest
+
+    plain, recorded = EvalConfig(), EvalConfig(record=RecordConfig(enabled=True, episodes=2))
+    assert config_digest(plain) == config_digest(recorded)
+    protocol = lambda c: {k: v for k, v in to_dict(c).items() if k not in RUN_ONLY_EVAL_FIELDS}  # noqa: E731
+    assert settings_hash(protocol(plain)) == settings_hash(protocol(recorded))
