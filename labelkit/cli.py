@@ -19,7 +19,6 @@ from labelkit.errors import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     StepFailed,
-    UsageError,
 )
 
 LOG_DIR_ENV = "LABELKIT_LOG_DIR"
@@ -47,7 +46,61 @@ def _add_shard_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def add_stage_commands(sub, only: str | None = None) -> None:
+    """One sub-command per registered stage (``labelkit.stages.registry.REGISTRY``).
+
+    Its positional inputs are the keys of ``STAGE.reads``, then the optional config file
+    when the stage has a ``STAGE.section``; ``--out`` and the shared shard flags follow,
+    and the stage module's ``add_arguments`` adds its own flags (``--plan`` when it
+    defines ``print_plan``). ``only``: define just that stage's command in full (the
+    others are imported only for ``labelkit --help``), so a command imports one stage."""
+    from labelkit.stages.registry import REGISTRY, stage_module
+
+    for name in REGISTRY:
+        if only is not None and name != only:
+            continue
+        module = stage_module(name)
+        spec = module.STAGE
+        p = sub.add_parser(name, help=spec.help or f"the {name} stage")
+        for key, upstream in spec.reads.items():
+            p.add_argument(
+                key,
+                type=Path,
+                metavar=key.upper(),
+                help=spec.input_help or f"a {upstream} output folder",
+            )
+        if spec.section is not None:
+            p.add_argument(
+                "config", nargs="?", type=Path, help=f"TOML config ([{spec.section}] section)"
+            )
+        p.add_argument("--out", type=Path, required=True, help="output folder (data/, manifest)")
+        if hasattr(module, "add_arguments"):
+            module.add_arguments(p)
+        if hasattr(module, "print_plan"):
+            p.add_argument(
+                "--plan", action="store_true", help="print what it would do; run nothing"
+            )
+        _add_shard_args(p)
+        if spec.section is not None:
+            _add_common(p)
+
+
+OTHER_COMMANDS = ("build", "train", "predict", "eval", "study", "show", "view", "info")
+"""The commands that are not stages (each has its ``labelkit.commands.cmd_NAME``)."""
+
+
+def command_word(argv: list[str]) -> str | None:
+    """The sub-command named in ``argv`` (the first word that is not a global option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``labelkit`` parser; ``only`` (a command name) defines just that stage command
+    in full, so that running one command does not import every stage module."""
+    from labelkit.stages.registry import REGISTRY
+
+    if only is not None and only not in REGISTRY:
+        only = "" if only in OTHER_COMMANDS else None  # a typo lists every command
     parser = argparse.ArgumentParser(
         prog="labelkit",
         description="Build, label and consume the Manipulation Ordering Benchmark.",
@@ -59,58 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("generate", help="render simulated clutter scenes (or import real frames)")
-    p.add_argument("config", nargs="?", type=Path, help="TOML config ([generate] section)")
-    p.add_argument(
-        "--out", type=Path, required=True, help="output folder (writes OUT/data, manifest)"
-    )
-    p.add_argument("--from-real", type=Path, help="import real RGB-D frames from this folder")
-    _add_shard_args(p)
-    _add_common(p)
-
-    p = sub.add_parser("annotate", help="boxes, spatial priors and attributes for every sample")
-    p.add_argument("input", type=Path, help="a generate output folder")
-    p.add_argument("config", nargs="?", type=Path, help="TOML config ([annotate] section)")
-    p.add_argument("--out", type=Path, required=True)
-    _add_shard_args(p)
-    _add_common(p)
-
-    p = sub.add_parser("label", help="K order labels per sample from VLMs or the offline labeller")
-    p.add_argument(
-        "input", type=Path, help="an annotate folder, or a benchmark folder (relabel its scenes)"
-    )
-    p.add_argument("config", nargs="?", type=Path, help="TOML config ([label] section)")
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--provider", help="openai | anthropic | gemini | offline (overrides config)")
-    p.add_argument("--base-url")
-    p.add_argument("--model")
-    p.add_argument("--api-key-env", help="NAME of the environment variable holding the key")
-    p.add_argument("--samples", type=int, help="labels per sample (K)")
-    p.add_argument("--concurrency", type=int)
-    p.add_argument("--plan", action="store_true", help="print requests, tokens, cost; send nothing")
-    _add_shard_args(p)
-    _add_common(p)
-
-    p = sub.add_parser("aggregate", help="Plackett-Luce consensus and the benchmark export")
-    p.add_argument("input", type=Path, help="a label output folder")
-    p.add_argument("config", nargs="?", type=Path, help="TOML config ([aggregate] section)")
-    p.add_argument("--out", type=Path, required=True)
-    _add_shard_args(p)
-    _add_common(p)
-
-    p = sub.add_parser(
-        "noise", help="perturb a fraction of pairwise orders of a benchmark's labels"
-    )
-    p.add_argument("input", type=Path, help="a benchmark folder")
-    p.add_argument("--ratio", type=float, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--mode",
-        choices=("flip", "randomize"),
-        default="flip",
-        help="flip reverses each chosen pair; randomize re-draws it (the noise study's reading)",
-    )
-    p.add_argument("--out", type=Path, required=True)
+    add_stage_commands(sub, only)
 
     p = sub.add_parser("build", help="all stages of a config, shard by shard, resumable")
     p.add_argument("config", type=Path)
@@ -176,12 +178,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_common(p)
 
-    p = sub.add_parser("cache", help="decoded, resized training arrays for fast loading")
-    p.add_argument("input", type=Path, help="a benchmark folder")
-    p.add_argument("--scale", type=float, default=0.5, help="resize factor (default 0.5)")
-    p.add_argument("--out", type=Path, required=True)
-    _add_shard_args(p)
-
     p = sub.add_parser("show", help="write a PNG of one sample with boxes, ids and order")
     p.add_argument("input", type=Path, help="a scenes or benchmark folder")
     p.add_argument("sample_id", nargs="?", help="default: the first sample")
@@ -213,28 +209,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser()
+    word = command_word(argv)
+    parser = build_parser(only=word)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    from generators.real.errors import RealDataError
     from labelkit import commands
-    from schemas.errors import DataError
-    from schemas.io import SchemaVersionError
+    from schemas.errors import InputError
 
-    handler = getattr(commands, f"cmd_{args.command}")
+    handler = getattr(commands, f"cmd_{args.command}", None) or commands.cmd_stage
     try:
         return int(handler(args) or EXIT_OK)
-    except (
-        UsageError,
-        FileNotFoundError,
-        NotADirectoryError,
-        SchemaVersionError,
-        RealDataError,
-        DataError,
-    ) as e:
+    except (InputError, FileNotFoundError, NotADirectoryError) as e:
         print(f"labelkit {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except StepFailed as e:

@@ -28,98 +28,52 @@ def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
 
 
-def _run(stage_name: str, cfg, out: Path, inputs: dict[str, Path], args) -> int:
-    """One stage as a chain of one through ``labelkit.runner``."""
+def cmd_stage(args: argparse.Namespace) -> int:
+    """``labelkit STAGE INPUT... [CONFIG] --out DIR``: one registered stage, a chain of one
+    through ``labelkit.runner``.
+
+    The config comes from the file and ``--set`` (``STAGE.section``), then from the
+    stage's own flags (its module's ``apply_arguments``, a typed hook that returns a new
+    config). The stage is planned once (``prepare``): that plan selects the shards of
+    ``--shard/--num-shards`` and goes to the runner as it is."""
     from labelkit.runner import run_one
     from labelkit.stages.base import select_shards
     from labelkit.stages.registry import stage_module
 
-    check_out(out, reads=[*inputs.values(), getattr(args, "from_real", None)])
-    check_workers(getattr(args, "workers", None))
-    num_shards = stage_module(stage_name).prepare(cfg, Path(out), inputs).num_shards
+    module = stage_module(args.command)
+    spec = module.STAGE
+    inputs = {key: Path(getattr(args, key)) for key in spec.reads}
+    if spec.section is not None:
+        cfg = load_config(spec.config, args.config, section=spec.section, overrides=args.overrides)
+    else:
+        cfg = None
+    hook = getattr(module, "apply_arguments", None)
+    if hook is not None:
+        try:
+            cfg = hook(cfg, args)
+        except ValueError as e:
+            if isinstance(e, UsageError):
+                raise
+            raise UsageError(f"{args.command}: {e}") from None
+    if cfg is None:
+        cfg = spec.config()
+    out = Path(args.out)
+    reads = [v for k, v in vars(args).items() if isinstance(v, Path) and k != "out"]
+    if getattr(args, "plan", False):
+        module.print_plan(cfg, inputs, out)
+        return EXIT_OK
+    check_out(out, reads=reads)
+    check_workers(args.workers)
+    plan = module.prepare(cfg, out, inputs)  # checked before anything is written
     try:
-        shards = select_shards(
-            num_shards, getattr(args, "shard", None), getattr(args, "num_shards", None)
-        )
+        shards = select_shards(plan.num_shards, args.shard, args.num_shards)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    workers = getattr(args, "workers", 1) or 1
-    report = run_one(stage_name, cfg, Path(out), inputs, shards=shards, workers=workers)
+    report = run_one(
+        args.command, cfg, out, inputs, shards=shards, workers=args.workers or 1, plan=plan
+    )
     print(report.format())
     return EXIT_FAILED if report.failures else EXIT_OK
-
-
-def cmd_generate(args: argparse.Namespace) -> int:
-    from labelkit.stages.generate import GenerateConfig
-
-    if args.from_real is not None:
-        args.overrides = [*args.overrides, "source=real", f'real_dir="{args.from_real}"']
-    cfg = _section(args, GenerateConfig, "generate")
-    return _run("generate", cfg, args.out, {}, args)
-
-
-def cmd_annotate(args: argparse.Namespace) -> int:
-    from labelkit.stages.annotate import AnnotateConfig
-
-    cfg = _section(args, AnnotateConfig, "annotate")
-    return _run("annotate", cfg, args.out, {"scenes": args.input}, args)
-
-
-def apply_label_flags(cfg, args: argparse.Namespace):
-    """``--provider``, ``--model`` etc. override the ``[label]`` config for every labeller."""
-    from vlm_clients.config import apply_overrides
-    from vlm_clients.providers import PROVIDERS
-
-    known = ["offline", "physics", *PROVIDERS]
-    if args.provider is not None and args.provider not in known:
-        raise UsageError(f"--provider {args.provider}: unknown; expected one of {', '.join(known)}")
-    samples = args.samples
-    if args.provider == "physics" and samples is None:
-        samples = 1  # one deterministic ranking per sample
-    for flag in ("samples", "concurrency"):
-        value = getattr(args, flag)
-        if value is not None and value < 1:
-            raise UsageError(f"--{flag} {value}: expected an integer >= 1")
-    try:
-        return apply_overrides(
-            cfg,
-            provider=args.provider,
-            base_url=args.base_url,
-            model=args.model,
-            api_key_env=args.api_key_env,
-            samples=samples,
-            concurrency=args.concurrency,
-        )
-    except ValueError as e:
-        raise UsageError(f"label flags: {e}") from None
-
-
-def cmd_label(args: argparse.Namespace) -> int:
-    from labelkit.stages.label import LabelStageConfig, print_plan
-
-    cfg = apply_label_flags(_section(args, LabelStageConfig, "label"), args)
-    if args.plan:
-        print_plan(cfg, args.input, args.out)
-        return EXIT_OK
-    return _run("label", cfg, args.out, {"annotated": args.input}, args)
-
-
-def cmd_aggregate(args: argparse.Namespace) -> int:
-    from labelkit.stages.aggregate import AggregateConfig
-
-    cfg = _section(args, AggregateConfig, "aggregate")
-    return _run("aggregate", cfg, args.out, {"labels": args.input}, args)
-
-
-def cmd_noise(args: argparse.Namespace) -> int:
-    from labelkit.noise import NoiseConfig
-    from labelkit.stages.noise import NoiseStageConfig
-
-    try:
-        cfg = NoiseStageConfig(noise=NoiseConfig(ratio=args.ratio, seed=args.seed, mode=args.mode))
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    return _run("noise", cfg, args.out, {"benchmark": args.input}, args)
 
 
 def cmd_build(args: argparse.Namespace) -> int:
@@ -357,12 +311,6 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.mode is not None and args.name not in ("noise",):
         raise UsageError(f"study {args.name}: --mode is for the noise study, got {args.mode!r}")
     return run_study(args)
-
-
-def cmd_cache(args: argparse.Namespace) -> int:
-    from labelkit.cache import cmd_cache as run_cache
-
-    return run_cache(args)
 
 
 def require_samples(folder: Path, command: str) -> None:

@@ -5,9 +5,13 @@ found damage); 2 bad input (config, paths, arguments, data) with nothing written
 3 an unexpected internal error (a bug: the traceback is in the log named on screen);
 130 interrupted.
 
-The family (all print as one line ``labelkit COMMAND: error: MESSAGE`` and exit 2)::
+The family (all print as one line ``labelkit COMMAND: error: MESSAGE`` and exit 2) has
+one base, ``schemas.errors.InputError``, on the lowest floor; the errors of stored data
+(``DataError``, ``DecodeError``, ``SchemaVersionError``, ``CacheError``), of real frames
+(``RealDataError``) and of credentials (``MissingCredentials``) derive from it too::
 
-    UsageError(ValueError)          bad command-line or data input
+    InputError(ValueError)
+     +-- UsageError                 bad command-line or data input
      +-- ConfigError                a config file or override (names file and key)
      +-- ManifestMismatch           a folder holds another stage's or config's output
      +-- DamagedShard               a shard's bytes do not match its manifest
@@ -18,10 +22,12 @@ log holding the traceback (``--debug`` prints the traceback instead).
 
 from __future__ import annotations
 
+from schemas.errors import InputError
+
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
-class UsageError(ValueError):
+class UsageError(InputError):
     """Bad command-line or data input; the message says what to give instead."""
 
 

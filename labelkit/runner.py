@@ -130,16 +130,19 @@ def run_one(
     shards: list[int] | None = None,
     workers: int = 1,
     progress: bool = True,
+    plan: StagePlan | None = None,
 ) -> RunReport:
     """One stage as a chain of one, on the local pool (in-process for one worker).
 
     ``shards``: the shard indices to run (None: all of them); the stage's ``finalize``
-    runs once every shard is committed.
+    runs once every shard is committed. ``plan``: the stage's ``prepare`` result when
+    the caller has it already (``labelkit.commands.cmd_stage`` plans once, to select
+    the shards); otherwise it is planned here, before anything is written.
     """
     from labelkit.executors import make_executor
 
     run = StageRun(stage_name, cfg, Path(out), inputs)
-    run.plan = stage_module(stage_name).prepare(cfg, Path(out), inputs)  # nothing written yet
+    run.plan = plan or stage_module(stage_name).prepare(cfg, Path(out), inputs)
     if shards is not None:
         run.shards = shards
     open_run(run, None, progress=progress)  # the manifest, and a bar for the chosen shards
@@ -224,13 +227,17 @@ def run_chain(
                     try_submit(reader, i)
             if run.complete:
                 open_gathers()
+    notes: list[str] = []
     for run in runs:
         if run.bar is not None:
             run.bar.close()
         finalize = getattr(run.module, "finalize", None)
         if finalize is not None and run.complete and not run.failed:
             run.card = finalize(run.cfg, run.plan, run.out)
-    return RunReport(runs, time.perf_counter() - t0)
+        report = getattr(run.module, "report", None)
+        if report is not None and run.complete and not run.failed:
+            notes += report(run.cfg, run.plan, run.out)
+    return RunReport(runs, time.perf_counter() - t0, notes=notes)
 
 
 @dataclass

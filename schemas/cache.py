@@ -44,6 +44,7 @@ from schemas.arrow import (
     TABLE_KIND_KEY,
 )
 from schemas.codec import decode_row, encode_sample_fields, quantise_depth
+from schemas.errors import InputError
 from schemas.io import ShardInfo, _relative_to_stage, iter_rows, sha256_file, verify_listed
 from schemas.records import Sample
 
@@ -63,7 +64,7 @@ CACHE_SCHEMA = pa.schema(
 )
 
 
-class CacheError(RuntimeError):
+class CacheError(InputError):
     """A cache folder is incomplete, of another scale or version, or fails verification."""
 
 

@@ -42,7 +42,7 @@ import pyarrow.parquet as pq
 
 from schemas.arrow import IMAGE_COLUMNS, SCHEMA_VERSION, SCHEMA_VERSION_KEY, TABLE_KIND_KEY
 from schemas.codec import decode_row
-from schemas.errors import DamagedFile
+from schemas.errors import DamagedFile, InputError
 from schemas.records import Sample
 
 DATA_DIR = "data"
@@ -54,7 +54,7 @@ UPGRADABLE_MAJORS = ("1",)
 """Schema majors that ``schemas.upgrade`` converts to the current one."""
 
 
-class SchemaVersionError(RuntimeError):
+class SchemaVersionError(InputError):
     """A file was written with another schema version than this labelkit reads."""
 
 

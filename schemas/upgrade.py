@@ -41,6 +41,7 @@ from schemas.arrow import (
     SCHEMAS,
     TABLE_KIND_KEY,
 )
+from schemas.errors import InputError
 from schemas.hf import features_yaml
 from schemas.io import UPGRADABLE_MAJORS, ShardWriter, sha256_file
 
@@ -52,7 +53,7 @@ FIGURES = "figures"
 """The card's figures: ``FIGURES/*.png`` are copied as they are."""
 
 
-class UpgradeError(ValueError):
+class UpgradeError(InputError):
     """``OLD_DIR`` is not a stage folder this upgrade reads, or holds a symlink."""
 
 

@@ -85,7 +85,47 @@ def test_sharded_resumable_and_verified(bench, tmp_path, capsys):
     raw[-100] ^= 0xFF
     first.write_bytes(bytes(raw))
     assert any("sha256" in p for p in verify_cache(out))
-    assert _cache(bench, out) == 1  # verification failure is an error
-    assert "verification FAILED" in capsys.readouterr().out
+    assert _cache(bench, out) == 0  # a damaged committed shard is redone, like any stage's
+    assert "1 written, 2 already done" in capsys.readouterr().out
+    assert verify_cache(out) == []
     assert main(["cache", str(bench), "--scale", "0.25", "--out", str(out)]) == 2
     assert "config" in capsys.readouterr().err
+
+
+TRAIN_TOML = """
+[train]
+detector_epochs = 1
+end_to_end_epochs = 1
+progress = false
+validate = false
+
+[train.data]
+scale = 0.5
+batch_size = 2
+max_objects = 8
+num_workers = 0
+
+[train.model_overrides]
+stem_channels = 8
+stage_channels = [8, 16, 16, 32]
+stage_blocks = [1, 1, 1, 1]
+neck_channels = 16
+head_channels = 16
+d_model = 32
+n_heads = 4
+order_layers = 1
+knn_k = 3
+memory_size = [2, 3]
+max_objects = 8
+"""
+
+
+def test_train_reads_a_cache_folder(bench, tmp_path, capsys):
+    out = tmp_path / "cache"
+    assert _cache(bench, out) == 0
+    cfg = tmp_path / "train.toml"
+    cfg.write_text(TRAIN_TOML)
+    run = tmp_path / "run"
+    code = main(["train", str(out), str(cfg), "--out", str(run), "--max-steps", "2"])
+    assert code == 0, capsys.readouterr().err
+    assert (run / "last.pt").is_file()

@@ -80,7 +80,7 @@ def test_kill9_of_cache_leaves_no_worker(tmp_path):
 
     out = tmp_path / "out"
     assert main(["build", str(tiny_config(tmp_path)), "--out", str(out), "--workers", "1"]) == 0
-    args = ["labelkit.cache", "_write_one", "cache", str(out / "benchmark"), "--out",
+    args = ["labelkit.executors", "run_shard", "cache", str(out / "benchmark"), "--out",
             str(tmp_path / "cache"), "--workers", "2"]  # fmt: skip
     assert _kill_parent_then_wait(args, tmp_path) == []
 

@@ -34,6 +34,38 @@ def test_a_new_stage_is_one_module_and_one_line(tmp_path, monkeypatch):
     assert main(["build", str(cfg), "--out", str(out), "--workers", "1", "--stages", "toy"]) == 0
     (again,) = out.glob("toy@*")
     assert all(r["labels"] == 9 for r in iter_rows(again))
+    # ... and its own command, from the same module: `labelkit toy LABELS [CONFIG] --out`
+    alone = tmp_path / "alone"
+    assert main(["toy", str(out / "label"), str(cfg), "--out", str(alone), "--set", "scale=5"]) == 0
+    assert sorted(r["labels"] for r in iter_rows(alone)) == [15] * 6
+    assert main(["toy", str(out / "label"), "--out", str(alone), "--shard", "0"]) == 2  # scale 1
+
+
+def test_a_stage_command_plans_once(tmp_path, monkeypatch, capsys):
+    from labelkit.stages import generate
+
+    calls = []
+    real = generate.prepare
+
+    def counting(*args, **kwargs):
+        calls.append(args)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(generate, "prepare", counting)
+    out = tmp_path / "g"
+    assert main(["generate", str(tiny_config(tmp_path)), "--out", str(out), "--shard", "0"]) == 0
+    assert len(calls) == 1
+    assert "generate  1/" in capsys.readouterr().out
+
+
+def test_stage_flags_return_a_new_config_never_toml_text(tmp_path):
+    from labelkit.cli import build_parser
+    from labelkit.stages import generate
+
+    odd = tmp_path / 'frames \\ it\'s "quoted"'
+    args = build_parser().parse_args(["generate", "--out", "o", "--from-real", str(odd)])
+    cfg = generate.apply_arguments(generate.GenerateConfig(), args)
+    assert cfg.source == "real" and cfg.real_dir == str(odd)
 
 
 def test_unknown_stage_is_a_usage_error(tmp_path, capsys):

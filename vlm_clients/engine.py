@@ -52,6 +52,7 @@ import httpx
 import numpy as np
 from tqdm import tqdm
 
+from schemas.errors import InputError
 from vlm_clients.answers import parse_answer
 from vlm_clients.cache import ResponseCache, cache_key
 from vlm_clients.config import LabelConfig, LabelerConfig
@@ -95,7 +96,7 @@ UNREACHABLE_ATTEMPTS = 3
 after which the endpoint counts as unreachable and the labeller stops."""
 
 
-class MissingCredentials(ValueError):
+class MissingCredentials(InputError):
     """A labeller needs an API key that the environment does not hold (one-line message)."""
 
 

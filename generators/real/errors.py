@@ -9,8 +9,10 @@ not errors: the object is kept and its ``fit_quality.reason`` says what went wro
 
 from __future__ import annotations
 
+from schemas.errors import InputError
 
-class RealDataError(ValueError):
+
+class RealDataError(InputError):
     """A real RGB-D frame or its side files cannot be used; the message says which and why."""
 
     def __init__(self, frame: str, problem: str) -> None:

@@ -75,6 +75,7 @@ STAGE = StageSpec(
     reads={"labels": "label"},
     output="benchmark",
     sharding="gather",
+    help="Plackett-Luce consensus and the benchmark export",
 )
 
 

@@ -32,7 +32,13 @@ class AnnotateConfig:
     real: dict = field(default_factory=dict)
 
 
-STAGE = StageSpec("annotate", "annotate", AnnotateConfig, reads={"scenes": "generate"})
+STAGE = StageSpec(
+    "annotate",
+    "annotate",
+    AnnotateConfig,
+    reads={"scenes": "generate"},
+    help="boxes, spatial priors and attributes for every sample",
+)
 
 _NO_IMAGES = [
     "sample_id",

@@ -11,8 +11,23 @@ A stage is one module under ``labelkit/stages/`` and one line in
 - ``shard_rows(cfg, plan, index, stats) -> Iterable[dict]``: the rows of one shard, a
   pure function of (config, shard index, committed inputs); it may add numbers to
   ``stats`` (seconds per phase, counts);
-- optionally ``shard_file(plan, index) -> str`` (default ``data/shard-XXXXX.parquet``)
-  and ``finalize(cfg, plan, out_dir) -> Path`` run once every shard is committed.
+- optionally ``shard_file(plan, index) -> str`` (default ``data/shard-XXXXX.parquet``),
+  ``write_shard(cfg, plan, index, path, stats) -> ShardInfo`` in place of ``shard_rows``
+  for a stage whose files are not Parquet (``cache``: Arrow IPC), and
+  ``finalize(cfg, plan, out_dir) -> Path | None`` (the dataset card) and
+  ``report(cfg, plan, out_dir) -> list[str]`` (lines for the run's summary), both run
+  once every shard is committed.
+
+Its command, ``labelkit NAME``, comes from the same module (``labelkit.cli``): one
+positional folder per key of ``STAGE.reads``, the optional config file of
+``STAGE.section``, ``--out`` and the shared ``--shard/--num-shards/--workers/--set``.
+A stage adds flags of its own with two optional functions:
+
+- ``add_arguments(parser)``: the flags (argparse);
+- ``apply_arguments(cfg, args) -> cfg``: a new config from those flags
+  (``dataclasses.replace``; a ``ValueError`` is reported as bad input), never TOML text;
+
+and ``print_plan(cfg, inputs, out_dir)`` gives it a ``--plan`` flag (print, run nothing).
 
 ``run_shard`` writes one shard (skipping a committed one); ``labelkit.runner`` decides
 which shards run where.
@@ -55,7 +70,9 @@ class StageSpec:
     e.g. ``noise``, whose settings come from flags). config: the section's dataclass.
     reads: input key -> upstream stage name (the keys of ``prepare``'s ``inputs``).
     output: its folder name inside a build folder. sharding: see ``Sharding``.
-    in_build: whether ``labelkit build`` runs it.
+    in_build: whether ``labelkit build`` runs it. help: the one-line help of its
+    command. input_help: the help of its positional input folder (default: "a STAGE
+    folder").
     """
 
     name: str
@@ -65,6 +82,8 @@ class StageSpec:
     output: str = ""
     sharding: Sharding = "follow"
     in_build: bool = True
+    help: str = ""
+    input_help: str = ""
 
     @property
     def folder(self) -> str:
@@ -207,17 +226,22 @@ def run_shard(
     stats: dict = {}
     shard_file = getattr(stage, "shard_file", None)
     path = out_dir / shard_file(plan, index) if shard_file else shard_path(out_dir, index)
+    write_shard = getattr(stage, "write_shard", None)
     try:
-        with ShardWriter(path, stage.SCHEMA) as writer:
-            writer.write_rows(stage.shard_rows(cfg, plan, index, stats))
+        if write_shard is not None:
+            info = write_shard(cfg, plan, index, path, stats)
+        else:
+            with ShardWriter(path, stage.SCHEMA) as writer:
+                writer.write_rows(stage.shard_rows(cfg, plan, index, stats))
+            info = writer.info
     except Exception:
         err = traceback.format_exc()
         record_failure(out_dir, index, err.strip().splitlines()[-1])
         return ShardResult(index, error=err)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     stats.update(seconds=round(seconds, 3), cpu_seconds=round(cpu, 3))
-    commit_shard(out_dir, index, writer.info, stats)
-    return ShardResult(index, writer.info.rows, writer.info.bytes, seconds, cpu, stats=stats)
+    commit_shard(out_dir, index, info, stats)
+    return ShardResult(index, info.rows, info.bytes, seconds, cpu, stats=stats)
 
 
 def select_shards(num_shards: int, shard: int | None, every: int | None) -> list[int]:

@@ -17,6 +17,7 @@ one sample; shards hold ``frames_per_shard`` frames in sorted order.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import math
 import os
@@ -118,7 +119,25 @@ class GenerateConfig:
         return sum(self.samples.values())
 
 
-STAGE = StageSpec("generate", "generate", GenerateConfig, sharding="source")
+STAGE = StageSpec(
+    "generate",
+    "generate",
+    GenerateConfig,
+    sharding="source",
+    help="render simulated clutter scenes (or import real frames)",
+)
+
+
+def add_arguments(parser) -> None:
+    """``labelkit generate``'s own flag: ``--from-real DIR``."""
+    parser.add_argument("--from-real", type=Path, help="import real RGB-D frames from this folder")
+
+
+def apply_arguments(cfg: GenerateConfig, args) -> GenerateConfig:
+    """``--from-real DIR`` sets ``source = "real"`` and ``real_dir`` (any path, as given)."""
+    if getattr(args, "from_real", None) is None:
+        return cfg
+    return dataclasses.replace(cfg, source="real", real_dir=str(args.from_real))
 
 
 def prepare(cfg: GenerateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:

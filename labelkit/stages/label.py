@@ -75,7 +75,61 @@ class LabelStageConfig(LabelConfig):
         return [lab for lab in self.labelers if lab.provider in LOCAL_LABELERS]
 
 
-STAGE = StageSpec("label", "label", LabelStageConfig, reads={"annotated": "annotate"})
+STAGE = StageSpec(
+    "label",
+    "label",
+    LabelStageConfig,
+    reads={"annotated": "annotate"},
+    help="K order labels per sample from VLMs or the offline labeller",
+    input_help="an annotate folder, or a benchmark folder (relabel its scenes)",
+)
+
+
+def _provider_names() -> list[str]:
+    from vlm_clients.providers import PROVIDERS
+
+    return ["offline", *LOCAL_LABELERS, *PROVIDERS]
+
+
+def add_arguments(parser) -> None:
+    """``labelkit label``'s own flags: they override every labeller of ``[label]``."""
+    parser.add_argument(
+        "--provider", help=f"{' | '.join(_provider_names())} (overrides the config)"
+    )
+    parser.add_argument("--base-url")
+    parser.add_argument("--model")
+    parser.add_argument("--api-key-env", help="NAME of the environment variable holding the key")
+    parser.add_argument("--samples", type=int, help="labels per sample (K)")
+    parser.add_argument("--concurrency", type=int)
+
+
+def apply_arguments(cfg: LabelStageConfig, args) -> LabelStageConfig:
+    """``--provider``, ``--model`` etc. override the ``[label]`` config for every labeller."""
+    from vlm_clients.config import apply_overrides
+
+    known = _provider_names()
+    if args.provider is not None and args.provider not in known:
+        raise UsageError(f"--provider {args.provider}: unknown; expected one of {', '.join(known)}")
+    samples = args.samples
+    if args.provider == "physics" and samples is None:
+        samples = 1  # one deterministic ranking per sample
+    for flag in ("samples", "concurrency"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise UsageError(f"--{flag} {value}: expected an integer >= 1")
+    try:
+        return apply_overrides(
+            cfg,
+            provider=args.provider,
+            base_url=args.base_url,
+            model=args.model,
+            api_key_env=args.api_key_env,
+            samples=samples,
+            concurrency=args.concurrency,
+        )
+    except ValueError as e:
+        raise UsageError(f"label flags: {e}") from None
+
 
 LOCAL_LABELERS: dict[str, str] = {
     "physics": "labelkit.physics.labeller",
@@ -255,11 +309,11 @@ def estimate_cost(
     return CostEstimate(requests, cost, all(not lab.needs_network for lab in cfg.labelers))
 
 
-def print_plan(cfg: LabelStageConfig, annotated: Path, out_dir: Path) -> None:
+def print_plan(cfg: LabelStageConfig, inputs: dict[str, Path], out_dir: Path) -> None:
     """``labelkit label --plan``: requests, tokens, cost and cache hits; sends nothing."""
     from vlm_clients.engine import plan as plan_requests
 
-    stage_plan = prepare(cfg, out_dir, {"annotated": annotated})
+    stage_plan = prepare(cfg, out_dir, inputs)
     vlm = cfg.vlm_config()
     total = None
     for i in range(stage_plan.num_shards if vlm is not None else 0):

@@ -35,7 +35,26 @@ STAGE = StageSpec(
     reads={"benchmark": "aggregate"},
     sharding="follow",
     in_build=False,
+    help="perturb a fraction of pairwise orders of a benchmark's labels",
+    input_help="a benchmark folder",
 )
+
+
+def add_arguments(parser) -> None:
+    """``labelkit noise``'s settings are flags (the stage has no config section)."""
+    parser.add_argument("--ratio", type=float, required=True, help="fraction of pairs")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--mode",
+        choices=("flip", "randomize"),
+        default="flip",
+        help="flip reverses each chosen pair; randomize re-draws it (the noise study's reading)",
+    )
+
+
+def apply_arguments(cfg: NoiseStageConfig | None, args) -> NoiseStageConfig:
+    """The config of ``--ratio``, ``--seed`` and ``--mode``."""
+    return NoiseStageConfig(noise=NoiseConfig(ratio=args.ratio, seed=args.seed, mode=args.mode))
 
 
 def prepare(cfg: NoiseStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:

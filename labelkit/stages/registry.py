@@ -21,6 +21,7 @@ REGISTRY: dict[str, str] = {
     "label": "labelkit.stages.label",
     "aggregate": "labelkit.stages.aggregate",
     "noise": "labelkit.stages.noise",
+    "cache": "labelkit.stages.cache",
 }
 """stage name -> module. Order: any stage comes after the stages it reads."""
 
