@@ -211,6 +211,13 @@ it carry this mark, so upgrading labelkit keeps those builds' folders (and their
 labels) valid: a new field changes a section's hash only once someone sets it."""
 
 
+HASH_CHANGES = {"labelkit_hash_changes": True}
+"""``dataclasses.field(metadata=HASH_CHANGES)``: a (flat) dataclass field that enters
+``config_hash`` as the table of its fields that differ from their defaults: the hash a
+plain-dict table of the same keys had, so typing a table that used to be a ``dict``
+(``[generate.real]``, ``[annotate.real]``) keeps the folders made with it valid."""
+
+
 def config_hash(cfg: Any) -> str:
     """sha256 of the canonical JSON of a config: equal configs, equal hashes (fields
     marked ``HASH_IF_SET`` are left out while at their default)."""
@@ -230,8 +237,20 @@ def _hashed(cfg: Any) -> Any:
         value = getattr(cfg, f.name)
         if f.metadata.get("labelkit_hash_if_set") and to_dict(value) == to_dict(_default(f)):
             continue
+        if f.metadata.get("labelkit_hash_changes") and dataclasses.is_dataclass(value):
+            out[f.name] = _changed_fields(value)
+            continue
         out[f.name] = _hashed(value)
     return out
+
+
+def _changed_fields(cfg: Any) -> dict:
+    """The fields of a dataclass that differ from their defaults (hashed)."""
+    return {
+        f.name: _hashed(getattr(cfg, f.name))
+        for f in dataclasses.fields(cfg)
+        if to_dict(getattr(cfg, f.name)) != to_dict(_default(f))
+    }
 
 
 def _default(f: dataclasses.Field) -> Any:

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from generators.real.inpaint import INPAINT_METHODS
+INPAINT_METHODS = ("colorization", "opencv", "nearest", "none")
+"""The depth-inpainting methods of ``generators.real.inpaint`` (defined here, so the
+config loads without scipy)."""
 
 
 @dataclass

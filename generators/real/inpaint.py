@@ -33,7 +33,8 @@ import scipy.ndimage as ndi
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-INPAINT_METHODS = ("colorization", "opencv", "nearest", "none")
+from generators.real.fitconfig import INPAINT_METHODS  # noqa: F401  (re-exported)
+
 OPENCV_RADIUS_PX = 3
 
 _MIN_SIGMA2 = 2e-6

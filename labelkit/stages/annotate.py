@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from generators.real.config import RealConfig
+from labelkit.config import HASH_CHANGES, from_dict
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
@@ -26,10 +28,15 @@ SCHEMA = ANNOTATION_SCHEMA
 @dataclass
 class AnnotateConfig:
     """The ``[annotate]`` section: ``priors`` thresholds, and ``real`` box-fitting options
-    (those of ``generators.real.frames.RealConfig``; used for real samples only)."""
+    (``generators.real.config.RealConfig``, typed: an unknown key is refused when the
+    config is loaded; used for real samples only; hashed as the keys set, ``HASH_CHANGES``)."""
 
     priors: PriorsConfig = field(default_factory=PriorsConfig)
-    real: dict = field(default_factory=dict)
+    real: RealConfig = field(default_factory=RealConfig, metadata=HASH_CHANGES)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.real, dict):
+            self.real = from_dict(RealConfig, self.real, where="[annotate.real]", prefix="real.")
 
 
 STAGE = StageSpec(
@@ -68,7 +75,7 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
         filled = float("nan")
         cam_to_world, ee_pose = row["cam_to_world"], row["ee_pose"]
         if row["source"] == "real":
-            real_cfg = real_cfg or _real_config(cfg)
+            real_cfg = cfg.real
             objects, filled, cam_to_world, ee_pose = _fit_real(decode_row(row), real_cfg)
         else:
             objects = [ObjectRecord.from_dict(o) for o in row["objects"]]
@@ -132,13 +139,6 @@ def scene_sph_order(
     )
     rest = sorted(o.id for o in objects if o.id not in set(order))
     return order + rest
-
-
-def _real_config(cfg: AnnotateConfig):
-    from generators.real.frames import RealConfig
-    from labelkit.config import from_dict
-
-    return from_dict(RealConfig, cfg.real, where="[annotate.real]")
 
 
 def _fit_real(sample: Sample, real_cfg) -> tuple[list[ObjectRecord], float, np.ndarray, np.ndarray]:

@@ -27,7 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from generators.real.config import RealConfig
 from generators.sim.config import SimConfig
+from labelkit.config import HASH_CHANGES, from_dict
 from labelkit.stages.base import StagePlan, StageSpec
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import PNG_LEVEL, encode_sample
@@ -58,10 +60,15 @@ class GenerateConfig:
     frames_per_shard: int = 16
     png_level: int = PNG_LEVEL
     sim: SimConfig = field(default_factory=SimConfig)
-    real: dict = field(default_factory=dict)
-    """Options of ``generators.real.frames.RealConfig`` (checked when ``source = "real"``)."""
+    real: RealConfig = field(default_factory=RealConfig, metadata=HASH_CHANGES)
+    """The ``[generate.real]`` table, typed: ``generators.real.config.RealConfig`` (an
+    unknown key is refused when the config is loaded, naming the file and the key). It
+    enters the config hash as the keys set (``HASH_CHANGES``), so folders made with the
+    untyped table keep their hashes."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.real, dict):
+            self.real = from_dict(RealConfig, self.real, where="[generate.real]", prefix="real.")
         for name, n in self.samples.items():
             if name not in DIFFICULTIES:
                 raise ValueError(f"samples.{name}: unknown difficulty; use one of {DIFFICULTIES}")
@@ -227,11 +234,9 @@ def _encode_states(cfg, plan, gen_stats, states, difficulty: str, scene_index: i
 
 
 def _prepare_real(cfg: GenerateConfig) -> StagePlan:
-    from generators.real.frames import RealConfig, list_frames
-    from labelkit.config import from_dict
+    from generators.real.frames import list_frames
 
-    real_cfg = from_dict(RealConfig, cfg.real, where="[generate.real]")
-    frames = list_frames(Path(cfg.real_dir), real_cfg)
+    frames = list_frames(Path(cfg.real_dir), cfg.real)
     if not frames:
         raise FileNotFoundError(f"{cfg.real_dir}: no RGB-D frames found")
     n = math.ceil(len(frames) / cfg.frames_per_shard)
@@ -243,10 +248,9 @@ def _prepare_real(cfg: GenerateConfig) -> StagePlan:
 
 
 def _real_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
-    from generators.real.frames import ImportStats, RealConfig, import_shard
-    from labelkit.config import from_dict
+    from generators.real.frames import ImportStats, import_shard
 
-    real_cfg = from_dict(RealConfig, cfg.real, where="[generate.real]")
+    real_cfg = cfg.real
     real_stats = ImportStats()
     start = index * cfg.frames_per_shard
     frames = import_shard(Path(cfg.real_dir), real_cfg, start, cfg.frames_per_shard, real_stats)
