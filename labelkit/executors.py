@@ -22,7 +22,15 @@ from typing import Any
 
 from labelkit.errors import ConfigError
 from labelkit.orphans import exit_with_parent
-from labelkit.stages.base import ShardResult, StagePlan, run_shard
+from labelkit.stages import base
+from labelkit.stages.base import ShardResult, StagePlan
+from labelkit.stages.registry import stage_module
+
+
+def run_shard(stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> ShardResult:
+    """``labelkit.stages.base.run_shard`` of a stage given by its registered name (names,
+    not modules, cross process boundaries)."""
+    return base.run_shard(stage_module(stage), cfg, plan, out, index)
 
 
 def worker_init() -> None:

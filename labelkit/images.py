@@ -29,7 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from labelkit.errors import DamagedShard
-from labelkit.manifest import read_manifest, update_manifest
+from labelkit.manifest import read_manifest, require_input, update_manifest
 from schemas.arrow import IMAGE_COLUMNS, SAMPLE_SCHEMA
 from schemas.codec import image_value
 from schemas.io import ShardWriter, iter_rows, sha256_file
@@ -127,8 +127,6 @@ def scene_rows(
 ) -> Iterator[dict]:
     """Rows of committed generate shard ``index``, images restored from the benchmark when
     ``generate/`` dropped them. ``columns``: as ``schemas.io.iter_rows`` (None: all)."""
-    from labelkit.stages.base import require_input
-
     path = require_input(scenes_dir, index)
     entry = read_manifest(scenes_dir)["shards"][str(index)]
     wanted = [c for c in IMAGE_COLUMNS if columns is None or c in columns]

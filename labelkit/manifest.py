@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from labelkit import __version__
-from labelkit.errors import ManifestMismatch
+from labelkit.errors import DamagedShard, ManifestMismatch
 from schemas.arrow import SCHEMA_VERSION
 from schemas.io import ShardInfo
 
@@ -283,6 +283,38 @@ ORPHAN_AGE_S = 60.0
 """A temporary shard file (``.NAME.PID.tmp``) older than this whose process is gone from
 this host is an orphan of a killed writer; younger ones may belong to a writer on
 another node (a Slurm array), so they are left alone."""
+
+
+def input_shards(stage_dir: str | os.PathLike, expected_stage: str) -> int:
+    """Shard count of an input stage folder.
+
+    Stages downstream of ``generate`` keep its shard indices (shard i reads shard i), so
+    a shard can start as soon as its input shard is committed.
+    """
+    data = read_manifest(stage_dir)
+    if data is None:
+        raise FileNotFoundError(f"{stage_dir}: no manifest.json (is this a labelkit stage folder?)")
+    if data.get("stage") != expected_stage:
+        raise FileNotFoundError(
+            f"{stage_dir}: holds the '{data.get('stage')}' stage, expected '{expected_stage}'"
+        )
+    return int(data["num_shards"])
+
+
+def require_input(stage_dir: str | os.PathLike, index: int) -> Path:
+    """The committed input shard ``index`` of ``stage_dir`` (its manifest's file), or a clear
+    error."""
+    data = read_manifest(stage_dir)
+    if not shard_done(stage_dir, index, data):
+        raise FileNotFoundError(f"{stage_dir}: shard {index} is not committed yet")
+    problem = shard_problem(stage_dir, index, data)
+    if problem is not None:
+        stage = data.get("stage", "?")
+        raise DamagedShard(
+            f"{problem}; it is shard {index} of the '{stage}' stage: rerun the build (or "
+            f"`labelkit {stage}`) to redo it"
+        )
+    return Path(stage_dir) / data["shards"][str(index)]["file"]
 
 
 def clean_orphans(stage_dir: str | os.PathLike) -> int:

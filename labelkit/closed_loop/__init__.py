@@ -60,17 +60,26 @@ seed give a byte-identical JSONL log; wall-clock timings are kept out of it, in 
 separate ``.timing.json`` file. Bit-exactness holds within one pybullet build and CPU.
 """
 
-from labelkit.closed_loop.config import EvalConfig, PickConfig, SimSettings
-from labelkit.closed_loop.policies import POLICIES, Policy, make_policy
-from labelkit.closed_loop.run import EvalReport, run_eval
+import importlib
 
-__all__ = [
-    "POLICIES",
-    "EvalConfig",
-    "EvalReport",
-    "PickConfig",
-    "Policy",
-    "SimSettings",
-    "make_policy",
-    "run_eval",
-]
+_EXPORTS = {
+    "EvalConfig": "labelkit.closed_loop.config",
+    "PickConfig": "labelkit.closed_loop.config",
+    "SimSettings": "labelkit.closed_loop.config",
+    "POLICIES": "labelkit.closed_loop.policies",
+    "Policy": "labelkit.closed_loop.policies",
+    "make_policy": "labelkit.closed_loop.policies",
+    "EvalReport": "labelkit.closed_loop.run",
+    "run_eval": "labelkit.closed_loop.run",
+}
+"""The package's names, each imported from its module on first use (PEP 562), so that
+importing one sub-module (``labelkit.closed_loop.geometry`` for the physics labeller)
+does not load the whole evaluator and pybullet."""
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'labelkit.closed_loop' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)

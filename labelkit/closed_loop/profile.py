@@ -100,11 +100,13 @@ class PhaseProfiler:
         return stepped
 
     @contextmanager
-    def patched(self):
-        """Install the phase wrappers (closed loop and physics labeller) for the block."""
+    def patched(self, extra: tuple = ()):
+        """Install the phase wrappers of the closed loop for the block. ``extra``: more
+        ``(module, function name, phase)`` to time, e.g. the physics labeller's
+        ``(labelkit.physics.trial, "build_world", "trial_world")`` (the physics labeller
+        sits above the closed loop, so the closed loop does not import it)."""
         from generators.bullet import BulletClient
         from labelkit.closed_loop import episode, pick, scenes
-        from labelkit.physics import trial
 
         original_getattr = BulletClient.__getattr__
         profiler = self
@@ -124,7 +126,7 @@ class PhaseProfiler:
             (pick, "_press_on", "press"),
             (episode, "_after_action", "settle"),
             (episode, "_replan", "plan"),
-            (trial, "build_world", "trial_world"),
+            *extra,
         ]
         import generators.sim.scene as sim_scene
 

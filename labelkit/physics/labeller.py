@@ -47,24 +47,27 @@ def plan_extra(cfg, scenes: Path, annotated: Path) -> dict:
     """The label stage's plan entries: the generator settings scenes are rebuilt with and
     the priors of the SPH order (from the generate and annotate manifests). Real frames
     are refused (``UsageError``), before anything is written."""
+    from generators.sim.config import SimConfig
     from labelkit.config import from_dict
     from labelkit.errors import UsageError
     from labelkit.manifest import read_manifest
-    from labelkit.stages.annotate import AnnotateConfig
-    from labelkit.stages.generate import GenerateConfig
+    from priors import PriorsConfig
 
-    gen = read_manifest(scenes) or {}
-    gen_cfg = from_dict(GenerateConfig, gen.get("config") or {}, where=f"{scenes}/manifest.json")
-    if gen_cfg.source != "sim":
+    gen = (read_manifest(scenes) or {}).get("config") or {}
+    source = gen.get("source", "sim")
+    if source != "sim":
         name = next(lab.name for lab in cfg.labelers if lab.physical)
         raise UsageError(
             f"[label] labeller {name!r}: the physics labeller tries picks in simulation and "
-            f"works on simulated scenes only; {scenes} holds {gen_cfg.source} frames "
+            f"works on simulated scenes only; {scenes} holds {source} frames "
             "(remove the physics labeller for real data)"
         )
-    ann = read_manifest(annotated) or {}
-    ann_cfg = from_dict(AnnotateConfig, ann.get("config") or {}, where=f"{annotated}/manifest.json")
-    return {"_sim": gen_cfg.sim, "_priors": ann_cfg.priors}
+    ann = (read_manifest(annotated) or {}).get("config") or {}
+    sim = from_dict(SimConfig, gen.get("sim") or {}, where=f"{scenes}/manifest.json [sim]")
+    priors = from_dict(
+        PriorsConfig, ann.get("priors") or {}, where=f"{annotated}/manifest.json [priors]"
+    )
+    return {"_sim": sim, "_priors": priors}
 
 
 def label_rows(labeler, cfg, plan, annotations: Sequence[dict], earlier: Sequence[dict], stats):

@@ -43,14 +43,15 @@ from types import ModuleType
 from typing import Any, Literal
 
 from labelkit.config import config_hash, to_dict
-from labelkit.errors import DamagedShard
-from labelkit.manifest import (
+from labelkit.manifest import (  # noqa: F401  (input_shards, require_input: re-exported)
     commit_shard,
     init_manifest,
+    input_shards,
     lineage_hash,
     read_manifest,
     record_failure,
     record_path,
+    require_input,
     shard_done,
     shard_problem,
 )
@@ -179,45 +180,11 @@ def check_input_schemas(stage_dir: Path) -> None:
                 raise
 
 
-def input_shards(stage_dir: Path, expected_stage: str) -> int:
-    """Shard count of an input stage folder.
-
-    Stages downstream of ``generate`` keep its shard indices (shard i reads shard i), so
-    a shard can start as soon as its input shard is committed.
-    """
-    data = read_manifest(stage_dir)
-    if data is None:
-        raise FileNotFoundError(f"{stage_dir}: no manifest.json (is this a labelkit stage folder?)")
-    if data.get("stage") != expected_stage:
-        raise FileNotFoundError(
-            f"{stage_dir}: holds the '{data.get('stage')}' stage, expected '{expected_stage}'"
-        )
-    return int(data["num_shards"])
-
-
-def require_input(stage_dir: str | Path, index: int) -> Path:
-    """The committed input shard ``index`` of ``stage_dir`` (its manifest's file), or a clear
-    error."""
-    data = read_manifest(stage_dir)
-    if not shard_done(stage_dir, index, data):
-        raise FileNotFoundError(f"{stage_dir}: shard {index} is not committed yet")
-    problem = shard_problem(stage_dir, index, data)
-    if problem is not None:
-        stage = data.get("stage", "?")
-        raise DamagedShard(
-            f"{problem}; it is shard {index} of the '{stage}' stage: rerun the build (or "
-            f"`labelkit {stage}`) to redo it"
-        )
-    return Path(stage_dir) / data["shards"][str(index)]["file"]
-
-
 def run_shard(
-    stage: ModuleType | str, cfg: Any, plan: StagePlan, out_dir: Path, index: int
+    stage: ModuleType, cfg: Any, plan: StagePlan, out_dir: Path, index: int
 ) -> ShardResult:
-    """Write one shard unless it is committed; failures are recorded, not raised."""
-    from labelkit.stages.registry import stage_module
-
-    stage = stage_module(stage)
+    """Write one shard of ``stage`` (its module; ``labelkit.executors.run_shard`` takes a
+    registered name) unless it is committed; failures are recorded, not raised."""
     data = read_manifest(out_dir)
     if shard_done(out_dir, index, data) and shard_problem(out_dir, index, data) is None:
         entry = data["shards"][str(index)]

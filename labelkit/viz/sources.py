@@ -132,7 +132,7 @@ def _sample_rows(folder: Path, keep: set[str]) -> Iterator[tuple[dict, list[int]
 
 
 def _annotations(folder: Path, index: int) -> dict[str, dict]:
-    from labelkit.stages.base import require_input
+    from labelkit.manifest import require_input
 
     return {r["sample_id"]: r for r in read_table(require_input(folder, index)).to_pylist()}
 
@@ -153,7 +153,7 @@ def _annotation_rows(folder: Path, keep: set[str]) -> Iterator[tuple[dict, list[
 
 
 def _label_rows(folder: Path, keep: set[str]) -> Iterator[tuple[dict, list[int]]]:
-    from labelkit.stages.base import require_input
+    from labelkit.manifest import require_input
 
     annotated = manifest_input(folder, "annotated")
     scenes = manifest_input(annotated, "scenes")
