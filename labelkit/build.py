@@ -82,6 +82,9 @@ class BuildOptions:
     """What to do when OUT holds a build whose first stage has another config:
     ``refuse`` (exit 2), or ``new`` to build into ``OUT-<config hash>`` instead."""
     progress: bool = True
+    configs: StageConfigs | None = None
+    """The parsed sections, when the caller has them (a study): then ``config`` only
+    names where they came from, and ``overrides`` are not applied again."""
 
 
 @dataclass
@@ -103,6 +106,16 @@ def load_stage_configs(path: Path, overrides: list[str]) -> StageConfigs:
     data = load_toml(path)
     for item in overrides:
         apply_override(data, item)
+    return parse_stage_configs(data, path)
+
+
+def build_sections() -> list[str]:
+    """The config sections a build reads: each built stage's, then ``[build]``."""
+    return [spec(n).section for n in build_stages() if spec(n).section] + ["build"]
+
+
+def parse_stage_configs(data: dict, path: Path | str) -> StageConfigs:
+    """The typed sections of the tables ``data`` (read from ``path``, named in errors)."""
     stages = build_stages()
     known = [spec(n).section for n in stages] + list(EXTRA_SECTIONS)
     unknown = sorted(set(data) - set(known))
@@ -145,7 +158,11 @@ def build_folders(opts: BuildOptions) -> dict[str, Path]:
     """stage -> the folder ``run_build(opts)`` writes (or reused) for it, e.g.
     ``build_folders(opts)["aggregate"]`` is the benchmark (``OUT/benchmark`` or
     ``OUT/benchmark@<hash>``). For callers such as the studies."""
-    return stage_folders(load_stage_configs(opts.config, opts.overrides), opts.out)
+    return stage_folders(_configs(opts), opts.out)
+
+
+def _configs(opts: BuildOptions) -> StageConfigs:
+    return opts.configs or load_stage_configs(opts.config, opts.overrides)
 
 
 def _lineage_of(folder: Path) -> str | None:
@@ -192,7 +209,7 @@ def run_build(opts: BuildOptions) -> int:
     from labelkit.plan import format_plan
     from labelkit.runner import StageRun, run_chain
 
-    cfgs = load_stage_configs(opts.config, opts.overrides)
+    cfgs = _configs(opts)
     order = build_stages()
     stages = opts.stages or order
     bad = [s for s in stages if s not in order]

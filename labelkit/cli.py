@@ -89,6 +89,21 @@ OTHER_COMMANDS = ("build", "train", "predict", "eval", "study", "show", "view", 
 """The commands that are not stages (each has its ``labelkit.commands.cmd_NAME``)."""
 
 
+def _policy_help() -> str:
+    """The ``--policy`` help, from ``labelkit.closed_loop.policies.POLICIES``."""
+    from labelkit.closed_loop.policies import POLICIES, TAKES_ARGUMENT
+
+    names = [f"{n}:ARG" if n in TAKES_ARGUMENT else n for n in POLICIES]
+    return ", ".join(names).replace("model:ARG", "model:CKPT") + " (repeat the flag)"
+
+
+def _study_help() -> str:
+    """The study names, from ``labelkit.studies.STUDIES``."""
+    from labelkit.studies import STUDIES
+
+    return " | ".join(STUDIES)
+
+
 def command_word(argv: list[str]) -> str | None:
     """The sub-command named in ``argv`` (the first word that is not a global option)."""
     return next((a for a in argv if not a.startswith("-")), None)
@@ -99,8 +114,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     in full, so that running one command does not import every stage module."""
     from labelkit.stages.registry import REGISTRY
 
+    helps = only is None or only in ("eval", "study")  # help made from the registries
     if only is not None and only not in REGISTRY:
         only = "" if only in OTHER_COMMANDS else None  # a typo lists every command
+        helps = helps or only is None
     parser = argparse.ArgumentParser(
         prog="labelkit",
         description="Build, label and consume the Manipulation Ordering Benchmark.",
@@ -153,7 +170,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="closed-loop suction picking with replanning")
     p.add_argument("config", nargs="?", type=Path, help="TOML config ([eval] section)")
-    p.add_argument("--policy", action="append", help="sph, random, distance, vlm, model:CKPT")
+    p.add_argument("--policy", action="append", help=_policy_help() if helps else None)
     p.add_argument("--difficulty", action="append", choices=("easy", "moderate", "hard"))
     p.add_argument("--episodes", type=int)
     p.add_argument("--interval", type=int, help="replan every K picks (1, 5, 10)")
@@ -168,7 +185,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     _add_common(p)
 
     p = sub.add_parser("study", help="a paper study as one resumable command (tables and plot)")
-    p.add_argument("name", help="main | noise | replanning | loss-weight | ablation | labels")
+    p.add_argument("name", help=_study_help())
     p.add_argument("config", nargs="?", type=Path, help="TOML config of the study")
     p.add_argument("--out", type=Path, required=True, help="study folder (cells are reused)")
     p.add_argument("--mode", help="study-specific variant, e.g. noise --mode flip")

@@ -8,7 +8,6 @@ install never imports torch.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -271,6 +270,28 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def apply_eval_flags(cfg, args: argparse.Namespace):
+    """``--policy``, ``--difficulty``, ``--episodes`` etc. over the ``[eval]`` config: a
+    new config (``dataclasses.replace``, checked again), never TOML text."""
+    import dataclasses
+
+    changes = {
+        "policies": args.policy,
+        "difficulties": args.difficulty,
+        "episodes": args.episodes,
+        "interval": args.interval,
+        "workers": args.workers,
+        "frames_episodes": args.frames,
+    }
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if args.record:
+        changes["record"] = dataclasses.replace(cfg.record, enabled=True)
+    try:
+        return dataclasses.replace(cfg, **changes) if changes else cfg
+    except ValueError as e:
+        raise UsageError(f"eval flags: {e}") from None
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from labelkit.closed_loop.config import EvalConfig
     from labelkit.closed_loop.run import check_episodes, run_eval
@@ -280,19 +301,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     check_policies(args.policy)
     check_workers(args.workers)
     check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
-    overrides = list(args.overrides)
-    if args.policy:
-        overrides.append("policies=" + json.dumps(args.policy))
-    if args.difficulty:
-        overrides.append("difficulties=" + json.dumps(args.difficulty))
-    for name in ("episodes", "interval", "workers"):
-        if getattr(args, name) is not None:
-            overrides.append(f"{name}={getattr(args, name)}")
-    if args.frames is not None:
-        overrides.append(f"frames_episodes={args.frames}")
-    if args.record:
-        overrides.append("record.enabled=true")
-    cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
+    cfg = apply_eval_flags(
+        load_config(EvalConfig, args.config, section="eval", overrides=args.overrides), args
+    )
     check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
     if cfg.record.enabled:
         from labelkit.viz import require_rerun

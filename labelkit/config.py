@@ -85,13 +85,18 @@ def apply_override(data: dict, item: str) -> None:
     key, sep, raw = item.partition("=")
     if not sep or not key.strip():
         raise ConfigError(f"override {item!r}: expected dotted.key=value")
-    value = parse_value(raw.strip())
-    parts = key.strip().split(".")
+    set_value(data, key.strip(), parse_value(raw.strip()), what=f"override {item!r}")
+
+
+def set_value(data: dict, key: str, value: Any, what: str = "") -> None:
+    """Set ``dotted.key`` of the nested tables ``data`` to ``value`` (a Python value, not
+    TOML text), creating the tables on the way."""
+    parts = key.split(".")
     node = data
     for part in parts[:-1]:
         node = node.setdefault(part, {})
         if not isinstance(node, dict):
-            raise ConfigError(f"override {item!r}: {part!r} is not a table")
+            raise ConfigError(f"{what or key}: {part!r} is not a table")
     node[parts[-1]] = value
 
 

@@ -35,6 +35,7 @@ def test_main_study_writes_table1_in_every_format(study_dir, capsys):
     cells = sorted(p.name for p in (study_dir / "cells").glob("*.json"))
     assert any(c.startswith("train-privileged-") for c in cells)
     assert any(c.startswith("eval-model-privileged-") for c in cells)
+    assert not list(study_dir.glob("*.toml"))  # the build got the typed sections, no TOML text
 
 
 def test_rerun_reuses_every_cell(study_dir, capsys):

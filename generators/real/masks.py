@@ -323,10 +323,3 @@ def _sam_generator(checkpoint: Path, model_type: str, frame: str):
         raise RealDataError(frame, f"unknown SAM model type {model_type!r}")
     model = sam_model_registry[model_type](checkpoint=str(checkpoint))
     return SamAutomaticMaskGenerator(model)
-
-
-def sam_available() -> bool:
-    """True when the ``segment_anything`` package can be imported."""
-    import importlib.util
-
-    return importlib.util.find_spec("segment_anything") is not None

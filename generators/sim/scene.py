@@ -125,11 +125,6 @@ class SimScene:
             categories=tuple(o.category for o in self.objects),
         )
 
-    @property
-    def fallen_ids(self) -> list[int]:
-        """spawn_index (1-based creation order) of every fallen object, in falling order."""
-        return [o.spawn_index for o in self.fallen]
-
     def find(self, object_id: int) -> SimObject:
         for obj in self.objects:
             if obj.object_id == object_id:

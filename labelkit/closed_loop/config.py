@@ -337,7 +337,3 @@ class EvalConfig:
             raise ValueError(f"base_seed must be a non-negative integer, got {self.base_seed!r}")
         if not isinstance(self.frames_episodes, int) or self.frames_episodes < 0:
             raise ValueError(f"frames_episodes must be >= 0, got {self.frames_episodes!r}")
-
-    def objects_for(self, difficulty: str) -> int:
-        """Objects dropped into a scene of ``difficulty`` (the generator's config decides)."""
-        return self.scene.num_objects(difficulty)

@@ -43,16 +43,6 @@ def disc_offsets(normal: np.ndarray, radius: float, count: int) -> np.ndarray:
     return flat @ rot[:, :2].T
 
 
-def top_face(center: np.ndarray, quat: np.ndarray, extent: np.ndarray) -> tuple[np.ndarray, float]:
-    """Centre (3,) m world of the box face whose normal points most upward, and that
-    normal's angle from vertical in degrees."""
-    rot = quat_to_matrix(quat)
-    k = int(np.argmax(np.abs(rot[2])))
-    sign = 1.0 if rot[2, k] >= 0 else -1.0
-    tilt = math.degrees(math.acos(min(1.0, abs(float(rot[2, k])))))
-    return np.asarray(center) + sign * rot[:, k] * float(extent[k]) / 2.0, tilt
-
-
 def rim_offsets(radius: float, count: int) -> np.ndarray:
     """(1 + count, 2) float64 xy offsets (m): the centre, then ``count`` points on the rim."""
     angles = 2.0 * math.pi * np.arange(count) / count

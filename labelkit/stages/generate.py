@@ -112,10 +112,6 @@ class GenerateConfig:
             first -= count
         raise IndexError(f"shard {index} is out of range: this build has {self.num_shards()}")
 
-    def shard_table(self) -> list[tuple[str, int, int]]:
-        """``shard_range`` of every shard, in order (small builds and tests only)."""
-        return [self.shard_range(i) for i in range(self.num_shards())]
-
     def shard_samples(self, index: int) -> int:
         """Samples of shard ``index`` in O(1) (the last scene of a difficulty may be short)."""
         difficulty, start, end = self.shard_range(index)

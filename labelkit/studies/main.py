@@ -21,6 +21,7 @@ shared by the other model studies (noise, loss-weight, ablation).
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import math
@@ -35,13 +36,21 @@ from labelkit.config import (
     check_finite,
     from_dict,
     load_toml,
+    set_value,
     to_dict,
 )
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
 from labelkit.studies.report import Table, cached_cell, plot_series, write_table
 
-BUILD_SECTIONS = ("generate", "annotate", "label", "aggregate", "build")
-KNOWN_SECTIONS = (*BUILD_SECTIONS, "train", "eval", "study")
+
+def known_sections() -> list[str]:
+    """The sections a study config may hold: the build's (``labelkit.build.build_sections``,
+    from the stage registry), then ``train``, ``eval`` and ``study``."""
+    from labelkit.build import build_sections
+
+    return [*build_sections(), "train", "eval", "study"]
+
+
 BASELINES = {"sph": "GT+SPH", "random": "GT+random", "distance": "GT+distance"}
 """Closed-loop baseline policies and their names in the paper's tables."""
 
@@ -122,9 +131,9 @@ class Study:
         data["variant"] = variant
         if variant == "vision":
             for key, value in self.settings.vision_train.items():
-                apply_override(data, f"{key}={_toml_value(value)}")
+                set_value(data, key, copy.deepcopy(value), what=f"[study] vision_train {key}")
         for key, value in changes.items():
-            apply_override(data, f"{key}={_toml_value(value)}")
+            set_value(data, key, value)
         return from_dict(TrainConfig, data, where=f"{self.config_path} [train]")
 
     def eval_config(self, policies: list[str], difficulties: list[str] | None = None):
@@ -157,10 +166,11 @@ def load_study(args: argparse.Namespace) -> Study:
     data = load_toml(args.config)
     for item in getattr(args, "overrides", None) or []:
         apply_override(data, item)
-    unknown = sorted(set(data) - set(KNOWN_SECTIONS))
+    known = known_sections()
+    unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(
-            f"{args.config}: unknown section [{unknown[0]}]; expected {', '.join(KNOWN_SECTIONS)}"
+            f"{args.config}: unknown section [{unknown[0]}]; expected {', '.join(known)}"
         )
     check_finite(data, str(args.config))
     if "study" not in data:
@@ -197,20 +207,28 @@ def load_study(args: argparse.Namespace) -> Study:
 
 
 def build_benchmark(study: Study) -> Path:
-    """Run ``labelkit build`` on the config's build sections into ``DIR/build``."""
-    from labelkit.build import BuildOptions, run_build
+    """Run ``labelkit build`` on the config's build sections into ``DIR/build``: the
+    typed sections go to ``run_build`` as they are (no TOML is written)."""
+    from labelkit.build import (
+        BuildOptions,
+        build_sections,
+        parse_stage_configs,
+        run_build,
+        stage_folders,
+    )
 
     study.out.mkdir(parents=True, exist_ok=True)
-    path = study.out / "build.toml"
-    text = to_toml({k: study.data[k] for k in BUILD_SECTIONS if k in study.data})
-    path.write_text(f"# written by labelkit study from {study.config_path}\n{text}")
-    opts = BuildOptions(config=path, out=study.out / "build", workers=study.workers)
+    tables = {k: study.data[k] for k in build_sections() if k in study.data}
+    cfgs = parse_stage_configs(copy.deepcopy(tables), study.config_path)
+    opts = BuildOptions(
+        config=study.config_path, out=study.out / "build", workers=study.workers, configs=cfgs
+    )
     code = run_build(opts)
     if code != EXIT_OK:
-        raise StepFailed(f"build of {path} failed (exit {code}); see its summary above")
-    from labelkit.build import load_stage_configs, stage_folders
-
-    study.built = stage_folders(load_stage_configs(path, []), opts.out)["aggregate"]
+        raise StepFailed(
+            f"build of {study.config_path} failed (exit {code}); see its summary above"
+        )
+    study.built = stage_folders(cfgs, opts.out)["aggregate"]
     return study.benchmark
 
 
