@@ -14,11 +14,11 @@ demo:
 	.venv/bin/labelkit build configs/demo.toml --out out/demo
 	.venv/bin/labelkit show out/demo/benchmark --out out/demo/sample.png
 
-## Lint, format check, then the test suite (slow tests excluded; `make test-all` runs them).
+## Lint, format check, then the test suite (slow and Ray tests excluded; `make test-all` runs them).
 test: setup
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
-	.venv/bin/pytest -m "not slow"
+	.venv/bin/pytest -m "not slow and not ray"
 
 test-all: setup
 	.venv/bin/pytest

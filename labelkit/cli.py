@@ -1,7 +1,12 @@
-"""The ``labelkit`` command: one sub-command per stage, plus ``show`` and ``info``.
+"""The ``labelkit`` command: one sub-command per registered stage (made from its
+``StageSpec``, ``add_stage_commands``), plus ``build``, ``train``, ``predict``, ``eval``,
+``study``, ``show``, ``view`` and ``info`` (``labelkit.commands``).
 
-Exit codes: 0 success, 1 a stage ran but some shards failed, 2 bad input (config,
-paths, arguments) with nothing written.
+Exit codes (``labelkit.errors``): 0 success; 1 a stage ran but some shards failed (or
+``info --verify`` found damage); 2 bad input (arguments, config, paths, stored data,
+real frames, credentials: any ``schemas.errors.InputError``) with nothing written; 3 an
+unexpected internal error (a bug; the traceback goes to a private log); 130
+interrupted.
 """
 
 from __future__ import annotations

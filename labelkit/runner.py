@@ -2,7 +2,8 @@
 
 Every command that writes shards goes through ``run_chain``: ``labelkit build`` with
 the chain ``generate -> annotate -> label -> aggregate``, a single-stage command
-(``labelkit label ...``) with a chain of one. The runner
+(``labelkit label ...``, ``labelkit cache ...``, ``labelkit noise ...``) with a chain of
+one (``run_one``, given the plan the command made). The runner
 
 - opens each stage (``prepare`` + manifest check) before any shard runs, except a
   ``gather`` stage, which is opened once the stages it reads are complete;

@@ -1,4 +1,6 @@
-"""Shared fixtures: isolated environment (no API keys leak into tests), asset paths."""
+"""Shared fixtures: isolated environment (no API keys leak into tests), asset paths, and
+one tiny build per session (``tiny_build``) that tests copy (``tests.fixtures.copy_build``)
+rather than build again. Factories live in ``tests/fixtures``."""
 
 from __future__ import annotations
 
@@ -35,3 +37,15 @@ def assets() -> Path:
     if not ASSETS.is_dir():
         pytest.skip(f"shared assets not found at {ASSETS}")
     return ASSETS
+
+
+@pytest.fixture(scope="session")
+def tiny_build(tmp_path_factory) -> Path:
+    """``labelkit build`` of ``tests.fixtures.tiny_config()`` (6 samples, every stage), made
+    once per session. Read it, or copy it (``copy_build``) before changing anything."""
+    from tests.fixtures import labelkit, tiny_config
+
+    tmp = tmp_path_factory.mktemp("tiny-build")
+    out = tmp / "out"
+    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
+    return out

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from labelkit.cli import main
-from tests.test_pipeline import tiny_config
+from tests.fixtures import copy_build, one_line_error, tiny_config
 
 
 def labelkit(*args) -> int:
@@ -20,20 +20,8 @@ def labelkit(*args) -> int:
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("errors")
-    out = tmp / "out"
-    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
-    return out
-
-
-def _one_line_error(capsys, *needles: str) -> str:
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err
-    assert len(err.splitlines()) == 1, err
-    for n in needles:
-        assert n in err, err
-    return err
+def built(tiny_build, tmp_path_factory) -> Path:
+    return copy_build(tiny_build, tmp_path_factory.mktemp("errors") / "out")
 
 
 @pytest.mark.parametrize(
@@ -48,14 +36,14 @@ def _one_line_error(capsys, *needles: str) -> str:
 def test_bad_label_flags(built, tmp_path, capsys, flags, needle):
     out = tmp_path / "lab"
     assert labelkit("label", built / "annotate", tiny_config(tmp_path), "--out", out, *flags) == 2
-    _one_line_error(capsys, needle)
+    one_line_error(capsys, needle)
     assert not out.exists()
 
 
 def test_build_workers_zero(tmp_path, capsys):
     out = tmp_path / "o"
     assert labelkit("build", tiny_config(tmp_path), "--out", out, "--workers", "0") == 2
-    _one_line_error(capsys, "--workers 0")
+    one_line_error(capsys, "--workers 0")
     assert not out.exists()
 
 
@@ -63,9 +51,9 @@ def test_out_that_is_a_file(tmp_path, capsys):
     out = tmp_path / "file"
     out.write_text("x")
     assert labelkit("build", tiny_config(tmp_path), "--out", out) == 2
-    _one_line_error(capsys, "is a file; expected a folder")
+    one_line_error(capsys, "is a file; expected a folder")
     assert labelkit("generate", tiny_config(tmp_path), "--out", out) == 2
-    _one_line_error(capsys, "is a file")
+    one_line_error(capsys, "is a file")
     assert out.read_text() == "x"
 
 
@@ -75,7 +63,7 @@ def test_out_that_is_read_only(tmp_path, capsys, monkeypatch):
     real = os.access
     monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == target else real(p, mode))
     assert labelkit("generate", tiny_config(tmp_path), "--out", target / "g") == 2
-    _one_line_error(capsys, "is not writable")
+    one_line_error(capsys, "is not writable")
     assert not (target / "g").exists()
 
 
@@ -86,10 +74,10 @@ def test_manifest_of_the_wrong_shape(built, tmp_path, capsys, content):
     (ann / "manifest.json").write_text(content)
     out = tmp_path / "lab"
     assert labelkit("label", ann, tiny_config(tmp_path), "--out", out) == 2
-    _one_line_error(capsys, "manifest.json")
+    one_line_error(capsys, "manifest.json")
     assert not out.exists()
     assert labelkit("info", ann) == 2
-    _one_line_error(capsys, "manifest.json")
+    one_line_error(capsys, "manifest.json")
 
 
 @pytest.mark.parametrize(
@@ -112,22 +100,22 @@ def test_shard_of_another_schema_version(built, tmp_path, capsys, stage, command
     out = tmp_path / "out"
     rc = labelkit(command, folder, tiny_config(tmp_path), "--out", out)
     assert rc == 2
-    _one_line_error(capsys, "schema version 99.0")
+    one_line_error(capsys, "schema version 99.0")
     assert not out.exists()
 
 
 def test_wrong_kind_of_folder_for_show_and_train(built, tmp_path, capsys):
     assert labelkit("show", built / "label", "--out", tmp_path / "x.png") == 2
-    _one_line_error(capsys, "needs a scenes or benchmark folder")
+    one_line_error(capsys, "needs a scenes or benchmark folder")
     assert labelkit("train", built / "annotate", "--out", tmp_path / "run") == 2
-    _one_line_error(capsys, "needs a scenes or benchmark folder")
+    one_line_error(capsys, "needs a scenes or benchmark folder")
     assert not (tmp_path / "run").exists()
 
 
 def test_generate_shard_out_of_range_writes_nothing(tmp_path, capsys):
     out = tmp_path / "g"
     assert labelkit("generate", tiny_config(tmp_path), "--out", out, "--shard", "99") == 2
-    _one_line_error(capsys, "--shard 99 is out of range")
+    one_line_error(capsys, "--shard 99 is out of range")
     assert not out.exists()
 
 
@@ -154,26 +142,26 @@ def test_damaged_manifest_json_is_not_a_traceback_in_build(built, tmp_path, caps
     shutil.copytree(built, out)
     (out / "label" / "manifest.json").write_text(json.dumps({"stage": 3}))
     assert labelkit("build", tiny_config(tmp_path), "--out", out) == 2
-    _one_line_error(capsys, "not a labelkit manifest")
+    one_line_error(capsys, "not a labelkit manifest")
 
 
 def test_garbage_checkpoint_and_unknown_policy(built, tmp_path, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_text("garbage")
     assert labelkit("predict", bad, built / "benchmark", "--out", tmp_path / "p") == 2
-    _one_line_error(capsys, "not a checkpoint")
+    one_line_error(capsys, "not a checkpoint")
     assert (
         labelkit("predict", tmp_path / "none.pt", built / "benchmark", "--out", tmp_path / "p") == 2
     )
-    _one_line_error(capsys, "no such file")
+    one_line_error(capsys, "no such file")
     ckpt = tmp_path / "zip.pt"
     ckpt.write_bytes(b"PK\x03\x04 not really")
     assert labelkit("predict", ckpt, built / "label", "--out", tmp_path / "p") == 2
-    _one_line_error(capsys, "needs a scenes or benchmark folder")
+    one_line_error(capsys, "needs a scenes or benchmark folder")
     assert not (tmp_path / "p").exists()
     pytest.importorskip("pybullet")
     assert labelkit("eval", "--policy", "nope", "--episodes", "1", "--out", tmp_path / "e") == 2
-    _one_line_error(capsys, "--policy nope: unknown policy; expected one of")
+    one_line_error(capsys, "--policy nope: unknown policy; expected one of")
     assert labelkit("eval", "--policy", f"model:{bad}", "--out", tmp_path / "e") == 2
-    _one_line_error(capsys, "not a checkpoint")
+    one_line_error(capsys, "not a checkpoint")
     assert not (tmp_path / "e").exists()

@@ -290,7 +290,7 @@ def test_duplicate_ids_rejected():
         fuse([[1, 2]], [1, 1, 2], FusionConfig())
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(
     n=st.integers(1, 9),
     data=st.data(),

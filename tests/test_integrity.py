@@ -13,7 +13,7 @@ import pytest
 
 from labelkit.cli import main
 from labelkit.manifest import ORPHAN_AGE_S, clean_orphans
-from tests.test_pipeline import digest_tree, tiny_config
+from tests.fixtures import copy_build, digest_tree, tiny_config
 
 
 def labelkit(*args) -> int:
@@ -21,11 +21,9 @@ def labelkit(*args) -> int:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> tuple[Path, Path]:
+def reference(tiny_build, tmp_path_factory) -> tuple[Path, Path]:
     tmp = tmp_path_factory.mktemp("integrity")
-    out = tmp / "ref"
-    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
-    return tmp, out
+    return tmp, copy_build(tiny_build, tmp / "ref")
 
 
 def _flip_bytes(path: Path, offset: int = 64, count: int = 256) -> None:

@@ -70,7 +70,7 @@ def test_uniform_over_permutations_with_that_many_inversions():
     assert np.all(np.abs(freq - 1 / 6) < 0.03), draws
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(n=st.integers(0, 40), ratio=st.floats(0.0, 1.0), seed=st.integers(0, 2**32 - 1))
 def test_sampler_hits_the_requested_inversions(n, ratio, seed):
     sampler = InversionSampler(n)

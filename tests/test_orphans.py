@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_pipeline import tiny_config
+from tests.fixtures import tiny_config
 
 psutil = pytest.importorskip("psutil")
 REPO = Path(__file__).resolve().parents[1]

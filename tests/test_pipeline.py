@@ -7,7 +7,6 @@ and retried; a changed config is refused; the Ray executor builds the same bytes
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import signal
@@ -19,65 +18,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labelkit.cli import main
 from schemas.io import iter_samples, shard_files
+from tests.fixtures import copy_build, digest_tree, labelkit, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 
-TINY = """
-[generate]
-seed = 3
-scenes_per_shard = 1
-samples = {{ easy = {easy}, moderate = {moderate} }}
-
-[generate.sim]
-width = 96
-height = 72
-states_per_scene = 2
-rollout_policy = "{policy}"
-renderer = "{renderer}"
-difficulty_objects = {{ easy = 6, moderate = 9, hard = 12 }}
-
-[label]
-[[label.labelers]]
-name = "offline"
-provider = "offline"
-samples = 3
-
-[aggregate]
-val_samples = 2
-"""
-
-
-def tiny_config(
-    tmp_path: Path, easy=4, moderate=2, policy="sph", renderer="tiny", name="tiny.toml"
-) -> Path:
-    p = tmp_path / name
-    p.write_text(TINY.format(easy=easy, moderate=moderate, policy=policy, renderer=renderer))
-    return p
-
-
-def digest_tree(root: Path) -> dict[str, str]:
-    """sha256 of every data file and the card under ``root`` (manifests hold timings)."""
-    out = {}
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and (p.suffix == ".parquet" or p.name in ("README.md", "splits.json")):
-            if p.name.startswith("."):
-                continue
-            out[str(p.relative_to(root))] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
-
-
-def labelkit(*args: str) -> int:
-    return main([str(a) for a in args])
-
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("build")
-    cfg = tiny_config(tmp)
-    assert labelkit("build", cfg, "--out", tmp / "out", "--workers", "1") == 0
-    return tmp / "out"
+def built(tiny_build, tmp_path_factory) -> Path:
+    return copy_build(tiny_build, tmp_path_factory.mktemp("build") / "out")
 
 
 def test_build_writes_every_stage_and_the_card(built: Path):

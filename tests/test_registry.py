@@ -8,7 +8,7 @@ import pytest
 from labelkit.cli import main
 from labelkit.stages import registry
 from schemas.io import iter_rows
-from tests.test_pipeline import tiny_config
+from tests.fixtures import tiny_config
 
 
 def test_build_graph_comes_from_the_registry():

@@ -12,7 +12,7 @@ from labelkit.cli import main
 from schemas.arrow import IMAGE_COLUMNS
 from schemas.codec import image_bytes
 from schemas.io import iter_rows
-from tests.test_pipeline import digest_tree, tiny_config
+from tests.fixtures import copy_build, digest_tree, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -33,10 +33,9 @@ def _mtimes(folder: Path) -> dict[str, int]:
 
 
 @pytest.fixture(scope="module")
-def relabelled(tmp_path_factory):
+def relabelled(tiny_build, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("reuse")
-    out = tmp / "out"
-    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
+    out = copy_build(tiny_build, tmp / "out")
     before = {s: digest_tree(out / s) for s in ("generate", "annotate", "label", "benchmark")}
     times = {s: _mtimes(out / s) for s in ("generate", "annotate")}
     return tmp, out, before, times

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_pipeline import digest_tree, labelkit, tiny_config
+from tests.fixtures import digest_tree, labelkit, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 

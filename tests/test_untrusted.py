@@ -19,8 +19,7 @@ from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import encode_sample
 from schemas.errors import DamagedFile, InvalidOrder
 from schemas.io import ShardWriter, iter_samples, shard_path
-from tests.test_errors import _one_line_error
-from tests.test_pipeline import tiny_config
+from tests.fixtures import copy_build, one_line_error, tiny_config
 
 
 def labelkit(*args) -> int:
@@ -28,11 +27,8 @@ def labelkit(*args) -> int:
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("untrusted")
-    out = tmp / "out"
-    assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
-    return out
+def built(tiny_build, tmp_path_factory) -> Path:
+    return copy_build(tiny_build, tmp_path_factory.mktemp("untrusted") / "out")
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -67,11 +63,11 @@ def test_a_code_running_checkpoint_never_runs(built, tmp_path, capsys):
     with pytest.raises(UsageError, match="refused"):
         load_checkpoint(ckpt)
     assert labelkit("predict", ckpt, built / "benchmark", "--out", tmp_path / "p") == 2
-    _one_line_error(capsys, "evil.pt", "refused")
+    one_line_error(capsys, "evil.pt", "refused")
     assert not (tmp_path / "p").exists()
     pytest.importorskip("pybullet")
     assert labelkit("eval", "--policy", f"model:{ckpt}", "--out", tmp_path / "e") == 2
-    _one_line_error(capsys, "evil.pt", "refused")
+    one_line_error(capsys, "evil.pt", "refused")
     assert not marker.exists() and not (tmp_path / "e").exists()
 
 
@@ -86,7 +82,7 @@ def test_a_checkpoint_of_the_wrong_kind_is_one_line(built, tmp_path, capsys):
         assert (
             labelkit("predict", tmp_path / name, built / "benchmark", "--out", tmp_path / "p") == 2
         )
-        _one_line_error(capsys, name)
+        one_line_error(capsys, name)
     assert not (tmp_path / "p").exists()
 
 
@@ -218,14 +214,14 @@ def test_a_bit_flip_in_order_is_caught_by_cache_and_train(built, tmp_path, capsy
     _flip_order_bit(shard)
     assert shard.stat().st_size == size
     assert labelkit("cache", bench, "--out", tmp_path / "cache") == 2
-    _one_line_error(capsys, "shard-00001.parquet", "sha256")
+    one_line_error(capsys, "shard-00001.parquet", "sha256")
     assert not (tmp_path / "cache").exists()
     pytest.importorskip("torch")
     assert labelkit("train", bench, "--out", tmp_path / "run", "--max-steps", "1") == 2
-    _one_line_error(capsys, "shard-00001.parquet", "sha256")
+    one_line_error(capsys, "shard-00001.parquet", "sha256")
     assert not (tmp_path / "run").exists()
     assert labelkit("show", bench, "--out", tmp_path / "x.png") == 2
-    _one_line_error(capsys, "shard-00001.parquet")
+    one_line_error(capsys, "shard-00001.parquet")
 
 
 def test_a_bit_flip_without_a_manifest_fails_the_page_checksum(built, tmp_path):
@@ -277,16 +273,16 @@ def test_noise_out_inside_its_input_is_refused(built, tmp_path, capsys, sub):
     before = sorted(str(p) for p in bench.rglob("*"))
     out = bench / sub
     assert labelkit("noise", bench, "--ratio", "0.1", "--out", out) == 2
-    _one_line_error(capsys, "inside the input")
+    one_line_error(capsys, "inside the input")
     assert sorted(str(p) for p in bench.rglob("*")) == before
 
 
 def test_an_output_that_is_the_build_folder_is_refused(built, tmp_path, capsys):
     root = _copy(built, tmp_path / "out")
     assert labelkit("annotate", root / "generate", tiny_config(tmp_path), "--out", root) == 2
-    _one_line_error(capsys, "build folder")
+    one_line_error(capsys, "build folder")
     assert labelkit("cache", root / "benchmark", "--out", root / "benchmark" / "c") == 2
-    _one_line_error(capsys, "inside the input")
+    one_line_error(capsys, "inside the input")
 
 
 def test_eval_episodes_beyond_the_bound_is_refused_at_once(tmp_path):
@@ -327,11 +323,11 @@ def test_manifest_with_binary_garbage_is_one_line(built, tmp_path, capsys):
     bench = _copy(built / "benchmark", tmp_path / "bench")
     (bench / "manifest.json").write_bytes(bytes(range(256)) * 4)
     assert labelkit("info", bench) == 2
-    _one_line_error(capsys, "manifest.json")
+    one_line_error(capsys, "manifest.json")
     assert labelkit("show", bench, "--out", tmp_path / "x.png") == 2
-    _one_line_error(capsys, "manifest.json")
+    one_line_error(capsys, "manifest.json")
     assert labelkit("cache", bench, "--out", tmp_path / "c") == 2
-    _one_line_error(capsys, "manifest.json")
+    one_line_error(capsys, "manifest.json")
     assert not (tmp_path / "c").exists()
 
 
@@ -357,12 +353,12 @@ def test_a_truncated_shard_is_one_line_naming_the_file(built, tmp_path, capsys):
             assert rc == 1 and "shard-00000.parquet" in capsys.readouterr().out
             continue
         assert rc == 2, args
-        _one_line_error(capsys, "shard-00000.parquet")
+        one_line_error(capsys, "shard-00000.parquet")
     loose = tmp_path / "loose"
     loose.mkdir()
     shutil.copy(shard, loose / "s.parquet")  # no manifest: the reader names the file too
     assert labelkit("show", loose, "--out", tmp_path / "y.png") == 2
-    _one_line_error(capsys, "s.parquet")
+    one_line_error(capsys, "s.parquet")
     assert not (tmp_path / "c").exists()
 
 
@@ -381,16 +377,16 @@ def test_a_cache_of_a_cache_and_file_outs_are_one_line(built, tmp_path, capsys):
     assert labelkit("cache", built / "benchmark", "--out", cache) == 0
     capsys.readouterr()
     assert labelkit("cache", cache, "--out", tmp_path / "c2") == 2
-    _one_line_error(capsys, "is a training cache already")
+    one_line_error(capsys, "is a training cache already")
     a_file = tmp_path / "file"
     a_file.write_text("x")
     assert labelkit("cache", built / "benchmark", "--out", a_file) == 2
-    _one_line_error(capsys, "is a file")
+    one_line_error(capsys, "is a file")
     assert labelkit("show", built / "benchmark", "--out", tmp_path) == 2
-    _one_line_error(capsys, "is a folder")
+    one_line_error(capsys, "is a folder")
     pytest.importorskip("torch")
     assert labelkit("train", built / "benchmark", "--out", a_file) == 2
-    _one_line_error(capsys, "is a file")
+    one_line_error(capsys, "is a file")
     assert a_file.read_text() == "x" and not (tmp_path / "c2").exists()
 
 
@@ -408,7 +404,7 @@ def test_bad_train_settings_are_refused_before_writing(built, tmp_path, capsys, 
     pytest.importorskip("torch")
     run = tmp_path / "run"
     assert labelkit("train", built / "benchmark", "--out", run, *flags) == 2
-    _one_line_error(capsys, needle)
+    one_line_error(capsys, needle)
     assert not run.exists()
 
 
@@ -416,7 +412,7 @@ def test_infinity_anywhere_in_a_config_is_refused(tmp_path, capsys):
     cfg = tmp_path / "c.toml"
     cfg.write_text(tiny_config(tmp_path).read_text() + "\n[aggregate.fusion]\nalpha = inf\n")
     assert labelkit("build", cfg, "--out", tmp_path / "o") == 2
-    _one_line_error(capsys, "inf", "finite")
+    one_line_error(capsys, "inf", "finite")
     assert not (tmp_path / "o").exists()
 
 
@@ -427,11 +423,11 @@ def test_study_settings_are_checked_before_the_build(tmp_path, capsys):
     assert (
         labelkit("study", "noise", cfg, "--out", out, "--set", "study.noise_ratios=[0, 1.7]") == 2
     )
-    _one_line_error(capsys, "noise_ratios[1] = 1.7")
+    one_line_error(capsys, "noise_ratios[1] = 1.7")
     no_study = tmp_path / "no-study.toml"
     no_study.write_text(cfg.read_text().split("[study]")[0])
     assert labelkit("study", "main", no_study, "--out", out) == 2
-    _one_line_error(capsys, "no [study] section")
+    one_line_error(capsys, "no [study] section")
     assert not out.exists()
 
 
@@ -440,7 +436,7 @@ def test_an_unknown_labeller_in_aggregate_is_named(built, tmp_path, capsys):
     cfg = tmp_path / "a.toml"
     cfg.write_text('[aggregate]\nlabelers = ["typo"]\n')
     assert labelkit("aggregate", built / "label", cfg, "--out", out) == 2
-    _one_line_error(capsys, "'typo' matches no labeller", "offline")
+    one_line_error(capsys, "'typo' matches no labeller", "offline")
     assert not out.exists()
 
 
@@ -451,20 +447,20 @@ def test_workers_zero_is_refused_by_every_command(built, tmp_path, capsys):
         ["study", "main", tmp_path / "x.toml", "--out", tmp_path / "s", "--workers", "0"],
     ):
         assert labelkit(*args) == 2, args
-        _one_line_error(capsys, "--workers")
+        one_line_error(capsys, "--workers")
     pytest.importorskip("pybullet")
     assert labelkit("eval", "--workers", "0", "--out", tmp_path / "e") == 2
-    _one_line_error(capsys, "--workers 0")
+    one_line_error(capsys, "--workers 0")
     assert not any((tmp_path / n).exists() for n in ("c", "a", "s", "e"))
 
 
 def test_an_out_path_that_is_not_utf8_is_one_line(tmp_path, capsys):
     out = str(tmp_path) + "/bad-\udcff"
     assert labelkit("generate", tiny_config(tmp_path), "--out", out) == 2
-    _one_line_error(capsys, "not valid UTF-8")
+    one_line_error(capsys, "not valid UTF-8")
     study = Path(__file__).resolve().parents[1] / "configs" / "study-tiny.toml"
     assert labelkit("study", "main", study, "--out", out) == 2
-    _one_line_error(capsys, "not valid UTF-8")
+    one_line_error(capsys, "not valid UTF-8")
     assert [p.name for p in tmp_path.iterdir()] == ["tiny.toml"]
 
 
