@@ -21,6 +21,7 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
 from labelkit.config import load_config
 from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
 from labelkit.manifest import format_manifest, read_manifest
+from schemas.errors import InputError
 
 
 def _section(args: argparse.Namespace, cls, section: str):
@@ -51,7 +52,7 @@ def cmd_stage(args: argparse.Namespace) -> int:
         try:
             cfg = hook(cfg, args)
         except ValueError as e:
-            if isinstance(e, UsageError):
+            if isinstance(e, InputError):
                 raise
             raise UsageError(f"{args.command}: {e}") from None
     if cfg is None:

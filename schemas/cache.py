@@ -1,7 +1,8 @@
 """The training cache: decoded, resized images in memory-mapped Arrow IPC files.
 
-``labelkit cache BENCH --scale S --out DIR`` (``labelkit.cache``) writes, for every
-benchmark shard ``data/<split>/<difficulty>/shard-XXXXX.parquet``, the file
+``labelkit cache BENCH --scale S --out DIR`` (the ``cache`` stage,
+``labelkit.stages.cache``) writes, for every benchmark shard
+``data/<split>/<difficulty>/shard-XXXXX.parquet``, the file
 ``DIR/data/<split>/<difficulty>/shard-XXXXX.arrow`` and a ``DIR/manifest.json`` (stage
 ``cache``: scale, codec, the benchmark's path and each shard's rows, bytes and sha256).
 
