@@ -24,7 +24,7 @@ from schemas.arrow import SAMPLE_SCHEMA, SCHEMA_VERSION
 from schemas.codec import encode_sample
 from schemas.io import ShardWriter
 from schemas.records import Label
-from tests.test_schemas import make_sample
+from tests.fixtures.samples import make_sample
 
 
 def outcome(oid: int, success: bool = True, disturbing: bool = False, depth: int = 0) -> dict:

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from generators.bullet import BulletClient
-from generators.sim.config import SimConfig
 from labelkit.closed_loop.config import EvalConfig, PickConfig, SimSettings
 from labelkit.closed_loop.episode import CLEARED, run_episode
 from labelkit.closed_loop.metrics import levenshtein, summarize
@@ -21,35 +20,7 @@ from labelkit.closed_loop.policies import POLICIES, make_policy
 from labelkit.closed_loop.run import EpisodeTask, run_eval, run_one
 from labelkit.closed_loop.scenes import BoxScenes, stacked_boxes
 from labelkit.closed_loop.world import BoxSpec, build_box_world
-
-PUDDING = (0.113, 0.0897, 0.0383)  # a YCB pudding box lying flat, metres
-
-
-def _cfg(**kw) -> EvalConfig:
-    base = dict(
-        policies=["height"],
-        difficulties=["easy"],
-        episodes=1,
-        progress=False,
-        scene=SimConfig(width=64, height=48, renderer="tiny"),
-        pick=PickConfig(lift_height=0.25),
-    )
-    base.update(kw)
-    return EvalConfig(**base)
-
-
-class FixedOrder:
-    """A privileged test policy that always returns the same order."""
-
-    name = "fixed"
-    privileged = True
-    uses_image = False
-
-    def __init__(self, order: list[int]) -> None:
-        self.order = order
-
-    def plan(self, obs, rng) -> list[int]:
-        return list(self.order)
+from tests.fixtures.closed_loop import PUDDING, FixedOrder, _cfg
 
 
 def _episode(specs: list[BoxSpec], policy, cfg: EvalConfig | None = None):

@@ -30,7 +30,7 @@ from labelkit.closed_loop.run import run_eval
 from labelkit.closed_loop.scenes import BoxScenes, GeneratedScenes
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import BoxSpec, build_box_world
-from tests.test_closed_loop import PUDDING, FixedOrder, _cfg
+from tests.fixtures.closed_loop import PUDDING, FixedOrder, _cfg
 
 PARK = np.array([0.3, -0.3, 0.5])
 

@@ -18,7 +18,7 @@ from labelkit.closed_loop.run import EpisodeTask, run_one
 from labelkit.closed_loop.scenes import GeneratedScenes, stacked_boxes
 from labelkit.closed_loop.suction import SuctionCup
 from labelkit.closed_loop.world import BoxSpec, build_box_world
-from tests.test_closed_loop import PUDDING
+from tests.fixtures.closed_loop import PUDDING
 
 PARK = np.array([0.3, -0.3, 0.5])
 SCENE = SimConfig(width=64, height=48, renderer="tiny", difficulty_objects={"easy": 6, "moderate": 8, "hard": 10})  # fmt: skip

@@ -23,7 +23,7 @@ from schemas.codec import decode_png, encode_sample, quantise_depth
 from schemas.hf import features_yaml, hf_features
 from schemas.io import SchemaVersionError, ShardWriter, check_schema, iter_samples
 from schemas.upgrade import upgrade_folder
-from tests.test_schemas import make_sample
+from tests.fixtures.samples import make_sample
 
 H, W = 24, 32
 

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 from labelkit.stages.label import estimate_cost
 from schemas.io import shard_files
 from tests import test_stages
-from tests.test_stages import CONFIG, KEY, labelkit
+from tests.fixtures.stages import CONFIG, KEY, labelkit
 from vlm_clients.answers import parse_answer
 from vlm_clients.config import PromptConfig, RenderConfig
 from vlm_clients.prompt_text import prompt_version

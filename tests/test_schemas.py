@@ -20,62 +20,8 @@ from schemas.io import (
     sha256_file,
     shard_path,
 )
-from schemas.records import (
-    DEPTH_SCALE,
-    FitQuality,
-    Label,
-    ObjectAttributes,
-    ObjectRecord,
-    Sample,
-)
-
-
-def make_sample(i: int = 0, h: int = 48, w: int = 64, seed: int = 0) -> Sample:
-    rng = np.random.default_rng(seed + i)
-    inst = np.zeros((h, w), np.uint16)
-    inst[5:20, 5:30] = 1
-    inst[25:40, 30:60] = 2
-    objs = [
-        ObjectRecord(
-            id=k,
-            category="sugar_box",
-            center_world=tuple(rng.normal(size=3)),
-            quat_world=(0.0, 0.0, 0.0, 1.0),
-            euler_world=(0.0, 0.0, 0.1),
-            extent=(0.1, 0.05, 0.02),
-            center_cam=(0.0, 0.0, 0.9),
-            bbox_2d=(5.0, 5.0, 30.0, 20.0),
-            visible_px=375,
-            visibility=0.9,
-            fit_quality=FitQuality(0.9, 0.001, 1.0, 100, "") if k == 2 else None,
-            attributes=ObjectAttributes(
-                True, False, "large", "small", 3.0, "small", 0.4, 0.05, 0.02
-            )
-            if k == 1
-            else None,
-        )
-        for k in (1, 2)
-    ]
-    return Sample(
-        sample_id=f"sim-easy-s{i:07d}-t00",
-        scene_id=f"sim-easy-s{i:07d}",
-        step=0,
-        source="sim",
-        difficulty="easy",
-        split="",
-        seed=123 + i,
-        rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
-        depth=rng.uniform(0.5, 1.0, (h, w)).astype(np.float32),
-        instances=inst,
-        intrinsics=np.eye(3),
-        cam_to_world=np.eye(4),
-        ee_pose=np.arange(7, dtype=np.float64),
-        objects=objs,
-        labels=[Label("offline", "sph-pl", "v1", [2, 1], True, simulated=True)],
-        order=[2, 1],
-        order_scores=[0.5, -0.5],
-        label_agreement=1.0,
-    )
+from schemas.records import DEPTH_SCALE
+from tests.fixtures.samples import make_sample
 
 
 def test_sample_round_trip_in_memory():

@@ -9,45 +9,10 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from labelkit.cli import main
 from labelkit.fusion import kendall_tau
 from schemas.io import iter_rows, iter_samples, shard_files
+from tests.fixtures.stages import CONFIG, KEY, labelkit
 from vlm_clients.testing.loopback import LoopbackServer
-
-KEY = "fake-test-key-0123456789abcdef"
-
-CONFIG = """
-[generate]
-seed = 11
-scenes_per_shard = 1
-samples = {{ easy = 4 }}
-
-[generate.sim]
-width = 128
-height = 96
-states_per_scene = 2
-renderer = "tiny"
-difficulty_objects = {{ easy = 8, moderate = 9, hard = 12 }}
-
-[label]
-[[label.labelers]]
-name = "loop"
-provider = "openai"
-base_url = "{url}"
-model = "loop-1"
-api_key_env = "LABELKIT_TEST_KEY"
-samples = 2
-concurrency = 4
-price_input_per_mtok = 1.0
-price_output_per_mtok = 2.0
-
-[aggregate]
-val_samples = 2
-"""
-
-
-def labelkit(*args) -> int:
-    return main([str(a) for a in args])
 
 
 @pytest.fixture(scope="module")
