@@ -10,7 +10,11 @@ primitives, workers 1) is labelled twice from the same generate and annotate fol
   ``[label.physics]`` (3 SPH + 2 random candidates, audit of each offline ranking's
   first 3 picks, one-step search); its cost is the label stage's CPU seconds less the
   baseline's, so it includes rebuilding each scene from its seed;
-- greedy (``--greedy``): the same with ``search = "greedy"`` (depth 2).
+- greedy (``--greedy``): the same with ``search = "greedy"`` (depth 2);
+- legacy (``--compare``): the physics labeller with the closed loop's earlier pick and
+  settle settings (``LEGACY_PICK`` / ``LEGACY_SIM``: a 10 cm approach, the whole lift
+  stepped, settles of at least 1 s at rest below 1 mm/s), beside the current ones, with
+  the share of samples whose physics first pick is the same under both.
 
 Prints core-s per sample, trials and physics steps per sample, and the first-pick
 agreement of physics with SPH. CPU time, not wall time: the figures hold on a shared
@@ -65,6 +69,28 @@ search = "{search}"
 """
 
 
+def legacy_tables() -> str:
+    """``[label.physics.pick]`` / ``[label.physics.sim]`` with the earlier settings."""
+    from labelkit.closed_loop.config import LEGACY_PICK, LEGACY_SIM
+
+    def table(name: str, values: dict) -> str:
+        rows = "".join(f"{k} = {json.dumps(v)}\n" for k, v in values.items())
+        return f"\n[label.physics.{name}]\n{rows}"
+
+    return table("pick", LEGACY_PICK) + table("sim", LEGACY_SIM)
+
+
+def physics_first_picks(folder: Path) -> dict[str, int]:
+    import pyarrow.parquet as pq
+
+    out = {}
+    for f in sorted((folder / "data").glob("*.parquet")):
+        for r in pq.read_table(f, columns=["sample_id", "labeler", "ranking"]).to_pylist():
+            if r["labeler"] == "physics" and r["ranking"]:
+                out[r["sample_id"]] = r["ranking"][0]
+    return out
+
+
 def label_stats(folder: Path) -> dict:
     data = json.loads((folder / "manifest.json").read_text())
     shards = [s for s in data["shards"].values() if s.get("status") == "done"]
@@ -114,6 +140,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--difficulties", nargs="+", default=["easy", "moderate", "hard"])
     ap.add_argument("--greedy", action="store_true", help="also measure search = greedy")
+    ap.add_argument("--compare", action="store_true", help="also the earlier pick / settle")
     ap.add_argument("--out", type=Path, help="keep the builds here (default: a temp folder)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -125,9 +152,15 @@ def main() -> None:
             samples = args.scenes * 15
             base = build(work, d, samples, "")
             base_cpu = base["cpu_seconds"] / samples
-            modes = ["one_step"] + (["greedy"] if args.greedy else [])
+            modes = (["legacy"] if args.compare else []) + ["one_step"]
+            modes += ["greedy"] if args.greedy else []
+            folders = {}
             for mode in modes:
-                run = build(work, d, samples, PHYSICS.format(search=mode))
+                physics = PHYSICS.format(search="one_step" if mode == "legacy" else mode)
+                run = build(
+                    work, d, samples, physics + (legacy_tables() if mode == "legacy" else "")
+                )
+                folders[mode] = run["folder"]
                 n = run.get("physics_samples", 0) or 1
                 cost = run["cpu_seconds"] / n - base_cpu
                 print(
@@ -136,6 +169,14 @@ def main() -> None:
                     f"{run.get('physics_steps', 0) / n:>12.0f}  "
                     f"{first_pick_agreement(run['folder']):>16.2f}  ({base_cpu:.4f})"
                 )
+            if args.compare:
+                old, new = (
+                    physics_first_picks(folders["legacy"]),
+                    physics_first_picks(folders["one_step"]),
+                )
+                same = [old[k] == new[k] for k in old if k in new]
+                print(f"{d:<11} first pick unchanged, legacy -> current: "
+                      f"{sum(same)} of {len(same)} samples ({100 * statistics.fmean(same):.1f} %)")  # fmt: skip
 
 
 if __name__ == "__main__":

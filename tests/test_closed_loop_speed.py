@@ -12,7 +12,14 @@ import pytest
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from labelkit.closed_loop.config import LEGACY_PICK, LEGACY_SIM, EvalConfig, PickConfig, SimSettings
-from labelkit.closed_loop.pick import CONTACT_OTHER, SUCCESS, attempt_pick
+from labelkit.closed_loop.pick import (
+    COLLISION_AT_PREPICK,
+    CONTACT_OTHER,
+    SUCCESS,
+    Approach,
+    _execute,
+    attempt_pick,
+)
 from labelkit.closed_loop.profile import PhaseProfiler
 from labelkit.closed_loop.run import EpisodeTask, run_one
 from labelkit.closed_loop.scenes import GeneratedScenes, stacked_boxes
@@ -155,3 +162,31 @@ def test_profiler_counts_the_steps_of_every_phase() -> None:
     assert sum(prof.stats[p].steps for p in phases if p in prof.stats) == logged
     assert prof.stats["build"].steps > 0 and prof.stats["settle"].calls == len(attempts)
     assert "| approach |" in prof.table()
+
+
+def _beside_a_taller_box() -> tuple[list[BoxSpec], Approach]:
+    """A flat box and, 1 mm beyond its +x side, a box 5 cm taller; the pick point is 1 cm
+    inside that side, so a cup 3 cm above the face overlaps the taller box's side."""
+    from generators.workspace import SUCTION_CUP_RADIUS
+
+    half = PUDDING[0] / 2.0
+    tall = (0.06, 0.06, PUDDING[2] + 0.05)
+    specs = [BoxSpec(1, (0.0, 0.0, PUDDING[2] / 2.0), PUDDING),
+             BoxSpec(2, (half + 0.031, 0.0, tall[2] / 2.0), tall)]  # fmt: skip
+    point = np.array([half - SUCTION_CUP_RADIUS + 0.005, 0.0, PUDDING[2]])
+    return specs, Approach(None, point, np.array([0.0, 0.0, 1.0]), 0.0, 0.03, False)
+
+
+def test_a_cup_placed_into_a_neighbour_starts_further_out_and_meets_it_on_the_way() -> None:
+    specs, plan = _beside_a_taller_box()
+    outcomes = {}
+    for fallback in (0.10, 0.0):
+        with BulletClient("tiny") as client:
+            world = build_box_world(client, specs, SCENE)
+            for _ in range(60):
+                client.stepSimulation()
+            pick = PickConfig(prepick_fallback_clearance=fallback)
+            cup = SuctionCup(client, pick, PARK)
+            outcomes[fallback] = _execute(world, cup, 1, plan, world.pile_top())
+    assert outcomes[0.0].outcome == COLLISION_AT_PREPICK
+    assert outcomes[0.10].outcome == CONTACT_OTHER and outcomes[0.10].touched == [2]

@@ -67,6 +67,13 @@ class PickConfig:
     guarded stretch; the earlier 0.10 m (about 240 steps per pick at 0.10 m/s, a quarter
     of an episode's physics) gives the same contacts, as the cup meets nothing before the
     face (BENCHMARKS.md, "Closed-loop speed")."""
+    prepick_fallback_clearance: float = 0.10
+    """Where the cup placed at ``prepick_clearance`` would overlap a neighbour (the cover
+    rays sample the rim at ``1 + rim_rays`` points and can miss a corner of a neighbour
+    that reaches over the rim), it is placed this far (m) out instead and approaches from
+    there: it meets that neighbour on the way (``contact_other``), as the earlier 0.10 m
+    approach did, instead of a ``collision_at_prepick`` the longer approach never had.
+    Values at or below the standoff turn the check off."""
     approach_speed: float = 0.10
     """m/s along the approach axis: the guarded approach of a suction arm, slow enough that
     the cup's impact does not push the target."""
@@ -184,6 +191,10 @@ class PickConfig:
             raise ValueError(
                 f"on_wrong_contact must be one of {WRONG_CONTACT}, got {self.on_wrong_contact!r}"
             )
+        if not self.prepick_fallback_clearance >= 0:
+            raise ValueError(
+                f"prepick_fallback_clearance must be >= 0, got {self.prepick_fallback_clearance!r}"
+            )
         if self.lift_mode not in LIFT_MODES:
             raise ValueError(f"lift_mode must be one of {LIFT_MODES}, got {self.lift_mode!r}")
         if self.clear_margin < 0:
@@ -201,7 +212,12 @@ class PickConfig:
             raise ValueError(f"occluder_tolerance must be >= 0, got {self.occluder_tolerance!r}")
 
 
-LEGACY_PICK = {"prepick_clearance": 0.10, "approach_travel": 0.13, "lift_mode": "full"}
+LEGACY_PICK = {
+    "prepick_clearance": 0.10,
+    "approach_travel": 0.13,
+    "lift_mode": "full",
+    "prepick_fallback_clearance": 0.10,
+}
 """``PickConfig`` fields of the evaluator before its speed settings (a 10 cm guarded
 approach, every step of the lift simulated): ``--set pick.KEY=VALUE`` each, or
 ``pick = {...}``, to compare (``benchmarks/bench_eval.py --compare``)."""

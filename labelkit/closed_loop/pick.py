@@ -18,8 +18,10 @@ Procedure (at the simulation's fixed step; every loop is capped in steps):
    place the pre-pick pose beyond what covers the face (so the cup never starts inside
    a body).
 3. **Pre-pick**: the cup, oriented along the axis, is placed ``prepick_clearance`` (or
-   just beyond the highest cover) from the pick point along the axis; one step is run;
-   any contact is ``collision_at_prepick``.
+   just beyond the highest cover) from the pick point along the axis; where the cup would
+   overlap a neighbour there (the rays sample the rim and can miss a corner), it is placed
+   ``prepick_fallback_clearance`` out instead, and meets that neighbour on its way in as
+   a longer approach would. One step is run; any contact is ``collision_at_prepick``.
 4. **Approach** along the axis at ``approach_speed``, for at most the pre-pick distance
    plus ``approach_travel - prepick_clearance``. The first contact decides: only the
    target -> attach; anything else (a cover, a neighbour, the table) -> the attempt is
@@ -232,14 +234,21 @@ def _execute(
     cfg = cup.cfg
     c = world.client
     point, axis = plan.point, plan.axis
-    tip = point + axis * plan.standoff
+    standoff = plan.standoff
+    tip = point + axis * standoff
     cup.teleport(tip, quat_z_to(axis))
+    if cfg.prepick_fallback_clearance > standoff:
+        c.performCollisionDetection()  # contacts at the placed pose, without a step
+        if cup.touching():
+            standoff = cfg.prepick_fallback_clearance
+            tip = point + axis * standoff
+            cup.teleport(tip, quat_z_to(axis))
     c.stepSimulation()
     steps = 1
     if cup.touching():
         return PickResult(target, COLLISION_AT_PREPICK, point, steps, _ids(world, cup.touching()))
     step = cfg.approach_speed * TIME_STEP
-    travel = plan.standoff + cfg.approach_travel - cfg.prepick_clearance
+    travel = standoff + cfg.approach_travel - cfg.prepick_clearance
     for _ in range(math.ceil(travel / step)):
         tip = tip - axis * step
         cup.command(tip)
