@@ -28,7 +28,6 @@ import argparse
 import collections
 import dataclasses
 import datetime
-import json
 import os
 import statistics
 import tempfile
@@ -108,19 +107,15 @@ def profile(args: argparse.Namespace) -> None:
 
 def _outcomes(out: Path, policy: str, difficulty: str) -> tuple[collections.Counter, list[int]]:
     """Attempt outcomes and physics steps per episode from a run's episode logs."""
+    from eval_compare import log_stats
+
     from labelkit.closed_loop.run import policy_slug
 
     counts: collections.Counter = collections.Counter()
     steps = []
     for log in sorted((out / "episodes" / policy_slug(policy) / difficulty).glob("*.jsonl")):
-        n = 0
-        for line in log.read_text().splitlines():
-            r = json.loads(line)
-            if r["event"] == "start":
-                n += r.get("settle_steps", 0)
-            if r["event"] == "attempt":
-                n += r["steps"] + r["settle_steps"]
-                counts[r["outcome"]] += 1
+        c, n = log_stats(out, policy_slug(policy), difficulty, int(log.stem[2:]))
+        counts += c
         steps.append(n)
     return counts, steps
 
