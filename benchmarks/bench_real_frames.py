@@ -75,7 +75,9 @@ def main() -> None:
             )
     print(f"\ngood {grades['good']}, doubtful {grades['doubtful']}, bad {grades['bad']}")
     if args.seeds:
-        print(f"largest corner change over {args.seeds} seeds: {seed_spread(args.root, args.seeds) * 1e3:.1f} mm")
+        print(
+            f"largest corner change over {args.seeds} seeds: {seed_spread(args.root, args.seeds) * 1e3:.1f} mm"
+        )
 
 
 if __name__ == "__main__":

@@ -20,7 +20,9 @@ the file metadata (``HF_METADATA_KEY``), so ``datasets`` decodes them as PIL ima
 Versions: 1.x stored the PNGs as plain ``binary`` columns; 2.0 wraps them in
 ``IMAGE_STRUCT`` (the same PNG bytes) and gives each object a ``truncated`` flag (the
 image border cuts it; 1.x objects upgrade with ``False``). ``python -m schemas.upgrade OLD NEW`` rewrites a
-1.x folder as 2.0 without decoding any image.
+1.x folder as 2.0 without decoding any image. 2.1 (minor: 2.0 files still read, their
+missing fields are empty) adds ``fit_flags`` to each object and ``note`` to its
+``fit_quality``.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import json
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "2.0"
+SCHEMA_VERSION = "2.1"
 SCHEMA_VERSION_KEY = b"labelkit.schema_version"
 TABLE_KIND_KEY = b"labelkit.table"
 HF_METADATA_KEY = b"huggingface"
@@ -56,6 +58,7 @@ FIT_QUALITY_STRUCT = pa.struct(
         ("visible_fraction", pa.float64()),
         ("num_points", pa.int32()),
         ("reason", pa.string()),
+        ("note", pa.string()),
     ]
 )
 
@@ -88,6 +91,7 @@ OBJECT_STRUCT = pa.struct(
         ("truncated", pa.bool_()),
         ("fit_quality", FIT_QUALITY_STRUCT),
         ("attributes", ATTRIBUTES_STRUCT),
+        ("fit_flags", pa.list_(pa.string())),
     ]
 )
 

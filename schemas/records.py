@@ -35,6 +35,24 @@ REAL_CATEGORIES = ("box", "bag", "unknown")
 DIFFICULTIES = ("easy", "moderate", "hard")
 SPLITS = ("train", "val", "test")
 
+HELD = "held"
+FIT_FLAGS = (
+    HELD,
+    "off_table",
+    "concave",
+    "few_points",
+    "mostly_inpainted",
+    "points_above_box",
+    "implausible_height",
+)
+"""``ObjectRecord.fit_flags`` values (real data; ``generators.real.boxfit`` says when each is set):
+held: named held by the frame's metadata; off_table: the box's bottom is not the table
+(it rests on another object, or hangs); concave: a flat face was refused as the top
+because points lie above it (a bowl's inside, a cup's wall); few_points: few depth
+points after gating; mostly_inpainted: most mask pixels had no sensor depth;
+points_above_box: many of the mask's depth points lie above the box (bleeding or an
+occluder's depth); implausible_height: the height lies outside the plausible range."""
+
 
 @dataclass
 class FitQuality:
@@ -43,7 +61,9 @@ class FitQuality:
     ``inlier_ratio``: fraction of the instance's points within the top-face RANSAC
     threshold; ``residual``: RMS distance of those inliers to the plane (metres);
     ``visible_fraction``: valid-depth pixels / mask pixels; ``reason``: empty when the
-    fit succeeded, else why it did not (the object is kept, never dropped).
+    fit succeeded, else why it did not (the object is kept, never dropped); ``note``:
+    how a fit that succeeded was degraded or where its bottom came from (schema 2.1;
+    empty in older files).
     """
 
     inlier_ratio: float = 0.0
@@ -51,6 +71,7 @@ class FitQuality:
     visible_fraction: float = 0.0
     num_points: int = 0
     reason: str = ""
+    note: str = ""
 
 
 @dataclass
@@ -89,6 +110,10 @@ class ObjectRecord:
         Silhouette pixels that fall outside the image count as hidden.
     truncated: the image border cuts the object's silhouette (sim: part of it projects
         outside the image; real: the mask touches the image border).
+    fit_flags: real data, what a user should know about the fitted box (``FIT_FLAGS``;
+        schema 2.1, empty for simulated objects and older files). An object flagged
+        ``held`` is in the robot's gripper: it gets no attributes and no place in the
+        pick order.
     """
 
     id: int
@@ -104,6 +129,12 @@ class ObjectRecord:
     truncated: bool = False
     fit_quality: FitQuality | None = None
     attributes: ObjectAttributes | None = None
+    fit_flags: tuple[str, ...] = ()
+
+    @property
+    def held(self) -> bool:
+        """True when the frame's metadata names this object as held by the robot."""
+        return HELD in self.fit_flags
 
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -115,6 +146,7 @@ class ObjectRecord:
         out["visible_px"] = int(self.visible_px)
         out["visibility"] = float(self.visibility)
         out["truncated"] = bool(self.truncated)
+        out["fit_flags"] = [str(f) for f in self.fit_flags]
         return out
 
     @classmethod
@@ -133,9 +165,16 @@ class ObjectRecord:
             visible_px=int(d["visible_px"]),
             visibility=float(d["visibility"]),
             truncated=bool(d.get("truncated", False)),
-            fit_quality=None if fq is None else FitQuality(**fq),
+            fit_quality=None if fq is None else FitQuality(**_known(FitQuality, fq)),
             attributes=None if attrs is None else ObjectAttributes(**attrs),
+            fit_flags=tuple(str(f) for f in d.get("fit_flags") or ()),
         )
+
+
+def _known(cls, d: dict) -> dict:
+    """The keys of ``d`` that are fields of ``cls``, nulls dropped (older files lack fields)."""
+    names = {f.name for f in fields(cls)}
+    return {k: v for k, v in d.items() if k in names and v is not None}
 
 
 @dataclass

@@ -32,6 +32,7 @@ another box gets the height of the stack (its bottom is put on the table).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -56,14 +57,20 @@ from generators.real.plane import (
     table_frame,
     tilt_deg,
 )
+from generators.real.support import ScenePoints, Support, find_support, lowest_height
 from generators.workspace import EE_START_HEIGHT
-from schemas.records import FitQuality, ObjectRecord, Sample
+from schemas.records import FIT_FLAGS, HELD, FitQuality, ObjectRecord, Sample
 
 HIGH_PERCENTILE = 98.0
 """Height of an object without a horizontal top face: this percentile of its point heights."""
 
 MIN_FACE_PIXELS = 10
 """Fewest top-face pixels from which a footprint is taken (else the face's RANSAC inliers)."""
+
+POINTS_ABOVE_M = 0.01
+"""``points_above_box``: a mask point this far above the box's top counts as above it."""
+
+log = logging.getLogger("generators.real.boxfit")
 
 _NAN3 = (math.nan,) * 3
 
@@ -110,6 +117,7 @@ class _Frame:
     t_wc: np.ndarray  # (4, 4)
     e1: np.ndarray  # (3,) in-plane axes, camera frame
     e2: np.ndarray
+    scene: ScenePoints  # the frame's sensor points, for what lies under each object
 
 
 def fit_boxes(sample: Sample, cfg: FitConfig) -> tuple[list[ObjectRecord], FrameFitInfo]:
@@ -130,7 +138,12 @@ def fit_boxes(sample: Sample, cfg: FitConfig) -> tuple[list[ObjectRecord], Frame
         return objects, _finish(info, objects, start)
     t_wc = _world_frame(sample, plane, cfg, info)
     e1, e2 = plane_basis(plane, np.linalg.inv(t_wc)[:3, 0])
-    frame = _Frame(depth, raw_valid, sample.instances, sample.intrinsics, plane, t_wc, e1, e2)
+    scene = ScenePoints.from_frame(
+        depth, raw_valid, sample.instances, sample.intrinsics, plane, e1, e2
+    )
+    frame = _Frame(
+        depth, raw_valid, sample.instances, sample.intrinsics, plane, t_wc, e1, e2, scene
+    )
     objects = [_fit_one(obj, frame, cfg, info) for obj in sample.objects]
     return objects, _finish(info, objects, start)
 
@@ -250,9 +263,10 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
         return _with_fit(obj, FitQuality(visible_fraction=visible, reason=reason), mask_px, visible)
     depth = frame.depth[window]
     eroded = cv2.erode(mask.astype(np.uint8), _disk(cfg.erosion_px)) > 0
+    notes = []
     if (eroded & (depth > 0)).sum() < cfg.min_points:
         eroded = mask
-        info.notes[obj.id] = "mask too thin to erode"
+        notes.append("mask too thin to erode")
     points = _gated_points(eroded & (depth > 0), r0, c0, frame, cfg)
     if len(points) < cfg.min_points:
         quality = FitQuality(
@@ -269,26 +283,144 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
             reason="too few points after outlier removal",
         )
         return _with_fit(obj, quality, mask_px, visible)
-    face = _top_face(cloud, frame.plane, cfg)
+    face, concave = _top_face(cloud, frame.plane, cfg)
     if face is None:
-        height = float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE))
-        footprint = cloud
+        top = _Top.level(float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE)), frame)
+        footprint = _edge_free_footprint(eroded & (depth > 0), depth, r0, c0, frame, cfg, cloud)
         quality = FitQuality(0.0, math.nan, visible, len(cloud), "")
-        info.notes[obj.id] = "no horizontal top face; height from the highest points"
+        notes.append(
+            "top face refused: points above it (concave); height from the highest points"
+            if concave
+            else "no horizontal top face; height from the highest points"
+        )
     else:
         plane, ratio = face
-        height = float(
-            np.median(frame.plane.height(cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]))
-        )
+        on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
         footprint = _face_region(mask & raw, depth, r0, c0, plane, frame, cfg)
         if len(footprint) < MIN_FACE_PIXELS:
-            footprint = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
+            footprint = on_face
+        top = _Top.of_face(plane, on_face, frame, cfg)
         quality = FitQuality(ratio, plane.residual, visible, len(cloud), "")
-    if height <= 0:
+    if top.height_m <= 0:
         quality.reason = "object not above the table plane"
         return _with_fit(obj, quality, mask_px, visible)
     pixel_m = float(np.median(depth[eroded & (depth > 0)])) / frame.k[0, 0]
-    return _box_record(obj, footprint, height, pixel_m, frame, quality, mask_px, visible)
+    box = _box_geometry(footprint, top, pixel_m, frame)
+    lowest = lowest_height(frame.plane.height(cloud))
+    support = find_support(obj.id, box.top_corners_uv, lowest, obj.held, frame.scene, cfg)
+    if support.note():
+        notes.append(support.note())
+    if obj.held:
+        log.warning(
+            "%s: object %d is held by the robot; it is left out of the pick order",
+            info.sample_id, obj.id,
+        )  # fmt: skip
+    record = _box_record(obj, box, support.bottom_m, frame, quality, mask_px, visible)
+    flags = _fit_flags(
+        record, obj, support, concave, len(cloud), visible, eroded & raw, r0, c0, frame, cfg
+    )
+    quality.note = "; ".join(notes)
+    if quality.note:
+        info.notes[obj.id] = quality.note
+    return replace(record, fit_flags=flags)
+
+
+@dataclass(frozen=True)
+class _Top:
+    """The top face: normal (3,) unit, camera frame (the table's for a level face);
+    offset: its plane's d (n . p + d = 0); height_m: its height above the table where
+    level (the highest corner decides for a tilted face)."""
+
+    normal: np.ndarray
+    offset: float
+    height_m: float
+    tilted: bool
+
+    @classmethod
+    def level(cls, height: float, frame: _Frame) -> _Top:
+        return cls(frame.plane.normal, frame.plane.offset - height, height, False)
+
+    @classmethod
+    def of_face(cls, face: Plane, on_face: np.ndarray, frame: _Frame, cfg: FitConfig) -> _Top:
+        heights = frame.plane.height(on_face)
+        level = tilt_deg(face.normal, frame.plane.normal) < cfg.level_max_tilt_deg
+        if level or _face_width(on_face) < cfg.tilt_min_face_m:
+            return cls.level(float(np.median(heights)), frame)
+        return cls(face.normal, face.offset, float(np.max(heights)), True)
+
+
+def _face_width(points: np.ndarray) -> float:
+    """Width (m) of a face's (N, 3) points across their minor in-plane axis (2nd-98th percentile)."""
+    centred = points - points.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    across = centred @ vt[1]
+    return float(np.percentile(across, 98) - np.percentile(across, 2))
+
+
+@dataclass(frozen=True)
+class _BoxGeometry:
+    """A box's top face: centre (3,), x axis (3,) and normal (3,), camera frame; length,
+    width (m); top_corners_uv: (4, 2) its corners in table coordinates."""
+
+    top_centre: np.ndarray
+    x_axis: np.ndarray
+    normal: np.ndarray
+    length: float
+    width: float
+    top_corners_uv: np.ndarray
+    top_corner_heights: np.ndarray
+
+
+def _box_geometry(footprint: np.ndarray, top: _Top, pixel_m: float, frame: _Frame) -> _BoxGeometry:
+    """The top face rectangle of ``footprint`` (N, 3) camera points seen along ``top.normal``."""
+    b1, b2 = plane_basis(Plane(top.normal, top.offset), frame.e1)
+    uv = np.stack([footprint @ b1, footprint @ b2], axis=1)
+    (_, _), (w, h), angle = cv2.minAreaRect(uv.astype(np.float32))
+    theta = math.radians(angle) + (0.0 if w >= h else math.pi / 2)
+    axis = np.array([math.cos(theta), math.sin(theta)])
+    side = np.array([-axis[1], axis[0]])
+    a, b = uv @ axis, uv @ side
+    length = float(a.max() - a.min()) + pixel_m
+    width = float(b.max() - b.min()) + pixel_m
+    mid = 0.5 * (a.max() + a.min()) * axis + 0.5 * (b.max() + b.min()) * side
+    centre = mid[0] * b1 + mid[1] * b2 - top.offset * top.normal  # on the top plane
+    x_cam = axis[0] * b1 + axis[1] * b2
+    y_cam = np.cross(top.normal, x_cam)
+    corners = np.array(
+        [
+            centre + sx * 0.5 * length * x_cam + sy * 0.5 * width * y_cam
+            for sx in (-1, 1)
+            for sy in (-1, 1)
+        ]
+    )  # (4, 3)
+    corners_uv = np.stack([corners @ frame.e1, corners @ frame.e2], axis=1)
+    return _BoxGeometry(
+        centre, x_cam, top.normal, length, width, corners_uv, frame.plane.height(corners)
+    )
+
+
+def _edge_free_footprint(
+    sel: np.ndarray,
+    depth: np.ndarray,
+    r0: int,
+    c0: int,
+    frame: _Frame,
+    cfg: FitConfig,
+    cloud: np.ndarray,
+) -> np.ndarray:
+    """(N, 3) footprint points of an object without a top face: the gated ``sel`` pixels
+    whose 3 x 3 neighbourhood spans at most ``edge_jump_m`` of depth (mixed-depth pixels
+    along silhouette edges stretch a footprint along the view rays); ``cloud`` when too
+    few remain."""
+    kernel = np.ones((3, 3), np.uint8)
+    high = cv2.dilate(depth, kernel)
+    low = cv2.erode(np.where(depth > 0, depth, np.float32(1e6)).astype(np.float32), kernel)
+    steady = (high - low) <= cfg.edge_jump_m
+    points = _gated_points(sel & steady, r0, c0, frame, cfg)
+    if len(points) < cfg.min_points:
+        return cloud
+    kept = _clean_cloud(points, cfg)
+    return kept if len(kept) >= cfg.min_points else cloud
 
 
 def _crop(mask: np.ndarray, pad: int) -> tuple[tuple[int, int], np.ndarray] | None:
@@ -326,19 +458,32 @@ def _clean_cloud(points: np.ndarray, cfg: FitConfig) -> np.ndarray:
     return np.asarray(cloud.points)
 
 
-def _top_face(cloud: np.ndarray, table: Plane, cfg: FitConfig) -> tuple[Plane, float] | None:
-    """The dominant face within ``face_max_tilt_deg`` of the table, and its inlier ratio."""
+def _top_face(
+    cloud: np.ndarray, table: Plane, cfg: FitConfig
+) -> tuple[tuple[Plane, float] | None, bool]:
+    """The top face and its inlier ratio, or None; and whether a flat face was refused.
+
+    Candidates are RANSAC planes of ``cloud`` (N, 3), up to ``face_max_planes``; side
+    faces (tilted more than ``face_max_tilt_deg``) are set aside. The first face within
+    that tilt is the top only when almost all points lie at or below it (at most
+    ``face_max_above_fraction`` more than 2 x ``face_distance_m`` above): a bowl's
+    inside or a slice of a cup's wall fails, and the fit falls back to the highest
+    points, so the answer does not hang on which plane RANSAC drew first.
+    """
     remaining = cloud
     for attempt in range(cfg.face_max_planes):
         if len(remaining) < cfg.min_points:
-            return None
+            return None, False
         plane, inliers = ransac_plane(
             remaining, cfg.face_distance_m, cfg.face_ransac_iters, cfg.seed + attempt
         )
         if tilt_deg(plane.normal, table.normal) <= cfg.face_max_tilt_deg:
-            return plane, float(inliers.sum() / len(cloud))
+            above = float(np.mean(plane.height(cloud) > 2 * cfg.face_distance_m))
+            if above > cfg.face_max_above_fraction:
+                return None, True
+            return (plane, float(inliers.sum() / len(cloud))), False
         remaining = remaining[~inliers]
-    return None
+    return None, False
 
 
 def _face_region(
@@ -366,29 +511,23 @@ def _face_region(
 
 def _box_record(
     obj: ObjectRecord,
-    footprint: np.ndarray,
-    height: float,
-    pixel_m: float,
+    box: _BoxGeometry,
+    bottom_m: float,
     frame: _Frame,
     quality: FitQuality,
     mask_px: int,
     visible: float,
 ) -> ObjectRecord:
-    """The box resting on the table under ``footprint`` (N, 3) camera points, ``height`` metres tall."""
-    plane = frame.plane
-    uv = np.stack([footprint @ frame.e1, footprint @ frame.e2], axis=1)
-    (_, _), (w, h), angle = cv2.minAreaRect(uv.astype(np.float32))
-    theta = math.radians(angle) + (0.0 if w >= h else math.pi / 2)
-    axis = np.array([math.cos(theta), math.sin(theta)])
-    side = np.array([-axis[1], axis[0]])
-    a, b = uv @ axis, uv @ side
-    length = float(a.max() - a.min()) + pixel_m
-    width = float(b.max() - b.min()) + pixel_m
-    mid = 0.5 * (a.max() + a.min()) * axis + 0.5 * (b.max() + b.min()) * side
-    origin = -plane.offset * plane.normal
-    center_cam = origin + mid[0] * frame.e1 + mid[1] * frame.e2 + 0.5 * height * plane.normal
-    x_cam = axis[0] * frame.e1 + axis[1] * frame.e2
-    rot_cam = np.column_stack([x_cam, np.cross(plane.normal, x_cam), plane.normal])
+    """The box under the top face ``box`` whose lowest corner is ``bottom_m`` above the table.
+
+    Its height along its own z (the top face's normal) is (lowest top corner height -
+    bottom) / cos(tilt): a level box spans bottom .. top; a leaning one touches the
+    bottom with its lowest edge.
+    """
+    cos_tilt = float(box.normal @ frame.plane.normal)
+    height = max(float(box.top_corner_heights.min()) - bottom_m, 0.0) / max(cos_tilt, 1e-6)
+    center_cam = box.top_centre - 0.5 * height * box.normal
+    rot_cam = np.column_stack([box.x_axis, np.cross(box.normal, box.x_axis), box.normal])
     rot_world = frame.t_wc[:3, :3] @ rot_cam
     if rot_world[0, 0] < 0:  # yaw in (-90, 90]: turn the box half a turn about its z
         rot_world[:, :2] *= -1.0
@@ -399,12 +538,54 @@ def _box_record(
         center_world=tuple(float(x) for x in center_world),
         quat_world=tuple(float(x) for x in rotation.as_quat()),  # scipy's order is xyzw
         euler_world=tuple(float(x) for x in rotation.as_euler("xyz")),  # extrinsic, like pybullet
-        extent=(length, width, float(height)),
+        extent=(box.length, box.width, float(height)),
         center_cam=tuple(float(x) for x in center_cam),
         visible_px=mask_px,
         visibility=visible,
         fit_quality=quality,
     )
+
+
+def _fit_flags(
+    record: ObjectRecord,
+    obj: ObjectRecord,
+    support: Support,
+    concave: bool,
+    num_points: int,
+    visible: float,
+    sensor: np.ndarray,
+    r0: int,
+    c0: int,
+    frame: _Frame,
+    cfg: FitConfig,
+) -> tuple[str, ...]:
+    """The ``FIT_FLAGS`` that apply to a fitted ``record``; ``sensor``: (h, w) bool crop of
+    the eroded mask's sensor-depth pixels."""
+    flags = set(obj.fit_flags) & {HELD}
+    if support.bottom_m > cfg.table_contact_m:
+        flags.add("off_table")
+    if concave:
+        flags.add("concave")
+    if num_points < cfg.few_points:
+        flags.add("few_points")
+    if visible < cfg.min_sensor_fraction:
+        flags.add("mostly_inpainted")
+    heights = frame.plane.height(_crop_points(sensor, r0, c0, frame))
+    top = _top_height(record, frame)
+    if heights.size and float(np.mean(heights > top + POINTS_ABOVE_M)) > cfg.points_above_fraction:
+        flags.add("points_above_box")
+    if not cfg.min_plausible_height_m <= record.extent[2] <= cfg.max_plausible_height_m:
+        flags.add("implausible_height")
+    return tuple(f for f in FIT_FLAGS if f in flags)
+
+
+def _top_height(record: ObjectRecord, frame: _Frame) -> float:
+    """Height (m) above the table of the box's highest corner."""
+    rot = Rotation.from_quat(record.quat_world).as_matrix()
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    corners = np.asarray(record.center_world) + (signs * 0.5 * np.asarray(record.extent)) @ rot.T
+    t_cw = np.linalg.inv(frame.t_wc)
+    return float(frame.plane.height(corners @ t_cw[:3, :3].T + t_cw[:3, 3]).max())
 
 
 def _with_fit(obj: ObjectRecord, quality: FitQuality, mask_px: int, visible: float) -> ObjectRecord:

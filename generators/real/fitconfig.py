@@ -47,6 +47,43 @@ class FitConfig:
     face_max_tilt_deg: float = 20.0
     face_max_planes: int = 3
     min_points: int = 30
+    face_max_above_fraction: float = 0.03
+    """Top-face test: a flat face is the top only when at most this fraction of the
+    object's points lies more than 2 x ``face_distance_m`` above it (else: concave)."""
+    level_max_tilt_deg: float = 5.0
+    """A top face tilted less than this from the table is level (box z = table normal);
+    a more tilted one (up to ``face_max_tilt_deg``) gives the box its roll and pitch."""
+    tilt_min_face_m: float = 0.05
+    """A tilted face narrower than this is taken as level: the normal of a small face is
+    too noisy to give a box its roll and pitch."""
+    edge_jump_m: float = 0.015
+    """Footprint without a top face: pixels whose 3 x 3 neighbourhood spans more depth
+    than this (mixed depth at silhouette edges) are left out of it."""
+    # --- what holds the object up ---
+    table_contact_m: float = 0.02
+    """An object whose lowest points (2nd percentile) are this close to the table rests on it."""
+    support_margin_m: float = 0.01
+    """The footprint is shrunk by this before looking for what lies under the object."""
+    support_gap_m: float = 0.03
+    """Around the footprint, points at most this far below the object's lowest point are
+    what it rests on (in the footprint itself, anything below it)."""
+    support_min_points: int = 20
+    """Points under the footprint that make a support (another object's top)."""
+    hang_table_fraction: float = 0.3
+    """With nothing under it: the object hangs (bottom = its lowest point) when the table
+    is seen in at least this fraction of its footprint's 1 cm cells; else it rests on
+    the table (a view from above cannot see under an object)."""
+    # --- fit flags ---
+    few_points: int = 100
+    """Flag ``few_points`` when fewer cloud points remain after gating and cleaning."""
+    min_sensor_fraction: float = 0.5
+    """Flag ``mostly_inpainted`` when fewer mask pixels than this had sensor depth."""
+    points_above_fraction: float = 0.05
+    """Flag ``points_above_box`` when more of the eroded mask's depth points than this lie
+    over 1 cm above the box."""
+    min_plausible_height_m: float = 0.005
+    max_plausible_height_m: float = 0.45
+    """Flag ``implausible_height`` outside [min, max] (tabletop objects)."""
     world_frame: str = "auto"
     """``auto``: the recorded pose, else the table frame; ``table``: always the table frame."""
     seed: int = 0
@@ -67,7 +104,10 @@ class FitConfig:
             "inpaint_band_px", "inpaint_max_unknowns", "table_distance_m", "table_ransac_iters",
             "table_max_planes", "table_max_points", "voxel_m", "outlier_neighbors",
             "outlier_std_ratio", "face_distance_m", "face_ransac_iters", "face_max_planes",
-            "min_points", "depth_gate_m", "min_depth_m",
+            "min_points", "depth_gate_m", "min_depth_m", "face_max_above_fraction", "edge_jump_m",
+            "tilt_min_face_m",
+            "table_contact_m", "support_gap_m", "support_min_points", "hang_table_fraction", "few_points",
+            "min_sensor_fraction", "points_above_fraction", "max_plausible_height_m",
         )  # fmt: skip
         for name in names:
             if not getattr(self, name) > 0:
@@ -76,6 +116,12 @@ class FitConfig:
             raise ValueError("erosion_px and min_height_m must be >= 0")
         if not self.max_depth_m > self.min_depth_m:
             raise ValueError(f"max_depth_m must be > min_depth_m ({self.min_depth_m})")
-        for name in ("table_max_tilt_deg", "face_max_tilt_deg"):
+        if self.support_margin_m < 0 or self.min_plausible_height_m < 0:
+            raise ValueError("support_margin_m and min_plausible_height_m must be >= 0")
+        if not self.level_max_tilt_deg < self.face_max_tilt_deg:
+            raise ValueError(
+                f"level_max_tilt_deg must be < face_max_tilt_deg ({self.face_max_tilt_deg})"
+            )
+        for name in ("table_max_tilt_deg", "face_max_tilt_deg", "level_max_tilt_deg"):
             if not 0 < getattr(self, name) < 90:
                 raise ValueError(f"{name} must be in (0, 90) degrees, got {getattr(self, name)}")

@@ -36,7 +36,9 @@ and counted (``ImportStats.skipped``); it keeps its index, so adding the missing
 later changes no other frame's id. Mask ids outside ``id_range`` are dropped with a
 warning and counted (``ImportStats.ids_out_of_range``). A frame with fewer than
 ``min_objects`` instances, or a depth image smaller than ``min_image_px`` on a side,
-is refused with a ``RealDataError``. The difficulty is the config's, or with
+is refused with a ``RealDataError``. Objects the frame's metadata (the pose file) names
+as held by the robot (a ``held`` id list, or M2T2's ``object_label``) get the ``held``
+fit flag (``readers.read_held``). The difficulty is the config's, or with
 ``difficulty = "auto"`` that of the frame's object count (``FrameConfig.difficulty_for``).
 
 RGB of another resolution than the depth is resized to the depth image (the two must
@@ -72,7 +74,7 @@ from generators.real.layouts import (
     natural_key,
     resolve_pattern,
 )
-from schemas.records import ObjectRecord, Sample, sample_id_for, scene_id_for
+from schemas.records import HELD, ObjectRecord, Sample, sample_id_for, scene_id_for
 
 __all__ = [
     "LAYOUTS", "Categories", "FrameConfig", "FrameFiles", "ImportStats", "Layout", "RealConfig",
@@ -229,6 +231,10 @@ def load_frame(
     if files.pose is not None:
         cam_to_world = readers.read_pose(files.pose, frame)
     difficulty = cfg.difficulty_for(len(instances.ids))
+    objects = initial_objects(instances, depth, categories)
+    held = readers.read_held(files.pose, frame) if files.pose is not None else ()
+    if held:
+        objects = [replace(o, fit_flags=(HELD,)) if o.id in held else o for o in objects]
     return Sample(
         sample_id=frame_sample_id(difficulty, scene_index, frame),
         scene_id=scene_id_for(SOURCE, difficulty, scene_index),
@@ -243,7 +249,7 @@ def load_frame(
         intrinsics=k,
         cam_to_world=cam_to_world,
         ee_pose=_ee_pose(files, frame),
-        objects=initial_objects(instances, depth, categories),
+        objects=objects,
     )
 
 

@@ -137,6 +137,40 @@ def read_pose(path: Path, frame: str) -> np.ndarray:
     return validate_pose(pose, frame, path.name)
 
 
+HELD_KEYS = ("held", "held_ids")
+"""Keys of a frame's metadata mapping that list the instance ids the robot holds."""
+
+
+def read_held(path: Path, frame: str) -> tuple[int, ...]:
+    """Instance ids held by the robot, from a frame's metadata mapping (JSON, YAML, pickle).
+
+    ``held`` / ``held_ids``: a list of ids (any layout); M2T2's ``object_label``: the name
+    of the object in the gripper, an id through the file's ``label_map``. Files that are
+    not mappings (``.tf``, ``.npy``) hold none.
+    """
+    if path.suffix.lower() in (".tf", ".npy", ".txt"):
+        return ()
+    data = _read_any(path, frame, "metadata")
+    if not isinstance(data, dict):
+        return ()
+    value = next((data[key] for key in HELD_KEYS if key in data), None)
+    if value is not None:
+        items = [value] if isinstance(value, (int, float, str)) else list(value)
+        try:
+            return tuple(sorted({int(v) for v in items}))
+        except (TypeError, ValueError):
+            raise RealDataError(
+                frame, f"{path.name}: 'held' must be a list of instance ids, got {value!r}"
+            ) from None
+    label = data.get("object_label")
+    if not label:
+        return ()
+    label_map = data.get("label_map") or {}
+    if isinstance(label, str) and label in label_map:
+        return (int(label_map[label]),)
+    raise RealDataError(frame, f"{path.name}: object_label {label!r} is not a key of its label_map")
+
+
 def read_ee_pose(path: Path, frame: str) -> np.ndarray | None:
     """(7,) float64 end-effector pose (xyz m + quaternion xyzw, world), or None if not in the file.
 
