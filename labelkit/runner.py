@@ -42,6 +42,7 @@ SUMMARY_STATS = (
     "fallen",
     "settle_timeouts",
     "unfitted",
+    "flagged_fits",
     "labels",
     "valid",
     "invalid",

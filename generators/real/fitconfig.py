@@ -61,7 +61,7 @@ class FitConfig:
     than this (mixed depth at silhouette edges) are left out of it."""
     # --- what holds the object up ---
     table_contact_m: float = 0.02
-    """An object whose lowest points (2nd percentile) are this close to the table rests on it."""
+    """An object whose lowest points (``support.LOW_PERCENTILE``) are this close to the table rests on it."""
     support_margin_m: float = 0.01
     """The footprint is shrunk by this before looking for what lies under the object."""
     support_gap_m: float = 0.03

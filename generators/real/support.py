@@ -30,7 +30,7 @@ import numpy as np
 from generators.real.fitconfig import FitConfig
 from generators.real.plane import Plane, backproject
 
-LOW_PERCENTILE = 2.0
+LOW_PERCENTILE = 0.5
 """An object's lowest point: this percentile of its point heights (robust to stray points)."""
 SUPPORT_PERCENTILE = 95.0
 """The top of what lies under an object: this percentile of those points' heights."""

@@ -7,13 +7,18 @@ folders behind it (no extra arguments). Writes::
     OUT/manifest.json, OUT/splits.json, OUT/README.md (dataset card), OUT/figures/*.png,
     OUT/label_audit.json (agreement by labeller, physics audit: ``labelkit.audit``)
 
+Each row goes under its own split and difficulty: output shard ``k`` is the part of
+input shard ``i`` in one (split, difficulty) cell, so a shard that mixes difficulties
+is exported under each of their folders. Real frames keep the split they were imported
+with (``real_split = "keep"``, the default: ``test`` frames form a ``test`` split);
+``real_split = "resplit"`` splits them with the simulated scenes.
+
 Splits are made by scene, never by sample, so no rollout state of a validation scene
 is in training, and they are stratified by difficulty: each difficulty gets its share
 of ``val_samples`` (see ``assign_splits``). The split is exact whenever
 ``val_samples`` is a multiple of the rollout length, and at least one scene always
-stays in ``train``. Output shard ``k`` is the part of input shard ``i`` in one
-split; its file keeps the input's index, so the export is a pure function of the
-inputs and the config and reruns are byte-identical.
+stays in ``train``. An output file keeps its input shard's index, so the export is a
+pure function of the inputs and the config and reruns are byte-identical.
 
 Every image column is decoded once before export (``check_images``), so an image that
 does not decode never reaches a benchmark.
@@ -21,7 +26,8 @@ does not decode never reaches a benchmark.
 Low-agreement samples (``fusion.min_agreement``) are flagged (``label_flagged``) or,
 with ``fusion.low_agreement = "exclude"``, left out; either way they are counted in
 the manifest and the card. A sample of two or more objects with no usable label gets
-no made-up order: it is left out and counted (``no_valid_label``) in both.
+no made-up order: it is left out and counted (``no_valid_label``) in both. Objects held
+by the robot (real frames) are left out of the order; their ``order_scores`` are NaN.
 """
 
 from __future__ import annotations
@@ -40,9 +46,10 @@ from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_inp
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict
 from schemas.io import iter_rows, read_table
-from schemas.records import SPLITS
+from schemas.records import HELD, SPLITS
 
 SCHEMA = SAMPLE_SCHEMA
+REAL_SPLIT_MODES = ("keep", "resplit")
 
 
 @dataclass
@@ -61,10 +68,18 @@ class AggregateConfig:
     split_seed: int = 0
     fusion: FusionConfig = field(default_factory=FusionConfig)
     labelers: list[str] = field(default_factory=list, metadata=HASH_IF_SET)
+    real_split: str = field(default="keep", metadata=HASH_IF_SET)
+    """``keep``: a real frame keeps the split it was imported with (``[generate.real]
+    split``; ``test`` frames form a ``test`` split); ``resplit``: real scenes are split
+    into train / val with the simulated ones."""
 
     def __post_init__(self) -> None:
         if self.val_samples < 0:
             raise ValueError(f"val_samples: must be >= 0, got {self.val_samples}")
+        if self.real_split not in REAL_SPLIT_MODES:
+            raise ValueError(
+                f"real_split: must be one of {REAL_SPLIT_MODES}, got {self.real_split!r}"
+            )
 
 
 STAGE = StageSpec(
@@ -175,23 +190,30 @@ def _quotas(samples: dict[str, int], val_samples: int) -> dict[str, int]:
 def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     paths = stage_inputs(Path(inputs["labels"]))
     num_in = input_shards(Path(paths["labels"]), "label")
-    per_shard: list[tuple[str, Counter]] = []
+    per_shard: list[Counter] = []  # (scene_id, difficulty) -> samples, per input shard
     scene_samples: Counter = Counter()
     difficulty_of: dict[str, str] = {}
+    kept: dict[str, str] = {}  # scene_id -> imported split, for real scenes that keep it
     for i in range(num_in):
-        table = read_table(require_input(paths["annotated"], i), ["scene_id", "difficulty"])
-        scenes = Counter(table.column("scene_id").to_pylist())
-        difficulty = table.column("difficulty")[0].as_py() if table.num_rows else "easy"
-        per_shard.append((difficulty, scenes))
-        scene_samples.update(scenes)
-        difficulty_of.update(dict.fromkeys(scenes, difficulty))
+        cols = ["scene_id", "difficulty", "source", "split"]
+        rows = read_table(require_input(paths["scenes"], i), cols).to_pylist()
+        per_shard.append(Counter((r["scene_id"], r["difficulty"]) for r in rows))
+        for r in rows:
+            difficulty_of[r["scene_id"]] = r["difficulty"]
+            if r["source"] == "real" and cfg.real_split == "keep" and r["split"] in SPLITS:
+                kept[r["scene_id"]] = r["split"]
+            else:
+                scene_samples[r["scene_id"]] += 1
     split_of = assign_splits(dict(scene_samples), cfg.val_samples, cfg.split_seed, difficulty_of)
+    split_of.update(kept)
     table = []
-    for i, (difficulty, scenes) in enumerate(per_shard):
-        for split in SPLITS:
-            n = sum(c for s, c in scenes.items() if split_of[s] == split)
-            if n:
-                table.append((i, split, difficulty, n))
+    for i, scenes in enumerate(per_shard):
+        cells: Counter = Counter()
+        for (scene, difficulty), n in scenes.items():
+            cells[(split_of[scene], difficulty)] += n
+        for split in SPLITS:  # one output shard per (input shard, split, difficulty)
+            for difficulty in sorted(d for s, d in cells if s == split):
+                table.append((i, split, difficulty, cells[(split, difficulty)]))
     return StagePlan(
         num_shards=len(table),
         inputs=paths,
@@ -206,7 +228,7 @@ def shard_file(plan: StagePlan, index: int) -> str:
 
 
 def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
-    i, split, _, _ = plan.extra["_table"][index]
+    i, split, difficulty, _ = plan.extra["_table"][index]
     split_of = plan.extra["_split_of"]
     annotations = {
         r["sample_id"]: r
@@ -219,7 +241,7 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
             labels[r.pop("sample_id")].append(r)
     counts = Counter()
     for row in scene_rows(plan.inputs["scenes"], i, batch_size=4):
-        if split_of[row["scene_id"]] != split:
+        if split_of[row["scene_id"]] != split or row["difficulty"] != difficulty:
             continue
         check_images(row, plan.inputs["scenes"], i)
         ann = annotations.get(row["sample_id"])
@@ -228,8 +250,9 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
         sample_labels = sorted(
             labels.get(row["sample_id"], []), key=lambda d: (d["labeler"], d["sample_index"])
         )
-        ids = [o["id"] for o in ann["objects"]]
+        ids = pickable_ids(ann["objects"])
         fusion = fuse_labels([label_from_dict(d) for d in sample_labels], ids, cfg.fusion)
+        score_of = dict(zip(ids, fusion.scores, strict=True))
         counts["samples"] += 1
         if fusion.num_rankings == 0 and len(ids) > 1:
             counts["no_valid_label"] += 1  # no order is made up for it: left out, counted
@@ -245,12 +268,18 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
             objects=ann["objects"],
             labels=sample_labels,
             order=[int(x) for x in fusion.order],
-            order_scores=[float(x) for x in fusion.scores],
+            order_scores=[float(score_of.get(o["id"], np.nan)) for o in ann["objects"]],
             label_agreement=float(fusion.agreement),
             label_flagged=bool(fusion.flagged),
         )
         yield row
     stats.update(counts)
+
+
+def pickable_ids(objects: list[dict]) -> list[int]:
+    """Ids of the objects that take part in the order: all but those held by the robot
+    (``held`` fit flag), whose ``order_scores`` entry is NaN."""
+    return [o["id"] for o in objects if HELD not in (o.get("fit_flags") or ())]
 
 
 def check_images(row: dict, scenes: str, index: int) -> None:

@@ -3,11 +3,15 @@
 One output shard per ``generate`` shard (same index), narrow and keyed by
 ``sample_id``: images are not copied. Simulated samples take their boxes from the
 ground truth; real samples get boxes fitted from masks + depth first
-(``generators.real.boxfit``), then the same priors code runs on both.
+(``generators.real.boxfit``), then the same priors code runs on both. Real objects
+keep their ``fit_flags`` and fit notes (``fit_quality.note``); the shard stats count
+objects with any flag (``flagged_fits``) and each flag (``fit_<flag>``). Objects held
+by the robot get no attributes and no place in ``sph_order``.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +22,7 @@ from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
 from schemas.codec import decode_row
 from schemas.io import iter_rows
-from schemas.records import ObjectArrays, ObjectRecord, Sample
+from schemas.records import FIT_FLAGS, ObjectArrays, ObjectRecord, Sample
 
 SCHEMA = ANNOTATION_SCHEMA
 
@@ -58,6 +62,7 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
     scenes = require_input(plan.inputs["scenes"], index)
     real_cfg = None
     n_objects = n_unfitted = 0
+    flag_counts: Counter = Counter()
     for row in iter_rows(scenes, columns=None if _is_real(scenes) else _NO_IMAGES):
         filled = float("nan")
         cam_to_world, ee_pose = row["cam_to_world"], row["ee_pose"]
@@ -70,6 +75,8 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
         order = scene_sph_order(objects, np.asarray(ee_pose), cfg.priors)
         n_objects += len(objects)
         n_unfitted += sum(1 for o in objects if o.fit_quality is not None and o.fit_quality.reason)
+        flag_counts.update(f for o in objects for f in o.fit_flags)
+        flag_counts["flagged_fits"] += sum(1 for o in objects if o.fit_flags)
         yield {
             "sample_id": row["sample_id"],
             "scene_id": row["scene_id"],
@@ -83,7 +90,14 @@ def shard_rows(cfg: AnnotateConfig, plan: StagePlan, index: int, stats: dict):
             "sph_order": [int(i) for i in order],
             "depth_filled_fraction": filled,
         }
-    stats.update(objects=n_objects, unfitted=n_unfitted)
+    stats.update(objects=n_objects, unfitted=n_unfitted, **fit_flag_stats(flag_counts))
+
+
+def fit_flag_stats(counts: Counter) -> dict[str, int]:
+    """Shard stats: ``flagged_fits`` (objects with any fit flag) and ``fit_<flag>`` per flag."""
+    out = {"flagged_fits": int(counts.get("flagged_fits", 0))}
+    out.update({f"fit_{flag}": int(counts[flag]) for flag in FIT_FLAGS if counts.get(flag)})
+    return out
 
 
 def _is_real(path: Path) -> bool:
@@ -96,8 +110,9 @@ def _is_real(path: Path) -> bool:
 
 
 def _fitted(objects: list[ObjectRecord]) -> list[ObjectRecord]:
-    """Objects whose box is known (real objects that could not be fitted have NaN poses)."""
-    return [o for o in objects if np.all(np.isfinite(o.center_world))]
+    """Objects that can be picked and whose box is known: real objects that could not be
+    fitted have NaN poses; one held by the robot (``held`` fit flag) is not on the table."""
+    return [o for o in objects if np.all(np.isfinite(o.center_world)) and not o.held]
 
 
 def annotate_objects(
@@ -119,12 +134,13 @@ def annotate_objects(
 def scene_sph_order(
     objects: list[ObjectRecord], ee_pose: np.ndarray, cfg: PriorsConfig
 ) -> list[int]:
-    """SPH order of the boxed objects, then any unboxed ones by id (they cannot be ranked)."""
+    """SPH order of the boxed objects, then any unboxed ones by id (they cannot be ranked).
+    Held objects are left out: the robot already holds them."""
     boxed = _fitted(objects)
     order = (
         [int(i) for i in sph_order(ObjectArrays.from_records(boxed), ee_pose, cfg)] if boxed else []
     )
-    rest = sorted(o.id for o in objects if o.id not in set(order))
+    rest = sorted(o.id for o in objects if o.id not in set(order) and not o.held)
     return order + rest
 
 
