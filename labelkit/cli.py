@@ -169,9 +169,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shard_args(p)
 
     p = sub.add_parser("show", help="write a PNG of one sample with boxes, ids and order")
-    p.add_argument("input", type=Path, help="a scenes or benchmark folder")
+    p.add_argument("input", type=Path, help="a scenes, annotated or benchmark folder")
     p.add_argument("sample_id", nargs="?", help="default: the first sample")
     p.add_argument("--out", type=Path, help="PNG path (default: SAMPLE_ID.png)")
+    p.add_argument(
+        "--boxes",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="draw the 3D boxes as wireframes with id and height (default: wherever boxes exist)",
+    )
+    p.add_argument("--beside", action="store_true", help="draw the box view beside the mask view")
 
     p = sub.add_parser("info", help="print a stage folder's manifest readably")
     p.add_argument("input", type=Path)

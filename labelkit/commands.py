@@ -261,20 +261,24 @@ def require_samples(folder: Path, command: str) -> None:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from labelkit.show import render_sample_png
+    from labelkit.show import has_boxes, render_sample_png, with_annotations
     from schemas.io import iter_samples, read_sample
 
-    require_samples(args.input, "show")
+    scenes, annotated = with_annotations(Path(args.input))
+    require_samples(scenes, "show")
     if args.sample_id:
         try:
-            sample = read_sample(args.input, args.sample_id)
+            sample = read_sample(scenes, args.sample_id)
         except KeyError:
             raise UsageError(f"{args.input}: no sample {args.sample_id!r}") from None
     else:
-        sample = next(iter_samples(args.input))
+        sample = next(iter_samples(scenes))
+    if annotated is not None:
+        sample = annotated(sample)
+    boxes = has_boxes(sample) if args.boxes is None else args.boxes
     out = args.out or Path(f"{sample.sample_id}.png")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(render_sample_png(sample))
+    out.write_bytes(render_sample_png(sample, boxes=boxes, beside=args.beside))
     print(f"wrote {out}")
     return EXIT_OK
 
@@ -291,8 +295,13 @@ def cmd_info(args: argparse.Namespace) -> int:
     manifests = {d: read_manifest(d) for d in dirs}
     if len(dirs) > 1:
         print(format_build_folder(root, manifests))
+    from labelkit.info import folder_details
+
     for d, data in manifests.items():
         print(format_manifest(data, d))
+        details = folder_details(d, data)
+        if details:
+            print(details)
         audit_text = _label_audit_text(d)
         if audit_text:
             print(audit_text)

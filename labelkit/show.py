@@ -1,12 +1,27 @@
-"""``labelkit show``: one sample as a PNG with outlines, 2D boxes, ids and (if any) the order."""
+"""``labelkit show``: one sample as a PNG with outlines, 2D boxes, ids and (if any) the order.
+
+With ``boxes`` (the CLI's default wherever a sample has 3D boxes: simulated samples,
+and real ones once annotated) every object's 3D box is projected into the image as a
+wireframe (``box_wireframes``: world corners -> camera through ``cam_to_world``, then
+``K``), labelled with its id and height in cm (``held`` for an object in the gripper).
+``beside`` puts that box view next to the mask view instead of over it.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from schemas.codec import encode_png
-from schemas.records import Sample
+from schemas.records import ObjectRecord, Sample
+
+BOX_EDGES = tuple((i, i ^ bit) for i in range(8) for bit in (1, 2, 4) if i < i ^ bit)
+"""The 12 edges of a box whose corner i has signs (bit 2, bit 1, bit 0) on (x, y, z)."""
+MIN_DEPTH_M = 1e-3
+"""A box with a corner closer to the camera plane than this is not drawn."""
 
 
 def _colour(k: int) -> tuple[int, int, int]:
@@ -48,5 +63,111 @@ def annotate_sample(sample: Sample) -> np.ndarray:
     return img
 
 
-def render_sample_png(sample: Sample) -> bytes:
-    return encode_png(annotate_sample(sample), level=3)
+def box_corners_world(obj: ObjectRecord) -> np.ndarray:
+    """(8, 3) float64 world corners of the object's box, metres; corner i has signs
+    (-1 or +1 from bits 2, 1, 0 of i) on the box's x, y, z half-extents."""
+    rot = Rotation.from_quat(np.asarray(obj.quat_world, dtype=np.float64)).as_matrix()
+    signs = np.array(
+        [[(i >> 2 & 1) * 2 - 1, (i >> 1 & 1) * 2 - 1, (i & 1) * 2 - 1] for i in range(8)]
+    )
+    half = 0.5 * np.asarray(obj.extent, dtype=np.float64)
+    return np.asarray(obj.center_world, dtype=np.float64) + (signs * half) @ rot.T
+
+
+def box_wireframes(sample: Sample) -> dict[int, np.ndarray]:
+    """Object id -> (8, 2) float64 pixel (u, v) of its box corners, for every object with
+    a finite box entirely in front of the camera (``sample.cam_to_world``, ``intrinsics``)."""
+    t_wc = np.asarray(sample.cam_to_world, dtype=np.float64)
+    k = np.asarray(sample.intrinsics, dtype=np.float64)
+    if not (np.isfinite(t_wc).all() and np.isfinite(k).all()):
+        return {}
+    out = {}
+    for obj in sample.objects:
+        box = (obj.center_world, obj.quat_world, obj.extent)
+        if not all(np.all(np.isfinite(v)) for v in box):
+            continue
+        cam = (box_corners_world(obj) - t_wc[:3, 3]) @ t_wc[:3, :3]  # (8, 3) camera frame
+        if (cam[:, 2] < MIN_DEPTH_M).any():
+            continue
+        pix = cam @ k.T
+        out[obj.id] = pix[:, :2] / pix[:, 2:3]
+    return out
+
+
+def has_boxes(sample: Sample) -> bool:
+    """True when at least one object has a 3D box that can be drawn."""
+    return bool(box_wireframes(sample))
+
+
+def draw_boxes(img: np.ndarray, sample: Sample) -> np.ndarray:
+    """A copy of ``img`` (H, W, 3) uint8 with each object's box wireframe, id and height."""
+    out = img.copy()
+    thick = max(1, round(img.shape[1] / 700))
+    scale = max(0.35, img.shape[1] / 1408 * 0.6)
+    by_id = {o.id: o for o in sample.objects}
+    for obj_id, pix in box_wireframes(sample).items():
+        colour = _colour(obj_id)
+        pts = np.rint(pix).astype(np.int64)
+        for a, b in BOX_EDGES:
+            cv2.line(
+                out,
+                tuple(int(x) for x in pts[a]),
+                tuple(int(x) for x in pts[b]),
+                colour,
+                thick,
+                cv2.LINE_AA,
+            )
+        obj = by_id[obj_id]
+        text = f"{obj_id} {obj.extent[2] * 100:.1f}cm" + (" held" if obj.held else "")
+        top = pix[1::2]  # corners with +z: the top face
+        org = (int(top[:, 0].min()), int(top[:, 1].min()) - 3)
+        cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2)
+        cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick)
+    return out
+
+
+def render_view(sample: Sample, boxes: bool = False, beside: bool = False) -> np.ndarray:
+    """(H, W, 3) uint8, or (H, 2 W, 3) with ``beside``: the mask view, with the 3D boxes
+    drawn over it (``boxes``) or on the plain image to its right (``beside``)."""
+    view = annotate_sample(sample)
+    if not boxes:
+        return view
+    if beside:
+        return np.concatenate([view, draw_boxes(sample.rgb, sample)], axis=1)
+    return draw_boxes(view, sample)
+
+
+def render_sample_png(sample: Sample, boxes: bool = False, beside: bool = False) -> bytes:
+    return encode_png(render_view(sample, boxes, beside), level=3)
+
+
+def with_annotations(folder: Path):
+    """(sample folder, patch) for ``labelkit show``: an annotate folder is shown through
+    the scenes it read, each sample given its annotated objects, camera pose and robot
+    start (``patch(sample) -> sample``); any other folder as it is (patch None)."""
+    from labelkit.manifest import manifest_input, read_manifest
+
+    manifest = read_manifest(folder) if (folder / "manifest.json").is_file() else None
+    if manifest is None or manifest.get("stage") != "annotate":
+        return folder, None
+    scenes = manifest_input(folder, "scenes")
+
+    def patch(sample: Sample) -> Sample:
+        from dataclasses import replace
+
+        import pyarrow.dataset as pads
+
+        table = pads.dataset(str(folder / "data"), format="parquet").to_table(
+            filter=pads.field("sample_id") == sample.sample_id
+        )
+        if table.num_rows == 0:
+            return sample
+        row = table.to_pylist()[0]
+        return replace(
+            sample,
+            objects=[ObjectRecord.from_dict(o) for o in row["objects"]],
+            cam_to_world=np.asarray(row["cam_to_world"], dtype=np.float64).reshape(4, 4),
+            ee_pose=np.asarray(row["ee_pose"], dtype=np.float64),
+        )
+
+    return scenes, patch

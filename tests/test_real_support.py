@@ -83,7 +83,9 @@ def test_a_leaning_box_gets_its_tilt(tilt_deg):
     rot = Rotation.from_euler("xyz", [tilt_deg, 0.0, 20.0], degrees=True)
     extent = np.array([0.20, 0.15, 0.05])
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    lift = -float(((signs * extent / 2) @ rot.as_matrix().T)[:, 2].min())  # lowest edge on the table
+    lift = -float(
+        ((signs * extent / 2) @ rot.as_matrix().T)[:, 2].min()
+    )  # lowest edge on the table
     box = Solid("box", (0.0, 0.0, lift), tuple(extent), tuple(rot.as_quat()))
     objects, _ = _fit([box])
     fit = objects[1]

@@ -1,0 +1,86 @@
+"""What ``labelkit info`` prints about a stage folder's contents, beyond its manifest.
+
+- the sample ids (the first ``MAX_LISTED_IDS``, and how many more);
+- a real import's stats, summed over shards from the manifest: frames imported,
+  skipped frames (with the names the manifest lists), mask ids out of range;
+- the objects with fit flags (real boxes; ``schemas.records.FIT_FLAGS``), counted from
+  the folder's own ``objects`` column, so it works for scenes, annotated and benchmark
+  folders alike.
+
+Only non-image columns are read, one row group at a time.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from schemas.io import iter_rows, shard_files
+from schemas.records import FIT_FLAGS
+
+MAX_LISTED_IDS = 20
+"""``labelkit info`` names at most this many sample ids (all are counted)."""
+MAX_LISTED_FLAGGED = 10
+"""... and at most this many flagged objects as ``sample_id:id (flags)``."""
+
+
+def folder_details(folder: Path, manifest: dict) -> str:
+    """The lines ``labelkit info`` adds for ``folder`` ("" when it has no shards)."""
+    files = shard_files(folder) if (folder / "data").is_dir() else []
+    lines = _import_lines(manifest)
+    if files:
+        names = pq.read_schema(files[0]).names
+        if "sample_id" in names:
+            lines += _content_lines(folder, "objects" in names)
+    return "\n".join(lines)
+
+
+def _import_lines(manifest: dict) -> list[str]:
+    stats = [s.get("stats") or {} for s in (manifest.get("shards") or {}).values()]
+    if not any("skipped_frames" in s for s in stats):
+        return []
+    skipped = [name for s in stats for name in s.get("skipped") or []]
+    lines = [
+        f"  frames           {sum(int(s.get('frames', 0)) for s in stats)} imported",
+        f"  skipped frames   {sum(int(s.get('skipped_frames', 0)) for s in stats)}"
+        + (f"  ({'; '.join(skipped)})" if skipped else ""),
+        f"  ids out of range {sum(int(s.get('ids_out_of_range', 0)) for s in stats)}"
+        f" (in {sum(int(s.get('frames_with_ids_out_of_range', 0)) for s in stats)} frames)",
+    ]
+    return lines
+
+
+def _content_lines(folder: Path, with_objects: bool) -> list[str]:
+    ids: list[str] = []
+    count = 0
+    flags: Counter = Counter()
+    flagged: list[str] = []
+    seen = set()
+    columns = ["sample_id", "objects"] if with_objects else ["sample_id"]
+    for row in iter_rows(folder, columns=columns, batch_size=256):
+        sid = row["sample_id"]
+        if sid in seen:  # label tables hold one row per label
+            continue
+        seen.add(sid)
+        count += 1
+        if len(ids) < MAX_LISTED_IDS:
+            ids.append(sid)
+        for obj in row.get("objects") or []:
+            obj_flags = obj.get("fit_flags") or []
+            flags.update(obj_flags)
+            if obj_flags:
+                flags["objects"] += 1
+                if len(flagged) < MAX_LISTED_FLAGGED:
+                    flagged.append(f"{sid}:{obj['id']} ({', '.join(obj_flags)})")
+    more = f", and {count - len(ids)} more" if count > len(ids) else ""
+    lines = [f"  sample ids       {count}: {', '.join(ids)}{more}"]
+    if with_objects:
+        per_flag = ", ".join(f"{f} {flags[f]}" for f in FIT_FLAGS if flags[f])
+        lines.append(
+            f"  fit flags        {flags['objects']} objects flagged"
+            + (f": {per_flag}" if per_flag else "")
+        )
+        lines += [f"    {line}" for line in flagged]
+    return lines
