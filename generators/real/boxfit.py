@@ -52,8 +52,9 @@ from generators.real.plane import (
     fit_table_plane,
     optical_axis_point,
     plane_basis,
-    ransac_plane,
+    ransac_candidates,
     ray_plane,
+    settle_plane,
     table_frame,
     tilt_deg,
 )
@@ -66,6 +67,11 @@ HIGH_PERCENTILE = 98.0
 
 MIN_FACE_PIXELS = 10
 """Fewest top-face pixels from which a footprint is taken (else the face's RANSAC inliers)."""
+
+FACE_CANDIDATES = 24
+"""RANSAC hypotheses (the best by inlier count) settled into top-face candidates."""
+SAME_FACE_IOU = 0.8
+"""Settled candidates whose inlier sets overlap this much are one face."""
 
 POINTS_ABOVE_M = 0.01
 """``points_above_box``: a mask point this far above the box's top counts as above it."""
@@ -463,27 +469,52 @@ def _top_face(
 ) -> tuple[tuple[Plane, float] | None, bool]:
     """The top face and its inlier ratio, or None; and whether a flat face was refused.
 
-    Candidates are RANSAC planes of ``cloud`` (N, 3), up to ``face_max_planes``; side
-    faces (tilted more than ``face_max_tilt_deg``) are set aside. The first face within
-    that tilt is the top only when almost all points lie at or below it (at most
-    ``face_max_above_fraction`` more than 2 x ``face_distance_m`` above): a bowl's
-    inside or a slice of a cup's wall fails, and the fit falls back to the highest
-    points, so the answer does not hang on which plane RANSAC drew first.
+    Candidates: the ``FACE_CANDIDATES`` best RANSAC hypotheses of ``cloud`` (N, 3), each
+    refitted to its own inliers until they stop changing (``plane.settle_plane``), duplicates
+    dropped, largest first. Taking the largest *settled* plane, not the best raw
+    hypothesis, makes the choice depend on the points, not on the seed. Side faces
+    (tilted more than ``face_max_tilt_deg``) are passed over, at most
+    ``face_max_planes`` of them; the first face within that tilt is the top only when
+    almost all points lie at or below it (at most ``face_max_above_fraction`` more
+    than 2 x ``face_distance_m`` above): a bowl's inside or a slice of a cup's wall
+    fails, and the fit falls back to the highest points.
     """
-    remaining = cloud
-    for attempt in range(cfg.face_max_planes):
-        if len(remaining) < cfg.min_points:
+    if len(cloud) < cfg.min_points:
+        return None, False
+    for rank, (plane, inliers) in enumerate(_face_candidates(cloud, cfg)):
+        if rank >= cfg.face_max_planes:
+            break
+        if tilt_deg(plane.normal, table.normal) > cfg.face_max_tilt_deg:
+            continue
+        if inliers.sum() < cfg.min_points:
             return None, False
-        plane, inliers = ransac_plane(
-            remaining, cfg.face_distance_m, cfg.face_ransac_iters, cfg.seed + attempt
-        )
-        if tilt_deg(plane.normal, table.normal) <= cfg.face_max_tilt_deg:
-            above = float(np.mean(plane.height(cloud) > 2 * cfg.face_distance_m))
-            if above > cfg.face_max_above_fraction:
-                return None, True
-            return (plane, float(inliers.sum() / len(cloud))), False
-        remaining = remaining[~inliers]
+        above = float(np.mean(plane.height(cloud) > 2 * cfg.face_distance_m))
+        if above > cfg.face_max_above_fraction:
+            return None, True
+        return (plane, float(inliers.sum() / len(cloud))), False
     return None, False
+
+
+def _face_candidates(cloud: np.ndarray, cfg: FitConfig) -> list[tuple[Plane, np.ndarray]]:
+    """Distinct settled planes of ``cloud`` with their (N,) inliers, most inliers first
+    (ties: the higher plane, then the normal's components, so the order is total)."""
+    found: list[tuple[Plane, np.ndarray]] = []
+    hypotheses = ransac_candidates(
+        cloud, cfg.face_distance_m, cfg.face_ransac_iters, cfg.seed, FACE_CANDIDATES
+    )
+    for guess in hypotheses:
+        inliers = np.abs(guess.height(cloud)) <= cfg.face_distance_m
+        plane, inliers = settle_plane(cloud, guess, inliers, cfg.face_distance_m)
+        if not any(_same_face(inliers, other) for _, other in found):
+            found.append((plane, inliers))
+    found.sort(key=lambda f: (-int(f[1].sum()), f[0].offset, *(-f[0].normal).tolist()))
+    return found
+
+
+def _same_face(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two inlier sets (N,) bool of one face: they share most of their points."""
+    union = int((a | b).sum())
+    return union == 0 or (a & b).sum() / union >= SAME_FACE_IOU
 
 
 def _face_region(

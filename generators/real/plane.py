@@ -23,6 +23,9 @@ import numpy as np
 RANSAC_SAMPLE = 3
 """Points per RANSAC hypothesis of a plane."""
 
+SETTLE_STEPS = 5
+"""Least-squares refits of a RANSAC plane to its own inliers (``settle_plane``)."""
+
 SCORE_POINTS = 20_000
 """Points a hypothesis is scored on (a fixed random subset when there are more)."""
 
@@ -65,15 +68,28 @@ def ransac_plane(
     """
     normal, offset = _best_hypothesis(points, distance, iterations, np.random.default_rng(seed))
     plane = _oriented(normal, offset)
-    inliers = np.abs(plane.height(points)) <= distance
-    if inliers.sum() >= RANSAC_SAMPLE:
-        plane = refine_plane(points[inliers], plane)
-        inliers = np.abs(plane.height(points)) <= distance
-    residual = (
-        float(np.sqrt(np.mean(plane.height(points[inliers]) ** 2))) if inliers.any() else math.nan
-    )
+    plane, inliers = settle_plane(points, plane, np.abs(plane.height(points)) <= distance, distance)
     plane.inlier_ratio = float(inliers.mean()) if len(points) else 0.0
-    plane.residual = residual
+    return plane, inliers
+
+
+def settle_plane(
+    points: np.ndarray, plane: Plane, inliers: np.ndarray, distance: float
+) -> tuple[Plane, np.ndarray]:
+    """Refit ``plane`` to its (N,) ``inliers`` among (N, 3) ``points`` by least squares
+    until the inlier set stops changing (at most ``SETTLE_STEPS`` refits): the plane then
+    depends on the points, hardly on which RANSAC hypothesis found it. Sets
+    ``residual`` and ``num_points``; returns the plane and its inliers."""
+    for _ in range(SETTLE_STEPS):
+        if inliers.sum() < RANSAC_SAMPLE:
+            break
+        plane = refine_plane(points[inliers], plane)
+        again = np.abs(plane.height(points)) <= distance
+        if np.array_equal(again, inliers):
+            break
+        inliers = again
+    heights = plane.height(points[inliers])
+    plane.residual = float(np.sqrt(np.mean(heights**2))) if inliers.any() else math.nan
     plane.num_points = int(inliers.sum())
     return plane, inliers
 
@@ -102,6 +118,30 @@ def _best_hypothesis(
         counts[block] = (np.abs(heights) <= distance).sum(axis=0)
     best = int(np.argmax(counts))  # first maximum: ties resolve the same way every time
     return normals[best], float(offsets[best])
+
+
+def ransac_candidates(
+    points: np.ndarray, distance: float, iterations: int, seed: int, top: int
+) -> list[Plane]:
+    """The ``top`` sampled 3-point planes of (N, 3) points with the most inliers, best
+    first, oriented towards the camera (unrefined; deterministic in ``seed``)."""
+    n = len(points)
+    if n < RANSAC_SAMPLE:
+        return []
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(max(1, iterations), RANSAC_SAMPLE))
+    p0, p1, p2 = points[idx[:, 0]], points[idx[:, 1]], points[idx[:, 2]]
+    normals = np.cross(p1 - p0, p2 - p0)  # (I, 3)
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-12
+    normals = normals[ok] / norms[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, p0[ok])
+    counts = np.zeros(len(normals), dtype=np.int64)
+    for start in range(0, len(normals), 256):  # (N, 256) blocks bound the memory
+        block = slice(start, start + 256)
+        counts[block] = (np.abs(points @ normals[block].T + offsets[block]) <= distance).sum(0)
+    best = np.argsort(-counts, kind="stable")[:top]
+    return [_oriented(normals[i], float(offsets[i])) for i in best]
 
 
 def refine_plane(points: np.ndarray, guess: Plane) -> Plane:
