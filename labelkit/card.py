@@ -140,7 +140,28 @@ def _objects_section(stats: CardStats) -> list[str]:
     for cat, count in sorted(stats.category_counts.items(), key=lambda kv: (-kv[1], kv[0])):
         lines.append(f"| {cat} | {count} | {count / cat_total:.1%} |")
     lines += ["", f"![objects per sample]({FIGURE_DIR}/{OBJECTS_FIGURE})", ""]
-    return lines
+    return lines + _fit_flags_section(stats)
+
+
+def _fit_flags_section(stats: CardStats) -> list[str]:
+    """Real objects whose fitted box carries a fit flag ("" when none do)."""
+    if not stats.flagged_objects:
+        return []
+    lines = [
+        "## Fit flags (real frames)",
+        "",
+        f"{stats.flagged_objects} real objects carry a fit flag (`objects[].fit_flags`; "
+        "their notes are in `objects[].fit_quality.note`). Objects flagged `held` are in the "
+        "robot's gripper and are not in the order.",
+        "",
+        "| flag | objects |",
+        "|---|---|",
+    ]
+    lines += [f"| {flag} | {n} |" for flag, n in stats.fit_flags.items()]
+    if stats.flagged_examples:
+        lines += ["", "Flagged objects (sample:id):", ""]
+        lines += [f"- {example}" for example in stats.flagged_examples]
+    return lines + [""]
 
 
 def agreement_summary(agreement: np.ndarray) -> dict[str, float]:

@@ -32,6 +32,9 @@ class CardStats:
     label_audit: agreement by labeller and the physics audit (``labelkit.audit``), or
         None when not computed (the card then leaves both tables out).
     fusion_weights: labeller name -> its weight in the fusion (``FusionConfig.weights``).
+    fit_flags: fit flag -> real objects carrying it (``schemas.records.FIT_FLAGS``), with
+        ``flagged_objects`` (objects with any flag) and ``flagged_examples`` (the first
+        few as ``sample_id:id (flags)``).
     """
 
     counts: dict[str, int]
@@ -55,6 +58,9 @@ class CardStats:
     package_version: str = ""
     label_audit: LabelAudit | None = None
     fusion_weights: dict[str, float] = field(default_factory=dict)
+    fit_flags: dict[str, int] = field(default_factory=dict)
+    flagged_objects: int = 0
+    flagged_examples: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.objects_per_sample = np.asarray(self.objects_per_sample, dtype=np.int64).reshape(-1)

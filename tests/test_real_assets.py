@@ -125,3 +125,70 @@ def test_uoc_tabletop_without_pose_builds_a_table_frame():
     # the camera looks down at the table from above: it is above z = 0, looking down
     assert t_wc[2, 3] > 0.2 and t_wc[2, 2] < -0.5
     assert info.table_residual_m < 0.005 and not math.isnan(info.table_offset_m)
+
+
+# --- the fit check on the frames as NVlabs publishes them -------------------------------
+
+PUBLISHED = ASSETS / "m2t2-published"
+HELD_ID = {"01": 109}
+"""M2T2 names the object in the gripper in meta_data.pkl (object_label 'obj_9')."""
+
+
+@pytest.fixture(scope="module")
+def graded():
+    from generators.real.boxfit import annotate_sample
+    from generators.real.fitcheck import check_fit
+
+    cfg = RealConfig(layout="m2t2")
+    out = []
+    for sample in import_frames(PUBLISHED, cfg):
+        fitted, info = annotate_sample(sample, cfg)
+        checks = {
+            o.id: check_fit(
+                sample, o, info.table_normal_cam, info.table_offset_m, info.cam_to_world
+            )
+            for o in fitted.objects
+        }
+        out.append((sample.sample_id.rsplit("-", 1)[-1], fitted, checks))
+    return out
+
+
+def test_m2t2_fits_pass_the_point_check(graded):
+    grades = [c.grade for _, _, checks in graded for c in checks.values()]
+    assert len(grades) == 24
+    assert grades.count("good") >= 20
+    for _, fitted, checks in graded:  # every fit that is not good says why
+        for obj in fitted.objects:
+            if checks[obj.id].grade != "good":
+                assert {"points_above_box", "mostly_inpainted"} & set(obj.fit_flags), obj.id
+
+
+def test_m2t2_held_object_is_marked_and_not_in_the_order(graded):
+    from labelkit.stages.annotate import annotate_objects, scene_sph_order
+    from priors import PriorsConfig
+
+    for frame, fitted, _ in graded:
+        held = [o.id for o in fitted.objects if "held" in o.fit_flags]
+        assert held == ([HELD_ID[frame]] if frame in HELD_ID else [])
+        objects = annotate_objects(fitted.objects, np.asarray(fitted.ee_pose), PriorsConfig())
+        order = scene_sph_order(objects, np.asarray(fitted.ee_pose), PriorsConfig())
+        assert sorted(order) == sorted(o.id for o in fitted.objects if o.id not in held)
+    frame01 = {o.id: o for o in graded[1][1].objects}
+    assert frame01[109].extent[2] < 0.12  # hangs 23 cm up: not a 0.31 m box down to the table
+
+
+@pytest.mark.slow
+def test_m2t2_fits_do_not_depend_on_the_ransac_seed():
+    from generators.real.fitcheck import box_corners
+
+    corners: dict[tuple[str, int], list[np.ndarray]] = {}
+    for seed in range(10):
+        cfg = RealConfig(layout="m2t2", seed=seed)
+        for sample in import_frames(PUBLISHED, cfg):
+            for o in fit_boxes(sample, cfg)[0]:
+                corners.setdefault((sample.sample_id, o.id), []).append(
+                    np.sort(box_corners(o), axis=0)
+                )
+    for key, stack in corners.items():
+        arr = np.stack(stack)  # (10, 8, 3) sorted corner coordinates
+        assert float(np.max(arr.max(axis=0) - arr.min(axis=0))) <= 0.005, key

@@ -104,6 +104,8 @@ def test_test_split_loads_as_a_test_split_with_hf_datasets(bench):
     datasets = pytest.importorskip("datasets")
     card = (bench / "README.md").read_text()
     assert "split: test" in card
+    assert "## Fit flags (real frames)" in card and "| held | 1 |" in card
+    assert "real-moderate-s0000001-t00-b:2 (held, off_table)" in card
     loaded = datasets.load_dataset(str(bench), cache_dir=str(bench.parent / "hf-cache"))
     assert list(loaded) == ["test"]
     assert loaded["test"].num_rows == 2

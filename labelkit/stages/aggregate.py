@@ -46,10 +46,12 @@ from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_inp
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict
 from schemas.io import iter_rows, read_table
-from schemas.records import HELD, SPLITS
+from schemas.records import FIT_FLAGS, HELD, SPLITS
 
 SCHEMA = SAMPLE_SCHEMA
 REAL_SPLIT_MODES = ("keep", "resplit")
+MAX_FLAGGED_EXAMPLES = 20
+"""The card names at most this many flagged real objects (all are counted)."""
 
 
 @dataclass
@@ -354,7 +356,16 @@ def collect_card_stats(out_dir: Path):
         "label_flagged",
         "order",
     ]
-    for row in iter_rows(out_dir, columns=cols, batch_size=256):
+    fit_flags: Counter = Counter()
+    flagged_examples: list[str] = []
+    for row in iter_rows(out_dir, columns=[*cols, "sample_id"], batch_size=256):
+        for obj in row["objects"]:
+            if obj.get("fit_flags"):
+                fit_flags.update(obj["fit_flags"])
+                fit_flags["_objects"] += 1
+                if len(flagged_examples) < MAX_FLAGGED_EXAMPLES:
+                    names = ", ".join(obj["fit_flags"])
+                    flagged_examples.append(f"{row['sample_id']}:{obj['id']} ({names})")
         counts[(row["split"], row["difficulty"])] += 1
         scenes[row["split"]].add(row["scene_id"])
         objects_per_sample.append(len(row["objects"]))
@@ -386,4 +397,7 @@ def collect_card_stats(out_dir: Path):
         schema_version=SCHEMA_VERSION,
         package_version=__version__,
         label_audit=audit,
+        fit_flags={f: fit_flags[f] for f in FIT_FLAGS if fit_flags[f]},
+        flagged_objects=fit_flags["_objects"],
+        flagged_examples=flagged_examples,
     )
