@@ -69,9 +69,7 @@ MIN_FACE_PIXELS = 10
 """Fewest top-face pixels from which a footprint is taken (else the face's RANSAC inliers)."""
 
 FACE_CANDIDATES = 24
-"""RANSAC hypotheses (the best by inlier count) settled into top-face candidates."""
-SAME_FACE_IOU = 0.8
-"""Settled candidates whose inlier sets overlap this much are one face."""
+"""RANSAC hypotheses (the best by inlier count) settled into candidate faces."""
 
 POINTS_ABOVE_M = 0.01
 """``points_above_box``: a mask point this far above the box's top counts as above it."""
@@ -302,11 +300,14 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
     else:
         plane, ratio = face
         on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
+        top = _Top.of_face(plane, on_face, frame, cfg)
+        quality = FitQuality(ratio, plane.residual, visible, len(cloud), "")
+        if not top.tilted:  # level: the face is the table-parallel plane at its height
+            plane = Plane(top.normal, top.offset)  # (a narrow face's own plane may lean
+            on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]  # over an edge)
         footprint = _face_region(mask & raw, depth, r0, c0, plane, frame, cfg)
         if len(footprint) < MIN_FACE_PIXELS:
             footprint = on_face
-        top = _Top.of_face(plane, on_face, frame, cfg)
-        quality = FitQuality(ratio, plane.residual, visible, len(cloud), "")
     if top.height_m <= 0:
         quality.reason = "object not above the table plane"
         return _with_fit(obj, quality, mask_px, visible)
@@ -469,52 +470,48 @@ def _top_face(
 ) -> tuple[tuple[Plane, float] | None, bool]:
     """The top face and its inlier ratio, or None; and whether a flat face was refused.
 
-    Candidates: the ``FACE_CANDIDATES`` best RANSAC hypotheses of ``cloud`` (N, 3), each
-    refitted to its own inliers until they stop changing (``plane.settle_plane``), duplicates
-    dropped, largest first. Taking the largest *settled* plane, not the best raw
-    hypothesis, makes the choice depend on the points, not on the seed. Side faces
-    (tilted more than ``face_max_tilt_deg``) are passed over, at most
-    ``face_max_planes`` of them; the first face within that tilt is the top only when
-    almost all points lie at or below it (at most ``face_max_above_fraction`` more
-    than 2 x ``face_distance_m`` above): a bowl's inside or a slice of a cup's wall
-    fails, and the fit falls back to the highest points.
+    Up to ``face_max_planes`` times: the largest plane of the points not yet explained
+    (``_largest_plane``); a side face (tilted more than ``face_max_tilt_deg``) is set
+    aside with its inliers. The first face within that tilt is the top only when almost
+    all points lie at or below it (at most ``face_max_above_fraction`` more than 2 x
+    ``face_distance_m`` above): a bowl's inside or a slice of a cup's wall fails, and
+    the fit falls back to the highest points.
     """
-    if len(cloud) < cfg.min_points:
-        return None, False
-    for rank, (plane, inliers) in enumerate(_face_candidates(cloud, cfg)):
-        if rank >= cfg.face_max_planes:
-            break
-        if tilt_deg(plane.normal, table.normal) > cfg.face_max_tilt_deg:
-            continue
-        if inliers.sum() < cfg.min_points:
+    remaining = cloud
+    for attempt in range(cfg.face_max_planes):
+        if len(remaining) < cfg.min_points:
             return None, False
-        above = float(np.mean(plane.height(cloud) > 2 * cfg.face_distance_m))
-        if above > cfg.face_max_above_fraction:
-            return None, True
-        return (plane, float(inliers.sum() / len(cloud))), False
+        plane, inliers = _largest_plane(remaining, cfg, cfg.seed + attempt)
+        if tilt_deg(plane.normal, table.normal) <= cfg.face_max_tilt_deg:
+            above = float(np.mean(plane.height(cloud) > 2 * cfg.face_distance_m))
+            if above > cfg.face_max_above_fraction:
+                return None, True
+            return (plane, float(inliers.sum() / len(cloud))), False
+        remaining = remaining[~inliers]
     return None, False
 
 
-def _face_candidates(cloud: np.ndarray, cfg: FitConfig) -> list[tuple[Plane, np.ndarray]]:
-    """Distinct settled planes of ``cloud`` with their (N,) inliers, most inliers first
-    (ties: the higher plane, then the normal's components, so the order is total)."""
-    found: list[tuple[Plane, np.ndarray]] = []
-    hypotheses = ransac_candidates(
-        cloud, cfg.face_distance_m, cfg.face_ransac_iters, cfg.seed, FACE_CANDIDATES
-    )
-    for guess in hypotheses:
-        inliers = np.abs(guess.height(cloud)) <= cfg.face_distance_m
-        plane, inliers = settle_plane(cloud, guess, inliers, cfg.face_distance_m)
-        if not any(_same_face(inliers, other) for _, other in found):
-            found.append((plane, inliers))
-    found.sort(key=lambda f: (-int(f[1].sum()), f[0].offset, *(-f[0].normal).tolist()))
-    return found
+def _largest_plane(points: np.ndarray, cfg: FitConfig, seed: int) -> tuple[Plane, np.ndarray]:
+    """The plane of (N, 3) ``points`` with the most inliers after settling, and its inliers.
 
-
-def _same_face(a: np.ndarray, b: np.ndarray) -> bool:
-    """Two inlier sets (N,) bool of one face: they share most of their points."""
-    union = int((a | b).sum())
-    return union == 0 or (a & b).sum() / union >= SAME_FACE_IOU
+    The ``FACE_CANDIDATES`` best RANSAC hypotheses are each refitted to their own inliers
+    until those stop changing (``plane.settle_plane``); the largest settled plane wins
+    (ties: the higher plane, then the normal's components). Taking the largest settled
+    plane, not the best raw hypothesis, makes the choice depend on the points, not on
+    the seed.
+    """
+    best: tuple[tuple, Plane, np.ndarray] | None = None
+    for guess in ransac_candidates(
+        points, cfg.face_distance_m, cfg.face_ransac_iters, seed, FACE_CANDIDATES
+    ):
+        inliers = np.abs(guess.height(points)) <= cfg.face_distance_m
+        plane, inliers = settle_plane(points, guess, inliers, cfg.face_distance_m)
+        key = (-int(inliers.sum()), round(plane.offset, 4), *np.round(-plane.normal, 3).tolist())
+        if best is None or key < best[0]:
+            best = (key, plane, inliers)
+    if best is None:  # fewer than 3 points
+        return Plane(np.array([0.0, 0.0, -1.0]), 0.0), np.zeros(len(points), dtype=bool)
+    return best[1], best[2]
 
 
 def _face_region(
