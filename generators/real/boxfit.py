@@ -14,20 +14,38 @@ Outline of ``fit_boxes(sample, cfg)``:
 4. Per instance (in its bounding-box crop): erode the mask by ``erosion_px`` against
    bleeding edges; back-project; gate points lower than ``min_height_m`` above the
    table (table pixels) or farther than ``depth_gate_m`` from the median depth
-   (background, neighbours); voxel-downsample and remove statistical outliers; the
-   dominant roughly horizontal face by RANSAC is the top face (up to
-   ``face_max_planes`` tries, skipping side faces). Height = the top face's median
-   height above the table; the footprint = the top face's pixels (grown back inside
-   the un-eroded mask, largest connected part) projected on the table; yaw and the
-   two horizontal extents from its minimum-area rectangle, plus one pixel (points are
-   pixel centres). The box's bottom rests on the table. Without a horizontal face
-   the footprint is all gated points and the height their 98th percentile (noted).
-5. Every object comes back, with ``fit_quality``; an object that cannot be fitted has
+   (background, neighbours); voxel-downsample and remove statistical outliers.
+5. The top face (``_top_face``): round by round, the largest plane of the points not
+   yet explained, each the largest of the best RANSAC hypotheses once refitted to its
+   own inliers (so the seed hardly matters); side faces are set aside. The first
+   roughly horizontal face is the top only if almost all points lie at or below it
+   (``face_max_above_fraction``); otherwise, and when there is none, the fit falls back
+   to the highest points (98th percentile) and flags ``concave`` when a face was
+   refused: rims and top walls win over a bowl's inside.
+6. Level or tilted: a face within ``level_max_tilt_deg`` of the table (or narrower than
+   ``tilt_min_face_m``) is level: box z = table normal, height = the face's median
+   height. A more tilted face (a leaning box) gives the box its roll and pitch: box z
+   = the face normal, and its lowest bottom corner touches the support.
+7. The footprint: the top face's pixels (grown back inside the un-eroded mask,
+   largest connected part) seen along the box's z; yaw and the two extents from its
+   minimum-area rectangle, plus one pixel (points are pixel centres). Without a top
+   face: the gated points whose 3 x 3 depth neighbourhood spans at most
+   ``edge_jump_m`` (mixed-depth pixels at silhouette edges would stretch it along the
+   view rays).
+8. The bottom (``generators.real.support``): the table when the object's lowest points
+   reach it; else the top of what lies under it (another object); else, for an object
+   the frame's metadata names ``held``, or one under which the table is seen, its own
+   lowest point; else the table (a view from above cannot see under an object).
+9. ``fit_flags`` (``schemas.records.FIT_FLAGS``): held, off_table, concave, few_points,
+   mostly_inpainted, points_above_box, implausible_height; the notes go to
+   ``fit_quality.note`` and ``FrameFitInfo.notes``.
+10. Every object comes back, with ``fit_quality``; an object that cannot be fitted has
    NaN box fields and ``fit_quality.reason`` says why.
 
-Box axes: x along the longer horizontal side, z = table normal; so extent =
-(length, width, height) and yaw is in (-90, 90] degrees. Model limits: a box lying on
-another box gets the height of the stack (its bottom is put on the table).
+Box axes: x along the longer side of the top face, z = the top face's normal for a
+tilted face, else the table normal; so extent = (length, width, height) and yaw is in
+(-90, 90] degrees. A held object is left out of the pick order by annotate and
+aggregate, with a warning.
 """
 
 from __future__ import annotations
@@ -288,6 +306,9 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
         )
         return _with_fit(obj, quality, mask_px, visible)
     face, concave = _top_face(cloud, frame.plane, cfg)
+    if face is not None and not _can_tilt(face, cloud, frame, cfg):
+        face = None
+        notes.append("top face tilted but small: the box stays upright")
     if face is None:
         top = _Top.level(float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE)), frame)
         footprint = _edge_free_footprint(eroded & (depth > 0), depth, r0, c0, frame, cfg, cloud)
@@ -350,10 +371,20 @@ class _Top:
     @classmethod
     def of_face(cls, face: Plane, on_face: np.ndarray, frame: _Frame, cfg: FitConfig) -> _Top:
         heights = frame.plane.height(on_face)
-        level = tilt_deg(face.normal, frame.plane.normal) < cfg.level_max_tilt_deg
-        if level or _face_width(on_face) < cfg.tilt_min_face_m:
+        if tilt_deg(face.normal, frame.plane.normal) < cfg.level_max_tilt_deg:
             return cls.level(float(np.median(heights)), frame)
         return cls(face.normal, face.offset, float(np.max(heights)), True)
+
+
+def _can_tilt(face: tuple[Plane, float], cloud: np.ndarray, frame: _Frame, cfg: FitConfig) -> bool:
+    """A level face, or a tilted one that can carry a box's roll and pitch: at least
+    ``tilt_min_face_m`` wide and holding ``tilt_min_inlier_ratio`` of the points (the
+    normal of a small face, or one of many flat parts, is too unsure to tilt a box)."""
+    plane, ratio = face
+    if tilt_deg(plane.normal, frame.plane.normal) < cfg.level_max_tilt_deg:
+        return True
+    on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
+    return ratio >= cfg.tilt_min_inlier_ratio and _face_width(on_face) >= cfg.tilt_min_face_m
 
 
 def _face_width(points: np.ndarray) -> float:

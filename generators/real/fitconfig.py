@@ -56,8 +56,10 @@ class FitConfig:
     """A top face tilted less than this from the table is level (box z = table normal);
     a more tilted one (up to ``face_max_tilt_deg``) gives the box its roll and pitch."""
     tilt_min_face_m: float = 0.05
-    """A tilted face narrower than this is taken as level: the normal of a small face is
-    too noisy to give a box its roll and pitch."""
+    tilt_min_inlier_ratio: float = 0.4
+    """A tilted face narrower than ``tilt_min_face_m`` or holding less than this fraction
+    of the object's points does not tilt the box: the fit falls back to the highest
+    points (the normal of a small face, or of one of many flat parts, is too unsure)."""
     edge_jump_m: float = 0.015
     """Footprint without a top face: pixels whose 3 x 3 neighbourhood spans more depth
     than this (mixed depth at silhouette edges) are left out of it."""
@@ -107,7 +109,7 @@ class FitConfig:
             "table_max_planes", "table_max_points", "voxel_m", "outlier_neighbors",
             "outlier_std_ratio", "face_distance_m", "face_ransac_iters", "face_max_planes",
             "min_points", "depth_gate_m", "min_depth_m", "face_max_above_fraction", "edge_jump_m",
-            "tilt_min_face_m",
+            "tilt_min_face_m", "tilt_min_inlier_ratio",
             "table_contact_m", "support_gap_m", "support_min_points", "hang_table_fraction", "few_points",
             "min_sensor_fraction", "points_above_fraction", "max_plausible_height_m",
         )  # fmt: skip
