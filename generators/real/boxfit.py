@@ -88,6 +88,8 @@ MIN_FACE_PIXELS = 10
 
 FACE_CANDIDATES = 24
 """RANSAC hypotheses (the best by inlier count) settled into candidate faces."""
+SAME_BASIN = 0.9
+"""A hypothesis whose inliers lie this much inside an already settled face is skipped."""
 
 POINTS_ABOVE_M = 0.01
 """``points_above_box``: a mask point this far above the box's top counts as above it."""
@@ -532,11 +534,16 @@ def _largest_plane(points: np.ndarray, cfg: FitConfig, seed: int) -> tuple[Plane
     the seed.
     """
     best: tuple[tuple, Plane, np.ndarray] | None = None
+    settled: list[np.ndarray] = []
     for guess in ransac_candidates(
         points, cfg.face_distance_m, cfg.face_ransac_iters, seed, FACE_CANDIDATES
     ):
         inliers = np.abs(guess.height(points)) <= cfg.face_distance_m
+        need = SAME_BASIN * inliers.sum()
+        if any((inliers & done).sum() >= need for done in settled):
+            continue  # it would settle where an earlier hypothesis did
         plane, inliers = settle_plane(points, guess, inliers, cfg.face_distance_m)
+        settled.append(inliers)
         key = (-int(inliers.sum()), round(plane.offset, 4), *np.round(-plane.normal, 3).tolist())
         if best is None or key < best[0]:
             best = (key, plane, inliers)

@@ -43,9 +43,10 @@ class FitConfig:
     outlier_neighbors: int = 20
     outlier_std_ratio: float = 2.0
     face_distance_m: float = 0.004
-    face_ransac_iters: int = 2000
-    """Hypotheses per face: enough that a face holding 20 % of the points is found with
-    near certainty (1 - 0.2^3)^2000 < 1e-6, so the fit does not depend on the seed."""
+    face_ransac_iters: int = 500
+    """RANSAC hypotheses per face; the best ``boxfit.FACE_CANDIDATES`` are refitted to
+    their own inliers, so a face is found from any hypothesis near it, not only from an
+    exact one."""
     face_max_tilt_deg: float = 20.0
     face_max_planes: int = 3
     min_points: int = 30
