@@ -15,6 +15,7 @@ from labelkit.config import from_dict
 from labelkit.fusion import FusionConfig
 from labelkit.manifest import read_manifest
 from labelkit.noise import NoiseConfig, apply_noise, sample_rng
+from labelkit.stages.aggregate import pickable_ids
 from labelkit.stages.base import StagePlan, StageSpec
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict, label_to_dict
@@ -62,13 +63,14 @@ def shard_rows(cfg: NoiseStageConfig, plan: StagePlan, index: int, stats: dict):
     source = Path(plan.inputs["benchmark"]) / plan.extra["_files"][index]
     for row in iter_rows(source, batch_size=4):
         labels = [label_from_dict(d) for d in row["labels"]]
-        ids = [o["id"] for o in row["objects"]]
+        ids = pickable_ids(row["objects"])  # held objects stay out of the order
         rng = sample_rng(cfg.noise.seed, row["sample_id"])
         noisy = apply_noise(labels, ids, row["order"], cfg.noise, fusion, rng)
+        score_of = dict(zip(ids, noisy.fusion.scores, strict=True))
         row.update(
             labels=[label_to_dict(lb) for lb in noisy.labels],
             order=[int(x) for x in noisy.fusion.order],
-            order_scores=[float(x) for x in noisy.fusion.scores],
+            order_scores=[float(score_of.get(o["id"], float("nan"))) for o in row["objects"]],
             label_agreement=float(noisy.fusion.agreement),
         )
         moved.append(noisy.consensus_discordance)
