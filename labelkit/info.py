@@ -7,7 +7,8 @@
   the folder's own ``objects`` column, so it works for scenes, annotated and benchmark
   folders alike.
 
-Only non-image columns are read, one row group at a time.
+Only non-image columns are read, one row group at a time; a folder with a damaged shard
+gets one line saying so (``--verify`` names the shard).
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from schemas.io import iter_rows, shard_files
+from schemas.io import SchemaVersionError, iter_rows, shard_files
 from schemas.records import FIT_FLAGS
 
 MAX_LISTED_IDS = 20
@@ -30,10 +32,15 @@ def folder_details(folder: Path, manifest: dict) -> str:
     """The lines ``labelkit info`` adds for ``folder`` ("" when it has no shards)."""
     files = shard_files(folder) if (folder / "data").is_dir() else []
     lines = _import_lines(manifest)
-    if files:
-        names = pq.read_schema(files[0]).names
+    try:
+        names = pq.read_schema(files[0]).names if files else []
         if "sample_id" in names:
             lines += _content_lines(folder, "objects" in names)
+    except (OSError, ValueError, pa.ArrowException, SchemaVersionError) as e:  # damaged, old
+        first = " ".join(str(e).split())[:160]
+        lines.append(
+            f"  sample ids       unreadable ({first}); `labelkit info --verify` checks shards"
+        )
     return "\n".join(lines)
 
 
