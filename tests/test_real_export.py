@@ -138,3 +138,38 @@ def test_show_boxes_draws_every_object(bench, tmp):
     assert sorted(drawn) == [1, 2]
     image = cv2.imread(str(out))
     assert image.shape[1] == 2 * sample.width  # the box view beside the mask view
+    plain = tmp / "plain.png"
+    assert run("show", bench, sample.sample_id, "--out", plain, "--no-boxes") == 0
+    mask_view = cv2.imread(str(plain))
+    box_view = image[:, sample.width :]
+    for corners in drawn.values():  # every object's wireframe is drawn where it projects
+        u, v = np.rint(corners.mean(axis=0)).astype(int)
+        assert 0 <= u < sample.width and 0 <= v < sample.height
+        edges = cv2.absdiff(box_view, cv2.cvtColor(sample.rgb, cv2.COLOR_RGB2BGR)).max(axis=2) > 0
+        x0, y0 = np.floor(corners.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(corners.max(axis=0)).astype(int)
+        assert edges[max(y0, 0) : y1 + 1, max(x0, 0) : x1 + 1].sum() > 50
+    assert mask_view.shape[1] == sample.width
+
+
+def test_show_an_annotate_folder_draws_its_fitted_boxes(tmp):
+    out = tmp / "annotated.png"
+    assert run("show", tmp / "out" / "annotated", "--out", out) == 0
+    assert cv2.imread(str(out)) is not None
+
+
+def test_records_of_schema_2_0_still_read():
+    from schemas.records import ObjectRecord
+
+    old = {
+        "id": 3, "category": "box", "center_world": [0, 0, 0.05], "quat_world": [0, 0, 0, 1],
+        "euler_world": [0, 0, 0], "extent": [0.1, 0.1, 0.1], "center_cam": [0, 0, 1],
+        "bbox_2d": [0, 0, 10, 10], "visible_px": 100, "visibility": 1.0, "truncated": False,
+        "fit_quality": {"inlier_ratio": 0.5, "residual": 0.001, "visible_fraction": 1.0,
+                        "num_points": 90, "reason": ""},
+        "attributes": None,
+    }  # fmt: skip
+    obj = ObjectRecord.from_dict(old)
+    assert obj.fit_flags == () and obj.fit_quality.note == "" and not obj.held
+    assert ObjectRecord.from_dict({**old, "fit_flags": None}).fit_flags == ()
+    assert ObjectRecord.from_dict(obj.to_dict()) == obj
