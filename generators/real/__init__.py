@@ -15,6 +15,9 @@ Modules (import them directly; only ``plane`` and ``boxfit`` need open3d):
 - ``inpaint``: ``inpaint_depth`` (colorization as in the NYU toolbox, OpenCV, nearest).
 - ``plane``: back-projection, RANSAC table plane, table frame.
 - ``boxfit``: ``fit_boxes(sample, cfg)`` and ``annotate_sample``.
+- ``support``: what holds an object up (table, another object, the gripper).
+- ``fitcheck``: grade a fitted box against its own mask's depth points.
+- ``solids``: splatted depth frames of boxes and bowls at any pose (tests, benchmarks).
 - ``metrics``: oriented-box IoU and the error measures used by tests and benchmarks.
 - ``synthetic``: rendered box scenes degraded like a real sensor and SAM (tests, benchmarks).
 """
