@@ -30,9 +30,9 @@ MAX_LISTED_FLAGGED = 10
 
 def folder_details(folder: Path, manifest: dict) -> str:
     """The lines ``labelkit info`` adds for ``folder`` ("" when it has no shards)."""
-    files = shard_files(folder) if (folder / "data").is_dir() else []
     lines = _import_lines(manifest)
     try:
+        files = shard_files(folder) if (folder / "data").is_dir() else []
         names = pq.read_schema(files[0]).names if files else []
         if "sample_id" in names:
             lines += _content_lines(folder, "objects" in names)

@@ -11,6 +11,8 @@ Hugging Face ``Image()`` storage); ``decode_png`` also takes the bare bytes of a
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import cv2
 import numpy as np
 
@@ -174,7 +176,9 @@ def decode_row(row: dict, images: bool = True) -> Sample:
         ee_pose=np.asarray(row["ee_pose"], dtype=np.float64).reshape(7),
         objects=objects,
         labels=[label_from_dict(lb) for lb in row.get("labels") or []],
-        order=check_order(row.get("order") or [], [o.id for o in objects], sid),
+        order=check_order(
+            row.get("order") or [], [o.id for o in objects], sid, [o.id for o in objects if o.held]
+        ),
         order_scores=[float(x) for x in row.get("order_scores") or []],
         label_agreement=float(row["label_agreement"])
         if row.get("label_agreement") is not None
@@ -182,16 +186,20 @@ def decode_row(row: dict, images: bool = True) -> Sample:
     )
 
 
-def check_order(order: list, ids: list, where: str) -> list[int]:
+def check_order(order: list, ids: list, where: str, held: Iterable[int] = ()) -> list[int]:
     """``order`` as ints after checking it is a permutation of the object ``ids``.
 
     An empty order (a sample not aggregated yet) passes. Anything else must name every
-    object id exactly once: a damaged file (one bit flipped in the ``order`` column)
-    decodes to an order with one id twice and another missing, and is refused with
-    ``InvalidOrder`` naming ``where`` (the sample id, or the file and sample).
+    object id exactly once, except the ``held`` ones (objects in the robot's gripper,
+    left out of the order): a damaged file (one bit flipped in the ``order`` column)
+    decodes to an order with one id twice and another missing, or with an unknown id, and
+    is refused with ``InvalidOrder`` naming ``where`` (the sample id, or the file and
+    sample).
     """
     out = [int(x) for x in order]
-    if out and (len(out) != len(ids) or set(out) != {int(i) for i in ids}):
+    known = {int(i) for i in ids}
+    expected = known - {int(i) for i in held}
+    if out and (len(out) != len(set(out)) or not expected <= set(out) <= known):
         seen, dup = set(), None
         for x in out:
             if x in seen:

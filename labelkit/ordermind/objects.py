@@ -97,6 +97,9 @@ class ObjectTable:
         names = flat.field("category").to_pylist()
         ids = flat.field("id").to_numpy(zero_copy_only=False).astype(np.int64)
         orders = t.column("order").to_pylist()
+        held = None
+        if "fit_flags" in {flat.type.field(i).name for i in range(flat.type.num_fields)}:
+            held = np.array(["held" in (f or []) for f in flat.field("fit_flags").to_pylist()])
         return cls(
             sample_ids=t.column("sample_id").to_pylist(),
             offsets=offsets,
@@ -104,7 +107,7 @@ class ObjectTable:
             extent=vec("extent", 3),
             rot=quat_to_matrix_np(vec("quat_world", 4).astype(np.float64)).astype(np.float32),
             cls=np.array([cat_index.get(c, -1) for c in names], np.int64),
-            rank=_ranks(ids, offsets, orders, t.column("sample_id").to_pylist()),
+            rank=_ranks(ids, offsets, orders, t.column("sample_id").to_pylist(), held),
             ids=ids,
             ee_pose=np.asarray(t.column("ee_pose").to_pylist(), np.float32).reshape(-1, 7),
         )
@@ -169,18 +172,24 @@ class ObjectTable:
 
 
 def _ranks(
-    ids: np.ndarray, offsets: np.ndarray, orders: list[list[int]], names: list[str] | None = None
+    ids: np.ndarray,
+    offsets: np.ndarray,
+    orders: list[list[int]],
+    names: list[str] | None = None,
+    held: np.ndarray | None = None,
 ) -> np.ndarray:
     """(T,) int64: each object's position in its sample's order (-1 = absent).
 
     With ``names`` (the sample ids of rows read from files), every non-empty order is
-    checked to be a permutation of its sample's object ids (``InvalidOrder`` if not).
+    checked to be a permutation of its sample's object ids, less the held ones (``held``:
+    (T,) bool; ``InvalidOrder`` if not).
     """
     rank = np.full(len(ids), -1, np.int64)
     for s, order in enumerate(orders):
         lo, hi = int(offsets[s]), int(offsets[s + 1])
         if names is not None:
-            check_order(order or [], ids[lo:hi].tolist(), names[s])
+            gone = ids[lo:hi][held[lo:hi]].tolist() if held is not None else []
+            check_order(order or [], ids[lo:hi].tolist(), names[s], gone)
         if not order or hi == lo:
             continue
         pos = {int(i): r for r, i in enumerate(order)}

@@ -199,8 +199,17 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
     difficulty_of: dict[str, str] = {}
     kept: dict[str, str] = {}  # scene_id -> imported split, for real scenes that keep it
     for i in range(num_in):
-        cols = ["scene_id", "difficulty", "source", "split"]
-        rows = read_table(require_input(paths["scenes"], i), cols).to_pylist()
+        cols = ["scene_id", "difficulty", "source"]
+        rows = read_table(require_input(paths["annotated"], i), cols).to_pylist()
+        if any(r["source"] == "real" for r in rows):  # the imported split is the scenes'
+            scenes_rows = read_table(require_input(paths["scenes"], i), ["scene_id", "split"])
+            imported = dict(
+                zip(
+                    *(scenes_rows.column(c).to_pylist() for c in ("scene_id", "split")), strict=True
+                )
+            )
+            for r in rows:
+                r["split"] = imported.get(r["scene_id"], "")
         per_shard.append(Counter((r["scene_id"], r["difficulty"]) for r in rows))
         for r in rows:
             difficulty_of[r["scene_id"]] = r["difficulty"]
