@@ -11,6 +11,7 @@ from priors.workspace import (  # noqa: F401
     FLOOR_Z,
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
+    MAX_APPROACH_TILT_DEG,
     PILE_HEIGHT_M,
     SUCTION_CUP_RADIUS,
     TABLE_HALF_EXTENT,
@@ -19,5 +20,6 @@ from priors.workspace import (  # noqa: F401
     WORKSPACE_MIN_Z,
     cam_to_world,
     ee_start_pose,
+    in_workspace,
     intrinsics,
 )

@@ -32,7 +32,7 @@ from typing import Any
 
 from labelkit import __version__
 from labelkit.errors import ManifestMismatch
-from schemas.arrow import SCHEMA_VERSION
+from schemas.arrow import SCHEMA_VERSION, missing_since
 from schemas.io import ShardInfo
 
 MANIFEST = "manifest.json"
@@ -324,6 +324,8 @@ def format_manifest(data: dict, stage_dir: str | os.PathLike = "") -> str:
         f"  config hash      {data.get('config_hash')}",
         f"  lineage hash     {data.get('lineage_hash')}",
     ]
+    for lacking in missing_since(str(data.get("schema_version", ""))):
+        lines.append(f"  lacks            {lacking}")
     if data.get("renderer"):
         lines.append(f"  renderer         {data['renderer']}")
     for name, path in (data.get("inputs") or {}).items():

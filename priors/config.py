@@ -22,6 +22,11 @@ chosen for the five YCB boxes of the benchmark (min-volume oriented boxes, metre
   closest to it) is at most 20 degrees. Boxes lying on the table or on a flat stack stay
   well under 10 degrees; boxes leaning on a neighbour exceed 20 degrees. Suction cups
   tolerate a surface tilt of roughly 10-20 degrees.
+- ``reachable``: the object's centre lies in the reachable workspace W
+  (``priors.workspace.in_workspace``) and its pick face (the most upward face) is tilted
+  at most ``reach_max_tilt_deg`` (60 degrees, the closed loop's approach limit). The paper
+  starts every scene in reach; objects pushed out of W during picking stay in the scene
+  and are ranked last by SPH.
 - Isolation threshold tau: the suction-cup radius plus a safety margin (see
   ``ISOLATION_SAFETY_MARGIN``): a neighbour at least tau away from an object's footprint
   leaves room for the cup's rim beside the object's edge and for the object to swing
@@ -31,9 +36,9 @@ chosen for the five YCB boxes of the benchmark (min-volume oriented boxes, metre
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
-from priors.workspace import SUCTION_CUP_RADIUS
+from priors.workspace import MAX_APPROACH_TILT_DEG, SUCTION_CUP_RADIUS
 
 ISOLATION_SAFETY_MARGIN = 0.01
 """Metres added to the suction-cup radius to form the default isolation threshold tau:
@@ -41,6 +46,11 @@ about the positioning error of a pick plus the sway of a lifted box."""
 
 DEFAULT_ISOLATION_THRESHOLD = SUCTION_CUP_RADIUS + ISOLATION_SAFETY_MARGIN
 """Default tau in metres (0.015 + 0.01 = 0.025 m)."""
+
+HASH_IF_SET_METADATA = {"labelkit_hash_if_set": True}
+"""``labelkit.config.HASH_IF_SET`` spelled here (``priors`` imports nothing above it; a
+test checks the two are equal): fields added after builds were made enter the config
+hash only once set."""
 
 
 @dataclass(frozen=True)
@@ -52,12 +62,16 @@ class PriorsConfig:
     size_large_min_volume: m^3; ``size`` is "large" when the box volume is >= this.
     box_area_large_min: m^2; ``box_area`` is "large" when the top-face area is >= this.
     rotation_small_max_deg: degrees; ``rotation_degree`` is "small" when tilt <= this.
+    reach_max_tilt_deg: degrees; ``reachable`` needs the pick face (the most upward face)
+        tilted at most this from horizontal, as well as the centre inside the workspace W.
+        The default is the closed loop's approach limit (``MAX_APPROACH_TILT_DEG``).
     """
 
     isolation_threshold: float = DEFAULT_ISOLATION_THRESHOLD
     size_large_min_volume: float = 6.0e-4
     box_area_large_min: float = 0.011
     rotation_small_max_deg: float = 20.0
+    reach_max_tilt_deg: float = field(default=MAX_APPROACH_TILT_DEG, metadata=HASH_IF_SET_METADATA)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -66,6 +80,10 @@ class PriorsConfig:
                 raise ValueError(f"{f.name}: expected a number, got {value!r}")
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"{f.name}: must be finite and > 0, got {value!r}")
+        if self.reach_max_tilt_deg > 90.0:
+            raise ValueError(
+                f"reach_max_tilt_deg: must be <= 90 degrees, got {self.reach_max_tilt_deg!r}"
+            )
         if self.rotation_small_max_deg >= 90.0:
             raise ValueError(
                 f"rotation_small_max_deg: must be < 90 degrees, got {self.rotation_small_max_deg!r}"

@@ -25,7 +25,7 @@ import numpy as np
 from priors.rotations import CORNER_SIGNS, quat_to_matrix
 from schemas.records import ObjectArrays
 
-__all__ = ["BoxGeometry", "box_corners", "box_geometry", "quat_to_matrix"]
+__all__ = ["BoxGeometry", "box_corners", "box_geometry", "quat_to_matrix", "rim_offsets"]
 
 FOOTPRINT_VERTICES = 6
 """Vertices per footprint polygon (a projected box is a zonotope with three generators)."""
@@ -168,3 +168,11 @@ def top_face_area(rotations: np.ndarray, extents: np.ndarray) -> np.ndarray:
     """
     up_axis = np.argmax(np.abs(rotations[:, 2, :]), axis=1)  # (N,)
     return extents.prod(axis=1) / extents[np.arange(extents.shape[0]), up_axis]
+
+
+def rim_offsets(radius: float, count: int) -> np.ndarray:
+    """(1 + count, 2) float64 xy offsets (m): the centre, then ``count`` points on a circle
+    of ``radius`` (m). The sample points of a suction cup's disc, or of a sphere's shadow."""
+    angles = 2.0 * np.pi * np.arange(count) / count
+    rim = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return np.vstack([np.zeros((1, 2)), rim])

@@ -11,6 +11,7 @@ from priors.config import PriorsConfig
 from priors.geometry import BoxGeometry, box_geometry, polygon_area, tilt_degrees, top_face_area
 from priors.independence import footprint_distance_matrix, isolation
 from priors.local_optimality import blocked_matrix, local_highest
+from priors.workspace import in_workspace
 from schemas.records import ObjectArrays, ObjectAttributes
 
 
@@ -29,6 +30,8 @@ class ScenePriorResult:
     size_class, box_area_class, rotation_class: (N,) "small"/"large" strings.
     rotation_degree: (N,) float64 degrees, equal to ``tilt_deg`` (the prompt's name).
     relative_position_to_robot: (N,) float64 m, planar distance to the end-effector start.
+    reachable: (N,) bool, centre inside the workspace W and pick face tilted at most
+    ``PriorsConfig.reach_max_tilt_deg`` (the closed loop's approach limit).
     footprints: (N, 6, 2) float64 m, footprint polygons, counter-clockwise.
     footprint_distances: (N, N) float64 m, pairwise footprint distances, +inf diagonal.
     blocked: (N, N) bool, ``blocked[i, k]`` when box k enters the prism above box i.
@@ -48,6 +51,7 @@ class ScenePriorResult:
     rotation_degree: np.ndarray
     rotation_class: np.ndarray
     relative_position_to_robot: np.ndarray
+    reachable: np.ndarray
     footprints: np.ndarray
     footprint_distances: np.ndarray
     blocked: np.ndarray
@@ -70,6 +74,7 @@ def compute_priors(
     if ids.shape != (geometry.count,):
         raise ValueError(f"ids: expected shape ({geometry.count},), got {ids.shape}")
     distances = footprint_distance_matrix(geometry)
+    tilt = tilt_degrees(geometry.rotations)
     min_distance, isolated = isolation(distances, cfg.isolation_threshold)
     blocked = blocked_matrix(geometry, distances)
     return ScenePriorResult(
@@ -81,6 +86,7 @@ def compute_priors(
         footprint_distances=distances,
         blocked=blocked,
         relative_position_to_robot=distance_to_robot(geometry.centers, ee_pose),
+        reachable=in_workspace(geometry.centers) & (tilt <= cfg.reach_max_tilt_deg),
         **_shape_attributes(geometry, cfg),
     )
 
@@ -108,7 +114,8 @@ def prompt_attributes(result: ScenePriorResult) -> list[dict[str, object]]:
 
     Keys: id (int), is_isolated, is_local_highest (bool), size, box_area,
     rotation_degree ("small"/"large", the class, as in the template),
-    relative_position_to_robot (float, metres, unrounded: rounding is the prompt's job).
+    relative_position_to_robot (float, metres, unrounded: rounding is the prompt's job),
+    reachable (bool).
     """
     return [
         {
@@ -119,6 +126,7 @@ def prompt_attributes(result: ScenePriorResult) -> list[dict[str, object]]:
             "box_area": str(result.box_area_class[i]),
             "rotation_degree": str(result.rotation_class[i]),
             "relative_position_to_robot": float(result.relative_position_to_robot[i]),
+            "reachable": bool(result.reachable[i]),
         }
         for i in range(result.count)
     ]
@@ -137,6 +145,7 @@ def object_attributes(result: ScenePriorResult) -> list[ObjectAttributes]:
             relative_position_to_robot=float(result.relative_position_to_robot[i]),
             min_footprint_distance=float(result.min_footprint_distance[i]),
             z_max=float(result.z_max[i]),
+            reachable=bool(result.reachable[i]),
         )
         for i in range(result.count)
     ]

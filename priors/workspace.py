@@ -60,8 +60,22 @@ IMAGE_HEIGHT = 1024
 EE_START_HEIGHT = 0.5
 """The suction end effector starts 0.5 m above the table, above the image's bottom-right corner."""
 
+MAX_APPROACH_TILT_DEG = 60.0
+"""The closed loop's reach limit: the largest angle (degrees) between the suction cup's
+approach axis (the pick face's normal) and vertical that the arm reaches. A box lying
+at rest tilts its most upward face at most 54.7 degrees (arccos(1/sqrt(3))), so at 60 the
+limit refuses only boxes held up at steep angles by their neighbours."""
+
 SUCTION_CUP_RADIUS = 0.015
 """Radius of the suction cup (metres); the priors' isolation threshold derives from it."""
+
+
+def in_workspace(centers: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether each point of ``centers`` (N, 3) m, world, lies in the reachable
+    workspace W (``|x|, |y| <= WORKSPACE_HALF_EXTENT`` and ``z >= WORKSPACE_MIN_Z``)."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    planar = np.abs(centers[:, :2]).max(axis=1) <= WORKSPACE_HALF_EXTENT
+    return planar & (centers[:, 2] >= WORKSPACE_MIN_Z)
 
 
 def intrinsics(width: int, height: int, fov_y_deg: float = CAMERA_FOV_Y_DEG) -> np.ndarray:

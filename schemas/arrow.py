@@ -20,7 +20,10 @@ the file metadata (``HF_METADATA_KEY``), so ``datasets`` decodes them as PIL ima
 Versions: 1.x stored the PNGs as plain ``binary`` columns; 2.0 wraps them in
 ``IMAGE_STRUCT`` (the same PNG bytes) and gives each object a ``truncated`` flag (the
 image border cuts it; 1.x objects upgrade with ``False``). ``python -m schemas.upgrade OLD NEW`` rewrites a
-1.x folder as 2.0 without decoding any image.
+1.x folder as 2.0 without decoding any image. 2.1 adds the object attribute
+``reachable`` (centre in the workspace W, pick face within the approach limit); 2.0
+files read as they are, their objects' ``reachable`` null (``ObjectAttributes.reachable``
+None), and ``labelkit info`` says so.
 """
 
 from __future__ import annotations
@@ -29,10 +32,36 @@ import json
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "2.0"
+SCHEMA_VERSION = "2.1"
 SCHEMA_VERSION_KEY = b"labelkit.schema_version"
 TABLE_KIND_KEY = b"labelkit.table"
 HF_METADATA_KEY = b"huggingface"
+
+MINOR_ADDITIONS: dict[str, tuple[str, ...]] = {
+    "2.1": (
+        "objects.attributes.reachable (centre in the workspace W, pick face within the "
+        "approach limit; annotate computes it, SPH ranks unreachable objects last)",
+    ),
+}
+"""What each minor version added. Files of an older minor version of the same major read
+as they are, the added fields null; ``missing_since`` lists what they lack."""
+
+
+def missing_since(version: str) -> list[str]:
+    """The fields a file written with schema ``version`` lacks against ``SCHEMA_VERSION``
+    (same major only; another major is refused by the readers, not listed here)."""
+    try:
+        major, minor = (int(x) for x in str(version).split(".")[:2])
+    except ValueError:
+        return []
+    current = tuple(int(x) for x in SCHEMA_VERSION.split(".")[:2])
+    out = []
+    for added, fields in sorted(MINOR_ADDITIONS.items()):
+        a_major, a_minor = (int(x) for x in added.split("."))
+        if a_major == major == current[0] and minor < a_minor <= current[1]:
+            out += [f"{f} [schema {added}]" for f in fields]
+    return out
+
 
 IMAGE_COLUMNS = ("rgb", "depth", "instances")
 """PNG image columns: no dictionary encoding or statistics for them."""
@@ -70,6 +99,7 @@ ATTRIBUTES_STRUCT = pa.struct(
         ("relative_position_to_robot", pa.float64()),
         ("min_footprint_distance", pa.float64()),
         ("z_max", pa.float64()),
+        ("reachable", pa.bool_()),
     ]
 )
 

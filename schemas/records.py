@@ -59,7 +59,9 @@ class ObjectAttributes:
 
     Definitions and thresholds live in ``priors`` (``PriorsConfig``); the names follow the
     paper's prompt template. ``rotation_degree``: degrees; ``relative_position_to_robot``,
-    ``min_footprint_distance`` and ``z_max``: metres.
+    ``min_footprint_distance`` and ``z_max``: metres. ``reachable``: the centre lies in the
+    workspace W and the pick face within the closed loop's approach limit; None in files
+    written before schema 2.1 (which did not compute it).
     """
 
     is_isolated: bool
@@ -71,6 +73,7 @@ class ObjectAttributes:
     relative_position_to_robot: float
     min_footprint_distance: float
     z_max: float
+    reachable: bool | None = None
 
 
 @dataclass

@@ -233,6 +233,7 @@ def test_prompt_and_record_attributes():
         "box_area",
         "rotation_degree",
         "relative_position_to_robot",
+        "reachable",
     ]
     assert rows[1] == {
         "id": 2,
@@ -242,6 +243,7 @@ def test_prompt_and_record_attributes():
         "box_area": "small",
         "rotation_degree": "small",
         "relative_position_to_robot": pytest.approx(math.hypot(0.47, 0.4)),
+        "reachable": True,
     }
     assert all(type(v) in (int, bool, str, float) for row in rows for v in row.values())
     records = object_attributes(r)
@@ -286,7 +288,7 @@ def test_sph_is_a_permutation_and_first_pick_is_topmost():
 
 
 def test_sph_sort_key():
-    far = 0.4
+    far = 0.33  # inside the workspace W (|y| <= 0.35 m): reachable
     objects = scene(
         ((-0.2, 0.3, 0.05), IDENTITY, (0.2, 0.1, 0.1)),  # 1: under 2
         ((-0.2, 0.3, 0.125), IDENTITY, (0.1, 0.1, 0.05)),  # 2: topmost, small, on 1

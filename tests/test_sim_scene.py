@@ -300,7 +300,7 @@ def test_sph_policy_reports_a_missing_priors_package(monkeypatch, primitives):
 def test_stats_count_falls_even_when_the_consumer_stops_early(monkeypatch, primitives):
     # Drop over a square larger than the table, so that some objects fall off for sure.
     monkeypatch.setattr("generators.sim.scene.DROP_HALF_EXTENT", 0.8)
-    cfg = small_cfg(refill_rounds=0)
+    cfg = small_cfg(refill_rounds=0, workspace_fill_rounds=0)
     seed = scene_seed(5, "hard", 2)
     with BulletClient(renderer="tiny") as client:
         rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])

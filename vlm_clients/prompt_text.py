@@ -2,7 +2,9 @@
 
 Structure (OrderMind appendix, "Order Label Generation Pipeline"): the robot's role and
 start corner, the three ranked criteria, the per-object attribute template filled
-with each object's attributes, and the required output format
+with each object's attributes (with ``reachable`` where the annotations carry it, and
+then the list of ids out of the arm's reach, to be ranked last), and the required output
+format
 ``{"ranking": "<id> -> <id> -> ..."}``. ``prompt_version`` hashes the template, the
 image-rendering settings and the reasoning mode, so every label says which prompt
 produced it.
@@ -37,7 +39,7 @@ from vlm_clients.config import (  # noqa: F401  (the token estimate is re-export
 )
 from vlm_clients.prompt_image import FONT, FONT_SHRINK, TEXT_PAD_PX
 
-TEMPLATE_REVISION = 1
+TEMPLATE_REVISION = 2
 """Bump when the wording below changes in a way the hash alone should not hide."""
 
 ATTRIBUTE_KEYS = (
@@ -50,6 +52,21 @@ ATTRIBUTE_KEYS = (
     "relative_position_to_robot",
 )
 """Per-object attribute keys, in template order (produced by the priors stage)."""
+
+REACH_KEY = "reachable"
+"""Per-object key added after ``ATTRIBUTE_KEYS`` when every object carries it (annotations
+of schema 2.1 on); the prompt then also lists the unreachable ids (``REACH_TEXT``)."""
+
+REACH_TEMPLATE = (
+    "<reachable> (true / false: the arm can reach it, its centre inside the workspace and "
+    "its top face not too steep)"
+)
+
+REACH_TEXT = (
+    '"out_of_reach": {ids}\n'
+    "The arm cannot reach the objects listed in 'out_of_reach' (their <reachable> is "
+    "false): rank them after every other object, whatever the criteria say."
+)
 
 FLOAT_DECIMALS = 3
 
@@ -127,15 +144,27 @@ def _format_value(value: object) -> object:
     return str(value)
 
 
+def has_reach(attributes: list[dict]) -> bool:
+    """Whether every object carries ``reachable`` (True or False, not None)."""
+    return bool(attributes) and all(obj.get(REACH_KEY) is not None for obj in attributes)
+
+
 def object_lines(attributes: list[dict]) -> str:
-    """One JSON object per line, keys in template order; raises ValueError on a missing key."""
+    """One JSON object per line, keys in template order; raises ValueError on a missing key.
+    ``reachable`` follows ``ATTRIBUTE_KEYS`` when every object carries it."""
+    keys = ATTRIBUTE_KEYS + ((REACH_KEY,) if has_reach(attributes) else ())
     lines = []
     for i, obj in enumerate(attributes):
         missing = [k for k in ATTRIBUTE_KEYS if k not in obj]
         if missing:
             raise ValueError(f"attributes[{i}]: missing keys {missing}")
-        lines.append(json.dumps({k: _format_value(obj[k]) for k in ATTRIBUTE_KEYS}))
+        lines.append(json.dumps({k: _format_value(obj[k]) for k in keys}))
     return "\n".join(lines)
+
+
+def out_of_reach_ids(attributes: list[dict]) -> list[int]:
+    """Ids whose ``reachable`` is False, ascending."""
+    return sorted(int(obj["id"]) for obj in attributes if obj.get(REACH_KEY) is False)
 
 
 def build_prompt_text(
@@ -143,17 +172,23 @@ def build_prompt_text(
 ) -> str:
     """The user prompt for one sample.
 
-    attributes: one dict per object with ``ATTRIBUTE_KEYS``. width, height: pixels of
+    attributes: one dict per object with ``ATTRIBUTE_KEYS``, and ``reachable``: when every
+    object has it, the template gains the field and an ``out_of_reach`` section lists the
+    ids whose ``reachable`` is false (rank them last). width, height: pixels of
     the prompt image as sent (after any downscale); the start corner is (width, height).
     prompt: the ``PromptConfig`` (or its ``reasoning`` mode); None = ``none``.
     """
+    reach = has_reach(attributes)
+    template = dict(OBJECT_TEMPLATE, **({REACH_KEY: REACH_TEMPLATE} if reach else {}))
     sections = [
         ROLE_TEXT.format(width=width, height=height),
         '"pick_criteria": ' + json.dumps(CRITERIA, indent=1),
-        '"object_template": ' + json.dumps(OBJECT_TEMPLATE, indent=1),
+        '"object_template": ' + json.dumps(template, indent=1),
         '"objects":\n' + object_lines(attributes),
-        '"output_format": ' + json.dumps(OUTPUT_FORMAT),
     ]
+    if reach:
+        sections.append(REACH_TEXT.format(ids=json.dumps(out_of_reach_ids(attributes))))
+    sections.append('"output_format": ' + json.dumps(OUTPUT_FORMAT))
     if reasoning_mode(prompt) == "step_by_step":
         sections.append(STEP_BY_STEP_TEXT)
     return "\n\n".join(sections)
@@ -179,6 +214,7 @@ def prompt_version(render: RenderConfig, prompt: PromptConfig | str | None = Non
         "criteria": CRITERIA,
         "template": OBJECT_TEMPLATE,
         "keys": ATTRIBUTE_KEYS,
+        "reach": [REACH_KEY, REACH_TEMPLATE, REACH_TEXT],
         "output": OUTPUT_FORMAT,
         "reask": REASK_TEXT,
         "decimals": FLOAT_DECIMALS,

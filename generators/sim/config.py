@@ -100,6 +100,13 @@ class SimConfig:
     rollout_hold_steps: int = 12
     max_settle_steps: int = 1200
     refill_rounds: int = 2
+    workspace_fill_rounds: int = 12
+    """Rounds of ``generators.sim.fill.fill_workspace`` after the drop: objects that settle
+    with their centre outside the workspace W are taken out and replaced by drops over
+    the middle of the table until the settled scene holds its full count inside W (the
+    paper's scenes start with every object in reach; the evaluation fills its scenes the
+    same way, with 12 rounds). 0 gives the plain drop, where objects outside W stay in
+    the scene (the generator's behaviour before 2026-12-17)."""
     solver_iterations: int = 50
     states_per_scene: int = 16
     rollout_policy: str = "topmost"
@@ -145,8 +152,10 @@ class SimConfig:
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"{name}: must be >= 1, got {value}")
-        if self.refill_rounds < 0:
-            raise ValueError(f"refill_rounds: must be >= 0, got {self.refill_rounds}")
+        for name in ("refill_rounds", "workspace_fill_rounds"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
         if self.hold_steps > self.max_settle_steps:
             raise ValueError(
                 f"hold_steps: {self.hold_steps} exceeds max_settle_steps {self.max_settle_steps}"

@@ -1,7 +1,8 @@
 """Simulated samples: one scene, its pick-rollout states, one ``Sample`` per state.
 
 ``generate_scene_samples`` owns one ``BulletClient`` per scene: build and settle the
-scene, render step 0 (the full scene), then repeatedly remove one object by the rollout
+scene (``generators.sim.fill.build_workspace_scene``: every object in reach when
+``workspace_fill_rounds`` > 0), render step 0 (the full scene), then repeatedly remove one object by the rollout
 policy, settle, and render again, ``cfg.states_per_scene`` states in all (fewer if the
 table empties). The same (cfg, difficulty, scene_index, seed) gives bit-identical arrays.
 """
@@ -17,10 +18,11 @@ import numpy as np
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
+from generators.sim.fill import build_workspace_scene
 from generators.sim.objects import ObjectSpec, load_object_set
 from generators.sim.render import Camera, Frame, object_views, render
 from generators.sim.rollout import ROLLOUT_POLICIES
-from generators.sim.scene import SimScene, build_scene
+from generators.sim.scene import SimScene
 from generators.workspace import ee_start_pose
 from priors.rotations import roll_pitch_yaw
 from schemas.records import DIFFICULTIES, ObjectRecord, Sample, sample_id_for, scene_id_for
@@ -161,7 +163,9 @@ def rollout_states(
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)
     )
     with stats.timed("physics_scene"):
-        scene = build_scene(client, cfg, cfg.num_objects(difficulty), scene_rng, specs=specs)
+        scene = build_workspace_scene(
+            client, cfg, cfg.num_objects(difficulty), scene_rng, specs, cfg.workspace_fill_rounds
+        )
     stats.scenes += 1
     _count_losses(stats, scene, 0, 0)
     scene.settle_speed, scene.hold_steps = cfg.rollout_settle_speed, cfg.rollout_hold_steps

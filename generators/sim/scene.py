@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
-from generators.sim.config import SimConfig
+from generators.sim.config import SimConfig, view_half_extents
 from generators.sim.objects import ObjectSpec, load_object_set
 from generators.workspace import (
     DROP_HALF_EXTENT,
@@ -51,6 +51,9 @@ SPAWN_TRIES = 8
 
 FLOOR_HALF_EXTENT = 3.0
 """Half side (m) of the floor slab; larger than anything the camera sees."""
+
+TABLE_VIEW_MARGIN = 0.05
+"""The drawn table reaches this fraction beyond the camera's view of the table plane."""
 
 
 @dataclass
@@ -226,7 +229,7 @@ def build_scene(
         raise ValueError("build_scene needs a client without bodies (one client per scene)")
     specs = tuple(specs) if specs is not None else load_object_set(cfg.object_set, cfg.mesh_dir)
     _configure_physics(client, cfg)
-    static_ids = _add_table_and_floor(client)
+    static_ids = _add_table_and_floor(client, cfg)
     shapes = ShapeLibrary(client, specs)
     scene = SimScene(
         client=client,
@@ -273,7 +276,7 @@ def add_static_scene(client: BulletClient, cfg: SimConfig) -> tuple[int, int]:
     """The generator's physics settings, table and floor in a fresh ``client``; (table,
     floor) body ids. For worlds rebuilt from a pose snapshot (the eval's scene cache)."""
     _configure_physics(client, cfg)
-    return _add_table_and_floor(client)
+    return _add_table_and_floor(client, cfg)
 
 
 def _configure_physics(client: BulletClient, cfg: SimConfig) -> None:
@@ -286,13 +289,17 @@ def _configure_physics(client: BulletClient, cfg: SimConfig) -> None:
     client.setGravity(0.0, 0.0, -GRAVITY)
 
 
-def _add_table_and_floor(client: BulletClient) -> tuple[int, int]:
-    """Static table (top face at z = 0) and floor (top at ``FLOOR_Z``); their body ids."""
+def _add_table_and_floor(client: BulletClient, cfg: SimConfig) -> tuple[int, int]:
+    """Static table (top face at z = 0) and floor (top at ``FLOOR_Z``); their body ids.
+
+    The table collides over ``TABLE_HALF_EXTENT`` but is drawn over ``table_view_half_extent``
+    of the camera, so every pixel that sees past the pile sees the table top (depth =
+    camera height), never the floor below it. The floor stays for objects that fall off.
+    """
+    col_half = (TABLE_HALF_EXTENT, TABLE_HALF_EXTENT, TABLE_THICKNESS / 2)
+    view = table_view_half_extent(cfg.width, cfg.height, cfg.fov_y_deg)
     table = _static_box(
-        client,
-        (TABLE_HALF_EXTENT, TABLE_HALF_EXTENT, TABLE_THICKNESS / 2),
-        -TABLE_THICKNESS / 2,
-        TABLE_RGBA,
+        client, col_half, -TABLE_THICKNESS / 2, TABLE_RGBA, (view, view, TABLE_THICKNESS / 2)
     )
     floor = _static_box(
         client,
@@ -303,9 +310,25 @@ def _add_table_and_floor(client: BulletClient) -> tuple[int, int]:
     return table, floor
 
 
-def _static_box(client: BulletClient, half: tuple[float, float, float], z: float, rgba) -> int:
+def table_view_half_extent(width: int, height: int, fov_y_deg: float) -> float:
+    """Half side (m) of the drawn table: the collision table's, or the top-down camera's
+    view of the plane z = 0 (``view_half_extents``), whichever is larger, plus
+    ``TABLE_VIEW_MARGIN``. At 1408 x 1024 and 57 degrees the camera sees +-0.75 m x
+    +-0.54 m of the table plane, past the 1 m table's sides."""
+    half_x, half_y = view_half_extents(width, height, fov_y_deg, 0.0)
+    return max(TABLE_HALF_EXTENT, max(half_x, half_y) * (1.0 + TABLE_VIEW_MARGIN))
+
+
+def _static_box(
+    client: BulletClient,
+    half: tuple[float, float, float],
+    z: float,
+    rgba,
+    visual_half: tuple[float, float, float] | None = None,
+) -> int:
+    """A static box centred at (0, 0, z): collision ``half`` (m), drawn ``visual_half``."""
     col = client.createCollisionShape(client.GEOM_BOX, halfExtents=half)
-    vis = client.createVisualShape(client.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
+    vis = client.createVisualShape(client.GEOM_BOX, halfExtents=visual_half or half, rgbaColor=rgba)
     return client.createMultiBody(0.0, col, vis, basePosition=(0.0, 0.0, z))
 
 

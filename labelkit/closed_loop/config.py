@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field
 
 from generators.sim.config import SimConfig
-from generators.workspace import SUCTION_CUP_RADIUS
+from generators.workspace import MAX_APPROACH_TILT_DEG, SUCTION_CUP_RADIUS
 from labelkit.viz.config import RecordConfig
 from schemas.records import DIFFICULTIES
 from vlm_clients.config import LabelConfig
@@ -105,7 +105,7 @@ class PickConfig:
     end effector's orientation) following the face, as the paper's 6D success test
     implies. ``vertical``: the cup always descends straight down (the earlier evaluator;
     kept for comparison)."""
-    max_approach_tilt_deg: float = 60.0
+    max_approach_tilt_deg: float = MAX_APPROACH_TILT_DEG
     """``normal`` approach: the reach limit, the largest angle (degrees) between the
     approach axis and vertical. A 6-axis arm with a straight suction tool reaches a
     table-level face tilted up to about 60 degrees without its wrist or forearm hitting

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from priors.geometry import rim_offsets  # noqa: F401  (re-exported: the pick's rim rays)
 from priors.rotations import quat_to_matrix
 
 
@@ -51,10 +52,3 @@ def top_face(center: np.ndarray, quat: np.ndarray, extent: np.ndarray) -> tuple[
     sign = 1.0 if rot[2, k] >= 0 else -1.0
     tilt = math.degrees(math.acos(min(1.0, abs(float(rot[2, k])))))
     return np.asarray(center) + sign * rot[:, k] * float(extent[k]) / 2.0, tilt
-
-
-def rim_offsets(radius: float, count: int) -> np.ndarray:
-    """(1 + count, 2) float64 xy offsets (m): the centre, then ``count`` points on the rim."""
-    angles = 2.0 * math.pi * np.arange(count) / count
-    rim = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    return np.vstack([np.zeros((1, 2)), rim])

@@ -103,7 +103,8 @@ class PhaseProfiler:
     def patched(self):
         """Install the phase wrappers (closed loop and physics labeller) for the block."""
         from generators.bullet import BulletClient
-        from labelkit.closed_loop import episode, pick, scenes
+        from generators.sim import fill
+        from labelkit.closed_loop import episode, pick
         from labelkit.physics import trial
 
         original_getattr = BulletClient.__getattr__
@@ -117,7 +118,7 @@ class PhaseProfiler:
             return bound
 
         targets = [
-            (scenes, "fill_workspace", "fill"),
+            (fill, "fill_workspace", "fill"),
             (episode, "_initial_settle", "initial_settle"),
             (pick, "_execute", "approach"),
             (pick, "_lift", "lift"),

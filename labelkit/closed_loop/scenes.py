@@ -9,7 +9,8 @@ the same scenes because a scene is a pure function of (source, difficulty, episo
   ``base_seed`` that no training build uses: these are the held-out evaluation scenes.
   The paper's scenes start with every object within reach (24 / 36 / 60): objects that
   settle outside the workspace W are taken out and replaced by drops inside it
-  (``fill_workspace``), round after round, before the first action.
+  (``generators.sim.fill.fill_workspace``, the builder the benchmark's generator uses
+  too), round after round, before the first action.
 - ``BoxScenes``: fixed lists of ``BoxSpec`` (the known-answer tests).
 
 **Scene cache.** Building a generated scene (drops, settles, refills) costs about as
@@ -38,8 +39,16 @@ import numpy as np
 
 from generators.bullet import BulletClient, to_pb_quat
 from generators.sim.config import SimConfig
-from generators.sim.objects import YCB_BOXES, ObjectSpec
-from generators.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
+from generators.sim.fill import (  # noqa: F401  (FILL_* re-exported for the eval's users)
+    FILL_CANDIDATES,
+    FILL_GAP,
+    FILL_HALF_EXTENT,
+    FILL_MARGIN,
+    FILL_WAVE,
+    build_workspace_scene,
+    fill_workspace,
+)
+from generators.sim.objects import YCB_BOXES
 from labelkit.closed_loop.world import BoxSpec, EvalObject, EvalWorld, build_box_world
 from schemas.records import DIFFICULTIES
 
@@ -48,23 +57,6 @@ class SceneSource(Protocol):
     def build(self, client: BulletClient, difficulty: str, episode: int) -> EvalWorld: ...
 
     def seed(self, difficulty: str, episode: int) -> int: ...
-
-
-FILL_HALF_EXTENT = 0.28
-"""Replacement objects drop over |x|, |y| <= this (m), well inside W, onto the pile."""
-
-FILL_MARGIN = 0.01
-"""While filling, an object counts as outside W when its centre is within this (m) of
-W's side: settled piles creep a few millimetres, and the start must hold every object."""
-
-FILL_WAVE = 6
-"""Replacements dropped together (at non-overlapping columns), then a short settle."""
-
-FILL_CANDIDATES = 24
-"""Candidate drop columns per replacement; the lowest clear of the wave's others wins."""
-
-FILL_GAP = 0.01
-"""Clearance (m) between replacement bounding spheres and above the pile top."""
 
 
 @dataclass
@@ -99,7 +91,9 @@ class GeneratedScenes:
         from labelkit.config import to_dict
 
         fields = to_dict(self.scene)
-        for name in ("width", "height", "renderer", "png_level"):  # rendering only
+        # Rendering only, or the generator's own rollouts and refills (this source fills
+        # with ``fill_rounds``): left out, so the snapshots' keys stay as they were.
+        for name in ("width", "height", "renderer", "png_level", "workspace_fill_rounds"):
             fields.pop(name, None)
         blob = json.dumps(
             [fields, self.base_seed, self.fill_rounds, difficulty, episode], sort_keys=True
@@ -144,20 +138,15 @@ class GeneratedScenes:
 
     def _build(self, client: BulletClient, difficulty: str, episode: int) -> EvalWorld:
         from generators.sim.objects import load_object_set
-        from generators.sim.scene import build_scene
 
         rng = np.random.default_rng(self.seed(difficulty, episode))
         count = self.scene.num_objects(difficulty)
         specs = load_object_set(self.scene.object_set, self.scene.mesh_dir or None)
-        sim_scene = build_scene(client, self.scene, count, rng, specs)
-        if self.fill_rounds:
-            fill_workspace(sim_scene, self.scene, specs, count, rng, self.fill_rounds)
+        sim_scene = build_workspace_scene(client, self.scene, count, rng, specs, self.fill_rounds)
         objects = [
-            EvalObject(o.body_id, number, o.category, o.extent, o.mass)
-            for number, o in enumerate(sim_scene.objects, start=1)
+            EvalObject(o.body_id, o.object_id, o.category, o.extent, o.mass)
+            for o in sim_scene.objects
         ]
-        for number, o in enumerate(sim_scene.objects, start=1):
-            o.object_id = number
         return EvalWorld(client, sim_scene.static_ids[0], objects)
 
 
@@ -176,113 +165,6 @@ def _write_snapshot(path: Path, world: EvalWorld, key: str) -> None:
             quats=np.array([q for _, q in poses], dtype=np.float64).reshape(len(ids), 4),
         )
     tmp.replace(path)
-
-
-def _outside(position, margin: float = 0.0) -> bool:
-    x, y, z = position
-    return max(abs(x), abs(y)) > WORKSPACE_HALF_EXTENT - margin or z < WORKSPACE_MIN_Z
-
-
-def fill_workspace(scene, cfg: SimConfig, specs, count: int, rng, rounds: int) -> int:
-    """Make a built ``SimScene`` hold ``count`` objects, all with their centre inside W.
-
-    Each round settles the scene (``cfg.max_settle_steps`` cap, with the rollouts'
-    looser rest test ``rollout_settle_speed`` / ``rollout_hold_steps``; the episode
-    settles strictly before its first action), takes out the objects that fell off or
-    whose centre is outside W less ``FILL_MARGIN``, and drops as many replacements (random
-    categories of ``specs``, random orientations) over the middle of the table, in
-    waves of ``FILL_WAVE``. Stops when the settled scene is complete or after ``rounds``
-    rounds; returns the rounds used. Objects keep creation order (numbered by the caller).
-    """
-    strict = (scene.settle_speed, scene.hold_steps)
-    scene.settle_speed, scene.hold_steps = cfg.rollout_settle_speed, cfg.rollout_hold_steps
-    try:
-        return _fill_rounds(scene, cfg, specs, count, rng, rounds)
-    finally:
-        scene.settle_speed, scene.hold_steps = strict
-
-
-def _fill_rounds(scene, cfg: SimConfig, specs, count: int, rng, rounds: int) -> int:
-    from generators.sim.scene import ShapeLibrary, SimObject
-
-    shapes = None
-    next_index = max((o.spawn_index for o in scene.objects), default=0) + len(scene.fallen)
-    for used in range(rounds + 1):
-        scene.settle(cfg.max_settle_steps)
-        scene.remove_fallen()
-        get_pose = scene.client.getBasePositionAndOrientation
-        for obj in [o for o in scene.objects if _outside(get_pose(o.body_id)[0], FILL_MARGIN)]:
-            scene.client.removeBody(obj.body_id)
-            scene.objects.remove(obj)
-            scene.fallen.append(obj)
-        missing = count - len(scene.objects)
-        if missing <= 0 or used == rounds:
-            return used
-        shapes = shapes or ShapeLibrary(scene.client, specs)
-        for start in range(0, missing, FILL_WAVE):
-            wave = [
-                specs[k] for k in rng.integers(0, len(specs), size=min(FILL_WAVE, missing - start))
-            ]
-            for spec, (centre, quat) in zip(wave, _wave_poses(scene, wave, rng), strict=True):
-                col, vis, texture = shapes.shapes(spec)
-                body = scene.client.createMultiBody(
-                    spec.mass,
-                    col,
-                    vis,
-                    basePosition=centre.tolist(),
-                    baseOrientation=to_pb_quat(quat),
-                )
-                scene.client.changeDynamics(body, -1, localInertiaDiagonal=spec.inertia.tolist())
-                if texture >= 0:
-                    scene.client.changeVisualShape(body, -1, textureUniqueId=texture)
-                next_index += 1
-                scene.objects.append(SimObject(body, 0, next_index, spec))
-            scene.step_until_calm(cfg.wave_steps)
-    return rounds
-
-
-def _wave_poses(scene, wave: list[ObjectSpec], rng) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Centres (3,) m and quaternions (4,) xyzw of one wave of replacements.
-
-    Each goes to the lowest of ``FILL_CANDIDATES`` random columns over the fill area
-    (the pile's height under the object's bounding sphere, by ray casts), clear of the
-    wave's others: replacements fill the gaps inside W instead of rolling off the top
-    of the pile.
-    """
-    from labelkit.closed_loop.geometry import rim_offsets
-
-    placed: list[tuple[np.ndarray, float]] = []
-    poses = []
-    for spec in wave:
-        r = 0.5 * float(np.linalg.norm(spec.extent))
-        columns = rng.uniform(-FILL_HALF_EXTENT, FILL_HALF_EXTENT, size=(FILL_CANDIDATES, 2))
-        quat = rng.standard_normal(4)
-        quat /= np.linalg.norm(quat)
-        ground = _ground_heights(scene, columns, rim_offsets(r, 8))  # (C,) m
-        best = None
-        for k in np.argsort(ground, kind="stable"):
-            xy = columns[k]
-            if all(np.linalg.norm(xy - p[:2]) >= r + pr + FILL_GAP for p, pr in placed):
-                best = np.array([xy[0], xy[1], ground[k] + r + FILL_GAP])
-                break
-        if best is None:  # no clear column: above the wave's highest sphere
-            p, pr = max(placed, key=lambda item: item[0][2] + item[1])
-            k = int(np.argmin(ground))
-            best = np.array([columns[k][0], columns[k][1], p[2] + pr + r + FILL_GAP])
-        placed.append((best, r))
-        poses.append((best, quat))
-    return poses
-
-
-def _ground_heights(scene, columns: np.ndarray, disc: np.ndarray) -> np.ndarray:
-    """(C,) float64 m: highest first hit of vertical rays over a disc (offsets (D, 2) m)
-    around each column (C, 2); the table top (0) where nothing is hit."""
-    pts = (columns[:, None, :] + disc[None, :, :]).reshape(-1, 2)  # (C * D, 2)
-    starts = [[x, y, 1.0] for x, y in pts]
-    ends = [[x, y, -0.01] for x, y in pts]
-    hits = scene.client.rayTestBatch(starts, ends)
-    z = np.array([h[3][2] if h[0] >= 0 else 0.0 for h in hits]).reshape(len(columns), -1)
-    return z.max(axis=1)
 
 
 @dataclass

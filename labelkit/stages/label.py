@@ -140,6 +140,7 @@ def attributes_for_prompt(objects: list[dict]) -> list[dict]:
                 "box_area": attrs.box_area,
                 "rotation_degree": attrs.rotation_class,
                 "relative_position_to_robot": attrs.relative_position_to_robot,
+                "reachable": attrs.reachable,  # None before schema 2.1: left out of the prompt
             }
         )
     return out
