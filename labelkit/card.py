@@ -143,6 +143,32 @@ def _objects_section(stats: CardStats) -> list[str]:
     return lines
 
 
+def _reach_section(stats: CardStats) -> list[str]:
+    """Per difficulty: the share of objects out of the arm's reach (centre outside the
+    workspace W or pick face past the approach limit) and of consensus first picks that
+    are; nothing when the export predates the ``reachable`` attribute."""
+    if not stats.reach:
+        return []
+    lines = [
+        "## Reach",
+        "",
+        "Objects out of the arm's reach: centre outside the workspace W (|x|, |y| <= 0.35 m)",
+        "or pick face tilted past the approach limit. Scenes start with every object in",
+        "reach; objects pushed out during picking stay, and SPH ranks them last.",
+        "",
+        "| difficulty | objects | unreachable | samples | first pick unreachable |",
+        "|---|---|---|---|---|",
+    ]
+    for difficulty, r in stats.reach.items():
+        share = r.unreachable / r.objects if r.objects else 0.0
+        first = r.first_unreachable / r.first_picks if r.first_picks else 0.0
+        lines.append(
+            f"| {difficulty} | {r.objects} | {r.unreachable} ({share:.1%}) | {r.first_picks} "
+            f"| {r.first_unreachable} ({first:.1%}) |"
+        )
+    return lines + [""]
+
+
 def agreement_summary(agreement: np.ndarray) -> dict[str, float]:
     """mean, median, p10, p90 of the finite agreement values, and how many are finite."""
     finite = agreement[np.isfinite(agreement)]
@@ -293,8 +319,8 @@ def render_card(stats: CardStats, has_example: bool) -> str:
             "to the next; colour runs from green (early) to red (late).",
             "",
         ]
-    lines += _counts_section(stats) + _objects_section(stats) + _labels_section(stats)
-    lines += _loading_section(stats)
+    lines += _counts_section(stats) + _objects_section(stats) + _reach_section(stats)
+    lines += _labels_section(stats) + _loading_section(stats)
     return "\n".join(lines)
 
 

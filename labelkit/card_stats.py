@@ -14,6 +14,34 @@ from schemas.records import Label
 
 
 @dataclass
+class ReachCounts:
+    """Reachability over the samples of one difficulty (``ObjectAttributes.reachable``).
+
+    objects / unreachable: objects whose ``reachable`` is known, and those of them out of
+    reach. first_picks / first_unreachable: samples with a consensus order whose first
+    object's ``reachable`` is known, and those whose first pick is out of reach.
+    """
+
+    objects: int = 0
+    unreachable: int = 0
+    first_picks: int = 0
+    first_unreachable: int = 0
+
+    def add_sample(self, objects: Sequence[dict], order: Sequence[int] | None) -> None:
+        """Count one sample's object dicts (``attributes.reachable``) and its ``order``."""
+        reach = {}
+        for o in objects:
+            value = (o.get("attributes") or {}).get("reachable")
+            if value is not None:
+                reach[int(o["id"])] = bool(value)
+        self.objects += len(reach)
+        self.unreachable += sum(1 for v in reach.values() if not v)
+        if order and int(order[0]) in reach:
+            self.first_picks += 1
+            self.first_unreachable += int(not reach[int(order[0])])
+
+
+@dataclass
 class CardStats:
     """What the card reports; the export stage fills it.
 
@@ -32,6 +60,8 @@ class CardStats:
     label_audit: agreement by labeller and the physics audit (``labelkit.audit``), or
         None when not computed (the card then leaves both tables out).
     fusion_weights: labeller name -> its weight in the fusion (``FusionConfig.weights``).
+    reach: difficulty -> ``ReachCounts`` (objects out of the arm's reach, and consensus
+        first picks that are); empty when no object carries ``reachable`` (schema < 2.1).
     """
 
     counts: dict[str, int]
@@ -55,6 +85,7 @@ class CardStats:
     package_version: str = ""
     label_audit: LabelAudit | None = None
     fusion_weights: dict[str, float] = field(default_factory=dict)
+    reach: dict[str, ReachCounts] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.objects_per_sample = np.asarray(self.objects_per_sample, dtype=np.int64).reshape(-1)

@@ -103,3 +103,37 @@ def test_the_new_priors_field_leaves_config_hashes_alone():
     assert dict(HASH_IF_SET) == HASH_IF_SET_METADATA
     assert config_hash(PriorsConfig()) == config_hash(PriorsConfig(reach_max_tilt_deg=60.0))
     assert config_hash(PriorsConfig()) != config_hash(PriorsConfig(reach_max_tilt_deg=45.0))
+
+
+def test_the_card_counts_unreachable_objects_and_first_picks():
+    from labelkit.card import CardStats, render_card
+    from labelkit.card_stats import ReachCounts
+
+    def obj(i, reachable):
+        return {"id": i, "attributes": {"reachable": reachable}}
+
+    hard = ReachCounts()
+    hard.add_sample([obj(1, True), obj(2, False), obj(3, True)], [1, 3, 2])
+    hard.add_sample([obj(1, False), obj(2, True)], [1, 2])
+    hard.add_sample([obj(1, None), {"id": 2, "attributes": None}], [1, 2])  # schema 2.0
+    assert (hard.objects, hard.unreachable, hard.first_picks, hard.first_unreachable) == (
+        5, 2, 2, 1,
+    )  # fmt: skip
+    stats = CardStats(
+        counts={"train/hard": 3}, objects_per_sample=[3, 2, 2], agreement=[1.0, 1.0, 1.0],
+        category_counts={"box": 7}, labelers=["offline"], prompt_versions=["x"],
+        schema_version=SCHEMA_VERSION, reach={"hard": hard},
+    )  # fmt: skip
+    card = render_card(stats, has_example=False)
+    assert "## Reach" in card and "| hard | 5 | 2 (40.0%) | 2 | 1 (50.0%) |" in card
+    stats.reach = {}
+    assert "## Reach" not in render_card(stats, has_example=False)
+
+
+def test_info_says_what_a_2_0_folder_lacks():
+    from labelkit.manifest import format_manifest
+
+    old = format_manifest({"stage": "annotate", "schema_version": "2.0", "shards": {}}, "ann")
+    assert "lacks" in old and "reachable" in old
+    new = format_manifest({"stage": "annotate", "schema_version": SCHEMA_VERSION, "shards": {}})
+    assert "lacks" not in new

@@ -321,6 +321,7 @@ def collect_card_stats(out_dir: Path):
     from labelkit import __version__
     from labelkit.audit import LabelAudit
     from labelkit.card import CardStats
+    from labelkit.card_stats import ReachCounts
     from schemas.arrow import SCHEMA_VERSION
 
     counts: Counter = Counter()
@@ -331,6 +332,7 @@ def collect_card_stats(out_dir: Path):
     flagged = labels_total = labels_invalid = 0
     sources: Counter = Counter()
     audit = LabelAudit()
+    reach: dict[str, ReachCounts] = {}
     cols = [
         "split",
         "difficulty",
@@ -359,6 +361,7 @@ def collect_card_stats(out_dir: Path):
             )
             versions.add(lab["prompt_version"])
         audit.add_sample(row["source"], [label_from_dict(d) for d in row["labels"]], row["order"])
+        reach.setdefault(row["difficulty"], ReachCounts()).add_sample(row["objects"], row["order"])
     return CardStats(
         counts={f"{s}/{d}": n for (s, d), n in sorted(counts.items())},
         scenes_per_split={s: len(v) for s, v in sorted(scenes.items())},
@@ -374,4 +377,5 @@ def collect_card_stats(out_dir: Path):
         schema_version=SCHEMA_VERSION,
         package_version=__version__,
         label_audit=audit,
+        reach={d: r for d, r in sorted(reach.items()) if r.objects},
     )
