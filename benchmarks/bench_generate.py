@@ -88,7 +88,10 @@ def measure_scene(cfg: SimConfig, difficulty: str, index: int, specs, out_dir: P
     sink = codec[2](path, codec[1], target_row_group_bytes=1) if codec else nullcontext()
     last: dict[str, float] = {}
     with sink as writer:
-        for sample in generate_scene_samples(cfg, difficulty, index, seed, stats, specs=specs):
+        states = generate_scene_samples(
+            cfg, difficulty, index, seed, stats, specs=specs, picker=_picker(cfg)
+        )
+        for sample in states:
             now = {k: v.cpu_s for k, v in stats.phases.items()}
             delta = {k: now[k] - last.get(k, 0.0) for k in now}
             last = now
@@ -137,7 +140,14 @@ def _mix(costs: list[SceneCost], states: int) -> float:
 def _worker(job: tuple[SimConfig, str, int]) -> int:
     cfg, difficulty, index = job
     seed = scene_seed(BASE_SEED, difficulty, index)
-    return sum(1 for _ in generate_scene_samples(cfg, difficulty, index, seed))
+    return sum(1 for _ in generate_scene_samples(cfg, difficulty, index, seed, picker=_picker(cfg)))
+
+
+def _picker(cfg: SimConfig):
+    """The closed-loop pick for ``rollout_mode = "pick"`` (None for teleport rollouts)."""
+    from labelkit.closed_loop.rollout import picker_for
+
+    return picker_for(cfg)
 
 
 def throughput(cfg: SimConfig, workers: int, scenes: int) -> float:
@@ -160,11 +170,22 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=1024)
     ap.add_argument("--rollout-settle-speed", type=float, default=SimConfig.rollout_settle_speed)
     ap.add_argument("--rollout-hold-steps", type=int, default=SimConfig.rollout_hold_steps)
+    ap.add_argument("--rollout-mode", choices=("teleport", "pick"), default="teleport")
+    ap.add_argument("--rollout-policy", default=SimConfig.rollout_policy)
+    ap.add_argument(
+        "--fill-rounds",
+        type=int,
+        default=SimConfig.workspace_fill_rounds,
+        help="workspace_fill_rounds (0: the plain drop, objects outside W stay)",
+    )
     args = ap.parse_args()
 
     settle = {
         "rollout_settle_speed": args.rollout_settle_speed,
         "rollout_hold_steps": args.rollout_hold_steps,
+        "rollout_mode": args.rollout_mode,
+        "rollout_policy": args.rollout_policy,
+        "workspace_fill_rounds": args.fill_rounds,
     }
     cfg = SimConfig(width=args.width, height=args.height, states_per_scene=args.states, **settle)
     naive = SimConfig(

@@ -30,9 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from generators.sim.config import SimConfig  # noqa: E402
-from generators.sim.generate import generate_scene_samples, scene_seed  # noqa: E402
+from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed  # noqa: E402
 from generators.sim.objects import load_object_set  # noqa: E402
 from generators.workspace import CAMERA_HEIGHT, ee_start_pose, in_workspace  # noqa: E402
+from labelkit.closed_loop.rollout import picker_for  # noqa: E402
 from priors import PriorsConfig, compute_priors, sph_order_from_priors  # noqa: E402
 from priors.sph import sph_sort_keys  # noqa: E402
 from schemas.records import DIFFICULTIES, ObjectArrays  # noqa: E402
@@ -47,7 +48,9 @@ def scene_report(cfg: SimConfig, difficulty: str, index: int, specs) -> dict:
     seed = scene_seed(BASE_SEED, difficulty, index)
     ee = ee_start_pose(cfg.width, cfg.height, cfg.fov_y_deg)
     cpu = time.process_time()
-    samples = list(generate_scene_samples(cfg, difficulty, index, seed, specs=specs))
+    picker = picker_for(cfg)
+    stats = GenerationStats()
+    samples = list(generate_scene_samples(cfg, difficulty, index, seed, stats, specs, picker))
     cpu = time.process_time() - cpu
     out = {"outside0": 0, "first_unreachable": 0, "old_first_unreachable": 0, "floor": 0}
     out["samples"] = len(samples)
@@ -63,6 +66,9 @@ def scene_report(cfg: SimConfig, difficulty: str, index: int, specs) -> dict:
         background = s.depth[s.instances == 0]
         out["floor"] += int(np.any(np.abs(background - CAMERA_HEIGHT) > FLOOR_TOLERANCE_M))
     out["cpu_per_sample"] = cpu / max(len(samples), 1)
+    out["picks"] = len(stats.picks)
+    out["failed_picks"] = sum(1 for p in stats.picks if not p.success)
+    out["disturbance_cm"] = sum(p.disturbance_cm for p in stats.picks)
     return out
 
 
@@ -72,6 +78,7 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=15)
     ap.add_argument("--width", type=int, default=352)
     ap.add_argument("--height", type=int, default=256)
+    ap.add_argument("--pick", action="store_true", help="also measure rollout_mode = pick")
     args = ap.parse_args()
     specs = load_object_set("primitives")
     base = dict(
@@ -82,6 +89,8 @@ def main() -> None:
         renderer="auto",
     )
     modes = {"plain drop": SimConfig(workspace_fill_rounds=0, **base), "filled": SimConfig(**base)}
+    if args.pick:
+        modes["filled, pick rollouts"] = SimConfig(rollout_mode="pick", **base)
     print(f"{args.scenes} scenes x {args.states} states per difficulty, {args.width}x{args.height}")
     print("| difficulty | mode | outside W at step 0 | SPH first pick unreachable "
           "(without the reach key) | samples with floor | CPU s / sample |")  # fmt: skip
@@ -99,7 +108,18 @@ def main() -> None:
                 f"({sum(r['old_first_unreachable'] for r in rows)}) | "
                 f"{sum(r['floor'] for r in rows)} / {n} | {cost[mode]:.3f} |"
             )
-        print(f"| {difficulty} | ratio | | | | {cost['filled'] / cost['plain drop']:.2f}x |")
+        print(
+            f"| {difficulty} | ratio filled / plain | | | | {cost['filled'] / cost['plain drop']:.2f}x |"
+        )
+        if args.pick:
+            ratio = cost["filled, pick rollouts"] / cost["filled"]
+            print(f"| {difficulty} | ratio pick / teleport | | | | {ratio:.2f}x |")
+            picks = [r for r in rows]  # the last mode's rows: the pick rollouts
+            n_picks = sum(r["picks"] for r in picks)
+            failed = sum(r["failed_picks"] for r in picks)
+            od = sum(r["disturbance_cm"] for r in picks) / max(n_picks, 1)
+            print(f"| {difficulty} | pick steps | {n_picks} picks, {failed} failed, "
+                  f"{od:.1f} cm disturbance per pick | | | |")  # fmt: skip
 
 
 if __name__ == "__main__":

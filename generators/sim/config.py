@@ -27,6 +27,13 @@ DIFFICULTY_OBJECTS: dict[str, int] = {"easy": 24, "moderate": 36, "hard": 60}
 
 RENDERERS = ("auto", "egl", "tiny")
 ROLLOUT_POLICY_NAMES = ("topmost", "random", "sph")
+ROLLOUT_MODES = ("teleport", "pick")
+"""How a rollout step takes its object out: ``teleport`` deletes the body, ``pick`` runs the
+closed loop's suction pick on it (``labelkit.closed_loop.rollout.PickRollout``)."""
+
+HASH_IF_SET_METADATA = {"labelkit_hash_if_set": True}
+"""``labelkit.config.HASH_IF_SET`` spelled here (``generators`` imports nothing from
+``labelkit``; a test checks the two are equal)."""
 """Names of the policies in ``generators.sim.rollout.ROLLOUT_POLICIES`` (tested equal)."""
 
 MAX_IMAGE_SIDE = 8192
@@ -110,6 +117,15 @@ class SimConfig:
     solver_iterations: int = 50
     states_per_scene: int = 16
     rollout_policy: str = "topmost"
+    rollout_mode: str = field(default="teleport", metadata=HASH_IF_SET_METADATA)
+    """``teleport``: each rollout step deletes the chosen object's body and settles (the
+    states carry no trace of how it left). ``pick``: each step is a closed-loop suction
+    pick of the chosen object (the evaluation's approach, seal, lift and settle), so
+    later states carry the disturbance a real pick causes; a failed pick leaves the
+    object in place and is a state too, and the next step picks the next object in the
+    policy's order (``sph``: the first reachable object not failed since the last
+    success; the rollout ends when none is left). ``pick`` needs the closed loop: the
+    labelkit stages pass it in (``generators.sim.generate.rollout_states``'s ``picker``)."""
 
     def __post_init__(self) -> None:
         if self.object_set not in OBJECT_SETS:
@@ -131,6 +147,10 @@ class SimConfig:
             )
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer: must be one of {RENDERERS}, got {self.renderer!r}")
+        if self.rollout_mode not in ROLLOUT_MODES:
+            raise ValueError(
+                f"rollout_mode: must be one of {ROLLOUT_MODES}, got {self.rollout_mode!r}"
+            )
         if self.rollout_policy not in ROLLOUT_POLICY_NAMES:
             raise ValueError(
                 f"rollout_policy: must be one of {ROLLOUT_POLICY_NAMES}, got {self.rollout_policy!r}"

@@ -21,7 +21,7 @@ from generators.sim.config import SimConfig
 from generators.sim.fill import build_workspace_scene
 from generators.sim.objects import ObjectSpec, load_object_set
 from generators.sim.render import Camera, Frame, object_views, render
-from generators.sim.rollout import ROLLOUT_POLICIES
+from generators.sim.rollout import ROLLOUT_POLICIES, RolloutPick, RolloutPicker, sph_reachable_order
 from generators.sim.scene import SimScene
 from generators.workspace import ee_start_pose
 from priors.rotations import roll_pitch_yaw
@@ -57,6 +57,8 @@ class GenerationStats:
     settle_timeouts: int = 0
     renderer: str = ""
     phases: dict[str, PhaseTime] = field(default_factory=dict)
+    picks: list[RolloutPick] = field(default_factory=list)
+    """The ``pick`` rollout steps, in order (empty for ``teleport`` rollouts)."""
 
     @contextmanager
     def timed(self, phase: str) -> Iterator[None]:
@@ -74,6 +76,7 @@ class GenerationStats:
         for name in ("scenes", "samples", "objects", "fallen", "settle_timeouts"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         self.renderer = self.renderer or other.renderer
+        self.picks += other.picks
         for phase, t in other.phases.items():
             acc = self.phases.setdefault(phase, PhaseTime())
             acc.wall_s += t.wall_s
@@ -101,11 +104,13 @@ def generate_scene_samples(
     seed: int,
     stats: GenerationStats | None = None,
     specs: Sequence[ObjectSpec] | None = None,
+    picker: RolloutPicker | None = None,
 ) -> Iterator[Sample]:
     """Yield the rollout states of one scene as ``Sample``s (split "", source "sim").
 
     seed: the scene's seed (``scene_seed``). stats: accumulates counts and timings.
     specs: the object set, loaded from ``cfg`` when None (pass it to load a mesh set once).
+    picker: the closed-loop pick of ``rollout_mode = "pick"`` (see ``rollout_states``).
     The pybullet client closes when the iterator is exhausted or closed (``close()``, or
     garbage collection after ``itertools.islice``).
     """
@@ -114,7 +119,7 @@ def generate_scene_samples(
     ee_pose = ee_start_pose(cfg.width, cfg.height, cfg.fov_y_deg)
     with BulletClient(renderer=cfg.renderer) as client:
         stats.renderer = client.renderer
-        for step, scene in rollout_states(client, cfg, difficulty, seed, stats, specs):
+        for step, scene in rollout_states(client, cfg, difficulty, seed, stats, specs, picker):
             with stats.timed("render"):
                 frame = render(client, camera, scene)
             with stats.timed("records"):
@@ -146,6 +151,7 @@ def rollout_states(
     seed: int,
     stats: GenerationStats | None = None,
     specs: Sequence[ObjectSpec] | None = None,
+    picker: RolloutPicker | None = None,
 ) -> Iterator[tuple[int, SimScene]]:
     """Yield (step, scene) for each rollout state of one scene, built in ``client``.
 
@@ -154,8 +160,18 @@ def rollout_states(
     labeller) rebuilds the exact scene of any stored sample from its seed and step.
     ``client``: fresh, without bodies. The scene is live: a consumer must not step or
     change it between yields (copy its poses instead).
+
+    ``cfg.rollout_mode = "pick"``: each step after the first is ``picker(scene, target)``,
+    the closed loop's pick of the policy's choice (``sph``: the first reachable object in
+    SPH order that has not failed since the last success; the rollout ends when there is
+    none), recorded in ``stats.picks``. ``picker`` is required then (the simulator does
+    not depend on the closed loop; ``labelkit.closed_loop.rollout.picker_for`` makes one).
     """
     stats = stats if stats is not None else GenerationStats()
+    if cfg.rollout_mode == "pick" and picker is None:
+        raise ValueError(
+            "rollout_mode 'pick' needs a picker (labelkit.closed_loop.rollout.picker_for)"
+        )
     specs = tuple(specs) if specs is not None else load_object_set(cfg.object_set, cfg.mesh_dir)
     policy = ROLLOUT_POLICIES[cfg.rollout_policy]
     ee_pose = ee_start_pose(cfg.width, cfg.height, cfg.fov_y_deg)
@@ -169,17 +185,41 @@ def rollout_states(
     stats.scenes += 1
     _count_losses(stats, scene, 0, 0)
     scene.settle_speed, scene.hold_steps = cfg.rollout_settle_speed, cfg.rollout_hold_steps
+    failed: set[int] = set()
     for step in range(cfg.states_per_scene):
         if step > 0:
             fallen, timeouts = len(scene.fallen), scene.settle_timeouts
             with stats.timed("physics_rollout"):
-                scene.remove(policy(scene, ee_pose, rollout_rng))
-                scene.settle(cfg.max_settle_steps)
+                if cfg.rollout_mode == "pick":
+                    target = _pick_target(cfg, scene, policy, ee_pose, rollout_rng, failed)
+                    if target is None:
+                        break
+                    pick = picker(scene, target)
+                    stats.picks.append(pick)
+                    failed = set() if pick.success else failed | {target}
+                else:
+                    scene.remove(policy(scene, ee_pose, rollout_rng))
+                    scene.settle(cfg.max_settle_steps)
                 scene.remove_fallen()
             _count_losses(stats, scene, fallen, timeouts)
         if not scene.objects:
             break
         yield step, scene
+
+
+def _pick_target(
+    cfg: SimConfig,
+    scene: SimScene,
+    policy,
+    ee_pose: np.ndarray,
+    rng: np.random.Generator,
+    failed: set[int],
+) -> int | None:
+    """The object a ``pick`` step aims at: ``sph``, the first reachable one in SPH order not
+    in ``failed`` (None when there is none); other policies, their own choice."""
+    if cfg.rollout_policy != "sph":
+        return policy(scene, ee_pose, rng)
+    return next((i for i in sph_reachable_order(scene, ee_pose) if i not in failed), None)
 
 
 def _count_losses(stats: GenerationStats, scene: SimScene, fallen: int, timeouts: int) -> None:

@@ -9,6 +9,8 @@ when first used, so the simulator never depends on it otherwise).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -17,6 +19,42 @@ from generators.sim.objects import box_corners
 from generators.sim.scene import SimScene
 
 RolloutPolicy = Callable[[SimScene, np.ndarray, np.random.Generator], int]
+
+
+@dataclass
+class RolloutPick:
+    """What one ``pick`` rollout step did.
+
+    target: the object id picked at. outcome: the closed loop's pick code (``success``,
+    ``no_contact``, ...). success: the object left the scene with the cup. moved: every
+    other object present before the pick -> its displacement (m, world centre) once the
+    scene settled again (objects that fell off: to their last centre). disturbance_cm:
+    the sum (cm) of the displacements at or above the evaluation's 5 mm threshold.
+    fallen: ids of the objects that fell off the table. settle_steps: steps of the settle.
+    """
+
+    target: int
+    outcome: str
+    success: bool
+    moved: dict[int, float] = field(default_factory=dict)
+    disturbance_cm: float = 0.0
+    fallen: list[int] = field(default_factory=list)
+    settle_steps: int = 0
+
+
+class RolloutPicker(Protocol):
+    """Picks object ``target`` of a live scene and settles it (``rollout_mode = "pick"``)."""
+
+    def __call__(self, scene: SimScene, target: int) -> RolloutPick: ...
+
+
+def sph_reachable_order(scene: SimScene, ee_pose: np.ndarray) -> list[int]:
+    """The SPH order of the scene's reachable objects (``priors``), first pick first."""
+    from priors import PriorsConfig, compute_priors, sph_order_from_priors
+
+    result = compute_priors(scene.object_arrays(), ee_pose, PriorsConfig())
+    reachable = {int(i) for i, r in zip(result.ids, result.reachable, strict=True) if r}
+    return [int(i) for i in sph_order_from_priors(result) if int(i) in reachable]
 
 
 def topmost(scene: SimScene, ee_pose: np.ndarray, rng: np.random.Generator) -> int:

@@ -147,6 +147,12 @@ class SuctionCup:
         point = self.contact_point()
         return float("inf") if point is None else float(np.linalg.norm(point - self.tip()))
 
+    def remove(self) -> None:
+        """Take the cup out of the simulation: its suction and drive constraints, its body."""
+        self.release()
+        self.client.removeConstraint(self._drive)
+        self.client.removeBody(self.body_id)
+
     def release(self) -> None:
         """Remove the suction constraint (if any)."""
         if self._grip is not None:

@@ -135,8 +135,13 @@ def replay(
     if not wanted:
         return
     last = max(wanted)
+    from labelkit.closed_loop.rollout import picker_for
+
     with BulletClient(renderer="tiny") as client:
-        for step, live in rollout_states(client, scene, difficulty, seed, specs=specs):
+        picker = picker_for(scene)
+        for step, live in rollout_states(
+            client, scene, difficulty, seed, specs=specs, picker=picker
+        ):
             if step in wanted:
                 yield step, snapshot(live)
             if step >= last:

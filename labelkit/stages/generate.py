@@ -176,13 +176,17 @@ def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
         return
     from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
     from generators.sim.objects import load_object_set
+    from labelkit.closed_loop.rollout import picker_for
 
     difficulty, start, end = cfg.shard_range(index)
     gen_stats = GenerationStats()
+    picker = picker_for(cfg.sim)
     specs = load_object_set(cfg.sim.object_set, cfg.sim.mesh_dir or None)  # once per shard
     for scene_index in range(start, end):
         seed = scene_seed(cfg.seed, difficulty, scene_index)
-        states = generate_scene_samples(cfg.sim, difficulty, scene_index, seed, gen_stats, specs)
+        states = generate_scene_samples(
+            cfg.sim, difficulty, scene_index, seed, gen_stats, specs, picker
+        )
         with contextlib.closing(states):  # closes the scene's pybullet client at once
             yield from _encode_states(cfg, plan, gen_stats, states, difficulty, scene_index)
     stats.update(
@@ -191,8 +195,21 @@ def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
         objects=gen_stats.objects,
         fallen=gen_stats.fallen,
         settle_timeouts=gen_stats.settle_timeouts,
+        **_pick_stats(gen_stats.picks),
         **{f"{k}_cpu_s": round(v.cpu_s, 3) for k, v in sorted(gen_stats.phases.items())},
     )
+
+
+def _pick_stats(picks) -> dict:
+    """Counts of the ``pick`` rollout steps for the shard's manifest entry (none for
+    ``teleport`` rollouts): picks, failed picks, summed disturbance of the others (cm)."""
+    if not picks:
+        return {}
+    return {
+        "rollout_picks": len(picks),
+        "rollout_failed_picks": sum(1 for p in picks if not p.success),
+        "rollout_disturbance_cm": round(sum(p.disturbance_cm for p in picks), 3),
+    }
 
 
 def _encode_states(cfg, plan, gen_stats, states, difficulty: str, scene_index: int):

@@ -1,0 +1,61 @@
+"""Rollout states from closed-loop picks (``SimConfig.rollout_mode = "pick"``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from generators.sim.config import HASH_IF_SET_METADATA, SimConfig
+from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
+from labelkit.closed_loop.rollout import PickRollout, picker_for
+from labelkit.config import HASH_IF_SET, config_hash
+
+W, H = 176, 128
+SMALL = {"easy": 8, "moderate": 12, "hard": 16}
+
+
+def small_cfg(**kw) -> SimConfig:
+    base = dict(
+        width=W, height=H, difficulty_objects=SMALL, states_per_scene=3, renderer="tiny",
+        rollout_policy="sph",
+    )  # fmt: skip
+    base.update(kw)
+    return SimConfig(**base)
+
+
+def test_a_pick_step_records_the_disturbance_of_its_neighbours():
+    cfg = small_cfg(rollout_mode="pick")
+    stats = GenerationStats()
+    seed = scene_seed(4, "moderate", 0)
+    samples = list(generate_scene_samples(cfg, "moderate", 0, seed, stats, picker=picker_for(cfg)))
+    assert [s.step for s in samples] == [0, 1, 2]
+    assert len(stats.picks) == 2
+    for pick, before, after in zip(stats.picks, samples[:-1], samples[1:], strict=True):
+        ids_before = {o.id for o in before.objects}
+        ids_after = {o.id for o in after.objects}
+        assert pick.target in ids_before
+        assert (pick.target in ids_after) == (not pick.success)  # a failed pick stays
+        assert set(pick.moved) == ids_before - {pick.target}
+        centre = {o.id: np.array(o.center_world) for o in after.objects}
+        for oid, d in pick.moved.items():
+            if oid in centre:  # the displacement is what the next state shows
+                old = next(np.array(o.center_world) for o in before.objects if o.id == oid)
+                assert d == pytest.approx(float(np.linalg.norm(centre[oid] - old)), abs=1e-6)
+        assert pick.disturbance_cm >= 0.0
+    # The states differ from teleported ones: the pick moves the pile differently.
+    teleport = list(generate_scene_samples(small_cfg(), "moderate", 0, seed))
+    assert len(teleport) == 3
+    assert np.array_equal(teleport[0].depth, samples[0].depth)  # same scene at step 0
+    assert not np.array_equal(teleport[2].depth, samples[2].depth)
+
+
+def test_pick_mode_needs_a_picker_and_keeps_old_hashes():
+    cfg = small_cfg(rollout_mode="pick")
+    with pytest.raises(ValueError, match="picker"):
+        next(generate_scene_samples(cfg, "easy", 0, scene_seed(4, "easy", 0)))
+    assert isinstance(picker_for(cfg), PickRollout) and picker_for(small_cfg()) is None
+    assert dict(HASH_IF_SET) == HASH_IF_SET_METADATA
+    assert config_hash(small_cfg()) == config_hash(small_cfg(rollout_mode="teleport"))
+    assert config_hash(small_cfg()) != config_hash(cfg)
+    with pytest.raises(ValueError, match="rollout_mode"):
+        small_cfg(rollout_mode="fly")
