@@ -59,3 +59,18 @@ def test_pick_mode_needs_a_picker_and_keeps_old_hashes():
     assert config_hash(small_cfg()) != config_hash(cfg)
     with pytest.raises(ValueError, match="rollout_mode"):
         small_cfg(rollout_mode="fly")
+
+
+def test_a_failed_pick_is_a_state_and_the_next_step_tries_another_object():
+    from labelkit.closed_loop.config import PickConfig
+
+    weak = PickRollout(pick=PickConfig(attach_force=1e-3))  # a seal that holds nothing
+    cfg = small_cfg(rollout_mode="pick")
+    stats = GenerationStats()
+    samples = list(
+        generate_scene_samples(cfg, "easy", 0, scene_seed(4, "easy", 0), stats, picker=weak)
+    )
+    assert len(samples) == 3 and len(stats.picks) == 2
+    assert not any(p.success for p in stats.picks)
+    assert all(len(s.objects) == SMALL["easy"] for s in samples)  # nothing left the scene
+    assert stats.picks[0].target != stats.picks[1].target

@@ -4,7 +4,10 @@
 them on a velocity threshold held for several steps with a step cap, removes the objects
 that fell off and numbers the rest 1..N in creation order (the instance-mask values).
 ``SimScene`` is reused by the pick rollouts and the closed-loop evaluator: ``remove`` an
-object, ``settle`` again, read ``poses``.
+object, ``settle`` again, read ``poses``. ``generators.sim.fill`` refills the scene until
+every object lies in the workspace. The table collides over ``TABLE_HALF_EXTENT`` and is
+drawn over the camera's whole view of the table plane (``table_view_half_extent``), so no
+image shows the floor.
 
 Determinism: fixed time step, ``deterministicOverlappingPairs=1``, a fixed body creation
 order and all randomness drawn from the ``rng`` passed in, so the same seed rebuilds a

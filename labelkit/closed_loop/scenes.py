@@ -93,7 +93,14 @@ class GeneratedScenes:
         fields = to_dict(self.scene)
         # Rendering only, or the generator's own rollouts and refills (this source fills
         # with ``fill_rounds``): left out, so the snapshots' keys stay as they were.
-        for name in ("width", "height", "renderer", "png_level", "workspace_fill_rounds"):
+        for name in (
+            "width",
+            "height",
+            "renderer",
+            "png_level",
+            "workspace_fill_rounds",
+            "rollout_mode",
+        ):
             fields.pop(name, None)
         blob = json.dumps(
             [fields, self.base_seed, self.fill_rounds, difficulty, episode], sort_keys=True
