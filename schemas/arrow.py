@@ -20,10 +20,11 @@ the file metadata (``HF_METADATA_KEY``), so ``datasets`` decodes them as PIL ima
 Versions: 1.x stored the PNGs as plain ``binary`` columns; 2.0 wraps them in
 ``IMAGE_STRUCT`` (the same PNG bytes) and gives each object a ``truncated`` flag (the
 image border cuts it; 1.x objects upgrade with ``False``). ``python -m schemas.upgrade OLD NEW`` rewrites a
-1.x folder as 2.0 without decoding any image. 2.1 adds the object attribute
-``reachable`` (centre in the workspace W, pick face within the approach limit); 2.0
-files read as they are, their objects' ``reachable`` null (``ObjectAttributes.reachable``
-None), and ``labelkit info`` says so.
+1.x folder as 2.0 without decoding any image. 2.1 (minor: 2.0 files still read, their
+missing fields are empty) adds ``fit_flags`` to each object and ``note`` to its
+``fit_quality``. 2.2 adds the object attribute ``reachable`` (centre in the workspace W,
+pick face within the approach limit); older 2.x files read as they are, their objects'
+``reachable`` null (``ObjectAttributes.reachable`` None), and ``labelkit info`` says so.
 """
 
 from __future__ import annotations
@@ -32,13 +33,14 @@ import json
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "2.1"
+SCHEMA_VERSION = "2.2"
 SCHEMA_VERSION_KEY = b"labelkit.schema_version"
 TABLE_KIND_KEY = b"labelkit.table"
 HF_METADATA_KEY = b"huggingface"
 
 MINOR_ADDITIONS: dict[str, tuple[str, ...]] = {
-    "2.1": (
+    "2.1": ("objects.fit_flags", "objects.fit_quality.note"),
+    "2.2": (
         "objects.attributes.reachable (centre in the workspace W, pick face within the "
         "approach limit; annotate computes it, SPH ranks unreachable objects last)",
     ),
@@ -85,6 +87,7 @@ FIT_QUALITY_STRUCT = pa.struct(
         ("visible_fraction", pa.float64()),
         ("num_points", pa.int32()),
         ("reason", pa.string()),
+        ("note", pa.string()),
     ]
 )
 
@@ -118,6 +121,7 @@ OBJECT_STRUCT = pa.struct(
         ("truncated", pa.bool_()),
         ("fit_quality", FIT_QUALITY_STRUCT),
         ("attributes", ATTRIBUTES_STRUCT),
+        ("fit_flags", pa.list_(pa.string())),
     ]
 )
 
