@@ -74,3 +74,16 @@ def test_a_failed_pick_is_a_state_and_the_next_step_tries_another_object():
     assert not any(p.success for p in stats.picks)
     assert all(len(s.objects) == SMALL["easy"] for s in samples)  # nothing left the scene
     assert stats.picks[0].target != stats.picks[1].target
+
+
+def test_the_physics_labeller_replays_pick_rollouts():
+    from labelkit.physics.labeller import check_replay, replay
+
+    cfg = small_cfg(rollout_mode="pick")
+    seed = scene_seed(4, "moderate", 0)
+    samples = list(generate_scene_samples(cfg, "moderate", 0, seed, picker=picker_for(cfg)))
+    replayed = dict(replay(cfg, "moderate", seed, [0, 1, 2]))
+    assert sorted(replayed) == [0, 1, 2]
+    for s in samples:
+        ann = {"sample_id": s.sample_id, "objects": [o.to_dict() for o in s.objects]}
+        check_replay(replayed[s.step], ann)  # raises ReplayMismatch on another state
