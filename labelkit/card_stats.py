@@ -14,6 +14,34 @@ from schemas.records import Label
 
 
 @dataclass
+class ReachCounts:
+    """Reachability over the samples of one difficulty (``ObjectAttributes.reachable``).
+
+    objects / unreachable: objects whose ``reachable`` is known, and those of them out of
+    reach. first_picks / first_unreachable: samples with a consensus order whose first
+    object's ``reachable`` is known, and those whose first pick is out of reach.
+    """
+
+    objects: int = 0
+    unreachable: int = 0
+    first_picks: int = 0
+    first_unreachable: int = 0
+
+    def add_sample(self, objects: Sequence[dict], order: Sequence[int] | None) -> None:
+        """Count one sample's object dicts (``attributes.reachable``) and its ``order``."""
+        reach = {}
+        for o in objects:
+            value = (o.get("attributes") or {}).get("reachable")
+            if value is not None:
+                reach[int(o["id"])] = bool(value)
+        self.objects += len(reach)
+        self.unreachable += sum(1 for v in reach.values() if not v)
+        if order and int(order[0]) in reach:
+            self.first_picks += 1
+            self.first_unreachable += int(not reach[int(order[0])])
+
+
+@dataclass
 class CardStats:
     """What the card reports; the export stage fills it.
 
@@ -35,6 +63,8 @@ class CardStats:
     fit_flags: fit flag -> real objects carrying it (``schemas.records.FIT_FLAGS``), with
         ``flagged_objects`` (objects with any flag) and ``flagged_examples`` (the first
         few as ``sample_id:id (flags)``).
+    reach: difficulty -> ``ReachCounts`` (objects out of the arm's reach, and consensus
+        first picks that are); empty when no object carries ``reachable`` (schema < 2.2).
     """
 
     counts: dict[str, int]
@@ -61,6 +91,7 @@ class CardStats:
     fit_flags: dict[str, int] = field(default_factory=dict)
     flagged_objects: int = 0
     flagged_examples: list[str] = field(default_factory=list)
+    reach: dict[str, ReachCounts] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.objects_per_sample = np.asarray(self.objects_per_sample, dtype=np.int64).reshape(-1)

@@ -100,9 +100,12 @@ def test_new_sections_keep_the_hash_of_builds_made_before_them():
     from labelkit.stages.aggregate import AggregateConfig
     from labelkit.stages.label import LabelStageConfig
 
-    for cfg, added in ((LabelStageConfig(), "physics"), (AggregateConfig(), "labelers")):
-        before = {k: v for k, v in to_dict(cfg).items() if k != added}
-        if added == "labelers":
+    for cfg, added in (
+        (LabelStageConfig(), ("physics",)),
+        (AggregateConfig(), ("labelers", "real_split")),
+    ):
+        before = {k: v for k, v in to_dict(cfg).items() if k not in added}
+        if "labelers" in added:
             before["fusion"] = {k: v for k, v in before["fusion"].items() if k != "weights"}
         import hashlib
         import json

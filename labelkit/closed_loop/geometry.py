@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from priors.geometry import rim_offsets  # noqa: F401  (re-exported: the pick's rim rays)
 from priors.rotations import quat_to_matrix
 
 
@@ -43,8 +44,3 @@ def disc_offsets(normal: np.ndarray, radius: float, count: int) -> np.ndarray:
     return flat @ rot[:, :2].T
 
 
-def rim_offsets(radius: float, count: int) -> np.ndarray:
-    """(1 + count, 2) float64 xy offsets (m): the centre, then ``count`` points on the rim."""
-    angles = 2.0 * math.pi * np.arange(count) / count
-    rim = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    return np.vstack([np.zeros((1, 2)), rim])

@@ -106,7 +106,8 @@ class PhaseProfiler:
         ``(labelkit.physics.trial, "build_world", "trial_world")`` (the physics labeller
         sits above the closed loop, so the closed loop does not import it)."""
         from generators.bullet import BulletClient
-        from labelkit.closed_loop import episode, pick, scenes
+        from generators.sim import fill
+        from labelkit.closed_loop import episode, pick
 
         original_getattr = BulletClient.__getattr__
         profiler = self
@@ -119,7 +120,7 @@ class PhaseProfiler:
             return bound
 
         targets = [
-            (scenes, "fill_workspace", "fill"),
+            (fill, "fill_workspace", "fill"),
             (episode, "_initial_settle", "initial_settle"),
             (pick, "_execute", "approach"),
             (pick, "_lift", "lift"),

@@ -362,6 +362,7 @@ def collect_card_stats(out_dir: Path):
     from labelkit import __version__
     from labelkit.audit import LabelAudit
     from labelkit.card import CardStats
+    from labelkit.card_stats import ReachCounts
     from schemas.arrow import SCHEMA_VERSION
 
     counts: Counter = Counter()
@@ -372,6 +373,7 @@ def collect_card_stats(out_dir: Path):
     flagged = labels_total = labels_invalid = 0
     sources: Counter = Counter()
     audit = LabelAudit()
+    reach: dict[str, ReachCounts] = {}
     cols = [
         "split",
         "difficulty",
@@ -409,6 +411,7 @@ def collect_card_stats(out_dir: Path):
             )
             versions.add(lab["prompt_version"])
         audit.add_sample(row["source"], [label_from_dict(d) for d in row["labels"]], row["order"])
+        reach.setdefault(row["difficulty"], ReachCounts()).add_sample(row["objects"], row["order"])
     return CardStats(
         counts={f"{s}/{d}": n for (s, d), n in sorted(counts.items())},
         scenes_per_split={s: len(v) for s, v in sorted(scenes.items())},
@@ -427,4 +430,5 @@ def collect_card_stats(out_dir: Path):
         fit_flags={f: fit_flags[f] for f in FIT_FLAGS if fit_flags[f]},
         flagged_objects=fit_flags["_objects"],
         flagged_examples=flagged_examples,
+        reach={d: r for d, r in sorted(reach.items()) if r.objects},
     )
