@@ -42,5 +42,3 @@ def disc_offsets(normal: np.ndarray, radius: float, count: int) -> np.ndarray:
     rot = quat_to_matrix(quat_z_to(normal))
     flat = rim_offsets(radius, count)  # (1 + count, 2)
     return flat @ rot[:, :2].T
-
-
