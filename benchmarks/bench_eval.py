@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import datetime
 import os
 import statistics
@@ -36,7 +35,7 @@ from pathlib import Path
 
 from generators.sim.config import SimConfig
 from labelkit.closed_loop import EvalConfig, run_eval
-from labelkit.closed_loop.config import LEGACY_EVAL, LEGACY_PICK, LEGACY_SIM
+from labelkit.closed_loop.config import legacy_config as legacy
 
 PAPER_SR = {
     ("random", "easy"): 75.50,
@@ -64,16 +63,6 @@ def _args() -> argparse.Namespace:
     p.add_argument("--compare", action="store_true", help="suite before / after, same seeds")
     p.add_argument("--episode", type=int, default=0, help="--profile: the episode index")
     return p.parse_args()
-
-
-def legacy(cfg: EvalConfig) -> EvalConfig:
-    """``cfg`` with the evaluator's settings from before its speed work."""
-    return dataclasses.replace(
-        cfg,
-        **LEGACY_EVAL,
-        pick=dataclasses.replace(cfg.pick, **LEGACY_PICK),
-        sim=dataclasses.replace(cfg.sim, **LEGACY_SIM),
-    )
 
 
 def profile(args: argparse.Namespace) -> None:

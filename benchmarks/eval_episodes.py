@@ -42,8 +42,6 @@ def run_episode(tree: str, legacy: bool, policy: str, difficulty: str, episode: 
                 interval: int, out: str) -> dict:  # fmt: skip
     if tree:
         sys.path.insert(0, tree)
-    import dataclasses
-
     from generators.sim.config import SimConfig
     from labelkit.closed_loop.config import EvalConfig
     from labelkit.closed_loop.run import EpisodeTask, run_one
@@ -52,14 +50,9 @@ def run_episode(tree: str, legacy: bool, policy: str, difficulty: str, episode: 
     cfg = EvalConfig(policies=[policy], difficulties=[difficulty], episodes=1, progress=False,
                      interval=interval, scene=SimConfig(width=352, height=256))  # fmt: skip
     if legacy:
-        from labelkit.closed_loop.config import LEGACY_EVAL, LEGACY_PICK, LEGACY_SIM
+        from labelkit.closed_loop.config import legacy_config
 
-        cfg = dataclasses.replace(
-            cfg,
-            **LEGACY_EVAL,
-            pick=dataclasses.replace(cfg.pick, **LEGACY_PICK),
-            sim=dataclasses.replace(cfg.sim, **LEGACY_SIM),
-        )
+        cfg = legacy_config(cfg)
     cache = str(Path(out) / "scenes") if getattr(cfg, "scene_cache", False) else ""
     scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds, *([cache] if cache else []))
     c0, w0 = time.process_time(), time.perf_counter()

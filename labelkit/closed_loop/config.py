@@ -64,9 +64,9 @@ class PickConfig:
     free-space move fast, to a pre-grasp pose a few centimetres off the surface, and only
     the last stretch slowly under force or vacuum sensing; the free-space move is not
     simulated (the cup is placed), so only this stretch costs steps. 0.03 m is the
-    guarded stretch; the earlier 0.10 m (about 240 steps per pick at 0.10 m/s, a quarter
-    of an episode's physics) gives the same contacts, as the cup meets nothing before the
-    face (BENCHMARKS.md, "Closed-loop speed")."""
+    guarded stretch; the earlier 0.10 m cost about 240 steps per pick at 0.10 m/s (a
+    quarter of a hard episode's physics) spent in free space above the face (BENCHMARKS.md,
+    "Closed-loop speed", compares the two)."""
     prepick_fallback_clearance: float = 0.10
     """Where the cup placed at ``prepick_clearance`` would overlap a neighbour (the cover
     rays sample the rim at ``1 + rim_rays`` points and can miss a corner of a neighbour
@@ -234,8 +234,10 @@ class SimSettings:
     ``settle_min_steps`` defaults to the hold: the rest test alone decides when the scene
     is still. The earlier fixed minimum of 240 steps (1 s) made every settle, and so every
     physics-label trial, at least a second long, although a pick that moved nothing leaves
-    a scene at rest within the hold (BENCHMARKS.md, "Closed-loop speed": the same success
-    rates and disturbance with 24 and 240).
+    a scene at rest within the hold. BENCHMARKS.md ("Closed-loop speed") compares the
+    earlier and current settings together: the same success rates within 2 points on
+    easy and moderate, and about 20 % less disturbance on moderate, not yet traced to
+    one setting.
     """
 
     settle_min_steps: int = 24
@@ -270,6 +272,18 @@ least 1 s, at rest below 1 mm/s)."""
 
 LEGACY_EVAL = {"scene_cache": False}
 """``EvalConfig`` fields before the speed settings: every episode builds its scene."""
+
+
+def legacy_config(cfg: EvalConfig) -> EvalConfig:
+    """``cfg`` with the evaluator's settings from before its speed work (``LEGACY_*``)."""
+    import dataclasses
+
+    return dataclasses.replace(
+        cfg,
+        **LEGACY_EVAL,
+        pick=dataclasses.replace(cfg.pick, **LEGACY_PICK),
+        sim=dataclasses.replace(cfg.sim, **LEGACY_SIM),
+    )
 
 
 @dataclass

@@ -119,14 +119,6 @@ class EvalWorld:
         obj = self.objects.pop(object_id)
         self.client.removeBody(obj.body_id)
 
-    def remove_fallen(self) -> dict[int, np.ndarray]:
-        """Remove objects that fell off the table (centre below ``FALLEN_Z`` or outside the
-        table's square, as the generator decides); returns id -> last centre (3,) m."""
-        fallen = {oid: p for oid, p in self.positions().items() if _off_table(p)}
-        for oid in fallen:
-            self.remove(oid)
-        return fallen
-
     def settle(self, sim: SimSettings) -> SettleResult:
         """Step until at rest (see ``SimSettings``), removing objects that fall off the table.
 
@@ -141,14 +133,16 @@ class EvalWorld:
         moving: list[int] = []  # the body found moving at the last step, tested first
         for n in range(1, sim.settle_max_steps + 1):
             step()
-            fallen.update(self._remove_off_table())
+            fallen.update(self.remove_fallen())
             calm = calm + 1 if self._all_slow(limit_sq, moving) else 0
             if n >= sim.settle_min_steps and calm >= sim.settle_hold_steps:
                 return SettleResult(steps=n, timeout=False, fallen=fallen)
         return SettleResult(steps=sim.settle_max_steps, timeout=True, fallen=fallen)
 
-    def _remove_off_table(self) -> dict[int, np.ndarray]:
-        """``remove_fallen`` with plain floats (the settle's per-step test)."""
+    def remove_fallen(self) -> dict[int, np.ndarray]:
+        """Remove objects that fell off the table (centre below ``FALLEN_Z`` or outside the
+        table's square, as the generator decides); returns id -> last centre (3,) m.
+        Plain floats per body: the settle runs it every step."""
         get_pose = self.client.getBasePositionAndOrientation
         out = [
             (oid, p) for oid, o in self.objects.items() if _off_table(p := get_pose(o.body_id)[0])
