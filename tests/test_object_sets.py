@@ -264,3 +264,67 @@ def test_a_round_object_lying_in_the_tray_comes_to_rest(category, scale):
         speed = np.linalg.norm(c.getBaseVelocity(body)[0])
     assert speed < SimSettings().settle_speed
     assert abs(pos[1]) < 0.05 and pos[2] > radius - 5e-4  # rolled a few cm, on the floor
+
+
+@pytest.mark.parametrize("category", ["correction_pen", "conditioner_bottle", "vial"])
+def test_a_lying_round_objects_box_has_a_level_top_face(category):
+    # A cylinder's box may turn about the cylinder's axis without changing the object, so
+    # the body's roll is arbitrary; the recorded box is turned (at most 45 degrees) so that
+    # a face looks straight up, as a fitted box of the cylinder's points would.
+    from generators.sim.shapes import level_roll
+
+    specs = load_object_set("generalisation") + load_object_set("inline", objects=[CAPSULE])
+    spec = next(s for s in specs if s.category == category)
+    axis = spec.round_axis
+    assert axis == 2 and next(s for s in specs if s.category == "book").round_axis is None
+    for roll in (0.0, 17.0, 44.0, 46.0, 133.0):
+        body = Rotation.from_euler("zyz", [30.0, 90.0, roll], degrees=True)  # lying, any roll
+        box = Rotation.from_quat(level_roll(body.as_quat(), axis))
+        up = box.as_matrix()[2]  # the world z component of each box axis
+        assert np.isclose(np.abs(up).max(), 1.0, atol=1e-9)  # one face looks straight up
+        np.testing.assert_allclose(box.as_matrix()[:, axis], body.as_matrix()[:, axis], atol=1e-12)
+        assert (box.inv() * body).magnitude() <= np.pi / 4 + 1e-9
+    tilted = Rotation.from_euler("zyz", [0.0, 60.0, 25.0], degrees=True)  # leaning on something
+    up = Rotation.from_quat(level_roll(tilted.as_quat(), axis)).as_matrix()[2]
+    assert np.isclose(np.abs(up).max(), np.sin(np.radians(60.0)), atol=1e-9)  # as level as it can
+    standing = Rotation.from_euler("z", 20.0, degrees=True).as_quat()
+    np.testing.assert_allclose(level_roll(standing, axis), standing)
+
+
+def test_generated_and_eval_boxes_of_round_objects_are_levelled(tmp_path):
+    # The record's boxes (generator) and the closed loop's (EvalWorld.pose) agree, and a
+    # lying cylinder's box has a level face; the eval's snapshot keeps the body's own pose.
+    scene = _tray_cfg(workspace_fill_rounds=12, difficulty_objects={"easy": 10})
+    source = GeneratedScenes(scene, 5, 12, str(tmp_path / "scenes"))
+    with BulletClient("tiny") as c:
+        world = source.build(c, "easy", 0)
+        round_ids = [i for i in world.ids if world.objects[i].round_axis is not None]
+        assert round_ids
+        for i in round_ids:
+            box = Rotation.from_quat(world.pose(i)[1]).as_matrix()
+            a = box[:, world.objects[i].round_axis]
+            if abs(a[2]) < 0.2:  # lying: a face within the axis's own tilt of level
+                assert np.abs(box[2]).max() >= np.sqrt(1.0 - a[2] ** 2) - 1e-9
+        body_quats = np.array([world.body_pose(i)[1] for i in world.ids])
+    with BulletClient("tiny") as c:  # rebuilt from the snapshot: the same bodies
+        again = source.build(c, "easy", 0)
+        np.testing.assert_allclose([again.body_pose(i)[1] for i in again.ids], body_quats,
+                                   atol=1e-9)  # fmt: skip
+
+
+def test_physics_trials_in_a_tray_scene_have_its_walls(tmp_path):
+    # The physics labeller rebuilds a tray scene in the tray (the walls a pick's push meets),
+    # and its world tests falls against the tray's square, not the table's.
+    from labelkit.physics.trial import Body, PoseState, build_world
+
+    cfg = _tray_cfg(object_set="primitives")
+    spec = load_object_set("primitives")[0]
+    half = 0.5 * cfg.tray_inner_size
+    centre = np.array([half - 0.5 * spec.extent[0] - 1e-3, 0.0, 0.5 * spec.extent[2]])
+    state = PoseState([Body(1, spec, centre, np.array([0.0, 0.0, 0.0, 1.0]))])
+    with BulletClient("tiny") as c:
+        world = build_world(c, state, cfg)
+        assert world.support_half_extent == pytest.approx(half)
+        hit = c.rayTest([half + 0.5 * cfg.tray_wall_thickness, 0.0, 0.5],
+                        [half + 0.5 * cfg.tray_wall_thickness, 0.0, 0.01])[0]  # fmt: skip
+        assert hit[0] == world.table_id  # the wall

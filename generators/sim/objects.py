@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from generators.sim.shapes import Part, parts_inertia
+from generators.sim.shapes import Part, parts_inertia, round_axis
 from priors.rotations import CORNER_SIGNS
 
 MAX_HULL_VERTICES = 32
@@ -125,6 +125,12 @@ class ObjectSpec:
         if self.collision.parts:
             return parts_inertia(self.collision.parts, self.mass)
         return box_inertia(np.asarray(self.extent), self.mass)
+
+    @property
+    def round_axis(self) -> int | None:
+        """The box axis a lone cylinder or capsule is round about (``shapes.round_axis``):
+        the recorded box is levelled about it (``shapes.level_roll``); None otherwise."""
+        return round_axis(self.collision.parts)
 
     @property
     def scales(self) -> bool:

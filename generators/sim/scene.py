@@ -29,7 +29,7 @@ from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
 from generators.sim.config import SimConfig, view_half_extents
 from generators.sim.object_sets import scale_factors, scene_object_set
 from generators.sim.objects import ObjectSpec
-from generators.sim.shapes import Part
+from generators.sim.shapes import Part, level_roll
 from generators.workspace import (
     DROP_HALF_EXTENT,
     FALLEN_Z,
@@ -120,7 +120,8 @@ class SimScene:
     Between walls each drop starts inside them, one layer deep (``_spawn_wave``)."""
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """Box poses of the present objects: centres (N, 3) metres and quats (N, 4) xyzw, world."""
+        """Box poses of the present objects: centres (N, 3) metres and quats (N, 4) xyzw,
+        world; a round object's box levelled about its axis (``shapes.level_roll``)."""
         n = len(self.objects)
         centres, quats = np.zeros((n, 3)), np.zeros((n, 4))
         get_pose = self.client.getBasePositionAndOrientation
@@ -130,6 +131,8 @@ class SimScene:
             box_rot = rot * Rotation.from_matrix(obj.box_from_body[:3, :3])
             centres[i] = np.asarray(pos) + rot.apply(obj.box_from_body[:3, 3])
             quats[i] = box_rot.as_quat()
+            if (axis := obj.spec.round_axis) is not None:
+                quats[i] = level_roll(quats[i], axis)
         return centres, quats
 
     def object_arrays(self) -> ObjectArrays:

@@ -144,6 +144,50 @@ def centred(parts: tuple[Part, ...]) -> tuple[Part, ...]:
     )
 
 
+def round_axis(parts: tuple[Part, ...]) -> int | None:
+    """The box axis about which a lone, centred cylinder or capsule is round (its own
+    axis, when that lies along a box axis); None for boxes and compounds.
+
+    Turning such an object's box about this axis gives the same object and an equally
+    tight box, so the recorded box's roll about it is a free choice (``level_roll``)."""
+    if len(parts) != 1 or parts[0].shape == "box" or np.any(np.abs(parts[0].position) > 1e-9):
+        return None
+    axis = np.abs(parts[0].rotation[:, 2])
+    k = int(np.argmax(axis))
+    return k if axis[k] > 1.0 - 1e-9 else None
+
+
+LEVEL_TOLERANCE = 1e-6
+"""|sin| of the angle between a round axis and the vertical below which the object counts
+as standing: its roll then moves no face, and ``level_roll`` leaves the box as it is."""
+
+
+def level_roll(quat: np.ndarray, axis: int) -> np.ndarray:
+    """(4,) xyzw: the box of quaternion ``quat`` turned about its own ``axis`` (a
+    ``round_axis``) by the smallest angle that puts one of its other two axes in the
+    vertical plane through the round axis, so that a face looks as straight up as the
+    axis allows.
+
+    A lying cylinder's box then has a level top face, whatever the body's roll: the pick
+    face and the surface tilt the priors, the prompt and the closed loop read from the
+    box are the cylinder's highest line, as a fitted box of its points would have it.
+    The turn is at most 45 degrees (the box has a quarter turn's symmetry about the axis),
+    and a standing object's box is returned unchanged."""
+    rot = Rotation.from_quat(quat)
+    m = rot.as_matrix()
+    a = m[:, axis]
+    up = np.array([0.0, 0.0, 1.0]) - a[2] * a
+    if np.linalg.norm(up) < LEVEL_TOLERANCE:
+        return np.asarray(quat, dtype=np.float64)
+    local = m.T @ up  # in the box frame, perpendicular to the round axis
+    j, k = (axis + 1) % 3, (axis + 2) % 3  # e_axis x e_j = e_k
+    angle = math.atan2(local[k], local[j])  # turning e_j by this about e_axis gives `up`
+    angle -= (math.pi / 2.0) * round(angle / (math.pi / 2.0))  # nearest axis: |turn| <= 45 deg
+    turn = np.zeros(3)
+    turn[axis] = angle
+    return (rot * Rotation.from_rotvec(turn)).as_quat()
+
+
 def parts_inertia(parts: tuple[Part, ...], mass: float) -> np.ndarray:
     """(3,) float64 kg m^2: the diagonal of the compound's inertia tensor about the
     object frame's origin (the box centre, where pybullet puts the centre of mass).

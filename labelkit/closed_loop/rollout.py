@@ -42,9 +42,12 @@ class PickRollout:
             scene.client,
             scene.static_ids[0],
             [
-                EvalObject(o.body_id, o.object_id, o.category, o.extent, o.mass)
+                EvalObject(
+                    o.body_id, o.object_id, o.category, o.extent, o.mass, o.scale, o.spec.round_axis
+                )  # fmt: skip
                 for o in scene.objects
             ],
+            scene.support_half_extent,
         )
         park = start_pose()[:3]
         before = world.positions()

@@ -139,7 +139,17 @@ class GeneratedScenes:
         ):
             spec = specs[category] if scale == 1.0 else specs[category].scaled(float(scale))
             body = add_object(client, shapes, spec, centre.tolist(), quat)
-            objects.append(EvalObject(body, number, category, np.asarray(spec.extent), spec.mass))
+            objects.append(
+                EvalObject(
+                    body,
+                    number,
+                    category,
+                    np.asarray(spec.extent),
+                    spec.mass,
+                    float(scale),
+                    spec.round_axis,
+                )  # fmt: skip
+            )
         return EvalWorld(client, table, objects, self.scene.support_half_extent)
 
     def _build(self, client: BulletClient, difficulty: str, episode: int) -> EvalWorld:
@@ -150,7 +160,9 @@ class GeneratedScenes:
         specs = scene_object_set(self.scene)
         sim_scene = build_workspace_scene(client, self.scene, count, rng, specs, self.fill_rounds)
         objects = [
-            EvalObject(o.body_id, o.object_id, o.category, o.extent, o.mass, o.scale)
+            EvalObject(
+                o.body_id, o.object_id, o.category, o.extent, o.mass, o.scale, o.spec.round_axis
+            )  # fmt: skip
             for o in sim_scene.objects
         ]
         return EvalWorld(client, sim_scene.static_ids[0], objects, self.scene.support_half_extent)
@@ -160,7 +172,7 @@ def _write_snapshot(path: Path, world: EvalWorld, key: str) -> None:
     """The world's objects (creation order) as a pose snapshot (categories, centres,
     quaternions, and scale factors when any differs from 1), written atomically."""
     ids = world.ids
-    poses = [world.pose(i) for i in ids]
+    poses = [world.body_pose(i) for i in ids]
     # Scale factors only for sets that draw them, so other snapshots keep their bytes.
     scale = np.array([world.objects[i].scale for i in ids], dtype=np.float64)
     scales = {"scales": scale} if np.any(scale != 1.0) else {}

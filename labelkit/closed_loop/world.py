@@ -19,6 +19,7 @@ import numpy as np
 from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
 from generators.sim.config import SimConfig
 from generators.sim.scene import GRAVITY, TIME_STEP
+from generators.sim.shapes import level_roll
 from generators.workspace import (
     FALLEN_Z,
     FLOOR_Z,
@@ -37,6 +38,8 @@ class EvalObject:
 
     extent: (3,) float64, metres, full edge lengths along the box's own axes (the oriented
     box of its true shape). scale: the factor its category's size was drawn with.
+    round_axis: the box axis a lone cylinder or capsule is round about
+    (``ObjectSpec.round_axis``): its box is levelled about it (``EvalWorld.pose``).
     """
 
     body_id: int
@@ -45,6 +48,7 @@ class EvalObject:
     extent: np.ndarray
     mass: float
     scale: float = 1.0
+    round_axis: int | None = None
 
 
 @dataclass
@@ -108,7 +112,16 @@ class EvalWorld:
         }
 
     def pose(self, object_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """(3,) centre (m, world) and (4,) quaternion xyzw of one object."""
+        """(3,) centre (m, world) and (4,) quaternion xyzw of one object's box: its body's
+        pose, levelled about a round object's axis as the generator records it
+        (``shapes.level_roll``)."""
+        centre, quat = self.body_pose(object_id)
+        axis = self.objects[object_id].round_axis
+        return centre, quat if axis is None else level_roll(quat, axis)
+
+    def body_pose(self, object_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """(3,) centre (m, world) and (4,) quaternion xyzw of one object's body, as pybullet
+        holds it (what a snapshot must keep to rebuild the same simulation)."""
         pos, quat = self.client.getBasePositionAndOrientation(self.objects[object_id].body_id)
         return np.array(pos), np.array(from_pb_quat(quat))
 

@@ -31,7 +31,7 @@ import numpy as np
 from generators.bullet import BulletClient, to_pb_quat
 from generators.sim.config import SimConfig
 from generators.sim.objects import CollisionSpec, ObjectSpec, VisualSpec
-from generators.sim.scene import ShapeLibrary, SimScene
+from generators.sim.scene import ShapeLibrary, SimScene, add_static_scene
 from labelkit.closed_loop.metrics import displacements, disturbance_cm
 from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, attempt_pick
 from labelkit.closed_loop.suction import SuctionCup
@@ -131,9 +131,13 @@ class Trial:
 
 
 def build_world(client: BulletClient, state: PoseState, scene: SimConfig) -> EvalWorld:
-    """The snapshot as an ``EvalWorld`` in a fresh ``client`` (bodies at rest)."""
+    """The snapshot as an ``EvalWorld`` in a fresh ``client`` (bodies at rest), on the
+    scene's support: the table, or the generator's tray with its walls (``support = "tray"``)."""
     configure_physics(client, scene)
-    table = add_table(client)
+    if scene.support == "tray":
+        table = add_static_scene(client, scene)[0]
+    else:
+        table = add_table(client)
     shapes = ShapeLibrary(client, _unique_specs(state), visuals=False)
     objects = []
     for b in state.bodies:
@@ -147,9 +151,16 @@ def build_world(client: BulletClient, state: PoseState, scene: SimConfig) -> Eva
         )
         client.changeDynamics(body, -1, localInertiaDiagonal=b.spec.inertia.tolist())
         objects.append(
-            EvalObject(body, b.object_id, b.spec.category, np.asarray(b.spec.extent), b.spec.mass)
+            EvalObject(
+                body,
+                b.object_id,
+                b.spec.category,
+                np.asarray(b.spec.extent),
+                b.spec.mass,
+                round_axis=b.spec.round_axis,
+            )  # fmt: skip
         )
-    return EvalWorld(client, table, objects)
+    return EvalWorld(client, table, objects, scene.support_half_extent)
 
 
 def _unique_specs(state: PoseState) -> list[ObjectSpec]:
@@ -205,6 +216,6 @@ def _state_after(state: PoseState, world: EvalWorld) -> PoseState:
     specs = {b.object_id: b.spec for b in state.bodies}
     bodies = []
     for oid in world.ids:
-        centre, quat = world.pose(oid)
+        centre, quat = world.body_pose(oid)  # the body as it lies: the next trial rebuilds it
         bodies.append(Body(oid, specs[oid], centre, quat))
     return PoseState(bodies)
