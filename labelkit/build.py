@@ -35,8 +35,9 @@ from labelkit.errors import ManifestMismatch, UsageError
 from labelkit.manifest import lineage_hash, read_manifest
 from labelkit.stages.registry import build_stages, spec
 
-EXTRA_SECTIONS = ("build", "train", "eval")
-"""Sections of a build config read by other commands (``train``, ``eval``) or the driver."""
+EXTRA_SECTIONS = ("build", "train", "eval", "study")
+"""Sections of a build config read by other commands (``train``, ``eval``, ``study``) or
+the driver."""
 
 
 @dataclass

@@ -146,3 +146,46 @@ def test_a_changed_aggregate_section_trains_on_the_new_benchmark(study_dir):
     bench = build_benchmark(study)
     assert bench.name.startswith("benchmark@") and (bench / "manifest.json").is_file()
     assert study.benchmark == bench
+
+
+TRAY = """
+object_set = "generalisation"
+support = "tray"
+fov_y_deg = 80.0
+"""
+
+
+def test_generalisation_study_writes_table10_with_gaps_and_a_reference_row(tmp_path, capsys):
+    text = CONFIG.read_text() + PHYSICS_LABELER
+    text = text.replace("[generate.sim]\n", "[generate.sim]\n" + TRAY)
+    text = text.replace("[eval.scene]\n", "[eval.scene]\n" + TRAY)
+    text = text.replace(
+        "[study]\n",
+        "[study]\nreference_scene = { width = 64, height = 48, "
+        'renderer = "tiny", difficulty_objects = { easy = 4 } }\n',
+    )
+    cfg = tmp_path / "study-generalisation-tiny.toml"
+    cfg.write_text(text)
+    out = tmp_path / "gen"
+    assert labelkit("study", "generalisation", cfg, "--out", out) == 0
+    data = json.loads((out / "generalisation.json").read_text())
+    names = [r["Framework"] for r in data["rows"]]
+    assert names == [  # Table 10's sections: heuristic (Fit+SPH), then privileged
+        "Fit+SPH", "GT+SPH", "GT+random", "OrderMind (offline labels)",
+        "OrderMind (physics labels)", "OrderMind (fused labels)", "GT+SPH (reference scene)",
+    ]  # fmt: skip
+    by_name = {r["Framework"]: r for r in data["rows"]}
+    assert by_name["GT+SPH"]["easy paper SR (%)"] == 89.5  # Table 10's, not Table 1's
+    assert by_name["Fit+SPH"]["easy paper SR (%)"] == 59.0
+    assert by_name["GT+SPH (reference scene)"]["easy paper SR (%)"] is None
+    gaps = {g["Comparison"]: g["easy"] for g in data["gaps"]}
+    sph = data["eval"]["GT+SPH"]["rows"]["easy"]["sr"]
+    fused = data["eval"]["OrderMind (fused labels)"]["rows"]["easy"]["sr"]
+    assert gaps["OrderMind (fused labels) − GT+SPH"] == pytest.approx(fused - sph)
+    ref = data["eval"]["GT+SPH (reference scene)"]["rows"]["easy"]
+    assert gaps["GT+SPH − GT+SPH (reference scene)"] == pytest.approx(sph - ref["sr"])
+    cells = {p.name for p in (out / "cells").iterdir()}
+    assert any(c.startswith("eval-reference-sph-") for c in cells)
+    md = (out / "generalisation.md").read_text()
+    assert "Table 10" in md and "Why picks fail" in md and "SR gaps" in md
+    assert (out / "generalisation.png").is_file()

@@ -20,6 +20,7 @@ STUDIES = {
     "loss-weight": "labelkit.studies.loss_weight",
     "ablation": "labelkit.studies.ablation",
     "labels": "labelkit.studies.labels",
+    "generalisation": "labelkit.studies.generalisation",
 }
 
 

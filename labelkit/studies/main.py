@@ -90,6 +90,9 @@ class StudySettings:
     ablation_difficulty: the difficulty of Tables 5 and 11 (the paper: moderate).
     label_sets: the labels study: benchmark name -> the ``[label]`` labellers whose labels
     it keeps (empty: all of them, fused).
+    reference_scene: the generalisation study: the whole ``[eval.scene]`` of its reference
+    row, GT+SPH on another scene (keys left out take ``SimConfig``'s defaults; empty: no
+    reference row).
     """
 
     variants: list[str] = field(default_factory=lambda: ["privileged"])
@@ -105,6 +108,7 @@ class StudySettings:
     label_sets: dict[str, list[str]] = field(
         default_factory=lambda: {"offline": ["offline"], "physics": ["physics"], "fused": []}
     )
+    reference_scene: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         bad = [v for v in self.variants if v not in ("privileged", "vision")]
@@ -157,11 +161,20 @@ class Study:
             set_value(data, key, value)
         return from_dict(TrainConfig, data, where=f"{self.config_path} [train]")
 
-    def eval_config(self, policies: list[str], difficulties: list[str] | None = None):
+    def eval_config(
+        self,
+        policies: list[str],
+        difficulties: list[str] | None = None,
+        scene: dict[str, Any] | None = None,
+    ):
+        """``[eval]`` for ``policies`` (and ``difficulties``); ``scene``: a whole
+        ``[eval.scene]`` in place of the config's."""
         from labelkit.closed_loop.config import EvalConfig
 
         data = json.loads(json.dumps(self.data.get("eval", {})))
         data["policies"] = policies
+        if scene is not None:
+            data["scene"] = json.loads(json.dumps(scene))
         if difficulties is not None:
             data["difficulties"] = difficulties
         if self.workers:
@@ -221,6 +234,8 @@ def load_study(args: argparse.Namespace) -> Study:
                   nproc=nproc)  # fmt: skip
     study.train_config()  # fail now, not after the build, on a bad [train] section
     study.eval_config(["sph"])
+    if settings.reference_scene:
+        study.eval_config(["sph"], scene=settings.reference_scene)
     return study
 
 
@@ -320,10 +335,17 @@ def _without_none(data):
     return data
 
 
-def eval_cell(study: Study, key: str, policy: str, difficulties: list[str] | None = None) -> dict:
-    """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once."""
+def eval_cell(
+    study: Study,
+    key: str,
+    policy: str,
+    difficulties: list[str] | None = None,
+    scene: dict[str, Any] | None = None,
+) -> dict:
+    """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
+    ``scene``: another ``[eval.scene]`` (``Study.eval_config``)."""
 
-    cfg = study.eval_config([policy], difficulties)
+    cfg = study.eval_config([policy], difficulties, scene)
 
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval
@@ -380,7 +402,7 @@ def table1(
         columns += [f"{d} RC ↓", f"{d} OD (cm) ↓", f"{d} SR (%) ↑", f"{d} paper SR (%)"]
     columns += ["#Param.", "FPS", "val tau", "val top-1", "val mAP@50"]
     rows = []
-    for name in _laid_out(evals):
+    for name in laid_out(evals):
         cell = evals[name]
         per = cell["rows"]
         first = next(iter(per.values()), {})
@@ -410,7 +432,7 @@ def table1(
         "GT+random Table 3's); its models are full scale, trained on its own data.",
         f"config: {study.config_path}",
     ]
-    sections = [_section(evals[name]) for name in _laid_out(evals)]
+    sections = [section_of(evals[name]) for name in laid_out(evals)]
     return Table("Table 1: manipulation performance in simulation", columns, rows, notes,
                  sections=sections)  # fmt: skip
 
@@ -420,12 +442,12 @@ def failures_table(study: Study, evals: dict[str, dict]) -> Table:
     group, the commonest causes, and the perception errors (``failure_cells``)."""
     eval_cfg = study.eval_config(["sph"])
     rows, sections = [], []
-    for name in _laid_out(evals):
+    for name in laid_out(evals):
         per = evals[name]["rows"]
         for d in eval_cfg.difficulties:
             row = per.get(d)
             rows.append([name, d, *failure_cells(row)])
-            sections.append(_section(evals[name]))
+            sections.append(section_of(evals[name]))
     notes = [
         "Failed attempts per episode by cause group: seal (no_seal:*), grip (seal_lost:*, "
         "dropped), aim (missed, no_contact), ordering (contact_other, "
@@ -436,15 +458,16 @@ def failures_table(study: Study, evals: dict[str, dict]) -> Table:
                  sections=sections)  # fmt: skip
 
 
-def _section(cell: dict) -> str:
+def section_of(cell: dict) -> str:
+    """The Table 1 section title of an eval cell (``closed_loop.report.policy_group``)."""
     privileged = bool(next(iter(cell["rows"].values()), {}).get("privileged"))
     return POLICY_GROUPS[policy_group(cell["policy"], privileged)]
 
 
-def _laid_out(evals: dict[str, dict]) -> list[str]:
+def laid_out(evals: dict[str, dict]) -> list[str]:
     """The names of ``evals`` by Table 1 section, keeping their order within a section."""
     rank = {title: i for i, title in enumerate(POLICY_GROUPS.values())}
-    return sorted(evals, key=lambda name: rank[_section(evals[name])])
+    return sorted(evals, key=lambda name: rank[section_of(evals[name])])
 
 
 def _short_spec(spec: str, root: Path) -> str:

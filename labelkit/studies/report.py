@@ -215,6 +215,18 @@ OrderMind-Mini's moderate 89.6) is used where the size is not known. The paper h
 figure for a privileged OrderMind, GT+distance or GT+height."""
 
 
+PAPER_GENERALISATION: dict[str, PaperResult] = {
+    "sph": PaperResult("GT+SPH", "Table 10", {"easy": 89.5, "moderate": 86.8, "hard": 90.9}),
+    "fit:sph": PaperResult(
+        "YOLO11-seg+SPH", "Table 10", {"easy": 59.0, "moderate": 66.9, "hard": 69.0}
+    ),
+    "ordermind": PaperResult("Ours", "Table 10", {"easy": 85.3, "moderate": 83.2, "hard": 83.7}),
+}  # fmt: skip
+"""``paper_key`` -> the paper's SR in its generalisation scenes (``tab:generalization``: a
+deep-sided tray, five new objects scaled by U(0.8, 1.2); replanning after every pick).
+"ordermind" is its vision model ("Ours"); it has no GT+random or privileged-model row."""
+
+
 def paper_key(policy: str, privileged: bool, size: str | None = None) -> str:
     """The ``PAPER_RESULTS`` key of a policy spec: a vision ``model:*`` is
     ``ordermind-<size>`` (``ordermind`` when ``size`` is None); other specs are their own."""

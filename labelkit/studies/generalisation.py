@@ -1,0 +1,178 @@
+"""``labelkit study generalisation CONFIG --out DIR``: the paper's Table 10 in a tray.
+
+The paper's generalisation study replaces the table with a deep-sided metal tray and the
+YCB boxes with five new objects (a handled bottle, a thin pen, a cube, a cylindrical
+bottle, a book), each scaled by U(0.8, 1.2) (``configs/generalisation.toml``). Box-based
+priors know nothing of a pen narrower than the suction seal or of a cylinder that rolls
+once its neighbour leaves; the physics labeller, which tries picks in the tray with the
+closed loop's seal model, does. This study measures whether that shows in a robot:
+
+1. build the tray benchmark with an offline and a physics labeller (``[label]``; as the
+   labels study, ``labelkit.studies.labels``);
+2. for each entry of ``[study] label_sets`` (default: ``offline``, ``physics``,
+   ``fused``), aggregate a benchmark of those labels and train the first model variant
+   of ``[study] variants`` on it;
+3. evaluate in the tray's closed loop: GT+SPH, GT+random, the two-stage Fit+SPH and each
+   model; and GT+SPH once more on ``[study] reference_scene`` (the table set), the row
+   the tray's GT+SPH is compared with.
+
+Writes ``DIR/generalisation.{md,csv,json,png}``: the paper's Table 10 layout (RC, OD, SR
+per difficulty, the paper's SR beside ours, FPS), "Why picks fail" per row, and each
+model's SR gap to GT+SPH in the tray. Every step reuses its finished output on rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+from labelkit.closed_loop.report import privilege_mark
+from labelkit.errors import EXIT_OK
+from labelkit.studies.labels import check_labelers, label_benchmark
+from labelkit.studies.main import (
+    Study,
+    build_benchmark,
+    cell_text,
+    eval_cell,
+    failures_table,
+    laid_out,
+    load_study,
+    section_of,
+    train_cell,
+)
+from labelkit.studies.report import (
+    PAPER_GENERALISATION,
+    Table,
+    paper_key,
+    plot_series,
+    write_table,
+)
+
+BASELINES = {"sph": "GT+SPH", "random": "GT+random", "fit:sph": "Fit+SPH"}
+"""The tray's baseline policies and their names in the table."""
+
+REFERENCE = "GT+SPH (reference scene)"
+"""The row of GT+SPH on ``[study] reference_scene`` (the table set)."""
+
+
+def main(args: argparse.Namespace) -> int:
+    study = load_study(args)
+    check_labelers(study)
+    build_benchmark(study)
+    variant = study.settings.variants[0]
+    evals = {
+        label: eval_cell(study, policy.replace(":", "-"), policy)
+        for policy, label in BASELINES.items()
+    }
+    trained: dict[str, dict] = {}
+    for name, members in study.settings.label_sets.items():
+        bench = label_benchmark(study, name, members)
+        cell = train_cell(study, f"generalisation-{name}-{variant}", study.train_config(variant),
+                          bench)  # fmt: skip
+        label = f"OrderMind ({name} labels)"
+        trained[label] = cell
+        evals[label] = eval_cell(study, f"model-labels-{name}", f"model:{cell['checkpoint']}")
+    if study.settings.reference_scene:
+        evals[REFERENCE] = eval_cell(study, "reference-sph", "sph",
+                                     scene=study.settings.reference_scene)  # fmt: skip
+    table = generalisation_table(study, evals, trained)
+    gaps = gap_table(study, evals)
+    failures = failures_table(study, evals)
+    paths = write_table(study.out, "generalisation", table,
+                        extra={"train": trained, "eval": evals, "gaps": gaps.records()},
+                        more=[gaps, failures])  # fmt: skip
+    difficulties = study.eval_config(["sph"]).difficulties
+    series = {
+        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
+    }
+    plot = plot_series(study.out / "generalisation.png", "closed-loop SR in the tray", "policy",
+                       "SR (%)", list(evals), series)  # fmt: skip
+    print(table.markdown())
+    print(gaps.markdown())
+    print(failures.markdown())
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    return EXIT_OK
+
+
+def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str, dict]) -> Table:
+    """Table 10's layout: Framework, Policy, Privilege, per difficulty RC / OD / SR and the
+    paper's SR (``PAPER_GENERALISATION``), then FPS and each model's val tau / top-1."""
+    difficulties = study.eval_config(["sph"]).difficulties
+    columns = ["Framework", "Policy", "Privilege"]
+    for d in difficulties:
+        columns += [f"{d} RC ↓", f"{d} OD (cm) ↓", f"{d} SR (%) ↑", f"{d} paper SR (%)"]
+    columns += ["FPS", "val tau", "val top-1"]
+    rows, names = [], laid_out(evals)
+    for name in names:
+        cell = evals[name]
+        per = cell["rows"]
+        first = next(iter(per.values()), {})
+        privileged = bool(first.get("privileged"))
+        paper = None if name == REFERENCE else PAPER_GENERALISATION.get(
+            paper_key(cell["policy"], privileged)
+        )  # fmt: skip
+        row: list[object] = [name, _policy_text(cell["policy"]), privilege_mark(privileged)]
+        for d in difficulties:
+            row += [cell_text(per.get(d), m) for m in ("rc", "od", "sr")]
+            row.append(paper.sr.get(d) if paper else None)
+        fps = first.get("fps")
+        model = trained.get(name) or {}
+        row.append("" if fps is None else f"{fps:.1f}")
+        for key in ("val_kendall_tau", "val_top1"):
+            v = model.get(key)
+            row.append("" if v is None else f"{v:.3f}")
+        rows.append(row)
+    cfg = study.eval_config(["sph"])
+    notes = [
+        f"{cfg.episodes} episodes per difficulty in the tray (object set "
+        f"{cfg.scene.object_set!r}, support {cfg.scene.support!r}), replanning every "
+        f"{cfg.interval} pick(s); mean ± std over episodes. GT+ rows plan on ground-truth "
+        "boxes; the models are privileged OrderMinds trained on the tray benchmark's "
+        "offline, physics or fused labels (val tau / top-1 against each one's own consensus).",
+        "paper SR: the paper's Table 10 (its GT+SPH, YOLO11-seg+SPH, and its vision model "
+        "'Ours' beside our vision rows); it has no GT+random or privileged-model row.",
+    ]
+    if REFERENCE in evals:
+        ref = study.settings.reference_scene
+        notes.append(
+            f"{REFERENCE}: GT+SPH with [eval.scene] = {_inline(ref)}, the same seeds and "
+            "protocol: the scene the tray's GT+SPH is compared with."
+        )
+    notes.append(f"config: {study.config_path}")
+    return Table("Table 10: generalisation to a tray of new objects", columns, rows, notes,
+                 sections=[section_of(evals[n]) for n in names])  # fmt: skip
+
+
+def gap_table(study: Study, evals: dict[str, dict]) -> Table:
+    """Each trained model's SR minus GT+SPH's in the tray, and GT+SPH's tray SR minus its
+    reference-scene SR, per difficulty (percentage points)."""
+    difficulties = study.eval_config(["sph"]).difficulties
+    sph = evals[BASELINES["sph"]]["rows"]
+    rows = []
+    for name, cell in evals.items():
+        if name.startswith("OrderMind"):
+            rows.append([f"{name} − GT+SPH", *(_diff(cell["rows"], sph, d) for d in difficulties)])
+    if REFERENCE in evals:
+        rows.append([f"GT+SPH − {REFERENCE}",
+                     *(_diff(sph, evals[REFERENCE]["rows"], d) for d in difficulties)])  # fmt: skip
+    notes = ["Differences of mean SR over the same episodes' seeds (percentage points)."]
+    return Table("SR gaps (points)", ["Comparison", *difficulties], rows, notes)
+
+
+def _diff(a: dict, b: dict, difficulty: str) -> float | None:
+    x, y = (a.get(difficulty) or {}).get("sr"), (b.get(difficulty) or {}).get("sr")
+    return None if x is None or y is None else float(x) - float(y)
+
+
+def _policy_text(spec: str) -> str:
+    """A model spec as ``model`` (its checkpoint is in the JSON); others as they are."""
+    return "model" if spec.startswith("model:") else spec
+
+
+def _inline(table: dict) -> str:
+    return "{" + ", ".join(f"{k} = {json.dumps(v)}" for k, v in table.items()) + "}"
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
