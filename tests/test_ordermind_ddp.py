@@ -357,7 +357,8 @@ def test_study_training_cell_on_two_processes_equals_one(bench, tmp_path, capsys
 
     b = tmp_path / "bench"
     shutil.copytree(bench, b)
-    (b / "manifest.json").write_text(json.dumps({"lineage_hash": "test"}))
+    manifest = json.loads((b / "manifest.json").read_text())
+    (b / "manifest.json").write_text(json.dumps({**manifest, "lineage_hash": "test"}))
     settings = StudySettings(max_steps=4)
     cfg = privileged_cfg()
     cells = {}
