@@ -59,19 +59,21 @@ workers = 1
 """16 rendered samples of 4-object easy scenes at 128 x 96 (TinyRenderer, as the eval)."""
 
 
-def tiny_vision_checkpoint(tmp: Path) -> Path:
-    """A vision checkpoint trained briefly on renders of the closed loop's own generator."""
+def tiny_vision_checkpoint(tmp: Path, scale: float = 1.0) -> Path:
+    """A vision checkpoint trained briefly on renders of the closed loop's own generator,
+    at ``scale`` times their resolution."""
     recipe = tmp / "tiny.toml"
     recipe.write_text(TINY_BUILD)
     assert main(["build", str(recipe), "--out", str(tmp / "build")]) == 0
     cfg = TrainConfig(variant="vision", lr=3e-3, detector_epochs=30, end_to_end_epochs=1,
                       progress=False, validate=False, model_overrides=TINY,
-                      data=DataConfig(scale=1.0, batch_size=4, max_objects=8))  # fmt: skip
+                      data=DataConfig(scale=scale, batch_size=4, max_objects=8))  # fmt: skip
     return train(tmp / "build" / "benchmark", tmp / "run", cfg).last_checkpoint
 
 
-def test_vision_checkpoint_runs_one_closed_loop_episode(tmp_path):
-    ckpt = tiny_vision_checkpoint(tmp_path)
+@pytest.mark.parametrize("scale", [1.0, 0.5])  # below 1: the model reads a resized image
+def test_vision_checkpoint_runs_one_closed_loop_episode(tmp_path, scale):
+    ckpt = tiny_vision_checkpoint(tmp_path, scale)
     scene = SimConfig(width=128, height=96, renderer="tiny", states_per_scene=1,
                       difficulty_objects={"easy": 4, "moderate": 6, "hard": 8})  # fmt: skip
     cfg = EvalConfig(policies=[f"model:{ckpt}"], difficulties=["easy"], episodes=1,
