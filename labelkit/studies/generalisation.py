@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 from labelkit.closed_loop.report import privilege_mark
 from labelkit.errors import EXIT_OK
@@ -40,12 +39,12 @@ from labelkit.studies.main import (
     load_study,
     section_of,
     train_cell,
+    write_sr_plot,
 )
 from labelkit.studies.report import (
     PAPER_GENERALISATION,
     Table,
     paper_key,
-    plot_series,
     write_table,
 )
 
@@ -61,10 +60,9 @@ def main(args: argparse.Namespace) -> int:
     check_labelers(study)
     build_benchmark(study)
     variant = study.settings.variants[0]
-    evals = {
-        label: eval_cell(study, policy.replace(":", "-"), policy)
-        for policy, label in BASELINES.items()
-    }
+    # Computed in the order the comparisons need them (GT+SPH, the models, the reference,
+    # then the other baselines), shown in the table's order.
+    done = {"GT+SPH": eval_cell(study, "sph", "sph")}
     trained: dict[str, dict] = {}
     for name, members in study.settings.label_sets.items():
         bench = label_benchmark(study, name, members)
@@ -72,22 +70,22 @@ def main(args: argparse.Namespace) -> int:
                           bench)  # fmt: skip
         label = f"OrderMind ({name} labels)"
         trained[label] = cell
-        evals[label] = eval_cell(study, f"model-labels-{name}", f"model:{cell['checkpoint']}")
+        done[label] = eval_cell(study, f"model-labels-{name}", f"model:{cell['checkpoint']}")
     if study.settings.reference_scene:
-        evals[REFERENCE] = eval_cell(study, "reference-sph", "sph",
-                                     scene=study.settings.reference_scene)  # fmt: skip
+        done[REFERENCE] = eval_cell(study, "reference-sph", "sph",
+                                    scene=study.settings.reference_scene)  # fmt: skip
+    for policy, label in BASELINES.items():
+        if label not in done:
+            done[label] = eval_cell(study, policy.replace(":", "-"), policy)
+    evals = {label: done[label] for label in BASELINES.values()}
+    evals.update((label, cell) for label, cell in done.items() if label not in evals)
     table = generalisation_table(study, evals, trained)
     gaps = gap_table(study, evals)
     failures = failures_table(study, evals)
     paths = write_table(study.out, "generalisation", table,
                         extra={"train": trained, "eval": evals, "gaps": gaps.records()},
                         more=[gaps, failures])  # fmt: skip
-    difficulties = study.eval_config(["sph"]).difficulties
-    series = {
-        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
-    }
-    plot = plot_series(study.out / "generalisation.png", "closed-loop SR in the tray", "policy",
-                       "SR (%)", list(evals), series)  # fmt: skip
+    plot = write_sr_plot(study, "generalisation", "closed-loop SR in the tray", evals)
     print(table.markdown())
     print(gaps.markdown())
     print(failures.markdown())
@@ -172,7 +170,3 @@ def _policy_text(spec: str) -> str:
 
 def _inline(table: dict) -> str:
     return "{" + ", ".join(f"{k} = {json.dumps(v)}" for k, v in table.items()) + "}"
-
-
-def _nan(x: float | None) -> float:
-    return math.nan if x is None else float(x)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from labelkit.config import from_dict
@@ -33,8 +32,9 @@ from labelkit.studies.main import (
     load_study,
     settings_hash,
     train_cell,
+    write_sr_plot,
 )
-from labelkit.studies.report import Table, plot_series, write_table
+from labelkit.studies.report import Table, write_table
 
 BASELINES = {"sph": "GT+SPH", "random": "GT+random"}
 
@@ -96,12 +96,7 @@ def main(args: argparse.Namespace) -> int:
         evals[label] = eval_cell(study, f"model-labels-{name}", f"model:{cell['checkpoint']}")
     table = labels_table(study, evals, trained)
     paths = write_table(study.out, "labels", table, extra={"train": trained, "eval": evals})
-    difficulties = study.eval_config(["sph"]).difficulties
-    series = {
-        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
-    }
-    plot = plot_series(study.out / "labels.png", "closed-loop SR by training labels", "policy",
-                       "SR (%)", list(evals), series)  # fmt: skip
+    plot = write_sr_plot(study, "labels", "closed-loop SR by training labels", evals)
     print(table.markdown())
     print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
     return EXIT_OK
@@ -131,7 +126,3 @@ def labels_table(study: Study, evals: dict[str, dict], trained: dict[str, dict])
         f"config: {study.config_path}",
     ]
     return Table("Order labels: offline vs physics vs fused", columns, rows, notes)
-
-
-def _nan(x: float | None) -> float:
-    return math.nan if x is None else float(x)

@@ -479,8 +479,13 @@ def _short_spec(spec: str, root: Path) -> str:
     return f"model:{path.relative_to(base)}" if path.is_relative_to(base) else spec
 
 
-def write_sr_plot(path: Path, title: str, table_x: list, series: dict[str, list[float]]) -> Path:
-    return plot_series(path, title, "policy", "SR (%)", table_x, series)
+def write_sr_plot(study: Study, name: str, title: str, evals: dict[str, dict]) -> Path:
+    """``DIR/<name>.png``: each eval cell's SR (x: the cells, one line per difficulty)."""
+    difficulties = study.eval_config(["sph"]).difficulties
+    series = {
+        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
+    }
+    return plot_series(study.out / f"{name}.png", title, "policy", "SR (%)", list(evals), series)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -505,12 +510,7 @@ def main(args: argparse.Namespace) -> int:
     failures = failures_table(study, evals)
     paths = write_table(study.out, "table1", table, extra={"train": trained, "eval": evals},
                         more=[failures])  # fmt: skip
-    difficulties = study.eval_config(["sph"]).difficulties
-    series = {
-        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
-    }
-    plot = write_sr_plot(study.out / "table1.png", "closed-loop success rate",
-                         list(evals), series)  # fmt: skip
+    plot = write_sr_plot(study, "table1", "closed-loop success rate", evals)
     print(table.markdown())
     print(failures.markdown())
     print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
