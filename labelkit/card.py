@@ -180,7 +180,8 @@ def _reach_section(stats: CardStats) -> list[str]:
         "| difficulty | objects | unreachable | samples | first pick unreachable |",
         "|---|---|---|---|---|",
     ]
-    for difficulty, r in stats.reach.items():
+    for difficulty in _ordered_keys(set(stats.reach), DIFFICULTIES):
+        r = stats.reach[difficulty]
         share = r.unreachable / r.objects if r.objects else 0.0
         first = r.first_unreachable / r.first_picks if r.first_picks else 0.0
         lines.append(

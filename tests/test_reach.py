@@ -124,10 +124,11 @@ def test_the_card_counts_unreachable_objects_and_first_picks():
     stats = CardStats(
         counts={"train/hard": 3}, objects_per_sample=[3, 2, 2], agreement=[1.0, 1.0, 1.0],
         category_counts={"box": 7}, labelers=["offline"], prompt_versions=["x"],
-        schema_version=SCHEMA_VERSION, reach={"hard": hard},
+        schema_version=SCHEMA_VERSION, reach={"hard": hard, "easy": ReachCounts()},
     )  # fmt: skip
     card = render_card(stats, has_example=False)
     assert "## Reach" in card and "| hard | 5 | 2 (40.0%) | 2 | 1 (50.0%) |" in card
+    assert card.index("| easy | 0 |") < card.index("| hard | 5 |")  # in difficulty order
     stats.reach = {}
     assert "## Reach" not in render_card(stats, has_example=False)
 
