@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -328,3 +330,21 @@ def test_physics_trials_in_a_tray_scene_have_its_walls(tmp_path):
         hit = c.rayTest([half + 0.5 * cfg.tray_wall_thickness, 0.0, 0.5],
                         [half + 0.5 * cfg.tray_wall_thickness, 0.0, 0.01])[0]  # fmt: skip
         assert hit[0] == world.table_id  # the wall
+
+
+def test_physics_trials_rebuild_bodies_with_their_frictions():
+    # The physics labeller's rebuilt world once left out the category's frictions: its
+    # pens had no rolling resistance and rolled 9 cm in 2 s from a settled state, so
+    # every tried pick in a tray "disturbed" its neighbours.
+    from labelkit.physics.trial import Body, PoseState, build_world
+
+    cfg = _tray_cfg()
+    pen = next(s for s in load_object_set("generalisation") if s.category == "correction_pen")
+    pen = replace(pen, friction=0.7)
+    lying = Rotation.from_euler("y", 90.0, degrees=True).as_quat()
+    state = PoseState([Body(1, pen, np.array([0.0, 0.0, 0.5 * pen.extent[0]]), lying)])
+    with BulletClient("tiny") as c:
+        world = build_world(c, state, cfg)
+        info = c.getDynamicsInfo(world.objects[1].body_id, -1)
+    assert info[1] == pytest.approx(0.7) and info[6] == pytest.approx(pen.rolling_friction)
+    assert pen.rolling_friction > 0

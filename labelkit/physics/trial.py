@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from generators.bullet import BulletClient, to_pb_quat
+from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from generators.sim.objects import CollisionSpec, ObjectSpec, VisualSpec
-from generators.sim.scene import ShapeLibrary, SimScene, add_static_scene
+from generators.sim.scene import ShapeLibrary, SimScene, add_object, add_static_scene
 from labelkit.closed_loop.metrics import displacements, disturbance_cm
 from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, attempt_pick
 from labelkit.closed_loop.suction import SuctionCup
@@ -141,15 +141,7 @@ def build_world(client: BulletClient, state: PoseState, scene: SimConfig) -> Eva
     shapes = ShapeLibrary(client, _unique_specs(state), visuals=False)
     objects = []
     for b in state.bodies:
-        col, vis, _ = shapes.shapes(b.spec)
-        body = client.createMultiBody(
-            b.spec.mass,
-            col,
-            vis,
-            basePosition=b.center.tolist(),
-            baseOrientation=to_pb_quat(b.quat),
-        )
-        client.changeDynamics(body, -1, localInertiaDiagonal=b.spec.inertia.tolist())
+        body = add_object(client, shapes, b.spec, b.center.tolist(), b.quat)  # frictions too
         objects.append(
             EvalObject(
                 body,
