@@ -12,6 +12,7 @@ category that the labeller's first pick is not (what the labeller prefers instea
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -30,10 +31,10 @@ def first_picks(bench: Path, labeler: str) -> tuple[dict, Counter]:
     moved: Counter = Counter()
     cfg = PriorsConfig()
     for s in iter_samples(bench, images=False):
-        ranking = next((lab.ranking for lab in s.labels if lab.labeler == labeler and lab.valid),
-                       None)  # fmt: skip
-        if not ranking:
+        label = next((lab for lab in s.labels if lab.labeler == labeler and lab.valid), None)
+        if label is None or not label.ranking:
             continue
+        ranking = label.ranking
         objects = ObjectArrays.from_records(s.objects)
         priors = compute_priors(objects, s.ee_pose, cfg)
         sph_first = int(sph_order_from_priors(priors)[0])
@@ -45,7 +46,26 @@ def first_picks(bench: Path, labeler: str) -> tuple[dict, Counter]:
         index = list(int(i) for i in priors.ids).index(sph_first)
         r["sph_unreachable"] += int(not priors.reachable[index])
         moved[objects.categories[list(objects.ids).index(sph_first)]] += 1
+        r[f"sph_{_outcome(label.raw_text, sph_first)}"] += 1
     return {d: dict(rows[d]) for d in DIFFICULTIES if d in rows}, moved
+
+
+def _outcome(raw_text: str, object_id: int) -> str:
+    """What the physics labeller's trial of ``object_id`` found (its ``raw_text`` JSON):
+    ``disturbs`` (a success that moved another object past the threshold), the failure's
+    outcome (and reason), ``fine``, or ``untried``."""
+    try:
+        outcomes = json.loads(raw_text).get("outcomes", [])
+    except (json.JSONDecodeError, AttributeError):
+        return "untried"
+    trial = next((o for o in outcomes if o.get("id") == object_id and o.get("depth", 0) == 0),
+                 None)  # fmt: skip
+    if trial is None:
+        return "untried"
+    if not trial.get("success"):
+        reason = trial.get("reason") or ""
+        return trial.get("outcome", "failed") + (f":{reason}" if reason else "")
+    return "disturbs" if trial.get("disturbing") else "fine"
 
 
 def main() -> int:
@@ -67,6 +87,16 @@ def main() -> int:
             f"{r.get('sph_unreachable', 0)} |"
         )
     print(f"| all | {total['samples']} | {total['differ']} | {total['sph_unreachable']} |")
+    why = Counter()
+    for r in rows.values():
+        why.update(
+            {k[4:]: v for k, v in r.items() if k.startswith("sph_") and k != "sph_unreachable"}
+        )
+    if why:
+        print(
+            f"\nSPH's first pick where they differ, by what the {args.labeler} trial found: "
+            + ", ".join(f"{k} {n}" for k, n in why.most_common())
+        )
     if moved:
         print(
             "\nSPH's first pick where they differ, by category: "
