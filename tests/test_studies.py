@@ -189,3 +189,13 @@ def test_generalisation_study_writes_table10_with_gaps_and_a_reference_row(tmp_p
     md = (out / "generalisation.md").read_text()
     assert "Table 10" in md and "Why picks fail" in md and "SR gaps" in md
     assert (out / "generalisation.png").is_file()
+
+
+def test_generalisation_study_baselines_must_include_gt_sph(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(CONFIG.read_text().replace("[study]\n", '[study]\nbaselines = ["random"]\n')
+                   + PHYSICS_LABELER)  # fmt: skip
+    assert labelkit("study", "generalisation", cfg, "--out", tmp_path / "o") == 2
+    err = capsys.readouterr().err
+    assert "[study] baselines must name sph" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o" / "build").exists()  # nothing was built

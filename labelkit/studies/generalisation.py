@@ -27,7 +27,7 @@ import argparse
 import json
 
 from labelkit.closed_loop.report import privilege_mark
-from labelkit.errors import EXIT_OK
+from labelkit.errors import EXIT_OK, UsageError
 from labelkit.studies.labels import check_labelers, label_benchmark
 from labelkit.studies.main import (
     Study,
@@ -49,7 +49,7 @@ from labelkit.studies.report import (
 )
 
 BASELINES = {"sph": "GT+SPH", "random": "GT+random", "fit:sph": "Fit+SPH"}
-"""The tray's baseline policies and their names in the table."""
+"""The tray's baseline policies (``[study] baselines`` picks from them) and their names."""
 
 REFERENCE = "GT+SPH (reference scene)"
 """The row of GT+SPH on ``[study] reference_scene`` (the table set)."""
@@ -58,6 +58,13 @@ REFERENCE = "GT+SPH (reference scene)"
 def main(args: argparse.Namespace) -> int:
     study = load_study(args)
     check_labelers(study)
+    chosen = study.settings.baselines
+    unknown = [b for b in chosen if b not in BASELINES]
+    if unknown or "sph" not in chosen:
+        raise UsageError(
+            f"{study.config_path}: [study] baselines must name sph and only "
+            f"{', '.join(BASELINES)}; got {', '.join(chosen) or 'none'}"
+        )
     build_benchmark(study)
     variant = study.settings.variants[0]
     # Computed in the order the comparisons need them (GT+SPH, the models, the reference,
@@ -74,10 +81,10 @@ def main(args: argparse.Namespace) -> int:
     if study.settings.reference_scene:
         done[REFERENCE] = eval_cell(study, "reference-sph", "sph",
                                     scene=study.settings.reference_scene)  # fmt: skip
-    for policy, label in BASELINES.items():
-        if label not in done:
-            done[label] = eval_cell(study, policy.replace(":", "-"), policy)
-    evals = {label: done[label] for label in BASELINES.values()}
+    for policy in chosen:
+        if BASELINES[policy] not in done:
+            done[BASELINES[policy]] = eval_cell(study, policy.replace(":", "-"), policy)
+    evals = {BASELINES[p]: done[BASELINES[p]] for p in chosen}
     evals.update((label, cell) for label, cell in done.items() if label not in evals)
     table = generalisation_table(study, evals, trained)
     gaps = gap_table(study, evals)

@@ -92,7 +92,8 @@ class StudySettings:
     it keeps (empty: all of them, fused).
     reference_scene: the generalisation study: the whole ``[eval.scene]`` of its reference
     row, GT+SPH on another scene (keys left out take ``SimConfig``'s defaults; empty: no
-    reference row).
+    reference row). baselines: the generalisation study's baseline policies (``sph``
+    first; ``fit:sph`` is the slowest row).
     """
 
     variants: list[str] = field(default_factory=lambda: ["privileged"])
@@ -109,6 +110,7 @@ class StudySettings:
         default_factory=lambda: {"offline": ["offline"], "physics": ["physics"], "fused": []}
     )
     reference_scene: dict[str, Any] = field(default_factory=dict)
+    baselines: list[str] = field(default_factory=lambda: ["sph", "random", "fit:sph"])
 
     def __post_init__(self) -> None:
         bad = [v for v in self.variants if v not in ("privileged", "vision")]
