@@ -130,10 +130,10 @@ def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str
         rows.append(row)
     cfg = study.eval_config(["sph"])
     notes = [
-        f"{cfg.episodes} episodes per difficulty in the tray (object set "
-        f"{cfg.scene.object_set!r}, support {cfg.scene.support!r}), replanning every "
+        f"{cfg.episodes} episodes per difficulty (object set "
+        f"{cfg.scene.object_set}, support {cfg.scene.support}), replanning every "
         f"{cfg.interval} pick(s); mean ± std over episodes. GT+ rows plan on ground-truth "
-        "boxes; the models are privileged OrderMinds trained on the tray benchmark's "
+        "boxes; the models are privileged OrderMinds trained on the study benchmark's "
         "offline, physics or fused labels (val tau / top-1 against each one's own consensus).",
         "paper SR: the paper's Table 10 (its GT+SPH, YOLO11-seg+SPH, and its vision model "
         "'Ours' beside our vision rows); it has no GT+random or privileged-model row.",
