@@ -24,7 +24,7 @@ from labelkit.closed_loop.episode import start_pose
 from labelkit.closed_loop.metrics import displacements, disturbance_cm
 from labelkit.closed_loop.pick import attempt_pick
 from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.world import EvalObject, EvalWorld
+from labelkit.closed_loop.world import EvalWorld
 
 DISTURBANCE_THRESHOLD = 0.005
 """Displacements (m) below this are settling drift (``EvalConfig.disturbance_threshold``)."""
@@ -38,17 +38,7 @@ class PickRollout:
     sim: SimSettings = field(default_factory=SimSettings)
 
     def __call__(self, scene: SimScene, target: int) -> RolloutPick:
-        world = EvalWorld(
-            scene.client,
-            scene.static_ids[0],
-            [
-                EvalObject(
-                    o.body_id, o.object_id, o.category, o.extent, o.mass, o.scale, o.spec.round_axis
-                )  # fmt: skip
-                for o in scene.objects
-            ],
-            scene.support_half_extent,
-        )
+        world = EvalWorld.of_scene(scene)
         park = start_pose()[:3]
         before = world.positions()
         cup = SuctionCup(scene.client, self.pick, park)

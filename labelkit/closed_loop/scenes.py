@@ -159,13 +159,7 @@ class GeneratedScenes:
         count = self.scene.num_objects(difficulty)
         specs = scene_object_set(self.scene)
         sim_scene = build_workspace_scene(client, self.scene, count, rng, specs, self.fill_rounds)
-        objects = [
-            EvalObject(
-                o.body_id, o.object_id, o.category, o.extent, o.mass, o.scale, o.spec.round_axis
-            )  # fmt: skip
-            for o in sim_scene.objects
-        ]
-        return EvalWorld(client, sim_scene.static_ids[0], objects, self.scene.support_half_extent)
+        return EvalWorld.of_scene(sim_scene)
 
 
 def _write_snapshot(path: Path, world: EvalWorld, key: str) -> None:

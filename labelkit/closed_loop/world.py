@@ -18,7 +18,7 @@ import numpy as np
 
 from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
 from generators.sim.config import SimConfig
-from generators.sim.scene import GRAVITY, TIME_STEP
+from generators.sim.scene import GRAVITY, TIME_STEP, SimScene
 from generators.sim.shapes import level_roll
 from generators.workspace import (
     FALLEN_Z,
@@ -93,6 +93,18 @@ class EvalWorld:
         self.support_half_extent = support_half_extent
         self.objects: dict[int, EvalObject] = {o.object_id: o for o in objects}
         self._by_body = {o.body_id: o.object_id for o in objects}
+
+    @classmethod
+    def of_scene(cls, scene: SimScene) -> EvalWorld:
+        """A live generator scene's bodies as an ``EvalWorld`` in the same client (nothing
+        is rebuilt): its support, objects (with scale and round axis) and square."""
+        objects = [
+            EvalObject(
+                o.body_id, o.object_id, o.category, o.extent, o.mass, o.scale, o.spec.round_axis
+            )  # fmt: skip
+            for o in scene.objects
+        ]
+        return cls(scene.client, scene.static_ids[0], objects, scene.support_half_extent)
 
     @property
     def ids(self) -> list[int]:
