@@ -145,7 +145,7 @@ def _worker(job: tuple[SimConfig, str, int]) -> int:
 
 def _picker(cfg: SimConfig):
     """The closed-loop pick for ``rollout_mode = "pick"`` (None for teleport rollouts)."""
-    from labelkit.closed_loop.rollout import picker_for
+    from labelkit.picking.rollout import picker_for
 
     return picker_for(cfg)
 

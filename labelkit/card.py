@@ -109,7 +109,23 @@ def _intro(stats: CardStats) -> list[str]:
         "- sources: " + (", ".join(f"{k} {v}" for k, v in stats.sources.items()) or "n/a"),
         f"- schema version: `{stats.schema_version}`; config hash: `{stats.config_hash}`"
         + (f"; labelkit {stats.package_version}" if stats.package_version else ""),
+        *_rollout_pick_lines(stats.rollout_pick),
         "",
+    ]
+
+
+def _rollout_pick_lines(settings: dict) -> list[str]:
+    """The header's line on the generator's pick rollout (none for a teleport rollout)."""
+    if not settings:
+        return []
+    flat = {k: v for k, v in settings.items() if not isinstance(v, dict)}
+    flat.update(
+        {f"{k}.{n}": w for k, v in settings.items() if isinstance(v, dict) for n, w in v.items()}
+    )
+    return [
+        '- states after each pick are simulated suction picks (`rollout_mode = "pick"`), '
+        "with the `[generate.pick]` settings: "
+        + ", ".join(f"`{k} = {v!r}`" for k, v in sorted(flat.items()))
     ]
 
 

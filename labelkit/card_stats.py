@@ -65,6 +65,7 @@ class CardStats:
         few as ``sample_id:id (flags)``).
     reach: difficulty -> ``ReachCounts`` (objects out of the arm's reach, and consensus
         first picks that are); empty when no object carries ``reachable`` (schema < 2.2).
+    rollout_pick: see the field.
     """
 
     counts: dict[str, int]
@@ -92,6 +93,9 @@ class CardStats:
     flagged_objects: int = 0
     flagged_examples: list[str] = field(default_factory=list)
     reach: dict[str, ReachCounts] = field(default_factory=dict)
+    rollout_pick: dict = field(default_factory=dict)
+    """The generator's ``[generate.pick]`` settings when its rollout picked
+    (``rollout_mode = "pick"``); empty otherwise (the card then says nothing of them)."""
 
     def __post_init__(self) -> None:
         self.objects_per_sample = np.asarray(self.objects_per_sample, dtype=np.int64).reshape(-1)

@@ -229,6 +229,13 @@ HASH_AS = "labelkit_hash_as"
 (``SimConfig.object_set``: a set file hashes with its categories, so editing it rebuilds)."""
 
 
+HASH_WHEN = "labelkit_hash_when"
+"""``dataclasses.field(metadata={HASH_WHEN: test})``: a field that enters ``config_hash``
+only when ``test(section)`` holds, and then with every value it has, defaults included
+(``GenerateConfig.pick``: the pick rollout's settings count only under
+``rollout_mode = "pick"``, and there a changed default changes the hash)."""
+
+
 def config_hash(cfg: Any) -> str:
     """sha256 of the canonical JSON of a config: equal configs, equal hashes (fields
     marked ``HASH_IF_SET`` are left out while at their default)."""
@@ -247,6 +254,10 @@ def _hashed(cfg: Any) -> Any:
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if f.metadata.get("labelkit_hash_if_set") and to_dict(value) == to_dict(_default(f)):
+            continue
+        if HASH_WHEN in f.metadata:
+            if f.metadata[HASH_WHEN](cfg):
+                out[f.name] = to_dict(value)
             continue
         if f.metadata.get("labelkit_hash_changes") and dataclasses.is_dataclass(value):
             out[f.name] = _changed_fields(value)

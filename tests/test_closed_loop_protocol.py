@@ -16,7 +16,7 @@ import pytest
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from generators.workspace import WORKSPACE_HALF_EXTENT
-from labelkit.closed_loop.config import EvalConfig, PickConfig, SimSettings
+from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.episode import (
     PLAN_EXHAUSTED,
     _entries,
@@ -24,7 +24,9 @@ from labelkit.closed_loop.episode import (
     _State,
     run_episode,
 )
-from labelkit.closed_loop.pick import (
+from labelkit.closed_loop.run import run_eval
+from labelkit.closed_loop.scenes import BoxScenes, GeneratedScenes
+from labelkit.picking.attempt import (
     CONTACT_OTHER,
     DROPPED,
     NOT_EXPOSED,
@@ -32,11 +34,10 @@ from labelkit.closed_loop.pick import (
     SURFACE_TILT,
     attempt_pick,
 )
-from labelkit.closed_loop.run import run_eval
-from labelkit.closed_loop.scenes import BoxScenes, GeneratedScenes
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.targets import targets_from_ids
-from labelkit.closed_loop.world import BoxSpec, build_box_world
+from labelkit.picking.config import PickConfig, SimSettings
+from labelkit.picking.suction import SuctionCup
+from labelkit.picking.targets import targets_from_ids
+from labelkit.picking.world import BoxSpec, build_box_world
 from tests.fixtures.closed_loop import PUDDING, FixedOrder, _cfg
 
 PARK = np.array([0.3, -0.3, 0.5])
@@ -65,7 +66,7 @@ def _pick_once(specs, target: int, pick: PickConfig, settle_steps: int = 60):
             client.stepSimulation()
         before = world.positions()
         cup = SuctionCup(client, pick, PARK)
-        result = attempt_pick(world, cup, target, PARK)
+        result = attempt_pick(world, cup, target, PARK, pick)
         for _ in range(120):
             client.stepSimulation()
         after = world.positions()
@@ -263,7 +264,7 @@ def test_renders_print_no_vendor_line() -> None:
         "from generators.bullet import BulletClient\n"
         "from generators.sim.config import SimConfig\n"
         "from labelkit.closed_loop.observation import render\n"
-        "from labelkit.closed_loop.world import BoxSpec, build_box_world\n"
+        "from labelkit.picking.world import BoxSpec, build_box_world\n"
         "with BulletClient('auto') as c:\n"
         "    w = build_box_world(c, [BoxSpec(1, (0, 0, 0.02), (0.1, 0.1, 0.04))], SimConfig())\n"
         "    for _ in range(3):\n"

@@ -11,8 +11,11 @@ import pytest
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
-from labelkit.closed_loop.config import LEGACY_PICK, LEGACY_SIM, EvalConfig, PickConfig, SimSettings
-from labelkit.closed_loop.pick import (
+from labelkit.closed_loop.config import LEGACY_PICK, LEGACY_SIM, EvalConfig
+from labelkit.closed_loop.profile import PhaseProfiler
+from labelkit.closed_loop.run import EpisodeTask, run_one
+from labelkit.closed_loop.scenes import GeneratedScenes, stacked_boxes
+from labelkit.picking.attempt import (
     COLLISION_AT_PREPICK,
     CONTACT_OTHER,
     SUCCESS,
@@ -20,11 +23,9 @@ from labelkit.closed_loop.pick import (
     _execute,
     attempt_pick,
 )
-from labelkit.closed_loop.profile import PhaseProfiler
-from labelkit.closed_loop.run import EpisodeTask, run_one
-from labelkit.closed_loop.scenes import GeneratedScenes, stacked_boxes
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.world import BoxSpec, build_box_world
+from labelkit.picking.config import PickConfig, SimSettings
+from labelkit.picking.suction import SuctionCup
+from labelkit.picking.world import BoxSpec, build_box_world
 from tests.fixtures.closed_loop import PUDDING
 
 PARK = np.array([0.3, -0.3, 0.5])
@@ -38,7 +39,7 @@ def _pick(specs, target: int, pick: PickConfig):
             client.stepSimulation()
         cup = SuctionCup(client, pick, PARK)
         before = world.positions()
-        result = attempt_pick(world, cup, target, PARK)
+        result = attempt_pick(world, cup, target, PARK, pick)
         settle = world.settle(SimSettings())
         return result, before, world.positions(), settle
 
@@ -187,6 +188,6 @@ def test_a_cup_placed_into_a_neighbour_starts_further_out_and_meets_it_on_the_wa
                 client.stepSimulation()
             pick = PickConfig(prepick_fallback_clearance=fallback)
             cup = SuctionCup(client, pick, PARK)
-            outcomes[fallback] = _execute(world, cup, 1, plan, world.pile_top())
+            outcomes[fallback] = _execute(world, cup, 1, plan, world.pile_top(), pick)
     assert outcomes[0.0].outcome == COLLISION_AT_PREPICK
     assert outcomes[0.10].outcome == CONTACT_OTHER and outcomes[0.10].touched == [2]

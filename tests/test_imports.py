@@ -2,10 +2,12 @@
 sub-packages, and no floor that imports upward.
 
 Floors between the packages, lowest first: ``schemas``, then ``priors``, then
-``vlm_clients`` and ``generators``, then ``labelkit``. Inside ``labelkit``, the model,
-the evaluator and the physics labeller (``ordermind``, ``closed_loop``, ``physics``)
-sit below the stages and the command layer (``stages``, ``runner``, ``build``,
-``executors``, ``commands``, ``cli``).
+``vlm_clients`` and ``generators``, then ``labelkit``. Inside ``labelkit``, the suction
+pick (``picking``) is the ground floor: it imports no other part of ``labelkit``. The
+model, the evaluator and the physics labeller (``ordermind``, ``closed_loop``,
+``physics``) sit above it and below the stages and the command layer (``stages``,
+``runner``, ``build``, ``executors``, ``commands``, ``cli``); the physics labeller picks
+with ``picking``, never through the evaluator.
 
 Every ``import`` statement counts, the ones inside functions too (a lazy import still
 ties two modules together), and so do the modules a registry names as strings for
@@ -24,6 +26,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("schemas", "priors", "vlm_clients", "generators", "labelkit")
 FLOORS = {"schemas": 0, "priors": 1, "vlm_clients": 2, "generators": 2, "labelkit": 3}
+LABELKIT_GROUND = ("labelkit.picking",)
 LABELKIT_LOW = ("labelkit.closed_loop", "labelkit.ordermind", "labelkit.physics")
 LABELKIT_HIGH = (
     "labelkit.stages",
@@ -33,6 +36,8 @@ LABELKIT_HIGH = (
     "labelkit.commands",
     "labelkit.cli",
 )
+APART = (("labelkit.physics", "labelkit.closed_loop"),)
+"""(importer, imported) pairs of one floor that must stay apart."""
 MIN_MODULES = 100
 
 
@@ -152,6 +157,11 @@ def floor_violations(graph: dict[str, set[str]]) -> list[str]:
                 bad.append(f"{m} imports {t} (a higher package)")
             elif _within(m, LABELKIT_LOW) and _within(t, LABELKIT_HIGH):
                 bad.append(f"{m} imports {t} (above it inside labelkit)")
+            elif _within(m, LABELKIT_GROUND) and _within(t, ("labelkit",)):
+                if not _within(t, LABELKIT_GROUND):
+                    bad.append(f"{m} imports {t} (above the ground floor of labelkit)")
+            elif any(_within(m, (a,)) and _within(t, (b,)) for a, b in APART):
+                bad.append(f"{m} imports {t} (kept apart)")
     return sorted(bad)
 
 
@@ -225,6 +235,8 @@ def _copy_tree(dst: Path) -> None:
     [
         ("labelkit/errors.py", "    from labelkit.cli import main\n", "labelkit.errors"),
         ("labelkit/physics/rank.py", "    from labelkit.runner import run_one\n", "inside"),
+        ("labelkit/picking/seal.py", "    from labelkit.config import from_dict\n", "ground"),
+        ("labelkit/physics/rank.py", "    from labelkit.closed_loop import run\n", "apart"),
         ("schemas/errors.py", "    import priors.config\n", "higher package"),
         ("labelkit/images.py", "    from labelkit.stages import label\n", "labelkit.images"),
     ],

@@ -13,11 +13,11 @@ from generators.sim.config import OBJECT_SET_HASH_METADATA, SimConfig
 from generators.sim.generate import generate_scene_samples
 from generators.sim.object_sets import load_object_set, object_set_hash_key
 from generators.sim.scene import ShapeLibrary, add_object, add_static_scene, build_scene
-from labelkit.closed_loop.config import SimSettings
 from labelkit.closed_loop.scenes import GeneratedScenes
 from labelkit.config import HASH_AS, config_hash
 from labelkit.ordermind.train import train
 from labelkit.ordermind.train_config import DataConfig, TrainConfig
+from labelkit.picking.config import SimSettings
 from schemas.records import ObjectRecord
 from tests.fixtures import TINY, labelkit, one_line_error
 
@@ -57,7 +57,7 @@ def test_new_shapes_box_matches_their_collision_geometry(category):
 
 
 def test_pen_is_narrower_than_the_suction_seal():
-    from labelkit.closed_loop.config import PickConfig
+    from labelkit.picking.config import PickConfig
 
     pen = next(s for s in load_object_set("generalisation") if s.category == "correction_pen")
     assert 1.2 * pen.extent[0] < 2.0 * PickConfig().seal_radius  # even at the largest scale

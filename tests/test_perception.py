@@ -28,8 +28,8 @@ from labelkit.closed_loop.perception import (
 from labelkit.closed_loop.perception_config import PerceptionConfig, SimFitConfig
 from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.scenes import GeneratedScenes
-from labelkit.closed_loop.targets import pose_error
 from labelkit.config import load_config, to_dict
+from labelkit.picking.targets import pose_error
 
 SCENE = SimConfig(width=352, height=256, renderer="tiny", difficulty_objects={"easy": 6})
 

@@ -13,11 +13,11 @@ import pytest
 
 from generators.sim.config import SimConfig
 from generators.sim.generate import generate_scene_samples
-from labelkit.closed_loop.world import BoxSpec
 from labelkit.physics.config import PhysicsConfig
 from labelkit.physics.labeller import ReplayMismatch, check_replay, replay
 from labelkit.physics.rank import FORMAT, rank_state, sample_rng
 from labelkit.physics.trial import box_state
+from labelkit.picking.world import BoxSpec
 
 PARK = np.array([0.3, -0.3, 0.5])
 

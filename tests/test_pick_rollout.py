@@ -7,8 +7,8 @@ import pytest
 
 from generators.sim.config import HASH_IF_SET_METADATA, SimConfig
 from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
-from labelkit.closed_loop.rollout import PickRollout, picker_for
 from labelkit.config import HASH_IF_SET, config_hash
+from labelkit.picking.rollout import PickRollout, picker_for
 
 W, H = 176, 128
 SMALL = {"easy": 8, "moderate": 12, "hard": 16}
@@ -62,7 +62,7 @@ def test_pick_mode_needs_a_picker_and_keeps_old_hashes():
 
 
 def test_a_failed_pick_is_a_state_and_the_next_step_tries_another_object():
-    from labelkit.closed_loop.config import PickConfig
+    from labelkit.picking.config import PickConfig
 
     weak = PickRollout(pick=PickConfig(attach_force=1e-3))  # a seal that holds nothing
     cfg = small_cfg(rollout_mode="pick")
@@ -87,3 +87,59 @@ def test_the_physics_labeller_replays_pick_rollouts():
     for s in samples:
         ann = {"sample_id": s.sample_id, "objects": [o.to_dict() for o in s.objects]}
         check_replay(replayed[s.step], ann)  # raises ReplayMismatch on another state
+
+
+def _generate(**sim) -> dict:
+    """A ``[generate]`` table of a small pick-free build, its sim keys replaced by ``sim``."""
+    return {"seed": 3, "sim": {"width": W, "height": H, "renderer": "tiny", **sim}}
+
+
+def _lineage(data: dict) -> str:
+    from labelkit.config import load_config
+    from labelkit.manifest import lineage_hash
+    from labelkit.stages.generate import GenerateConfig
+
+    return lineage_hash(config_hash(load_config(GenerateConfig, data)), {})
+
+
+def _patch_default(monkeypatch, cls, name: str, value) -> None:
+    """Change the default of dataclass field ``name`` of ``cls``, as a new labelkit would."""
+    import dataclasses
+
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    defaults = list(cls.__init__.__defaults__)
+    assert len(defaults) == len(names)  # every field has a default
+    defaults[names.index(name)] = value
+    monkeypatch.setattr(cls.__init__, "__defaults__", tuple(defaults))
+
+
+def test_a_changed_pick_default_changes_the_lineage_of_a_pick_rollout(monkeypatch):
+    from labelkit.picking.config import RolloutPickConfig
+
+    picking, teleport = _generate(rollout_mode="pick"), _generate()
+    before = _lineage(picking), _lineage(teleport)
+    _patch_default(monkeypatch, RolloutPickConfig, "seal_radius", 0.009)
+    assert RolloutPickConfig().seal_radius == 0.009  # the patch took
+    after = _lineage(picking), _lineage(teleport)
+    assert after[0] != before[0]  # the pick rollout's states change: so does its lineage
+    assert after[1] == before[1]  # a teleport rollout never picks: its folders stay valid
+
+
+def test_the_generate_pick_table_is_typed_and_reaches_the_picker():
+    from labelkit.config import ConfigError, load_config
+    from labelkit.stages.generate import GenerateConfig
+
+    data = _generate(rollout_mode="pick")
+    data["pick"] = {"seal_radius": 0.009, "settle": {"settle_hold_steps": 30}}
+    cfg = load_config(GenerateConfig, data)
+    picker = picker_for(cfg.sim, cfg.pick)
+    assert picker.pick.seal_radius == 0.009 and picker.sim.settle_hold_steps == 30
+    assert _lineage(data) != _lineage(_generate(rollout_mode="pick"))
+    # unused under teleport: set or not, the hash stays
+    teleport = _generate()
+    teleport["pick"] = {"seal_radius": 0.009}
+    assert _lineage(teleport) == _lineage(_generate())
+    with pytest.raises(ConfigError, match=r"pick\.seal_radios"):
+        load_config(GenerateConfig, {**data, "pick": {"seal_radios": 0.01}})
+    with pytest.raises(ConfigError, match=r"pick\.seal_radius"):
+        load_config(GenerateConfig, {**data, "pick": {"seal_radius": 0.5}})

@@ -1,5 +1,5 @@
 """The perception-aware pick: aims at the plan's believed boxes, and a suction seal that
-forms and holds only for physical reasons (``labelkit.closed_loop.seal``)."""
+forms and holds only for physical reasons (``labelkit.picking.seal``)."""
 
 from __future__ import annotations
 
@@ -12,11 +12,12 @@ import pytest
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
-from labelkit.closed_loop.config import LIVE_PICK, PickConfig
-from labelkit.closed_loop.pick import MISSED, NO_SEAL, SEAL_LOST, SUCCESS, attempt_pick
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.targets import Target
-from labelkit.closed_loop.world import BoxSpec, build_box_world
+from labelkit.closed_loop.config import LIVE_PICK
+from labelkit.picking.attempt import MISSED, NO_SEAL, SEAL_LOST, SUCCESS, attempt_pick
+from labelkit.picking.config import PickConfig
+from labelkit.picking.suction import SuctionCup
+from labelkit.picking.targets import Target
+from labelkit.picking.world import BoxSpec, build_box_world
 
 PARK = np.array([0.3, -0.3, 0.5])
 SCENE = SimConfig(width=64, height=48, renderer="tiny")
@@ -37,7 +38,7 @@ def _pick(specs, aim, pick: PickConfig = PICK, move=None):
             pos, quat = client.getBasePositionAndOrientation(body)
             client.resetBasePositionAndOrientation(body, list(np.add(pos, move)), quat)
         cup = SuctionCup(client, pick, PARK)
-        return attempt_pick(world, cup, target, PARK)
+        return attempt_pick(world, cup, target, PARK, pick)
 
 
 def _as_planned(world) -> Target:
@@ -154,7 +155,7 @@ def test_the_pick_draws_no_random_numbers(monkeypatch) -> None:
         for name in ("default_rng", "random", "rand", "randn", "uniform", "normal"):
             monkeypatch.setattr(np.random, name, refuse)
         monkeypatch.setattr(random, "random", refuse)
-        assert attempt_pick(world, cup, target, PARK).outcome == SUCCESS
+        assert attempt_pick(world, cup, target, PARK, PICK).outcome == SUCCESS
 
 
 @pytest.mark.parametrize("field", ["suction_force", "rim_compliance"])

@@ -14,13 +14,14 @@ pytest.importorskip("pybullet")
 
 from generators.sim.config import SimConfig  # noqa: E402
 from labelkit.cli import main  # noqa: E402
-from labelkit.closed_loop.config import EvalConfig, PickConfig  # noqa: E402
+from labelkit.closed_loop.config import EvalConfig  # noqa: E402
 from labelkit.closed_loop.episode import END_REASONS  # noqa: E402
 from labelkit.closed_loop.run import EpisodeTask, run_one  # noqa: E402
 from labelkit.closed_loop.scenes import GeneratedScenes  # noqa: E402
 from labelkit.config import load_config  # noqa: E402
 from labelkit.ordermind import TrainConfig, train  # noqa: E402
 from labelkit.ordermind.data import DataConfig  # noqa: E402
+from labelkit.picking.config import PickConfig  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parents[1] / "configs" / "vision-smoke.toml"
 DETECTION = ("heatmap", "offset", "depth", "log_size", "rot6")

@@ -16,10 +16,11 @@ pytest.importorskip("rerun", reason="the viz extra (rerun-sdk) is not installed"
 from generators.bullet import BulletClient  # noqa: E402
 from generators.sim.config import SimConfig  # noqa: E402
 from labelkit.cli import main  # noqa: E402
-from labelkit.closed_loop.config import EvalConfig, PickConfig, SimSettings  # noqa: E402
+from labelkit.closed_loop.config import EvalConfig  # noqa: E402
 from labelkit.closed_loop.run import EpisodeTask, recording_path, run_one  # noqa: E402
 from labelkit.closed_loop.scenes import BoxScenes, stacked_boxes  # noqa: E402
 from labelkit.config import load_config  # noqa: E402
+from labelkit.picking.config import PickConfig, SimSettings  # noqa: E402
 from labelkit.viz.config import RecordConfig, ViewConfig  # noqa: E402
 from labelkit.viz.read import timeline_contents, timeline_values  # noqa: E402
 from labelkit.viz.samples import depth_points, log_sample, physics_outcomes  # noqa: E402
@@ -295,7 +296,7 @@ class _Believing:
     uses_image = False
 
     def plan(self, obs, rng):
-        from labelkit.closed_loop.targets import Target
+        from labelkit.picking.targets import Target
 
         o = obs.objects
         return [Target(o.centers[k] + [0.02, 0.0, 0.0], o.quats[k], o.extents[k], int(i))
@@ -304,7 +305,7 @@ class _Believing:
 
 def test_believed_boxes_are_drawn_beside_the_true_ones(tmp_path) -> None:
     from labelkit.closed_loop.episode import run_episode
-    from labelkit.closed_loop.world import BoxSpec, build_box_world
+    from labelkit.picking.world import BoxSpec, build_box_world
     from labelkit.viz.episode import EpisodeRecorder
 
     cfg, _ = _eval_cfg()

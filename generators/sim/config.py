@@ -45,7 +45,7 @@ ROLLOUT_POLICY_NAMES = ("topmost", "random", "sph")
 """Names of the policies in ``generators.sim.rollout.ROLLOUT_POLICIES`` (tested equal)."""
 ROLLOUT_MODES = ("teleport", "pick")
 """How a rollout step takes its object out: ``teleport`` deletes the body, ``pick`` runs the
-closed loop's suction pick on it (``labelkit.closed_loop.rollout.PickRollout``)."""
+closed loop's suction pick on it (``labelkit.picking.rollout.PickRollout``)."""
 
 HASH_IF_SET_METADATA = {"labelkit_hash_if_set": True}
 """``labelkit.config.HASH_IF_SET`` spelled here (``generators`` imports nothing from

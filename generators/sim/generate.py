@@ -166,13 +166,11 @@ def rollout_states(
     the closed loop's pick of the policy's choice (``sph``: the first reachable object in
     SPH order that has not failed since the last success; the rollout ends when there is
     none), recorded in ``stats.picks``. ``picker`` is required then (the simulator does
-    not depend on the closed loop; ``labelkit.closed_loop.rollout.picker_for`` makes one).
+    not depend on the closed loop; ``labelkit.picking.rollout.picker_for`` makes one).
     """
     stats = stats if stats is not None else GenerationStats()
     if cfg.rollout_mode == "pick" and picker is None:
-        raise ValueError(
-            "rollout_mode 'pick' needs a picker (labelkit.closed_loop.rollout.picker_for)"
-        )
+        raise ValueError("rollout_mode 'pick' needs a picker (labelkit.picking.rollout.picker_for)")
     specs = tuple(specs) if specs is not None else scene_object_set(cfg)
     policy = ROLLOUT_POLICIES[cfg.rollout_policy]
     ee_pose = ee_start_pose(cfg.width, cfg.height, cfg.fov_y_deg)

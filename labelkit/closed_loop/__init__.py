@@ -71,8 +71,6 @@ import importlib
 
 _EXPORTS = {
     "EvalConfig": "labelkit.closed_loop.config",
-    "PickConfig": "labelkit.closed_loop.config",
-    "SimSettings": "labelkit.closed_loop.config",
     "POLICIES": "labelkit.closed_loop.policies",
     "Policy": "labelkit.closed_loop.policies",
     "make_policy": "labelkit.closed_loop.policies",
@@ -80,7 +78,7 @@ _EXPORTS = {
     "run_eval": "labelkit.closed_loop.run",
 }
 """The package's names, each imported from its module on first use (PEP 562), so that
-importing one sub-module (``labelkit.closed_loop.geometry`` for the physics labeller)
+importing one sub-module (``labelkit.picking.geometry`` for the physics labeller)
 does not load the whole evaluator and pybullet."""
 
 __all__ = sorted(_EXPORTS)

@@ -1,12 +1,10 @@
-"""Validated configs of the closed-loop evaluator.
+"""Validated config of the closed-loop evaluator.
 
-Three layers, each a plain dataclass that checks itself in ``__post_init__`` and raises
-``ValueError`` naming the field:
-
-- ``PickConfig``: the suction cup and one pick attempt (speeds, step caps, thresholds).
-- ``SimSettings``: physics stepping, settling and the scene's camera resolution.
-- ``EvalConfig``: which policies on which difficulties, how many episodes, the
-  replanning interval, seeds and workers; it holds the other two.
+``EvalConfig`` (a plain dataclass that checks itself in ``__post_init__`` and raises
+``ValueError`` naming the field): which policies on which difficulties, how many
+episodes, the replanning interval, seeds and workers. It holds the pick's settings
+(``pick``: ``labelkit.picking.config.PickConfig``) and the settle's (``sim``:
+``SimSettings``), and the evaluator's earlier settings for comparison (``LEGACY_*``).
 
 Every motion is capped in simulation steps, never in wall-clock time, so an episode is a
 pure function of (config, policy, difficulty, episode index).
@@ -14,262 +12,18 @@ pure function of (config, policy, difficulty, episode index).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from generators.sim.config import SimConfig
-from generators.workspace import MAX_APPROACH_TILT_DEG, SUCTION_CUP_RADIUS
 from labelkit.closed_loop.perception_config import PerceptionConfig
+from labelkit.picking.config import PickConfig, SimSettings, check_positive, check_positive_int
+from labelkit.picking.displacement import DISTURBANCE_THRESHOLD
 from labelkit.viz.config import RecordConfig
 from schemas.records import DIFFICULTIES
 from vlm_clients.config import LabelConfig
 
 PAPER_INTERVALS = (1, 5, 10)
 """Replanning intervals of the paper's order-stability study (Table 2)."""
-
-
-APPROACHES = ("normal", "vertical")
-SUCCESS_RULES = ("physical", "paper")
-WRONG_CONTACT = ("lift", "stop")
-LIFT_MODES = ("clear", "full")
-AIMS = ("plan", "live")
-SEALS = ("model", "rigid")
-
-
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-
-
-def _positive_int(name: str, value: int) -> None:
-    if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-
-
-@dataclass
-class PickConfig:
-    """The floating suction cup and the step-capped pick procedure.
-
-    Lengths in metres, speeds in m/s, forces in newtons, angles in degrees.
-    """
-
-    cup_radius: float = SUCTION_CUP_RADIUS
-    cup_height: float = 0.04
-    cup_mass: float = 0.1
-    cup_friction: float = 1.0
-    drive_force: float = 300.0
-    """maxForce of the world constraint that drives the cup (holds cup + heaviest box)."""
-    attach_force: float = 50.0
-    """maxForce of the suction constraint, about 10x the heaviest object's weight."""
-    prepick_clearance: float = 0.03
-    """The cup is placed this far (m) from the pick point along the approach axis (or just
-    beyond what covers the face) before its guarded approach. A suction arm makes its
-    free-space move fast, to a pre-grasp pose a few centimetres off the surface, and only
-    the last stretch slowly under force or vacuum sensing; the free-space move is not
-    simulated (the cup is placed), so only this stretch costs steps. 0.03 m is the
-    guarded stretch; the earlier 0.10 m cost about 240 steps per pick at 0.10 m/s (a
-    quarter of a hard episode's physics) spent in free space above the face (BENCHMARKS.md,
-    "Closed-loop speed", compares the two)."""
-    prepick_fallback_clearance: float = 0.10
-    """Where the cup placed at ``prepick_clearance`` would overlap a neighbour (the cover
-    rays sample the rim at ``1 + rim_rays`` points and can miss a corner of a neighbour
-    that reaches over the rim), it is placed this far (m) out instead and approaches from
-    there: it meets that neighbour on the way (``contact_other``), as the earlier 0.10 m
-    approach did, instead of a ``collision_at_prepick`` the longer approach never had.
-    Values at or below the standoff turn the check off."""
-    approach_speed: float = 0.10
-    """m/s along the approach axis: the guarded approach of a suction arm, slow enough that
-    the cup's impact does not push the target."""
-    approach_travel: float = 0.06
-    """Longest descent (m) from a ``prepick_clearance`` standoff before the attempt is
-    ``no_contact``: the cup may go ``approach_travel - prepick_clearance`` (3 cm) past the
-    expected face. Keep the difference when changing ``prepick_clearance`` (0.13 with the
-    earlier 0.10)."""
-    lift_speed: float = 0.25
-    """m/s, straight up: a loaded suction arm's careful lift (industrial arms move a held
-    part at 0.25-1 m/s)."""
-    lift_height: float = 0.45
-    """Lift target: max(lift_height, pile top + lift_above_pile), world z."""
-    lift_above_pile: float = 0.15
-    lift_mode: str = "clear"
-    """``clear``: the lift is simulated until the held object hangs free
-    (``clear_hold_steps`` steps touching nothing but the cup, and nothing above it in its
-    column up to the lift's target); from there the rest of the lift is free motion at
-    constant speed with constant loads, which cannot change the outcome, so it is not
-    stepped: a target is judged there, and a wrongly gripped object is moved to the
-    lift's top at the lift's speed and let go, as in the full lift. ``full``: every step
-    of the lift to its target height is simulated (the earlier evaluator, for
-    comparison)."""
-    clear_margin: float = 0.005
-    """``clear`` lift: the overhead rays start this far (m) above the held object's top."""
-    clear_hold_steps: int = 6
-    """``clear`` lift: consecutive steps (25 ms) without any contact but the cup's."""
-    lift_fraction: float = 0.8
-    """Success needs the target to rise at least this fraction of the commanded lift."""
-    seal_tolerance: float = 0.01
-    """The stored contact point must stay this close to the cup tip (seal; success test)."""
-    contact_distance: float = 1e-3
-    """Contacts with ``contactDistance`` at most this count as touching."""
-    approach: str = "normal"
-    """``normal``: the cup approaches the pick face along its normal, its axis (and the
-    end effector's orientation) following the face, as the paper's 6D success test
-    implies. ``vertical``: the cup always descends straight down (the earlier evaluator;
-    kept for comparison)."""
-    max_approach_tilt_deg: float = MAX_APPROACH_TILT_DEG
-    """``normal`` approach: the reach limit, the largest angle (degrees) between the
-    approach axis and vertical. A 6-axis arm with a straight suction tool reaches a
-    table-level face tilted up to about 60 degrees without its wrist or forearm hitting
-    the table or the pile; the most upward face of a box is never tilted more than
-    54.7 degrees (arccos(1/sqrt(3))), so with 60 no resting box is out of reach."""
-    max_surface_tilt_deg: float = 25.0
-    """``vertical`` approach: ``surface_tilt`` when the pick surface normal is further than
-    this from vertical (sim-notes: 20-25 degrees; the upper end, since settled boxes often
-    rest on edges)."""
-    refuse_not_exposed: bool = False
-    """Refuse (``not_exposed``, before any motion) a target whose pick face is covered
-    along the approach axis. Off by default: the pick is attempted physically, the cup
-    meets what lies on top (``contact_other``) or pulls the target out from under others,
-    so ordering mistakes cost success and disturbance as on a robot."""
-    on_wrong_contact: str = "lift"
-    """What the cup does when it first touches one other object instead of the target
-    (``contact_other``): ``lift``: suction seals on what closed the cup, as a real cup
-    does, lifts it like a pick and lets it go at the top (the wrong object falls back on
-    the scene: the ordering mistake costs disturbance); ``stop``: push ``press_depth``
-    further and retreat. Touching the table or several bodies at once always stops."""
-    press_depth: float = 0.005
-    """``stop``: after a wrong contact the cup keeps pushing this far (m) along the
-    approach before it retreats (a real cup stops on a force threshold)."""
-    success_rule: str = "physical"
-    """``physical``: the suction constraint holds, the target rose at least
-    ``lift_fraction`` of the commanded lift and the stored contact point stays within
-    ``seal_tolerance`` of the cup tip. ``paper``: the seal held through the lift and the
-    end effector (cup tip) is within ``paper_tolerance`` of the object's pose (its
-    centre) at the end of the lift, the paper's 6D test."""
-    paper_tolerance: float = 0.05
-    """Metres; the paper's ``||p_e - p_obj|| < 0.05`` (``success_rule = "paper"``)."""
-    rim_rays: int = 8
-    """Rays on the cup's rim around the central ray (the exposure test uses 1 + rim_rays)."""
-    aim: str = "plan"
-    """``plan``: the cup aims at the pick face of the box the plan believes in (the truth
-    at planning time for a privileged policy, so a kept plan's later picks may aim at
-    stale poses; the prediction for an image policy); what is physically there decides
-    the outcome, and an attempt that touches no object is ``missed``. ``live``: every pick
-    aims at the target's true pose at the moment of the attempt (the earlier evaluator,
-    for comparison; detections, having no object, still aim at their box)."""
-    seal: str = "model"
-    """``model``: the suction seal forms only where the cup's rim can conform to the
-    surface, and breaks when the load exceeds what the vacuum holds
-    (``labelkit.closed_loop.seal``). ``rigid``: the cup seals on any first contact and
-    holds any load up to ``attach_force`` (the earlier evaluator, for comparison)."""
-    suction_force: float = 20.7
-    """N: the cup's theoretical holding force, vacuum times effective area. Schmalz's
-    SPB1 30 bellows cup (30 mm, the workspace's ``SUCTION_CUP_RADIUS``) is rated 20.7 N
-    at -0.6 bar on a dry, smooth, flat surface, without a safety factor (a safety factor
-    is a design margin, not physics, and is not applied)."""
-    seal_radius: float = 0.0105
-    """m: radius of the lip's sealing line, the ring that must lie on the surface for the
-    seal to form. The datasheet's force gives it: 20.7 N / 60 kPa = 3.45 cm^2 of
-    effective area, a 21 mm circle inside the 30 mm lip; the lip outside it is the
-    flexible skirt. The cup's outer radius (``cup_radius``) stays the body that meets
-    neighbours and the rim about which a peeling cup tips."""
-    seal_friction: float = 0.5
-    """Friction coefficient of the cup's lip on the object: Schmalz's guide value for
-    dry surfaces (0.5; rubber on cardboard is quoted at 0.5-0.8, the lower end kept)."""
-    rim_compliance: float = 0.006
-    """m: how far the bellows let a rim point travel past the first contact to close on
-    the surface. Once the rim first touches, the cup presses on; the seal forms when
-    every point of the sealing line (``seal_radius``) meets the contacted surface within this distance. A planar face then
-    seals up to atan(rim_compliance / (2 seal_radius)) = 16 degrees off the cup's axis.
-    The figure is the compression of a 1.5-fold 30 mm bellows, a fifth of its diameter:
-    an estimate from the cup's geometry (the datasheets state no stroke), fixed before
-    any evaluation and not fitted to a result."""
-    seal_rays: int = 16
-    """Rim points tested for the seal (rays along the cup axis)."""
-    lift_accel: float = 1.2
-    """m/s^2: the lift ramps up to ``lift_speed`` at this acceleration (a UR arm's
-    default tool acceleration in ``movel``), so the held load includes m a of a real
-    arm, not the impulse of an instant start. 0: start at full speed (the earlier
-    evaluator)."""
-    occluder_tolerance: float = 1e-3
-    """A rim ray's first hit on another body counts as covering the cup's footprint when
-    it lies above the central hit minus this tolerance (metres)."""
-
-    def __post_init__(self) -> None:
-        for name in (
-            "cup_radius",
-            "cup_height",
-            "cup_mass",
-            "drive_force",
-            "attach_force",
-            "prepick_clearance",
-            "approach_speed",
-            "approach_travel",
-            "lift_speed",
-            "lift_height",
-            "seal_tolerance",
-            "contact_distance",
-            "paper_tolerance",
-        ):
-            _positive(name, getattr(self, name))
-        if self.cup_friction < 0:
-            raise ValueError(f"cup_friction must be >= 0, got {self.cup_friction!r}")
-        if self.lift_above_pile < 0:
-            raise ValueError(f"lift_above_pile must be >= 0, got {self.lift_above_pile!r}")
-        if not 0.0 < self.lift_fraction <= 1.0:
-            raise ValueError(f"lift_fraction must be in (0, 1], got {self.lift_fraction!r}")
-        if not 0.0 < self.max_surface_tilt_deg < 90.0:
-            raise ValueError(
-                f"max_surface_tilt_deg must be in (0, 90), got {self.max_surface_tilt_deg!r}"
-            )
-        if self.approach not in APPROACHES:
-            raise ValueError(f"approach must be one of {APPROACHES}, got {self.approach!r}")
-        if not 0.0 < self.max_approach_tilt_deg < 90.0:
-            raise ValueError(
-                f"max_approach_tilt_deg must be in (0, 90), got {self.max_approach_tilt_deg!r}"
-            )
-        if self.success_rule not in SUCCESS_RULES:
-            raise ValueError(
-                f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
-            )
-        if self.on_wrong_contact not in WRONG_CONTACT:
-            raise ValueError(
-                f"on_wrong_contact must be one of {WRONG_CONTACT}, got {self.on_wrong_contact!r}"
-            )
-        if not self.prepick_fallback_clearance >= 0:
-            raise ValueError(
-                f"prepick_fallback_clearance must be >= 0, got {self.prepick_fallback_clearance!r}"
-            )
-        if self.lift_mode not in LIFT_MODES:
-            raise ValueError(f"lift_mode must be one of {LIFT_MODES}, got {self.lift_mode!r}")
-        if self.clear_margin < 0:
-            raise ValueError(f"clear_margin must be >= 0, got {self.clear_margin!r}")
-        _positive_int("clear_hold_steps", self.clear_hold_steps)
-        if self.approach_travel <= self.prepick_clearance:
-            raise ValueError(
-                f"approach_travel ({self.approach_travel!r}) must exceed prepick_clearance "
-                f"({self.prepick_clearance!r}): the cup must be able to reach the face"
-            )
-        if self.press_depth < 0:
-            raise ValueError(f"press_depth must be >= 0, got {self.press_depth!r}")
-        _positive_int("rim_rays", self.rim_rays)
-        _positive_int("seal_rays", self.seal_rays)
-        if self.aim not in AIMS:
-            raise ValueError(f"aim must be one of {AIMS}, got {self.aim!r}")
-        if self.seal not in SEALS:
-            raise ValueError(f"seal must be one of {SEALS}, got {self.seal!r}")
-        for name in ("suction_force", "rim_compliance", "seal_radius"):
-            _positive(name, getattr(self, name))
-        if self.seal_radius > self.cup_radius:
-            raise ValueError(
-                f"seal_radius ({self.seal_radius!r}) must not exceed cup_radius "
-                f"({self.cup_radius!r}): the sealing line lies on the cup's lip"
-            )
-        for name in ("seal_friction", "lift_accel"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
-        if self.occluder_tolerance < 0:
-            raise ValueError(f"occluder_tolerance must be >= 0, got {self.occluder_tolerance!r}")
 
 
 LEGACY_PICK = {
@@ -281,49 +35,6 @@ LEGACY_PICK = {
 """``PickConfig`` fields of the evaluator before its speed settings (a 10 cm guarded
 approach, every step of the lift simulated): ``--set pick.KEY=VALUE`` each, or
 ``pick = {...}``, to compare (``benchmarks/bench_eval.py --compare``)."""
-
-
-@dataclass
-class SimSettings:
-    """Settling during evaluation (the time step and solver come from the scene config).
-
-    Settling: at least ``settle_min_steps``, then until every object's linear speed has
-    stayed below ``settle_speed`` (m/s) for ``settle_hold_steps`` consecutive steps,
-    capped at ``settle_max_steps`` (a capped settle is logged as ``settle_timeout``).
-
-    ``settle_min_steps`` defaults to the hold: the rest test alone decides when the scene
-    is still. The earlier fixed minimum of 240 steps (1 s) made every settle, and so every
-    physics-label trial, at least a second long, although a pick that moved nothing leaves
-    a scene at rest within the hold. BENCHMARKS.md ("Closed-loop speed") compares the
-    earlier and current settings together: the same success rates within 2 points on
-    easy and moderate, and about 20 % less disturbance on moderate, not yet traced to
-    one setting.
-    """
-
-    settle_min_steps: int = 24
-    settle_hold_steps: int = 24
-    settle_max_steps: int = 1200
-    settle_speed: float = 2e-3
-    """m/s. A settled pile of this engine creeps at 0.3-2.8 mm/s (median about 1 mm/s,
-    ``shared/docs/sim-notes.md``), so a rest test at 1 mm/s (the earlier value) waits for
-    the numerical creep to dip, up to the cap, on hard piles: 159 steps per settle on
-    average against 48 at 2 mm/s, on the same episode. At 2 mm/s held for 24 steps an
-    object moves at most 0.2 mm during the hold, 25 times less than the disturbance
-    threshold (5 mm)."""
-
-    def __post_init__(self) -> None:
-        _positive("settle_speed", self.settle_speed)
-        for name in (
-            "settle_min_steps",
-            "settle_hold_steps",
-            "settle_max_steps",
-        ):
-            _positive_int(name, getattr(self, name))
-        if self.settle_max_steps < self.settle_min_steps + self.settle_hold_steps:
-            raise ValueError(
-                "settle_max_steps must be >= settle_min_steps + settle_hold_steps, got "
-                f"{self.settle_max_steps} < {self.settle_min_steps + self.settle_hold_steps}"
-            )
 
 
 LIVE_PICK = {"aim": "live", "seal": "rigid", "lift_accel": 0.0}
@@ -380,7 +91,7 @@ class EvalConfig:
     base_seed: int = 900_000
     max_attempts_factor: float = 3.0
     max_consecutive_failures: int = 10
-    disturbance_threshold: float = 0.005
+    disturbance_threshold: float = DISTURBANCE_THRESHOLD
     refusal_move_m: float = 0.005
     refusal_turn_deg: float = 5.0
     fill_rounds: int = 12
@@ -423,14 +134,14 @@ class EvalConfig:
             raise ValueError(
                 f"difficulties must be among {DIFFICULTIES}, got {self.difficulties!r}"
             )
-        _positive_int("episodes", self.episodes)
-        _positive_int("interval", self.interval)
-        _positive_int("max_consecutive_failures", self.max_consecutive_failures)
-        _positive_int("workers", self.workers)
-        _positive("max_attempts_factor", self.max_attempts_factor)
-        _positive("disturbance_threshold", self.disturbance_threshold)
-        _positive("refusal_move_m", self.refusal_move_m)
-        _positive("refusal_turn_deg", self.refusal_turn_deg)
+        check_positive_int("episodes", self.episodes)
+        check_positive_int("interval", self.interval)
+        check_positive_int("max_consecutive_failures", self.max_consecutive_failures)
+        check_positive_int("workers", self.workers)
+        check_positive("max_attempts_factor", self.max_attempts_factor)
+        check_positive("disturbance_threshold", self.disturbance_threshold)
+        check_positive("refusal_move_m", self.refusal_move_m)
+        check_positive("refusal_turn_deg", self.refusal_turn_deg)
         if not isinstance(self.fill_rounds, int) or self.fill_rounds < 0:
             raise ValueError(f"fill_rounds must be >= 0, got {self.fill_rounds!r}")
         if not isinstance(self.base_seed, int) or self.base_seed < 0:

@@ -52,20 +52,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from generators.workspace import IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose
 from labelkit.closed_loop.config import EvalConfig
-from labelkit.closed_loop.metrics import (
-    EpisodeMetrics,
-    displacements,
-    disturbance_cm,
-    episode_metrics,
-)
+from labelkit.closed_loop.metrics import EpisodeMetrics, episode_metrics
 from labelkit.closed_loop.observation import Frame, observe
-from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, PickResult, attempt_pick
 from labelkit.closed_loop.policies import Policy
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.targets import Target, nearest_object, pose_error, targets_from_ids
-from labelkit.closed_loop.world import EvalWorld
+from labelkit.picking.attempt import PRECHECK_OUTCOMES, PickResult, attempt_pick
+from labelkit.picking.displacement import displacements, disturbance_cm
+from labelkit.picking.suction import SuctionCup, start_pose
+from labelkit.picking.targets import Target, nearest_object, pose_error, targets_from_ids
+from labelkit.picking.world import EvalWorld
 from schemas.records import ObjectArrays
 
 if TYPE_CHECKING:
@@ -112,12 +107,6 @@ class EpisodeResult:
         tmp.replace(path)
         timing = {"plan_seconds": self.plan_seconds, "fps": self.metrics.fps}
         path.with_suffix(".timing.json").write_text(json.dumps(timing, indent=1) + "\n")
-
-
-def start_pose() -> np.ndarray:
-    """(7,) the end effector's start (and park) pose: the full-size image's bottom-right
-    corner, lifted; it depends only on the camera's aspect ratio, not the render size."""
-    return ee_start_pose(IMAGE_WIDTH, IMAGE_HEIGHT)
 
 
 @dataclass
@@ -337,7 +326,7 @@ def _attempt(
     named = entry.target.object_id
     before = world.positions()
     now = world.pose(entry.paired) if entry.paired in world.objects else None
-    result = attempt_pick(world, cup, entry.target, pose[:3])
+    result = attempt_pick(world, cup, entry.target, pose[:3], cfg.pick)
     executed = result.outcome not in PRECHECK_OUTCOMES
     record = _attempt_record(len(state.attempts), result, executed)
     record.update(_pose_fields(entry, now))

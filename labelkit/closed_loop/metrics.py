@@ -32,7 +32,7 @@ Per episode (``EpisodeMetrics``), from the attempts of one episode:
   ``ld_tail`` may be the closer comparison.
 - ``fps``: decisions per second = 1 / median wall time of the policy's ``plan`` call.
 - ``failures``: failed attempts per cause: the outcome code, or ``no_seal:REASON`` /
-  ``seal_lost:REASON`` for the seal's failures (``labelkit.closed_loop.pick``).
+  ``seal_lost:REASON`` for the seal's failures (``labelkit.picking.attempt``).
 - ``pose_error_cm`` / ``angle_error_deg``: mean distance between the believed and the
   true centre (cm), and rotation error up to box symmetry (degrees), over the attempts
   whose believed box could be paired with an object; the truth is taken at planning
@@ -48,8 +48,6 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-CM_PER_M = 100.0
-
 
 def levenshtein(a: Sequence[int], b: Sequence[int]) -> int:
     """Edit distance (insertions, deletions, substitutions; unit costs) between sequences."""
@@ -60,26 +58,6 @@ def levenshtein(a: Sequence[int], b: Sequence[int]) -> int:
             cur[j] = min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (x != y))
         prev = cur
     return prev[-1]
-
-
-def displacements(
-    before: dict[int, np.ndarray], after: dict[int, np.ndarray], exclude: int | None
-) -> dict[int, float]:
-    """Object id -> displacement (m) of each object present before, except ``exclude``.
-
-    ``before``/``after``: id -> (3,) centre (m, world). An object missing from ``after``
-    (removed as residual) must be given its last centre in ``after`` by the caller.
-    """
-    return {
-        oid: float(np.linalg.norm(after[oid] - p))
-        for oid, p in before.items()
-        if oid != exclude and oid in after
-    }
-
-
-def disturbance_cm(moved: dict[int, float], threshold: float) -> float:
-    """Sum (cm) of the displacements (m) that reach ``threshold`` (m)."""
-    return CM_PER_M * sum(d for d in moved.values() if d >= threshold)
 
 
 @dataclass

@@ -20,7 +20,7 @@ import numpy as np
 from generators.sim.render import Camera, Frame
 from generators.sim.render import render as render_scene
 from generators.workspace import cam_to_world, intrinsics
-from labelkit.closed_loop.world import EvalObject, EvalWorld
+from labelkit.picking.world import EvalObject, EvalWorld
 from priors.rotations import box_corners, roll_pitch_yaw
 from schemas.records import ObjectArrays, ObjectRecord, Sample
 

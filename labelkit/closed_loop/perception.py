@@ -41,7 +41,7 @@ from generators.real.masks import InstanceMasks
 from generators.sim.render import Frame
 from labelkit.closed_loop.observation import Observation, to_sample
 from labelkit.closed_loop.perception_config import PerceptionConfig
-from labelkit.closed_loop.targets import Target
+from labelkit.picking.targets import Target
 from schemas.records import ObjectArrays, ObjectRecord, Sample
 
 OrderPlan = Callable[[Observation, np.random.Generator], list[int]]

@@ -33,9 +33,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from labelkit.closed_loop.config import EvalConfig
-from labelkit.closed_loop.geometry import box_tops
 from labelkit.closed_loop.observation import Observation, to_sample
-from labelkit.closed_loop.targets import Target
+from labelkit.picking.geometry import box_tops
+from labelkit.picking.targets import Target
 
 
 @runtime_checkable

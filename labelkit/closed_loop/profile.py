@@ -107,7 +107,8 @@ class PhaseProfiler:
         sits above the closed loop, so the closed loop does not import it)."""
         from generators.bullet import BulletClient
         from generators.sim import fill
-        from labelkit.closed_loop import episode, pick
+        from labelkit.closed_loop import episode
+        from labelkit.picking import attempt as pick
 
         original_getattr = BulletClient.__getattr__
         profiler = self
@@ -143,7 +144,7 @@ class PhaseProfiler:
                     mock.patch.object(module, attr, self.wrap(name, getattr(module, attr)))
                 )
             # a trial's settle is the physics labeller's "settle" phase
-            from labelkit.closed_loop.world import EvalWorld
+            from labelkit.picking.world import EvalWorld
 
             settle = EvalWorld.settle
 

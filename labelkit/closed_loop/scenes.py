@@ -49,7 +49,7 @@ from generators.sim.fill import (  # noqa: F401  (FILL_* re-exported for the eva
     build_workspace_scene,
     fill_workspace,
 )
-from labelkit.closed_loop.world import BoxSpec, EvalObject, EvalWorld, build_box_world
+from labelkit.picking.world import BoxSpec, EvalObject, EvalWorld, build_box_world
 from schemas.records import DIFFICULTIES
 
 

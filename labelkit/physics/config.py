@@ -9,7 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from labelkit.closed_loop.config import PickConfig, SimSettings
+from labelkit.picking.config import PickConfig, SimSettings
+from labelkit.picking.displacement import DISTURBANCE_THRESHOLD
 
 SEARCHES = ("one_step", "greedy")
 
@@ -37,7 +38,7 @@ class PhysicsConfig:
         default, 5 mm); a pick that moves another object further, or makes one fall or
         leave the workspace, is *disturbing*.
     pick / sim: the closed loop's suction model and settle settings
-        (``labelkit.closed_loop.config``), so a label and an evaluation judge a pick alike.
+        (``labelkit.picking.config``), so a label and an evaluation judge a pick alike.
     """
 
     search: str = "one_step"
@@ -49,7 +50,7 @@ class PhysicsConfig:
     success_weight: float = 10.0
     disturbance_weight: float = 1.0
     residual_weight: float = 5.0
-    disturbance_threshold: float = 0.005
+    disturbance_threshold: float = DISTURBANCE_THRESHOLD
     seed: int = 0
     pick: PickConfig = field(default_factory=PickConfig)
     sim: SimSettings = field(default_factory=SimSettings)

@@ -29,6 +29,7 @@ from generators.sim.object_sets import scene_object_set
 from labelkit.physics.config import PhysicsConfig
 from labelkit.physics.rank import FORMAT, rank_state, sample_rng
 from labelkit.physics.trial import PoseState, snapshot
+from labelkit.picking.config import RolloutPickConfig
 from priors import PriorsConfig, sph_order
 
 MODEL = "physics-sim"
@@ -44,8 +45,9 @@ class ReplayMismatch(RuntimeError):
 
 
 def plan_extra(cfg, scenes: Path, annotated: Path) -> dict:
-    """The label stage's plan entries: the generator settings scenes are rebuilt with and
-    the priors of the SPH order (from the generate and annotate manifests). Real frames
+    """The label stage's plan entries: the generator settings scenes are rebuilt with (its
+    ``[sim]`` and ``[pick]``) and the priors of the SPH order (from the generate and
+    annotate manifests). Real frames
     are refused (``UsageError``), before anything is written."""
     from generators.sim.config import SimConfig
     from labelkit.config import from_dict
@@ -64,10 +66,13 @@ def plan_extra(cfg, scenes: Path, annotated: Path) -> dict:
         )
     ann = (read_manifest(annotated) or {}).get("config") or {}
     sim = from_dict(SimConfig, gen.get("sim") or {}, where=f"{scenes}/manifest.json [sim]")
+    pick = from_dict(
+        RolloutPickConfig, gen.get("pick") or {}, where=f"{scenes}/manifest.json [pick]"
+    )
     priors = from_dict(
         PriorsConfig, ann.get("priors") or {}, where=f"{annotated}/manifest.json [priors]"
     )
-    return {"_sim": sim, "_priors": priors}
+    return {"_sim": sim, "_pick": pick, "_priors": priors}
 
 
 def label_rows(labeler, cfg, plan, annotations: Sequence[dict], earlier: Sequence[dict], stats):
@@ -79,7 +84,7 @@ def label_rows(labeler, cfg, plan, annotations: Sequence[dict], earlier: Sequenc
             others.setdefault(row["sample_id"], []).append(list(row["ranking"]))
     yield from physics_rows(
         labeler.name, cfg.physics, plan.extra["_sim"], plan.extra["_priors"], annotations,
-        others, stats,
+        others, stats, plan.extra.get("_pick"),
     )  # fmt: skip
 
 
@@ -91,13 +96,15 @@ def physics_rows(
     annotations: Sequence[dict],
     others: dict[str, list[list[int]]],
     stats: dict,
+    pick: RolloutPickConfig | None = None,
 ) -> Iterator[dict]:
     """Label rows (``LABEL_SCHEMA`` dicts) of the physics labeller for one shard.
 
     annotations: the annotate rows of the shard (sim samples). others: sample id -> the
     other labellers' rankings (their first ``cfg.audit_k`` picks are tried too).
     stats: gets ``physics_trials``, ``physics_steps``, ``physics_samples`` and
-    ``physics_cpu_s`` added.
+    ``physics_cpu_s`` added. pick: the generator's ``[generate.pick]`` (defaults when
+    None), for scenes whose rollout picks.
     """
     specs = scene_object_set(scene)
     by_scene: dict[tuple, list[dict]] = defaultdict(list)
@@ -105,7 +112,7 @@ def physics_rows(
         by_scene[(ann["scene_id"], ann["difficulty"], int(ann["seed"]))].append(ann)
     for (_, difficulty, seed), rows in by_scene.items():
         wanted = {int(a["step"]): a for a in rows}
-        for step, state in replay(scene, difficulty, seed, sorted(wanted), specs):
+        for step, state in replay(scene, difficulty, seed, sorted(wanted), specs, pick):
             ann = wanted[step]
             check_replay(state, ann)
             t0 = time.process_time()
@@ -131,17 +138,23 @@ def physics_rows(
 
 
 def replay(
-    scene: SimConfig, difficulty: str, seed: int, steps: Sequence[int], specs=None
+    scene: SimConfig,
+    difficulty: str,
+    seed: int,
+    steps: Sequence[int],
+    specs=None,
+    pick: RolloutPickConfig | None = None,
 ) -> Iterator[tuple[int, PoseState]]:
-    """(step, snapshot) of the generator's rollout of one scene, for each of ``steps``."""
+    """(step, snapshot) of the generator's rollout of one scene, for each of ``steps``
+    (``pick``: its ``[generate.pick]``, defaults when None)."""
     wanted = set(steps)
     if not wanted:
         return
     last = max(wanted)
-    from labelkit.closed_loop.rollout import picker_for
+    from labelkit.picking.rollout import picker_for
 
     with BulletClient(renderer="tiny") as client:
-        picker = picker_for(scene)
+        picker = picker_for(scene, pick)
         for step, live in rollout_states(
             client, scene, difficulty, seed, specs=specs, picker=picker
         ):

@@ -3,8 +3,8 @@ suction pick, a settle, and what it did to the scene.
 
 A ``PoseState`` is a snapshot of a settled scene: each object's spec (shape and mass),
 id and box pose. ``try_pick`` builds a new PyBullet world from it (the table and floor
-of ``labelkit.closed_loop.world``, collision shapes only), parks the suction cup at the
-end effector's start pose, runs ``labelkit.closed_loop.pick.attempt_pick`` on the
+of ``labelkit.picking.world``, collision shapes only), parks the suction cup at the
+end effector's start pose, runs ``labelkit.picking.attempt.attempt_pick`` on the
 target and, when the robot moved, settles the scene (``PhysicsConfig.sim``) and
 measures:
 
@@ -32,11 +32,11 @@ from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from generators.sim.objects import CollisionSpec, ObjectSpec, VisualSpec
 from generators.sim.scene import ShapeLibrary, SimScene, add_object, add_static_scene
-from labelkit.closed_loop.metrics import displacements, disturbance_cm
-from labelkit.closed_loop.pick import PRECHECK_OUTCOMES, attempt_pick
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.world import BoxSpec, EvalObject, EvalWorld, add_table, configure_physics
 from labelkit.physics.config import PhysicsConfig
+from labelkit.picking.attempt import PRECHECK_OUTCOMES, attempt_pick
+from labelkit.picking.displacement import displacements, disturbance_cm
+from labelkit.picking.suction import SuctionCup
+from labelkit.picking.world import BoxSpec, EvalObject, EvalWorld, add_table, configure_physics
 from schemas.records import ObjectArrays
 
 
@@ -103,9 +103,9 @@ def box_state(specs: list[BoxSpec]) -> PoseState:
 class Trial:
     """What one simulated pick of ``target`` did (the fields of the stored outcomes).
 
-    outcome: a ``labelkit.closed_loop.pick`` code; reason: the seal's reason for
+    outcome: a ``labelkit.picking.attempt`` code; reason: the seal's reason for
     ``no_seal`` / ``seal_lost`` (a face narrower than the cup, an edge, a peel under the
-    load; ``labelkit.closed_loop.seal``), else "". refused: decided before any motion.
+    load; ``labelkit.picking.seal``), else "". refused: decided before any motion.
     moved_sum_m / moved_max_m: the others' displacements (m). od_cm: the eval's
     disturbance. fell / left_workspace: ids of residuals. steps: physics steps of the
     pick and the settle. after: the settled state the pick left (greedy search).
@@ -179,7 +179,7 @@ def try_pick(
         cup = SuctionCup(client, cfg.pick, np.asarray(park, dtype=np.float64))
         before = world.positions()
         outside_before = set(world.outside_workspace())
-        result = attempt_pick(world, cup, target, park)
+        result = attempt_pick(world, cup, target, park, cfg.pick)
         refused = result.outcome in PRECHECK_OUTCOMES
         trial = Trial(target, result.outcome, refused, result.success, steps=result.steps,
                       reason=result.reason)  # fmt: skip

@@ -347,6 +347,7 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     shard_stats = [s.get("stats", {}) for s in manifest["shards"].values()]
     stats.excluded = sum(int(s.get("excluded", 0)) for s in shard_stats)
     stats.no_valid_label = sum(int(s.get("no_valid_label", 0)) for s in shard_stats)
+    stats.rollout_pick = rollout_pick_settings(Path(plan.inputs["scenes"]))
     example = None
     for sample in iter_samples(out_dir):
         from labelkit.show import render_sample_png
@@ -354,6 +355,17 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
         example = render_sample_png(sample)
         break
     return write_card(out_dir, stats, example)
+
+
+def rollout_pick_settings(scenes: Path) -> dict:
+    """The generate manifest's ``[generate.pick]`` when its rollout picked, else {}."""
+    from labelkit.manifest import read_manifest
+
+    gen = (read_manifest(scenes) or {}).get("config") or {}
+    picked = (
+        gen.get("source", "sim") == "sim" and (gen.get("sim") or {}).get("rollout_mode") == "pick"
+    )
+    return dict(gen.get("pick") or {}) if picked else {}
 
 
 def collect_card_stats(out_dir: Path):

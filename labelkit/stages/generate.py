@@ -29,7 +29,8 @@ from typing import Literal
 
 from generators.real.config import RealConfig
 from generators.sim.config import SimConfig
-from labelkit.config import HASH_CHANGES, from_dict
+from labelkit.config import HASH_CHANGES, HASH_WHEN, from_dict
+from labelkit.picking.config import RolloutPickConfig
 from labelkit.stages.base import StagePlan, StageSpec
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import PNG_LEVEL, encode_sample
@@ -65,10 +66,23 @@ class GenerateConfig:
     unknown key is refused when the config is loaded, naming the file and the key). It
     enters the config hash as the keys set (``HASH_CHANGES``), so folders made with the
     untyped table keep their hashes."""
+    pick: RolloutPickConfig = field(
+        default_factory=RolloutPickConfig, metadata={HASH_WHEN: lambda cfg: _picks(cfg)}
+    )
+    """The ``[generate.pick]`` table: the suction pick and settle of the pick rollout
+    (``sim.rollout_mode = "pick"``; ``labelkit.picking.config.RolloutPickConfig``, the
+    keys of ``[eval.pick]`` and ``settle``). Under ``rollout_mode = "pick"`` it enters the
+    config hash with every value, defaults included (``HASH_WHEN``), so a changed pick
+    default changes the lineage and the next build regenerates; under ``teleport`` it is
+    unused and left out, so those builds keep their hashes."""
 
     def __post_init__(self) -> None:
         if isinstance(self.real, dict):
             self.real = from_dict(RealConfig, self.real, where="[generate.real]", prefix="real.")
+        if isinstance(self.pick, dict):
+            self.pick = from_dict(
+                RolloutPickConfig, self.pick, where="[generate.pick]", prefix="pick."
+            )
         for name, n in self.samples.items():
             if name not in DIFFICULTIES:
                 raise ValueError(f"samples.{name}: unknown difficulty; use one of {DIFFICULTIES}")
@@ -120,6 +134,11 @@ class GenerateConfig:
 
     def num_samples(self) -> int:
         return sum(self.samples.values())
+
+
+def _picks(cfg: GenerateConfig) -> bool:
+    """Whether the build's rollout picks (``[generate.pick]`` is used and hashed)."""
+    return cfg.source == "sim" and cfg.sim.rollout_mode == "pick"
 
 
 STAGE = StageSpec(
@@ -198,11 +217,11 @@ def shard_rows(cfg: GenerateConfig, plan: StagePlan, index: int, stats: dict):
         return
     from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
     from generators.sim.object_sets import scene_object_set
-    from labelkit.closed_loop.rollout import picker_for
+    from labelkit.picking.rollout import picker_for
 
     difficulty, start, end = cfg.shard_range(index)
     gen_stats = GenerationStats()
-    picker = picker_for(cfg.sim)
+    picker = picker_for(cfg.sim, cfg.pick)
     specs = scene_object_set(cfg.sim)  # once per shard
     for scene_index in range(start, end):
         seed = scene_seed(cfg.seed, difficulty, scene_index)

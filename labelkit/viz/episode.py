@@ -144,7 +144,7 @@ class EpisodeRecorder:
         )
         self.rec.log(
             "world/cup",
-            rr.Points3D.from_fields(radii=[cup.cfg.cup_radius], colors=[CUP_COLOUR]),
+            rr.Points3D.from_fields(radii=[cup.tool.cup_radius], colors=[CUP_COLOUR]),
             static=True,
         )
         self._sample()

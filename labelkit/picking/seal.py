@@ -46,9 +46,10 @@ import math
 
 import numpy as np
 
-from labelkit.closed_loop.geometry import disc_offsets
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.world import EvalWorld
+from labelkit.picking.config import CupTool
+from labelkit.picking.geometry import disc_offsets
+from labelkit.picking.suction import SuctionCup
+from labelkit.picking.world import EvalWorld
 from priors.rotations import quat_to_matrix
 
 NO_SEAL_REASONS = ("narrow_face", "off_face", "tilted", "curved")
@@ -73,7 +74,7 @@ def cup_axis(cup: SuctionCup) -> np.ndarray:
 
 def seal_failure(world: EvalWorld, cup: SuctionCup, body_id: int) -> str | None:
     """Why the seal cannot form on ``body_id`` at the cup's pose now, or None if it does."""
-    cfg = cup.cfg
+    cfg = cup.tool
     axis = cup_axis(cup)
     rim = disc_offsets(axis, cfg.seal_radius, cfg.seal_rays)[1:] + cup.tip()
     starts = rim + axis * RAY_START
@@ -95,7 +96,7 @@ def seal_failure(world: EvalWorld, cup: SuctionCup, body_id: int) -> str | None:
     return None
 
 
-def _face_narrower_than_cup(world: EvalWorld, body_id: int, axis: np.ndarray, cfg) -> bool:
+def _face_narrower_than_cup(world: EvalWorld, body_id: int, axis: np.ndarray, cfg: CupTool) -> bool:
     """Whether the object's face turned most towards the cup is narrower than the cup's
     sealing line."""
     oid = world.object_of_body(body_id)
@@ -130,7 +131,7 @@ def seal_load(cup: SuctionCup) -> tuple[float, float, float]:
 
 def load_failure(cup: SuctionCup) -> str | None:
     """Why the held seal breaks under the load now (``SEAL_LOST_REASONS``), or None."""
-    cfg = cup.cfg
+    cfg = cup.tool
     pull, shear, bending = seal_load(cup)
     press = cfg.suction_force - pull
     if press < 0.0:

@@ -1,7 +1,7 @@
 """A floating suction cup: a dynamic cylinder driven by a world ``JOINT_FIXED`` constraint.
 
 No arm: inverse-kinematics failures and link sweeps would add noise that has nothing to
-do with the picking order. The cup is a cylinder (radius ``PickConfig.cup_radius``, the
+do with the picking order. The cup is a cylinder (radius ``CupTool.cup_radius``, the
 workspace's ``SUCTION_CUP_RADIUS``; height ``cup_height``) whose tip (the centre of its
 bottom face) is the commanded point. Each step the world constraint's pivot moves to the
 next waypoint (``maxForce = drive_force``), so the cup pushes on what it meets, as a
@@ -9,7 +9,7 @@ compliant real cup would, instead of teleporting through it.
 
 Suction is a second ``JOINT_FIXED`` constraint, cup -> target, created at the current
 relative pose once the seal forms (``maxForce = attach_force``). Whether it forms, and
-whether the load breaks it, is the seal model's (``labelkit.closed_loop.seal``); the
+whether the load breaks it, is the seal model's (``labelkit.picking.seal``); the
 contact point is stored in the target's frame, and if it drifts more than
 ``seal_tolerance`` from the tip the constraint has given way and the object is dropped.
 
@@ -24,36 +24,44 @@ from __future__ import annotations
 import numpy as np
 
 from generators.bullet import BulletClient
-from labelkit.closed_loop.config import PickConfig
+from labelkit.picking.config import CupTool
 from priors.rotations import quat_to_matrix
+from priors.workspace import IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose
 
 IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)
+
+
+def start_pose() -> np.ndarray:
+    """(7,) the end effector's start (and park) pose: the full-size image's bottom-right
+    corner, lifted; it depends only on the camera's aspect ratio, not the render size."""
+    return ee_start_pose(IMAGE_WIDTH, IMAGE_HEIGHT)
 
 
 class SuctionCup:
     """The cup body, its drive constraint and (while holding) the suction constraint."""
 
-    def __init__(self, client: BulletClient, cfg: PickConfig, tip: np.ndarray) -> None:
-        """Create the cup with its tip at ``tip`` (3,) metres, world."""
+    def __init__(self, client: BulletClient, tool: CupTool, tip: np.ndarray) -> None:
+        """Create the cup (``tool``: its body, drive and seal settings) with its tip at
+        ``tip`` (3,) metres, world."""
         self.client = client
-        self.cfg = cfg
+        self.tool = tool
         self.quat = IDENTITY_QUAT
         shape = client.createCollisionShape(
-            client.GEOM_CYLINDER, radius=cfg.cup_radius, height=cfg.cup_height
+            client.GEOM_CYLINDER, radius=tool.cup_radius, height=tool.cup_height
         )
         visual = client.createVisualShape(
             client.GEOM_CYLINDER,
-            radius=cfg.cup_radius,
-            length=cfg.cup_height,
+            radius=tool.cup_radius,
+            length=tool.cup_height,
             rgbaColor=[0.2, 0.2, 0.25, 1],
         )
         self.body_id = client.createMultiBody(
-            baseMass=cfg.cup_mass,
+            baseMass=tool.cup_mass,
             baseCollisionShapeIndex=shape,
             baseVisualShapeIndex=visual,
             basePosition=list(self._centre(tip)),
         )
-        client.changeDynamics(self.body_id, -1, lateralFriction=cfg.cup_friction)
+        client.changeDynamics(self.body_id, -1, lateralFriction=tool.cup_friction)
         self._drive = client.createConstraint(
             self.body_id,
             -1,
@@ -61,10 +69,10 @@ class SuctionCup:
             -1,
             client.JOINT_FIXED,
             [0.0, 0.0, 0.0],
-            [0.0, 0.0, -cfg.cup_height / 2.0],
+            [0.0, 0.0, -tool.cup_height / 2.0],
             list(tip),
         )
-        client.changeConstraint(self._drive, maxForce=cfg.drive_force)
+        client.changeConstraint(self._drive, maxForce=tool.drive_force)
         self._grip: int | None = None
         self.held: int | None = None
         self._contact_local: np.ndarray | None = None
@@ -72,13 +80,13 @@ class SuctionCup:
     def _centre(self, tip: np.ndarray) -> np.ndarray:
         """(3,) m, world: the body centre when the tip is at ``tip`` with ``self.quat``."""
         axis = quat_to_matrix(np.asarray(self.quat))[:, 2]
-        return np.asarray(tip, dtype=np.float64) + axis * self.cfg.cup_height / 2.0
+        return np.asarray(tip, dtype=np.float64) + axis * self.tool.cup_height / 2.0
 
     def tip(self) -> np.ndarray:
         """(3,) float64, metres, world: the centre of the cup's bottom face now."""
         pos, quat = self.client.getBasePositionAndOrientation(self.body_id)
         offset, _ = self.client.multiplyTransforms(
-            pos, quat, [0.0, 0.0, -self.cfg.cup_height / 2.0], IDENTITY_QUAT
+            pos, quat, [0.0, 0.0, -self.tool.cup_height / 2.0], IDENTITY_QUAT
         )
         return np.array(offset)
 
@@ -89,7 +97,7 @@ class SuctionCup:
             self._drive,
             jointChildPivot=[float(x) for x in tip],
             jointChildFrameOrientation=list(self.quat),
-            maxForce=self.cfg.drive_force,
+            maxForce=self.tool.drive_force,
         )
 
     def teleport(self, tip: np.ndarray, quat=IDENTITY_QUAT) -> None:
@@ -103,10 +111,10 @@ class SuctionCup:
         self.command(tip)
 
     def touching(self) -> set[int]:
-        """Body ids in contact with the cup (``contactDistance <= cfg.contact_distance``)."""
+        """Body ids in contact with the cup (``contactDistance <= tool.contact_distance``)."""
         points = self.client.getContactPoints(bodyA=self.body_id)
         # getContactPoints tuples: index 2 = bodyUniqueIdB, index 8 = contactDistance (m).
-        return {p[2] for p in points if p[8] <= self.cfg.contact_distance}
+        return {p[2] for p in points if p[8] <= self.tool.contact_distance}
 
     def attach(self, body_id: int) -> None:
         """Seal onto ``body_id`` at the current relative pose (the tip is the pivot)."""
@@ -124,12 +132,12 @@ class SuctionCup:
             -1,
             c.JOINT_FIXED,
             [0.0, 0.0, 0.0],
-            [0.0, 0.0, -self.cfg.cup_height / 2.0],
+            [0.0, 0.0, -self.tool.cup_height / 2.0],
             list(tip_local),
             IDENTITY_QUAT,
             list(rel_quat),
         )
-        c.changeConstraint(self._grip, maxForce=self.cfg.attach_force)
+        c.changeConstraint(self._grip, maxForce=self.tool.attach_force)
         self.held = body_id
         self._contact_local = np.array(tip_local)
 

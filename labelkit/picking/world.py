@@ -28,7 +28,7 @@ from generators.workspace import (
     WORKSPACE_HALF_EXTENT,
     WORKSPACE_MIN_Z,
 )
-from labelkit.closed_loop.config import SimSettings
+from labelkit.picking.config import SimSettings
 from schemas.records import ObjectArrays
 
 

@@ -3,13 +3,14 @@ rollout (``SimConfig.rollout_mode = "pick"``).
 
 ``PickRollout(scene, target)`` views the generator's live ``SimScene`` as an
 ``EvalWorld``, creates the suction cup at the episode's park pose, runs
-``pick.attempt_pick`` on ``target`` (approach, seal, lift; the object leaves the scene on
-success), settles with the evaluation's rest test (``SimSettings``, removing objects that
-fall off the table), takes the cup out again (so no image shows it), and brings the
-``SimScene`` up to date: a picked object joins ``removed``, a fallen one ``fallen``.
+``attempt.attempt_pick`` on ``target`` (approach, seal, lift; the object leaves the
+scene on success), settles with the evaluation's rest test (``SimSettings``, removing
+objects that fall off the table), takes the cup out again (so no image shows it), and
+brings the ``SimScene`` up to date: a picked object joins ``removed``, a fallen one ``fallen``.
 Objects pushed outside the workspace W stay (the evaluation counts them as residuals; a
 rollout keeps them as unreachable objects, which SPH ranks last). What the pick did to
-the other objects is returned as a ``generators.sim.rollout.RolloutPick``.
+the other objects is returned as a ``generators.sim.rollout.RolloutPick``. The pick and
+settle settings are the build's ``[generate.pick]`` (``config.RolloutPickConfig``).
 """
 
 from __future__ import annotations
@@ -19,15 +20,11 @@ from dataclasses import dataclass, field
 from generators.sim.config import SimConfig
 from generators.sim.rollout import RolloutPick
 from generators.sim.scene import SimScene
-from labelkit.closed_loop.config import PickConfig, SimSettings
-from labelkit.closed_loop.episode import start_pose
-from labelkit.closed_loop.metrics import displacements, disturbance_cm
-from labelkit.closed_loop.pick import attempt_pick
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.world import EvalWorld
-
-DISTURBANCE_THRESHOLD = 0.005
-"""Displacements (m) below this are settling drift (``EvalConfig.disturbance_threshold``)."""
+from labelkit.picking.attempt import attempt_pick
+from labelkit.picking.config import PickConfig, RolloutPickConfig, SimSettings
+from labelkit.picking.displacement import displacements, disturbance_cm
+from labelkit.picking.suction import SuctionCup, start_pose
+from labelkit.picking.world import EvalWorld
 
 
 @dataclass
@@ -43,7 +40,7 @@ class PickRollout:
         before = world.positions()
         cup = SuctionCup(scene.client, self.pick, park)
         try:
-            result = attempt_pick(world, cup, target, park)
+            result = attempt_pick(world, cup, target, park, self.pick)
             cup.release()
             settle = world.settle(self.sim)
         finally:
@@ -57,7 +54,7 @@ class PickRollout:
             outcome=result.outcome,
             success=result.success,
             moved=moved,
-            disturbance_cm=disturbance_cm(moved, DISTURBANCE_THRESHOLD),
+            disturbance_cm=disturbance_cm(moved),
             fallen=sorted(settle.fallen),
             settle_steps=settle.steps,
         )
@@ -71,6 +68,10 @@ def _sync(scene: SimScene, world: EvalWorld, picked: int | None) -> None:
         (scene.removed if obj.object_id == picked else scene.fallen).append(obj)
 
 
-def picker_for(cfg: SimConfig) -> PickRollout | None:
-    """The picker ``cfg`` needs: a ``PickRollout`` for ``rollout_mode = "pick"``, else None."""
-    return PickRollout() if cfg.rollout_mode == "pick" else None
+def picker_for(cfg: SimConfig, pick: RolloutPickConfig | None = None) -> PickRollout | None:
+    """The picker ``cfg`` needs: for ``rollout_mode = "pick"`` a ``PickRollout`` with the
+    ``[generate.pick]`` settings ``pick`` (its defaults when None), else None."""
+    if cfg.rollout_mode != "pick":
+        return None
+    pick = pick if pick is not None else RolloutPickConfig()
+    return PickRollout(pick, pick.settle)

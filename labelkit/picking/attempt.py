@@ -68,12 +68,12 @@ import numpy as np
 
 from generators.sim.scene import TIME_STEP
 from generators.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
-from labelkit.closed_loop.config import PickConfig
-from labelkit.closed_loop.geometry import disc_offsets, quat_z_to
-from labelkit.closed_loop.seal import load_failure, seal_failure
-from labelkit.closed_loop.suction import SuctionCup
-from labelkit.closed_loop.targets import Target
-from labelkit.closed_loop.world import EvalWorld
+from labelkit.picking.config import PickConfig, PickMotion
+from labelkit.picking.geometry import disc_offsets, quat_z_to
+from labelkit.picking.seal import load_failure, seal_failure
+from labelkit.picking.suction import SuctionCup
+from labelkit.picking.targets import Target
+from labelkit.picking.world import EvalWorld
 from priors.rotations import quat_to_matrix
 
 SUCCESS = "success"
@@ -269,21 +269,21 @@ def _clearance_heights(
 
 
 def attempt_pick(
-    world: EvalWorld, cup: SuctionCup, target: int | Target, park: np.ndarray
+    world: EvalWorld, cup: SuctionCup, target: int | Target, park: np.ndarray, cfg: PickConfig
 ) -> PickResult:
-    """Attempt a pick; the cup ends parked with its tip at ``park`` (3,) m.
+    """Attempt a pick under ``cfg`` (its motion and rules; the cup is the tool); the cup
+    ends parked with its tip at ``park`` (3,) m.
 
     ``target``: an object id (aimed at its true pose now) or a plan ``Target`` (aimed at
     its believed box under ``aim = "plan"``). On success the object picked is removed from
     ``world``. The caller settles the scene.
     """
-    cfg = cup.cfg
     aim = believed_target(world, target, cfg)
     plan = plan_approach(world, aim, cfg)
     if plan.outcome is not None:
         return PickResult(aim.object_id, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
                           covered=plan.covered)  # fmt: skip
-    result = _execute(world, cup, aim.object_id, plan, world.pile_top())
+    result = _execute(world, cup, aim.object_id, plan, world.pile_top(), cfg)
     result.tilt_deg, result.covered = plan.tilt_deg, plan.covered
     cup.release()
     cup.teleport(park)
@@ -293,11 +293,15 @@ def attempt_pick(
 
 
 def _execute(
-    world: EvalWorld, cup: SuctionCup, target: int | None, plan: Approach, pile_top: float
+    world: EvalWorld,
+    cup: SuctionCup,
+    target: int | None,
+    plan: Approach,
+    pile_top: float,
+    cfg: PickConfig,
 ) -> PickResult:
     """Pre-pick, approach, seal and lift (steps 3-6); the cup may still hold the target.
     ``target``: the object the plan named, or None for a detection."""
-    cfg = cup.cfg
     c = world.client
     point, axis = plan.point, plan.axis
     standoff = plan.standoff
@@ -338,10 +342,10 @@ def _execute(
             grip = next(iter(touching))
             if _seal_fails(world, cup, grip) is None:
                 cup.attach(grip)
-                wrong = _lift(world, cup, only, point, pile_top, steps, touched)
+                wrong = _lift(world, cup, only, point, pile_top, steps, touched, cfg)
                 if cfg.lift_mode == "clear" and wrong.outcome == SUCCESS:
                     top = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
-                    wrong.rise += _hoist(world, cup, grip, top)
+                    wrong.rise += _hoist(world, cup, grip, top, cfg.lift_speed)
                 cup.release()  # the wrong object falls back on the scene
                 return PickResult(target, CONTACT_OTHER, point, wrong.steps, touched,
                                   wrong.rise, object=only)  # fmt: skip
@@ -353,7 +357,7 @@ def _execute(
         steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, NO_SEAL, point, steps, touched, object=only, reason=reason)
     cup.attach(body)
-    result = _lift(world, cup, only, point, pile_top, steps, touched)
+    result = _lift(world, cup, only, point, pile_top, steps, touched, cfg)
     result.target = target
     return result
 
@@ -361,7 +365,7 @@ def _execute(
 def _seal_fails(world: EvalWorld, cup: SuctionCup, body_id: int) -> str | None:
     """The seal model's reason the cup cannot seal on ``body_id`` now (None: it seals,
     and always under ``seal = "rigid"``)."""
-    return seal_failure(world, cup, body_id) if cup.cfg.seal == "model" else None
+    return seal_failure(world, cup, body_id) if cup.tool.seal == "model" else None
 
 
 def _press_on(cup: SuctionCup, tip: np.ndarray, axis: np.ndarray, cfg: PickConfig) -> int:
@@ -383,6 +387,7 @@ def _lift(
     pile_top: float,
     steps: int,
     touched: list[int],
+    cfg: PickConfig,
 ) -> PickResult:
     """Lift the held ``target`` straight up (step 5) and judge it (step 6).
 
@@ -392,13 +397,12 @@ def _lift(
     on), whatever fraction of the full lift that took; the paper's rule measures the cup
     tip to the centre, which the rest of a free lift would not change.
     """
-    cfg = cup.cfg
     c = world.client
     start_z = float(world.pose(target)[0][2])
     tip = cup.tip()
     goal = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
     commanded = max(goal - tip[2], 0.0)
-    clearance = _Clearance(world, target, cup, goal) if cfg.lift_mode == "clear" else None
+    clearance = _Clearance(world, target, cup, goal, cfg) if cfg.lift_mode == "clear" else None
     freed = False
     for dz in _lift_steps(commanded, cfg):
         tip = np.array([tip[0], tip[1], min(tip[2] + dz, goal)])
@@ -409,7 +413,7 @@ def _lift(
             rise = float(world.pose(target)[0][2]) - start_z
             return PickResult(target, DROPPED, point, steps, touched, rise, cup.seal_gap(),
                               object=target)  # fmt: skip
-        lost = load_failure(cup) if cfg.seal == "model" else None
+        lost = load_failure(cup) if cup.tool.seal == "model" else None
         if lost is not None:
             rise = float(world.pose(target)[0][2]) - start_z
             cup.release()  # the vacuum gives way: the object falls
@@ -459,11 +463,13 @@ class _Clearance:
     it could hit on the way lies in that column.
     """
 
-    def __init__(self, world: EvalWorld, target: int, cup: SuctionCup, goal: float) -> None:
+    def __init__(
+        self, world: EvalWorld, target: int, cup: SuctionCup, goal: float, cfg: PickMotion
+    ) -> None:
         self.client = world.client
         self.body = world.objects[target].body_id
         self.cup = cup.body_id
-        self.cfg = cup.cfg
+        self.cfg = cfg
         self.goal = goal
         self.calm = 0
 
@@ -493,15 +499,15 @@ CLEAR_RAYS = 5
 3 cm, is wider than their spacing on a footprint up to 15 cm across)."""
 
 
-def _hoist(world: EvalWorld, cup: SuctionCup, body: int, goal: float) -> float:
+def _hoist(world: EvalWorld, cup: SuctionCup, body: int, goal: float, speed: float) -> float:
     """Carry the cup and the object it holds straight up to z = ``goal`` (tip) without
-    stepping, moving up at ``lift_speed`` (what the rest of a free lift would leave);
-    returns the height (m) added."""
+    stepping, moving up at ``speed`` (m/s, the lift's: what the rest of a free lift would
+    leave); returns the height (m) added."""
     c = world.client
     dz = goal - float(cup.tip()[2])
     if dz <= 0:
         return 0.0
-    velocity = [0.0, 0.0, cup.cfg.lift_speed]
+    velocity = [0.0, 0.0, speed]
     for b in (cup.body_id, body):
         pos, quat = c.getBasePositionAndOrientation(b)
         c.resetBasePositionAndOrientation(b, [pos[0], pos[1], pos[2] + dz], quat)
