@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from generators import workspace
 from labelkit.ordermind.model import OrderMind, OrderMindConfig, count_parameters
+from priors import workspace
 
 TOY = dict(stem_channels=8, stage_channels=(8, 16, 16, 32), stage_blocks=(1, 1, 1, 1),
            neck_channels=16, head_channels=16, d_model=32, n_heads=4, order_layers=1,

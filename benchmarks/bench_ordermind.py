@@ -18,8 +18,8 @@ from contextlib import nullcontext
 
 import torch
 
-from generators import workspace
 from labelkit.ordermind.model import OrderMind, OrderMindConfig, count_parameters
+from priors import workspace
 
 PAPER = {"mini": (35.2e6, 21.3), "full": (41.8e6, 5.6)}
 

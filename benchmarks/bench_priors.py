@@ -22,9 +22,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from generators.workspace import DROP_HALF_EXTENT, IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose  # noqa: E402
 from priors import PriorsConfig, compute_priors, sph_order  # noqa: E402
 from priors.geometry import box_corners, box_geometry, quat_to_matrix  # noqa: E402
+from priors.workspace import DROP_HALF_EXTENT, IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose  # noqa: E402
 from schemas.records import ObjectArrays  # noqa: E402
 
 YCB_EXTENTS = np.array(

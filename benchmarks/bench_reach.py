@@ -32,10 +32,10 @@ import numpy as np  # noqa: E402
 from generators.sim.config import SimConfig  # noqa: E402
 from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed  # noqa: E402
 from generators.sim.object_sets import load_object_set  # noqa: E402
-from generators.workspace import CAMERA_HEIGHT, ee_start_pose, in_workspace  # noqa: E402
 from labelkit.picking.rollout import picker_for  # noqa: E402
 from priors import PriorsConfig, compute_priors, sph_order_from_priors  # noqa: E402
 from priors.sph import sph_sort_keys  # noqa: E402
+from priors.workspace import CAMERA_HEIGHT, ee_start_pose, in_workspace  # noqa: E402
 from schemas.records import DIFFICULTIES, ObjectArrays  # noqa: E402
 
 BASE_SEED = 20250917

@@ -28,7 +28,7 @@ from generators.real.synthetic import (
     render_box_scene,
     upright_truth,
 )
-from generators.workspace import IMAGE_HEIGHT, IMAGE_WIDTH
+from priors.workspace import IMAGE_HEIGHT, IMAGE_WIDTH
 
 MIN_VISIBILITY = 0.8
 TARGETS = (

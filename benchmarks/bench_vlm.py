@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from generators.workspace import IMAGE_HEIGHT, IMAGE_WIDTH  # noqa: E402
+from priors.workspace import IMAGE_HEIGHT, IMAGE_WIDTH  # noqa: E402
 from vlm_clients.config import LabelConfig, LabelerConfig, RenderConfig, RetryPolicy  # noqa: E402
 from vlm_clients.engine import label_requests  # noqa: E402
 from vlm_clients.labels import LabelRequest  # noqa: E402

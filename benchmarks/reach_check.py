@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from generators.workspace import CAMERA_HEIGHT, in_workspace  # noqa: E402
+from priors.workspace import CAMERA_HEIGHT, in_workspace  # noqa: E402
 from schemas.io import iter_samples  # noqa: E402
 from schemas.records import DIFFICULTIES, ObjectArrays  # noqa: E402
 

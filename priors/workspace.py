@@ -2,8 +2,8 @@
 
 One home for these numbers; the generator, the priors defaults and the closed-loop
 evaluator import them. It lives in ``priors`` (numpy only, the lowest floor) so that
-``priors``, ``generators`` and ``labelkit.closed_loop`` all import it from below;
-``generators.workspace`` re-exports it. World frame: z up, table top at z = 0, metres.
+``priors``, ``generators`` and ``labelkit`` (the pick, the evaluator, the model) all
+import it from below. World frame: z up, table top at z = 0, metres.
 """
 
 from __future__ import annotations

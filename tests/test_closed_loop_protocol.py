@@ -15,7 +15,6 @@ import pytest
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
-from generators.workspace import WORKSPACE_HALF_EXTENT
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.episode import (
     PLAN_EXHAUSTED,
@@ -38,6 +37,7 @@ from labelkit.picking.config import PickConfig, SimSettings
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import targets_from_ids
 from labelkit.picking.world import BoxSpec, build_box_world
+from priors.workspace import WORKSPACE_HALF_EXTENT
 from tests.fixtures.closed_loop import PUDDING, FixedOrder, _cfg
 
 PARK = np.array([0.3, -0.3, 0.5])

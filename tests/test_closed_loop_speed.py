@@ -168,7 +168,7 @@ def test_profiler_counts_the_steps_of_every_phase() -> None:
 def _beside_a_taller_box() -> tuple[list[BoxSpec], Approach]:
     """A flat box and, 1 mm beyond its +x side, a box 5 cm taller; the pick point is 1 cm
     inside that side, so a cup 3 cm above the face overlaps the taller box's side."""
-    from generators.workspace import SUCTION_CUP_RADIUS
+    from priors.workspace import SUCTION_CUP_RADIUS
 
     half = PUDDING[0] / 2.0
     tall = (0.06, 0.06, PUDDING[2] + 0.05)

@@ -5,7 +5,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from generators import workspace  # noqa: E402
 from labelkit.ordermind import geometry  # noqa: E402
 from labelkit.ordermind.model import (  # noqa: E402
     STRIDE,
@@ -19,6 +18,7 @@ from labelkit.ordermind.model import (  # noqa: E402
     neighbourhood_context,
     robot_relative,
 )
+from priors import workspace  # noqa: E402
 
 TINY = dict(stem_channels=8, stage_channels=(8, 16, 16, 32), stage_blocks=(1, 1, 1, 1), neck_channels=16,
             head_channels=16, d_model=32, n_heads=4, order_layers=1, knn_k=3, memory_size=(2, 3),

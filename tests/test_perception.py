@@ -14,7 +14,6 @@ import pytest
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
-from generators.workspace import ee_start_pose
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.observation import observe, to_sample
 from labelkit.closed_loop.perception import (
@@ -30,6 +29,7 @@ from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.scenes import GeneratedScenes
 from labelkit.config import load_config, to_dict
 from labelkit.picking.targets import pose_error
+from priors.workspace import ee_start_pose
 
 SCENE = SimConfig(width=352, height=256, renderer="tiny", difficulty_objects={"easy": 6})
 

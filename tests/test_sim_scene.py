@@ -16,7 +16,7 @@ from generators.sim.objects import box_corners
 from generators.sim.render import Camera, object_views, render
 from generators.sim.rollout import topmost
 from generators.sim.scene import build_scene
-from generators.workspace import (
+from priors.workspace import (
     CAMERA_HEIGHT,
     IMAGE_HEIGHT,
     IMAGE_WIDTH,

@@ -11,7 +11,7 @@ from generators.sim.fill import FILL_MARGIN, fill_workspace, outside_workspace
 from generators.sim.generate import generate_scene_samples, scene_seed
 from generators.sim.object_sets import load_object_set
 from generators.sim.scene import build_scene, table_view_half_extent
-from generators.workspace import CAMERA_HEIGHT, WORKSPACE_HALF_EXTENT
+from priors.workspace import CAMERA_HEIGHT, WORKSPACE_HALF_EXTENT
 
 W, H = 176, 128  # the paper's 1408 x 1024 aspect, at an eighth of the size
 SMALL = {"easy": 8, "moderate": 12, "hard": 16}

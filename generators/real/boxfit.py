@@ -77,7 +77,7 @@ from generators.real.plane import (
     tilt_deg,
 )
 from generators.real.support import ScenePoints, Support, find_support, lowest_height
-from generators.workspace import EE_START_HEIGHT
+from priors.workspace import EE_START_HEIGHT
 from schemas.records import FIT_FLAGS, HELD, FitQuality, ObjectRecord, Sample
 
 HIGH_PERCENTILE = 98.0

@@ -2,7 +2,7 @@
 
 ``render_box_scene`` places boxes in one layer on the table (each resting on one of
 its faces, random yaw, no two footprints closer than ``GAP_M``) and renders them with
-PyBullet through the camera of ``generators.workspace`` (a projection built from K, a
+PyBullet through the camera of ``priors.workspace`` (a projection built from K, a
 view from T_wc). It returns the clean frame and the ground-truth boxes.
 
 ``degrade_depth`` then does what real sensors do:
@@ -31,7 +31,7 @@ from generators.bullet import BulletClient, to_pb_quat
 from generators.real.frames import initial_objects, mask_bbox
 from generators.real.masks import InstanceMasks
 from generators.real.metrics import UprightBox, clip_convex, footprint, polygon_area, upright
-from generators.workspace import (
+from priors.workspace import (
     CAMERA_FAR,
     CAMERA_NEAR,
     DROP_HALF_EXTENT,

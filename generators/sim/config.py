@@ -2,7 +2,7 @@
 
 Defaults follow the paper (1408 x 1024 top-down RGB-D; easy / moderate / hard = 24 / 36 /
 60 objects) and ``shared/docs/sim-notes.md`` (waves of 12, a 1e-3 m/s speed threshold held
-for 24 steps, a step cap). The camera geometry itself lives in ``generators.workspace``.
+for 24 steps, a step cap). The camera geometry itself lives in ``priors.workspace``.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 from generators.sim.object_sets import check_object_set, object_set_hash_key
-from generators.workspace import (
+from priors.workspace import (
     CAMERA_FOV_Y_DEG,
     CAMERA_HEIGHT,
     DROP_HALF_EXTENT,

@@ -23,8 +23,8 @@ from generators.sim import scene as sim_scene
 from generators.sim.config import SimConfig
 from generators.sim.object_sets import scale_factors
 from generators.sim.objects import ObjectSpec
-from generators.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
 from priors.geometry import rim_offsets
+from priors.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
 
 FILL_HALF_EXTENT = 0.28
 """Replacement objects drop over |x|, |y| <= this (m), well inside W, onto the pile."""

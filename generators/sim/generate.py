@@ -24,8 +24,8 @@ from generators.sim.objects import ObjectSpec
 from generators.sim.render import Camera, Frame, object_views, render
 from generators.sim.rollout import ROLLOUT_POLICIES, RolloutPick, RolloutPicker, sph_reachable_order
 from generators.sim.scene import SimScene
-from generators.workspace import ee_start_pose
 from priors.rotations import roll_pitch_yaw
+from priors.workspace import ee_start_pose
 from schemas.records import DIFFICULTIES, ObjectRecord, Sample, sample_id_for, scene_id_for
 
 SOURCE = "sim"

@@ -1,6 +1,6 @@
 """Render a scene: RGB, metric depth and the instance mask in one ``getCameraImage`` call.
 
-The camera is a pinhole with intrinsics K and pose T_wc (``generators.workspace``); the
+The camera is a pinhole with intrinsics K and pose T_wc (``priors.workspace``); the
 pybullet view and projection matrices are built from exactly those, so a world point
 projected with K and T_wc lands on the pixel where it is rendered (tested).
 
@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from generators.bullet import BulletClient
 from generators.sim.scene import SimScene
-from generators.workspace import CAMERA_FAR, CAMERA_NEAR, cam_to_world, intrinsics
+from priors.workspace import CAMERA_FAR, CAMERA_NEAR, cam_to_world, intrinsics
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 """OpenCV camera axes (x right, y down, z forward) -> OpenGL (x right, y up, z back)."""
@@ -59,7 +59,7 @@ class Camera:
 
     @classmethod
     def top_down(cls, width: int, height: int, fov_y_deg: float) -> Camera:
-        """The benchmark's top-down camera (``generators.workspace``) at this image size."""
+        """The benchmark's top-down camera (``priors.workspace``) at this image size."""
         return cls(width, height, intrinsics(width, height, fov_y_deg), cam_to_world())
 
     @property

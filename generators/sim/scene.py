@@ -1,6 +1,6 @@
 """Build and settle a cluttered tabletop scene in an owned pybullet client.
 
-``build_scene`` drops objects in waves onto the table (``generators.workspace``), settles
+``build_scene`` drops objects in waves onto the table (``priors.workspace``), settles
 them on a velocity threshold held for several steps with a step cap, removes the objects
 that fell off and numbers the rest 1..N in creation order (the instance-mask values).
 ``SimScene`` is reused by the pick rollouts and the closed-loop evaluator: ``remove`` an
@@ -30,7 +30,7 @@ from generators.sim.config import SimConfig, view_half_extents
 from generators.sim.object_sets import scale_factors, scene_object_set
 from generators.sim.objects import ObjectSpec
 from generators.sim.shapes import Part, level_roll
-from generators.workspace import (
+from priors.workspace import (
     DROP_HALF_EXTENT,
     FALLEN_Z,
     FLOOR_Z,

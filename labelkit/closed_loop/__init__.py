@@ -8,7 +8,7 @@ be compared on the same scenes:
   outside W are replaced by drops inside it (``EvalConfig.fill_rounds``), so an episode
   starts with exactly 24 / 36 / 60 objects and ``spill`` 0.
 - **Robot**: a floating suction cup (``suction.SuctionCup``) starting and parking at
-  ``generators.workspace.ee_start_pose`` (above the image's bottom-right corner).
+  ``priors.workspace.ee_start_pose`` (above the image's bottom-right corner).
 - **Episode** (``episode.run_episode``): the policy sees an ``Observation`` (rendered RGB-D
   when it reads images, camera intrinsics and pose, the end-effector pose, and the
   ground-truth boxes for privileged policies) and returns a plan of targets, each with

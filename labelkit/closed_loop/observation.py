@@ -1,6 +1,6 @@
 """What a policy sees at a decision: RGB-D (when it reads images), camera, robot, GT boxes.
 
-The camera is the benchmark's top-down camera (``generators.workspace``), rendered by the
+The camera is the benchmark's top-down camera (``priors.workspace``), rendered by the
 generator's own ``generators.sim.render.render`` at the scene config's resolution with the
 client's renderer, so the pixels match the dataset's for the same renderer and size. Rendering is skipped for
 policies that do not read images: physics is unaffected either way.
@@ -19,9 +19,9 @@ import numpy as np
 
 from generators.sim.render import Camera, Frame
 from generators.sim.render import render as render_scene
-from generators.workspace import cam_to_world, intrinsics
 from labelkit.picking.world import EvalObject, EvalWorld
 from priors.rotations import box_corners, roll_pitch_yaw
+from priors.workspace import cam_to_world, intrinsics
 from schemas.records import ObjectArrays, ObjectRecord, Sample
 
 

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from generators import workspace
 from labelkit.ordermind.geometry import box_corners_np
+from priors import workspace
 from schemas.records import SIM_CATEGORIES, ObjectRecord, Sample, sample_id_for
 
 EXTENT_RANGE = ((0.04, 0.12), (0.03, 0.08), (0.02, 0.05))

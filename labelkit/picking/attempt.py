@@ -67,7 +67,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from generators.sim.scene import TIME_STEP
-from generators.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
 from labelkit.picking.config import PickConfig, PickMotion
 from labelkit.picking.geometry import disc_offsets, quat_z_to
 from labelkit.picking.seal import load_failure, seal_failure
@@ -75,6 +74,7 @@ from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
 from labelkit.picking.world import EvalWorld
 from priors.rotations import quat_to_matrix
+from priors.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
 
 SUCCESS = "success"
 NOT_EXPOSED = "not_exposed"

@@ -20,7 +20,8 @@ from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
 from generators.sim.config import SimConfig
 from generators.sim.scene import GRAVITY, TIME_STEP, SimScene
 from generators.sim.shapes import level_roll
-from generators.workspace import (
+from labelkit.picking.config import SimSettings
+from priors.workspace import (
     FALLEN_Z,
     FLOOR_Z,
     TABLE_HALF_EXTENT,
@@ -28,7 +29,6 @@ from generators.workspace import (
     WORKSPACE_HALF_EXTENT,
     WORKSPACE_MIN_Z,
 )
-from labelkit.picking.config import SimSettings
 from schemas.records import ObjectArrays
 
 
