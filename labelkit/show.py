@@ -13,8 +13,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from priors.rotations import box_corners
 from schemas.codec import encode_png
 from schemas.records import ObjectRecord, Sample
 
@@ -64,14 +64,9 @@ def annotate_sample(sample: Sample) -> np.ndarray:
 
 
 def box_corners_world(obj: ObjectRecord) -> np.ndarray:
-    """(8, 3) float64 world corners of the object's box, metres; corner i has signs
-    (-1 or +1 from bits 2, 1, 0 of i) on the box's x, y, z half-extents."""
-    rot = Rotation.from_quat(np.asarray(obj.quat_world, dtype=np.float64)).as_matrix()
-    signs = np.array(
-        [[(i >> 2 & 1) * 2 - 1, (i >> 1 & 1) * 2 - 1, (i & 1) * 2 - 1] for i in range(8)]
-    )
-    half = 0.5 * np.asarray(obj.extent, dtype=np.float64)
-    return np.asarray(obj.center_world, dtype=np.float64) + (signs * half) @ rot.T
+    """(8, 3) float64 world corners of the object's box, metres, in the order of
+    ``priors.rotations.CORNER_SIGNS``."""
+    return box_corners(obj.center_world, obj.quat_world, obj.extent)[0]
 
 
 def box_wireframes(sample: Sample) -> dict[int, np.ndarray]:

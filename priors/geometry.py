@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from priors.rotations import CORNER_SIGNS, quat_to_matrix
+from priors import rotations
+from priors.rotations import quat_to_matrix
 from schemas.records import ObjectArrays
 
 __all__ = ["BoxGeometry", "box_corners", "box_geometry", "quat_to_matrix", "rim_offsets"]
@@ -109,8 +110,9 @@ def half_axis_vectors(rotations: np.ndarray, extents: np.ndarray) -> np.ndarray:
 
 
 def box_corners(geometry: BoxGeometry) -> np.ndarray:
-    """The 8 corners of each box, (N, 8, 3) float64 metres, world frame."""
-    return geometry.centers[:, None, :] + CORNER_SIGNS @ geometry.half_axes
+    """The 8 corners of each box, (N, 8, 3) float64 metres, world frame
+    (``priors.rotations.box_corners``, the one home of the corner order)."""
+    return rotations.box_corners(geometry.centers, geometry.rotations, geometry.extents)
 
 
 def footprint_generators(half_axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -70,11 +70,13 @@ SUCTION_CUP_RADIUS = 0.015
 """Radius of the suction cup (metres); the priors' isolation threshold derives from it."""
 
 
-def in_workspace(centers: np.ndarray) -> np.ndarray:
-    """(N,) bool: whether each point of ``centers`` (N, 3) m, world, lies in the reachable
-    workspace W (``|x|, |y| <= WORKSPACE_HALF_EXTENT`` and ``z >= WORKSPACE_MIN_Z``)."""
+def in_workspace(centers: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """(N,) bool: whether each point of ``centers`` (N, 3) (or one (3,)) m, world, lies in
+    the reachable workspace W (``|x|, |y| <= WORKSPACE_HALF_EXTENT`` and ``z >=
+    WORKSPACE_MIN_Z``), shrunk by ``margin`` (m) at its sides. The one workspace test: the
+    priors, the generator's fill, the pick's refusal and the evaluator's residuals use it."""
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
-    planar = np.abs(centers[:, :2]).max(axis=1) <= WORKSPACE_HALF_EXTENT
+    planar = np.abs(centers[:, :2]).max(axis=1) <= WORKSPACE_HALF_EXTENT - margin
     return planar & (centers[:, 2] >= WORKSPACE_MIN_Z)
 
 

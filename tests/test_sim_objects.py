@@ -8,8 +8,9 @@ from scipy.spatial.transform import Rotation
 
 from generators.sim.config import DIFFICULTY_OBJECTS, ROLLOUT_POLICY_NAMES, SimConfig
 from generators.sim.object_sets import OBJECT_SETS, load_object_set
-from generators.sim.objects import box_corners, box_inertia, fit_oriented_box
+from generators.sim.objects import box_inertia, fit_oriented_box
 from generators.sim.rollout import ROLLOUT_POLICIES
+from priors.rotations import box_corners
 from schemas.records import SIM_CATEGORIES
 
 # Sorted min-volume box edges (m) from shared/assets/ycb/README.md.
@@ -83,7 +84,7 @@ def test_fit_oriented_box_recovers_a_rotated_box(seed):
     extent = rng.uniform(0.03, 0.2, size=3)
     rot = Rotation.from_quat(rng.standard_normal(4))
     centre = rng.uniform(-0.1, 0.1, size=3)
-    fitted, box_in_mesh = fit_oriented_box(rot.apply(box_corners(extent)) + centre)
+    fitted, box_in_mesh = fit_oriented_box(box_corners(centre, rot.as_quat(), extent)[0])
     np.testing.assert_allclose(sorted(fitted), sorted(extent), atol=1e-5)
     np.testing.assert_allclose(box_in_mesh[:3, 3], centre, atol=1e-6)
 

@@ -12,10 +12,10 @@ from generators.bullet import BulletClient
 from generators.sim.config import PILE_HEIGHT_M, SimConfig, min_fov_y_deg, view_half_extents
 from generators.sim.generate import GenerationStats, generate_scene_samples, scene_seed
 from generators.sim.object_sets import load_object_set
-from generators.sim.objects import box_corners
 from generators.sim.render import Camera, object_views, render
 from generators.sim.rollout import topmost
 from generators.sim.scene import build_scene
+from priors.rotations import box_corners
 from priors.workspace import (
     CAMERA_HEIGHT,
     IMAGE_HEIGHT,
@@ -52,7 +52,7 @@ def top_face_points(centre, quat, extent, shrink=0.5) -> np.ndarray:
     rot = Rotation.from_quat(quat)
     axis = int(np.argmax(np.abs(rot.as_matrix()[2, :])))  # box axis closest to world z
     sign = np.sign(rot.as_matrix()[2, axis])
-    corners = box_corners(extent) * shrink
+    corners = box_corners(np.zeros(3), np.eye(3), extent)[0] * shrink
     face = corners[np.isclose(corners[:, axis] * sign, extent[axis] / 2 * shrink)]
     face[:, axis] = sign * extent[axis] / 2  # back onto the face plane
     centre_pt = np.zeros(3)
@@ -250,7 +250,7 @@ def test_mesh_object_set_scene(assets):
     assert ids == {o.object_id for o, v in zip(scene.objects, views, strict=True) if v.visible_px}
     # Boxes, not mesh origins, are recorded: every box's lowest corner is near the table or above.
     for o, c, q in zip(scene.objects, centres, quats, strict=True):
-        lowest = (Rotation.from_quat(q).apply(box_corners(o.extent)) + c)[:, 2].min()
+        lowest = box_corners(c, q, o.extent)[0][:, 2].min()
         assert lowest > -0.01
 
 
@@ -329,7 +329,7 @@ def test_refills_replace_fallen_objects(monkeypatch, primitives):
 
 def _corners_world(o) -> np.ndarray:
     """(8, 3) world corners of a record's box."""
-    return Rotation.from_quat(o.quat_world).apply(box_corners(np.array(o.extent))) + o.center_world
+    return box_corners(o.center_world, o.quat_world, o.extent)[0]
 
 
 @pytest.mark.parametrize(("width", "height"), [(IMAGE_WIDTH, IMAGE_HEIGHT), (W, H), (96, 128)])

@@ -7,11 +7,11 @@ import pytest
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
-from generators.sim.fill import FILL_MARGIN, fill_workspace, outside_workspace
+from generators.sim.fill import FILL_MARGIN, fill_workspace
 from generators.sim.generate import generate_scene_samples, scene_seed
 from generators.sim.object_sets import load_object_set
 from generators.sim.scene import build_scene, table_view_half_extent
-from priors.workspace import CAMERA_HEIGHT, WORKSPACE_HALF_EXTENT
+from priors.workspace import CAMERA_HEIGHT, WORKSPACE_HALF_EXTENT, in_workspace
 
 W, H = 176, 128  # the paper's 1408 x 1024 aspect, at an eighth of the size
 SMALL = {"easy": 8, "moderate": 12, "hard": 16}
@@ -42,7 +42,7 @@ def test_an_object_settled_outside_the_workspace_is_replaced(primitives):
         assert victim in scene.fallen and victim not in scene.objects
         assert len(scene.objects) == 6
         centres, _ = scene.poses()
-        assert not any(outside_workspace(c, FILL_MARGIN) for c in centres)
+        assert in_workspace(np.asarray(centres), FILL_MARGIN).all()
 
 
 def test_generated_scenes_start_with_every_object_in_reach(monkeypatch):

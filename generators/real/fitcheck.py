@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from generators.real.plane import backproject
+from priors import rotations
 from schemas.records import ObjectRecord, Sample
 
 GRADES = ("good", "doubtful", "bad")
@@ -63,10 +64,7 @@ class FitCheck:
 
 def box_corners(obj: ObjectRecord) -> np.ndarray:
     """(8, 3) float64 world-frame corners of the object's box (metres)."""
-    rot = Rotation.from_quat(np.asarray(obj.quat_world, dtype=np.float64)).as_matrix()
-    half = 0.5 * np.asarray(obj.extent, dtype=np.float64)
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    return np.asarray(obj.center_world, dtype=np.float64) + (signs * half) @ rot.T
+    return rotations.box_corners(obj.center_world, obj.quat_world, obj.extent)[0]
 
 
 def distance_to_box(points_world: np.ndarray, obj: ObjectRecord) -> np.ndarray:

@@ -24,7 +24,7 @@ from generators.sim.config import SimConfig
 from generators.sim.object_sets import scale_factors
 from generators.sim.objects import ObjectSpec
 from priors.geometry import rim_offsets
-from priors.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
+from priors.workspace import in_workspace
 
 FILL_HALF_EXTENT = 0.28
 """Replacement objects drop over |x|, |y| <= this (m), well inside W, onto the pile."""
@@ -63,12 +63,6 @@ def build_workspace_scene(
     return scene
 
 
-def outside_workspace(position: Sequence[float], margin: float = 0.0) -> bool:
-    """Whether a centre (3,) m, world, lies outside W shrunk by ``margin`` (m) at its sides."""
-    x, y, z = position
-    return max(abs(x), abs(y)) > WORKSPACE_HALF_EXTENT - margin or z < WORKSPACE_MIN_Z
-
-
 def fill_workspace(
     scene: sim_scene.SimScene,
     cfg: SimConfig,
@@ -103,7 +97,7 @@ def _fill_rounds(scene, cfg: SimConfig, specs, count: int, rng, rounds: int) -> 
         scene.remove_fallen()
         get_pose = scene.client.getBasePositionAndOrientation
         for obj in [
-            o for o in scene.objects if outside_workspace(get_pose(o.body_id)[0], FILL_MARGIN)
+            o for o in scene.objects if not in_workspace(get_pose(o.body_id)[0], FILL_MARGIN)[0]
         ]:
             scene.client.removeBody(obj.body_id)
             scene.objects.remove(obj)

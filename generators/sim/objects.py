@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from generators.sim.shapes import Part, parts_inertia, round_axis
-from priors.rotations import CORNER_SIGNS
+from priors.rotations import box_corners
 
 MAX_HULL_VERTICES = 32
 """Collision hulls of mesh objects keep at most this many vertices (farthest-point
@@ -166,18 +166,13 @@ class ObjectSpec:
             return self.collision.vertices
         if self.collision.parts:
             return np.concatenate([p.outline_points() for p in self.collision.parts])
-        return box_corners(np.asarray(self.extent))
+        return box_corners(np.zeros(3), np.eye(3), self.extent)[0]
 
 
 def box_inertia(extent: np.ndarray, mass: float) -> np.ndarray:
     """(3,) float64 kg m^2 principal moments of a solid box; extent (3,) full edges, metres."""
     sq = np.asarray(extent, dtype=np.float64) ** 2
     return mass / 12.0 * np.array([sq[1] + sq[2], sq[0] + sq[2], sq[0] + sq[1]])
-
-
-def box_corners(extent: np.ndarray) -> np.ndarray:
-    """(8, 3) float64 corners of a box centred at the origin; extent (3,) full edges, metres."""
-    return 0.5 * CORNER_SIGNS * np.asarray(extent, dtype=np.float64)
 
 
 # --- textures ------------------------------------------------------------------------------

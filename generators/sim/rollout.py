@@ -13,10 +13,9 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from generators.sim.objects import box_corners
 from generators.sim.scene import SimScene
+from priors.rotations import box_corners
 
 RolloutPolicy = Callable[[SimScene, np.ndarray, np.random.Generator], int]
 
@@ -60,10 +59,8 @@ def sph_reachable_order(scene: SimScene, ee_pose: np.ndarray) -> list[int]:
 def topmost(scene: SimScene, ee_pose: np.ndarray, rng: np.random.Generator) -> int:
     """The object whose box reaches highest (max world z over its 8 corners); ties: lowest id."""
     centres, quats = scene.poses()
-    tops = [
-        float(np.max(Rotation.from_quat(q).apply(box_corners(o.extent))[:, 2]) + c[2])
-        for o, c, q in zip(scene.objects, centres, quats, strict=True)
-    ]
+    extents = np.array([o.extent for o in scene.objects], dtype=np.float64).reshape(-1, 3)
+    tops = box_corners(centres, quats, extents)[:, :, 2].max(axis=1)  # (N,) m
     return scene.objects[int(np.argmax(tops))].object_id
 
 

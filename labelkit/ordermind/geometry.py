@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
 from priors import rotations
 
@@ -25,11 +24,8 @@ def quat_to_matrix_np(quats: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat_np(mats: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices -> (N, 4) float64 xyzw."""
-    m = np.asarray(mats, dtype=np.float64).reshape(-1, 3, 3)
-    if len(m) == 0:
-        return np.zeros((0, 4))
-    return Rotation.from_matrix(m).as_quat()
+    """(N, 3, 3) rotation matrices -> (N, 4) float64 xyzw, w >= 0 (``priors.rotations``)."""
+    return rotations.matrix_to_quat(np.asarray(mats, dtype=np.float64).reshape(-1, 3, 3))
 
 
 def canonical_box_rotation(rot_cam: np.ndarray) -> np.ndarray:

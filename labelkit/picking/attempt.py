@@ -74,7 +74,7 @@ from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
 from labelkit.picking.world import EvalWorld
 from priors.rotations import quat_to_matrix
-from priors.workspace import WORKSPACE_HALF_EXTENT, WORKSPACE_MIN_Z
+from priors.workspace import in_workspace
 
 SUCCESS = "success"
 NOT_EXPOSED = "not_exposed"
@@ -151,13 +151,6 @@ class PickResult:
         return self.outcome == SUCCESS
 
 
-def in_workspace(point: np.ndarray) -> bool:
-    """Whether a world point (3,) m lies in the reachable workspace W."""
-    return bool(
-        max(abs(point[0]), abs(point[1])) <= WORKSPACE_HALF_EXTENT and point[2] >= WORKSPACE_MIN_Z
-    )
-
-
 @dataclass
 class Approach:
     """The pre-motion plan of one attempt (step 1-2 of the module docs).
@@ -193,7 +186,7 @@ def plan_approach(world: EvalWorld, target: Target, cfg: PickConfig) -> Approach
     on the believed box ``target``."""
     center, quat = target.center, target.quat
     up = np.array([0.0, 0.0, 1.0])
-    if not in_workspace(center):
+    if not in_workspace(center)[0]:
         return Approach(OUT_OF_WORKSPACE, np.full(3, np.nan), up)
     point, normal = _pick_face(center, quat, target.extent)
     tilt = math.degrees(math.acos(min(1.0, float(normal[2]))))

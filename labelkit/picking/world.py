@@ -26,8 +26,7 @@ from priors.workspace import (
     FLOOR_Z,
     TABLE_HALF_EXTENT,
     TABLE_THICKNESS,
-    WORKSPACE_HALF_EXTENT,
-    WORKSPACE_MIN_Z,
+    in_workspace,
 )
 from schemas.records import ObjectArrays
 
@@ -207,13 +206,10 @@ class EvalWorld:
     def outside_workspace(self) -> list[int]:
         """Ids of objects whose centre left the reachable workspace W (residual test).
 
-        W: |x| and |y| <= ``WORKSPACE_HALF_EXTENT``, z >= ``WORKSPACE_MIN_Z`` (m, world).
+        W: |x| and |y| <= ``WORKSPACE_HALF_EXTENT``, z >= ``WORKSPACE_MIN_Z`` (m, world;
+        ``priors.workspace.in_workspace``).
         """
-        return [
-            oid
-            for oid, p in self.positions().items()
-            if max(abs(p[0]), abs(p[1])) > WORKSPACE_HALF_EXTENT or p[2] < WORKSPACE_MIN_Z
-        ]
+        return [oid for oid, p in self.positions().items() if not in_workspace(p)[0]]
 
     def pile_top(self) -> float:
         """Highest z (m, world) of any object's axis-aligned bounding box; 0 when empty."""
