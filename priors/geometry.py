@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from priors import rotations
+import priors.rotations as rotations
 from priors.rotations import quat_to_matrix
 from schemas.records import ObjectArrays
 

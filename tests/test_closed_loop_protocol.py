@@ -25,15 +25,9 @@ from labelkit.closed_loop.episode import (
 )
 from labelkit.closed_loop.run import run_eval
 from labelkit.closed_loop.scenes import BoxScenes, GeneratedScenes
-from labelkit.picking.attempt import (
-    CONTACT_OTHER,
-    DROPPED,
-    NOT_EXPOSED,
-    SUCCESS,
-    SURFACE_TILT,
-    attempt_pick,
-)
+from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.config import PickConfig, SimSettings
+from labelkit.picking.outcomes import CONTACT_OTHER, DROPPED, NOT_EXPOSED, SUCCESS, SURFACE_TILT
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import targets_from_ids
 from labelkit.picking.world import BoxSpec, build_box_world

@@ -15,15 +15,10 @@ from labelkit.closed_loop.config import LEGACY_PICK, LEGACY_SIM, EvalConfig
 from labelkit.closed_loop.profile import PhaseProfiler
 from labelkit.closed_loop.run import EpisodeTask, run_one
 from labelkit.closed_loop.scenes import GeneratedScenes, stacked_boxes
-from labelkit.picking.attempt import (
-    COLLISION_AT_PREPICK,
-    CONTACT_OTHER,
-    SUCCESS,
-    Approach,
-    _execute,
-    attempt_pick,
-)
+from labelkit.picking.approach import Approach
+from labelkit.picking.attempt import _execute, attempt_pick
 from labelkit.picking.config import PickConfig, SimSettings
+from labelkit.picking.outcomes import COLLISION_AT_PREPICK, CONTACT_OTHER, SUCCESS
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.world import BoxSpec, build_box_world
 from tests.fixtures.closed_loop import PUDDING

@@ -13,8 +13,9 @@ import pytest
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from labelkit.closed_loop.config import LIVE_PICK
-from labelkit.picking.attempt import MISSED, NO_SEAL, SEAL_LOST, SUCCESS, attempt_pick
+from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.config import PickConfig
+from labelkit.picking.outcomes import MISSED, NO_SEAL, SEAL_LOST, SUCCESS
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
 from labelkit.picking.world import BoxSpec, build_box_world

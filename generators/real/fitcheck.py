@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+import priors.rotations as rotations
 from generators.real.plane import backproject
-from priors import rotations
 from schemas.records import ObjectRecord, Sample
 
 GRADES = ("good", "doubtful", "bad")

@@ -7,21 +7,26 @@ be compared on the same scenes:
   identical for every policy, starting with every object in reach: objects that settle
   outside W are replaced by drops inside it (``EvalConfig.fill_rounds``), so an episode
   starts with exactly 24 / 36 / 60 objects and ``spill`` 0.
-- **Robot**: a floating suction cup (``suction.SuctionCup``) starting and parking at
-  ``priors.workspace.ee_start_pose`` (above the image's bottom-right corner).
+
+The suction pick itself (world, cup, seal, attempt, targets, settings) is
+``labelkit.picking``, shared with the generator's pick rollout and the physics labeller.
+
+- **Robot**: a floating suction cup (``labelkit.picking.suction.SuctionCup``) starting
+  and parking at ``priors.workspace.ee_start_pose`` (above the image's bottom-right
+  corner).
 - **Episode** (``episode.run_episode``): the policy sees an ``Observation`` (rendered RGB-D
   when it reads images, camera intrinsics and pose, the end-effector pose, and the
   ground-truth boxes for privileged policies) and returns a plan of targets, each with
-  the box it believes in (``targets``; object ids for GT policies, detections for image
-  policies); the robot attempts the first; the scene settles; the policy replans every
-  ``interval`` attempts.
-- **Pick** (``pick.attempt_pick``): step-capped checks, a 6D approach along the believed
-  box's face normal (``PickConfig.aim``, ``PickConfig.approach``; ``vertical`` for the
-  top-down cup), a seal that forms and holds only for physical reasons (``seal``), lift,
-  success test, removal; each attempt has an outcome code and, for the seal's failures,
-  a reason. A covered target is attempted physically: the cup meets the cover (and by
-  default seals on it, lifts it and lets it fall) or pulls the target out from under
-  others.
+  the box it believes in (``labelkit.picking.targets``; object ids for GT policies,
+  detections for image policies); the robot attempts the first; the scene settles; the
+  policy replans every ``interval`` attempts.
+- **Pick** (``labelkit.picking.attempt.attempt_pick``): step-capped checks, a 6D approach
+  along the believed box's face normal (``PickConfig.aim``, ``PickConfig.approach``;
+  ``vertical`` for the top-down cup), a seal that forms and holds only for physical
+  reasons (``labelkit.picking.seal``), lift, success test, removal; each attempt has an
+  outcome code and, for the seal's failures, a reason. A covered target is attempted
+  physically: the cup meets the cover (and by default seals on it, lifts it and lets it
+  fall) or pulls the target out from under others.
 - **Two-stage baselines** (``perception``, ``fit:ORDER``): boxes fitted to the rendered
   depth and (optionally degraded) instance masks by the real-frame fitter, ordered by a
   heuristic or a VLM.

@@ -56,8 +56,9 @@ from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.metrics import EpisodeMetrics, episode_metrics
 from labelkit.closed_loop.observation import Frame, observe
 from labelkit.closed_loop.policies import Policy
-from labelkit.picking.attempt import PRECHECK_OUTCOMES, PickResult, attempt_pick
+from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.displacement import displacements, disturbance_cm
+from labelkit.picking.outcomes import PRECHECK_OUTCOMES, PickResult
 from labelkit.picking.suction import SuctionCup, start_pose
 from labelkit.picking.targets import Target, nearest_object, pose_error, targets_from_ids
 from labelkit.picking.world import EvalWorld

@@ -32,7 +32,7 @@ Per episode (``EpisodeMetrics``), from the attempts of one episode:
   ``ld_tail`` may be the closer comparison.
 - ``fps``: decisions per second = 1 / median wall time of the policy's ``plan`` call.
 - ``failures``: failed attempts per cause: the outcome code, or ``no_seal:REASON`` /
-  ``seal_lost:REASON`` for the seal's failures (``labelkit.picking.attempt``).
+  ``seal_lost:REASON`` for the seal's failures (``labelkit.picking.outcomes``).
 - ``pose_error_cm`` / ``angle_error_deg``: mean distance between the believed and the
   true centre (cm), and rotation error up to box symmetry (degrees), over the attempts
   whose believed box could be paired with an object; the truth is taken at planning

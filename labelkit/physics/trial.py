@@ -33,8 +33,9 @@ from generators.sim.config import SimConfig
 from generators.sim.objects import CollisionSpec, ObjectSpec, VisualSpec
 from generators.sim.scene import ShapeLibrary, SimScene, add_object, add_static_scene
 from labelkit.physics.config import PhysicsConfig
-from labelkit.picking.attempt import PRECHECK_OUTCOMES, attempt_pick
+from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.displacement import displacements, disturbance_cm
+from labelkit.picking.outcomes import PRECHECK_OUTCOMES
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.world import BoxSpec, EvalObject, EvalWorld, add_table, configure_physics
 from schemas.records import ObjectArrays
@@ -103,7 +104,7 @@ def box_state(specs: list[BoxSpec]) -> PoseState:
 class Trial:
     """What one simulated pick of ``target`` did (the fields of the stored outcomes).
 
-    outcome: a ``labelkit.picking.attempt`` code; reason: the seal's reason for
+    outcome: a ``labelkit.picking.outcomes`` code; reason: the seal's reason for
     ``no_seal`` / ``seal_lost`` (a face narrower than the cup, an edge, a peel under the
     load; ``labelkit.picking.seal``), else "". refused: decided before any motion.
     moved_sum_m / moved_max_m: the others' displacements (m). od_cm: the eval's
