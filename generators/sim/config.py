@@ -45,7 +45,7 @@ ROLLOUT_POLICY_NAMES = ("topmost", "random", "sph")
 """Names of the policies in ``generators.sim.rollout.ROLLOUT_POLICIES`` (tested equal)."""
 ROLLOUT_MODES = ("teleport", "pick")
 """How a rollout step takes its object out: ``teleport`` deletes the body, ``pick`` runs the
-closed loop's suction pick on it (``labelkit.picking.rollout.PickRollout``)."""
+suction pick on it (``labelkit.picking.rollout.PickRollout``, set by ``[generate.pick]``)."""
 
 HASH_IF_SET_METADATA = {"labelkit_hash_if_set": True}
 """``labelkit.config.HASH_IF_SET`` spelled here (``generators`` imports nothing from
@@ -158,8 +158,9 @@ class SimConfig:
     later states carry the disturbance a real pick causes; a failed pick leaves the
     object in place and is a state too, and the next step picks the next object in the
     policy's order (``sph``: the first reachable object not failed since the last
-    success; the rollout ends when none is left). ``pick`` needs the closed loop: the
-    labelkit stages pass it in (``generators.sim.generate.rollout_states``'s ``picker``)."""
+    success; the rollout ends when none is left). ``pick`` needs labelkit's suction pick
+    (``labelkit.picking``, with the ``[generate.pick]`` settings): the labelkit stages
+    pass it in (``generators.sim.generate.rollout_states``'s ``picker``)."""
 
     def __post_init__(self) -> None:
         check_object_set(self.object_set, self.objects, self.mesh_dir)

@@ -163,10 +163,10 @@ def rollout_states(
     change it between yields (copy its poses instead).
 
     ``cfg.rollout_mode = "pick"``: each step after the first is ``picker(scene, target)``,
-    the closed loop's pick of the policy's choice (``sph``: the first reachable object in
+    the suction pick of the policy's choice (``sph``: the first reachable object in
     SPH order that has not failed since the last success; the rollout ends when there is
     none), recorded in ``stats.picks``. ``picker`` is required then (the simulator does
-    not depend on the closed loop; ``labelkit.picking.rollout.picker_for`` makes one).
+    not depend on labelkit; ``labelkit.picking.rollout.picker_for`` makes one).
     """
     stats = stats if stats is not None else GenerationStats()
     if cfg.rollout_mode == "pick" and picker is None:

@@ -24,7 +24,7 @@ RolloutPolicy = Callable[[SimScene, np.ndarray, np.random.Generator], int]
 class RolloutPick:
     """What one ``pick`` rollout step did.
 
-    target: the object id picked at. outcome: the closed loop's pick code (``success``,
+    target: the object id picked at. outcome: the suction pick's code (``success``,
     ``no_contact``, ...). success: the object left the scene with the cup. moved: every
     other object present before the pick -> its displacement (m, world centre) once the
     scene settled again (objects that fell off: to their last centre). disturbance_cm:

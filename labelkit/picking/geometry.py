@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from priors.geometry import rim_offsets  # noqa: F401  (re-exported: the pick's rim rays)
+from priors.geometry import rim_offsets
 from priors.rotations import quat_to_matrix
 
 
