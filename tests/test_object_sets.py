@@ -12,7 +12,8 @@ from generators.bullet import BulletClient
 from generators.sim.config import OBJECT_SET_HASH_METADATA, SimConfig
 from generators.sim.generate import generate_scene_samples
 from generators.sim.object_sets import load_object_set, object_set_hash_key
-from generators.sim.scene import ShapeLibrary, add_object, add_static_scene, build_scene
+from generators.sim.scene import ShapeLibrary, add_object, build_scene
+from generators.sim.static import add_static_scene
 from labelkit.closed_loop.scenes import GeneratedScenes
 from labelkit.config import HASH_AS, config_hash
 from labelkit.ordermind.train import train

@@ -10,7 +10,8 @@ from generators.sim.config import SimConfig
 from generators.sim.fill import FILL_MARGIN, fill_workspace
 from generators.sim.generate import generate_scene_samples, scene_seed
 from generators.sim.object_sets import load_object_set
-from generators.sim.scene import build_scene, table_view_half_extent
+from generators.sim.scene import build_scene
+from generators.sim.static import table_view_half_extent
 from priors.workspace import CAMERA_HEIGHT, WORKSPACE_HALF_EXTENT, in_workspace
 
 W, H = 176, 128  # the paper's 1408 x 1024 aspect, at an eighth of the size

@@ -122,7 +122,8 @@ class GeneratedScenes:
         """The snapshot's objects, numbered 1..N in creation order, at rest, in ``client``
         (the generator's table, floor, physics settings and shapes, visuals included)."""
         from generators.sim.object_sets import scene_object_set
-        from generators.sim.scene import ShapeLibrary, add_object, add_static_scene
+        from generators.sim.scene import ShapeLibrary, add_object
+        from generators.sim.static import add_static_scene
 
         with np.load(path, allow_pickle=False) as data:
             if str(data["key"]) != key:

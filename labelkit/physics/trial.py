@@ -31,7 +31,8 @@ import numpy as np
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from generators.sim.objects import CollisionSpec, ObjectSpec, VisualSpec
-from generators.sim.scene import ShapeLibrary, SimScene, add_object, add_static_scene
+from generators.sim.scene import ShapeLibrary, SimScene, add_object
+from generators.sim.static import add_static_scene
 from labelkit.physics.config import PhysicsConfig
 from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.displacement import displacements, disturbance_cm

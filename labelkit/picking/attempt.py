@@ -66,7 +66,7 @@ import math
 
 import numpy as np
 
-from generators.sim.scene import TIME_STEP
+from generators.sim.static import TIME_STEP
 from labelkit.picking.approach import Approach, believed_target, plan_approach
 from labelkit.picking.config import PickConfig, PickMotion
 from labelkit.picking.geometry import quat_z_to

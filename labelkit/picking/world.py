@@ -18,8 +18,9 @@ import numpy as np
 
 from generators.bullet import BulletClient, from_pb_quat, to_pb_quat
 from generators.sim.config import SimConfig
-from generators.sim.scene import GRAVITY, TIME_STEP, SimScene
+from generators.sim.scene import SimScene
 from generators.sim.shapes import level_roll
+from generators.sim.static import GRAVITY, TIME_STEP
 from labelkit.picking.config import SimSettings
 from priors.workspace import (
     FALLEN_Z,
