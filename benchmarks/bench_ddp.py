@@ -2,7 +2,7 @@
 
     PYTHONPATH=. .venv/bin/python benchmarks/bench_ddp.py [--nproc 2] [--repeats 3] [--steps 30]
 
-Writes a synthetic benchmark (``labelkit.ordermind.synthetic``; 24, 36 and 60 objects per
+Writes a synthetic benchmark (``tests.fixtures.synthetic_samples``; 24, 36 and 60 objects per
 scene, the paper's difficulty mix), then runs ``labelkit train`` on it alternately on
 1 process and on ``--nproc`` processes (``--nproc N``: torchrun, gloo), the same global
 batch of 24 and the privileged model of ``configs/study-cpu.toml`` (d_model 128, one
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # tests.fixtures
 TOML = """\
 [train]
 variant = "privileged"
@@ -41,10 +42,10 @@ batch_size = {batch}
 
 
 def write_benchmark(root: Path, samples: int) -> None:
-    from labelkit.ordermind.synthetic import synthetic_sample
     from schemas.arrow import SAMPLE_SCHEMA
     from schemas.codec import encode_sample
     from schemas.io import ShardWriter
+    from tests.fixtures.synthetic_samples import synthetic_sample
 
     rng = np.random.default_rng(0)
     counts = [24, 36, 60]

@@ -7,7 +7,7 @@ Records, on the first CUDA device (``--smoke``: on CPU at toy sizes, for tests):
 - ``train``: vision-model training samples/s at batch 24 (random images at
   ``--train-scale`` of 1408 x 1024, bf16, one optimizer step per batch);
 - ``vision_training``: a short detector-stage run on synthetic boxes
-  (``labelkit.ordermind.synthetic``) with the real trainer: the detection loss of the
+  (``tests.fixtures.synthetic_samples``) with the real trainer: the detection loss of the
   first and last logged steps, and whether it fell;
 - ``data_parallel``: ``labelkit train`` samples/s of the vision mini on synthetic shards
   at one process and at every visible GPU (``--nproc N``, NCCL), the same global batch
@@ -25,6 +25,7 @@ import argparse
 import json
 import platform
 import statistics
+import sys
 import tempfile
 import time
 import traceback
@@ -34,8 +35,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from generators import workspace
-from labelkit.ordermind.model import OrderMind, OrderMindConfig, count_parameters
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: tests.fixtures
+
+from generators import workspace  # noqa: E402
+from labelkit.ordermind.model import OrderMind, OrderMindConfig, count_parameters  # noqa: E402
 
 TOY = dict(stem_channels=8, stage_channels=(8, 16, 16, 32), stage_blocks=(1, 1, 1, 1),
            neck_channels=16, head_channels=16, d_model=32, n_heads=4, order_layers=1,
@@ -121,7 +124,7 @@ def train_rate(args, dev: torch.device, amp) -> dict:
 def vision_training(args, dev: torch.device) -> dict:
     from labelkit.ordermind import TrainConfig, train
     from labelkit.ordermind.data import DataConfig
-    from labelkit.ordermind.synthetic import synthetic_sample
+    from tests.fixtures.synthetic_samples import synthetic_sample
 
     w, h, n = (64, 48, 12) if args.smoke else (352, 256, 240)
     rng = np.random.default_rng(0)
@@ -165,11 +168,11 @@ def data_parallel(args, dev: torch.device) -> dict:
     import subprocess
     import sys
 
-    from labelkit.ordermind.synthetic import synthetic_sample
     from labelkit.ordermind.train import read_summary, steady_rate
     from schemas.arrow import SAMPLE_SCHEMA
     from schemas.codec import encode_sample
     from schemas.io import ShardWriter
+    from tests.fixtures.synthetic_samples import synthetic_sample
 
     world = 2 if args.smoke else torch.cuda.device_count()
     w, h, n, batch, epochs = (64, 48, 24, 4, 2) if args.smoke else (352, 256, 480, 24, 3)

@@ -3,7 +3,7 @@
 Run: .venv/bin/python benchmarks/bench_real.py [--repeats 3] [--scenes 4]
 
 Frames are rendered box scenes degraded like a real sensor and SAM
-(``generators.real.synthetic``). Baselines measured in the same run: ``nearest`` for
+(``tests.fixtures.sensor_scenes``). Baselines measured in the same run: ``nearest`` for
 the inpainting methods, the table plane alone (a frame with no objects) for box
 fitting, and the clean (not degraded) sensor for accuracy. Medians over repeats.
 """
@@ -12,23 +12,27 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
-from generators.real.boxfit import fit_boxes
-from generators.real.frames import RealConfig
-from generators.real.inpaint import inpaint_depth
-from generators.real.metrics import box_errors
-from generators.real.synthetic import (
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: tests.fixtures
+
+from generators.real.boxfit import fit_boxes  # noqa: E402
+from generators.real.frames import RealConfig  # noqa: E402
+from generators.real.inpaint import inpaint_depth  # noqa: E402
+from generators.real.metrics import box_errors  # noqa: E402
+from generators.workspace import IMAGE_HEIGHT, IMAGE_WIDTH  # noqa: E402
+from tests.fixtures.sensor_scenes import (  # noqa: E402
     MaskModel,
     SensorModel,
     degrade,
     render_box_scene,
     upright_truth,
 )
-from generators.workspace import IMAGE_HEIGHT, IMAGE_WIDTH
 
 MIN_VISIBILITY = 0.8
 TARGETS = (

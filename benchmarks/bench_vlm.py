@@ -86,7 +86,7 @@ def bench_render(rgb: np.ndarray, inst: np.ndarray, ids: list[int]) -> list[str]
 
 
 def start_server() -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "vlm_clients.testing.loopback", "--latency", str(LATENCY_S)]
+    cmd = [sys.executable, "-m", "tests.fixtures.loopback", "--latency", str(LATENCY_S)]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     line = proc.stdout.readline()

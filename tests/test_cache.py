@@ -9,12 +9,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from labelkit.cli import main  # noqa: E402
-from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.cache import CacheFile, verify_cache  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter  # noqa: E402
 from schemas.torch_dataset import BenchmarkDataset, StreamingBenchmark  # noqa: E402
+from tests.fixtures.synthetic_samples import synthetic_sample  # noqa: E402
 
 W, H, N_OBJ = 44, 32, 4
 

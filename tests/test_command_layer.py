@@ -95,10 +95,10 @@ def test_from_real_takes_a_path_with_a_quote_and_a_backslash(tmp_path, capsys):
 
 
 def test_an_undecodable_image_makes_show_exit_2_with_one_line(tmp_path, capsys):
-    from labelkit.ordermind.synthetic import synthetic_sample
     from schemas.arrow import SAMPLE_SCHEMA
     from schemas.codec import encode_sample
     from schemas.io import ShardWriter, shard_path
+    from tests.fixtures.synthetic_samples import synthetic_sample
 
     row = encode_sample(synthetic_sample(np.random.default_rng(0), 32, 24, 3, 0))
     row["rgb"] = {"bytes": b"\x89PNG not an image", "path": None}

@@ -10,11 +10,11 @@ import pyarrow.parquet as pq
 from labelkit.stages.label import estimate_cost
 from schemas.io import shard_files
 from tests import test_stages
+from tests.fixtures.loopback import LoopbackServer
 from tests.fixtures.stages import CONFIG, KEY, labelkit
 from vlm_clients.answers import parse_answer
 from vlm_clients.config import PromptConfig, RenderConfig
 from vlm_clients.prompt_text import prompt_version
-from vlm_clients.testing.loopback import LoopbackServer
 
 annotated = test_stages.annotated  # the tiny rendered and annotated scenes (fixture)
 

@@ -25,12 +25,12 @@ from labelkit.ordermind import TrainConfig, train  # noqa: E402
 from labelkit.ordermind.data import CenterNetTargets, DataConfig  # noqa: E402
 from labelkit.ordermind.distributed import share  # noqa: E402
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable  # noqa: E402
-from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
 from labelkit.ordermind.train import read_steps  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter  # noqa: E402
 from schemas.torch_dataset import Augment, GlobalBatches  # noqa: E402
+from tests.fixtures.synthetic_samples import synthetic_sample  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, ROWS = 64, 48, 12

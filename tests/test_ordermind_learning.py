@@ -12,10 +12,10 @@ from labelkit.errors import UsageError  # noqa: E402
 from labelkit.ordermind import TrainConfig, evaluate, train  # noqa: E402
 from labelkit.ordermind.data import DataConfig  # noqa: E402
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable  # noqa: E402
-from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter, shard_path  # noqa: E402
+from tests.fixtures.synthetic_samples import synthetic_sample  # noqa: E402
 
 SMALL = dict(d_model=32, n_heads=4, order_layers=1, knn_k=4, max_objects=16)
 

@@ -11,11 +11,11 @@ torch = pytest.importorskip("torch")
 from labelkit.config import load_config  # noqa: E402
 from labelkit.ordermind import OrderMindPolicy, TrainConfig, evaluate, predict, train  # noqa: E402
 from labelkit.ordermind.data import DataConfig  # noqa: E402
-from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter, shard_path  # noqa: E402
 from schemas.torch_dataset import Augment  # noqa: E402
+from tests.fixtures.synthetic_samples import synthetic_sample  # noqa: E402
 
 W, H = 64, 48
 TINY = dict(stem_channels=8, stage_channels=[8, 16, 16, 32], stage_blocks=[1, 1, 1, 1], neck_channels=16,

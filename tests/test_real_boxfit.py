@@ -12,7 +12,8 @@ from generators.real.boxfit import annotate_sample, fit_boxes
 from generators.real.errors import RealDataError
 from generators.real.frames import RealConfig
 from generators.real.metrics import UprightBox, box_errors, iou_upright
-from generators.real.synthetic import (
+from schemas.records import ObjectRecord
+from tests.fixtures.sensor_scenes import (
     MaskModel,
     SensorModel,
     degrade,
@@ -20,7 +21,6 @@ from generators.real.synthetic import (
     render_box_scene,
     upright_truth,
 )
-from schemas.records import ObjectRecord
 
 WIDTH, HEIGHT = 704, 512
 MIN_VISIBILITY = 0.8

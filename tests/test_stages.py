@@ -11,8 +11,8 @@ import pytest
 
 from labelkit.fusion import kendall_tau
 from schemas.io import iter_rows, iter_samples, shard_files
+from tests.fixtures.loopback import LoopbackServer
 from tests.fixtures.stages import CONFIG, KEY, labelkit
-from vlm_clients.testing.loopback import LoopbackServer
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ from scipy.spatial.transform import Rotation
 
 torch = pytest.importorskip("torch")
 
-from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter, shard_path  # noqa: E402
@@ -19,6 +18,7 @@ from schemas.torch_dataset import (  # noqa: E402
     resize_sample,
     sample_arrays,
 )
+from tests.fixtures.synthetic_samples import synthetic_sample  # noqa: E402
 
 W, H, N_OBJ = 44, 32, 4
 

@@ -235,7 +235,7 @@ def test_a_bit_flip_without_a_manifest_fails_the_page_checksum(built, tmp_path):
 
 
 def test_an_order_that_is_not_a_permutation_is_refused(tmp_path, capsys):
-    from labelkit.ordermind.synthetic import synthetic_sample
+    from tests.fixtures.synthetic_samples import synthetic_sample
 
     pytest.importorskip("torch")
     rng = np.random.default_rng(0)

@@ -16,6 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.fixtures.loopback import Fault, LoopbackServer
 from vlm_clients.cache import ResponseCache
 from vlm_clients.config import LabelConfig, LabelerConfig, RetryPolicy
 from vlm_clients.engine import (
@@ -27,7 +28,6 @@ from vlm_clients.engine import (
 )
 from vlm_clients.labels import LabelRequest
 from vlm_clients.ratelimit import TokenBucket
-from vlm_clients.testing.loopback import Fault, LoopbackServer
 
 KEY_ENV = "LABELKIT_TEST_VLM_KEY"
 KEY = "fake-test-key-NOT-REAL-4f7c2a9e"
@@ -374,7 +374,7 @@ def test_plan_counts_tokens_cost_and_cache(tmp_path, key_env):
 
 
 def test_openrouter_reported_cost_wins(monkeypatch, key_env):
-    import vlm_clients.testing.loopback as lb
+    import tests.fixtures.loopback as lb
 
     body = lb._openai_body
 

@@ -251,7 +251,7 @@ def test_parser_takes_the_final_ranking_after_reasoning():
 
 
 def test_loopback_answers_both_styles():
-    from vlm_clients.testing.loopback import RequestContext, _answer_text
+    from tests.fixtures.loopback import RequestContext, _answer_text
 
     ctx = RequestContext("openai", "m", "", [1, 2, 3, 4], 0, 512, "abc", 0, 0)
     plain = _answer_text(ctx, None)
@@ -261,13 +261,13 @@ def test_loopback_answers_both_styles():
     assert parse_answer(step, [1, 2, 3, 4]).ranking == parse_answer(plain, [1, 2, 3, 4]).ranking
 
 
-def test_loopback_is_not_imported_by_the_labelling_code():
+def test_no_test_fixture_is_imported_by_the_labelling_code():
     import subprocess
     import sys
 
     code = (
         "import sys, labelkit.cli, labelkit.stages.label, vlm_clients, vlm_clients.engine\n"
-        "bad = [m for m in sys.modules if m.startswith('vlm_clients.testing')]\n"
+        "bad = [m for m in sys.modules if m == 'tests' or m.startswith('tests.')]\n"
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

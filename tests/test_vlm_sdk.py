@@ -6,8 +6,8 @@ import json
 
 import pytest
 
+from tests.fixtures.loopback import Fault, LoopbackServer
 from vlm_clients.prompt_text import build_prompt_text
-from vlm_clients.testing.loopback import Fault, LoopbackServer
 
 KEY = "sk-test-sdk-fidelity"
 IDS = [4, 8, 15]

@@ -19,5 +19,4 @@ Modules (import them directly; only ``plane`` and ``boxfit`` need open3d):
 - ``fitcheck``: grade a fitted box against its own mask's depth points.
 - ``solids``: splatted depth frames of boxes and bowls at any pose (tests, benchmarks).
 - ``metrics``: oriented-box IoU and the error measures used by tests and benchmarks.
-- ``synthetic``: rendered box scenes degraded like a real sensor and SAM (tests, benchmarks).
 """
