@@ -4,9 +4,10 @@
 
 Scenes: realistic clutter of the five YCB box sizes in the 0.6 m drop area: each box
 rests on a random face with a random yaw; about a quarter are stacked on an earlier box
-and about a sixth tilted by 10-40 degrees. Baseline, measured in the same run: a
-straightforward reference that loops over pairs in Python (footprint distance from the
-12 x 12 projected box edges, prism test by sampling a 7^3 grid of the other box).
+and about a sixth tilted by 10-40 degrees. Baseline, measured in the same run: the
+priors oracle of the tests (``tests/fixtures/priors_oracle.py``), which loops over pairs
+in Python (exact footprint distance from the 12 x 12 projected box edges, prism test by
+sampling a 7^3 grid of the other box).
 Prints a Markdown table of medians.
 """
 
@@ -24,18 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from generators.workspace import DROP_HALF_EXTENT, IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose  # noqa: E402
 from priors import PriorsConfig, compute_priors, sph_order  # noqa: E402
-from priors.geometry import box_corners, box_geometry, quat_to_matrix  # noqa: E402
+from priors.geometry import quat_to_matrix  # noqa: E402
 from schemas.records import ObjectArrays  # noqa: E402
+from tests.fixtures.priors_oracle import YCB_EXTENTS, reference_priors  # noqa: E402
 
-YCB_EXTENTS = np.array(
-    [
-        [0.0717, 0.1636, 0.2138],
-        [0.0452, 0.0921, 0.1762],
-        [0.0383, 0.0897, 0.1130],
-        [0.0298, 0.0727, 0.0894],
-        [0.0573, 0.0834, 0.1015],
-    ]
-)
 STACK_PROBABILITY = 0.25
 TILT_PROBABILITY = 0.15
 SIZES = (24, 36, 60)
@@ -85,87 +78,6 @@ def clutter_scene(rng: np.random.Generator, n: int) -> ObjectArrays:
     return ObjectArrays(
         ids=np.arange(1, n + 1, dtype=np.int32), centers=centers, quats=quats, extents=extents
     )
-
-
-# --------------------------------------------------------------- loop reference
-
-
-def _edges() -> list[tuple[int, int]]:
-    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
-    return [(a, b) for a in range(8) for b in range(a + 1, 8) if np.sum(signs[a] != signs[b]) == 1]
-
-
-EDGES = np.array(_edges())
-
-
-def _in_footprint(center, rot, half, xy) -> np.ndarray:
-    """(M,) bool: the vertical line through each point xy (M, 2) meets the box."""
-    p0 = (np.c_[xy, np.zeros(len(xy))] - center) @ rot
-    w = rot[2]
-    lo = np.full(len(xy), -np.inf)
-    hi = np.full(len(xy), np.inf)
-    ok = np.ones(len(xy), bool)
-    for m in range(3):
-        if abs(w[m]) < 1e-15:
-            ok &= np.abs(p0[:, m]) <= half[m]
-            continue
-        a, b = (-half[m] - p0[:, m]) / w[m], (half[m] - p0[:, m]) / w[m]
-        lo, hi = np.maximum(lo, np.minimum(a, b)), np.minimum(hi, np.maximum(a, b))
-    return ok & (lo <= hi)
-
-
-def _segment_distances(p0, p1, q0, q1) -> float:
-    """Least distance between every segment of (p0, p1) (A, 2) and of (q0, q1) (B, 2)."""
-
-    def point_seg(p, a, b):  # p (A, 1, 2); a, b (1, B, 2)
-        ab = b - a
-        t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300), 0, 1)
-        return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
-
-    p0, p1, q0, q1 = p0[:, None], p1[:, None], q0[None], q1[None]
-    d = np.minimum.reduce(
-        [point_seg(p0, q0, q1), point_seg(p1, q0, q1), point_seg(q0, p0, p1), point_seg(q1, p0, p1)]
-    )
-    return float(d.min())
-
-
-def reference_priors(objects: ObjectArrays, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """is_isolated, is_local_highest by per-pair loops (exact distances, sampled prisms)."""
-    geometry = box_geometry(objects)
-    corners = box_corners(geometry)
-    n = len(objects.ids)
-    rots = geometry.rotations
-    halves = objects.extents / 2
-    t = np.linspace(-0.5, 0.5, 7)
-    grid = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
-    nearest = np.full(n, np.inf)
-    blocked = np.zeros(n, bool)
-    for i in range(n):
-        for k in range(n):
-            if i == k:
-                continue
-            ci, ck = corners[i, :, :2], corners[k, :, :2]
-            if i < k:
-                inside = _in_footprint(objects.centers[k], rots[k], halves[k], ci).any() or (
-                    _in_footprint(objects.centers[i], rots[i], halves[i], ck).any()
-                )
-                d = (
-                    0.0
-                    if inside
-                    else _segment_distances(
-                        ci[EDGES[:, 0]], ci[EDGES[:, 1]], ck[EDGES[:, 0]], ck[EDGES[:, 1]]
-                    )
-                )
-                nearest[i] = min(nearest[i], d)
-                nearest[k] = min(nearest[k], d)
-            pts = objects.centers[k] + (grid * objects.extents[k]) @ rots[k].T
-            high = pts[:, 2] > corners[i, :, 2].max()
-            if (
-                high.any()
-                and _in_footprint(objects.centers[i], rots[i], halves[i], pts[high, :2]).any()
-            ):
-                blocked[i] = True
-    return nearest >= tau, ~blocked
 
 
 # ------------------------------------------------------------------------ timing

@@ -1,4 +1,5 @@
-"""Priors against brute-force references written here, independently of ``priors``.
+"""Priors against brute-force references written independently of ``priors`` (the oracle
+in ``tests/fixtures/priors_oracle.py``, which ``benchmarks/bench_priors.py`` shares).
 
 The references use scipy's rotation and convex hull, box corners and edges built from
 scratch, a vertical-line slab test for "is (x, y) in a box's footprint", exact
@@ -14,30 +15,22 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from priors import PriorsConfig, compute_priors
 from priors.geometry import box_corners, box_geometry
 from schemas.records import ObjectArrays
-
-YCB_EXTENTS = np.array(
-    [
-        [0.0717, 0.1636, 0.2138],
-        [0.0452, 0.0921, 0.1762],
-        [0.0383, 0.0897, 0.1130],
-        [0.0298, 0.0727, 0.0894],
-        [0.0573, 0.0834, 0.1015],
-    ]
+from tests.fixtures.priors_oracle import (
+    YCB_EXTENTS,
+    ref_blocked,
+    ref_corners,
+    ref_distance_exact,
+    ref_distance_sampled,
+    reference_priors,
 )
+
 EE_POSE = np.array([0.5, -0.4, 0.5, 0.0, 0.0, 0.0, 1.0])
-CORNER_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-EDGES = [
-    (a, b)
-    for a in range(8)
-    for b in range(a + 1, 8)
-    if np.sum(CORNER_SIGNS[a] != CORNER_SIGNS[b]) == 1
-]
 SETTINGS = settings(max_examples=120, deadline=None, derandomize=True)
 
 
@@ -88,111 +81,6 @@ def dyadic_scene(rng: np.random.Generator, n: int) -> ObjectArrays:
 
 
 scene_seeds = st.integers(min_value=0, max_value=2**32 - 1)
-
-
-# ------------------------------------------------------------------------- references
-
-
-def ref_rotations(quats: np.ndarray) -> np.ndarray:
-    return Rotation.from_quat(quats).as_matrix()
-
-
-def ref_corners(objects: ObjectArrays) -> np.ndarray:
-    """(N, 8, 3) from scipy's rotation: c + R (s * e / 2)."""
-    local = CORNER_SIGNS[None] * objects.extents[:, None, :] / 2.0
-    return objects.centers[:, None, :] + np.einsum(
-        "nij,ncj->nci", ref_rotations(objects.quats), local
-    )
-
-
-def in_footprint(objects: ObjectArrays, i: int, xy: np.ndarray, margin: float) -> np.ndarray:
-    """(M,) bool: the vertical line through each point xy (M, 2) meets box i grown by
-    ``margin`` along each of its axes (negative margin shrinks it)."""
-    rot = ref_rotations(objects.quats[i])
-    half = objects.extents[i] / 2.0 + margin
-    p0 = (np.c_[xy, np.zeros(len(xy))] - objects.centers[i]) @ rot  # box coords at z = 0
-    w = rot[2]  # d(box coords)/dz
-    lo = np.full(len(xy), -np.inf)
-    hi = np.full(len(xy), np.inf)
-    ok = np.ones(len(xy), bool)
-    for m in range(3):
-        if abs(w[m]) < 1e-15:
-            ok &= np.abs(p0[:, m]) <= half[m]
-            continue
-        a, b = (-half[m] - p0[:, m]) / w[m], (half[m] - p0[:, m]) / w[m]
-        lo, hi = np.maximum(lo, np.minimum(a, b)), np.minimum(hi, np.maximum(a, b))
-    return ok & (lo <= hi)
-
-
-def segment_distance(p0, p1, q0, q1) -> float:
-    """Exact distance between 2D segments p0p1 and q0q1."""
-
-    def cross(a, b):
-        return a[0] * b[1] - a[1] * b[0]
-
-    def point_seg(p, a, b):
-        ab = b - a
-        t = 0.0 if not ab.any() else np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0)
-        return float(np.linalg.norm(p - (a + t * ab)))
-
-    d1, d2 = cross(p1 - p0, q0 - p0), cross(p1 - p0, q1 - p0)
-    d3, d4 = cross(q1 - q0, p0 - q0), cross(q1 - q0, p1 - q0)
-    if d1 * d2 < 0 and d3 * d4 < 0:
-        return 0.0
-    return min(
-        point_seg(p0, q0, q1), point_seg(p1, q0, q1), point_seg(q0, p0, p1), point_seg(q1, p0, p1)
-    )
-
-
-def ref_distance_exact(objects: ObjectArrays, corners: np.ndarray, i: int, j: int) -> float:
-    """0 if a projected corner of one box lies in the other's footprint, else the least
-    distance between projected box edges (the footprint boundary is made of them)."""
-    if in_footprint(objects, j, corners[i, :, :2], 0.0).any():
-        return 0.0
-    if in_footprint(objects, i, corners[j, :, :2], 0.0).any():
-        return 0.0
-    return min(
-        segment_distance(corners[i, a, :2], corners[i, b, :2], corners[j, c, :2], corners[j, d, :2])
-        for a, b in EDGES
-        for c, d in EDGES
-    )
-
-
-def edge_samples(corners: np.ndarray, per_edge: int) -> np.ndarray:
-    """(12 * per_edge, 2): points along the 12 projected edges of one box."""
-    t = np.linspace(0.0, 1.0, per_edge)[:, None]
-    return np.concatenate(
-        [corners[a, :2] + t * (corners[b, :2] - corners[a, :2]) for a, b in EDGES]
-    )
-
-
-def ref_distance_sampled(objects, corners, i, j, per_edge) -> tuple[float, float]:
-    """Distance by dense sampling of both footprints' edges, and its tolerance."""
-    si, sj = edge_samples(corners[i], per_edge), edge_samples(corners[j], per_edge)
-    if in_footprint(objects, j, si, 0.0).any() or in_footprint(objects, i, sj, 0.0).any():
-        return 0.0, 0.0
-    spacing = max(np.ptp(corners[i, :, :2], 0).max(), np.ptp(corners[j, :, :2], 0).max())
-    spacing *= np.sqrt(2) / (per_edge - 1)
-    return float(cKDTree(sj).query(si)[0].min()), spacing
-
-
-def box_grid(objects: ObjectArrays, k: int, n: int) -> tuple[np.ndarray, float]:
-    """(n^3, 3) grid points filling box k (surfaces included) and the covering radius."""
-    t = np.linspace(-0.5, 0.5, n)
-    local = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3) * objects.extents[k]
-    pts = objects.centers[k] + local @ ref_rotations(objects.quats[k]).T
-    radius = 0.5 * np.linalg.norm(objects.extents[k] / (n - 1))
-    return pts, float(radius)
-
-
-def ref_blocked(objects: ObjectArrays, i: int, k: int, n: int, margin_sign: float) -> bool:
-    """Some grid point of box k lies in the prism above box i, with that prism shrunk
-    (margin_sign < 0, by 1e-9) or grown (margin_sign > 0, by the grid's covering radius)."""
-    z_top = ref_corners(objects)[i, :, 2].max()
-    pts, radius = box_grid(objects, k, n)
-    margin = radius if margin_sign > 0 else -1e-9
-    high = pts[:, 2] > z_top - margin
-    return bool((high & in_footprint(objects, i, pts[:, :2], margin)).any())
 
 
 # ---------------------------------------------------------------------------- tests
@@ -325,3 +213,27 @@ def test_isolated_implies_topmost_in_many_dense_scenes():
         assert result.is_local_highest.any()
         isolated += int(result.is_isolated.sum())
     assert isolated > 500  # the property was exercised
+
+
+def test_two_crossed_boxes_are_not_isolated():
+    """A plus sign: a long box across another, lying on it. No corner of either lies in
+    the other's footprint, but their edges cross, so the footprints are 0 apart: neither
+    box is isolated, and the lower one is not topmost. The oracle agrees with the priors."""
+    extent = (0.2, 0.04, 0.03)
+    yaw90 = Rotation.from_euler("z", 90, degrees=True).as_quat()
+    objects = ObjectArrays(
+        ids=np.array([1, 2], np.int32),
+        centers=np.array([[0.0, 0.0, 0.015], [0.0, 0.0, 0.045]]),
+        quats=np.array([[0.0, 0.0, 0.0, 1.0], yaw90]),
+        extents=np.array([extent, extent]),
+    )
+    corners = ref_corners(objects)
+    assert ref_distance_exact(objects, corners, 0, 1) == 0.0
+    cfg = PriorsConfig()
+    result = compute_priors(objects, EE_POSE, cfg)
+    isolated, highest = reference_priors(objects, cfg.isolation_threshold)
+    assert result.footprint_distances[0, 1] == 0.0
+    np.testing.assert_array_equal(result.is_isolated, [False, False])
+    np.testing.assert_array_equal(result.is_local_highest, [False, True])
+    np.testing.assert_array_equal(isolated, result.is_isolated)
+    np.testing.assert_array_equal(highest, result.is_local_highest)
