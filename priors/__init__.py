@@ -8,12 +8,19 @@ corners) and ``priors.ranking`` (Kendall tau). Entry points:
 - ``compute_priors(objects, ee_pose, cfg) -> ScenePriorResult``: independence and
   local-optimality priors plus the prompt attributes, vectorised over the scene.
 - ``prompt_attributes(result)`` / ``object_attributes(result)``: per-object dicts with the
-  prompt template's fields / ``schemas.records.ObjectAttributes``.
+  prompt template's fields / ``schemas.records.ObjectAttributes``; ``prompt_row(id,
+  attrs)`` builds one such dict from a stored ``ObjectAttributes``.
 - ``sph_order(objects, ee_pose, cfg)``: the spatial-priors heuristic pick order (ids).
 """
 
 from priors.config import DEFAULT_ISOLATION_THRESHOLD, ISOLATION_SAFETY_MARGIN, PriorsConfig
-from priors.scene import ScenePriorResult, compute_priors, object_attributes, prompt_attributes
+from priors.scene import (
+    ScenePriorResult,
+    compute_priors,
+    object_attributes,
+    prompt_attributes,
+    prompt_row,
+)
 from priors.sph import sph_order, sph_order_from_priors, sph_sort_keys
 
 __all__ = [
@@ -24,6 +31,7 @@ __all__ = [
     "compute_priors",
     "object_attributes",
     "prompt_attributes",
+    "prompt_row",
     "sph_order",
     "sph_order_from_priors",
     "sph_sort_keys",

@@ -109,27 +109,31 @@ def _shape_attributes(geometry: BoxGeometry, cfg: PriorsConfig) -> dict[str, np.
     }
 
 
-def prompt_attributes(result: ScenePriorResult) -> list[dict[str, object]]:
-    """One dict per object with the prompt template's fields, JSON-ready Python values.
+def prompt_row(object_id: int, attrs: ObjectAttributes) -> dict[str, object]:
+    """One object's fields of the prompt template, JSON-ready Python values (the one
+    builder: ``prompt_attributes`` and the label stage both use it).
 
     Keys: id (int), is_isolated, is_local_highest (bool), size, box_area,
     rotation_degree ("small"/"large", the class, as in the template),
     relative_position_to_robot (float, metres, unrounded: rounding is the prompt's job),
-    reachable (bool).
+    reachable (bool; None in annotations older than schema 2.1, which the prompt leaves
+    out).
     """
-    return [
-        {
-            "id": int(result.ids[i]),
-            "is_isolated": bool(result.is_isolated[i]),
-            "is_local_highest": bool(result.is_local_highest[i]),
-            "size": str(result.size_class[i]),
-            "box_area": str(result.box_area_class[i]),
-            "rotation_degree": str(result.rotation_class[i]),
-            "relative_position_to_robot": float(result.relative_position_to_robot[i]),
-            "reachable": bool(result.reachable[i]),
-        }
-        for i in range(result.count)
-    ]
+    return {
+        "id": int(object_id),
+        "is_isolated": attrs.is_isolated,
+        "is_local_highest": attrs.is_local_highest,
+        "size": attrs.size,
+        "box_area": attrs.box_area,
+        "rotation_degree": attrs.rotation_class,
+        "relative_position_to_robot": attrs.relative_position_to_robot,
+        "reachable": attrs.reachable,
+    }
+
+
+def prompt_attributes(result: ScenePriorResult) -> list[dict[str, object]]:
+    """One ``prompt_row`` per object, aligned with ``result.ids``."""
+    return [prompt_row(i, a) for i, a in zip(result.ids, object_attributes(result), strict=True)]
 
 
 def object_attributes(result: ScenePriorResult) -> list[ObjectAttributes]:

@@ -17,7 +17,9 @@ encoded PNG bytes. ``schemas.codec`` converts between the two.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
+from types import MappingProxyType
 
 import numpy as np
 
@@ -95,6 +97,19 @@ class ObjectAttributes:
     min_footprint_distance: float
     z_max: float
     reachable: bool | None = None
+
+
+NO_BOX = MappingProxyType(
+    {
+        "center_world": (math.nan,) * 3,
+        "quat_world": (math.nan,) * 4,
+        "euler_world": (math.nan,) * 3,
+        "extent": (math.nan,) * 3,
+        "center_cam": (math.nan,) * 3,
+    }
+)
+"""The box fields of an ``ObjectRecord`` whose box is not known (a real object before,
+or without, a fit): all NaN. Use ``ObjectRecord(..., **NO_BOX)`` or ``replace(obj, **NO_BOX)``."""
 
 
 @dataclass

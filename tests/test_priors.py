@@ -252,6 +252,27 @@ def test_prompt_and_record_attributes():
     assert records[0].z_max == pytest.approx(0.1)
 
 
+def test_the_label_stage_builds_the_same_prompt_rows_from_stored_attributes():
+    """Annotations store ``ObjectAttributes`` as dicts; the label stage's rows from them
+    equal ``prompt_attributes`` of the live result, and an object without a box is left
+    out."""
+    import dataclasses
+
+    from labelkit.stages.label import attributes_for_prompt
+
+    objects = scene(
+        ((0.0, 0.0, 0.05), IDENTITY, (0.2, 0.1, 0.1)),
+        ((0.03, 0.0, 0.125), IDENTITY, (0.1, 0.1, 0.05)),
+    )
+    r = compute_priors(objects, EE_POSE, CFG)
+    stored = [
+        {"id": int(i), "attributes": dataclasses.asdict(a)}
+        for i, a in zip(r.ids, object_attributes(r), strict=True)
+    ]
+    stored.append({"id": 9, "attributes": None})
+    assert attributes_for_prompt(stored) == prompt_attributes(r)
+
+
 def test_ee_pose_is_validated():
     with pytest.raises(ValueError, match="ee_pose"):
         compute_priors(scene(((0, 0, 0.05), IDENTITY, (0.1, 0.1, 0.1))), EE_POSE[:3], CFG)

@@ -20,7 +20,7 @@ from schemas.io import (
     sha256_file,
     shard_path,
 )
-from schemas.records import DEPTH_SCALE
+from schemas.records import DEPTH_SCALE, NO_BOX, ObjectRecord
 from tests.fixtures.samples import make_sample
 
 
@@ -121,3 +121,17 @@ def test_schemas_import_without_simulator_network_or_torch():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stderr
     assert int(done.stdout) >= 7
+
+
+def test_no_box_is_every_box_field_and_nan():
+    """``NO_BOX`` covers each pose and size field of a record, at its length, all NaN,
+    and a record built with it keeps its mask fields."""
+    obj = make_sample().objects[0]
+    box_fields = ("center_world", "quat_world", "euler_world", "extent", "center_cam")
+    assert tuple(NO_BOX) == box_fields
+    for name, value in NO_BOX.items():
+        assert len(value) == len(getattr(obj, name)) and np.isnan(value).all(), name
+    unfitted = ObjectRecord(**{**obj.to_dict(), "fit_quality": None, "attributes": None, **NO_BOX})
+    row = unfitted.to_dict()
+    assert all(np.isnan(row[name]).all() for name in box_fields)
+    assert row["bbox_2d"] == list(obj.bbox_2d)

@@ -78,7 +78,7 @@ from generators.real.plane import (
 )
 from generators.real.support import ScenePoints, Support, find_support, lowest_height
 from generators.workspace import EE_START_HEIGHT
-from schemas.records import FIT_FLAGS, HELD, FitQuality, ObjectRecord, Sample
+from schemas.records import FIT_FLAGS, HELD, NO_BOX, FitQuality, ObjectRecord, Sample
 
 HIGH_PERCENTILE = 98.0
 """Height of an object without a horizontal top face: this percentile of its point heights."""
@@ -657,11 +657,7 @@ def _top_height(record: ObjectRecord, frame: _Frame) -> float:
 def _with_fit(obj: ObjectRecord, quality: FitQuality, mask_px: int, visible: float) -> ObjectRecord:
     return replace(
         obj,
-        center_world=_NAN3,
-        quat_world=(math.nan,) * 4,
-        euler_world=_NAN3,
-        extent=_NAN3,
-        center_cam=_NAN3,
+        **NO_BOX,
         visible_px=mask_px,
         visibility=visible,
         fit_quality=quality,

@@ -52,7 +52,6 @@ frame from the table plane and returns it.
 from __future__ import annotations
 
 import logging
-import math
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -74,7 +73,7 @@ from generators.real.layouts import (
     natural_key,
     resolve_pattern,
 )
-from schemas.records import HELD, ObjectRecord, Sample, sample_id_for, scene_id_for
+from schemas.records import HELD, NO_BOX, ObjectRecord, Sample, sample_id_for, scene_id_for
 
 __all__ = [
     "LAYOUTS", "Categories", "FrameConfig", "FrameFiles", "ImportStats", "Layout", "RealConfig",
@@ -308,7 +307,6 @@ def initial_objects(
     visibility = mask pixels with depth / mask pixels (0 for an empty mask); truncated =
     the mask touches the image border (the object may continue outside the frame).
     """
-    nan3 = (math.nan,) * 3
     out = []
     for obj_id in instances.ids:
         mask = instances.labels == obj_id
@@ -319,11 +317,7 @@ def initial_objects(
             ObjectRecord(
                 id=int(obj_id),
                 category=categories.get(int(obj_id), UNKNOWN_CATEGORY),
-                center_world=nan3,
-                quat_world=(math.nan,) * 4,
-                euler_world=nan3,
-                extent=nan3,
-                center_cam=nan3,
+                **NO_BOX,
                 bbox_2d=bbox,
                 visible_px=count,
                 visibility=with_depth / count if count else 0.0,

@@ -33,6 +33,7 @@ from labelkit.config import HASH_IF_SET
 from labelkit.errors import UsageError
 from labelkit.physics.config import PhysicsConfig
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
+from priors.scene import prompt_row
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import read_table
 from schemas.records import ObjectAttributes
@@ -184,19 +185,7 @@ def attributes_for_prompt(objects: list[dict]) -> list[dict]:
         a = o.get("attributes")
         if a is None:
             continue  # an object without a box cannot be described (real data, unfitted)
-        attrs = ObjectAttributes(**a)
-        out.append(
-            {
-                "id": int(o["id"]),
-                "is_isolated": attrs.is_isolated,
-                "is_local_highest": attrs.is_local_highest,
-                "size": attrs.size,
-                "box_area": attrs.box_area,
-                "rotation_degree": attrs.rotation_class,
-                "relative_position_to_robot": attrs.relative_position_to_robot,
-                "reachable": attrs.reachable,  # None before schema 2.1: left out of the prompt
-            }
-        )
+        out.append(prompt_row(int(o["id"]), ObjectAttributes(**a)))
     return out
 
 
