@@ -25,6 +25,7 @@ from labelkit.errors import (
     EXIT_OK,
     StepFailed,
 )
+from schemas.errors import InputError
 
 LOG_DIR_ENV = "LABELKIT_LOG_DIR"
 """Where tracebacks of unexpected errors go (default: the per-user ``log_dir()``)."""
@@ -246,7 +247,6 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     from labelkit import commands
-    from schemas.errors import InputError
 
     handler = getattr(commands, f"cmd_{args.command}", None) or commands.cmd_stage
     try:

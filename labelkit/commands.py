@@ -21,7 +21,16 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
 from labelkit.config import load_config
 from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
 from labelkit.manifest import format_manifest, read_manifest
+from schemas.cache import is_cache
 from schemas.errors import InputError
+from schemas.io import (
+    check_schema,
+    iter_samples,
+    read_parquet,
+    read_sample,
+    shard_files,
+    unlisted_files,
+)
 
 
 def _section(args: argparse.Namespace, cls, section: str):
@@ -111,7 +120,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--max-steps {args.max_steps}: expected a number of steps >= 1")
     check_device(args.device)
     check_out(args.out, reads=[args.input, args.config])
-    from schemas.cache import is_cache
 
     cached = is_cache(args.input)
     if not cached:  # a training cache (labelkit cache) is checked when read
@@ -199,8 +207,6 @@ def check_max_objects(bench: Path, cfg) -> None:
     """Refuse a ``[train] data.max_objects`` below the benchmark's largest object count
     (found from the ``objects`` list lengths, before anything is written)."""
     import pyarrow.compute as pc
-
-    from schemas.io import read_parquet, shard_files
 
     most = 0
     for f in shard_files(bench):
@@ -327,8 +333,6 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def require_samples(folder: Path, command: str) -> None:
     """``folder`` must hold sample shards (a generate or benchmark folder), else exit 2."""
-    from schemas.io import check_schema, shard_files
-
     folder = Path(folder)
     if not folder.exists():
         raise UsageError(f"{folder}: no such folder")
@@ -343,7 +347,6 @@ def require_samples(folder: Path, command: str) -> None:
 
 def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import has_boxes, render_sample_png, with_annotations
-    from schemas.io import iter_samples, read_sample
 
     if args.out is not None:
         check_utf8(args.out, "--out")
@@ -453,8 +456,6 @@ def verify_folders(manifests: dict[Path, dict]) -> list[str]:
 def unlisted_in(manifests: dict[Path, dict]) -> list[str]:
     """One line per file under a stage folder's ``data/`` that its manifest does not list
     (readers never read such a file; a copy or an output written inside the folder)."""
-    from schemas.io import unlisted_files
-
     return [
         f"{f}: not listed in {d / 'manifest.json'} (readers ignore it; remove it)"
         for d in manifests

@@ -33,7 +33,7 @@ from typing import Any
 from labelkit import __version__
 from labelkit.errors import DamagedShard, ManifestMismatch
 from schemas.arrow import SCHEMA_VERSION, missing_since
-from schemas.io import ShardInfo
+from schemas.io import ShardInfo, cached_sha256
 
 MANIFEST = "manifest.json"
 
@@ -263,8 +263,6 @@ def done_shards(stage_dir: str | os.PathLike, verify: bool = False) -> set[int]:
 
 def shard_problem(stage_dir: str | os.PathLike, index: int, data: dict | None = None) -> str | None:
     """Why committed shard ``index`` cannot be used (missing, size, sha256), or None."""
-    from schemas.io import cached_sha256
-
     data = data if data is not None else read_manifest(stage_dir) or {}
     entry = data.get("shards", {}).get(str(index))
     if not entry or entry.get("status") != "done":

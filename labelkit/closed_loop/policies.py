@@ -21,8 +21,9 @@ Built in:
   degraded by ``EvalConfig.perception``) -> depth points -> RANSAC oriented boxes
   (``generators.real.boxfit``) -> ORDER on the fitted boxes; returns detections.
 
-Optional dependencies (priors, vlm_clients' engine, torch, the box fitter's open3d) are
-imported when the policy is built, so the evaluator itself imports none of them.
+Optional dependencies (vlm_clients' engine and httpx, torch, the box fitter's open3d)
+are imported when the policy is built, so the evaluator itself imports none of them;
+``priors`` (numpy only) is imported at the top.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.geometry import box_tops
 from labelkit.closed_loop.observation import Observation, to_sample
 from labelkit.closed_loop.targets import Target
+from priors import PriorsConfig, compute_priors, prompt_attributes, sph_order, sph_order_from_priors
 
 
 @runtime_checkable
@@ -106,10 +108,6 @@ class SphPolicy:
     uses_image = False
 
     def __init__(self) -> None:
-        try:
-            from priors import PriorsConfig, sph_order
-        except ImportError as e:  # the priors package is another stage's work
-            raise RuntimeError(f"policy 'sph' needs priors.sph_order and PriorsConfig: {e}") from e
         self._order = sph_order
         self._cfg = PriorsConfig()
 
@@ -136,10 +134,9 @@ class VlmPolicy:
         import dataclasses
 
         try:
-            from priors import PriorsConfig
             from vlm_clients.engine import label_requests
         except ImportError as e:
-            raise RuntimeError(f"policy 'vlm' needs priors and vlm_clients.engine: {e}") from e
+            raise RuntimeError(f"policy 'vlm' needs vlm_clients.engine: {e}") from e
         labs = [lab for lab in cfg.vlm.labelers if labeler in (None, lab.name)][:1]
         if not labs:
             names = [lab.name for lab in cfg.vlm.labelers]
@@ -152,7 +149,6 @@ class VlmPolicy:
         self.name = f"vlm:{one.name}"
 
     def plan(self, obs: Observation, rng: np.random.Generator) -> list[int]:
-        from priors import compute_priors, prompt_attributes, sph_order_from_priors
         from vlm_clients.labels import make_request
 
         objs = _objects(obs, self.name)

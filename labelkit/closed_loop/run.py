@@ -39,6 +39,7 @@ from labelkit.closed_loop.metrics import EpisodeMetrics
 from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
 from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
+from labelkit.config import to_dict
 from labelkit.errors import UsageError
 from labelkit.orphans import exit_with_parent
 from labelkit.viz.episode import recorder_for
@@ -258,8 +259,6 @@ def _rows(cfg: EvalConfig, summaries: dict[EpisodeTask, EpisodeSummary]) -> list
 
 def _write_config(cfg: EvalConfig, out: Path) -> None:
     import pybullet
-
-    from labelkit.config import to_dict
 
     info = {
         "config": to_dict(cfg),

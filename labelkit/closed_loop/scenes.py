@@ -50,6 +50,7 @@ from generators.sim.fill import (  # noqa: F401  (FILL_* re-exported for the eva
     fill_workspace,
 )
 from labelkit.closed_loop.world import BoxSpec, EvalObject, EvalWorld, build_box_world
+from labelkit.config import HASH_AS, to_dict
 from schemas.records import DIFFICULTIES
 
 
@@ -88,8 +89,6 @@ class GeneratedScenes:
         return self._restore(client, path, self._key(difficulty, episode))
 
     def _key(self, difficulty: str, episode: int) -> str:
-        from labelkit.config import HASH_AS, to_dict
-
         fields = to_dict(self.scene)
         # Rendering only, or the generator's own rollouts and refills (this source fills
         # with ``fill_rounds``): left out, so the snapshots' keys stay as they were; so are

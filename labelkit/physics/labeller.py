@@ -26,6 +26,8 @@ from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from generators.sim.generate import rollout_states
 from generators.sim.object_sets import scene_object_set
+from labelkit.config import from_dict
+from labelkit.errors import UsageError
 from labelkit.physics.config import PhysicsConfig
 from labelkit.physics.rank import FORMAT, rank_state, sample_rng
 from labelkit.physics.trial import PoseState, snapshot
@@ -47,11 +49,7 @@ def plan_extra(cfg, scenes: Path, annotated: Path) -> dict:
     """The label stage's plan entries: the generator settings scenes are rebuilt with and
     the priors of the SPH order (from the generate and annotate manifests). Real frames
     are refused (``UsageError``), before anything is written."""
-    from generators.sim.config import SimConfig
-    from labelkit.config import from_dict
-    from labelkit.errors import UsageError
     from labelkit.manifest import read_manifest
-    from priors import PriorsConfig
 
     gen = (read_manifest(scenes) or {}).get("config") or {}
     source = gen.get("source", "sim")

@@ -40,13 +40,14 @@ from pathlib import Path
 import numpy as np
 
 from labelkit.config import HASH_IF_SET, ConfigError
+from labelkit.errors import DamagedShard
 from labelkit.fusion import FusionConfig, fuse_labels
 from labelkit.images import scene_rows
-from labelkit.manifest import read_manifest
+from labelkit.manifest import manifest_input, read_manifest
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
-from schemas.arrow import SAMPLE_SCHEMA
-from schemas.codec import label_from_dict
-from schemas.io import iter_rows, read_table
+from schemas.arrow import IMAGE_COLUMNS, SAMPLE_SCHEMA, SCHEMA_VERSION
+from schemas.codec import decode_png, label_from_dict
+from schemas.io import iter_rows, iter_samples, read_table
 from schemas.records import FIT_FLAGS, HELD, SPLITS
 
 SCHEMA = SAMPLE_SCHEMA
@@ -98,8 +99,6 @@ STAGE = StageSpec(
 
 def stage_inputs(labels_dir: Path) -> dict[str, str]:
     """The label, annotate and generate folders behind a label folder (from manifests)."""
-    from labelkit.manifest import manifest_input, read_manifest
-
     labels_dir = Path(labels_dir)
     lab = read_manifest(labels_dir)
     if lab is None or lab.get("stage") != "label":
@@ -314,10 +313,6 @@ def pickable_ids(objects: list[dict]) -> list[int]:
 def check_images(row: dict, scenes: str, index: int) -> None:
     """Decode every image column of a row before it is exported; a row that does not
     decode stops the shard with a message naming the sample and the generate shard."""
-    from labelkit.errors import DamagedShard
-    from schemas.arrow import IMAGE_COLUMNS
-    from schemas.codec import decode_png
-
     for column in IMAGE_COLUMNS:
         try:
             decode_png(row[column], f"{row['sample_id']} {column}")
@@ -334,8 +329,6 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     """Write ``splits.json`` and the dataset card (``README.md``, figures and
     ``label_audit.json``)."""
     from labelkit.card import write_card
-    from labelkit.manifest import read_manifest
-    from schemas.io import iter_samples
 
     split_of = plan.extra["_split_of"]
     splits = {s: sorted(k for k, v in split_of.items() if v == s) for s in SPLITS}
@@ -363,7 +356,6 @@ def collect_card_stats(out_dir: Path):
     from labelkit.audit import LabelAudit
     from labelkit.card import CardStats
     from labelkit.card_stats import ReachCounts
-    from schemas.arrow import SCHEMA_VERSION
 
     counts: Counter = Counter()
     categories: Counter = Counter()

@@ -23,7 +23,7 @@ from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_inp
 from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
 from schemas.codec import decode_row
-from schemas.io import iter_rows
+from schemas.io import iter_rows, parquet_file, shard_files
 from schemas.records import FIT_FLAGS, ObjectArrays, ObjectRecord, Sample
 
 SCHEMA = ANNOTATION_SCHEMA
@@ -114,8 +114,6 @@ def fit_flag_stats(counts: Counter) -> dict[str, int]:
 
 
 def _is_real(path: Path) -> bool:
-    from schemas.io import parquet_file, shard_files
-
     pf = parquet_file(shard_files(path)[0] if Path(path).is_dir() else path)
     if pf.metadata.num_rows == 0:
         return False

@@ -55,7 +55,8 @@ from labelkit.manifest import (  # noqa: F401  (input_shards, require_input: re-
     shard_done,
     shard_problem,
 )
-from schemas.io import ShardWriter, shard_path
+from schemas.errors import DamagedFile
+from schemas.io import ShardWriter, check_schema, shard_path
 
 Sharding = Literal["source", "follow", "gather"]
 """``source``: shards are the stage's own (generate). ``follow``: shard i reads shard i
@@ -164,10 +165,6 @@ def check_input_schemas(stage_dir: Path) -> None:
     A shard that cannot be read as Parquet and no longer matches its manifest (a
     truncated file) is skipped here: a build redoes it before any reader opens it, and
     a lone stage's reader refuses it with one line (``schemas.errors.DamagedFile``)."""
-    from labelkit.manifest import shard_problem
-    from schemas.errors import DamagedFile
-    from schemas.io import check_schema
-
     data = read_manifest(stage_dir) or {}
     for key, entry in (data.get("shards") or {}).items():
         path = Path(stage_dir) / entry.get("file", "")

@@ -30,6 +30,7 @@ from schemas.cache import (
     CODECS,
     DEFAULT_CODEC,
     cache_file_name,
+    verify_cache,
     write_cache_file,
 )
 from schemas.io import check_schema, shard_files
@@ -126,8 +127,6 @@ def write_shard(cfg: CacheConfig, plan: StagePlan, index: int, path: Path, stats
 
 def report(cfg: CacheConfig, plan: StagePlan, out_dir: Path) -> list[str]:
     """The summary lines of a complete cache: samples, size per sample, verification."""
-    from schemas.cache import verify_cache
-
     data = read_manifest(out_dir) or {}
     done = [e for e in (data.get("shards") or {}).values() if e.get("status") == "done"]
     rows = sum(e["rows"] for e in done)

@@ -35,6 +35,7 @@ from labelkit.physics.config import PhysicsConfig
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from priors.scene import prompt_row
 from schemas.arrow import LABEL_SCHEMA
+from schemas.codec import decode_png
 from schemas.io import read_table
 from schemas.records import ObjectAttributes
 from vlm_clients.config import LabelConfig
@@ -191,7 +192,6 @@ def attributes_for_prompt(objects: list[dict]) -> list[dict]:
 
 def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
     from labelkit.images import scene_rows
-    from schemas.codec import decode_png
     from vlm_clients.labels import make_request
 
     cfg = cfg.vlm_config() if isinstance(cfg, LabelStageConfig) else cfg
