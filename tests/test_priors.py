@@ -22,6 +22,7 @@ from priors import (
 )
 from priors.workspace import SUCTION_CUP_RADIUS
 from schemas.records import ObjectArrays, ObjectAttributes
+from vlm_clients.prompt_text import ATTRIBUTE_KEYS, REACH_KEY
 
 REPO = Path(__file__).resolve().parents[1]
 EE_POSE = np.array([0.5, -0.4, 0.5, 0.0, 0.0, 0.0, 1.0])
@@ -225,16 +226,7 @@ def test_prompt_and_record_attributes():
     )
     r = compute_priors(objects, EE_POSE, CFG)
     rows = prompt_attributes(r)
-    assert list(rows[0]) == [
-        "id",
-        "is_isolated",
-        "is_local_highest",
-        "size",
-        "box_area",
-        "rotation_degree",
-        "relative_position_to_robot",
-        "reachable",
-    ]
+    assert tuple(rows[0]) == ATTRIBUTE_KEYS + (REACH_KEY,)  # the prompt template's order
     assert rows[1] == {
         "id": 2,
         "is_isolated": False,
