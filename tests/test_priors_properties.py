@@ -237,3 +237,15 @@ def test_two_crossed_boxes_are_not_isolated():
     np.testing.assert_array_equal(result.is_local_highest, [False, True])
     np.testing.assert_array_equal(isolated, result.is_isolated)
     np.testing.assert_array_equal(highest, result.is_local_highest)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(seed=scene_seeds, n=st.integers(2, 8), spread=st.sampled_from([0.08, 0.2, 0.3]))
+def test_the_oracle_isolates_as_the_priors_do(seed, n, spread):
+    """The benchmark's baseline (``reference_priors``, exact distances, pruned pairs)
+    gives the priors' isolation flags."""
+    objects = random_scene(np.random.default_rng(seed), n, spread)
+    cfg = PriorsConfig()
+    isolated, _ = reference_priors(objects, cfg.isolation_threshold)
+    result = compute_priors(objects, EE_POSE, cfg)
+    np.testing.assert_array_equal(isolated, result.is_isolated)
