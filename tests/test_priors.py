@@ -22,6 +22,7 @@ from priors import (
 )
 from priors.workspace import SUCTION_CUP_RADIUS
 from schemas.records import ObjectArrays, ObjectAttributes
+from vlm_clients.prompt_text import ATTRIBUTE_KEYS, REACH_KEY
 
 REPO = Path(__file__).resolve().parents[1]
 EE_POSE = np.array([0.5, -0.4, 0.5, 0.0, 0.0, 0.0, 1.0])
@@ -225,16 +226,7 @@ def test_prompt_and_record_attributes():
     )
     r = compute_priors(objects, EE_POSE, CFG)
     rows = prompt_attributes(r)
-    assert list(rows[0]) == [
-        "id",
-        "is_isolated",
-        "is_local_highest",
-        "size",
-        "box_area",
-        "rotation_degree",
-        "relative_position_to_robot",
-        "reachable",
-    ]
+    assert tuple(rows[0]) == ATTRIBUTE_KEYS + (REACH_KEY,)  # the prompt template's order
     assert rows[1] == {
         "id": 2,
         "is_isolated": False,
@@ -250,6 +242,27 @@ def test_prompt_and_record_attributes():
     assert isinstance(records[0], ObjectAttributes)
     assert records[0].is_local_highest is False and records[0].size == "large"
     assert records[0].z_max == pytest.approx(0.1)
+
+
+def test_the_label_stage_builds_the_same_prompt_rows_from_stored_attributes():
+    """Annotations store ``ObjectAttributes`` as dicts; the label stage's rows from them
+    equal ``prompt_attributes`` of the live result, and an object without a box is left
+    out."""
+    import dataclasses
+
+    from labelkit.stages.label import attributes_for_prompt
+
+    objects = scene(
+        ((0.0, 0.0, 0.05), IDENTITY, (0.2, 0.1, 0.1)),
+        ((0.03, 0.0, 0.125), IDENTITY, (0.1, 0.1, 0.05)),
+    )
+    r = compute_priors(objects, EE_POSE, CFG)
+    stored = [
+        {"id": int(i), "attributes": dataclasses.asdict(a)}
+        for i, a in zip(r.ids, object_attributes(r), strict=True)
+    ]
+    stored.append({"id": 9, "attributes": None})
+    assert attributes_for_prompt(stored) == prompt_attributes(r)
 
 
 def test_ee_pose_is_validated():
