@@ -56,7 +56,7 @@ def write_benchmark(root: Path, samples: int) -> None:
 
 
 def run(bench: Path, cfg: Path, out: Path, nproc: int, steps: int) -> float:
-    from labelkit.ordermind.train import steady_rate
+    from labelkit.ordermind.run_log import steady_rate
 
     cmd = [sys.executable, "-m", "labelkit", "train", str(bench), str(cfg), "--out", str(out),
            "--max-steps", str(steps)]  # fmt: skip

@@ -165,8 +165,8 @@ def data_parallel(args, dev: torch.device) -> dict:
     import subprocess
     import sys
 
+    from labelkit.ordermind.run_log import read_summary, steady_rate
     from labelkit.ordermind.synthetic import synthetic_sample
-    from labelkit.ordermind.train import read_summary, steady_rate
     from schemas.arrow import SAMPLE_SCHEMA
     from schemas.codec import encode_sample
     from schemas.io import ShardWriter

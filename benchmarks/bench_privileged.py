@@ -26,8 +26,10 @@ import torch
 
 from labelkit.ordermind.data import DataConfig, make_dataset, make_loader
 from labelkit.ordermind.model import build_model
-from labelkit.ordermind.objects import ObjectBatches, ObjectTable
-from labelkit.ordermind.train import TrainConfig, compute_loss, split_folder
+from labelkit.ordermind.objective import compute_loss
+from labelkit.ordermind.privileged import ObjectBatches, ObjectTable
+from labelkit.ordermind.train_config import TrainConfig
+from labelkit.ordermind.train_data import split_folder
 
 
 def step_rate(cfg: TrainConfig, batches, steps: int, model_step: bool) -> float:

@@ -102,7 +102,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     Under torchrun every process runs this command: each joins the process group, trains
     its share, and rank 0 prints the summary."""
     from labelkit.ordermind import distributed
-    from labelkit.ordermind.train import TrainConfig, train
+    from labelkit.ordermind.train import train
+    from labelkit.ordermind.train_config import TrainConfig
 
     nproc = getattr(args, "nproc", None)
     if nproc is not None and nproc < 1:

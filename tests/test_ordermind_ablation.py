@@ -14,9 +14,9 @@ from labelkit.ordermind.model import (  # noqa: E402
     SpatialGraph,
     count_parameters,
 )
-from labelkit.ordermind.objects import ObjectTable  # noqa: E402
+from labelkit.ordermind.privileged import ObjectTable  # noqa: E402
 from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
-from labelkit.ordermind.train import TrainConfig  # noqa: E402
+from labelkit.ordermind.train_config import TrainConfig  # noqa: E402
 
 TINY = dict(stem_channels=8, stage_channels=(8, 16, 16, 32), stage_blocks=(1, 1, 1, 1), neck_channels=16,
             head_channels=16, d_model=32, n_heads=4, order_layers=2, knn_k=3, memory_size=(2, 3),

@@ -24,9 +24,9 @@ from labelkit.cli import main  # noqa: E402
 from labelkit.ordermind import TrainConfig, train  # noqa: E402
 from labelkit.ordermind.data import CenterNetTargets, DataConfig  # noqa: E402
 from labelkit.ordermind.distributed import share  # noqa: E402
-from labelkit.ordermind.objects import ObjectBatches, ObjectTable  # noqa: E402
+from labelkit.ordermind.privileged import ObjectBatches, ObjectTable  # noqa: E402
+from labelkit.ordermind.run_log import read_steps  # noqa: E402
 from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
-from labelkit.ordermind.train import read_steps  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter  # noqa: E402

@@ -11,7 +11,7 @@ from labelkit.cli import main  # noqa: E402
 from labelkit.errors import UsageError  # noqa: E402
 from labelkit.ordermind import TrainConfig, evaluate, train  # noqa: E402
 from labelkit.ordermind.data import DataConfig  # noqa: E402
-from labelkit.ordermind.objects import ObjectBatches, ObjectTable  # noqa: E402
+from labelkit.ordermind.privileged import ObjectBatches, ObjectTable  # noqa: E402
 from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402

@@ -176,9 +176,10 @@ def test_bev_map_perfect_shifted_and_average_precision():
 
 def test_compute_loss_adds_the_first_pick_term_only_when_weighted():
     from labelkit.ordermind.model import OrderMindConfig, PrivilegedOrderMind
-    from labelkit.ordermind.objects import ObjectTable
+    from labelkit.ordermind.objective import compute_loss
+    from labelkit.ordermind.privileged import ObjectTable
     from labelkit.ordermind.synthetic import synthetic_sample
-    from labelkit.ordermind.train import TrainConfig, compute_loss
+    from labelkit.ordermind.train_config import TrainConfig
 
     samples = [synthetic_sample(np.random.default_rng(i), 64, 48, 6, i) for i in range(2)]
     b = ObjectTable.from_samples(samples).batch(np.arange(2), 10)

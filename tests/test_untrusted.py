@@ -246,7 +246,7 @@ def test_an_order_that_is_not_a_permutation_is_refused(tmp_path, capsys):
         w.write_rows([encode_sample(sample)])
     with pytest.raises(InvalidOrder, match="permutation"):
         list(iter_samples(tmp_path / "b"))
-    from labelkit.ordermind.objects import ObjectTable
+    from labelkit.ordermind.privileged import ObjectTable
 
     with pytest.raises(InvalidOrder, match=sample.sample_id):
         ObjectTable.from_benchmark(tmp_path / "b", None)

@@ -187,7 +187,7 @@ class ModelPolicy:
         if not checkpoint:
             raise ValueError("policy 'model' needs a checkpoint: model:PATH")
         try:
-            from labelkit.ordermind.predict import OrderMindPolicy
+            from labelkit.ordermind.policy import OrderMindPolicy
         except ImportError as e:  # torch is an optional extra
             raise RuntimeError(f"policy 'model' needs labelkit.ordermind (torch): {e}") from e
         self._model = OrderMindPolicy(checkpoint)
@@ -198,11 +198,10 @@ class ModelPolicy:
         sample = to_sample(obs, obs.objects, f"eval-{obs.scene_key}-d{obs.decision:03d}")
         if self.privileged:
             return [int(i) for i in self._model.plan(sample)]
-        sample.instances = np.zeros_like(sample.instances)  # a vision model sees no masks
         return [
             Target(np.array(b.center_world), np.array(b.quat_world), np.array(b.extent),
                    None, f"{b.category} {b.confidence:.2f}")
-            for b in self._model.detections(sample)
+            for b in self._model.detections(sample)  # masks blanked: a vision model sees none
         ]  # fmt: skip
 
 

@@ -1,4 +1,4 @@
-"""Checkpoints of the reference OrderMind model: the format and how one is loaded.
+"""Checkpoints of the reference OrderMind model: the format, how one is written and read.
 
 A checkpoint is a ``torch.save`` of a dict holding tensors and plain types only
 (``dict``, ``list``, ``tuple``, ``str``, ``int``, ``float``, ``bool``, ``None``)::
@@ -13,6 +13,12 @@ only those types and never calls a function named in the file. A file that needs
 anything else (a pickle calling ``os.system``, a pickled model object) is refused
 with one line (``UsageError``), as is a file of another kind (not a dict, another
 ``format``, a ``model_config`` or ``model`` of another shape).
+
+Writing (``Saver``, ``save_checkpoint``): ``RUN_DIR/last.pt`` atomically, and
+``RUN_DIR/step-XXXXXXX.pt`` every ``checkpoint_every`` steps. The data position
+(``RunState``: stage, epoch, rows of the epoch's order consumed) and every process's
+RNG state make a resumed run take the very batch and step the uninterrupted run would
+have taken (``run_state``, ``restore_optimizer``, ``restore_rng``).
 """
 
 from __future__ import annotations
@@ -20,11 +26,14 @@ from __future__ import annotations
 import os
 import pickle
 import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 
-from labelkit.config import from_dict
+from labelkit.config import from_dict, to_dict
 from labelkit.errors import UsageError
+from labelkit.ordermind.distributed import Dist
 from labelkit.ordermind.model import OrderMindConfig, build_model
 from labelkit.ordermind.train_config import TrainConfig
 
@@ -33,6 +42,9 @@ REQUIRED_KEYS = {"train_config": dict, "model_config": dict, "model": dict}
 """Keys every checkpoint holds, with their type; a resumable one also has the optimizer's."""
 
 FROM_TRAIN = "expected a checkpoint written by labelkit train"
+LAST_CHECKPOINT = "last.pt"
+RUNTIME_FIELDS = ("progress", "data.num_workers", "cpu_threads")
+"""Config fields a run may change on resume: they do not change a step's result."""
 
 
 def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
@@ -101,3 +113,153 @@ def load_checkpoint(
             f"{path}: checkpoint field 'model' does not fit its model_config ({first})"
         ) from None
     return model.to(device).eval(), cfg
+
+
+@dataclass
+class RunState:
+    """Where a run is: ``consumed[0]`` is the rows of this epoch's order consumed
+    (global batches, whatever the number of processes). ``next_stream`` and streams
+    other than 0 belong to the per-worker stream order of earlier labelkit versions,
+    which a resume refuses."""
+
+    stage: int = 0
+    epoch: int = 0
+    step: int = 0
+    stage_step: int = 0
+    consumed: dict[int, int] = field(default_factory=dict)
+    next_stream: int = 0
+
+
+def run_state(ckpt: dict, path: Path) -> RunState:
+    """The ``RunState`` stored in a checkpoint; ``UsageError`` for a data position this
+    version cannot continue exactly (the per-worker streams of earlier versions)."""
+    state = RunState(**ckpt["state"])
+    state.consumed = {int(k): int(v) for k, v in state.consumed.items()}
+    if state.next_stream != 0 or any(k != 0 for k in state.consumed):
+        raise UsageError(
+            f"{path}: its data position is per DataLoader worker (an earlier labelkit's stream "
+            "order), which this version cannot continue exactly; train into a new --out folder"
+        )
+    return state
+
+
+class Saver:
+    """Writes checkpoints on rank 0 (the other ranks get the path and write nothing)."""
+
+    def __init__(self, run_dir: Path, d: Dist, cfg: TrainConfig) -> None:
+        self.run_dir, self.d, self.cfg = run_dir, d, cfg
+
+    def save(self, model, opt, sched, scaler, state: RunState, keep_step: bool = False) -> Path:
+        rng = rank_rng_states(self.d)  # every process takes part
+        if not self.d.main:
+            return self.run_dir / LAST_CHECKPOINT
+        return save_checkpoint(self.run_dir, model, opt, sched, scaler, self.cfg, state,
+                               keep_step, self.d.world_size, rng)  # fmt: skip
+
+
+def save_checkpoint(
+    run_dir: Path, model, opt, sched, scaler, cfg, state: RunState, keep_step: bool = False,
+    world_size: int = 1, rank_rng: list[dict] | None = None,
+) -> Path:  # fmt: skip
+    """Write ``last.pt`` atomically (and ``step-XXXXXXX.pt`` when ``keep_step``).
+
+    Tensors and plain Python values only. ``world_size`` (the processes that trained
+    it) is a record: a resume on any number of processes takes the same next batch.
+    ``rank_rng``: each process's RNG state (``rank_rng_states``)."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "train_config": to_dict(cfg),
+        "model_config": to_dict(model.cfg),
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "scaler": scaler.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "cuda_rng": torch.cuda.get_rng_state() if torch.cuda.is_available() else None,
+        "state": {**vars(state), "consumed": dict(state.consumed)},
+        "world_size": int(world_size),
+        "rank_rng": rank_rng if rank_rng is not None else rank_rng_states(Dist()),
+    }
+    last = run_dir / LAST_CHECKPOINT
+    tmp = run_dir / f".{LAST_CHECKPOINT}.tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, last)
+    if keep_step:
+        torch.save(payload, run_dir / f"step-{state.step:07d}.pt")
+    return last
+
+
+def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
+    saved, now = _flat(ckpt["train_config"]), _flat(to_dict(cfg))
+    for key in RUNTIME_FIELDS:
+        saved.pop(key, None), now.pop(key, None)
+    if saved != now:
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        raise UsageError(
+            f"the checkpoint in this run folder was trained with another config (differs in: "
+            f"{', '.join(diff)}); use a new --out folder or the same config"
+        )
+
+
+def _flat(cfg: dict, prefix: str = "") -> dict:
+    """{"data.batch_size": 4, ...}: nested config tables as dotted keys (model_overrides
+    and detection_weights stay whole values)."""
+    out = {}
+    for k, v in cfg.items():
+        if isinstance(v, dict) and k == "data":
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def restore_optimizer(
+    ckpt: dict, opt, sched, scaler, device: torch.device, optimizer: bool
+) -> None:
+    if optimizer:
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+
+
+def restore_rng(ckpt: dict, d: Dist, seed: int, step: int) -> None:
+    """This process's torch RNG (dropout masks) as it was at the checkpoint.
+
+    Every process's state is in ``rank_rng``; on another number of processes than
+    saved it, rank 0 takes the saved rank 0's state and the other ranks a stream seeded
+    by (seed, rank, step) (``seed_rank``)."""
+    ranks = ckpt.get("rank_rng") or []
+    if len(ranks) == d.world_size:
+        cpu, cuda = ranks[d.rank]["torch"], ranks[d.rank]["cuda"]
+    elif d.rank == 0:
+        cpu, cuda = ckpt["torch_rng"], ckpt.get("cuda_rng")
+    else:
+        seed_rank(seed, d.rank, step)
+        return
+    torch.set_rng_state(cpu)
+    if d.device.type == "cuda" and cuda is not None:
+        torch.cuda.set_rng_state(cuda, d.device)
+
+
+def seed_rank(seed: int, rank: int, step: int) -> None:
+    """Seed rank > 0's torch RNG from (seed, rank, step): processes draw different
+    dropout masks (rank 0 keeps the stream of a one-process run)."""
+    import numpy as np
+
+    value = int(np.random.SeedSequence([seed, rank, step]).generate_state(1)[0])
+    torch.manual_seed(value)
+    if torch.cuda.is_available():
+        torch.cuda.manual_seed(value)
+
+
+def rank_rng_states(d: Dist) -> list[dict]:
+    """Every process's torch (and CUDA) RNG state, gathered on every process."""
+    mine = {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state(d.device) if d.device.type == "cuda" else None,
+    }
+    if not d.active:
+        return [mine]
+    out: list = [None] * d.world_size
+    torch.distributed.all_gather_object(out, mine)
+    return out

@@ -4,15 +4,13 @@
 - ``predict(checkpoint, input_path, out_dir)``: benchmark shards or an RGB-D frame
   description (``*.json``, see ``read_frame``) -> ``<sample_id>.json`` (boxes,
   scores, order) and ``<sample_id>.png`` (projected 3D boxes numbered by pick order).
-- ``evaluate(checkpoint, benchmark_dir)``: Kendall tau and top-1 agreement with the
-  label order, bird's-eye mAP@50, frames per second.
-- ``OrderMindPolicy(checkpoint).plan(obs) -> list[int]`` for the closed-loop evaluator.
+
+Evaluation against the label order is ``evaluation``; the closed-loop policy ``policy``.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -25,13 +23,10 @@ import torch
 from labelkit.ordermind.checkpoint import load_checkpoint
 from labelkit.ordermind.data import CenterNetTargets, to_device
 from labelkit.ordermind.geometry import box_corners_np, matrix_to_quat_np, quat_to_matrix_np
-from labelkit.ordermind.matching import hungarian_match
-from labelkit.ordermind.metrics import DetectionAccumulator, kendall_tau, top1_agreement
-from labelkit.ordermind.objects import ObjectBatches, ObjectTable
-from labelkit.ordermind.train_config import Validation
+from labelkit.ordermind.privileged import ObjectTable
 from schemas.codec import decode_png
 from schemas.io import iter_samples
-from schemas.records import DEPTH_SCALE, ObjectRecord, Sample
+from schemas.records import DEPTH_SCALE, Sample
 from schemas.torch_dataset import resize_sample
 
 BOX_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
@@ -257,165 +252,3 @@ def predict(
             )
         written.append(path)
     return written
-
-
-# ----------------------------------------------------------------------------- evaluation
-
-
-@dataclass
-class EvalResult:
-    """Means over samples; ``map50`` is NaN for the privileged model (it detects nothing)."""
-
-    samples: int
-    kendall_tau: float
-    top1: float
-    map50: float
-    fps: float
-
-
-def evaluate(
-    checkpoint: str | os.PathLike,
-    benchmark_dir: str | os.PathLike,
-    device: str = "cpu",
-    limit: int | None = None,
-) -> EvalResult:
-    """Order agreement with the label ``order``, BEV mAP@50 and FPS (median model time)."""
-    predictor = Predictor(checkpoint, device)
-    acc = DetectionAccumulator(len(predictor.categories))
-    taus, tops, secs = [], [], []
-    n = 0
-    for sample in iter_samples(benchmark_dir):
-        if limit is not None and n >= limit:
-            break
-        n += 1
-        pred = predictor.predict_sample(sample)
-        secs.append(pred.seconds)
-        order = pred.order if predictor.privileged else matched_order(pred, sample)
-        if sample.order:
-            taus.append(kendall_tau(order, sample.order))
-            tops.append(top1_agreement(order, sample.order))
-        if not predictor.privileged:
-            acc.add(*detection_arrays(pred, sample, predictor.categories))
-    return EvalResult(
-        samples=n,
-        kendall_tau=float(np.nanmean(taus)) if taus and not np.all(np.isnan(taus)) else math.nan,
-        top1=float(np.nanmean(tops)) if tops and not np.all(np.isnan(tops)) else math.nan,
-        map50=math.nan if predictor.privileged else acc.map(),
-        fps=1.0 / float(np.median(secs)) if secs else math.nan,
-    )
-
-
-@torch.no_grad()
-def order_agreement(
-    model, table: ObjectTable, device: torch.device | str = "cpu", limit: int | None = None
-) -> Validation:
-    """Mean Kendall tau and top-1 of a privileged model's orders on ``table`` (boxes only)."""
-    was_training = model.training
-    model.eval()
-    taus, tops = [], []
-    n = len(table) if limit is None else min(limit, len(table))
-    for b in ObjectBatches(table, 64, model.cfg.max_objects, 0, shuffle=False):
-        if len(taus) >= n:
-            break
-        b = to_device(b, device)
-        scores = model(b["obj_center_world"], b["obj_extent"], b["obj_rot_world"],
-                       b["obj_class"], b["obj_mask"], b["ee_pose"]).float().cpu().numpy()  # fmt: skip
-        ids, ranks, counts = (
-            b["obj_id"].cpu().numpy(),
-            b["obj_rank"].cpu().numpy(),
-            b["obj_mask"].sum(1),
-        )
-        for i in range(min(len(scores), n - len(taus))):
-            k = int(counts[i])
-            pred = ids[i, :k][np.argsort(-scores[i, :k], kind="stable")]
-            ranked = np.flatnonzero(ranks[i, :k] >= 0)
-            ref = ids[i, :k][ranked[np.argsort(ranks[i, :k][ranked])]]
-            taus.append(kendall_tau(pred.tolist(), ref.tolist()))
-            tops.append(top1_agreement(pred.tolist(), ref.tolist()))
-    model.train(was_training)
-    return Validation(len(taus), _nanmean(taus), _nanmean(tops))
-
-
-def _nanmean(values: list[float]) -> float:
-    finite = [v for v in values if not math.isnan(v)]
-    return float(np.mean(finite)) if finite else math.nan
-
-
-def matched_order(pred: Prediction, sample: Sample) -> list[int]:
-    """The predicted order as ground-truth ids: each box (priority order) matched by centre."""
-    if not pred.boxes or not sample.objects:
-        return []
-    cats = sorted({o.category for o in sample.objects} | {b.category for b in pred.boxes})
-    pc = np.array([b.center_world for b in pred.boxes])
-    gc = np.array([o.center_world for o in sample.objects])
-    pk = np.array([cats.index(b.category) for b in pred.boxes])
-    gk = np.array([cats.index(o.category) for o in sample.objects])
-    pi, gi = hungarian_match(pc, pk, gc, gk)
-    gt_of = dict(zip(pi.tolist(), gi.tolist(), strict=True))
-    return [sample.objects[gt_of[i]].id for i in range(len(pred.boxes)) if i in gt_of]
-
-
-def detection_arrays(pred: Prediction, sample: Sample, categories) -> tuple[dict, dict]:
-    def arrays(items: list, scores: list[float]) -> dict:
-        return {
-            "centers": np.array([x.center_world for x in items]).reshape(-1, 3),
-            "extents": np.array([x.extent for x in items]).reshape(-1, 3),
-            "rots": quat_to_matrix_np(np.array([x.quat_world for x in items]).reshape(-1, 4)),
-            "classes": np.array(
-                [categories.index(x.category) if x.category in categories else -1 for x in items]
-            ),
-            "scores": np.array(scores),
-        }
-
-    gt: list[ObjectRecord] = [o for o in sample.objects if o.visible_px > 0]
-    return arrays(pred.boxes, [b.confidence for b in pred.boxes]), arrays(gt, [1.0] * len(gt))
-
-
-# ----------------------------------------------------------------------------- policy
-
-
-class OrderMindPolicy:
-    """Closed-loop policy: ``plan(obs)`` -> object ids, first pick first.
-
-    ``obs`` has ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 m, ``intrinsics``
-    (3, 3), ``cam_to_world`` (4, 4), ``ee_pose`` (7,), and (privileged model, or to
-    name the detections) ``objects`` (list of ``ObjectRecord``) and optionally
-    ``instances`` (H, W) uint16. A dict or any object with those attributes.
-    ``plan`` names vision detections by the instance id under their centre, else by
-    the nearest ground-truth object, and leaves unnamed ones out (offline comparisons);
-    ``detections`` returns the boxes as predicted, which the closed loop attempts.
-    """
-
-    def __init__(self, checkpoint: str | os.PathLike, device: str = "cpu") -> None:
-        self.predictor = Predictor(checkpoint, device)
-
-    def plan(self, obs) -> list[int]:
-        pred = self.predict(obs)
-        if self.predictor.privileged:
-            return pred.order
-        sample = self._sample(obs)
-        named = [b.object_id for b in pred.boxes if b.object_id >= 0]
-        if len(named) == len(pred.boxes) or not sample.objects:
-            return list(dict.fromkeys(named))
-        return matched_order(pred, sample)
-
-    def detections(self, obs) -> list[Box]:
-        """The predicted boxes, first pick first, as the model saw them: no naming through
-        instance masks or ground truth (the closed loop's targets for a vision model)."""
-        return self.predict(obs).boxes
-
-    def predict(self, obs) -> Prediction:
-        """The model's prediction on the observation (boxes in priority order)."""
-        return self.predictor.predict_sample(self._sample(obs))
-
-    def _sample(self, obs) -> Sample:
-        get = obs.get if isinstance(obs, dict) else lambda k, d=None: getattr(obs, k, d)
-        sample = Sample(
-            sample_id="obs", scene_id="obs", step=0, source="sim", difficulty="", split="", seed=0,
-            rgb=np.asarray(get("rgb")), depth=np.asarray(get("depth"), np.float32),
-            instances=np.asarray(get("instances", np.zeros((0, 0), np.uint16))),
-            intrinsics=np.asarray(get("intrinsics"), np.float64),
-            cam_to_world=np.asarray(get("cam_to_world"), np.float64),
-            ee_pose=np.asarray(get("ee_pose"), np.float64), objects=list(get("objects", []) or []),
-        )  # fmt: skip
-        return sample

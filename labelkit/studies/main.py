@@ -152,7 +152,7 @@ class Study:
 
     def train_config(self, variant: str = "privileged", **changes):
         """``[train]`` for ``variant`` (vision: with ``vision_train``), plus ``changes``."""
-        from labelkit.ordermind.train import TrainConfig
+        from labelkit.ordermind.train_config import TrainConfig
 
         data = json.loads(json.dumps(self.data.get("train", {})))  # deep copy
         data["variant"] = variant
@@ -280,8 +280,9 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
     name = f"{key}-{settings_hash(to_dict(cfg), lineage, max_steps)}"
 
     def compute() -> dict:
+        from labelkit.ordermind.checkpoint import load_checkpoint
         from labelkit.ordermind.model import count_parameters
-        from labelkit.ordermind.train import load_checkpoint, train
+        from labelkit.ordermind.train import train
 
         run = study.out / "runs" / name
         if study.nproc is not None and study.nproc > 1:
@@ -313,7 +314,7 @@ def train_on_processes(study: Study, cfg, benchmark: Path, run: Path, max_steps:
     import subprocess
     import sys
 
-    from labelkit.ordermind.train import read_summary
+    from labelkit.ordermind.run_log import read_summary
 
     run.mkdir(parents=True, exist_ok=True)
     toml = run / "train.toml"
