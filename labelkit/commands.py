@@ -8,6 +8,7 @@ install never imports torch.
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
     check_utf8,
     check_workers,
 )
-from labelkit.config import load_config
+from labelkit.config import apply_override, load_config, load_toml
 from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
 from labelkit.manifest import format_manifest, read_manifest
 from schemas.errors import InputError
@@ -26,6 +27,18 @@ from schemas.errors import InputError
 
 def _section(args: argparse.Namespace, cls, section: str):
     return load_config(cls, args.config, section=section, overrides=args.overrides)
+
+
+def _sets_key(args: argparse.Namespace, section: str, key: str) -> bool:
+    """Whether the config's ``[section]`` or a ``--set`` names the dotted ``key``."""
+    data = load_toml(args.config).get(section, {}) if args.config else {}
+    data = copy.deepcopy(data)
+    for item in args.overrides or []:
+        apply_override(data, item)
+    *tables, name = key.split(".")
+    for table in tables:
+        data = data.get(table, {}) if isinstance(data, dict) else {}
+    return isinstance(data, dict) and name in data
 
 
 def cmd_stage(args: argparse.Namespace) -> int:
@@ -104,6 +117,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from labelkit.ordermind import distributed
     from labelkit.ordermind.train import train
     from labelkit.ordermind.train_config import TrainConfig
+    from labelkit.ordermind.train_data import with_cache_scale
 
     nproc = getattr(args, "nproc", None)
     if nproc is not None and nproc < 1:
@@ -118,7 +132,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not cached:  # a training cache (labelkit cache) is checked when read
         require_samples(args.input, "train")
     cfg = _section(args, TrainConfig, "train")
-    if not cached:
+    if cached:  # the cache's own image scale, unless the config or --set names one
+        cfg = with_cache_scale(args.input, cfg, _sets_key(args, "train", "data.scale"))
+    else:
         check_max_objects(args.input, cfg)
     if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():
         check_nproc(nproc, cfg.data.batch_size, args.device)

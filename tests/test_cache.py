@@ -129,3 +129,37 @@ def test_train_reads_a_cache_folder(bench, tmp_path, capsys):
     code = main(["train", str(out), str(cfg), "--out", str(run), "--max-steps", "2"])
     assert code == 0, capsys.readouterr().err
     assert (run / "last.pt").is_file()
+
+
+def test_train_on_a_cache_takes_its_scale_and_validates_on_its_val_split(bench, tmp_path, capsys):
+    out = tmp_path / "cache"
+    assert _cache(bench, out) == 0
+    cfg = tmp_path / "train.toml"  # no data.scale: the cache's 0.5 is taken
+    cfg.write_text(
+        TRAIN_TOML.replace("validate = false", "validate = true").replace("scale = 0.5\n", "")
+    )
+    run = tmp_path / "run"
+    code = main(["train", str(out), str(cfg), "--out", str(run), "--max-steps", "2"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["steps"] == 2
+    assert summary["validation"]["samples"] == 3  # the cache's data/val, 3 rows
+    assert "3 val samples" in printed
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    assert ckpt["train_config"]["data"]["scale"] == 0.5
+
+
+def test_train_on_a_cache_of_another_scale_is_one_line(bench, tmp_path, capsys):
+    out = tmp_path / "cache"
+    assert _cache(bench, out) == 0
+    cfg = tmp_path / "train.toml"
+    cfg.write_text(TRAIN_TOML)
+    run = tmp_path / "run"
+    argv = ["train", str(out), str(cfg), "--out", str(run), "--set", "data.scale=0.25"]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "data.scale = 0.25" in err and "scale 0.5" in err
+    assert not (run / "last.pt").exists()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from labelkit.ordermind.predict import Prediction, Predictor
 from labelkit.ordermind.privileged import ObjectBatches, ObjectTable
 from labelkit.ordermind.train_config import TrainConfig, Validation
 from labelkit.ordermind.train_data import count_rows, split_folder
+from schemas.cache import CacheFile, cache_files, is_cache
 from schemas.io import iter_samples
 from schemas.records import ObjectRecord, Sample
 
@@ -51,11 +53,12 @@ def evaluate(
     acc = DetectionAccumulator(len(predictor.categories))
     taus, tops, secs = [], [], []
     n = 0
-    for sample in iter_samples(benchmark_dir):
+    samples, stored = eval_samples(benchmark_dir)
+    for sample in samples:
         if limit is not None and n >= limit:
             break
         n += 1
-        pred = predictor.predict_sample(sample)
+        pred = predictor.predict_sample(sample, stored)
         secs.append(pred.seconds)
         order = pred.order if predictor.privileged else matched_order(pred, sample)
         if sample.order:
@@ -70,6 +73,16 @@ def evaluate(
         map50=math.nan if predictor.privileged else acc.map(),
         fps=1.0 / float(np.median(secs)) if secs else math.nan,
     )
+
+
+def eval_samples(path: str | os.PathLike) -> tuple[Iterator[Sample], float]:
+    """The samples under ``path`` and the scale of their images: a benchmark export's
+    (or any folder of shards') at 1.0, a training cache's (or one of its ``data/<split>``
+    folders') at the cache's own scale."""
+    if is_cache(path):
+        files, scale = cache_files(path)
+        return (s for f in files for s in CacheFile(f)), scale
+    return iter_samples(path), 1.0
 
 
 @torch.no_grad()

@@ -75,12 +75,17 @@ class Predictor:
         return self.model.cfg.variant == "privileged"
 
     @torch.no_grad()
-    def predict_sample(self, sample: Sample) -> Prediction:
+    def predict_sample(self, sample: Sample, stored_scale: float = 1.0) -> Prediction:
+        """The prediction on ``sample``, whose images are at ``stored_scale`` of the
+        original (1.0: a benchmark's or a frame's; a training cache's own scale), resized
+        to the checkpoint's ``data.scale`` first."""
+        resize = self.cfg.data.scale / stored_scale
+        resize = 1.0 if abs(resize - 1.0) <= 1e-9 else resize  # a cache at the model's scale
         if self.privileged:  # boxes only: no image is converted
             table = ObjectTable.from_samples([sample], self.categories)
             batch = to_device(table.batch(np.array([0]), max(len(sample.objects), 1)), self.device)
         else:
-            arrays = self.targets(resize_sample(sample, self.cfg.data.scale))
+            arrays = self.targets(resize_sample(sample, resize))
             batch = {
                 k: torch.as_tensor(v)[None].to(self.device)
                 for k, v in arrays.items()
@@ -90,7 +95,7 @@ class Predictor:
         if self.privileged:
             boxes = self._privileged(batch, sample)
         else:
-            boxes = self._vision(batch, sample)
+            boxes = self._vision(batch, sample, resize)
         if self.device.type == "cuda":
             torch.cuda.synchronize()
         seconds = time.perf_counter() - t0
@@ -115,13 +120,13 @@ class Predictor:
             for i, o in enumerate(sample.objects)
         ]
 
-    def _vision(self, batch: dict, sample: Sample) -> list[Box]:
+    def _vision(self, batch: dict, sample: Sample, resize: float) -> list[Box]:
         out = self.model(
             batch["image"], batch["ee_pose"], batch["intrinsics"], batch["cam_to_world"]
         )
         keep = out["mask"][0].nonzero().flatten().tolist()
         quats = matrix_to_quat_np(out["rot_world"][0, keep].cpu().numpy())
-        ids = instance_ids_at(sample, out["uv"][0, keep].cpu().numpy() / self.cfg.data.scale)
+        ids = instance_ids_at(sample, out["uv"][0, keep].cpu().numpy() / resize)
         return [
             Box(j, int(ids[n]), self.categories[int(out["cls"][0, i])], float(out["score"][0, i]),
                 float(out["scores"][0, i]), out["center_world"][0, i].tolist(),

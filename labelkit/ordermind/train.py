@@ -55,7 +55,12 @@ from labelkit.ordermind.run_log import (
     write_summary,
 )
 from labelkit.ordermind.train_config import TrainConfig
-from labelkit.ordermind.train_data import make_train_data, set_data_position, with_card_classes
+from labelkit.ordermind.train_data import (
+    make_train_data,
+    set_data_position,
+    with_cache_scale,
+    with_card_classes,
+)
 from schemas.records import Sample
 
 # ----------------------------------------------------------------------------- one step
@@ -88,7 +93,7 @@ def train(
     calls this: each trains on its share of every global batch of ``data.batch_size``
     rows, rank 0 alone writes ``out_dir`` and validates.
     """
-    cfg = with_card_classes(benchmark_dir, cfg)
+    cfg = with_cache_scale(benchmark_dir, with_card_classes(benchmark_dir, cfg))
     d = current(device)
     dev = d.device
     set_determinism(cfg.seed, dev)

@@ -10,6 +10,8 @@ import dataclasses
 import os
 from pathlib import Path
 
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import torch
 
 from labelkit.errors import UsageError
@@ -18,8 +20,9 @@ from labelkit.ordermind.data import CenterNetTargets
 from labelkit.ordermind.distributed import Dist
 from labelkit.ordermind.privileged import ObjectBatches, ObjectTable, require_rows
 from labelkit.ordermind.train_config import TrainConfig
+from schemas.cache import cache_files, is_cache
 from schemas.io import shard_files
-from schemas.torch_dataset import GlobalBatches
+from schemas.torch_dataset import GlobalBatches, list_row_groups
 
 
 def card_categories(benchmark_dir: str | os.PathLike) -> tuple[str, ...]:
@@ -58,6 +61,25 @@ def with_card_classes(source, cfg: TrainConfig) -> TrainConfig:
     )
 
 
+def with_cache_scale(source, cfg: TrainConfig, scale_given: bool = True) -> TrainConfig:
+    """``cfg`` for a training cache (``labelkit cache``) at ``source``: ``data.scale`` is
+    the cache's own scale unless ``scale_given`` (the user set it), and a given scale
+    other than the cache's is refused (``UsageError``, one line), since the cache holds
+    images at that scale only. Any other source keeps ``cfg`` as it is."""
+    if not isinstance(source, (str, os.PathLike)) or not is_cache(source):
+        return cfg
+    _, stored = cache_files(source, verify=False)
+    if not scale_given:
+        return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, scale=stored))
+    if abs(cfg.data.scale - stored) > 1e-9:
+        raise UsageError(
+            f"train.data.scale = {cfg.data.scale:g}: the cache {source} holds images at scale "
+            f"{stored:g}; leave data.scale out (the cache's is taken), set it to {stored:g}, or "
+            f"rebuild the cache with labelkit cache --scale {cfg.data.scale:g}"
+        )
+    return cfg
+
+
 def make_train_data(source, cfg: TrainConfig, d: Dist | None = None):
     """(loader, dataset, rows) of the train split; ``UsageError`` when it has no row.
 
@@ -68,8 +90,6 @@ def make_train_data(source, cfg: TrainConfig, d: Dist | None = None):
     """
     d = d or Dist()
     if cfg.variant == "privileged":
-        from schemas.cache import is_cache
-
         if isinstance(source, (str, os.PathLike)) and is_cache(source):
             raise UsageError(
                 f"{source}: a training cache holds the vision model's images; train the "
@@ -113,12 +133,6 @@ def count_rows(path: str | os.PathLike, split: str) -> int:
 
     A training cache folder (``labelkit cache``) counts the rows of its files under
     ``path`` (its ``data/<split>`` folder holds that split alone)."""
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    from schemas.cache import is_cache
-    from schemas.torch_dataset import list_row_groups
-
     if is_cache(path):
         return sum(g.rows for g in list_row_groups(path))
     try:
