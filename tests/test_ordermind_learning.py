@@ -96,8 +96,9 @@ def test_train_command_prints_a_summary_not_a_repr(bench, tmp_path, capsys):
     assert "steps" in out and "last.pt" in out and "Kendall tau" in out and "top-1" in out
     assert main(["predict", str(tmp_path / "r" / "last.pt"), str(bench), "--out",
                  str(tmp_path / "p"), "--limit", "3"]) == 0  # fmt: skip
-    out = capsys.readouterr().out.strip()
-    assert out == f"3 predictions in {tmp_path / 'p'}"
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0] == f"3 predictions in {tmp_path / 'p'}"
+    assert "given boxes ordered" in out[1] and "warning" not in "\n".join(out)
 
 
 def test_benchmark_without_train_rows_exits_2_and_writes_nothing(tmp_path, capsys):

@@ -1,7 +1,9 @@
 """Training end to end on tiny shards: two steps, exact resume, overfitting, predict / evaluate."""
 
 import csv
+import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -11,7 +13,10 @@ torch = pytest.importorskip("torch")
 from labelkit.config import load_config  # noqa: E402
 from labelkit.ordermind import OrderMindPolicy, TrainConfig, evaluate, predict, train  # noqa: E402
 from labelkit.ordermind.data import DataConfig  # noqa: E402
+from labelkit.ordermind.predict import PredictResult  # noqa: E402
+from labelkit.ordermind.run_log import TrainResult  # noqa: E402
 from labelkit.ordermind.synthetic import synthetic_sample  # noqa: E402
+from labelkit.ordermind.train_config import Validation  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter, shard_path  # noqa: E402
@@ -83,6 +88,30 @@ def test_predict_and_evaluate_vision_checkpoint(bench, tmp_path):
     assert set(out) == {"sample_id", "order", "seconds", "boxes"}
     ev = evaluate(res.last_checkpoint, bench, limit=2)
     assert ev.samples == 2 and ev.fps > 0
+    if math.isnan(ev.kendall_tau):  # two steps rarely detect anything: the reason is given
+        assert ev.tau_note
+    boxes = sum(len(json.loads(p.read_text())["boxes"]) for p in paths)
+    assert paths.detections == [len(json.loads(p.read_text())["boxes"]) for p in paths]
+    assert "above the score threshold 0.3" in str(paths)
+    assert ("warning: every prediction is empty" in str(paths)) == (boxes == 0)
+
+
+def test_summaries_say_rates_with_digits_and_why_tau_is_missing(tmp_path):
+    v = Validation(4, math.nan, math.nan, tau_note="no predicted order shares 2 or more objects")
+    res = TrainResult(tmp_path, 2, None, [1.0, 0.5], tmp_path / "metrics.csv", seconds=9.5,
+                      samples_per_s=0.42, validation=v)  # fmt: skip
+    text = str(res)
+    assert "0.42 samples/s" in text and "nan" not in text
+    assert "Kendall tau n/a (no predicted order shares 2 or more objects), top-1 n/a" in text
+    assert "123 samples/s" in str(dataclasses.replace(res, samples_per_s=123.4))
+    empty = PredictResult(tmp_path, threshold=0.3)
+    empty += [tmp_path / "a.json", tmp_path / "b.json"]
+    empty.detections = [0, 0]
+    assert "0 detections above the score threshold 0.3" in str(empty)
+    assert "warning: every prediction is empty" in str(empty)
+    empty.detections = [0, 3]
+    assert "3 detections above the score threshold 0.3 (1 of 2 predictions with none)" in str(empty)
+    assert "warning" not in str(empty)
 
 
 def test_train_config_from_toml_rejects_unknown_keys(tmp_path):

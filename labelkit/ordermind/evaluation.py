@@ -40,6 +40,8 @@ class EvalResult:
     top1: float
     map50: float
     fps: float
+    tau_note: str = ""
+    """Why ``kendall_tau`` is NaN ('' when it is a number; ``tau_note``)."""
 
 
 def evaluate(
@@ -52,7 +54,7 @@ def evaluate(
     predictor = Predictor(checkpoint, device)
     acc = DetectionAccumulator(len(predictor.categories))
     taus, tops, secs = [], [], []
-    n = 0
+    n = ranked = 0
     samples, stored = eval_samples(benchmark_dir)
     for sample in samples:
         if limit is not None and n >= limit:
@@ -62,6 +64,7 @@ def evaluate(
         secs.append(pred.seconds)
         order = pred.order if predictor.privileged else matched_order(pred, sample)
         if sample.order:
+            ranked += len(sample.order) >= 2
             taus.append(kendall_tau(order, sample.order))
             tops.append(top1_agreement(order, sample.order))
         if not predictor.privileged:
@@ -72,6 +75,22 @@ def evaluate(
         top1=float(np.nanmean(tops)) if tops and not np.all(np.isnan(tops)) else math.nan,
         map50=math.nan if predictor.privileged else acc.map(),
         fps=1.0 / float(np.median(secs)) if secs else math.nan,
+        tau_note=tau_note(taus, ranked, n),
+    )
+
+
+def tau_note(taus: list[float], ranked: int, samples: int) -> str:
+    """Why the mean of ``taus`` (per sample, NaN where undefined) is not a number, in
+    words ('' when it is): ``ranked`` of the ``samples`` have a label order of 2+ ids."""
+    if any(not math.isnan(t) for t in taus):
+        return ""
+    if samples == 0:
+        return "no sample"
+    if ranked == 0:
+        return f"none of the {samples} samples has a label order of 2 or more objects"
+    return (
+        f"no predicted order shares 2 or more objects with its label order "
+        f"({ranked} samples with a label order)"
     )
 
 
@@ -93,6 +112,7 @@ def order_agreement(
     was_training = model.training
     model.eval()
     taus, tops = [], []
+    ranked = 0
     n = len(table) if limit is None else min(limit, len(table))
     for b in ObjectBatches(table, 64, model.cfg.max_objects, 0, shuffle=False):
         if len(taus) >= n:
@@ -112,8 +132,10 @@ def order_agreement(
             ref = ids[i, :k][ranked[np.argsort(ranks[i, :k][ranked])]]
             taus.append(kendall_tau(pred.tolist(), ref.tolist()))
             tops.append(top1_agreement(pred.tolist(), ref.tolist()))
+            ranked += len(ref) >= 2
     model.train(was_training)
-    return Validation(len(taus), _nanmean(taus), _nanmean(tops))
+    note = tau_note(taus, ranked, len(taus))
+    return Validation(len(taus), _nanmean(taus), _nanmean(tops), tau_note=note)
 
 
 def _nanmean(values: list[float]) -> float:
@@ -165,4 +187,4 @@ def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Pat
     if val_dir == Path(source) or checkpoint is None or count_rows(val_dir, "val") == 0:
         return None
     ev = evaluate(checkpoint, val_dir, device=str(dev), limit=cfg.val_samples)
-    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50)
+    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50, ev.tau_note)

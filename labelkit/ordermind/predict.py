@@ -220,15 +220,37 @@ def annotate(sample: Sample, pred: Prediction) -> np.ndarray:
 
 
 class PredictResult(list):
-    """The JSON paths written by ``predict`` (a list); ``str()`` is "N predictions in DIR"."""
+    """The JSON paths written by ``predict`` (a list) and the boxes they hold.
 
-    def __init__(self, out_dir: Path) -> None:
+    ``detections``: boxes in each prediction (a vision model's: those scoring at least
+    ``threshold``, the model's ``score_threshold``; a privileged model's: the given
+    boxes, ``threshold`` None). ``str()`` is "N predictions in DIR" and the detection
+    count, with a warning when no prediction holds a box.
+    """
+
+    def __init__(self, out_dir: Path, threshold: float | None = None) -> None:
         super().__init__()
-        self.out_dir = out_dir
+        self.out_dir, self.threshold = out_dir, threshold
+        self.detections: list[int] = []
 
     def __str__(self) -> str:
         noun = "prediction" if len(self) == 1 else "predictions"
-        return f"{len(self)} {noun} in {self.out_dir}"
+        lines = [f"{len(self)} {noun} in {self.out_dir}"]
+        total, empty = sum(self.detections), self.detections.count(0)
+        if self.threshold is None:
+            lines.append(f"  {total} given boxes ordered")
+        else:
+            none = f" ({empty} of {len(self)} predictions with none)" if empty else ""
+            lines.append(f"  {total} detections above the score threshold {self.threshold:g}{none}")
+        if self.detections and total == 0:
+            why = (
+                "the input samples hold no object boxes for the privileged model"
+                if self.threshold is None
+                else f"no detection scored {self.threshold:g} or more (an undertrained "
+                "checkpoint, or images unlike its training data)"
+            )
+            lines.append(f"  warning: every prediction is empty: {why}")
+        return "\n".join(lines)
 
 
 def predict(
@@ -243,7 +265,8 @@ def predict(
     predictor = Predictor(checkpoint, device)  # a bad checkpoint is refused before any write
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    written = PredictResult(out)
+    threshold = None if predictor.privileged else predictor.model.cfg.score_threshold
+    written = PredictResult(out, threshold)
     for i, sample in enumerate(iter_inputs(input_path)):
         if limit is not None and i >= limit:
             break
@@ -256,4 +279,5 @@ def predict(
                 cv2.cvtColor(annotate(sample, pred), cv2.COLOR_RGB2BGR),
             )
         written.append(path)
+        written.detections.append(len(pred.boxes))
     return written

@@ -49,7 +49,7 @@ class TrainResult:
     world_size: int = 1
 
     def __str__(self) -> str:
-        rate = f", {self.samples_per_s:.0f} samples/s" if self.samples_per_s else ""
+        rate = f", {rate_text(self.samples_per_s)} samples/s" if self.samples_per_s else ""
         procs = f" on {self.world_size} processes" if self.world_size > 1 else ""
         lines = [
             f"trained OrderMind {self.size} ({self.variant}): {self.steps} steps in all, "
@@ -65,10 +65,14 @@ class TrainResult:
             lines.append("  validation    no val rows in this benchmark")
         else:
             bev = "" if math.isnan(v.map50) else f", BEV mAP@50 {v.map50:.3f}"
-            lines.append(
-                f"  validation    {v.samples} val samples: Kendall tau {v.kendall_tau:.3f}, "
-                f"top-1 {v.top1:.3f}{bev}"
-            )
+            if math.isnan(v.kendall_tau):
+                why = v.tau_note or "no sample scored"
+                tau = f"Kendall tau n/a ({why})" + (", top-1 n/a" if math.isnan(v.top1) else "")
+            else:
+                tau = f"Kendall tau {v.kendall_tau:.3f}"
+            if not math.isnan(v.top1):
+                tau += f", top-1 {v.top1:.3f}"
+            lines.append(f"  validation    {v.samples} val samples: {tau}{bev}")
         return "\n".join(lines)
 
     def to_json(self) -> dict:
@@ -88,6 +92,13 @@ class TrainResult:
             "world_size": self.world_size,
             "validation": None if v is None else {k: _json_float(x) for k, x in vars(v).items()},
         }
+
+
+def rate_text(per_s: float) -> str:
+    """A rate with three significant digits or more: 0.42, 4.20, 42.0, 420."""
+    if per_s >= 100:
+        return f"{per_s:.0f}"
+    return f"{per_s:.1f}" if per_s >= 10 else f"{per_s:.2f}"
 
 
 def _json_float(x):

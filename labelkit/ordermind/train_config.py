@@ -123,3 +123,6 @@ class Validation:
     kendall_tau: float
     top1: float
     map50: float = math.nan
+    tau_note: str = ""
+    """Why ``kendall_tau`` is NaN ('' when it is a number), e.g. no predicted order shares
+    two objects with its label order."""
