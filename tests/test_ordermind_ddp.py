@@ -353,7 +353,7 @@ def test_study_training_cell_on_two_processes_equals_one(bench, tmp_path, capsys
     import json
     import shutil
 
-    from labelkit.studies.main import Study, StudySettings, train_cell
+    from labelkit.studies.library import Study, StudySettings, train_cell
 
     b = tmp_path / "bench"
     shutil.copytree(bench, b)

@@ -138,7 +138,7 @@ def test_labels_study_needs_a_physics_labeller(tmp_path, capsys):
 def test_a_changed_aggregate_section_trains_on_the_new_benchmark(study_dir):
     import argparse
 
-    from labelkit.studies.main import build_benchmark, load_study
+    from labelkit.studies.library import build_benchmark, load_study
 
     args = argparse.Namespace(name="main", config=CONFIG, out=study_dir,
                               overrides=["aggregate.split_seed=7"], workers=None)  # fmt: skip
@@ -159,10 +159,9 @@ def test_generalisation_study_writes_table10_with_gaps_and_a_reference_row(tmp_p
     text = CONFIG.read_text() + PHYSICS_LABELER
     text = text.replace("[generate.sim]\n", "[generate.sim]\n" + TRAY)
     text = text.replace("[eval.scene]\n", "[eval.scene]\n" + TRAY)
-    text = text.replace(
-        "[study]\n",
-        "[study]\nreference_scene = { width = 64, height = 48, "
-        'renderer = "tiny", difficulty_objects = { easy = 4 } }\n',
+    text += (
+        "\n[study.generalisation]\nreference_scene = { width = 64, height = 48, "
+        'renderer = "tiny", difficulty_objects = { easy = 4 } }\n'
     )
     cfg = tmp_path / "study-generalisation-tiny.toml"
     cfg.write_text(text)
@@ -193,9 +192,58 @@ def test_generalisation_study_writes_table10_with_gaps_and_a_reference_row(tmp_p
 
 def test_generalisation_study_baselines_must_include_gt_sph(tmp_path, capsys):
     cfg = tmp_path / "bad.toml"
-    cfg.write_text(CONFIG.read_text().replace("[study]\n", '[study]\nbaselines = ["random"]\n')
+    cfg.write_text(CONFIG.read_text() + '\n[study.generalisation]\nbaselines = ["random"]\n'
                    + PHYSICS_LABELER)  # fmt: skip
     assert labelkit("study", "generalisation", cfg, "--out", tmp_path / "o") == 2
     err = capsys.readouterr().err
-    assert "[study] baselines must name sph" in err and len(err.strip().splitlines()) == 1
+    assert "[study.generalisation]: baselines must name sph" in err
+    assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "build").exists()  # nothing was built
+
+
+@pytest.mark.parametrize(
+    ("section", "needle"),
+    [
+        ("[study]\nnoise_ratios = [0.5]\n", "[study]: 'noise_ratios' is now [study.noise] ratios"),
+        ("[study]\nratio = 0.5\n", "[study]: unknown key 'ratio'"),
+        ('[study.noise]\nvariants = ["vision"]\n', "[study.noise]: 'variants' is shared by"),
+        ("[study.noise]\nratio = [0.5]\n", "[study.noise]: unknown key 'ratio'"),
+        ("[study.nosie]\nratios = [0.5]\n", "[study]: unknown key 'nosie'"),
+        ("[study.main]\nmax_steps = 2\n", "[study.main]: the main study has no settings"),
+        ('[study.loss-weight]\ndifficulty = "hardest"\n', "[study.loss-weight]: difficulty must"),
+    ],
+)
+def test_a_study_key_in_the_wrong_section_is_one_line(tmp_path, capsys, section, needle):
+    base = CONFIG.read_text().split("[study]\n")[0] + "[study]\n"
+    if section.startswith("[study]"):
+        base = base.removesuffix("[study]\n")
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(base + section)
+    assert labelkit("study", "noise", cfg, "--out", tmp_path / "o") == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_each_study_reads_its_own_section_with_the_shared_one():
+    import argparse
+
+    from labelkit.studies import STUDIES, study_settings
+    from labelkit.studies.library import load_study
+
+    own = {}
+    for name in STUDIES:
+        if name == "replanning":  # an eval config with [replanning], no [study]
+            continue
+        args = argparse.Namespace(
+            name=name, config=CONFIG, out="unused", overrides=[], workers=None
+        )
+        study = load_study(args)
+        assert study.settings.variants == ["privileged"] and study.name == name
+        cls = study_settings(name)
+        assert (study.own is None) == (cls is None) and (cls is None or isinstance(study.own, cls))
+        own[name] = study.own
+    assert own["noise"].ratios == [0.0, 0.7] and own["noise"].mode == "randomize"
+    assert own["loss-weight"].weights == [5.0] and own["loss-weight"].difficulty == "easy"
+    assert own["ablation"].difficulty == "easy"
+    assert own["labels"].label_sets == own["generalisation"].label_sets  # the defaults

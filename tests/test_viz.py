@@ -347,7 +347,7 @@ def test_spawn_opens_the_file_in_the_viewer_on_path(tmp_path, monkeypatch) -> No
 
 def test_recording_settings_do_not_change_study_cells() -> None:
     from labelkit.config import to_dict
-    from labelkit.studies.main import RUN_ONLY_EVAL_FIELDS, settings_hash
+    from labelkit.studies.library import RUN_ONLY_EVAL_FIELDS, settings_hash
     from labelkit.studies.replanning import config_digest
 
     plain, recorded = EvalConfig(), EvalConfig(record=RecordConfig(enabled=True, episodes=2))

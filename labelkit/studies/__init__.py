@@ -1,9 +1,12 @@
 """The paper's studies as commands: ``labelkit study NAME CONFIG --out DIR``.
 
-Each study is one module of this package with a ``main(args) -> int``; the name on the
-command line maps to it here. A study writes its table in the paper's layout as
-Markdown, CSV, JSON and a PNG plot (``labelkit.studies.report``), and keeps each
-finished cell so that a rerun only does what is missing.
+Each study is one module of this package with a ``main(args) -> int`` and, when it has
+settings of its own, a dataclass ``SETTINGS`` read from the config's ``[study.NAME]``
+(``[study]`` itself holds the settings every study shares, ``library.StudySettings``).
+The name on the command line maps to the module here: a new study is one module and
+one line of ``STUDIES``. A study writes its table in the paper's layout as Markdown,
+CSV, JSON and a PNG plot (``labelkit.studies.report``), and keeps each finished cell
+so that a rerun only does what is missing (``labelkit.studies.library``).
 """
 
 from __future__ import annotations
@@ -22,6 +25,12 @@ STUDIES = {
     "labels": "labelkit.studies.labels",
     "generalisation": "labelkit.studies.generalisation",
 }
+
+
+def study_settings(name: str) -> type | None:
+    """The settings dataclass of study ``name`` (its module's ``SETTINGS``: the
+    ``[study.NAME]`` table), or None for a study without settings of its own."""
+    return getattr(importlib.import_module(STUDIES[name]), "SETTINGS", None)
 
 
 def run_study(args: argparse.Namespace) -> int:

@@ -1,7 +1,7 @@
 """``labelkit study ablation CONFIG --out DIR``: the module ablation, the paper's Table 5.
 
 Seven models of the first variant of ``[study] variants``, one per row of Table 5,
-evaluated in closed loop on ``[study] ablation_difficulty`` (default moderate):
+evaluated in closed loop on ``[study.ablation] difficulty`` (default moderate):
 
 - SCU (spatial context understanding): ``model_overrides.spatial_graph`` (the kNN
   graph and the robot-relative embedding);
@@ -17,10 +17,32 @@ Writes ``DIR/table5.{md,csv,json,png}``.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 
 from labelkit.errors import EXIT_OK
-from labelkit.studies.main import build_benchmark, cell_text, eval_cell, load_study, train_cell
+from labelkit.studies.library import (
+    build_benchmark,
+    cell_text,
+    check_difficulty,
+    eval_cell,
+    load_study,
+    train_cell,
+)
 from labelkit.studies.report import Table, plot_series, write_table
+
+
+@dataclass
+class AblationSettings:
+    """``[study.ablation]``: the difficulty of the closed-loop evaluation (the paper's
+    Table 5: moderate)."""
+
+    difficulty: str = "moderate"
+
+    def __post_init__(self) -> None:
+        check_difficulty(self.difficulty)
+
+
+SETTINGS = AblationSettings
 
 ROWS = [
     (False, False, False),
@@ -36,8 +58,7 @@ ROWS = [
 
 def main(args: argparse.Namespace) -> int:
     study = load_study(args)
-    s = study.settings
-    variant, difficulty = s.variants[0], s.ablation_difficulty
+    variant, difficulty = study.settings.variants[0], study.own.difficulty
     bench = build_benchmark(study)
     base = study.data.get("train", {}).get("model_overrides", {})
     rows, sr, names = [], [], []

@@ -9,11 +9,12 @@ closed loop's seal model, does. This study measures whether that shows in a robo
 
 1. build the tray benchmark with an offline and a physics labeller (``[label]``; as the
    labels study, ``labelkit.studies.labels``);
-2. for each entry of ``[study] label_sets`` (default: ``offline``, ``physics``,
+2. for each entry of ``[study.generalisation] label_sets`` (default: ``offline``, ``physics``,
    ``fused``), aggregate a benchmark of those labels and train the first model variant
    of ``[study] variants`` on it;
 3. evaluate in the tray's closed loop: GT+SPH, GT+random, the two-stage Fit+SPH and each
-   model; and GT+SPH once more on ``[study] reference_scene`` (the table set), the row
+   model; and GT+SPH once more on ``[study.generalisation] reference_scene`` (the table
+   set), the row
    the tray's GT+SPH is compared with.
 
 Writes ``DIR/generalisation.{md,csv,json,png}``: the paper's Table 10 layout (RC, OD, SR
@@ -25,11 +26,13 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass, field
+from typing import Any
 
 from labelkit.closed_loop.report import privilege_mark
-from labelkit.errors import EXIT_OK, UsageError
-from labelkit.studies.labels import check_labelers, label_benchmark
-from labelkit.studies.main import (
+from labelkit.errors import EXIT_OK
+from labelkit.studies.labels import LABEL_SETS, check_labelers, label_benchmark
+from labelkit.studies.library import (
     Study,
     build_benchmark,
     cell_text,
@@ -49,38 +52,67 @@ from labelkit.studies.report import (
 )
 
 BASELINES = {"sph": "GT+SPH", "random": "GT+random", "fit:sph": "Fit+SPH"}
-"""The tray's baseline policies (``[study] baselines`` picks from them) and their names."""
+"""The tray's baseline policies (``[study.generalisation] baselines`` picks from them) and
+their names."""
 
 REFERENCE = "GT+SPH (reference scene)"
-"""The row of GT+SPH on ``[study] reference_scene`` (the table set)."""
+"""The row of GT+SPH on ``[study.generalisation] reference_scene`` (the table set)."""
+
+
+@dataclass
+class GeneralisationSettings:
+    """``[study.generalisation]``.
+
+    label_sets: as the labels study's (``labels.LABEL_SETS`` by default), one model each.
+    reference_scene: the whole ``[eval.scene]`` of the reference row, GT+SPH on another
+    scene (keys left out take ``SimConfig``'s defaults; empty: no reference row).
+    baselines: the baseline policies of ``BASELINES`` (``sph`` among them; ``fit:sph``
+    is the slowest row).
+    """
+
+    label_sets: dict[str, list[str]] = field(
+        default_factory=lambda: json.loads(json.dumps(LABEL_SETS))
+    )
+    reference_scene: dict[str, Any] = field(default_factory=dict)
+    baselines: list[str] = field(default_factory=lambda: ["sph", "random", "fit:sph"])
+
+    def __post_init__(self) -> None:
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown or "sph" not in self.baselines:
+            raise ValueError(
+                f"baselines must name sph and only {', '.join(BASELINES)}; "
+                f"got {', '.join(self.baselines) or 'none'}"
+            )
+
+    def check(self, study: Study) -> None:
+        """The reference scene is a valid ``[eval.scene]`` (checked before the build)."""
+        if self.reference_scene:
+            study.eval_config(["sph"], scene=self.reference_scene)
+
+
+SETTINGS = GeneralisationSettings
 
 
 def main(args: argparse.Namespace) -> int:
     study = load_study(args)
     check_labelers(study)
-    chosen = study.settings.baselines
-    unknown = [b for b in chosen if b not in BASELINES]
-    if unknown or "sph" not in chosen:
-        raise UsageError(
-            f"{study.config_path}: [study] baselines must name sph and only "
-            f"{', '.join(BASELINES)}; got {', '.join(chosen) or 'none'}"
-        )
+    chosen = study.own.baselines
     build_benchmark(study)
     variant = study.settings.variants[0]
     # Computed in the order the comparisons need them (GT+SPH, the models, the reference,
     # then the other baselines), shown in the table's order.
     done = {"GT+SPH": eval_cell(study, "sph", "sph")}
     trained: dict[str, dict] = {}
-    for name, members in study.settings.label_sets.items():
+    for name, members in study.own.label_sets.items():
         bench = label_benchmark(study, name, members)
         cell = train_cell(study, f"generalisation-{name}-{variant}", study.train_config(variant),
                           bench)  # fmt: skip
         label = f"OrderMind ({name} labels)"
         trained[label] = cell
         done[label] = eval_cell(study, f"model-labels-{name}", f"model:{cell['checkpoint']}")
-    if study.settings.reference_scene:
+    if study.own.reference_scene:
         done[REFERENCE] = eval_cell(study, "reference-sph", "sph",
-                                    scene=study.settings.reference_scene)  # fmt: skip
+                                    scene=study.own.reference_scene)  # fmt: skip
     for policy in chosen:
         if BASELINES[policy] not in done:
             done[BASELINES[policy]] = eval_cell(study, policy.replace(":", "-"), policy)
@@ -139,7 +171,7 @@ def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str
         "'Ours' beside our vision rows); it has no GT+random or privileged-model row.",
     ]
     if REFERENCE in evals:
-        ref = study.settings.reference_scene
+        ref = study.own.reference_scene
         notes.append(
             f"{REFERENCE}: GT+SPH with [eval.scene] = {_inline(ref)}, the same seeds and "
             "protocol: the scene the tray's GT+SPH is compared with."

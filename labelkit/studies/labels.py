@@ -2,7 +2,7 @@
 
 The config's ``[label]`` names an offline (or VLM) labeller and a ``provider =
 "physics"`` labeller, so one build labels the same scenes both ways
-(``configs/study-labels.toml``). Then, for each entry of ``[study] label_sets``
+(``configs/study-labels.toml``). Then, for each entry of ``[study.labels] label_sets``
 (default: ``offline`` = the offline labels alone, ``physics`` = the physics labels
 alone, ``fused`` = all of them, with ``[aggregate.fusion]`` weights):
 
@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelkit.config import from_dict
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
-from labelkit.studies.main import (
+from labelkit.studies.library import (
     Study,
     build_benchmark,
     cell_text,
@@ -37,6 +38,23 @@ from labelkit.studies.main import (
 from labelkit.studies.report import Table, write_table
 
 BASELINES = {"sph": "GT+SPH", "random": "GT+random"}
+
+LABEL_SETS = {"offline": ["offline"], "physics": ["physics"], "fused": []}
+"""The default label sets: benchmark name -> the ``[label]`` labellers whose labels it
+keeps (empty: all of them, fused with ``[aggregate.fusion]`` weights)."""
+
+
+@dataclass
+class LabelsSettings:
+    """``[study.labels]``: ``label_sets``, benchmark name -> the ``[label]`` labellers whose
+    labels it keeps (empty: all of them, fused); one model is trained on each."""
+
+    label_sets: dict[str, list[str]] = field(
+        default_factory=lambda: json.loads(json.dumps(LABEL_SETS))
+    )
+
+
+SETTINGS = LabelsSettings
 
 
 def label_benchmark(study: Study, name: str, labelers: list[str]) -> Path:
@@ -62,7 +80,8 @@ def label_benchmark(study: Study, name: str, labelers: list[str]) -> Path:
 
 
 def check_labelers(study: Study) -> None:
-    """Every label set names labellers of ``[label]``; the build has a physics labeller."""
+    """Every label set of the study's settings (``label_sets``) names labellers of
+    ``[label]``; the build has a physics labeller."""
     from labelkit.stages.label import LabelStageConfig
 
     where = f"{study.config_path} [label]"
@@ -72,11 +91,12 @@ def check_labelers(study: Study) -> None:
         raise UsageError(
             f'{study.config_path}: study labels needs a [[label.labelers]] with provider = "physics"'
         )
-    for set_name, members in study.settings.label_sets.items():
+    for set_name, members in study.own.label_sets.items():
         unknown = [m for m in members if m not in names]
         if unknown:
             raise UsageError(
-                f"{study.config_path}: [study] label_sets.{set_name} names {unknown[0]!r}, "
+                f"{study.config_path}: [study.{study.name}] label_sets.{set_name} names "
+                f"{unknown[0]!r}, "
                 f"which is not a labeller of [label] ({', '.join(names)})"
             )
 
@@ -88,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
     variant = study.settings.variants[0]
     trained: dict[str, dict] = {}
     evals = {label: eval_cell(study, policy, policy) for policy, label in BASELINES.items()}
-    for name, members in study.settings.label_sets.items():
+    for name, members in study.own.label_sets.items():
         bench = label_benchmark(study, name, members)
         cell = train_cell(study, f"labels-{name}-{variant}", study.train_config(variant), bench)
         label = f"OrderMind ({name} labels)"

@@ -1,8 +1,8 @@
 """``labelkit study loss-weight CONFIG --out DIR``: the order-loss weight, the paper's Table 11.
 
-Trains the first variant of ``[study] variants`` once per weight of ``[study]
-loss_weights`` (default 3, 5, 7, 10; ``TrainConfig.order_weight``) and evaluates each in
-closed loop on ``[study] ablation_difficulty`` (default moderate). Writes
+Trains the first variant of ``[study] variants`` once per weight of ``[study.loss-weight]
+weights`` (default 3, 5, 7, 10; ``TrainConfig.order_weight``) and evaluates each in
+closed loop on ``[study.loss-weight] difficulty`` (default moderate). Writes
 ``DIR/table11.{md,csv,json,png}``.
 
 The weight balances the order loss against the detection losses, so it only matters
@@ -14,19 +14,44 @@ rows differ by little more than run-to-run noise. The table says so in a note.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 
 from labelkit.errors import EXIT_OK
-from labelkit.studies.main import build_benchmark, cell_text, eval_cell, load_study, train_cell
+from labelkit.studies.library import (
+    build_benchmark,
+    cell_text,
+    check_difficulty,
+    eval_cell,
+    load_study,
+    train_cell,
+)
 from labelkit.studies.report import Table, plot_series, write_table
+
+
+@dataclass
+class LossWeightSettings:
+    """``[study.loss-weight]``: the order-loss weights to train with (each > 0) and the
+    difficulty of the closed-loop evaluation (the paper's Table 11: moderate)."""
+
+    weights: list[float] = field(default_factory=lambda: [3.0, 5.0, 7.0, 10.0])
+    difficulty: str = "moderate"
+
+    def __post_init__(self) -> None:
+        if not self.weights or any(not w > 0 for w in self.weights):
+            raise ValueError(f"weights must be > 0 (at least one), got {self.weights}")
+        check_difficulty(self.difficulty)
+
+
+SETTINGS = LossWeightSettings
 
 
 def main(args: argparse.Namespace) -> int:
     study = load_study(args)
-    s = study.settings
-    variant, difficulty = s.variants[0], s.ablation_difficulty
+    s = study.own
+    variant, difficulty = study.settings.variants[0], s.difficulty
     bench = build_benchmark(study)
     rows, sr = [], []
-    for w in s.loss_weights:
+    for w in s.weights:
         key = f"weight-{w:g}-{variant}"
         trained = train_cell(study, key, study.train_config(variant, order_weight=float(w)), bench)
         ev = eval_cell(study, f"model-{key}", f"model:{trained['checkpoint']}", [difficulty])
@@ -44,7 +69,7 @@ def main(args: argparse.Namespace) -> int:
     )
     paths = write_table(study.out, "table11", table)
     plot = plot_series(study.out / "table11.png", "order-loss weight", "weight", "SR (%)",
-                       [f"{w:g}" for w in s.loss_weights], {difficulty: sr})  # fmt: skip
+                       [f"{w:g}" for w in s.weights], {difficulty: sr})  # fmt: skip
     print(table.markdown())
     print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
     return EXIT_OK

@@ -1,0 +1,470 @@
+"""The study library: what every study of ``labelkit.studies`` builds its table from.
+
+- ``load_study(args)``: the config (build sections, ``[train]``, ``[eval]``, ``[study]``
+  and the running study's own ``[study.NAME]``) parsed and checked before any work;
+- ``build_benchmark``, ``train_cell``, ``eval_cell``: the steps, each a cell kept in
+  ``DIR/cells/`` and reused on rerun (``settings_hash`` names the settings it was made with);
+- ``cell_text``, ``failures_table``, ``laid_out``, ``section_of``, ``write_sr_plot``:
+  rows and tables in the paper's layout.
+
+``[study]`` holds the settings every model study shares (``StudySettings``). A study
+with settings of its own declares a dataclass ``SETTINGS`` in its module, read from
+``[study.NAME]`` (``NAME`` as on the command line, ``labelkit.studies.STUDIES``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import math
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from labelkit.closed_loop.report import (
+    FAILURE_COLUMNS,
+    POLICY_GROUPS,
+    policy_group,
+)
+from labelkit.config import (
+    ConfigError,
+    apply_override,
+    check_finite,
+    from_dict,
+    load_toml,
+    set_value,
+    to_dict,
+)
+from labelkit.errors import EXIT_OK, StepFailed, UsageError
+from labelkit.studies.report import (
+    Table,
+    cached_cell,
+    failure_cells,
+    plot_series,
+)
+
+
+def known_sections() -> list[str]:
+    """The sections a study config may hold: the build's (``labelkit.build.build_sections``,
+    from the stage registry), then ``train``, ``eval`` and ``study``."""
+    from labelkit.build import build_sections
+
+    return [*build_sections(), "train", "eval", "study"]
+
+
+@dataclass
+class StudySettings:
+    """The ``[study]`` section: the settings every model study shares.
+
+    variants: the models to train, ``privileged`` and / or ``vision`` (the main study
+    trains each; the others the first). vision_train: ``[train]`` keys replaced for the
+    vision variant (its own scale, batch size, epochs). max_steps: cap on each training
+    run's optimizer steps (0 = the full schedule of ``[train]``). device: torch device
+    for training. A study's own settings are its ``[study.NAME]`` table.
+    """
+
+    variants: list[str] = field(default_factory=lambda: ["privileged"])
+    vision_train: dict[str, Any] = field(default_factory=dict)
+    max_steps: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        bad = [v for v in self.variants if v not in ("privileged", "vision")]
+        if bad or not self.variants:
+            raise ValueError(f"variants: expected 'privileged' and / or 'vision', got {bad}")
+        if self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
+
+
+def check_difficulty(difficulty: str, key: str = "difficulty") -> None:
+    """A study setting naming one difficulty: one of ``schemas.records.DIFFICULTIES``."""
+    from schemas.records import DIFFICULTIES
+
+    if difficulty not in DIFFICULTIES:
+        raise ValueError(f"{key} must be one of {DIFFICULTIES}, got {difficulty!r}")
+
+
+MOVED_KEYS = {
+    "noise_ratios": "noise.ratios",
+    "noise_mode": "noise.mode",
+    "noise_target": "noise.target",
+    "noise_seed": "noise.seed",
+    "loss_weights": "loss-weight.weights",
+    "ablation_difficulty": "ablation.difficulty (and [study.loss-weight] difficulty)",
+    "label_sets": "labels.label_sets (and [study.generalisation] label_sets)",
+    "reference_scene": "generalisation.reference_scene",
+    "baselines": "generalisation.baselines",
+}
+"""Keys of the single ``[study]`` of labelkit before per-study sections, and their home now."""
+
+
+def parse_study_section(table: dict, where: str) -> tuple[StudySettings, dict[str, Any]]:
+    """``[study]`` as the shared ``StudySettings`` and each ``[study.NAME]`` present as
+    that study's ``SETTINGS``; ``ConfigError`` (one line naming the section) for a key
+    of no study, a study's key in the wrong section, or a study with no settings."""
+    from labelkit.studies import STUDIES, study_settings
+
+    shared = {f.name for f in fields(StudySettings)}
+    common, own = {}, {}
+    for key, value in table.items():
+        if key in shared:
+            common[key] = value
+        elif key in STUDIES:
+            cls = study_settings(key)
+            if cls is None or not isinstance(value, dict):
+                raise ConfigError(
+                    f"{where} [study.{key}]: the {key} study has no settings of its own "
+                    f"(it reads [study]: {', '.join(sorted(shared))})"
+                    if cls is None else f"{where} [study] {key}: expected a table [study.{key}]"
+                )  # fmt: skip
+            for k in value:
+                if k in shared:
+                    raise ConfigError(
+                        f"{where} [study.{key}]: '{k}' is shared by every study; put it in [study]"
+                    )
+            own[key] = from_dict(cls, value, where=f"{where} [study.{key}]")
+        elif key in MOVED_KEYS:
+            home, _, rest = MOVED_KEYS[key].partition(".")
+            raise ConfigError(
+                f"{where} [study]: '{key}' is now [study.{home}] {rest}; move it there"
+            )
+        else:
+            raise ConfigError(
+                f"{where} [study]: unknown key '{key}'; expected one of: "
+                f"{', '.join(sorted(shared))}, or a table [study.NAME] of a study"
+            )
+    return from_dict(StudySettings, common, where=f"{where} [study]"), own
+
+
+@dataclass
+class Study:
+    """One study run: its folder, the raw config tables and the parsed sections."""
+
+    out: Path
+    config_path: Path
+    data: dict
+    settings: StudySettings
+    workers: int | None
+
+    def train_config(self, variant: str = "privileged", **changes):
+        """``[train]`` for ``variant`` (vision: with ``vision_train``), plus ``changes``."""
+        from labelkit.ordermind.train_config import TrainConfig
+
+        data = json.loads(json.dumps(self.data.get("train", {})))  # deep copy
+        data["variant"] = variant
+        if variant == "vision":
+            for key, value in self.settings.vision_train.items():
+                set_value(data, key, copy.deepcopy(value), what=f"[study] vision_train {key}")
+        for key, value in changes.items():
+            set_value(data, key, value)
+        return from_dict(TrainConfig, data, where=f"{self.config_path} [train]")
+
+    def eval_config(
+        self,
+        policies: list[str],
+        difficulties: list[str] | None = None,
+        scene: dict[str, Any] | None = None,
+    ):
+        """``[eval]`` for ``policies`` (and ``difficulties``); ``scene``: a whole
+        ``[eval.scene]`` in place of the config's."""
+        from labelkit.closed_loop.config import EvalConfig
+
+        data = json.loads(json.dumps(self.data.get("eval", {})))
+        data["policies"] = policies
+        if scene is not None:
+            data["scene"] = json.loads(json.dumps(scene))
+        if difficulties is not None:
+            data["difficulties"] = difficulties
+        if self.workers:
+            data["workers"] = self.workers
+        return from_dict(EvalConfig, data, where=f"{self.config_path} [eval]")
+
+    nproc: int | None = None
+    """Data-parallel processes for each training cell (``--nproc``; None or 1: in this process)."""
+
+    name: str = "main"
+    """The running study's name (``labelkit.studies.STUDIES``; its section ``[study.NAME]``)."""
+
+    own: Any = None
+    """The running study's ``[study.NAME]`` settings (its module's ``SETTINGS``; None for
+    a study without)."""
+
+    built: Path | None = None
+    """The benchmark folder ``build_benchmark`` made (``benchmark@<hash>`` when the
+    ``[aggregate]`` section changed since an earlier build into the same folder)."""
+
+    @property
+    def benchmark(self) -> Path:
+        return self.built or self.out / "build" / "benchmark"
+
+
+def load_study(args: argparse.Namespace) -> Study:
+    """The study of ``args.config`` (with ``args.overrides``); ``UsageError`` when unusable."""
+    if args.config is None:
+        raise UsageError(f"study {args.name}: a CONFIG is needed (e.g. configs/study-cpu.toml)")
+    data = load_toml(args.config)
+    for item in getattr(args, "overrides", None) or []:
+        apply_override(data, item)
+    known = known_sections()
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"{args.config}: unknown section [{unknown[0]}]; expected {', '.join(known)}"
+        )
+    check_finite(data, str(args.config))
+    if "study" not in data:
+        raise ConfigError(
+            f"{args.config}: no [study] section; a study config names its settings there "
+            "(an empty [study] runs the defaults; see configs/study-cpu.toml)"
+        )
+    settings, own = parse_study_section(data["study"], str(args.config))
+    missing = [name for name in ("train", "eval") if name not in data]
+    if missing:
+        print(
+            f"labelkit study {args.name}: warning: {args.config} has no "
+            + " and no ".join(f"[{m}]" for m in missing)
+            + " section: running the defaults of "
+            + " and ".join({"train": "TrainConfig (the paper's schedule)",
+                            "eval": "EvalConfig (20 episodes per cell)"}[m] for m in missing)
+            + "; add the section to choose",
+            file=sys.stderr,
+        )  # fmt: skip
+    from labelkit.checks import check_device
+
+    check_device(settings.device, f"{args.config} [study] device")
+    nproc = getattr(args, "nproc", None)
+    if nproc is not None and nproc < 1:
+        raise UsageError(f"--nproc {nproc}: expected a number of processes >= 1")
+    from labelkit.studies import study_settings
+
+    cls = study_settings(args.name)
+    mine = own.get(args.name, cls() if cls is not None else None)  # defaults when absent
+    study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None),
+                  nproc=nproc, name=args.name, own=mine)  # fmt: skip
+    study.train_config()  # fail now, not after the build, on a bad [train] section
+    study.eval_config(["sph"])
+    check = getattr(mine, "check", None)
+    if check is not None:
+        check(study)  # the study's own checks of its settings against the config
+    return study
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def build_benchmark(study: Study) -> Path:
+    """Run ``labelkit build`` on the config's build sections into ``DIR/build``: the
+    typed sections go to ``run_build`` as they are (no TOML is written)."""
+    from labelkit.build import (
+        BuildOptions,
+        build_sections,
+        parse_stage_configs,
+        run_build,
+        stage_folders,
+    )
+
+    study.out.mkdir(parents=True, exist_ok=True)
+    tables = {k: study.data[k] for k in build_sections() if k in study.data}
+    cfgs = parse_stage_configs(copy.deepcopy(tables), study.config_path)
+    opts = BuildOptions(
+        config=study.config_path, out=study.out / "build", workers=study.workers, configs=cfgs
+    )
+    code = run_build(opts)
+    if code != EXIT_OK:
+        raise StepFailed(
+            f"build of {study.config_path} failed (exit {code}); see its summary above"
+        )
+    study.built = stage_folders(cfgs, opts.out)["aggregate"]
+    return study.benchmark
+
+
+def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
+    """Train ``cfg`` on ``benchmark`` into ``DIR/runs/<key>-<hash>`` once; the cell's result.
+
+    The hash names the train settings, ``[study] max_steps`` and the benchmark's lineage,
+    so a changed recipe trains a new model beside the old one."""
+    lineage = json.loads((benchmark / "manifest.json").read_text()).get("lineage_hash", "")
+    max_steps = study.settings.max_steps or None
+    name = f"{key}-{settings_hash(to_dict(cfg), lineage, max_steps)}"
+
+    def compute() -> dict:
+        from labelkit.ordermind.checkpoint import load_checkpoint
+        from labelkit.ordermind.model import count_parameters
+        from labelkit.ordermind.train import train
+
+        run = study.out / "runs" / name
+        if study.nproc is not None and study.nproc > 1:
+            result = train_on_processes(study, cfg, benchmark, run, max_steps)
+        else:
+            result = train(benchmark, run, cfg, max_steps=max_steps, device=study.settings.device)
+            print(result)
+        model, _ = load_checkpoint(result.last_checkpoint)
+        v = result.validation
+        return {
+            "checkpoint": str(result.last_checkpoint),
+            "steps": result.steps,
+            "seconds": result.seconds,
+            "samples_per_s": result.samples_per_s,
+            "final": result.final,
+            "parameters": count_parameters(model),
+            "val_samples": v.samples if v else 0,
+            "val_kendall_tau": _finite(v.kendall_tau) if v else None,
+            "val_top1": _finite(v.top1) if v else None,
+            "val_map50": _finite(getattr(v, "map50", None)) if v else None,
+        }
+
+    return cached_cell(study.out, f"train-{name}", compute)
+
+
+def train_on_processes(study: Study, cfg, benchmark: Path, run: Path, max_steps: int | None):
+    """``labelkit train --nproc N`` on ``cfg`` (written to ``RUN/train.toml``); the
+    ``TrainResult`` that its rank 0 wrote to ``RUN/summary.json``."""
+    import subprocess
+    import sys
+
+    from labelkit.ordermind.run_log import read_summary
+
+    run.mkdir(parents=True, exist_ok=True)
+    toml = run / "train.toml"
+    toml.write_text(to_toml({"train": _without_none(to_dict(cfg))}))
+    cmd = [sys.executable, "-m", "labelkit", "train", str(benchmark), str(toml), "--out", str(run),
+           "--nproc", str(study.nproc), "--device", study.settings.device]  # fmt: skip
+    if max_steps is not None:
+        cmd += ["--max-steps", str(max_steps)]
+    code = subprocess.call(cmd)
+    if code != EXIT_OK:
+        raise StepFailed(
+            f"training cell {run.name} on {study.nproc} processes failed (exit {code})"
+        )
+    return read_summary(run)
+
+
+def _without_none(data):
+    """``data`` without None values (TOML has no null; those fields default to None)."""
+    if isinstance(data, dict):
+        return {k: _without_none(v) for k, v in data.items() if v is not None}
+    return data
+
+
+def eval_cell(
+    study: Study,
+    key: str,
+    policy: str,
+    difficulties: list[str] | None = None,
+    scene: dict[str, Any] | None = None,
+) -> dict:
+    """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
+    ``scene``: another ``[eval.scene]`` (``Study.eval_config``)."""
+
+    cfg = study.eval_config([policy], difficulties, scene)
+
+    def compute() -> dict:
+        from labelkit.closed_loop.run import run_eval
+
+        report = run_eval(cfg, study.out / "eval" / key)
+        print(report)
+        return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
+
+    protocol = {k: v for k, v in to_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
+    return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
+
+
+RUN_ONLY_EVAL_FIELDS = ("workers", "progress", "frames_episodes", "record")
+"""``[eval]`` fields that do not change results: a cell made with other values is reused."""
+
+
+def settings_hash(*parts: object) -> str:
+    """8 hex digits naming the settings a cell was made with (part of its key), so a
+    changed ``[train]`` or ``[eval]`` section, or another benchmark, makes a new cell."""
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+# ----------------------------------------------------------------------------- table
+
+
+def cell_text(row: dict | None, name: str, digits: int = 1) -> str:
+    """``mean ± std`` of metric ``name`` in a ``ResultRow.to_json()`` dict ('' if absent)."""
+    if not row or row.get(name) is None:
+        return ""
+    std = row.get(f"{name}_std")
+    mean = f"{row[name]:.{digits}f}"
+    return mean if std is None else f"{mean} ± {std:.{digits}f}"
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def failures_table(study: Study, evals: dict[str, dict]) -> Table:
+    """Why picks fail, per framework and difficulty: failed attempts per episode by cause
+    group, the commonest causes, and the perception errors (``failure_cells``)."""
+    eval_cfg = study.eval_config(["sph"])
+    rows, sections = [], []
+    for name in laid_out(evals):
+        per = evals[name]["rows"]
+        for d in eval_cfg.difficulties:
+            row = per.get(d)
+            rows.append([name, d, *failure_cells(row)])
+            sections.append(section_of(evals[name]))
+    notes = [
+        "Failed attempts per episode by cause group: seal (no_seal:*), grip (seal_lost:*, "
+        "dropped), aim (missed, no_contact), ordering (contact_other, "
+        "collision_at_prepick), refusal (surface_tilt, out_of_workspace, not_exposed); "
+        "errors are means over the attempts (cm, degrees), ± std over episodes.",
+    ]
+    return Table("Why picks fail", ["Framework", "Difficulty", *FAILURE_COLUMNS], rows, notes,
+                 sections=sections)  # fmt: skip
+
+
+def section_of(cell: dict) -> str:
+    """The Table 1 section title of an eval cell (``closed_loop.report.policy_group``)."""
+    privileged = bool(next(iter(cell["rows"].values()), {}).get("privileged"))
+    return POLICY_GROUPS[policy_group(cell["policy"], privileged)]
+
+
+def laid_out(evals: dict[str, dict]) -> list[str]:
+    """The names of ``evals`` by Table 1 section, keeping their order within a section."""
+    rank = {title: i for i, title in enumerate(POLICY_GROUPS.values())}
+    return sorted(evals, key=lambda name: rank[section_of(evals[name])])
+
+
+def write_sr_plot(study: Study, name: str, title: str, evals: dict[str, dict]) -> Path:
+    """``DIR/<name>.png``: each eval cell's SR (x: the cells, one line per difficulty)."""
+    difficulties = study.eval_config(["sph"]).difficulties
+    series = {
+        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
+    }
+    return plot_series(study.out / f"{name}.png", title, "policy", "SR (%)", list(evals), series)
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
+# ----------------------------------------------------------------------------- TOML
+
+
+def to_toml(data: dict) -> str:
+    """Top-level tables of ``data`` as ``name = {inline table}`` lines (valid TOML 1.0)."""
+    return "".join(f"{key} = {_toml_value(value)}\n" for key, value in data.items())
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        items = ", ".join(f"{json.dumps(str(k))} = {_toml_value(v)}" for k, v in value.items())
+        return "{" + items + "}"
+    raise ConfigError(f"cannot write {type(value).__name__} {value!r} as TOML")
