@@ -138,10 +138,12 @@ def test_labels_study_needs_a_physics_labeller(tmp_path, capsys):
 def test_a_changed_aggregate_section_trains_on_the_new_benchmark(study_dir):
     import argparse
 
+    from labelkit.studies import settings_registry
     from labelkit.studies.library import build_benchmark, load_study
 
-    args = argparse.Namespace(name="main", config=CONFIG, out=study_dir,
-                              overrides=["aggregate.split_seed=7"], workers=None)  # fmt: skip
+    args = argparse.Namespace(name="main", config=CONFIG, out=study_dir, workers=None,
+                              overrides=["aggregate.split_seed=7"],
+                              study_settings=settings_registry())  # fmt: skip
     study = load_study(args)
     bench = build_benchmark(study)
     assert bench.name.startswith("benchmark@") and (bench / "manifest.json").is_file()
@@ -228,16 +230,15 @@ def test_a_study_key_in_the_wrong_section_is_one_line(tmp_path, capsys, section,
 def test_each_study_reads_its_own_section_with_the_shared_one():
     import argparse
 
-    from labelkit.studies import STUDIES, study_settings
+    from labelkit.studies import STUDIES, settings_registry, study_settings
     from labelkit.studies.library import load_study
 
     own = {}
     for name in STUDIES:
         if name == "replanning":  # an eval config with [replanning], no [study]
             continue
-        args = argparse.Namespace(
-            name=name, config=CONFIG, out="unused", overrides=[], workers=None
-        )
+        args = argparse.Namespace(name=name, config=CONFIG, out="unused", overrides=[],
+                                  workers=None, study_settings=settings_registry())  # fmt: skip
         study = load_study(args)
         assert study.settings.variants == ["privileged"] and study.name == name
         cls = study_settings(name)

@@ -33,10 +33,19 @@ def study_settings(name: str) -> type | None:
     return getattr(importlib.import_module(STUDIES[name]), "SETTINGS", None)
 
 
+def settings_registry() -> dict[str, type | None]:
+    """Every study's name -> its settings class (``study_settings``), what
+    ``library.load_study`` checks the ``[study.NAME]`` tables of a config against."""
+    return {name: study_settings(name) for name in STUDIES}
+
+
 def run_study(args: argparse.Namespace) -> int:
+    """Run study ``args.name``; its ``main`` gets ``args`` with ``study_settings`` set
+    (``settings_registry``: the library takes the studies from here, not by import)."""
     module = STUDIES.get(args.name)
     if module is None:
         raise UsageError(
             f"study: unknown study {args.name!r}; expected one of {', '.join(STUDIES)}"
         )
+    args.study_settings = settings_registry()
     return int(importlib.import_module(module).main(args) or 0)

@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -101,19 +102,20 @@ MOVED_KEYS = {
 """Keys of the single ``[study]`` of labelkit before per-study sections, and their home now."""
 
 
-def parse_study_section(table: dict, where: str) -> tuple[StudySettings, dict[str, Any]]:
+def parse_study_section(
+    table: dict, where: str, registry: Mapping[str, type | None]
+) -> tuple[StudySettings, dict[str, Any]]:
     """``[study]`` as the shared ``StudySettings`` and each ``[study.NAME]`` present as
     that study's ``SETTINGS``; ``ConfigError`` (one line naming the section) for a key
-    of no study, a study's key in the wrong section, or a study with no settings."""
-    from labelkit.studies import STUDIES, study_settings
-
+    of no study, a study's key in the wrong section, or a study with no settings.
+    ``registry``: every study's name -> its settings class (None: none of its own)."""
     shared = {f.name for f in fields(StudySettings)}
     common, own = {}, {}
     for key, value in table.items():
         if key in shared:
             common[key] = value
-        elif key in STUDIES:
-            cls = study_settings(key)
+        elif key in registry:
+            cls = registry[key]
             if cls is None or not isinstance(value, dict):
                 raise ConfigError(
                     f"{where} [study.{key}]: the {key} study has no settings of its own "
@@ -202,7 +204,9 @@ class Study:
 
 
 def load_study(args: argparse.Namespace) -> Study:
-    """The study of ``args.config`` (with ``args.overrides``); ``UsageError`` when unusable."""
+    """The study ``args.name`` of ``args.config`` (with ``args.overrides``); ``UsageError``
+    when unusable. ``args.study_settings``: every study's name -> its settings class, as
+    ``labelkit.studies.run_study`` passes it (``labelkit.studies.settings_registry()``)."""
     if args.config is None:
         raise UsageError(f"study {args.name}: a CONFIG is needed (e.g. configs/study-cpu.toml)")
     data = load_toml(args.config)
@@ -220,7 +224,8 @@ def load_study(args: argparse.Namespace) -> Study:
             f"{args.config}: no [study] section; a study config names its settings there "
             "(an empty [study] runs the defaults; see configs/study-cpu.toml)"
         )
-    settings, own = parse_study_section(data["study"], str(args.config))
+    registry = args.study_settings
+    settings, own = parse_study_section(data["study"], str(args.config), registry)
     missing = [name for name in ("train", "eval") if name not in data]
     if missing:
         print(
@@ -238,9 +243,7 @@ def load_study(args: argparse.Namespace) -> Study:
     nproc = getattr(args, "nproc", None)
     if nproc is not None and nproc < 1:
         raise UsageError(f"--nproc {nproc}: expected a number of processes >= 1")
-    from labelkit.studies import study_settings
-
-    cls = study_settings(args.name)
+    cls = registry[args.name]
     mine = own.get(args.name, cls() if cls is not None else None)  # defaults when absent
     study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None),
                   nproc=nproc, name=args.name, own=mine)  # fmt: skip
