@@ -421,9 +421,9 @@ def test_study_settings_are_checked_before_the_build(tmp_path, capsys):
     cfg = repo / "configs" / "study-tiny.toml"
     out = tmp_path / "s"
     assert (
-        labelkit("study", "noise", cfg, "--out", out, "--set", "study.noise_ratios=[0, 1.7]") == 2
+        labelkit("study", "noise", cfg, "--out", out, "--set", "study.noise.ratios=[0, 1.7]") == 2
     )
-    one_line_error(capsys, "noise_ratios[1] = 1.7")
+    one_line_error(capsys, "[study.noise]", "ratios[1] = 1.7")
     no_study = tmp_path / "no-study.toml"
     no_study.write_text(cfg.read_text().split("[study]")[0])
     assert labelkit("study", "main", no_study, "--out", out) == 2
