@@ -124,3 +124,13 @@ def test_train_config_from_toml_rejects_unknown_keys(tmp_path):
         load_config(TrainConfig, p)
     with pytest.raises(ValueError, match="model_overrides"):
         TrainConfig(model_overrides={"d_model": 30})
+
+
+def test_tau_note_says_why_the_mean_tau_is_undefined():
+    from labelkit.ordermind.evaluation import tau_note
+
+    nan = math.nan
+    assert tau_note([0.5, nan], 2, 2) == ""
+    assert tau_note([], 0, 0) == "no sample"
+    assert tau_note([], 0, 3) == "none of the 3 samples has a label order of 2 or more objects"
+    assert "none of the 2 predicted orders shares 2 or more objects" in tau_note([nan, nan], 2, 2)

@@ -88,10 +88,7 @@ def tau_note(taus: list[float], ranked: int, samples: int) -> str:
         return "no sample"
     if ranked == 0:
         return f"none of the {samples} samples has a label order of 2 or more objects"
-    return (
-        f"no predicted order shares 2 or more objects with its label order "
-        f"({ranked} samples with a label order)"
-    )
+    return f"none of the {ranked} predicted orders shares 2 or more objects with its label order"
 
 
 def eval_samples(path: str | os.PathLike) -> tuple[Iterator[Sample], float]:
