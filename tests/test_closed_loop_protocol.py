@@ -210,11 +210,11 @@ def test_results_say_which_rule_made_them(tmp_path) -> None:
 
 
 def test_replanning_study_writes_table_two_and_reuses_cells(tmp_path, monkeypatch) -> None:
-    from labelkit.studies import replanning
+    from labelkit.studies import replanning, settings_registry
 
     config = tmp_path / "study.toml"
     config.write_text(
-        "[replanning]\nintervals = [1, 2]\n\n[eval]\npolicies = ['distance']\n"
+        "[study.replanning]\nintervals = [1, 2]\n\n[eval]\npolicies = ['distance']\n"
         "difficulties = ['easy']\nepisodes = 1\nprogress = false\n"
     )
     calls = []
@@ -225,7 +225,7 @@ def test_replanning_study_writes_table_two_and_reuses_cells(tmp_path, monkeypatc
 
     monkeypatch.setattr(replanning, "run_eval", fake_run_eval)
     args = argparse.Namespace(config=config, out=tmp_path / "out", mode=None, workers=None,
-                              overrides=[])  # fmt: skip
+                              overrides=[], study_settings=settings_registry())  # fmt: skip
     assert replanning.main(args) == 0
     assert calls == [1, 2]
     table = json.loads((tmp_path / "out" / "replanning.json").read_text())

@@ -235,7 +235,7 @@ def test_each_study_reads_its_own_section_with_the_shared_one():
 
     own = {}
     for name in STUDIES:
-        if name == "replanning":  # an eval config with [replanning], no [study]
+        if name == "replanning":  # an eval config and [study.replanning]: no load_study
             continue
         args = argparse.Namespace(name=name, config=CONFIG, out="unused", overrides=[],
                                   workers=None, study_settings=settings_registry())  # fmt: skip
@@ -248,3 +248,15 @@ def test_each_study_reads_its_own_section_with_the_shared_one():
     assert own["loss-weight"].weights == [5.0] and own["loss-weight"].difficulty == "easy"
     assert own["ablation"].difficulty == "easy"
     assert own["labels"].label_sets == own["generalisation"].label_sets  # the defaults
+
+
+def test_replanning_reads_its_intervals_from_its_own_table(tmp_path, capsys):
+    cfg = tmp_path / "r.toml"
+    cfg.write_text("[replanning]\nintervals = [1, 2]\n\n[eval]\npolicies = ['distance']\n")
+    assert labelkit("study", "replanning", cfg, "--out", tmp_path / "o") == 2
+    assert "[replanning] is now [study.replanning]" in capsys.readouterr().err
+    cfg.write_text("[study.replanning]\nintervals = [0]\n\n[eval]\npolicies = ['distance']\n")
+    assert labelkit("study", "replanning", cfg, "--out", tmp_path / "o") == 2
+    err = capsys.readouterr().err.strip()
+    assert "[study.replanning]: intervals: expected a list of positive integers" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists()

@@ -3,7 +3,8 @@
     labelkit study replanning configs/eval-replanning.toml --out out/study-replanning
 
 The config is an eval config (``[eval]``, ``labelkit.closed_loop.EvalConfig``) plus an
-optional ``[replanning]`` section with ``intervals`` (default the paper's 1, 5, 10).
+optional ``[study.replanning]`` table with ``intervals`` (default the paper's 1, 5, 10;
+``ReplanningSettings``). It trains no model, so ``[study]``'s shared settings are not used.
 Every (policy, interval, difficulty) is one cell: one ``run_eval`` of that policy on that
 difficulty at that replanning interval, its run folder under ``DIR/runs/<key>`` and its
 ``results.json`` row kept as ``DIR/cells/<key>.json``. The key holds a hash of the eval
@@ -23,6 +24,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelkit.closed_loop.config import PAPER_INTERVALS, EvalConfig
@@ -30,6 +32,7 @@ from labelkit.closed_loop.report import FAILURE_COLUMNS, display_name, privilege
 from labelkit.closed_loop.run import policy_slug, run_eval
 from labelkit.config import ConfigError, load_config, load_toml, to_dict
 from labelkit.errors import UsageError
+from labelkit.studies.library import parse_study_section
 from labelkit.studies.report import (
     PAPER_RESULTS,
     Table,
@@ -53,6 +56,22 @@ _RUN_ONLY = (
     "record",
 )
 """EvalConfig fields that do not change a cell's numbers (or are set per cell)."""
+
+
+@dataclass
+class ReplanningSettings:
+    """``[study.replanning]``: the replanning intervals (picks between plans), each a
+    positive integer; the table lists each once, in increasing order."""
+
+    intervals: list[int] = field(default_factory=lambda: list(PAPER_INTERVALS))
+
+    def __post_init__(self) -> None:
+        k = self.intervals
+        if not k or not all(isinstance(i, int) and not isinstance(i, bool) and i > 0 for i in k):
+            raise ValueError(f"intervals: expected a list of positive integers, got {k!r}")
+
+
+SETTINGS = ReplanningSettings
 
 
 def main(args: argparse.Namespace) -> int:
@@ -97,23 +116,16 @@ def _load(args: argparse.Namespace) -> tuple[EvalConfig, list[int]]:
         overrides.append(f"workers={args.workers}")
     try:
         cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
-        raw = load_toml(args.config).get("replanning", {}) if args.config else {}
+        data = load_toml(args.config) if args.config else {}
     except (ConfigError, ValueError) as e:
         raise UsageError(f"study replanning: {e}") from None
-    unknown = set(raw) - {"intervals"}
-    if unknown:
-        raise UsageError(f"{args.config} [replanning]: unknown keys {sorted(unknown)}")
-    intervals = raw.get("intervals", list(PAPER_INTERVALS))
-    if (
-        not isinstance(intervals, list)
-        or not intervals
-        or not all(isinstance(k, int) and not isinstance(k, bool) and k > 0 for k in intervals)
-    ):
-        raise UsageError(
-            f"{args.config} [replanning] intervals: expected a list of positive integers, "
-            f"got {intervals!r}"
+    if "replanning" in data:
+        raise ConfigError(
+            f"{args.config}: [replanning] is now [study.replanning] (intervals); rename the section"
         )
-    return cfg, sorted(set(intervals))
+    _, own = parse_study_section(data.get("study", {}), str(args.config), args.study_settings)
+    settings = own.get("replanning", ReplanningSettings())
+    return cfg, sorted(set(settings.intervals))
 
 
 def config_digest(cfg: EvalConfig) -> str:
