@@ -82,12 +82,14 @@ def train(
     device: str = "cpu",
     resume: bool = True,
 ) -> TrainResult:
-    """Train on a benchmark export's train split (or in-memory samples) into ``out_dir``.
+    """Train on the train split of a benchmark export or a training cache (or on
+    in-memory samples) into ``out_dir``.
 
     Resumes from ``out_dir/last.pt`` when it exists (and ``resume``); stops after
     ``max_steps`` optimizer steps in total (checkpointing there) or at the end of the
-    last stage, then measures Kendall tau and top-1 on the val split. Raises
-    ``UsageError`` (before writing anything) when there is no train row.
+    last stage, then measures Kendall tau and top-1 on the val split (``evaluation``).
+    Raises ``UsageError`` (before writing anything) when there is no train row, or for
+    a cache whose scale is not ``data.scale`` (``train_data.with_cache_scale``).
 
     Under an initialised process group (``labelkit train --nproc N``) every process
     calls this: each trains on its share of every global batch of ``data.batch_size``
