@@ -13,8 +13,8 @@ from labelkit.ordermind.model import (  # noqa: E402
     SpatialGraph,
     count_parameters,
 )
-from labelkit.ordermind.objects import ObjectTable  # noqa: E402
-from labelkit.ordermind.train import TrainConfig  # noqa: E402
+from labelkit.ordermind.privileged import ObjectTable  # noqa: E402
+from labelkit.ordermind.train_config import TrainConfig  # noqa: E402
 from priors import workspace  # noqa: E402
 from tests.fixtures.synthetic_samples import synthetic_sample  # noqa: E402
 

@@ -24,8 +24,8 @@ from labelkit.cli import main  # noqa: E402
 from labelkit.ordermind import TrainConfig, train  # noqa: E402
 from labelkit.ordermind.data import CenterNetTargets, DataConfig  # noqa: E402
 from labelkit.ordermind.distributed import share  # noqa: E402
-from labelkit.ordermind.objects import ObjectBatches, ObjectTable  # noqa: E402
-from labelkit.ordermind.train import read_steps  # noqa: E402
+from labelkit.ordermind.privileged import ObjectBatches, ObjectTable  # noqa: E402
+from labelkit.ordermind.run_log import read_steps  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter  # noqa: E402
@@ -353,7 +353,7 @@ def test_study_training_cell_on_two_processes_equals_one(bench, tmp_path, capsys
     import json
     import shutil
 
-    from labelkit.studies.main import Study, StudySettings, train_cell
+    from labelkit.studies.library import Study, StudySettings, train_cell
 
     b = tmp_path / "bench"
     shutil.copytree(bench, b)
