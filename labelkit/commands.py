@@ -327,6 +327,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def require_samples(folder: Path, command: str) -> None:
     """``folder`` must hold sample shards (a generate or benchmark folder), else exit 2."""
+    from labelkit.info import require_rows
     from schemas.io import check_schema, shard_files
 
     folder = Path(folder)
@@ -339,6 +340,7 @@ def require_samples(folder: Path, command: str) -> None:
         raise UsageError(
             f"{folder}: `labelkit {command}` needs a scenes or benchmark folder ({e})"
         ) from None
+    require_rows(folder, command)
 
 
 def cmd_show(args: argparse.Namespace) -> int:

@@ -15,6 +15,7 @@ one base, ``schemas.errors.InputError``, on the lowest floor; the errors of stor
      +-- ConfigError                a config file or override (names file and key)
      +-- ManifestMismatch           a folder holds another stage's or config's output
      +-- DamagedShard               a shard's bytes do not match its manifest
+     +-- EmptyOutput                rows in, nothing usable out (the message says why)
 
 Any other exception is unexpected: the CLI prints one short line and the path of a
 log holding the traceback (``--debug`` prints the traceback instead).
@@ -41,6 +42,11 @@ class ManifestMismatch(UsageError):
 
 class DamagedShard(UsageError):
     """A shard file is missing or its bytes no longer match its manifest entry."""
+
+
+class EmptyOutput(UsageError):
+    """A stage read rows but has nothing to give the next one (no valid label, no sample
+    exported, an empty benchmark shown); the message says why."""
 
 
 class StepFailed(RuntimeError):

@@ -44,6 +44,29 @@ def folder_details(folder: Path, manifest: dict) -> str:
     return "\n".join(lines)
 
 
+def require_rows(folder: Path, command: str) -> None:
+    """``EmptyOutput`` (exit 2) when the stage folder's manifest lists shards but no row,
+    naming what its shards' stats say was left out (``no_valid_label`` etc.)."""
+    from labelkit.errors import EmptyOutput
+    from labelkit.manifest import read_manifest
+
+    data = read_manifest(folder) if (Path(folder) / "manifest.json").is_file() else None
+    shards = list(((data or {}).get("shards") or {}).values())
+    if not shards or any(int(s.get("rows", 0)) for s in shards):
+        return
+    left: Counter = Counter()
+    for s in shards:
+        left.update({k: int(v) for k, v in (s.get("stats") or {}).items() if k in _LEFT_OUT})
+    why = "".join(f", {n} {_LEFT_OUT[k]}" for k, n in sorted(left.items()) if n)
+    raise EmptyOutput(
+        f"{folder}: holds no samples (0 rows in {len(shards)} shard(s){why}); "
+        f"nothing for `labelkit {command}` to draw"
+    )
+
+
+_LEFT_OUT = {"no_valid_label": "left out without a valid label", "excluded": "excluded"}
+
+
 def _import_lines(manifest: dict) -> list[str]:
     stats = [s.get("stats") or {} for s in (manifest.get("shards") or {}).values()]
     if not any("skipped_frames" in s for s in stats):

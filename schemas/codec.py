@@ -177,7 +177,10 @@ def decode_row(row: dict, images: bool = True) -> Sample:
         objects=objects,
         labels=[label_from_dict(lb) for lb in row.get("labels") or []],
         order=check_order(
-            row.get("order") or [], [o.id for o in objects], sid, [o.id for o in objects if o.held]
+            row.get("order") or [],
+            [o.id for o in objects],
+            sid,
+            [o.id for o in objects if not o.in_order],
         ),
         order_scores=[float(x) for x in row.get("order_scores") or []],
         label_agreement=float(row["label_agreement"])
@@ -186,19 +189,19 @@ def decode_row(row: dict, images: bool = True) -> Sample:
     )
 
 
-def check_order(order: list, ids: list, where: str, held: Iterable[int] = ()) -> list[int]:
+def check_order(order: list, ids: list, where: str, left_out: Iterable[int] = ()) -> list[int]:
     """``order`` as ints after checking it is a permutation of the object ``ids``.
 
     An empty order (a sample not aggregated yet) passes. Anything else must name every
-    object id exactly once, except the ``held`` ones (objects in the robot's gripper,
-    left out of the order): a damaged file (one bit flipped in the ``order`` column)
+    object id exactly once, except the ``left_out`` ones (objects in the robot's gripper
+    or without a fit, ``ObjectRecord.in_order``): a damaged file (one bit flipped in the ``order`` column)
     decodes to an order with one id twice and another missing, or with an unknown id, and
     is refused with ``InvalidOrder`` naming ``where`` (the sample id, or the file and
     sample).
     """
     out = [int(x) for x in order]
     known = {int(i) for i in ids}
-    expected = known - {int(i) for i in held}
+    expected = known - {int(i) for i in left_out}
     if out and (len(out) != len(set(out)) or not expected <= set(out) <= known):
         seen, dup = set(), None
         for x in out:

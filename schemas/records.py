@@ -143,6 +143,18 @@ class ObjectRecord:
         """True when the frame's metadata names this object as held by the robot."""
         return HELD in self.fit_flags
 
+    @property
+    def fitted(self) -> bool:
+        """True when the object carries a box: a finite centre (a real object that could
+        not be fitted has NaN poses)."""
+        return bool(np.all(np.isfinite(self.center_world)))
+
+    @property
+    def in_order(self) -> bool:
+        """True when the object takes part in a pick order: it carries a fit and is not
+        held by the robot."""
+        return self.fitted and not self.held
+
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["fit_quality"] = None if self.fit_quality is None else vars(self.fit_quality).copy()

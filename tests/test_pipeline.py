@@ -257,3 +257,93 @@ def test_build_with_egl_prints_no_vendor_line(tmp_path):
     assert done.returncode == 0, done.stderr[-500:]
     assert "build summary" in done.stdout
     assert "ven =" not in done.stdout + done.stderr
+
+
+def _real_frame_with_a_speck(root: Path) -> Path:
+    """One 96 x 72 real frame: three boxes on a table plane at 0.8 m and a 15-pixel mask
+    (id 17) too small to fit."""
+    import cv2
+
+    frame = root / "frames" / "f00"
+    frame.mkdir(parents=True)
+    w, h = 96, 72
+    cv2.imwrite(
+        str(frame / "rgb.png"), np.random.default_rng(0).integers(0, 255, (h, w, 3), np.uint8)
+    )
+    depth = np.full((h, w), 0.8, np.float32)
+    masks = np.zeros((h, w), np.uint16)
+    for i, (r, c, height) in enumerate([(10, 10, 0.05), (10, 55, 0.08), (40, 30, 0.04)]):
+        depth[r : r + 18, c : c + 22] = 0.8 - height
+        masks[r : r + 18, c : c + 22] = i + 1
+    masks[64:67, 4:9] = 17
+    depth[64:67, 4:9] = 0.79
+    cv2.imwrite(str(frame / "depth.png"), np.round(depth / 1e-3).astype(np.uint16))
+    cv2.imwrite(str(frame / "masks.png"), masks)
+    k = {"fx": 90.0, "fy": 90.0, "cx": 47.5, "cy": 35.5}
+    (root / "frames" / "intrinsics.json").write_text(json.dumps(k))
+    return root / "frames"
+
+
+def test_real_frame_with_an_unfittable_object_gives_a_benchmark(tmp_path, capsys):
+    from schemas.io import read_table
+
+    frames = _real_frame_with_a_speck(tmp_path)
+    out = tmp_path / "o"
+    assert labelkit("generate", "--out", out / "gen", "--from-real", frames) == 0
+    assert labelkit("annotate", out / "gen", "--out", out / "ann") == 0
+    (ann,) = read_table(out / "ann").to_pylist()
+    assert 17 not in ann["sph_order"] and sorted(ann["sph_order"]) == [1, 2, 3]
+    capsys.readouterr()
+    assert labelkit("label", out / "ann", "--out", out / "lab", "--provider", "offline") == 0
+    assert "unfitted 1, labels 5, valid 5" in capsys.readouterr().out
+    assert labelkit("aggregate", out / "lab", "--out", out / "bench") == 0
+    (sample,) = iter_samples(out / "bench")
+    assert sorted(sample.order) == [1, 2, 3]  # 17 is left out of the order ...
+    assert np.isnan(sample.order_scores[[o.id for o in sample.objects].index(17)])
+    assert "samples: **1**" in (out / "bench" / "README.md").read_text()  # ... not the sample
+    assert labelkit("show", out / "bench", "--out", tmp_path / "s.png") == 0
+
+
+def _one_error(capsys, *needles: str) -> None:
+    """stderr holds one error line (beside any progress bar), with every ``needles``."""
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert all(n in lines[0] for n in needles), lines[0]
+
+
+def test_no_valid_label_exits_2_at_label_and_aggregate(tmp_path, capsys, monkeypatch):
+    """An annotate folder written when unfitted objects stayed in the SPH order, with a
+    labeller that ranks every id it is shown: the labels name id 17, which has no fit."""
+    from labelkit.stages import label
+
+    frames = _real_frame_with_a_speck(tmp_path)
+    out = tmp_path / "o"
+    assert labelkit("generate", "--out", out / "gen", "--from-real", frames) == 0
+    assert labelkit("annotate", out / "gen", "--out", out / "ann") == 0
+    monkeypatch.setattr(label, "reference_order", lambda ann, described: [*ann["sph_order"], 17])
+    capsys.readouterr()
+    assert labelkit("label", out / "ann", "--out", out / "lab", "--provider", "offline") == 2
+    _one_error(capsys, "0 of 5 labels valid", "unknown ids [17]", "id 17: no fit")
+    assert labelkit("aggregate", out / "lab", "--out", out / "bench") == 2
+    _one_error(capsys, "0 of 5 labels valid")
+    assert not (out / "bench").exists()  # refused before anything is written
+
+
+def test_aggregate_of_no_sample_and_show_of_an_empty_benchmark_exit_2(tmp_path, capsys):
+    frames = _real_frame_with_a_speck(tmp_path)
+    out = tmp_path / "o"
+    assert labelkit("generate", "--out", out / "gen", "--from-real", frames) == 0
+    assert labelkit("annotate", out / "gen", "--out", out / "ann") == 0
+    assert labelkit("label", out / "ann", "--out", out / "lab", "--provider", "offline") == 0
+    capsys.readouterr()  # every sample excluded: its labels do not all agree
+    args = ["--set", "fusion.min_agreement=1.0", "--set", 'fusion.low_agreement="exclude"']
+    assert labelkit("aggregate", out / "lab", "--out", out / "bench", *args) == 2
+    _one_error(capsys, "0 of 1 samples exported", "1 excluded by low label agreement")
+    assert not (out / "bench" / "README.md").exists()
+    assert labelkit("show", out / "bench", "--out", tmp_path / "s.png") == 2
+    _one_error(capsys, "holds no samples", "1 excluded")
+    assert not (tmp_path / "s.png").exists()
+    assert labelkit("view", out / "bench", "--out", tmp_path / "v.rrd") == 2
+    _one_error(capsys, "holds no samples", "labelkit view")
+    assert not (tmp_path / "v.rrd").exists()

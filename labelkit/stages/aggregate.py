@@ -47,7 +47,7 @@ from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_inp
 from schemas.arrow import SAMPLE_SCHEMA
 from schemas.codec import label_from_dict
 from schemas.io import iter_rows, read_table
-from schemas.records import FIT_FLAGS, HELD, SPLITS
+from schemas.records import FIT_FLAGS, SPLITS, ObjectRecord
 
 SCHEMA = SAMPLE_SCHEMA
 REAL_SPLIT_MODES = ("keep", "resplit")
@@ -218,6 +218,7 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
                 kept[r["scene_id"]] = r["split"]
             else:
                 scene_samples[r["scene_id"]] += 1
+    check_valid_labels(Path(paths["labels"]))
     split_of = assign_splits(dict(scene_samples), cfg.val_samples, cfg.split_seed, difficulty_of)
     split_of.update(kept)
     table = []
@@ -234,6 +235,22 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
         rows_per_shard=[n for *_, n in table],
         extra={"_table": table, "_split_of": split_of},
     )
+
+
+def check_valid_labels(labels_dir: Path) -> None:
+    """A label folder whose manifest counts labels but not one valid label gives no sample
+    an order: refused before anything is written (exit 2)."""
+    from labelkit.errors import EmptyOutput
+
+    shards = (read_manifest(labels_dir) or {}).get("shards") or {}
+    stats = [s.get("stats") or {} for s in shards.values()]
+    labels = sum(int(s.get("labels", 0)) for s in stats)
+    if labels and not any("valid" not in s for s in stats) and not sum(s["valid"] for s in stats):
+        raise EmptyOutput(
+            f"{labels_dir}: 0 of {labels} labels valid, so no sample would get an order "
+            f"(`labelkit info {labels_dir}` lists the labellers; each label's error is in "
+            "its `error` column)"
+        )
 
 
 def check_labelers(cfg: AggregateConfig, labels_dir: Path) -> None:
@@ -280,6 +297,8 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
             labels.get(row["sample_id"], []), key=lambda d: (d["labeler"], d["sample_index"])
         )
         ids = pickable_ids(ann["objects"])
+        if unfitted := sum(not ObjectRecord.from_dict(o).fitted for o in ann["objects"]):
+            counts["unfitted"] += unfitted  # left out of the order and the prompt, counted
         fusion = fuse_labels([label_from_dict(d) for d in sample_labels], ids, cfg.fusion)
         score_of = dict(zip(ids, fusion.scores, strict=True))
         counts["samples"] += 1
@@ -306,9 +325,9 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
 
 
 def pickable_ids(objects: list[dict]) -> list[int]:
-    """Ids of the objects that take part in the order: all but those held by the robot
-    (``held`` fit flag), whose ``order_scores`` entry is NaN."""
-    return [o["id"] for o in objects if HELD not in (o.get("fit_flags") or ())]
+    """Ids of the objects that take part in the order (``ObjectRecord.in_order``: they
+    carry a fit and are not held by the robot). The others' ``order_scores`` are NaN."""
+    return [o["id"] for o in objects if ObjectRecord.from_dict(o).in_order]
 
 
 def check_images(row: dict, scenes: str, index: int) -> None:
@@ -337,6 +356,7 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     from labelkit.manifest import read_manifest
     from schemas.io import iter_samples
 
+    check_exported(out_dir)
     split_of = plan.extra["_split_of"]
     splits = {s: sorted(k for k, v in split_of.items() if v == s) for s in SPLITS}
     (out_dir / "splits.json").write_text(json.dumps(splits, indent=1, sort_keys=True) + "\n")
@@ -354,6 +374,32 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
         example = render_sample_png(sample)
         break
     return write_card(out_dir, stats, example)
+
+
+def check_exported(out_dir: Path) -> None:
+    """A benchmark of 0 samples gets no card: exit 2 naming why every sample was left out
+    (the shard stats: ``no_valid_label``, ``excluded``)."""
+    from labelkit.errors import EmptyOutput
+
+    shards = (read_manifest(out_dir) or {}).get("shards") or {}
+    if not shards or sum(int(s.get("rows", 0)) for s in shards.values()):
+        return
+    stats: Counter = Counter()
+    for s in shards.values():
+        given = s.get("stats") or {}
+        stats.update({k: int(given[k]) for k in ("samples", *_LEFT_OUT) if k in given})
+    why = ", ".join(f"{n} {text}" for k, text in _LEFT_OUT.items() if (n := stats[k]))
+    read = stats.pop("samples", 0)
+    raise EmptyOutput(
+        f"{out_dir}: 0 of {read} samples exported ({why or 'the label folder had none'}); "
+        "no dataset card written"
+    )
+
+
+_LEFT_OUT = {
+    "no_valid_label": "without a valid label",
+    "excluded": "excluded by low label agreement (fusion.low_agreement)",
+}
 
 
 def collect_card_stats(out_dir: Path):

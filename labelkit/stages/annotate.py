@@ -6,7 +6,8 @@ ground truth; real samples get boxes fitted from masks + depth first
 (``generators.real.boxfit``), then the same priors code runs on both. Real objects
 keep their ``fit_flags`` and fit notes (``fit_quality.note``); the shard stats count
 objects with any flag (``flagged_fits``) and each flag (``fit_<flag>``). Objects held
-by the robot get no attributes and no place in ``sph_order``.
+by the robot, and real objects that could not be fitted (counted, ``unfitted``), get no
+attributes and no place in ``sph_order``.
 """
 
 from __future__ import annotations
@@ -147,14 +148,13 @@ def annotate_objects(
 def scene_sph_order(
     objects: list[ObjectRecord], ee_pose: np.ndarray, cfg: PriorsConfig
 ) -> list[int]:
-    """SPH order of the boxed objects, then any unboxed ones by id (they cannot be ranked).
-    Held objects are left out: the robot already holds them."""
+    """SPH order of the objects that carry a fit (``_fitted``). An object without a box
+    (a real one that could not be fitted) or held by the robot has no place in it: it
+    cannot be described to a labeller nor ranked (the summary counts it, ``unfitted``)."""
     boxed = _fitted(objects)
-    order = (
-        [int(i) for i in sph_order(ObjectArrays.from_records(boxed), ee_pose, cfg)] if boxed else []
-    )
-    rest = sorted(o.id for o in objects if o.id not in set(order) and not o.held)
-    return order + rest
+    if not boxed:
+        return []
+    return [int(i) for i in sph_order(ObjectArrays.from_records(boxed), ee_pose, cfg)]
 
 
 def _fit_real(sample: Sample, real_cfg) -> tuple[list[ObjectRecord], float, np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ outputs.
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from labelkit.physics.config import PhysicsConfig
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from schemas.arrow import LABEL_SCHEMA
 from schemas.io import read_table
-from schemas.records import ObjectAttributes
+from schemas.records import ObjectAttributes, ObjectRecord
 from vlm_clients.config import LabelConfig
 
 SCHEMA = LABEL_SCHEMA
@@ -223,25 +224,43 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
         rgb, inst = images.pop(
             ann["sample_id"], (np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.uint16))
         )
+        described = attributes_for_prompt(ann["objects"])
         requests.append(
             make_request(
                 ann["sample_id"],
                 rgb,
                 inst,
-                attributes_for_prompt(ann["objects"]),
+                described,
                 cfg,
-                reference_order=list(ann["sph_order"]),
+                reference_order=reference_order(ann, described),
             )
         )
     return requests
 
 
+def reference_order(ann: dict, described: list[dict]) -> list[int]:
+    """The annotate row's SPH order over the objects the prompt describes (those that carry
+    a fit): an annotate folder written before unfitted objects left the SPH order still
+    lists them, and a ranking that names an id the prompt does not is invalid."""
+    ids = {d["id"] for d in described}
+    return [int(i) for i in ann["sph_order"] if int(i) in ids]
+
+
+def unfitted_objects(annotations: list[dict]) -> int:
+    """Objects of these annotate rows that carry no fit (``ObjectRecord.fitted``): left out
+    of every prompt and order, counted in the summary (``unfitted``)."""
+    return sum(not ObjectRecord.from_dict(o).fitted for ann in annotations for o in ann["objects"])
+
+
 def shard_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     rows = list(_vlm_rows(cfg, plan, index, stats))
     yield from rows
+    annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
+    unfitted = unfitted_objects(annotations)
+    if unfitted:
+        stats["unfitted"] = unfitted
     if not cfg.local_labelers:
         return
-    annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
     for lab in cfg.local_labelers:
         local = list(_local(lab.provider).label_rows(lab, cfg, plan, annotations, rows, stats))
         rows += local
@@ -270,6 +289,43 @@ def _vlm_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     for row in result.rows:
         d = row.to_dict()
         yield {k: d[k] for k in _ROW_FIELDS}
+
+
+def finalize(cfg: LabelStageConfig, plan: StagePlan, out_dir: Path) -> None:
+    """Once every shard is committed: a label folder that holds labels but not one valid
+    label would give an empty benchmark, so it is refused (exit 2) with the labellers'
+    most common complaint; the labels stay, so a rerun asks nothing again."""
+    from labelkit.errors import EmptyOutput
+
+    table = read_table(out_dir, columns=["valid", "error"])
+    if table.num_rows == 0 or any(table.column("valid").to_pylist()):
+        return None
+    errors = Counter(e or "no ranking" for e in table.column("error").to_pylist())
+    (error, n), *_ = errors.most_common(1)
+    every = "every label" if n == table.num_rows else f"{n} labels"
+    raise EmptyOutput(
+        f"{out_dir}: 0 of {table.num_rows} labels valid: {every} said {error!r}"
+        + _no_fit_note(plan, error)
+        + "; nothing to aggregate (each label's error is in the `error` column)"
+    )
+
+
+def _no_fit_note(plan: StagePlan, error: str) -> str:
+    """ ", which have no fit" when the ids an error names are objects without a fit."""
+    import re
+
+    named = {int(x) for x in re.findall(r"\d+", error.partition("unknown ids")[2])}
+    if not named:
+        return ""
+    unfitted = {
+        int(o["id"])
+        for ann in read_table(plan.inputs["annotated"], columns=["objects"]).to_pylist()
+        for o in ann["objects"]
+        if o.get("attributes") is None
+    }
+    if not named <= unfitted:
+        return ""
+    return f" (id{'s' if len(named) > 1 else ''} {', '.join(map(str, sorted(named)))}: no fit)"
 
 
 @dataclass

@@ -82,7 +82,7 @@ def shard_rows(cfg: NoiseStageConfig, plan: StagePlan, index: int, stats: dict):
     source = Path(plan.inputs["benchmark"]) / plan.extra["_files"][index]
     for row in iter_rows(source, batch_size=4):
         labels = [label_from_dict(d) for d in row["labels"]]
-        ids = pickable_ids(row["objects"])  # held objects stay out of the order
+        ids = pickable_ids(row["objects"])  # held and unfitted objects stay out of the order
         rng = sample_rng(cfg.noise.seed, row["sample_id"])
         noisy = apply_noise(labels, ids, row["order"], cfg.noise, fusion, rng)
         score_of = dict(zip(ids, noisy.fusion.scores, strict=True))

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelkit.errors import UsageError
+from labelkit.info import require_rows
 from labelkit.manifest import manifest_input, read_manifest
 from schemas.codec import decode_row
 from schemas.io import check_schema, iter_rows, read_table, shard_files
@@ -67,6 +68,7 @@ def table_kind(folder: Path) -> str:
             f"{folder}: `labelkit view` needs a generate, annotate, label or benchmark folder "
             f"(its shards hold a {kind or 'unknown'!r} table)"
         )
+    require_rows(folder, "view")
     return kind
 
 
