@@ -20,6 +20,7 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
 )
 from labelkit.config import load_config
 from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
+from labelkit.extras import require
 from labelkit.manifest import format_manifest, read_manifest
 from schemas.errors import InputError
 
@@ -101,6 +102,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     Under torchrun every process runs this command: each joins the process group, trains
     its share, and rank 0 prints the summary."""
+    require("torch", "train")
     from labelkit.ordermind import distributed
     from labelkit.ordermind.train import TrainConfig, train
 
@@ -242,6 +244,7 @@ def check_policies(policies: list[str] | None) -> None:
             raise UsageError(f"--policy {spec}: '{name}' takes no argument")
         if name == "model":
             check_checkpoint(Path(arg), flag="--policy model:")
+            require("torch", "eval --policy model:")
             from labelkit.ordermind.checkpoint import load_checkpoint
 
             load_checkpoint(arg)  # refused (weights only, the right kind) before any write
@@ -253,6 +256,7 @@ def model_checkpoints(policies: list[str] | None) -> list[Path]:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    require("torch", "predict")
     from labelkit.ordermind.predict import predict
 
     check_checkpoint(args.checkpoint)
@@ -299,6 +303,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes is not None:
         check_episodes(args.episodes, "--episodes")
+    require("plots", "eval")  # the failure chart, drawn after the episodes
     check_policies(args.policy)
     check_workers(args.workers)
     check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
@@ -306,16 +311,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         load_config(EvalConfig, args.config, section="eval", overrides=args.overrides), args
     )
     check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
+    if any(p.startswith("model:") for p in cfg.policies):
+        require("torch", "eval --policy model:")
     if cfg.record.enabled:
-        from labelkit.viz import require_rerun
-
-        require_rerun("eval --record")  # exit 2 with the install command, before any episode
+        require("viz", "eval --record")  # exit 2 with the install command, before any episode
     report = run_eval(cfg, args.out)
     print(report)
     return EXIT_OK
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    require("plots", "study")
     from labelkit.studies import run_study
 
     check_workers(args.workers)

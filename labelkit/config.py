@@ -18,12 +18,11 @@ import dataclasses
 import hashlib
 import json
 import math
+import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
-
-import tomllib
 
 from labelkit.errors import ConfigError
 

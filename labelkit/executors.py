@@ -163,8 +163,10 @@ class RayExecutor:
         try:
             import ray
         except ImportError:
+            from labelkit.extras import EXTRAS
+
             raise ConfigError(
-                "--executor ray needs the ray extra: pip install 'labelkit[ray]'"
+                f"--executor ray needs the ray extra: {EXTRAS['ray'].install_hint()}"
             ) from None
         self.ray = ray
         if not ray.is_initialized():

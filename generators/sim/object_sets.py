@@ -35,12 +35,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import cv2
 import numpy as np
-import tomllib
 from scipy.spatial.transform import Rotation
 
 from generators.sim.objects import (

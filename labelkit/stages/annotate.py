@@ -20,6 +20,8 @@ import numpy as np
 
 from generators.real.config import RealConfig
 from labelkit.config import HASH_CHANGES, from_dict
+from labelkit.extras import require
+from labelkit.manifest import read_manifest
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
@@ -69,6 +71,8 @@ _NO_IMAGES = [
 def prepare(cfg: AnnotateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     scenes = Path(inputs["scenes"])
     num = input_shards(scenes, "generate")
+    if ((read_manifest(scenes) or {}).get("config") or {}).get("source") == "real":
+        require("real", "annotate")  # the box fit (open3d), before anything is written
     return StagePlan(num_shards=num, inputs={"scenes": str(scenes.absolute())})
 
 

@@ -9,28 +9,20 @@
 - ``labelkit.viz.config``: ``RecordConfig`` (``[eval.record]``) and ``ViewConfig``; pure
   dataclasses, importable without ``rerun-sdk``.
 
-``rerun`` is imported only through ``require_rerun``, so every other labelkit command
-works without the extra, and a command that needs it exits 2 with the install command.
+``rerun`` is imported only through ``require_rerun`` (``labelkit.extras``), so every
+other labelkit command works without the extra, and a command that needs it exits 2
+with the install command.
 """
 
 from __future__ import annotations
 
-from labelkit.errors import UsageError
-
-INSTALL_HINT = "pip install -e '.[viz]'  (or: pip install 'rerun-sdk>=0.46,<0.47')"
-"""How to get the ``viz`` extra; named in the error of a command that needs it."""
+from labelkit.extras import require
 
 APPLICATION_ID = "labelkit"
 """The Rerun application id of every recording labelkit writes."""
 
 
 def require_rerun(command: str):
-    """The ``rerun`` module, or ``UsageError`` naming the install command (exit 2)."""
-    try:
-        import rerun
-    except ImportError:
-        raise UsageError(
-            f"`labelkit {command}` writes Rerun recordings and needs the viz extra "
-            f"(rerun-sdk), which is not installed: {INSTALL_HINT}"
-        ) from None
-    return rerun
+    """The ``rerun`` module, or ``UsageError`` naming the install command (exit 2;
+    ``labelkit.extras``)."""
+    return require("viz", command)
