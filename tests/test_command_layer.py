@@ -120,3 +120,69 @@ def test_a_set_real_key_hashes_like_the_untyped_table():
     assert config_hash(typed) == config_hash(
         {"priors": PriorsConfig(), "real": {"face_ransac_iters": 10}}
     )
+
+
+def _help_of(command: str) -> str:
+    from labelkit.cli import build_parser
+
+    sub = next(a for a in build_parser(command)._actions if a.dest == "command")
+    return " ".join(sub.choices[command].format_help().split())
+
+
+@pytest.mark.parametrize("command", ["generate", "annotate", "label", "aggregate", "cache"])
+def test_each_stage_help_example_of_set_is_valid_alone_and_over_the_demo(command):
+    from pathlib import Path
+
+    from labelkit.cli import SET_EXAMPLES
+    from labelkit.stages.registry import stage_module
+
+    example = SET_EXAMPLES[command]
+    assert f"--set {example}" in _help_of(command)
+    spec = stage_module(command).STAGE
+    demo = Path(__file__).resolve().parents[1] / "configs" / "demo.toml"
+    key, _, value = example.partition("=")
+    for config in (None, demo):
+        cfg = load_config(spec.config, config, section=spec.section, overrides=[example])
+        for part in key.split("."):
+            cfg = cfg[part] if isinstance(cfg, dict) else getattr(cfg, part)
+        assert str(cfg) == value or float(cfg) == float(value), (command, cfg)
+
+
+def test_build_train_eval_and_study_help_examples_of_set_are_valid(tmp_path, capsys):
+    import argparse
+    from pathlib import Path
+
+    from labelkit.cli import SET_EXAMPLES
+    from labelkit.closed_loop.config import EvalConfig
+    from labelkit.ordermind.train import TrainConfig
+    from labelkit.studies.main import load_study
+
+    repo = Path(__file__).resolve().parents[1]
+    for command in ("build", "train", "eval", "study"):
+        assert f"--set {SET_EXAMPLES[command]}" in _help_of(command), command
+    demo = repo / "configs" / "demo.toml"
+    assert main(["build", str(demo), "--plan", "--set", SET_EXAMPLES["build"]]) == 0
+    assert "easy" in capsys.readouterr().out
+    assert (
+        load_config(TrainConfig, None, section="train", overrides=[SET_EXAMPLES["train"]]).lr
+        == 3e-4
+    )
+    eval_cfg = load_config(EvalConfig, None, section="eval", overrides=[SET_EXAMPLES["eval"]])
+    assert eval_cfg.episodes == 5
+    args = argparse.Namespace(
+        name="main", config=repo / "configs" / "study-cpu.toml", out=tmp_path / "s",
+        overrides=[SET_EXAMPLES["study"]], workers=None, nproc=None, mode=None,
+    )  # fmt: skip
+    assert load_study(args).data["eval"]["episodes"] == 2
+
+
+def test_a_portrait_image_names_the_fields_that_change_together(capsys):
+    from pathlib import Path
+
+    demo = str(Path(__file__).resolve().parents[1] / "configs" / "demo.toml")
+    assert main(["build", demo, "--plan", "--set", "generate.sim.width=352"]) == 2
+    err = capsys.readouterr().err
+    assert "width 352 x height 512 pixels is portrait" in err and "height must be <= 354" in err
+    assert "width, height and fov_y_deg change together" in err and "at least 76.1" in err
+    both = ["--set", "generate.sim.width=352", "--set", "generate.sim.height=256"]
+    assert main(["build", demo, "--plan", *both]) == 0  # the README's pair

@@ -85,6 +85,21 @@ def min_fov_y_deg(
     return math.degrees(2.0 * math.atan(limiting / (cam_height - z)))
 
 
+def _aspect_note(width: int, height: int, fov_y_deg: float) -> str:
+    """For a portrait image, the fields that change together: the field of view is
+    vertical, so an image taller than wide sees less across (``min_fov_y_deg``)."""
+    if height <= width or fov_y_deg < min_fov_y_deg(1, 1):
+        return ""
+    reach = math.tan(math.radians(fov_y_deg) / 2.0) * (CAMERA_HEIGHT - PILE_HEIGHT_M)
+    tallest = math.floor(width * reach / WORKSPACE_HALF_EXTENT)
+    return (
+        f", or keep the image at most as tall as that view is wide: width {width} x height "
+        f"{height} pixels is portrait, and at {fov_y_deg} degrees height must be <= {tallest}"
+        " (width, height and fov_y_deg change together; scale width and height by the same"
+        " factor to keep a valid view)"
+    )
+
+
 @dataclass
 class SimConfig:
     """Simulated scene generation.
@@ -175,6 +190,7 @@ class SimConfig:
             raise ValueError(
                 f"fov_y_deg: {self.fov_y_deg} degrees cuts the workspace (+-{WORKSPACE_HALF_EXTENT}"
                 f" m) at the pile height {PILE_HEIGHT_M} m; use at least {need:.1f}"
+                + _aspect_note(self.width, self.height, self.fov_y_deg)
             )
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer: must be one of {RENDERERS}, got {self.renderer!r}")
