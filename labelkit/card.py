@@ -39,7 +39,6 @@ from labelkit.card_figures import (  # noqa: F401  (figure names are part of the
 )
 from labelkit.card_stats import CardStats, CardStatsBuilder  # noqa: F401  (re-exported)
 from schemas.arrow import SAMPLE_SCHEMA
-from schemas.hf import features_yaml
 from schemas.records import DIFFICULTIES, SPLITS
 
 CARD_NAME = "README.md"
@@ -47,6 +46,7 @@ FIGURE_DIR = "figures"
 EXAMPLE_FIGURE = "example_order.png"
 OBJECTS_FIGURE = "objects_per_sample.png"
 AGREEMENT_FIGURE = "label_agreement.png"
+PREVIEW_FIGURE = "depth_instances_preview.png"
 
 TORCH_LOADER = ("schemas.torch_dataset", "BenchmarkDataset", "StreamingBenchmark")
 """Module, map-style and iterable Dataset classes named in the card's loading section."""
@@ -81,14 +81,101 @@ def _count_table(counts: dict[str, dict[str, int]], what: str) -> list[str]:
     return lines
 
 
-def _front_matter(stats: CardStats) -> list[str]:
-    lines = ["---", f"pretty_name: {BENCHMARK_NAME}", "tags:", "- robotics", "- manipulation"]
-    if stats.data_globs:
-        lines += ["configs:", "- config_name: default", "  data_files:"]
-        for split in _ordered_keys(stats.data_globs, SPLITS):
-            lines += [f"  - split: {split}", f'    path: "{stats.data_globs[split]}"']
-    lines += features_yaml(SAMPLE_SCHEMA)
-    return lines + ["---", ""]
+SIZE_CATEGORIES = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"),
+                   (1_000_000, "100K<n<1M"), (10_000_000, "1M<n<10M"))  # fmt: skip
+"""The hub's ``size_categories`` bins (upper bound exclusive); above: ``10M<n<100M``."""
+
+CITATION = """@inproceedings{yan2025ordermind,
+  title     = {Learning Spatial-Aware Manipulation Ordering},
+  author    = {Yan, Yuxiang and Zhou, Zhiyuan and Gao, Xin and Li, Guanghao and Li, Shenglin
+               and Chen, Jiaqi and Pu, Qunyan and Pu, Jian},
+  booktitle = {Advances in Neural Information Processing Systems (NeurIPS)},
+  year      = {2025}
+}"""
+"""The OrderMind paper, whose benchmark this is (the card's Citation section)."""
+
+
+def size_category(samples: int) -> str:
+    """The hub's ``size_categories`` bin of ``samples`` rows."""
+    return next((name for top, name in SIZE_CATEGORIES if samples < top), "10M<n<100M")
+
+
+def card_data(stats: CardStats, out_dir: Path | str):
+    """The YAML header as ``huggingface_hub.DatasetCardData``: license, task category, size
+    category, one ``configs`` entry per difficulty plus ``all`` (the default), and the
+    features (``schemas.hf``) with the split sizes of ``all`` (samples, and bytes of the
+    split's Parquet files under ``out_dir``)."""
+    from huggingface_hub import DatasetCardData
+
+    from schemas.hf import hf_features
+
+    splits = _ordered_keys(stats.data_globs, SPLITS)
+    configs = [
+        {
+            "config_name": "all",
+            "default": True,
+            "data_files": [{"split": s, "path": stats.data_globs[s]} for s in splits],
+        }
+    ]
+    samples = stats.samples
+    for difficulty in _ordered_keys({d for by in samples.values() for d in by}, DIFFICULTIES):
+        files = [
+            {"split": s, "path": stats.difficulty_glob.format(split=s, difficulty=difficulty)}
+            for s in splits
+            if samples.get(s, {}).get(difficulty)
+        ]
+        configs.append({"config_name": difficulty, "data_files": files})
+    split_sizes = [
+        {
+            "name": s,
+            "num_bytes": sum(p.stat().st_size for p in Path(out_dir).glob(stats.data_globs[s])),
+            "num_examples": sum(samples.get(s, {}).values()),
+        }
+        for s in splits
+    ]
+    return DatasetCardData(
+        pretty_name=BENCHMARK_NAME,
+        license=stats.license or "unknown",
+        task_categories=["robotics"],
+        size_categories=[size_category(stats.num_samples)],
+        tags=["robotics", "manipulation", "pick-order", "rgb-d"],
+        configs=configs,
+        dataset_info={
+            "config_name": "all",
+            "features": hf_features(SAMPLE_SCHEMA),
+            "splits": split_sizes,
+        },
+    )
+
+
+def _front_matter(stats: CardStats, out_dir: Path | str) -> list[str]:
+    return ["---", *card_data(stats, out_dir).to_yaml().splitlines(), "---", ""]
+
+
+def labellers_sentence(stats: CardStats) -> str:
+    """Who ranked the objects, as the labels say: the offline stand-in (simulated), a
+    physics labeller, or vision-language models by name."""
+    simulated = [x for x in stats.labelers if x.endswith(" simulated")]
+    models = [x for x in stats.labelers if not x.endswith(" simulated")]
+    parts = []
+    if simulated:
+        parts.append(
+            "the offline labeller, a stand-in that needs no network (rankings drawn around "
+            "the spatial-priors heuristic, marked `simulated`: "
+            + ", ".join(f"`{x.removesuffix(' simulated')}`" for x in simulated)
+            + ")"
+        )
+    if models:
+        parts.append("labellers " + ", ".join(f"`{x}`" for x in models))
+    if not parts:
+        return "No labeller's ranking is recorded."
+    return (
+        "The rankings come from "
+        + " and ".join(parts)
+        + "; several rankings per sample are fused with a Plackett-Luce model into the"
+        " consensus `order` (first pick first) with a log-strength score per object"
+        " (`order_scores`)."
+    )
 
 
 def _intro(stats: CardStats) -> list[str]:
@@ -97,16 +184,17 @@ def _intro(stats: CardStats) -> list[str]:
         "",
         "Cluttered tabletop scenes seen by a top-down RGB-D camera, each object with its",
         "3D box, attributes and spatial priors, and the order in which a suction robot",
-        "should pick the objects (the OrderMind paper's benchmark). Several vision-language",
-        "model rankings per sample are fused with a Plackett-Luce model into the consensus",
-        "`order` (first pick first) with a log-strength score per object (`order_scores`).",
+        "should pick the objects (the OrderMind paper's benchmark).",
+        labellers_sentence(stats),
         "A scene yields several samples: the full scene (step 0) and the states after each",
         "pick. The train/val split is made by scene, so no state of a validation scene is",
-        "in training.",
+        "in training. Each difficulty is a config (`easy`, `moderate`, `hard`; `all` is the",
+        "default).",
         "",
         f"- samples: **{stats.num_samples}**"
         + (f" from **{stats.num_scenes}** scenes" if stats.scenes_per_split else ""),
         "- sources: " + (", ".join(f"{k} {v}" for k, v in stats.sources.items()) or "n/a"),
+        f"- license: {stats.license or 'not set (`[aggregate] license`)'}",
         f"- schema version: `{stats.schema_version}`; config hash: `{stats.config_hash}`"
         + (f"; labelkit {stats.package_version}" if stats.package_version else ""),
         "",
@@ -327,12 +415,49 @@ def _loading_section(stats: CardStats) -> list[str]:
         f"FROM read_parquet('{glob}') GROUP BY difficulty;",
         "```",
         "",
+        '`order` is an SQL keyword: quote the column, `"order"` (lists count from 1):',
+        "",
+        "```sql",
+        'SELECT sample_id, "order"[1] AS first_pick, len("order") AS picks',
+        f"FROM read_parquet('{glob}') ORDER BY sample_id LIMIT 5;",
+        "```",
+        "",
     ]
 
 
-def render_card(stats: CardStats, has_example: bool) -> str:
-    """The card's Markdown text."""
-    lines = _front_matter(stats) + _intro(stats)
+def _limitations_section(stats: CardStats) -> list[str]:
+    simulated = any(x.endswith(" simulated") for x in stats.labelers)
+    lines = ["## Limitations", ""]
+    if simulated:
+        lines.append(
+            "- Labels marked `simulated` come from the offline labeller: they follow the "
+            "spatial-priors heuristic with noise and carry no model's judgement."
+        )
+    lines += [
+        "- Orders are what labellers rank as a good pick order, not measured outcomes; the "
+        "closed-loop evaluation (`labelkit eval`) is the measured check.",
+        "- Simulated scenes are PyBullet renders of box-like objects on a table: lighting, "
+        "textures, depth noise and object shapes are simpler than a real cell's.",
+        "- Real objects that could not be fitted (e.g. a mask of a few pixels) and objects "
+        "held by the robot are not in the order (their `order_scores` are NaN).",
+        "- The split is by scene within one generator; it says nothing about other cameras, "
+        "object sets or robots.",
+        "",
+        "## Citation",
+        "",
+        "```bibtex",
+        CITATION,
+        "```",
+        "",
+    ]
+    return lines
+
+
+def render_card(
+    stats: CardStats, has_example: bool, has_previews: bool = False, out_dir: Path | str = "."
+) -> str:
+    """The card's Markdown text (``out_dir``: the benchmark folder, for the split sizes)."""
+    lines = _front_matter(stats, out_dir) + _intro(stats)
     if has_example:
         lines += [
             f"![a sample with its pick order drawn]({FIGURE_DIR}/{EXAMPLE_FIGURE})",
@@ -341,8 +466,18 @@ def render_card(stats: CardStats, has_example: bool) -> str:
             "to the next; colour runs from green (early) to red (late).",
             "",
         ]
+    if has_previews:
+        lines += [
+            f"![depth and instances of that sample, colourised]({FIGURE_DIR}/{PREVIEW_FIGURE})",
+            "",
+            "`depth` and `instances` are 16-bit PNGs (depth in units of `depth_scale` metres,",
+            "instances as object ids), which image viewers, the hub's included, show almost",
+            "black. The picture above colourises them for one sample (depth: near is bright;",
+            "instances: one colour per id); the columns themselves keep the exact values.",
+            "",
+        ]
     lines += _counts_section(stats) + _objects_section(stats) + _reach_section(stats)
-    lines += _labels_section(stats) + _loading_section(stats)
+    lines += _labels_section(stats) + _loading_section(stats) + _limitations_section(stats)
     return "\n".join(lines)
 
 
@@ -351,35 +486,61 @@ def write_card(
     stats: CardStats,
     example_png: bytes | None = None,
     figure_backend: str = "auto",
+    preview_png: bytes | None = None,
 ) -> Path:
     """Write ``README.md`` and ``figures/*.png`` into ``out_dir``; returns the card path.
 
     example_png: PNG bytes of a sample with its order drawn (``render_order_png``), or
-    None to leave the example out. figure_backend: ``auto`` (matplotlib if importable,
-    else cv2), ``matplotlib`` or ``cv2``.
+    None to leave the example out. preview_png: that sample's depth and instances,
+    colourised (``labelkit.draw.render_preview_png``), or None. figure_backend: ``auto``
+    (matplotlib if importable, else cv2), ``matplotlib`` or ``cv2``.
+
+    All or nothing: every file is written under a temporary name first, and only when
+    all are complete are they renamed, the card last. A failed write (a full disk)
+    removes the temporary files and leaves the previous card and figures as they were
+    (``UsageError``, exit 2); the same command then writes the same bytes.
     """
     out = Path(out_dir)
     figures = out / FIGURE_DIR
-    figures.mkdir(parents=True, exist_ok=True)
     backend = resolve_backend(figure_backend)
-    _write_bytes(
-        figures / OBJECTS_FIGURE,
-        histogram_png(objects_histogram(stats.objects_per_sample), backend),
-    )
-    _write_bytes(
-        figures / AGREEMENT_FIGURE, histogram_png(agreement_histogram(stats.agreement), backend)
-    )
+    files = [
+        (
+            figures / OBJECTS_FIGURE,
+            histogram_png(objects_histogram(stats.objects_per_sample), backend),
+        ),
+        (figures / AGREEMENT_FIGURE, histogram_png(agreement_histogram(stats.agreement), backend)),
+    ]
     if example_png is not None:
-        _write_bytes(figures / EXAMPLE_FIGURE, example_png)
+        files.append((figures / EXAMPLE_FIGURE, example_png))
+    if preview_png is not None:
+        files.append((figures / PREVIEW_FIGURE, preview_png))
     if stats.label_audit is not None:
-        _write_bytes(out / AUDIT_FILE, audit_json_text(stats.label_audit).encode("utf-8"))
+        files.append((out / AUDIT_FILE, audit_json_text(stats.label_audit).encode("utf-8")))
     card = out / CARD_NAME
-    _write_bytes(card, render_card(stats, example_png is not None).encode("utf-8"))
+    text = render_card(stats, example_png is not None, preview_png is not None, out)
+    files.append((card, text.encode("utf-8")))
+    _write_all(files, out)
     return card
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary name, then rename (no half-written file is left)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+def _write_all(files: list[tuple[Path, bytes]], out: Path) -> None:
+    """Write every (path, bytes) under ``path.tmp``, then rename them in order; on an
+    ``OSError`` nothing is renamed and the temporary files are removed."""
+    from labelkit.errors import UsageError
+
+    tmps = [path.with_name(path.name + ".tmp") for path, _ in files]
+    try:
+        for (path, data), tmp in zip(files, tmps, strict=True):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+    except OSError as e:
+        for tmp in tmps:
+            tmp.unlink(missing_ok=True)
+        raise UsageError(
+            f"{out}: the dataset card could not be written ({e.strerror or e}); the previous "
+            "card is unchanged: free space and rerun the same command to finish it"
+        ) from None
+    for (path, _), tmp in zip(files, tmps, strict=True):
+        tmp.replace(path)

@@ -65,6 +65,8 @@ class CardStats:
         few as ``sample_id:id (flags)``).
     reach: difficulty -> ``ReachCounts`` (objects out of the arm's reach, and consensus
         first picks that are); empty when no object carries ``reachable`` (schema < 2.2).
+    difficulty_glob: the Parquet files of one (split, difficulty), for the per-difficulty
+        ``configs``. license: the hub license id (``[aggregate] license``; "" = unknown).
     """
 
     counts: dict[str, int]
@@ -85,6 +87,8 @@ class CardStats:
     data_globs: dict[str, str] = field(default_factory=dict)
     split_glob: str = "data/{split}/**/*.parquet"
     default_glob: str = "data/**/*.parquet"
+    difficulty_glob: str = "data/{split}/{difficulty}/*.parquet"
+    license: str = ""
     package_version: str = ""
     label_audit: LabelAudit | None = None
     fusion_weights: dict[str, float] = field(default_factory=dict)

@@ -158,3 +158,45 @@ def render_order_png(sample: Sample) -> bytes:
     ids = [o.id for o in sample.objects]
     boxes = np.array([o.bbox_2d for o in sample.objects], dtype=np.float64).reshape(len(ids), 4)
     return encode_png(draw_order(sample.rgb, sample.instances, ids, sample.order, boxes))
+
+
+PREVIEW_WIDTH = 512
+"""Width (pixels) of the card's depth / instances preview: both views side by side."""
+
+
+def colourise_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of ``depth`` (H, W) float metres: near bright, far dark (the
+    1st to 99th percentile of the valid depths, turbo colour map); invalid pixels black."""
+    valid = np.isfinite(depth) & (depth > 0)
+    out = np.zeros((*depth.shape, 3), np.uint8)
+    if not valid.any():
+        return out
+    near, far = np.percentile(depth[valid], [1, 99])
+    t = np.clip((far - depth) / max(far - near, 1e-6), 0.0, 1.0)  # 1 = near
+    grey = np.where(valid, np.rint(t * 255), 0).astype(np.uint8)
+    out[:] = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    out[~valid] = 0
+    return out
+
+
+def colourise_instances(instances: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of ``instances`` (H, W) uint16 ids: one colour per id (the
+    colour ``labelkit show`` gives it), background black."""
+    from labelkit.show import object_colour
+
+    ids = np.unique(instances)
+    lut = np.zeros((int(ids.max()) + 1, 3), np.uint8)
+    for k in ids[ids > 0]:
+        lut[int(k)] = object_colour(int(k))
+    return lut[instances]
+
+
+def render_preview_png(sample: Sample) -> bytes:
+    """PNG of the sample's depth and instances colourised side by side, ``PREVIEW_WIDTH``
+    wide (the card's preview of its 16-bit images, which viewers show almost black)."""
+    both = np.concatenate(
+        [colourise_depth(sample.depth), colourise_instances(sample.instances)], axis=1
+    )
+    h, w = both.shape[:2]
+    size = (PREVIEW_WIDTH, max(1, round(h * PREVIEW_WIDTH / w)))
+    return encode_png(cv2.resize(both, size, interpolation=cv2.INTER_NEAREST))

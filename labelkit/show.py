@@ -24,7 +24,7 @@ MIN_DEPTH_M = 1e-3
 """A box with a corner closer to the camera plane than this is not drawn."""
 
 
-def _colour(k: int) -> tuple[int, int, int]:
+def object_colour(k: int) -> tuple[int, int, int]:
     """A stable, well-separated RGB colour for object id ``k`` (golden-ratio hues)."""
     hue = int((k * 0.618033988749895 % 1.0) * 179)
     hsv = np.array([[[hue, 200, 255]]], dtype=np.uint8)
@@ -37,7 +37,7 @@ def annotate_sample(sample: Sample) -> np.ndarray:
     scale = max(0.35, img.shape[1] / 1408 * 0.8)
     thick = max(1, round(img.shape[1] / 700))
     for obj in sample.objects:
-        colour = _colour(obj.id)
+        colour = object_colour(obj.id)
         mask = (sample.instances == obj.id).astype(np.uint8)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(img, contours, -1, colour, thick)
@@ -106,7 +106,7 @@ def draw_boxes(img: np.ndarray, sample: Sample) -> np.ndarray:
     scale = max(0.35, img.shape[1] / 1408 * 0.6)
     by_id = {o.id: o for o in sample.objects}
     for obj_id, pix in box_wireframes(sample).items():
-        colour = _colour(obj_id)
+        colour = object_colour(obj_id)
         pts = np.rint(pix).astype(np.int64)
         for a, b in BOX_EDGES:
             cv2.line(

@@ -130,7 +130,9 @@ def upgrade_card(text: str) -> str:
     if any(line.startswith("dataset_info:") for line in lines[1:end]):
         return text
     kind_schema = SCHEMAS["sample"]
-    out = lines[:end] + features_yaml(kind_schema) + lines[end:]
+    names = [ln.split(":", 1)[1].strip() for ln in lines[1:end] if ln.startswith("- config_name:")]
+    block = features_yaml(kind_schema, names[0] if names else "default")  # the default config
+    out = lines[:end] + block + lines[end:]
     return "\n".join(out).replace(
         f"schema version: `{_old_version(lines)}`", f"schema version: `{SCHEMA_VERSION}`"
     )

@@ -167,17 +167,18 @@ def test_stats_validate_lengths():
 
 def _write_tiny_export(tmp_path) -> None:
     """Non-image columns of SAMPLES in the export's layout, data/<split>/<difficulty>/."""
-    for split in ("train", "val"):
-        rows = [s for s in SAMPLES if s[0] == split]
-        folder = tmp_path / "data" / split / "easy"  # the export's layout
+    cells = sorted({(s[0], s[1]) for s in SAMPLES})
+    for split, difficulty in cells:
+        rows = [(k, s) for k, s in enumerate(SAMPLES) if (s[0], s[1]) == (split, difficulty)]
+        folder = tmp_path / "data" / split / difficulty
         folder.mkdir(parents=True)
         table = pa.table(
             {
-                "sample_id": [f"{s[2]}-t{k:02d}" for k, s in enumerate(rows)],
-                "difficulty": [s[1] for s in rows],
-                "split": [s[0] for s in rows],
-                "order": [list(range(s[3])) for s in rows],
-                "label_agreement": [s[4] for s in rows],
+                "sample_id": [f"{s[2]}-t{k:02d}" for k, s in rows],
+                "difficulty": [s[1] for _, s in rows],
+                "split": [s[0] for _, s in rows],
+                "order": [list(range(1, s[3] + 1)) for _, s in rows],
+                "label_agreement": [s[4] for _, s in rows],
             }
         )
         pq.write_table(table, folder / "shard-00000.parquet")
@@ -199,6 +200,96 @@ def test_huggingface_datasets_reads_the_card_configs(tmp_path, stats):
     write_card(tmp_path, stats, None, figure_backend="cv2")
     bench = datasets.load_dataset(str(tmp_path), cache_dir=str(tmp_path / "hf-cache"))
     assert bench["train"].num_rows == 4 and bench["val"].num_rows == 2
+    hard = datasets.load_dataset(str(tmp_path), "hard", cache_dir=str(tmp_path / "hf-cache"))
+    assert hard["train"].num_rows == 1 and hard["val"].num_rows == 1
+    assert {*hard["train"]["difficulty"], *hard["val"]["difficulty"]} == {"hard"}
+    moderate = datasets.load_dataset(str(tmp_path), "moderate", cache_dir=str(tmp_path / "c"))
+    assert list(moderate) == ["train"]  # no moderate sample in val: no val split
+
+
+def test_header_is_hub_card_data_with_license_sizes_and_configs(tmp_path, stats):
+    from huggingface_hub import DatasetCard, DatasetCardData
+
+    stats.license = "cc-by-4.0"
+    card = DatasetCard(write_card(tmp_path, stats, None, figure_backend="cv2").read_text())
+    data = card.data
+    assert isinstance(data, DatasetCardData)
+    assert data.license == "cc-by-4.0" and data.task_categories == ["robotics"]
+    assert data.size_categories == ["n<1K"]
+    names = [c["config_name"] for c in data.configs]
+    assert names == ["all", "easy", "moderate", "hard"] and data.configs[0]["default"]
+    info = data.to_dict()["dataset_info"]
+    assert info["config_name"] == "all"
+    assert {s["name"]: s["num_examples"] for s in info["splits"]} == {"train": 4, "val": 2}
+    text = card.text
+    assert "## Limitations" in text and "@inproceedings{yan2025ordermind" in text
+    assert "Learning Spatial-Aware Manipulation Ordering" in text
+    assert "- license: cc-by-4.0" in text
+
+
+def test_size_categories_follow_the_hub_bins():
+    from labelkit.card import size_category
+
+    assert [size_category(n) for n in (0, 999, 1000, 163_222, 10**7)] == [
+        "n<1K", "n<1K", "1K<n<10K", "100K<n<1M", "10M<n<100M"
+    ]  # fmt: skip
+
+
+def test_the_intro_names_the_labellers_used(tmp_path, stats):
+    from labelkit.card import labellers_sentence
+
+    assert "vision-language" not in write_card(tmp_path, stats, None, "cv2").read_text()
+    stats.labelers = ["offline (n/a) simulated"]
+    assert "the offline labeller, a stand-in" in labellers_sentence(stats)
+    stats.labelers = ["gpt (gpt-4o)", "offline (n/a) simulated"]
+    sentence = labellers_sentence(stats)
+    assert "`offline (n/a)`" in sentence and "labellers `gpt (gpt-4o)`" in sentence
+
+
+def test_the_sql_example_quotes_order_and_runs(tmp_path, stats, monkeypatch):
+    duckdb = pytest.importorskip("duckdb")
+    _write_tiny_export(tmp_path)
+    text = write_card(tmp_path, stats, None, figure_backend="cv2").read_text()
+    query = text.split("```sql\n")[2].split("```")[0]
+    assert '"order"[1]' in query
+    monkeypatch.chdir(tmp_path)
+    rows = duckdb.sql(query).fetchall()
+    assert len(rows) == 5 and all(first == 1 for _, first, _ in rows)
+    with pytest.raises(duckdb.ParserException):
+        duckdb.sql(query.replace('"order"', "order"))  # why the card quotes it
+
+
+def test_a_full_disk_keeps_the_previous_card_and_a_rerun_finishes_it(tmp_path, stats, monkeypatch):
+    import errno
+
+    from labelkit import card as card_module
+    from labelkit.errors import UsageError
+
+    def files(folder):
+        return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+    first = tmp_path / "bench"
+    write_card(first, stats, None, figure_backend="cv2")
+    before = files(first)
+    stats.flagged += 1  # the next card differs
+    example = encode_png(np.zeros((8, 8, 3), np.uint8))
+    opened = []
+
+    def full_disk(path, mode="r", *args, **kwargs):
+        opened.append(path)
+        if len(opened) == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return open(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(card_module, "open", full_disk, raising=False)
+    with pytest.raises(UsageError, match="No space left on device.*rerun the same command"):
+        write_card(first, stats, example, figure_backend="cv2")
+    assert files(first) == before  # the previous state, no .tmp left
+    monkeypatch.undo()
+    write_card(first, stats, example, figure_backend="cv2")  # the rerun, with room
+    fresh = tmp_path / "fresh"
+    write_card(fresh, stats, example, figure_backend="cv2")
+    assert files(first) == files(fresh) and not list(first.rglob("*.tmp"))
 
 
 # ----------------------------------------------------------------- draw_order
@@ -244,3 +335,24 @@ def test_draw_order_uses_bbox_for_hidden_objects_and_handles_empty():
     np.testing.assert_array_equal(draw_order(rgb, instances, [1, 2, 3], []), rgb)
     with pytest.raises(ValueError):
         draw_order(rgb[:10], instances, [1], [1])
+
+
+def test_the_preview_colourises_depth_and_instances_at_a_small_size():
+    from labelkit.draw import PREVIEW_WIDTH, colourise_depth, colourise_instances
+
+    rgb, instances = _scene()
+    depth = np.full(instances.shape, 0.8, np.float32)
+    depth[instances > 0] = 0.7
+    depth[0, 0] = 0.0  # no reading
+    shown = colourise_depth(depth)
+    assert shown[0, 0].tolist() == [0, 0, 0] and shown[10, 10].sum() > shown[58, 2].sum()
+    ids = colourise_instances(instances)
+    colours = {tuple(ids[r, c]) for r, c in ((10, 10), (40, 50), (10, 60))}
+    assert len(colours) == 3 and ids[0, 0].tolist() == [0, 0, 0]
+    from labelkit.draw import render_preview_png
+    from schemas.records import Sample
+
+    sample = Sample.__new__(Sample)
+    sample.depth, sample.instances = depth, instances
+    png = cv2.imdecode(np.frombuffer(render_preview_png(sample), np.uint8), cv2.IMREAD_COLOR)
+    assert png.shape[1] == PREVIEW_WIDTH and png.shape[0] == round(60 * PREVIEW_WIDTH / 160)

@@ -131,7 +131,9 @@ def test_old_export_is_refused_with_the_upgrade_command_then_upgraded(tmp_path):
     assert np.array_equal(back[2].rgb, samples[2].rgb)
     manifest = json.loads((new / "manifest.json").read_text())
     assert manifest["schema_version"] == SCHEMA_VERSION and "sha256" in manifest["shards"]["0"]
-    assert (new / "README.md").read_text() == card  # the card as 2.0 writes it
+    head, rest = card.split("  splits:\n", 1)  # split sizes: the card's, not upgrade's
+    without_splits = head + rest[rest.index("---") :]
+    assert (new / "README.md").read_text() == without_splits  # else the card as 2.x writes it
 
 
 def test_readme_duckdb_query_runs(tmp_path, monkeypatch):

@@ -300,7 +300,11 @@ def test_real_frame_with_an_unfittable_object_gives_a_benchmark(tmp_path, capsys
     (sample,) = iter_samples(out / "bench")
     assert sorted(sample.order) == [1, 2, 3]  # 17 is left out of the order ...
     assert np.isnan(sample.order_scores[[o.id for o in sample.objects].index(17)])
-    assert "samples: **1**" in (out / "bench" / "README.md").read_text()  # ... not the sample
+    card = (out / "bench" / "README.md").read_text()
+    assert "samples: **1**" in card  # ... not the sample
+    assert "figures/depth_instances_preview.png" in card and "colourises" in card
+    assert (out / "bench" / "figures" / "depth_instances_preview.png").is_file()
+    assert not (out / "bench" / "manifest.lock").exists()  # no part of the export
     assert labelkit("show", out / "bench", "--out", tmp_path / "s.png") == 0
 
 

@@ -75,6 +75,9 @@ class AggregateConfig:
     """``keep``: a real frame keeps the split it was imported with (``[generate.real]
     split``; ``test`` frames form a ``test`` split); ``resplit``: real scenes are split
     into train / val with the simulated ones."""
+    license: str = field(default="", metadata=HASH_IF_SET)
+    """The dataset card's license, a Hugging Face license id (``cc-by-4.0``, ``mit``,
+    ``other``...); empty: ``unknown``. Set it before publishing a benchmark."""
 
     def __post_init__(self) -> None:
         if self.val_samples < 0:
@@ -367,13 +370,18 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     shard_stats = [s.get("stats", {}) for s in manifest["shards"].values()]
     stats.excluded = sum(int(s.get("excluded", 0)) for s in shard_stats)
     stats.no_valid_label = sum(int(s.get("no_valid_label", 0)) for s in shard_stats)
-    example = None
+    stats.license = cfg.license
+    example = preview = None
     for sample in iter_samples(out_dir):
+        from labelkit.draw import render_preview_png
         from labelkit.show import render_sample_png
 
         example = render_sample_png(sample)
+        preview = render_preview_png(sample)
         break
-    return write_card(out_dir, stats, example)
+    card = write_card(out_dir, stats, example, preview_png=preview)
+    (out_dir / "manifest.lock").unlink(missing_ok=True)  # no part of the export
+    return card
 
 
 def check_exported(out_dir: Path) -> None:

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 import pybullet
 
-from labelkit.show import _colour
+from labelkit.show import object_colour
 from labelkit.viz import APPLICATION_ID, require_rerun
 from labelkit.viz.config import RecordConfig
 
@@ -131,7 +131,7 @@ class EpisodeRecorder:
         """Before the first settle: classes, start poses, and the step hook."""
         rr = self.rr
         classes = [
-            rr.AnnotationInfo(id=int(oid), label=f"{oid} {o.category}", color=_colour(oid))
+            rr.AnnotationInfo(id=int(oid), label=f"{oid} {o.category}", color=object_colour(oid))
             for oid, o in world.objects.items()
         ]
         self.rec.log("world", rr.AnnotationContext(classes), static=True)

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelkit.show import _colour
+from labelkit.show import object_colour
 from labelkit.viz import APPLICATION_ID, require_rerun
 from labelkit.viz.config import ViewConfig
 from labelkit.viz.sources import ORDER_CONSENSUS, ViewRow, check_wanted, table_kind, view_rows
@@ -208,7 +208,7 @@ def annotation_context(rr, objects: Sequence[ObjectRecord]):
     """Class 0 = background, class ``id`` = the object: its colour and ``<id> <category>``."""
     classes = [rr.AnnotationInfo(id=0, label="background", color=(0, 0, 0, 0))]
     classes += [
-        rr.AnnotationInfo(id=int(o.id), label=f"{o.id} {o.category}", color=_colour(o.id))
+        rr.AnnotationInfo(id=int(o.id), label=f"{o.id} {o.category}", color=object_colour(o.id))
         for o in objects
     ]
     return rr.AnnotationContext(classes)
