@@ -181,3 +181,21 @@ def test_table_sections_print_in_markdown_and_lead_csv_and_json():
     assert table.records()[2] == {"Section": "Two", "A": "z", "B": 3.0}
     with pytest.raises(ValueError, match="2 section titles for 3 rows"):
         Table("T", ["A"], [["x"], ["y"], ["z"]], sections=["One", "Two"])
+
+
+def test_a_chart_without_failures_has_no_negative_axis():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from labelkit.closed_loop.failure_chart import failure_figure
+
+    rows = [aggregate("sph", "easy", True, [_episode({})], [1.0])]
+    fig = failure_figure(rows)
+    (ax,) = fig.axes
+    assert ax.get_xlim() == (0.0, 1.0)
+    assert "no failed attempts" in [t.get_text() for t in ax.texts]
+    fig = failure_figure(_rows())
+    assert all(ax.get_xlim()[0] == 0.0 and ax.get_xlim()[1] > 0 for ax in fig.axes)
+    plt.close("all")

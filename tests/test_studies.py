@@ -199,3 +199,60 @@ def test_generalisation_study_baselines_must_include_gt_sph(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "[study] baselines must name sph" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "build").exists()  # nothing was built
+
+
+def _bars_of(ax):
+    from matplotlib.patches import Rectangle
+
+    return [p for p in ax.patches if isinstance(p, Rectangle)]
+
+
+def test_study_plot_of_policies_is_grouped_bars_with_error_bars_in_0_100():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.container import BarContainer, ErrorbarContainer
+
+    from labelkit.studies.report import series_figure, sr_point
+
+    rows = {
+        "easy": [{"sr": 90.0, "sr_std": 10.0, "episodes": 4}, {"sr": 60.0, "sr_std": 20.0, "episodes": 4}],
+        "hard": [{"sr": 80.0, "sr_std": 8.0, "episodes": 1}, None],  # one episode: no bar of error
+    }  # fmt: skip
+    series = {d: [sr_point(r) for r in rs] for d, rs in rows.items()}
+    fig = series_figure("SR", "policy", "SR (%)", ["sph", "random"], series)
+    (ax,) = fig.axes
+    assert ax.get_ylim() == (0.0, 100.0)
+    bars = [c for c in ax.containers if isinstance(c, BarContainer)]
+    assert [len(b) for b in bars] == [2, 1]  # a cell without a result draws no bar
+    assert sorted(round(p.get_height()) for p in _bars_of(ax)) == [60, 80, 90]
+    errors = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    (easy_err, *_) = errors
+    segments = easy_err.lines[2][0].get_segments()  # the vertical error lines
+    assert [round(s[1][1] - s[0][1], 6) for s in segments] == [10.0, 20.0]  # 2 x std/sqrt(4)
+    assert not ax.lines or all(len(line.get_xdata()) <= 2 for line in ax.lines)  # no joining line
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["sph", "random"]
+    plt.close("all")
+
+
+def test_study_plot_of_a_number_places_it_on_a_numeric_axis_and_nothing_means_no_chart(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from labelkit.studies.report import plot_series, series_figure
+
+    fig = series_figure("noise", "noise ratio", "SR (%)", [0.0, 0.1, 0.4], {"easy": [90, 85, 50]})
+    (ax,) = fig.axes
+    (line,) = [ln for ln in ax.lines if len(ln.get_xdata()) == 3]
+    assert list(line.get_xdata()) == [0.0, 0.1, 0.4]  # spaced by value, not evenly
+    assert ax.get_ylim() == (0.0, 100.0) and ax.get_xscale() == "linear"
+    fig = series_figure("w", "weight", "SR (%)", [0.1, 1.0, 10.0], {"easy": [90, 85, 50]})
+    assert fig.axes[0].get_xscale() == "log"
+    nan = float("nan")
+    assert plot_series(tmp_path / "x.png", "t", "x", "SR (%)", ["a"], {"easy": [nan]}) is None
+    assert not (tmp_path / "x.png").exists()
+    assert plot_series(tmp_path / "y.png", "t", "x", "SR (%)", ["a"], {"easy": [50.0]}).is_file()
+    plt.close("all")

@@ -45,6 +45,21 @@ def write_failure_chart(path: str | Path, rows: list[ResultRow]) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig = failure_figure(rows)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png", bbox_inches="tight")  # the legend may be wider than the panels
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def failure_figure(rows: list[ResultRow]):
+    """The matplotlib figure of ``write_failure_chart``: a panel per difficulty, its x axis
+    from 0 (counts), "no failed attempts" written in a panel without any."""
+    import matplotlib.pyplot as plt
+
     laid_out = paper_layout(rows)
     difficulties = list(dict.fromkeys(r.difficulty for r in laid_out))
     panels = [[r for r in laid_out if r.difficulty == d] for d in difficulties]
@@ -60,13 +75,7 @@ def write_failure_chart(path: str | Path, rows: list[ResultRow]) -> Path:
                frameon=False)  # fmt: skip
     fig.suptitle("Why picks fail: failed attempts per episode by cause")
     fig.tight_layout(rect=(0, 0.1, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    fig.savefig(tmp, format="png", bbox_inches="tight")  # the legend may be wider than the panels
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return fig
 
 
 def _panel(ax, difficulty: str, rows: list[ResultRow]) -> None:
@@ -80,6 +89,10 @@ def _panel(ax, difficulty: str, rows: list[ResultRow]) -> None:
         left = [a + b for a, b in zip(left, widths, strict=True)]
     ax.set_yticks(ys, labels)
     ax.invert_yaxis()  # the table's first row on top
+    peak = max((sum(t.values()) for t in totals), default=0.0)
+    ax.set_xlim(0, peak * 1.05 if peak > 0 else 1.0)  # counts: no negative side
+    if peak == 0:
+        ax.text(0.5, 0.5, "no failed attempts", transform=ax.transAxes, ha="center", va="center")
     ax.set_xlabel("failed attempts per episode")
     ax.set_title(difficulty)
     ax.grid(axis="x", alpha=0.3)

@@ -20,7 +20,7 @@ import argparse
 
 from labelkit.errors import EXIT_OK
 from labelkit.studies.main import build_benchmark, cell_text, eval_cell, load_study, train_cell
-from labelkit.studies.report import Table, plot_series, write_table
+from labelkit.studies.report import Table, plot_series, sr_point, write_table
 
 ROWS = [
     (False, False, False),
@@ -52,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
         mark = lambda on: "✓" if on else ""  # noqa: E731
         rows.append([mark(scu), mark(tps), mark(spol), cell_text(row, "rc"), cell_text(row, "od"),
                      cell_text(row, "sr"), trained["parameters"]])  # fmt: skip
-        sr.append(float("nan") if not row or row.get("sr") is None else row["sr"])
+        sr.append(sr_point(row))
         names.append(
             "+".join(
                 n for n, on in zip(("SCU", "TPS", "SPOL"), (scu, tps, spol), strict=True) if on
@@ -66,5 +66,5 @@ def main(args: argparse.Namespace) -> int:
     plot = plot_series(study.out / "table5.png", "module ablation", "modules", "SR (%)", names,
                        {difficulty: sr})  # fmt: skip
     print(table.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK

@@ -96,7 +96,7 @@ def main(args: argparse.Namespace) -> int:
     print(table.markdown())
     print(gaps.markdown())
     print(failures.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK
 
 

@@ -98,7 +98,7 @@ def main(args: argparse.Namespace) -> int:
     paths = write_table(study.out, "labels", table, extra={"train": trained, "eval": evals})
     plot = write_sr_plot(study, "labels", "closed-loop SR by training labels", evals)
     print(table.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK
 
 

@@ -17,7 +17,7 @@ import argparse
 
 from labelkit.errors import EXIT_OK
 from labelkit.studies.main import build_benchmark, cell_text, eval_cell, load_study, train_cell
-from labelkit.studies.report import Table, plot_series, write_table
+from labelkit.studies.report import Table, plot_series, sr_point, write_table
 
 
 def main(args: argparse.Namespace) -> int:
@@ -32,7 +32,7 @@ def main(args: argparse.Namespace) -> int:
         ev = eval_cell(study, f"model-{key}", f"model:{trained['checkpoint']}", [difficulty])
         row = ev["rows"].get(difficulty)
         rows.append([f"{w:g}", cell_text(row, "rc"), cell_text(row, "od"), cell_text(row, "sr")])
-        sr.append(float("nan") if not row or row.get("sr") is None else row["sr"])
+        sr.append(sr_point(row))
     notes = [f"OrderMind ({variant}) on {difficulty} scenes."]
     if variant == "privileged":
         notes.append(
@@ -44,7 +44,7 @@ def main(args: argparse.Namespace) -> int:
     )
     paths = write_table(study.out, "table11", table)
     plot = plot_series(study.out / "table11.png", "order-loss weight", "weight", "SR (%)",
-                       [f"{w:g}" for w in s.loss_weights], {difficulty: sr})  # fmt: skip
+                       [float(w) for w in s.loss_weights], {difficulty: sr})  # fmt: skip
     print(table.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK

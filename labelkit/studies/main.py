@@ -54,6 +54,7 @@ from labelkit.studies.report import (
     paper_key,
     paper_sr,
     plot_series,
+    sr_point,
     write_table,
 )
 
@@ -484,9 +485,7 @@ def _short_spec(spec: str, root: Path) -> str:
 def write_sr_plot(study: Study, name: str, title: str, evals: dict[str, dict]) -> Path:
     """``DIR/<name>.png``: each eval cell's SR (x: the cells, one line per difficulty)."""
     difficulties = study.eval_config(["sph"]).difficulties
-    series = {
-        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
-    }
+    series = {d: [sr_point(c["rows"].get(d)) for c in evals.values()] for d in difficulties}
     return plot_series(study.out / f"{name}.png", title, "policy", "SR (%)", list(evals), series)
 
 
@@ -515,12 +514,8 @@ def main(args: argparse.Namespace) -> int:
     plot = write_sr_plot(study, "table1", "closed-loop success rate", evals)
     print(table.markdown())
     print(failures.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK
-
-
-def _nan(x: float | None) -> float:
-    return math.nan if x is None else float(x)
 
 
 # ----------------------------------------------------------------------------- TOML

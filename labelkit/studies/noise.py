@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
@@ -31,7 +30,7 @@ from labelkit.studies.main import (
     settings_hash,
     train_cell,
 )
-from labelkit.studies.report import Table, plot_series, write_table
+from labelkit.studies.report import Table, plot_series, sr_point, write_table
 
 
 def noisy_benchmark(study: Study, bench: Path, ratio: float, mode: str) -> Path:
@@ -90,15 +89,14 @@ def main(args: argparse.Namespace) -> int:
     extra = {"mode": mode, "cells": {f"{r:g}": {"train": t, "eval": e} for r, (t, e) in cells.items()},
              "reference": reference}  # fmt: skip
     paths = write_table(study.out, "table3", table, extra=extra)
-    series = {f"SR {d}": [_sr(e, d) for _, e in cells.values()] for d in difficulties}
-    series.update({f"GT+random {d}": [_sr(reference, d)] * len(cells) for d in difficulties})
+    series = {
+        f"SR {d}": [sr_point(e["rows"].get(d)) for _, e in cells.values()] for d in difficulties
+    }
+    series.update(
+        {f"GT+random {d}": [sr_point(reference["rows"].get(d))] * len(cells) for d in difficulties}
+    )
     plot = plot_series(study.out / "table3.png", f"label noise ({mode})", "noise ratio", "SR (%)",
-                       [f"{r:g}" for r in cells], series)  # fmt: skip
+                       [float(r) for r in cells], series)  # fmt: skip
     print(table.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK
-
-
-def _sr(cell: dict, difficulty: str) -> float:
-    v = cell["rows"].get(difficulty, {}).get("sr")
-    return math.nan if v is None else float(v)

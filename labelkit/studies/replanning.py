@@ -37,6 +37,7 @@ from labelkit.studies.report import (
     failure_cells,
     paper_key,
     plot_series,
+    sr_point,
     write_table,
 )
 
@@ -77,7 +78,7 @@ def main(args: argparse.Namespace) -> int:
     paths = write_table(out, "replanning", table, extra={"config_digest": digest},
                         more=[failures])  # fmt: skip
     series = {
-        f"{policy} {d}": [cells[policy, k, d]["sr"] for k in intervals]
+        f"{policy} {d}": [sr_point(cells[policy, k, d]) for k in intervals]
         for policy in cfg.policies
         for d in cfg.difficulties
     }
@@ -87,7 +88,7 @@ def main(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(table.markdown())
     print(failures.markdown())
-    print("written: " + ", ".join(str(p) for p in [*paths, plot]))
+    print("written: " + ", ".join(str(p) for p in [*paths, plot] if p))
     return 0
 
 

@@ -134,36 +134,128 @@ def write_table(
     return paths
 
 
+Point = float | tuple[float, float]
+"""A plotted value: a mean, or (mean, error); NaN where the cell has no result."""
+
+
+def sr_point(row: dict | None) -> tuple[float, float]:
+    """(SR %, its standard error over episodes) of an eval row (``results.json``: ``sr``,
+    ``sr_std``, ``episodes``); the error is NaN for one episode, both NaN for no row."""
+    if not row or row.get("sr") is None:
+        return math.nan, math.nan
+    n = int(row.get("episodes") or 0)
+    std = row.get("sr_std")
+    err = std / math.sqrt(n) if n > 1 and std is not None else math.nan
+    return float(row["sr"]), err
+
+
+def _numeric(x: Sequence[object]) -> bool:
+    return bool(x) and all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in x
+    )
+
+
 def plot_series(
     path: Path,
     title: str,
     x_label: str,
     y_label: str,
     x: Sequence[object],
-    series: dict[str, Sequence[float]],
-) -> Path:
-    """A line plot of several named series over shared x values (categorical if not numeric)."""
+    series: dict[str, Sequence[Point]],
+    percent: bool = True,
+) -> Path | None:
+    """``series_figure`` written to the PNG ``path`` (a temporary name, then renamed);
+    None, and no file, when no value is finite: nothing to draw."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    xs = list(range(len(x)))
-    for label, ys in series.items():
-        ax.plot(xs, list(ys), marker="o", label=label)
-    ax.set_xticks(xs, [str(v) for v in x])
+    fig = series_figure(title, x_label, y_label, x, series, percent)
+    if fig is None:
+        return None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def series_figure(
+    title: str,
+    x_label: str,
+    y_label: str,
+    x: Sequence[object],
+    series: dict[str, Sequence[Point]],
+    percent: bool = True,
+):
+    """A matplotlib figure of named series over shared x values, or None when no value is
+    finite.
+
+    Categorical x (names): grouped bars, one group per x, one bar per series. Numeric x
+    (numbers, e.g. noise ratios or loss weights): dots joined by lines at their values
+    (a log axis when they span 20x or more). A point given as (mean, error) gets an
+    error bar of +-error (``sr_point``: one standard error over episodes); a NaN mean
+    draws nothing. ``percent``: the y axis is [0, 100]."""
+    points = {
+        k: [v if isinstance(v, tuple) else (v, math.nan) for v in vs] for k, vs in series.items()
+    }
+    if not any(math.isfinite(m) for vs in points.values() for m, _ in vs):
+        return None
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4), dpi=120)
+    if _numeric(x):
+        _dots(ax, [float(v) for v in x], points)
+    else:
+        _bars(ax, [str(v) for v in x], points)
+    if percent:
+        ax.set_ylim(0, 100)
     ax.set_xlabel(x_label)
     ax.set_ylabel(y_label)
     ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize="small")
+    if any(math.isfinite(e) for vs in points.values() for _, e in vs):
+        fig.text(0.01, 0.01, "error bars: ± 1 standard error over episodes", fontsize="x-small")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return fig
+
+
+def _bars(ax, names: list[str], points: dict[str, list[tuple[float, float]]]) -> None:
+    """Grouped bars: group i at x = i, its series side by side within 0.8 of the axis."""
+    width = 0.8 / max(len(points), 1)
+    for k, (label, vs) in enumerate(points.items()):
+        kept = [(i, m, e) for i, (m, e) in enumerate(vs) if math.isfinite(m)]  # no bar: no result
+        xs = [i - 0.4 + width * (k + 0.5) for i, _, _ in kept]
+        ax.bar(xs, [m for _, m, _ in kept], width=width * 0.95, label=label,
+               yerr=_errors(e for _, _, e in kept), capsize=3)  # fmt: skip
+    tilt = len(names) > 4  # long policy names side by side would overlap
+    ax.set_xticks(
+        range(len(names)), names, rotation=20 if tilt else 0, ha="right" if tilt else "center"
+    )
+
+
+def _errors(errors) -> list[float] | None:
+    """Error bar half-lengths (0 where unknown), or None when none is known (no bars)."""
+    errs = list(errors)
+    if not any(math.isfinite(e) for e in errs):
+        return None
+    return [e if math.isfinite(e) else 0.0 for e in errs]
+
+
+def _dots(ax, xs: list[float], points: dict[str, list[tuple[float, float]]]) -> None:
+    """Dots with error bars at their x values, joined by a thin line per series."""
+    for label, vs in points.items():
+        kept = [(x, m, e) for x, (m, e) in zip(xs, vs, strict=True) if math.isfinite(m)]
+        ax.errorbar([x for x, _, _ in kept], [m for _, m, _ in kept], marker="o", capsize=3,
+                    yerr=_errors(e for _, _, e in kept), linewidth=1, label=label)  # fmt: skip
+    if min(xs) > 0 and max(xs) / min(xs) >= 20:
+        ax.set_xscale("log")
+    ax.set_xticks(xs, [f"{v:g}" for v in xs])
+    ax.minorticks_off()
 
 
 @dataclass(frozen=True)
