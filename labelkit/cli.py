@@ -227,7 +227,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         default=None,
         help="draw the 3D boxes as wireframes with id and height (default: wherever boxes exist)",
     )
-    p.add_argument("--beside", action="store_true", help="draw the box view beside the mask view")
+    p.add_argument(
+        "--beside",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="draw the box view beside the mask view (default for a sample with an order "
+        "and boxes: ranks on the left, object ids on the right)",
+    )
 
     p = sub.add_parser(
         "view", help="a Rerun recording (.rrd) of a stage folder's samples in 3D (viz extra)"

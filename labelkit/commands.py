@@ -350,7 +350,7 @@ def require_samples(folder: Path, command: str) -> None:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from labelkit.show import has_boxes, render_sample_png, with_annotations
+    from labelkit.show import has_boxes, show_png, with_annotations
     from schemas.io import iter_samples, read_sample
 
     if args.out is not None:
@@ -370,8 +370,9 @@ def cmd_show(args: argparse.Namespace) -> int:
     if annotated is not None:
         sample = annotated(sample)
     boxes = has_boxes(sample) if args.boxes is None else args.boxes
+    beside = bool(sample.order) and boxes if args.beside is None else args.beside
     out = args.out or Path(f"{sample.sample_id}.png")
-    png = render_sample_png(sample, boxes=boxes, beside=args.beside)
+    png = show_png(sample, boxes=boxes, beside=beside)  # ranks left, ids right when beside
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(png)
     print(f"wrote {out}")

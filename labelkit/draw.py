@@ -23,7 +23,7 @@ REFERENCE_HEIGHT = 1024
 """Image height (pixels) at which ``FONT_SCALE`` and ``LINE_WIDTH`` apply; they scale."""
 
 FONT_SCALE = 0.7
-MIN_FONT_SCALE = 0.4
+MIN_FONT_SCALE = 0.55
 """Smallest cv2 font scale used, so rank numbers stay legible on small images."""
 LINE_WIDTH = 2
 TEXT_COLOUR = (255, 255, 255)

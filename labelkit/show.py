@@ -103,8 +103,9 @@ def draw_boxes(img: np.ndarray, sample: Sample) -> np.ndarray:
     """A copy of ``img`` (H, W, 3) uint8 with each object's box wireframe, id and height."""
     out = img.copy()
     thick = max(1, round(img.shape[1] / 700))
-    scale = max(0.35, img.shape[1] / 1408 * 0.6)
+    scale = max(0.45, img.shape[1] / 1408 * 0.6)
     by_id = {o.id: o for o in sample.objects}
+    placed: list[tuple[int, int, int, int]] = []  # text boxes drawn so far (x0, y0, x1, y1)
     for obj_id, pix in box_wireframes(sample).items():
         colour = object_colour(obj_id)
         pts = np.rint(pix).astype(np.int64)
@@ -118,12 +119,36 @@ def draw_boxes(img: np.ndarray, sample: Sample) -> np.ndarray:
                 cv2.LINE_AA,
             )
         obj = by_id[obj_id]
-        text = f"{obj_id} {obj.extent[2] * 100:.1f}cm" + (" held" if obj.held else "")
+        text = f"id {obj_id} {obj.extent[2] * 100:.1f}cm" + (" held" if obj.held else "")
         top = pix[1::2]  # corners with +z: the top face
-        org = (int(top[:, 0].min()), int(top[:, 1].min()) - 3)
+        org = _free_spot(
+            placed, text, (int(top[:, 0].min()), int(top[:, 1].min()) - 3), scale, thick
+        )
         cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2)
         cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick)
     return out
+
+
+def _free_spot(
+    placed: list[tuple[int, int, int, int]],
+    text: str,
+    org: tuple[int, int],
+    scale: float,
+    thick: int,
+) -> tuple[int, int]:
+    """``org`` (text baseline, pixels), moved down a line at a time until the text's box
+    overlaps none of ``placed`` (at most 8 lines); the box is then added to ``placed``."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick + 2)
+    x, y = org
+    for _ in range(8):
+        box = (x, y - h, x + w, y + base)
+        if not any(
+            a < box[2] and box[0] < c and b < box[3] and box[1] < d for a, b, c, d in placed
+        ):
+            break
+        y += h + base + 2
+    placed.append((x, y - h, x + w, y + base))
+    return x, y
 
 
 def render_view(sample: Sample, boxes: bool = False, beside: bool = False) -> np.ndarray:
@@ -139,6 +164,70 @@ def render_view(sample: Sample, boxes: bool = False, beside: bool = False) -> np
 
 def render_sample_png(sample: Sample, boxes: bool = False, beside: bool = False) -> bytes:
     return encode_png(render_view(sample, boxes, beside), level=3)
+
+
+MIN_SHOW_WIDTH = 704
+"""``labelkit show`` draws a narrower sample enlarged by a whole factor to at least this
+width (pixels), so its numbers stay readable (a 352 px sample is drawn at 704)."""
+
+
+def enlarged(sample: Sample, factor: int) -> Sample:
+    """The sample with images, intrinsics and 2D boxes scaled by the whole ``factor``
+    (RGB bilinear, depth and instances nearest; pixel centres kept: u' = f u + (f - 1) / 2)."""
+    from dataclasses import replace
+
+    if factor == 1:
+        return sample
+    h, w = sample.instances.shape
+    size = (w * factor, h * factor)
+    k = np.asarray(sample.intrinsics, dtype=np.float64).copy()
+    k[:2] *= factor
+    k[:2, 2] += (factor - 1) / 2.0
+    objects = [
+        replace(o, bbox_2d=tuple(float(v) * factor for v in o.bbox_2d)) for o in sample.objects
+    ]
+    return replace(
+        sample,
+        rgb=cv2.resize(sample.rgb, size, interpolation=cv2.INTER_LINEAR),
+        depth=cv2.resize(sample.depth, size, interpolation=cv2.INTER_NEAREST),
+        instances=cv2.resize(sample.instances, size, interpolation=cv2.INTER_NEAREST),
+        intrinsics=k,
+        objects=objects,
+    )
+
+
+def show_png(sample: Sample, boxes: bool, beside: bool) -> bytes:
+    """``labelkit show``'s PNG: the view (``render_view``) of the sample, enlarged to at
+    least ``MIN_SHOW_WIDTH``, under a header with the sample id and a legend per panel
+    saying what its numbers are (pick ranks on the mask view, object ids on the boxes)."""
+    factor = max(1, -(-MIN_SHOW_WIDTH // sample.instances.shape[1]))
+    big = enlarged(sample, factor)
+    view = render_view(big, boxes, beside)
+    w = big.instances.shape[1]
+    if sample.order:
+        left = "numbers: pick rank (1 = first), arrows to the next pick"
+    else:
+        left = "numbers: object id"
+    boxed = "boxes: 'id N' = object id, box height in cm"
+    legends = [left, boxed] if boxes and beside else [left + ("; " + boxed if boxes else "")]
+    return encode_png(_with_header(view, sample.sample_id, legends, w), level=3)
+
+
+def _with_header(view: np.ndarray, title: str, legends: list[str], panel_w: int) -> np.ndarray:
+    """``view`` (H, W, 3) under a white strip: ``title``, then one legend per panel of
+    ``panel_w`` pixels (each cut to fit its panel)."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    scale = 0.5
+    (_, line_h), base = cv2.getTextSize("Ag", font, scale, 1)
+    step = line_h + base + 6
+    strip = np.full((2 * step + 6, view.shape[1], 3), 255, np.uint8)
+    cv2.putText(strip, title, (6, step - base), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, text in enumerate(legends):
+        while len(text) > 4 and cv2.getTextSize(text, font, scale, 1)[0][0] > panel_w - 12:
+            text = text[:-2].rstrip()  # cut to fit its panel
+        org = (i * panel_w + 6, 2 * step - base)
+        cv2.putText(strip, text, org, font, scale, (60, 60, 60), 1, cv2.LINE_AA)
+    return np.concatenate([strip, view], axis=0)
 
 
 def with_annotations(folder: Path):

@@ -306,6 +306,17 @@ def test_real_frame_with_an_unfittable_object_gives_a_benchmark(tmp_path, capsys
     assert (out / "bench" / "figures" / "depth_instances_preview.png").is_file()
     assert not (out / "bench" / "manifest.lock").exists()  # no part of the export
     assert labelkit("show", out / "bench", "--out", tmp_path / "s.png") == 0
+    import cv2
+
+    from labelkit.show import MIN_SHOW_WIDTH
+
+    shown = cv2.imread(str(tmp_path / "s.png"))
+    factor = -(-MIN_SHOW_WIDTH // 96)  # a 96 px frame is drawn 8x: numbers stay readable
+    header = shown.shape[0] - 72 * factor
+    assert shown.shape[1] == 2 * 96 * factor  # labelled, with boxes: ranks | ids beside
+    assert 20 < header < 80 and (shown[:header] < 128).any()  # the title and legend strip
+    assert labelkit("show", out / "bench", "--no-beside", "--out", tmp_path / "one.png") == 0
+    assert cv2.imread(str(tmp_path / "one.png")).shape[1] == 96 * factor
 
 
 def _one_error(capsys, *needles: str) -> None:

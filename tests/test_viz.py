@@ -354,3 +354,18 @@ def test_recording_settings_do_not_change_study_cells() -> None:
     assert config_digest(plain) == config_digest(recorded)
     protocol = lambda c: {k: v for k, v in to_dict(c).items() if k not in RUN_ONLY_EVAL_FIELDS}  # noqa: E731
     assert settings_hash(protocol(plain)) == settings_hash(protocol(recorded))
+
+
+def test_each_sample_carries_its_id_and_the_camera_view_shows_the_rgb_alone(built: Path, tmp_path):
+    import rerun.blueprint as rrb
+
+    from labelkit.viz.samples import camera_views
+
+    out = tmp_path / "bench.rrd"
+    assert main(["view", str(built / "benchmark"), "--out", str(out)]) == 0
+    ids = [s.sample_id for s in iter_samples(built / "benchmark", images=False)]
+    logged = timeline_values(out, "/sample", "sample_id", "sample")
+    assert [(t, v) for t, v in logged] == [(k, [sid]) for k, sid in enumerate(ids)]
+    first, *others = camera_views(rrb)
+    assert first.origin == "world/camera" and first.contents == ["$origin/rgb"]  # unobscured
+    assert {c for v in others for c in v.contents} >= {"$origin/depth", "$origin/instances"}

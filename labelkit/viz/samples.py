@@ -146,13 +146,30 @@ def view_blueprint():
                 ),
             ),
             rrb.Vertical(
-                rrb.Spatial2DView(origin="world/camera", name="camera"),
+                rrb.Tabs(*camera_views(rrb)),
                 rrb.TextDocumentView(origin="sample", name="sample"),
             ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
     )
+
+
+CAMERA_VIEWS = {
+    "camera (RGB)": ["$origin/rgb"],
+    "instances": ["$origin/rgb", "$origin/instances"],
+    "depth": ["$origin/depth"],
+}
+"""The camera's 2D views (tabs), each with the images it shows: the first, open by default,
+shows the RGB alone, unobscured by the depth and the instance masks logged beside it."""
+
+
+def camera_views(rrb) -> list:
+    """``CAMERA_VIEWS`` as Rerun 2D views of ``world/camera``."""
+    return [
+        rrb.Spatial2DView(origin="world/camera", name=name, contents=contents)
+        for name, contents in CAMERA_VIEWS.items()
+    ]
 
 
 def spawn_viewer(path: Path) -> tuple[str, subprocess.Popen | None]:
@@ -201,6 +218,7 @@ def log_sample(
     for path in sorted(set(previous) - shown):
         rec.log(path, rr.Clear(recursive=False))
     rec.log("sample", rr.TextDocument(sample_markdown(row, outcomes), media_type="text/markdown"))
+    rec.log("sample", rr.AnyValues(sample_id=s.sample_id))  # which sample this step shows
     return shown
 
 
