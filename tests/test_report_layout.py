@@ -199,3 +199,14 @@ def test_a_chart_without_failures_has_no_negative_axis():
     fig = failure_figure(_rows())
     assert all(ax.get_xlim()[0] == 0.0 and ax.get_xlim()[1] > 0 for ax in fig.axes)
     plt.close("all")
+
+
+def test_one_episode_and_nothing_measured_say_n_a_with_the_reason():
+    from labelkit.closed_loop.metrics import format_mean_std, summarize
+
+    assert summarize([72.0]).format() == "72.0 ± n/a (1 episode)"
+    assert summarize([50.0, 100.0]).format() == "75.0 ± 35.4"
+    assert summarize([math.nan]).format() == "n/a (not measured)"
+    assert format_mean_std(None, None, 3) == "n/a (not measured)"
+    table = markdown([aggregate("sph", "easy", True, [_episode({"missed": 1})], [1.0])])
+    assert "± 0.0" not in table and "± n/a (1 episode)" in table and "nan" not in table

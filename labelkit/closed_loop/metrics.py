@@ -186,19 +186,34 @@ TABLE_FIELDS = ("sr", "rc", "od", "succ", "fail", "ld", "fps")
 
 @dataclass
 class MetricSummary:
-    """Mean and sample standard deviation (ddof=1; 0 for one episode) over episodes."""
+    """Mean and sample standard deviation (ddof=1; 0 for one episode) over ``count``
+    episodes with a finite value (-1: not known)."""
 
     mean: float
     std: float
+    count: int = -1
 
     def format(self, digits: int = 1) -> str:
-        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+        return format_mean_std(self.mean, self.std, self.count, digits)
+
+
+def format_mean_std(mean: float | None, std: float | None, count: int, digits: int = 1) -> str:
+    """``mean ± std``, or ``n/a`` with the reason where a number would mislead: no finite
+    value (``n/a (not measured)``), one episode (``± n/a (1 episode)``: no spread)."""
+    if mean is None or not math.isfinite(mean):
+        return "n/a (not measured)"
+    text = f"{mean:.{digits}f}"
+    if count == 1:
+        return f"{text} ± n/a (1 episode)"
+    if std is None or not math.isfinite(std):
+        return f"{text} ± n/a"
+    return f"{text} ± {std:.{digits}f}"
 
 
 def summarize(values: Sequence[float]) -> MetricSummary:
     """Mean ± std of finite values; NaN when none are finite."""
     arr = np.array([v for v in values if math.isfinite(v)], dtype=np.float64)
     if arr.size == 0:
-        return MetricSummary(math.nan, math.nan)
+        return MetricSummary(math.nan, math.nan, 0)
     std = float(arr.std(ddof=1)) if arr.size > 1 else 0.0
-    return MetricSummary(float(arr.mean()), std)
+    return MetricSummary(float(arr.mean()), std, int(arr.size))

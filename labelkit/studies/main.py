@@ -377,11 +377,12 @@ def settings_hash(*parts: object) -> str:
 
 def cell_text(row: dict | None, name: str, digits: int = 1) -> str:
     """``mean ± std`` of metric ``name`` in a ``ResultRow.to_json()`` dict ('' if absent)."""
-    if not row or row.get(name) is None:
+    from labelkit.closed_loop.metrics import format_mean_std
+
+    if not row:
         return ""
-    std = row.get(f"{name}_std")
-    mean = f"{row[name]:.{digits}f}"
-    return mean if std is None else f"{mean} ± {std:.{digits}f}"
+    count = int(row.get("episodes") or -1)
+    return format_mean_std(row.get(name), row.get(f"{name}_std"), count, digits)
 
 
 def _finite(x: float | None) -> float | None:
