@@ -127,3 +127,23 @@ def test_noise_command_flips_the_requested_fraction(tmp_path):
         if len(a.ranking) > 1
     ]
     assert moved and sum(moved) / len(moved) < 0.15  # about half the chosen pairs come back
+
+
+def test_label_plan_needs_no_key_and_says_when_no_price_is_set(
+    annotated: Path, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.delenv("LABELKIT_TEST_KEY", raising=False)
+    cfg = tmp_path / "c.toml"
+    text = CONFIG.format(url="http://127.0.0.1:9/v1")
+    cfg.write_text(text.replace("price_input_per_mtok = 1.0\nprice_output_per_mtok = 2.0\n", ""))
+    out = tmp_path / "label"
+    assert labelkit("label", annotated / "annotate", cfg, "--out", out, "--plan") == 0
+    printed = capsys.readouterr().out
+    assert "8 labels, 0 cached, 8 to send" in printed and "$0.00" not in printed
+    assert (
+        "price not set ([[label.labelers]] price_input_per_mtok" in printed
+        and "of loop)" in printed
+    )
+    assert "a run would stop here" in printed and "LABELKIT_TEST_KEY is not set" in printed
+    assert not out.exists()
+    assert labelkit("label", annotated / "annotate", cfg, "--out", out) == 2  # a run refuses

@@ -147,7 +147,6 @@ def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
 
 
 def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
-    from labelkit.manifest import manifest_input, read_manifest
     from vlm_clients.engine import MissingCredentials, check_credentials
 
     vlm = cfg.vlm_config()
@@ -156,6 +155,14 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
             check_credentials(vlm)
     except MissingCredentials as e:
         raise UsageError(str(e)) from None
+    return _plan(cfg, out_dir, inputs)
+
+
+def _plan(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
+    """The stage plan without the credentials check (``--plan`` sends nothing, so it needs
+    no key)."""
+    from labelkit.manifest import manifest_input, read_manifest
+
     annotated = Path(inputs["annotated"])
     given = read_manifest(annotated) or {}
     if given.get("stage") == "aggregate":  # a benchmark: relabel the scenes behind it
@@ -370,7 +377,7 @@ def print_plan(cfg: LabelStageConfig, inputs: dict[str, Path], out_dir: Path) ->
     """``labelkit label --plan``: requests, tokens, cost and cache hits; sends nothing."""
     from vlm_clients.engine import plan as plan_requests
 
-    stage_plan = prepare(cfg, out_dir, inputs)
+    stage_plan = _plan(cfg, out_dir, inputs)
     vlm = cfg.vlm_config()
     total = None
     for i in range(stage_plan.num_shards if vlm is not None else 0):
@@ -384,11 +391,36 @@ def print_plan(cfg: LabelStageConfig, inputs: dict[str, Path], out_dir: Path) ->
         if vlm is not None:
             print("nothing to label")
         return
+    unpriced = [lab.name for lab in vlm.labelers if _unpriced(lab)]
+    cost = (
+        "price not set ([[label.labelers]] price_input_per_mtok, price_output_per_mtok of "
+        + ", ".join(unpriced)
+        + ")"
+        if unpriced
+        else f"~${total.est_cost_usd:.2f}"
+    )
     print(
         f"label plan: {total.labels} labels, {total.cached} cached, {total.to_send} to send, "
-        f"~{total.est_input_tokens} input + {total.est_output_tokens} output tokens, "
-        f"~${total.est_cost_usd:.2f}"
+        f"~{total.est_input_tokens} input + {total.est_output_tokens} output tokens, {cost}"
     )
+    for line in _key_lines(vlm):
+        print(f"label plan: {line}")
+
+
+def _unpriced(lab) -> bool:
+    """A labeller that sends requests but has no price: its cost cannot be estimated."""
+    return not lab.simulated and lab.price_input_per_mtok == 0 and lab.price_output_per_mtok == 0
+
+
+def _key_lines(vlm) -> list[str]:
+    """What a real run would refuse for lack of a key (``--plan`` itself needs none)."""
+    from vlm_clients.engine import MissingCredentials, check_credentials
+
+    try:
+        check_credentials(vlm)
+    except MissingCredentials as e:
+        return [f"a run would stop here: {e}"]
+    return []
 
 
 def _add(a, b):
