@@ -402,7 +402,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     dirs = (
         [root]
         if (root / "manifest.json").is_file()
-        else sorted(p.parent for p in root.glob("*/manifest.json"))
+        else pipeline_order([p.parent for p in root.glob("*/manifest.json")])
     )
     if not dirs:
         raise FileNotFoundError(f"{root}: no manifest.json here or in its sub-folders")
@@ -430,6 +430,21 @@ def cmd_info(args: argparse.Namespace) -> int:
               f"({count} shards in {len(manifests)} folders)")  # fmt: skip
     sys.stdout.flush()
     return EXIT_FAILED if problems else EXIT_OK
+
+
+def pipeline_order(dirs: list[Path]) -> list[Path]:
+    """Stage folders in the order the pipeline runs them (``REGISTRY``: generate, annotate,
+    label, aggregate, ...), then by name (``label`` before ``label@HASH``); a folder of
+    an unknown stage last."""
+    from labelkit.stages.registry import REGISTRY
+
+    stages = list(REGISTRY)
+
+    def key(d: Path) -> tuple[int, str]:
+        stage = (read_manifest(d) or {}).get("stage")
+        return (stages.index(stage) if stage in stages else len(stages), d.name)
+
+    return sorted(dirs, key=key)
 
 
 def _label_audit_text(folder: Path) -> str:

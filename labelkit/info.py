@@ -30,7 +30,7 @@ MAX_LISTED_FLAGGED = 10
 
 def folder_details(folder: Path, manifest: dict) -> str:
     """The lines ``labelkit info`` adds for ``folder`` ("" when it has no shards)."""
-    lines = _import_lines(manifest)
+    lines = _import_lines(manifest) + split_lines(manifest)
     try:
         files = shard_files(folder) if (folder / "data").is_dir() else []
         names = pq.read_schema(files[0]).names if files else []
@@ -65,6 +65,30 @@ def require_rows(folder: Path, command: str) -> None:
 
 
 _LEFT_OUT = {"no_valid_label": "left out without a valid label", "excluded": "excluded"}
+
+
+def split_lines(manifest: dict) -> list[str]:
+    """Samples per split (and per difficulty within it) of a folder laid out as
+    ``data/<split>/<difficulty>/`` (a benchmark, a cache), from its manifest's shard rows;
+    nothing for a flat folder."""
+    from schemas.records import DIFFICULTIES, SPLITS
+
+    cells: Counter = Counter()
+    for entry in (manifest.get("shards") or {}).values():
+        parts = Path(entry.get("file", "")).parts
+        if len(parts) == 4 and parts[0] == "data":
+            cells[parts[1], parts[2]] += int(entry.get("rows", 0))
+    if not cells:
+        return []
+    splits = sorted({s for s, _ in cells}, key=lambda s: (SPLITS + (s,)).index(s))
+    out = []
+    for split in splits:
+        mine = sorted(
+            (d for s, d in cells if s == split), key=lambda d: (DIFFICULTIES + (d,)).index(d)
+        )
+        each = ", ".join(f"{d} {cells[split, d]}" for d in mine)
+        out.append(f"{split} {sum(cells[split, d] for d in mine)} ({each})")
+    return [f"  splits           {'; '.join(out)}"]
 
 
 def _import_lines(manifest: dict) -> list[str]:

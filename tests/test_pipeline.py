@@ -64,6 +64,10 @@ def test_info_and_show(built: Path, tmp_path, capsys):
     assert labelkit("info", built) == 0
     text = capsys.readouterr().out
     assert "stage            generate" in text and "stage            aggregate" in text
+    stages = [line.split()[1] for line in text.splitlines() if line.startswith("  stage  ")]
+    assert stages == ["generate", "annotate", "label", "aggregate"]  # pipeline order
+    (splits,) = [line for line in text.splitlines() if line.startswith("  splits ")]
+    assert splits.split(None, 1)[1].startswith("train 4 (") and "; val 2 (" in splits
     sample_id = next(iter_samples(built / "benchmark", images=False)).sample_id
     png = tmp_path / "s.png"
     assert labelkit("show", built / "benchmark", sample_id, "--out", png) == 0
