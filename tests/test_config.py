@@ -102,7 +102,7 @@ def test_new_sections_keep_the_hash_of_builds_made_before_them():
 
     for cfg, added in (
         (LabelStageConfig(), ("physics",)),
-        (AggregateConfig(), ("labelers", "real_split")),
+        (AggregateConfig(), ("labelers", "real_split", "license")),
     ):
         before = {k: v for k, v in to_dict(cfg).items() if k not in added}
         if "labelers" in added:
