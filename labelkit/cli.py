@@ -31,30 +31,28 @@ LOG_DIR_ENV = "LABELKIT_LOG_DIR"
 
 
 SET_EXAMPLES: dict[str, str] = {
-    "generate": "samples.easy=8",
-    "annotate": "priors.isolation_threshold=0.05",
-    "label": "max_reasks=1",
-    "aggregate": "val_samples=2",
-    "cache": "scale=0.5",
     "build": "generate.samples.easy=8",
     "train": "lr=0.0003",
     "eval": "episodes=5",
     "study": "eval.episodes=2",
 }
-"""Each command's ``--set`` help example: a field of the section that command reads (of
-the whole file for ``build`` and ``study``). A test runs every one."""
+"""The ``--set`` help example of each command that is not a stage (of the whole file for
+``build`` and ``study``); a stage's is its module's ``SET_EXAMPLE``. A test runs every one."""
 
 
-def _add_common(p: argparse.ArgumentParser, command: str, section: str | None) -> None:
+def _add_common(
+    p: argparse.ArgumentParser, section: str | None, example: str | None = None
+) -> None:
     where = f"of the [{section}] section" if section else "of any section of CONFIG"
+    eg = f", e.g. --set {example}" if example else ""
     p.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help=f"override a config field {where}, e.g. --set {SET_EXAMPLES[command]} (repeat "
-        "the flag; strings in TOML quotes: --set 'key=\"text\"')",
+        help=f"override a config field {where}{eg} (repeat the flag; strings in TOML "
+        "quotes: --set 'key=\"text\"')",
     )
 
 
@@ -104,7 +102,7 @@ def add_stage_commands(sub, only: str | None = None) -> None:
             )
         _add_shard_args(p)
         if spec.section is not None:
-            _add_common(p, name, spec.section)
+            _add_common(p, spec.section, getattr(module, "SET_EXAMPLE", None))
 
 
 OTHER_COMMANDS = ("build", "train", "predict", "eval", "study", "show", "view", "info")
@@ -167,7 +165,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         default="refuse",
         help="OUT holds another config's build: refuse (default) or build into OUT-<hash>",
     )
-    _add_common(p, "build", None)
+    _add_common(p, None, SET_EXAMPLES["build"])
 
     p = sub.add_parser("train", help="train the reference OrderMind model on a benchmark")
     p.add_argument("input", type=Path, help="a benchmark folder")
@@ -181,7 +179,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         help="data-parallel processes (starts torchrun --nproc-per-node N; one GPU each on "
         "cuda); data.batch_size stays the global batch",
     )
-    _add_common(p, "train", "train")
+    _add_common(p, "train", SET_EXAMPLES["train"])
 
     p = sub.add_parser("predict", help="boxes, scores and order from a checkpoint")
     p.add_argument("checkpoint", type=Path)
@@ -204,7 +202,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         help="write a Rerun recording (.rrd) per episode ([eval.record], viz extra)",
     )
     p.add_argument("--out", type=Path, required=True)
-    _add_common(p, "eval", "eval")
+    _add_common(p, "eval", SET_EXAMPLES["eval"])
 
     p = sub.add_parser("study", help="a paper study as one resumable command (tables and plot)")
     p.add_argument("name", help=_study_help())
@@ -215,7 +213,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument(
         "--nproc", type=int, help="data-parallel processes for each training cell (torchrun)"
     )
-    _add_common(p, "study", None)
+    _add_common(p, None, SET_EXAMPLES["study"])
 
     p = sub.add_parser("show", help="write a PNG of one sample with boxes, ids and order")
     p.add_argument("input", type=Path, help="a scenes, annotated or benchmark folder")

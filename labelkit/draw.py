@@ -29,6 +29,13 @@ LINE_WIDTH = 2
 TEXT_COLOUR = (255, 255, 255)
 
 
+def object_colour(k: int) -> tuple[int, int, int]:
+    """A stable, well-separated RGB colour for object id ``k`` (golden-ratio hues)."""
+    hue = int((k * 0.618033988749895 % 1.0) * 179)
+    hsv = np.array([[[hue, 200, 255]]], dtype=np.uint8)
+    return tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
+
+
 def rank_colours(count: int) -> np.ndarray:
     """(count, 3) uint8 RGB colours from green (rank 1) via yellow to red (last)."""
     t = np.linspace(0.0, 1.0, max(count, 1))[:count]  # (count,) 0 = first pick
@@ -182,8 +189,6 @@ def colourise_depth(depth: np.ndarray) -> np.ndarray:
 def colourise_instances(instances: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 RGB of ``instances`` (H, W) uint16 ids: one colour per id (the
     colour ``labelkit show`` gives it), background black."""
-    from labelkit.show import object_colour
-
     ids = np.unique(instances)
     lut = np.zeros((int(ids.max()) + 1, 3), np.uint8)
     for k in ids[ids > 0]:

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from labelkit.draw import object_colour
 from schemas.codec import encode_png
 from schemas.records import ObjectRecord, Sample
 
@@ -22,13 +23,6 @@ BOX_EDGES = tuple((i, i ^ bit) for i in range(8) for bit in (1, 2, 4) if i < i ^
 """The 12 edges of a box whose corner i has signs (bit 2, bit 1, bit 0) on (x, y, z)."""
 MIN_DEPTH_M = 1e-3
 """A box with a corner closer to the camera plane than this is not drawn."""
-
-
-def object_colour(k: int) -> tuple[int, int, int]:
-    """A stable, well-separated RGB colour for object id ``k`` (golden-ratio hues)."""
-    hue = int((k * 0.618033988749895 % 1.0) * 179)
-    hsv = np.array([[[hue, 200, 255]]], dtype=np.uint8)
-    return tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
 
 
 def annotate_sample(sample: Sample) -> np.ndarray:
@@ -166,7 +160,7 @@ def render_sample_png(sample: Sample, boxes: bool = False, beside: bool = False)
     return encode_png(render_view(sample, boxes, beside), level=3)
 
 
-MIN_SHOW_WIDTH = 704
+MIN_SHOW_WIDTH = 640
 """``labelkit show`` draws a narrower sample enlarged by a whole factor to at least this
 width (pixels), so its numbers stay readable (a 352 px sample is drawn at 704)."""
 

@@ -129,14 +129,19 @@ def _help_of(command: str) -> str:
     return " ".join(sub.choices[command].format_help().split())
 
 
-@pytest.mark.parametrize("command", ["generate", "annotate", "label", "aggregate", "cache"])
+def _stages_with_a_section() -> list[str]:
+    from labelkit.stages.registry import REGISTRY, spec
+
+    return [name for name in REGISTRY if spec(name).section is not None]
+
+
+@pytest.mark.parametrize("command", _stages_with_a_section())
 def test_each_stage_help_example_of_set_is_valid_alone_and_over_the_demo(command):
     from pathlib import Path
 
-    from labelkit.cli import SET_EXAMPLES
     from labelkit.stages.registry import stage_module
 
-    example = SET_EXAMPLES[command]
+    example = stage_module(command).SET_EXAMPLE
     assert f"--set {example}" in _help_of(command)
     spec = stage_module(command).STAGE
     demo = Path(__file__).resolve().parents[1] / "configs" / "demo.toml"

@@ -136,7 +136,7 @@ def test_show_boxes_draws_every_object(bench, tmp):
     sample = read_sample(bench, "real-moderate-s0000001-t00-b")
     drawn = box_wireframes(sample)
     assert sorted(drawn) == [1, 2]
-    image = cv2.imread(str(out))
+    image = cv2.imread(str(out))[-sample.height :]  # below the title and legend strip
     assert image.shape[1] == 2 * sample.width  # the box view beside the mask view
     plain = tmp / "plain.png"
     assert run("show", bench, sample.sample_id, "--out", plain, "--no-boxes") == 0

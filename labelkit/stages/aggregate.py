@@ -88,6 +88,9 @@ class AggregateConfig:
             )
 
 
+SET_EXAMPLE = "val_samples=2"
+"""The ``--set`` example of ``labelkit aggregate --help`` (a test runs it)."""
+
 STAGE = StageSpec(
     "aggregate",
     "aggregate",

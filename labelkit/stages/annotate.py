@@ -46,6 +46,9 @@ class AnnotateConfig:
             self.real = from_dict(RealConfig, self.real, where="[annotate.real]", prefix="real.")
 
 
+SET_EXAMPLE = "priors.isolation_threshold=0.05"
+"""The ``--set`` example of ``labelkit annotate --help`` (a test runs it)."""
+
 STAGE = StageSpec(
     "annotate",
     "annotate",

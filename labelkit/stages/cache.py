@@ -53,6 +53,9 @@ class CacheConfig:
             raise ValueError(f"codec: expected one of {', '.join(CODECS)}, got {self.codec}")
 
 
+SET_EXAMPLE = "scale=0.5"
+"""The ``--set`` example of ``labelkit cache --help`` (a test runs it)."""
+
 STAGE = StageSpec(
     CACHE_STAGE,
     CACHE_STAGE,

@@ -122,6 +122,9 @@ class GenerateConfig:
         return sum(self.samples.values())
 
 
+SET_EXAMPLE = "samples.easy=8"
+"""The ``--set`` example of ``labelkit generate --help`` (a test runs it)."""
+
 STAGE = StageSpec(
     "generate",
     "generate",

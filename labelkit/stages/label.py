@@ -24,6 +24,7 @@ outputs.
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +76,9 @@ class LabelStageConfig(LabelConfig):
         """The labellers this stage runs itself (``LOCAL_LABELERS``), in config order."""
         return [lab for lab in self.labelers if lab.provider in LOCAL_LABELERS]
 
+
+SET_EXAMPLE = "max_reasks=1"
+"""The ``--set`` example of ``labelkit label --help`` (a test runs it)."""
 
 STAGE = StageSpec(
     "label",
@@ -318,17 +322,17 @@ def finalize(cfg: LabelStageConfig, plan: StagePlan, out_dir: Path) -> None:
 
 
 def _no_fit_note(plan: StagePlan, error: str) -> str:
-    """ ", which have no fit" when the ids an error names are objects without a fit."""
-    import re
-
-    named = {int(x) for x in re.findall(r"\d+", error.partition("unknown ids")[2])}
+    """`` (id 17: no fit)`` when the ids a label's ``unknown ids [...]`` names are objects
+    of the annotate folder that carry no fit; "" otherwise."""
+    found = re.search(r"unknown ids \[([^\]]*)\]", error)
+    named = {int(x) for x in re.findall(r"\d+", found.group(1))} if found else set()
     if not named:
         return ""
     unfitted = {
         int(o["id"])
         for ann in read_table(plan.inputs["annotated"], columns=["objects"]).to_pylist()
         for o in ann["objects"]
-        if o.get("attributes") is None
+        if not ObjectRecord.from_dict(o).fitted
     }
     if not named <= unfitted:
         return ""

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 import pybullet
 
-from labelkit.show import object_colour
+from labelkit.draw import object_colour
 from labelkit.viz import APPLICATION_ID, require_rerun
 from labelkit.viz.config import RecordConfig
 

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelkit.show import object_colour
+from labelkit.draw import object_colour
 from labelkit.viz import APPLICATION_ID, require_rerun
 from labelkit.viz.config import ViewConfig
 from labelkit.viz.sources import ORDER_CONSENSUS, ViewRow, check_wanted, table_kind, view_rows
