@@ -21,6 +21,7 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
 )
 from labelkit.config import apply_override, load_config, load_toml
 from labelkit.errors import EXIT_FAILED, EXIT_OK, StepFailed, UsageError
+from labelkit.extras import require
 from labelkit.manifest import format_manifest, read_manifest
 from schemas.cache import is_cache
 from schemas.errors import InputError
@@ -123,6 +124,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     Under torchrun every process runs this command: each joins the process group, trains
     its share, and rank 0 prints the summary."""
+    require("torch", "train")
     from labelkit.ordermind import distributed
     from labelkit.ordermind.train import train
     from labelkit.ordermind.train_config import TrainConfig
@@ -265,6 +267,7 @@ def check_policies(policies: list[str] | None) -> None:
             raise UsageError(f"--policy {spec}: '{name}' takes no argument")
         if name == "model":
             check_checkpoint(Path(arg), flag="--policy model:")
+            require("torch", "eval --policy model:")
             from labelkit.ordermind.checkpoint import load_checkpoint
 
             load_checkpoint(arg)  # refused (weights only, the right kind) before any write
@@ -276,6 +279,7 @@ def model_checkpoints(policies: list[str] | None) -> list[Path]:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    require("torch", "predict")
     from labelkit.ordermind.predict import predict
 
     check_checkpoint(args.checkpoint)
@@ -322,6 +326,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes is not None:
         check_episodes(args.episodes, "--episodes")
+    require("plots", "eval")  # the failure chart, drawn after the episodes
     check_policies(args.policy)
     check_workers(args.workers)
     check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
@@ -329,16 +334,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         load_config(EvalConfig, args.config, section="eval", overrides=args.overrides), args
     )
     check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
+    if any(p.startswith("model:") for p in cfg.policies):
+        require("torch", "eval --policy model:")
     if cfg.record.enabled:
-        from labelkit.viz import require_rerun
-
-        require_rerun("eval --record")  # exit 2 with the install command, before any episode
+        require("viz", "eval --record")  # exit 2 with the install command, before any episode
     report = run_eval(cfg, args.out)
     print(report)
     return EXIT_OK
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    require("plots", "study")
     from labelkit.studies import run_study
 
     check_workers(args.workers)
@@ -350,6 +356,8 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def require_samples(folder: Path, command: str) -> None:
     """``folder`` must hold sample shards (a generate or benchmark folder), else exit 2."""
+    from labelkit.info import require_rows
+
     folder = Path(folder)
     if not folder.exists():
         raise UsageError(f"{folder}: no such folder")
@@ -360,10 +368,11 @@ def require_samples(folder: Path, command: str) -> None:
         raise UsageError(
             f"{folder}: `labelkit {command}` needs a scenes or benchmark folder ({e})"
         ) from None
+    require_rows(folder, command)
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from labelkit.show import has_boxes, render_sample_png, with_annotations
+    from labelkit.show import has_boxes, show_png, with_annotations
 
     if args.out is not None:
         check_utf8(args.out, "--out")
@@ -382,8 +391,9 @@ def cmd_show(args: argparse.Namespace) -> int:
     if annotated is not None:
         sample = annotated(sample)
     boxes = has_boxes(sample) if args.boxes is None else args.boxes
+    beside = bool(sample.order) and boxes if args.beside is None else args.beside
     out = args.out or Path(f"{sample.sample_id}.png")
-    png = render_sample_png(sample, boxes=boxes, beside=args.beside)
+    png = show_png(sample, boxes=boxes, beside=beside)  # ranks left, ids right when beside
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(png)
     print(f"wrote {out}")
@@ -413,7 +423,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     dirs = (
         [root]
         if (root / "manifest.json").is_file()
-        else sorted(p.parent for p in root.glob("*/manifest.json"))
+        else pipeline_order([p.parent for p in root.glob("*/manifest.json")])
     )
     if not dirs:
         raise FileNotFoundError(f"{root}: no manifest.json here or in its sub-folders")
@@ -441,6 +451,21 @@ def cmd_info(args: argparse.Namespace) -> int:
               f"({count} shards in {len(manifests)} folders)")  # fmt: skip
     sys.stdout.flush()
     return EXIT_FAILED if problems else EXIT_OK
+
+
+def pipeline_order(dirs: list[Path]) -> list[Path]:
+    """Stage folders in the order the pipeline runs them (``REGISTRY``: generate, annotate,
+    label, aggregate, ...), then by name (``label`` before ``label@HASH``); a folder of
+    an unknown stage last."""
+    from labelkit.stages.registry import REGISTRY
+
+    stages = list(REGISTRY)
+
+    def key(d: Path) -> tuple[int, str]:
+        stage = (read_manifest(d) or {}).get("stage")
+        return (stages.index(stage) if stage in stages else len(stages), d.name)
+
+    return sorted(dirs, key=key)
 
 
 def _label_audit_text(folder: Path) -> str:

@@ -48,7 +48,7 @@ from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_inp
 from schemas.arrow import IMAGE_COLUMNS, SAMPLE_SCHEMA, SCHEMA_VERSION
 from schemas.codec import decode_png, label_from_dict
 from schemas.io import iter_rows, iter_samples, read_table
-from schemas.records import FIT_FLAGS, HELD, SPLITS
+from schemas.records import FIT_FLAGS, SPLITS, ObjectRecord
 
 SCHEMA = SAMPLE_SCHEMA
 REAL_SPLIT_MODES = ("keep", "resplit")
@@ -76,6 +76,9 @@ class AggregateConfig:
     """``keep``: a real frame keeps the split it was imported with (``[generate.real]
     split``; ``test`` frames form a ``test`` split); ``resplit``: real scenes are split
     into train / val with the simulated ones."""
+    license: str = field(default="", metadata=HASH_IF_SET)
+    """The dataset card's license, a Hugging Face license id (``cc-by-4.0``, ``mit``,
+    ``other``...); empty: ``unknown``. Set it before publishing a benchmark."""
 
     def __post_init__(self) -> None:
         if self.val_samples < 0:
@@ -85,6 +88,9 @@ class AggregateConfig:
                 f"real_split: must be one of {REAL_SPLIT_MODES}, got {self.real_split!r}"
             )
 
+
+SET_EXAMPLE = "val_samples=2"
+"""The ``--set`` example of ``labelkit aggregate --help`` (a test runs it)."""
 
 STAGE = StageSpec(
     "aggregate",
@@ -217,6 +223,7 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
                 kept[r["scene_id"]] = r["split"]
             else:
                 scene_samples[r["scene_id"]] += 1
+    check_valid_labels(Path(paths["labels"]))
     split_of = assign_splits(dict(scene_samples), cfg.val_samples, cfg.split_seed, difficulty_of)
     split_of.update(kept)
     table = []
@@ -233,6 +240,22 @@ def prepare(cfg: AggregateConfig, out_dir: Path, inputs: dict[str, Path]) -> Sta
         rows_per_shard=[n for *_, n in table],
         extra={"_table": table, "_split_of": split_of},
     )
+
+
+def check_valid_labels(labels_dir: Path) -> None:
+    """A label folder whose manifest counts labels but not one valid label gives no sample
+    an order: refused before anything is written (exit 2)."""
+    from labelkit.errors import EmptyOutput
+
+    shards = (read_manifest(labels_dir) or {}).get("shards") or {}
+    stats = [s.get("stats") or {} for s in shards.values()]
+    labels = sum(int(s.get("labels", 0)) for s in stats)
+    if labels and not any("valid" not in s for s in stats) and not sum(s["valid"] for s in stats):
+        raise EmptyOutput(
+            f"{labels_dir}: 0 of {labels} labels valid, so no sample would get an order "
+            f"(`labelkit info {labels_dir}` lists the labellers; each label's error is in "
+            "its `error` column)"
+        )
 
 
 def check_labelers(cfg: AggregateConfig, labels_dir: Path) -> None:
@@ -279,6 +302,8 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
             labels.get(row["sample_id"], []), key=lambda d: (d["labeler"], d["sample_index"])
         )
         ids = pickable_ids(ann["objects"])
+        if unfitted := sum(not ObjectRecord.from_dict(o).fitted for o in ann["objects"]):
+            counts["unfitted"] += unfitted  # left out of the order and the prompt, counted
         fusion = fuse_labels([label_from_dict(d) for d in sample_labels], ids, cfg.fusion)
         score_of = dict(zip(ids, fusion.scores, strict=True))
         counts["samples"] += 1
@@ -305,9 +330,9 @@ def shard_rows(cfg: AggregateConfig, plan: StagePlan, index: int, stats: dict):
 
 
 def pickable_ids(objects: list[dict]) -> list[int]:
-    """Ids of the objects that take part in the order: all but those held by the robot
-    (``held`` fit flag), whose ``order_scores`` entry is NaN."""
-    return [o["id"] for o in objects if HELD not in (o.get("fit_flags") or ())]
+    """Ids of the objects that take part in the order (``ObjectRecord.in_order``: they
+    carry a fit and are not held by the robot). The others' ``order_scores`` are NaN."""
+    return [o["id"] for o in objects if ObjectRecord.from_dict(o).in_order]
 
 
 def check_images(row: dict, scenes: str, index: int) -> None:
@@ -330,6 +355,7 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     ``label_audit.json``)."""
     from labelkit.card import write_card
 
+    check_exported(out_dir)
     split_of = plan.extra["_split_of"]
     splits = {s: sorted(k for k, v in split_of.items() if v == s) for s in SPLITS}
     (out_dir / "splits.json").write_text(json.dumps(splits, indent=1, sort_keys=True) + "\n")
@@ -341,13 +367,44 @@ def finalize(cfg: AggregateConfig, plan: StagePlan, out_dir: Path) -> Path:
     stats.excluded = sum(int(s.get("excluded", 0)) for s in shard_stats)
     stats.no_valid_label = sum(int(s.get("no_valid_label", 0)) for s in shard_stats)
     stats.rollout_pick = rollout_pick_settings(Path(plan.inputs["scenes"]))
-    example = None
+    stats.license = cfg.license
+    example = preview = None
     for sample in iter_samples(out_dir):
+        from labelkit.draw import render_preview_png
         from labelkit.show import render_sample_png
 
         example = render_sample_png(sample)
+        preview = render_preview_png(sample)
         break
-    return write_card(out_dir, stats, example)
+    card = write_card(out_dir, stats, example, preview_png=preview)
+    (out_dir / "manifest.lock").unlink(missing_ok=True)  # no part of the export
+    return card
+
+
+def check_exported(out_dir: Path) -> None:
+    """A benchmark of 0 samples gets no card: exit 2 naming why every sample was left out
+    (the shard stats: ``no_valid_label``, ``excluded``)."""
+    from labelkit.errors import EmptyOutput
+
+    shards = (read_manifest(out_dir) or {}).get("shards") or {}
+    if not shards or sum(int(s.get("rows", 0)) for s in shards.values()):
+        return
+    stats: Counter = Counter()
+    for s in shards.values():
+        given = s.get("stats") or {}
+        stats.update({k: int(given[k]) for k in ("samples", *_LEFT_OUT) if k in given})
+    why = ", ".join(f"{n} {text}" for k, text in _LEFT_OUT.items() if (n := stats[k]))
+    read = stats.pop("samples", 0)
+    raise EmptyOutput(
+        f"{out_dir}: 0 of {read} samples exported ({why or 'the label folder had none'}); "
+        "no dataset card written"
+    )
+
+
+_LEFT_OUT = {
+    "no_valid_label": "without a valid label",
+    "excluded": "excluded by low label agreement (fusion.low_agreement)",
+}
 
 
 def rollout_pick_settings(scenes: Path) -> dict:

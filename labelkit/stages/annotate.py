@@ -6,7 +6,8 @@ ground truth; real samples get boxes fitted from masks + depth first
 (``generators.real.boxfit``), then the same priors code runs on both. Real objects
 keep their ``fit_flags`` and fit notes (``fit_quality.note``); the shard stats count
 objects with any flag (``flagged_fits``) and each flag (``fit_<flag>``). Objects held
-by the robot get no attributes and no place in ``sph_order``.
+by the robot, and real objects that could not be fitted (counted, ``unfitted``), get no
+attributes and no place in ``sph_order``.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import numpy as np
 
 from generators.real.config import RealConfig
 from labelkit.config import HASH_CHANGES, from_dict
+from labelkit.extras import require
+from labelkit.manifest import read_manifest
 from labelkit.stages.base import StagePlan, StageSpec, input_shards, require_input
 from priors import PriorsConfig, compute_priors, object_attributes, sph_order
 from schemas.arrow import ANNOTATION_SCHEMA
@@ -42,6 +45,9 @@ class AnnotateConfig:
         if isinstance(self.real, dict):
             self.real = from_dict(RealConfig, self.real, where="[annotate.real]", prefix="real.")
 
+
+SET_EXAMPLE = "priors.isolation_threshold=0.05"
+"""The ``--set`` example of ``labelkit annotate --help`` (a test runs it)."""
 
 STAGE = StageSpec(
     "annotate",
@@ -68,6 +74,8 @@ _NO_IMAGES = [
 def prepare(cfg: AnnotateConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
     scenes = Path(inputs["scenes"])
     num = input_shards(scenes, "generate")
+    if ((read_manifest(scenes) or {}).get("config") or {}).get("source") == "real":
+        require("real", "annotate")  # the box fit (open3d), before anything is written
     return StagePlan(num_shards=num, inputs={"scenes": str(scenes.absolute())})
 
 
@@ -145,14 +153,13 @@ def annotate_objects(
 def scene_sph_order(
     objects: list[ObjectRecord], ee_pose: np.ndarray, cfg: PriorsConfig
 ) -> list[int]:
-    """SPH order of the boxed objects, then any unboxed ones by id (they cannot be ranked).
-    Held objects are left out: the robot already holds them."""
+    """SPH order of the objects that carry a fit (``_fitted``). An object without a box
+    (a real one that could not be fitted) or held by the robot has no place in it: it
+    cannot be described to a labeller nor ranked (the summary counts it, ``unfitted``)."""
     boxed = _fitted(objects)
-    order = (
-        [int(i) for i in sph_order(ObjectArrays.from_records(boxed), ee_pose, cfg)] if boxed else []
-    )
-    rest = sorted(o.id for o in objects if o.id not in set(order) and not o.held)
-    return order + rest
+    if not boxed:
+        return []
+    return [int(i) for i in sph_order(ObjectArrays.from_records(boxed), ee_pose, cfg)]
 
 
 def _fit_real(sample: Sample, real_cfg) -> tuple[list[ObjectRecord], float, np.ndarray, np.ndarray]:

@@ -141,6 +141,9 @@ def _picks(cfg: GenerateConfig) -> bool:
     return cfg.source == "sim" and cfg.sim.rollout_mode == "pick"
 
 
+SET_EXAMPLE = "samples.easy=8"
+"""The ``--set`` example of ``labelkit generate --help`` (a test runs it)."""
+
 STAGE = StageSpec(
     "generate",
     "generate",

@@ -24,6 +24,8 @@ outputs.
 from __future__ import annotations
 
 import dataclasses
+import re
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,7 +39,7 @@ from priors.scene import prompt_row
 from schemas.arrow import LABEL_SCHEMA
 from schemas.codec import decode_png
 from schemas.io import read_table
-from schemas.records import ObjectAttributes
+from schemas.records import ObjectAttributes, ObjectRecord
 from vlm_clients.config import LabelConfig
 
 SCHEMA = LABEL_SCHEMA
@@ -76,6 +78,9 @@ class LabelStageConfig(LabelConfig):
         """The labellers this stage runs itself (``LOCAL_LABELERS``), in config order."""
         return [lab for lab in self.labelers if lab.provider in LOCAL_LABELERS]
 
+
+SET_EXAMPLE = "max_reasks=1"
+"""The ``--set`` example of ``labelkit label --help`` (a test runs it)."""
 
 STAGE = StageSpec(
     "label",
@@ -148,7 +153,6 @@ def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
 
 
 def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
-    from labelkit.manifest import manifest_input, read_manifest
     from vlm_clients.engine import MissingCredentials, check_credentials
 
     vlm = cfg.vlm_config()
@@ -157,6 +161,14 @@ def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> St
             check_credentials(vlm)
     except MissingCredentials as e:
         raise UsageError(str(e)) from None
+    return _plan(cfg, out_dir, inputs)
+
+
+def _plan(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
+    """The stage plan without the credentials check (``--plan`` sends nothing, so it needs
+    no key)."""
+    from labelkit.manifest import manifest_input, read_manifest
+
     annotated = Path(inputs["annotated"])
     given = read_manifest(annotated) or {}
     if given.get("stage") == "aggregate":  # a benchmark: relabel the scenes behind it
@@ -212,25 +224,43 @@ def build_requests(cfg: LabelStageConfig, plan: StagePlan, index: int) -> list:
         rgb, inst = images.pop(
             ann["sample_id"], (np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.uint16))
         )
+        described = attributes_for_prompt(ann["objects"])
         requests.append(
             make_request(
                 ann["sample_id"],
                 rgb,
                 inst,
-                attributes_for_prompt(ann["objects"]),
+                described,
                 cfg,
-                reference_order=list(ann["sph_order"]),
+                reference_order=reference_order(ann, described),
             )
         )
     return requests
 
 
+def reference_order(ann: dict, described: list[dict]) -> list[int]:
+    """The annotate row's SPH order over the objects the prompt describes (those that carry
+    a fit): an annotate folder written before unfitted objects left the SPH order still
+    lists them, and a ranking that names an id the prompt does not is invalid."""
+    ids = {d["id"] for d in described}
+    return [int(i) for i in ann["sph_order"] if int(i) in ids]
+
+
+def unfitted_objects(annotations: list[dict]) -> int:
+    """Objects of these annotate rows that carry no fit (``ObjectRecord.fitted``): left out
+    of every prompt and order, counted in the summary (``unfitted``)."""
+    return sum(not ObjectRecord.from_dict(o).fitted for ann in annotations for o in ann["objects"])
+
+
 def shard_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     rows = list(_vlm_rows(cfg, plan, index, stats))
     yield from rows
+    annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
+    unfitted = unfitted_objects(annotations)
+    if unfitted:
+        stats["unfitted"] = unfitted
     if not cfg.local_labelers:
         return
-    annotations = read_table(require_input(plan.inputs["annotated"], index)).to_pylist()
     for lab in cfg.local_labelers:
         local = list(_local(lab.provider).label_rows(lab, cfg, plan, annotations, rows, stats))
         rows += local
@@ -259,6 +289,43 @@ def _vlm_rows(cfg: LabelStageConfig, plan: StagePlan, index: int, stats: dict):
     for row in result.rows:
         d = row.to_dict()
         yield {k: d[k] for k in _ROW_FIELDS}
+
+
+def finalize(cfg: LabelStageConfig, plan: StagePlan, out_dir: Path) -> None:
+    """Once every shard is committed: a label folder that holds labels but not one valid
+    label would give an empty benchmark, so it is refused (exit 2) with the labellers'
+    most common complaint; the labels stay, so a rerun asks nothing again."""
+    from labelkit.errors import EmptyOutput
+
+    table = read_table(out_dir, columns=["valid", "error"])
+    if table.num_rows == 0 or any(table.column("valid").to_pylist()):
+        return None
+    errors = Counter(e or "no ranking" for e in table.column("error").to_pylist())
+    (error, n), *_ = errors.most_common(1)
+    every = "every label" if n == table.num_rows else f"{n} labels"
+    raise EmptyOutput(
+        f"{out_dir}: 0 of {table.num_rows} labels valid: {every} said {error!r}"
+        + _no_fit_note(plan, error)
+        + "; nothing to aggregate (each label's error is in the `error` column)"
+    )
+
+
+def _no_fit_note(plan: StagePlan, error: str) -> str:
+    """`` (id 17: no fit)`` when the ids a label's ``unknown ids [...]`` names are objects
+    of the annotate folder that carry no fit; "" otherwise."""
+    found = re.search(r"unknown ids \[([^\]]*)\]", error)
+    named = {int(x) for x in re.findall(r"\d+", found.group(1))} if found else set()
+    if not named:
+        return ""
+    unfitted = {
+        int(o["id"])
+        for ann in read_table(plan.inputs["annotated"], columns=["objects"]).to_pylist()
+        for o in ann["objects"]
+        if not ObjectRecord.from_dict(o).fitted
+    }
+    if not named <= unfitted:
+        return ""
+    return f" (id{'s' if len(named) > 1 else ''} {', '.join(map(str, sorted(named)))}: no fit)"
 
 
 @dataclass
@@ -303,7 +370,7 @@ def print_plan(cfg: LabelStageConfig, inputs: dict[str, Path], out_dir: Path) ->
     """``labelkit label --plan``: requests, tokens, cost and cache hits; sends nothing."""
     from vlm_clients.engine import plan as plan_requests
 
-    stage_plan = prepare(cfg, out_dir, inputs)
+    stage_plan = _plan(cfg, out_dir, inputs)
     vlm = cfg.vlm_config()
     total = None
     for i in range(stage_plan.num_shards if vlm is not None else 0):
@@ -317,11 +384,36 @@ def print_plan(cfg: LabelStageConfig, inputs: dict[str, Path], out_dir: Path) ->
         if vlm is not None:
             print("nothing to label")
         return
+    unpriced = [lab.name for lab in vlm.labelers if _unpriced(lab)]
+    cost = (
+        "price not set ([[label.labelers]] price_input_per_mtok, price_output_per_mtok of "
+        + ", ".join(unpriced)
+        + ")"
+        if unpriced
+        else f"~${total.est_cost_usd:.2f}"
+    )
     print(
         f"label plan: {total.labels} labels, {total.cached} cached, {total.to_send} to send, "
-        f"~{total.est_input_tokens} input + {total.est_output_tokens} output tokens, "
-        f"~${total.est_cost_usd:.2f}"
+        f"~{total.est_input_tokens} input + {total.est_output_tokens} output tokens, {cost}"
     )
+    for line in _key_lines(vlm):
+        print(f"label plan: {line}")
+
+
+def _unpriced(lab) -> bool:
+    """A labeller that sends requests but has no price: its cost cannot be estimated."""
+    return not lab.simulated and lab.price_input_per_mtok == 0 and lab.price_output_per_mtok == 0
+
+
+def _key_lines(vlm) -> list[str]:
+    """What a real run would refuse for lack of a key (``--plan`` itself needs none)."""
+    from vlm_clients.engine import MissingCredentials, check_credentials
+
+    try:
+        check_credentials(vlm)
+    except MissingCredentials as e:
+        return [f"a run would stop here: {e}"]
+    return []
 
 
 def _add(a, b):

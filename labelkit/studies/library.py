@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from labelkit.closed_loop.metrics import format_mean_std
 from labelkit.closed_loop.report import (
     FAILURE_COLUMNS,
     POLICY_GROUPS,
@@ -45,6 +46,7 @@ from labelkit.studies.report import (
     cached_cell,
     failure_cells,
     plot_series,
+    sr_point,
 )
 
 
@@ -391,11 +393,10 @@ def settings_hash(*parts: object) -> str:
 
 def cell_text(row: dict | None, name: str, digits: int = 1) -> str:
     """``mean ± std`` of metric ``name`` in a ``ResultRow.to_json()`` dict ('' if absent)."""
-    if not row or row.get(name) is None:
+    if not row:
         return ""
-    std = row.get(f"{name}_std")
-    mean = f"{row[name]:.{digits}f}"
-    return mean if std is None else f"{mean} ± {std:.{digits}f}"
+    count = int(row.get("episodes") or -1)
+    return format_mean_std(row.get(name), row.get(f"{name}_std"), count, digits)
 
 
 def _finite(x: float | None) -> float | None:
@@ -438,14 +439,8 @@ def laid_out(evals: dict[str, dict]) -> list[str]:
 def write_sr_plot(study: Study, name: str, title: str, evals: dict[str, dict]) -> Path:
     """``DIR/<name>.png``: each eval cell's SR (x: the cells, one line per difficulty)."""
     difficulties = study.eval_config(["sph"]).difficulties
-    series = {
-        d: [_nan(c["rows"].get(d, {}).get("sr")) for c in evals.values()] for d in difficulties
-    }
+    series = {d: [sr_point(c["rows"].get(d)) for c in evals.values()] for d in difficulties}
     return plot_series(study.out / f"{name}.png", title, "policy", "SR (%)", list(evals), series)
-
-
-def _nan(x: float | None) -> float:
-    return math.nan if x is None else float(x)
 
 
 # ----------------------------------------------------------------------------- TOML

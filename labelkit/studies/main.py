@@ -137,5 +137,5 @@ def main(args: argparse.Namespace) -> int:
     plot = write_sr_plot(study, "table1", "closed-loop success rate", evals)
     print(table.markdown())
     print(failures.markdown())
-    print("wrote " + ", ".join(str(p) for p in [*paths, plot]))
+    print("wrote " + ", ".join(str(p) for p in [*paths, plot] if p))
     return EXIT_OK

@@ -40,6 +40,7 @@ from labelkit.studies.report import (
     failure_cells,
     paper_key,
     plot_series,
+    sr_point,
     write_table,
 )
 
@@ -96,7 +97,7 @@ def main(args: argparse.Namespace) -> int:
     paths = write_table(out, "replanning", table, extra={"config_digest": digest},
                         more=[failures])  # fmt: skip
     series = {
-        f"{policy} {d}": [cells[policy, k, d]["sr"] for k in intervals]
+        f"{policy} {d}": [sr_point(cells[policy, k, d]) for k in intervals]
         for policy in cfg.policies
         for d in cfg.difficulties
     }
@@ -106,7 +107,7 @@ def main(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(table.markdown())
     print(failures.markdown())
-    print("written: " + ", ".join(str(p) for p in [*paths, plot]))
+    print("written: " + ", ".join(str(p) for p in [*paths, plot] if p))
     return 0
 
 

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelkit.show import _colour
+from labelkit.draw import object_colour
 from labelkit.viz import APPLICATION_ID, require_rerun
 from labelkit.viz.config import ViewConfig
 from labelkit.viz.sources import ORDER_CONSENSUS, ViewRow, check_wanted, table_kind, view_rows
@@ -146,13 +146,30 @@ def view_blueprint():
                 ),
             ),
             rrb.Vertical(
-                rrb.Spatial2DView(origin="world/camera", name="camera"),
+                rrb.Tabs(*camera_views(rrb)),
                 rrb.TextDocumentView(origin="sample", name="sample"),
             ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
     )
+
+
+CAMERA_VIEWS = {
+    "camera (RGB)": ["$origin/rgb"],
+    "instances": ["$origin/rgb", "$origin/instances"],
+    "depth": ["$origin/depth"],
+}
+"""The camera's 2D views (tabs), each with the images it shows: the first, open by default,
+shows the RGB alone, unobscured by the depth and the instance masks logged beside it."""
+
+
+def camera_views(rrb) -> list:
+    """``CAMERA_VIEWS`` as Rerun 2D views of ``world/camera``."""
+    return [
+        rrb.Spatial2DView(origin="world/camera", name=name, contents=contents)
+        for name, contents in CAMERA_VIEWS.items()
+    ]
 
 
 def spawn_viewer(path: Path) -> tuple[str, subprocess.Popen | None]:
@@ -201,6 +218,7 @@ def log_sample(
     for path in sorted(set(previous) - shown):
         rec.log(path, rr.Clear(recursive=False))
     rec.log("sample", rr.TextDocument(sample_markdown(row, outcomes), media_type="text/markdown"))
+    rec.log("sample", rr.AnyValues(sample_id=s.sample_id))  # which sample this step shows
     return shown
 
 
@@ -208,7 +226,7 @@ def annotation_context(rr, objects: Sequence[ObjectRecord]):
     """Class 0 = background, class ``id`` = the object: its colour and ``<id> <category>``."""
     classes = [rr.AnnotationInfo(id=0, label="background", color=(0, 0, 0, 0))]
     classes += [
-        rr.AnnotationInfo(id=int(o.id), label=f"{o.id} {o.category}", color=_colour(o.id))
+        rr.AnnotationInfo(id=int(o.id), label=f"{o.id} {o.category}", color=object_colour(o.id))
         for o in objects
     ]
     return rr.AnnotationContext(classes)
