@@ -26,7 +26,9 @@ missing fields are empty) adds ``fit_flags`` to each object and ``note`` to its
 pick face within the approach limit); older 2.x files read as they are, their objects'
 ``reachable`` null (``ObjectAttributes.reachable`` None), and ``labelkit info`` says so.
 2.3 adds each object's ``scale`` (the factor its category was scaled by in simulation);
-older 2.x files read with ``scale`` null, taken as 1.0.
+older 2.x files read with ``scale`` null, taken as 1.0. 2.4 adds ``confidence`` to each
+real object's ``fit_quality`` (the share of its points on the fitted box's surface; the
+fit flag ``low_confidence`` marks those under the floor); older files read it as 0.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import json
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "2.3"
+SCHEMA_VERSION = "2.4"
 SCHEMA_VERSION_KEY = b"labelkit.schema_version"
 TABLE_KIND_KEY = b"labelkit.table"
 HF_METADATA_KEY = b"huggingface"
@@ -47,6 +49,10 @@ MINOR_ADDITIONS: dict[str, tuple[str, ...]] = {
         "approach limit; annotate computes it, SPH ranks unreachable objects last)",
     ),
     "2.3": ("objects.scale (the factor a simulated object's category was scaled by; 1.0 if null)",),
+    "2.4": (
+        "objects.fit_quality.confidence (share of a real object's points on its fitted box; "
+        "0 if null) and the fit flag low_confidence",
+    ),
 }
 """What each minor version added. Files of an older minor version of the same major read
 as they are, the added fields null; ``missing_since`` lists what they lack."""
@@ -91,6 +97,7 @@ FIT_QUALITY_STRUCT = pa.struct(
         ("num_points", pa.int32()),
         ("reason", pa.string()),
         ("note", pa.string()),
+        ("confidence", pa.float64()),
     ]
 )
 

@@ -36,6 +36,7 @@ DIFFICULTIES = ("easy", "moderate", "hard")
 SPLITS = ("train", "val", "test")
 
 HELD = "held"
+LOW_CONFIDENCE = "low_confidence"
 FIT_FLAGS = (
     HELD,
     "off_table",
@@ -44,6 +45,7 @@ FIT_FLAGS = (
     "mostly_inpainted",
     "points_above_box",
     "implausible_height",
+    LOW_CONFIDENCE,
 )
 """``ObjectRecord.fit_flags`` values (real data; ``generators.real.boxfit`` says when each is set):
 held: named held by the frame's metadata; off_table: the box's bottom is not the table
@@ -51,7 +53,10 @@ held: named held by the frame's metadata; off_table: the box's bottom is not the
 because points lie above it (a bowl's inside, a cup's wall); few_points: few depth
 points after gating; mostly_inpainted: most mask pixels had no sensor depth;
 points_above_box: many of the mask's depth points lie above the box (bleeding or an
-occluder's depth); implausible_height: the height lies outside the plausible range."""
+occluder's depth); implausible_height: the height lies outside the plausible range;
+low_confidence: the box explains too few of the object's points (``fit_quality.confidence``
+under ``FitConfig.confidence_floor``; schema 2.4): the closed loop's image policies do not
+aim at it."""
 
 
 @dataclass
@@ -63,7 +68,9 @@ class FitQuality:
     ``visible_fraction``: valid-depth pixels / mask pixels; ``reason``: empty when the
     fit succeeded, else why it did not (the object is kept, never dropped); ``note``:
     how a fit that succeeded was degraded or where its bottom came from (schema 2.1;
-    empty in older files).
+    empty in older files); ``confidence``: the share of the object's points that lie on
+    the fitted box's surface (``generators.real.boxfit``; schema 2.4; 0 for a failed fit
+    and in older files).
     """
 
     inlier_ratio: float = 0.0
@@ -72,6 +79,7 @@ class FitQuality:
     num_points: int = 0
     reason: str = ""
     note: str = ""
+    confidence: float = 0.0
 
 
 @dataclass

@@ -91,7 +91,7 @@ def test_a_2_0_record_reads_with_reachable_unknown():
         },
     }  # fmt: skip
     assert ObjectRecord.from_dict(obj).attributes.reachable is None
-    assert SCHEMA_VERSION == "2.3"
+    assert SCHEMA_VERSION == "2.4"
     assert any("reachable" in line for line in missing_since("2.0"))
     assert [x for x in missing_since("2.1") if "fit_flags" in x] == []
     assert any("reachable" in line for line in missing_since("2.1"))

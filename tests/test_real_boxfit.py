@@ -1,4 +1,5 @@
-"""Box fitting on the realistic-sensor test set (rendered, degraded) against ground truth."""
+"""Box fitting against ground truth: the realistic-sensor test set (rendered, degraded),
+and single boxes rendered by the closed loop's camera (leaning, flat, merged)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from generators.bullet import BulletClient
 from generators.real.boxfit import annotate_sample, fit_boxes
 from generators.real.errors import RealDataError
-from generators.real.frames import RealConfig
+from generators.real.frames import RealConfig, initial_objects
+from generators.real.masks import InstanceMasks
 from generators.real.metrics import UprightBox, box_errors, iou_upright
 from generators.real.synthetic import (
     MaskModel,
@@ -20,6 +24,11 @@ from generators.real.synthetic import (
     render_box_scene,
     upright_truth,
 )
+from generators.sim.config import SimConfig
+from generators.workspace import ee_start_pose
+from labelkit.closed_loop.observation import observe, to_sample
+from labelkit.closed_loop.perception_config import SimFitConfig
+from labelkit.closed_loop.world import BoxSpec, build_box_world
 from schemas.records import ObjectRecord
 
 WIDTH, HEIGHT = 704, 512
@@ -153,3 +162,80 @@ def test_degrade_is_a_pure_function_of_the_generator():
     b = degrade(scene, np.random.default_rng(9), SensorModel(), MaskModel())
     np.testing.assert_array_equal(a.sample.depth, b.sample.depth)
     np.testing.assert_array_equal(a.sample.instances, b.sample.instances)
+
+
+# --- leaning boxes, rendered by the closed loop's camera (352 x 256, TinyRenderer) ---
+
+LEAN_SCENE = SimConfig(width=352, height=256, renderer="tiny")
+GELATIN = (0.089, 0.073, 0.030)
+
+
+def _leaning(extent, lean_deg: float, yaw_deg: float = 20.0, xy=(0.0, 0.0)) -> BoxSpec:
+    """A box turned ``lean_deg`` about its x axis, its lowest edge on the table (z = 0)."""
+    rot = Rotation.from_euler("zx", [yaw_deg, lean_deg], degrees=True)
+    half = 0.5 * np.asarray(extent)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    lowest = float(((signs * half) @ rot.as_matrix().T)[:, 2].min())
+    return BoxSpec(1, (xy[0], xy[1], -lowest), tuple(extent), tuple(rot.as_quat()))
+
+
+def _render_boxes(specs: list[BoxSpec]):
+    """(sample with the rendered depth / masks and boxfit's input records, truth by id)."""
+    with BulletClient("tiny") as client:
+        world = build_box_world(client, specs, LEAN_SCENE)
+        ee = ee_start_pose(LEAN_SCENE.width, LEAN_SCENE.height, LEAN_SCENE.fov_y_deg)
+        obs = observe(world, "easy-e0", 0, ee, (LEAN_SCENE.width, LEAN_SCENE.height),
+                      LEAN_SCENE.fov_y_deg, with_image=True, privileged=True)  # fmt: skip
+    truth = to_sample(obs, obs.objects, "truth")
+    ids = tuple(int(i) for i in np.unique(truth.instances) if i)
+    objects = initial_objects(InstanceMasks(truth.instances, ids), truth.depth, {})
+    return replace(truth, objects=objects), {o.id: o for o in truth.objects}
+
+
+def _up_axis(quat) -> np.ndarray:
+    """The box's most upward axis, world frame, pointing up."""
+    rot = Rotation.from_quat(quat).as_matrix()
+    i = int(np.argmax(np.abs(rot[2])))
+    return rot[:, i] * np.sign(rot[2, i])
+
+
+def _up_error_deg(fit: ObjectRecord, truth: ObjectRecord) -> float:
+    cos = float(np.clip(_up_axis(fit.quat_world) @ _up_axis(truth.quat_world), -1.0, 1.0))
+    return math.degrees(math.acos(cos))
+
+
+@pytest.mark.parametrize("lean", [30.0, 50.0])
+def test_a_leaning_box_is_fitted_leaning(lean):
+    sample, truth = _render_boxes([_leaning((0.12, 0.09, 0.06), lean)])
+    (fit,), _ = fit_boxes(sample, SimFitConfig())
+    assert fit.fit_quality.reason == ""
+    assert _up_error_deg(fit, truth[1]) < 3.0  # the 20-degree gate fitted it level: 30 / 40 off
+    assert np.linalg.norm(np.subtract(fit.center_world, truth[1].center_world)) < 0.01
+    assert fit.fit_quality.confidence >= SimFitConfig().confidence_floor
+    assert "low_confidence" not in fit.fit_flags
+
+
+def test_a_flat_gelatin_box_is_not_fitted_on_its_side():
+    sample, truth = _render_boxes([_leaning(GELATIN, 0.0, yaw_deg=35.0, xy=(0.1, 0.05))])
+    (fit,), _ = fit_boxes(sample, SimFitConfig())
+    assert _up_error_deg(fit, truth[1]) < 3.0
+    assert fit.extent[2] == pytest.approx(GELATIN[2], abs=0.004)
+    assert sorted(fit.extent[:2]) == pytest.approx(sorted(GELATIN[:2]), abs=0.008)
+
+
+def test_a_fit_below_the_confidence_floor_is_flagged():
+    # Two touching boxes of different heights under one mask (a merged detection): one
+    # box cannot show the camera both tops, so it explains too few of the points.
+    tall = BoxSpec(1, (0.0, 0.0, 0.06), (0.08, 0.08, 0.12))
+    flat = BoxSpec(2, (0.09, 0.0, 0.015), (0.10, 0.10, 0.03))
+    sample, _ = _render_boxes([tall, flat])
+    merged = np.where(sample.instances > 0, 1, 0).astype(np.uint16)
+    objects = initial_objects(InstanceMasks(merged, (1,)), sample.depth, {})
+    (fit,), _ = fit_boxes(replace(sample, instances=merged, objects=objects), SimFitConfig())
+    assert fit.fit_quality.reason == ""
+    assert fit.fit_quality.confidence < SimFitConfig().confidence_floor
+    assert "low_confidence" in fit.fit_flags
+    # each box alone is explained
+    separate, _ = fit_boxes(sample, SimFitConfig())
+    assert all(o.fit_quality.confidence >= 0.9 for o in separate)
+    assert not any("low_confidence" in o.fit_flags for o in separate)

@@ -15,20 +15,26 @@ Outline of ``fit_boxes(sample, cfg)``:
    bleeding edges; back-project; gate points lower than ``min_height_m`` above the
    table (table pixels) or farther than ``depth_gate_m`` from the median depth
    (background, neighbours); voxel-downsample and remove statistical outliers.
-5. The top face (``_top_face``): round by round, the largest plane of the points not
-   yet explained, each the largest of the best RANSAC hypotheses once refitted to its
-   own inliers (so the seed hardly matters); side faces are set aside. The first
-   roughly horizontal face is the top only if almost all points lie at or below it
-   (``face_max_above_fraction``); otherwise, and when there is none, the fit falls back
-   to the highest points (98th percentile) and flags ``concave`` when a face was
-   refused: rims and top walls win over a bowl's inside.
-6. Level or tilted: a face within ``level_max_tilt_deg`` of the table (or narrower than
-   ``tilt_min_face_m``) is level: box z = table normal, height = the face's median
-   height. A more tilted face (a leaning box) gives the box its roll and pitch: box z
-   = the face normal, and its lowest bottom corner touches the support.
+5. The faces (``_faces``): round by round, the largest plane of the points not yet
+   explained, each the largest of the best RANSAC hypotheses once refitted to its own
+   inliers (so the seed hardly matters; hypotheses are scored on at most
+   ``face_ransac_points`` points), kept when supported (``min_points``; a tilted face at
+   least ``face_min_width_m`` wide) and within ``face_square_deg`` of perpendicular to
+   the faces kept before it. The top is the most upward face tilted at most
+   ``face_max_tilt_deg`` (the arm's reach) on which almost all points lie at or below
+   it (``face_max_above_fraction``); without one the fit falls back to the highest
+   points (98th percentile) and flags ``concave`` when a near-level face
+   (``concave_max_tilt_deg``) was refused: rims and top walls win over a bowl's inside.
+6. Level or tilted: a face within ``level_max_tilt_deg`` of the table is level: box z =
+   table normal, height = the face's median height. A more tilted face (a leaning box)
+   gives the box its roll and pitch: box z = the face normal, and its lowest bottom
+   corner touches the support.
 7. The footprint: the top face's pixels (grown back inside the un-eroded mask,
    largest connected part) seen along the box's z; yaw and the two extents from its
-   minimum-area rectangle, plus one pixel (points are pixel centres). Without a top
+   minimum-area rectangle, plus one pixel (points are pixel centres). With other faces
+   kept, a second box is built on the frame that fits all of them at once
+   (``_joint_axes``: z the top's normal, x a side's, weighted by their points), and the
+   box that explains more of the points (the confidence, step 9) is kept. Without a top
    face: the gated points whose 3 x 3 depth neighbourhood spans at most
    ``edge_jump_m`` (mixed-depth pixels at silhouette edges would stretch it along the
    view rays).
@@ -36,13 +42,19 @@ Outline of ``fit_boxes(sample, cfg)``:
    reach it; else the top of what lies under it (another object); else, for an object
    the frame's metadata names ``held``, or one under which the table is seen, its own
    lowest point; else the table (a view from above cannot see under an object).
-9. ``fit_flags`` (``schemas.records.FIT_FLAGS``): held, off_table, concave, few_points,
-   mostly_inpainted, points_above_box, implausible_height; the notes go to
-   ``fit_quality.note`` and ``FrameFitInfo.notes``.
-10. Every object comes back, with ``fit_quality``; an object that cannot be fitted has
+9. The confidence (``fit_quality.confidence``): the share of the object's points that
+   the box would show the camera within 2 x ``face_distance_m``
+   (``fitcheck.depth_agreement``: a box fitted level over a leaning object hides the
+   points under its top, one fitted to a merged mask the lower object's).
+10. ``fit_flags`` (``schemas.records.FIT_FLAGS``): held, off_table, concave, few_points,
+   mostly_inpainted, points_above_box, implausible_height, low_confidence (confidence
+   under ``confidence_floor``); the notes go to ``fit_quality.note`` and
+   ``FrameFitInfo.notes``.
+11. Every object comes back, with ``fit_quality``; an object that cannot be fitted has
    NaN box fields and ``fit_quality.reason`` says why.
 
-Box axes: x along the longer side of the top face, z = the top face's normal for a
+Box axes: x along the longer side of the top face (the footprint's rectangle or the
+joint frame of the faces decides its direction), z = the top face's normal for a
 tilted face, else the table normal; so extent = (length, width, height) and yaw is in
 (-90, 90] degrees. A held object is left out of the pick order by annotate and
 aggregate, with a warning.
@@ -61,6 +73,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from generators.real.errors import RealDataError
+from generators.real.fitcheck import depth_agreement
 from generators.real.fitconfig import FitConfig
 from generators.real.frames import mask_bbox
 from generators.real.inpaint import inpaint_depth
@@ -78,7 +91,7 @@ from generators.real.plane import (
 )
 from generators.real.support import ScenePoints, Support, find_support, lowest_height
 from generators.workspace import EE_START_HEIGHT
-from schemas.records import FIT_FLAGS, HELD, FitQuality, ObjectRecord, Sample
+from schemas.records import FIT_FLAGS, HELD, LOW_CONFIDENCE, FitQuality, ObjectRecord, Sample
 
 HIGH_PERCENTILE = 98.0
 """Height of an object without a horizontal top face: this percentile of its point heights."""
@@ -307,37 +320,63 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
             reason="too few points after outlier removal",
         )
         return _with_fit(obj, quality, mask_px, visible)
-    face, concave = _top_face(cloud, frame.plane, cfg)
-    if face is not None and not _can_tilt(face, cloud, frame, cfg):
-        face = None
-        notes.append("top face tilted but small: the box stays upright")
+    pixel_m = float(np.median(depth[eroded & (depth > 0)])) / frame.k[0, 0]
+    # the cloud comes from the mask eroded by erosion_px: a face is that much wider
+    faces, face, concave = _faces(cloud, frame.plane, cfg, (2 * cfg.erosion_px + 1) * pixel_m)
     if face is None:
         top = _Top.level(float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE)), frame)
         footprint = _edge_free_footprint(eroded & (depth > 0), depth, r0, c0, frame, cfg, cloud)
         quality = FitQuality(0.0, math.nan, visible, len(cloud), "")
+        candidates = [("highest points", top, footprint, None, quality)]
         notes.append(
             "top face refused: points above it (concave); height from the highest points"
             if concave
-            else "no horizontal top face; height from the highest points"
+            else "no top face within face_max_tilt_deg; height from the highest points"
         )
     else:
-        plane, ratio = face
+        plane = face
         on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
         top = _Top.of_face(plane, on_face, frame, cfg)
-        quality = FitQuality(ratio, plane.residual, visible, len(cloud), "")
+        quality = FitQuality(face.inlier_ratio, plane.residual, visible, len(cloud), "")
         if not top.tilted:  # level: the face is the table-parallel plane at its height
             plane = Plane(top.normal, top.offset)  # (a narrow face's own plane may lean
             on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]  # over an edge)
         footprint = _face_region(mask & raw, depth, r0, c0, plane, frame, cfg)
         if len(footprint) < MIN_FACE_PIXELS:
             footprint = on_face
-    if top.height_m <= 0:
+        candidates = [("face", top, footprint, None, quality)]
+        sides = [f for f in faces if f is not face]
+        if sides:  # the box frame that fits all its kept faces at once
+            rot = _joint_axes(face, sides)
+            on_top = cloud[np.abs(face.height(cloud)) <= cfg.face_distance_m]
+            joint = Plane(rot[:, 2], -float(np.median(on_top @ rot[:, 2])))
+            joint_top = _Top.of_face(joint, on_top, frame, cfg)
+            if not joint_top.tilted:
+                joint = Plane(joint_top.normal, joint_top.offset)
+            joint_print = _face_region(mask & raw, depth, r0, c0, joint, frame, cfg)
+            if len(joint_print) < MIN_FACE_PIXELS:
+                joint_print = on_top
+            candidates.append(("faces", joint_top, joint_print, rot[:, 0], replace(quality)))
+    lowest = lowest_height(frame.plane.height(cloud))
+    best = None
+    for name, top, footprint, x_hint, quality in candidates:
+        if top.height_m <= 0:
+            continue
+        box = _box_geometry(footprint, top, pixel_m, frame, x_hint)
+        support = find_support(obj.id, box.top_corners_uv, lowest, obj.held, frame.scene, cfg)
+        record = _box_record(obj, box, support.bottom_m, frame, quality, mask_px, visible)
+        quality.confidence = _confidence(cloud, record, frame, cfg)
+        # the joint frame ("faces", listed last) uses more of the evidence: it wins ties
+        if best is None or quality.confidence >= best[0].fit_quality.confidence:
+            best = (record, support, name)
+    if best is None:
+        quality = candidates[0][-1]
         quality.reason = "object not above the table plane"
         return _with_fit(obj, quality, mask_px, visible)
-    pixel_m = float(np.median(depth[eroded & (depth > 0)])) / frame.k[0, 0]
-    box = _box_geometry(footprint, top, pixel_m, frame)
-    lowest = lowest_height(frame.plane.height(cloud))
-    support = find_support(obj.id, box.top_corners_uv, lowest, obj.held, frame.scene, cfg)
+    record, support, chosen = best
+    quality = record.fit_quality
+    if chosen == "faces":
+        notes.append(f"box axes fitted to {len(faces)} faces")
     if support.note():
         notes.append(support.note())
     if obj.held:
@@ -345,7 +384,6 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
             "%s: object %d is held by the robot; it is left out of the pick order",
             info.sample_id, obj.id,
         )  # fmt: skip
-    record = _box_record(obj, box, support.bottom_m, frame, quality, mask_px, visible)
     flags = _fit_flags(
         record, obj, support, concave, len(cloud), visible, eroded & raw, r0, c0, frame, cfg
     )
@@ -378,15 +416,20 @@ class _Top:
         return cls(face.normal, face.offset, float(np.max(heights)), True)
 
 
-def _can_tilt(face: tuple[Plane, float], cloud: np.ndarray, frame: _Frame, cfg: FitConfig) -> bool:
-    """A level face, or a tilted one that can carry a box's roll and pitch: at least
-    ``tilt_min_face_m`` wide and holding ``tilt_min_inlier_ratio`` of the points (the
-    normal of a small face, or one of many flat parts, is too unsure to tilt a box)."""
-    plane, ratio = face
-    if tilt_deg(plane.normal, frame.plane.normal) < cfg.level_max_tilt_deg:
-        return True
-    on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
-    return ratio >= cfg.tilt_min_inlier_ratio and _face_width(on_face) >= cfg.tilt_min_face_m
+def _joint_axes(top: Plane, sides: list[Plane]) -> np.ndarray:
+    """(3, 3) rotation, camera frame, columns the box's x, y, z: the proper rotation that
+    best matches (weighted by inlier share; orthogonal Procrustes) z to the top face's
+    normal and x, y to the side faces' normals (the first side is x unless that makes the
+    visible faces a left-handed frame)."""
+    normals = [top.normal, *[f.normal for f in sides[:2]]]
+    weights = [top.inlier_ratio, *[f.inlier_ratio for f in sides[:2]]]
+    axes = [2, 0, 1]
+    if len(normals) == 3 and np.linalg.det(np.column_stack(normals[1:] + normals[:1])) < 0:
+        axes = [2, 1, 0]
+    m = sum(w * np.outer(n, np.eye(3)[a]) for n, w, a in zip(normals, weights, axes, strict=False))
+    u, _, vt = np.linalg.svd(m)
+    fix = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)) or 1.0)])
+    return u @ fix @ vt
 
 
 def _face_width(points: np.ndarray) -> float:
@@ -395,6 +438,16 @@ def _face_width(points: np.ndarray) -> float:
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     across = centred @ vt[1]
     return float(np.percentile(across, 98) - np.percentile(across, 2))
+
+
+def _confidence(cloud: np.ndarray, record: ObjectRecord, frame: _Frame, cfg: FitConfig) -> float:
+    """The share of the object's (N, 3) camera-frame ``cloud`` points that the box would
+    show the camera: each point's ray enters the box within 2 x ``face_distance_m`` of it
+    (``fitcheck.depth_agreement``). A box fitted level over a leaning object hides the
+    points under its top; one fitted on a side face misses the rest."""
+    if not len(cloud):
+        return 0.0
+    return float(np.mean(depth_agreement(cloud, record, frame.t_wc, 2 * cfg.face_distance_m)))
 
 
 @dataclass(frozen=True)
@@ -411,13 +464,30 @@ class _BoxGeometry:
     top_corner_heights: np.ndarray
 
 
-def _box_geometry(footprint: np.ndarray, top: _Top, pixel_m: float, frame: _Frame) -> _BoxGeometry:
-    """The top face rectangle of ``footprint`` (N, 3) camera points seen along ``top.normal``."""
+def _box_geometry(
+    footprint: np.ndarray,
+    top: _Top,
+    pixel_m: float,
+    frame: _Frame,
+    x_hint: np.ndarray | None = None,
+) -> _BoxGeometry:
+    """The top face rectangle of ``footprint`` (N, 3) camera points seen along ``top.normal``.
+
+    Its sides: along ``x_hint`` (3,), camera frame (a second face's normal), projected on
+    the top plane, when given; else the footprint's minimum-area rectangle. x is the
+    longer side.
+    """
     b1, b2 = plane_basis(Plane(top.normal, top.offset), frame.e1)
     uv = np.stack([footprint @ b1, footprint @ b2], axis=1)
-    (_, _), (w, h), angle = cv2.minAreaRect(uv.astype(np.float32))
-    theta = math.radians(angle) + (0.0 if w >= h else math.pi / 2)
-    axis = np.array([math.cos(theta), math.sin(theta)])
+    hint = None if x_hint is None else np.array([x_hint @ b1, x_hint @ b2])
+    if hint is not None and np.linalg.norm(hint) > 0.5:  # the hint lies mostly in the top plane
+        axis = hint / np.linalg.norm(hint)
+        if np.ptp(uv @ axis) < np.ptp(uv @ np.array([-axis[1], axis[0]])):
+            axis = np.array([-axis[1], axis[0]])  # x along the longer side
+    else:
+        (_, _), (w, h), angle = cv2.minAreaRect(uv.astype(np.float32))
+        theta = math.radians(angle) + (0.0 if w >= h else math.pi / 2)
+        axis = np.array([math.cos(theta), math.sin(theta)])
     side = np.array([-axis[1], axis[0]])
     a, b = uv @ axis, uv @ side
     length = float(a.max() - a.min()) + pixel_m
@@ -498,58 +568,89 @@ def _clean_cloud(points: np.ndarray, cfg: FitConfig) -> np.ndarray:
     return np.asarray(cloud.points)
 
 
-def _top_face(
-    cloud: np.ndarray, table: Plane, cfg: FitConfig
-) -> tuple[tuple[Plane, float] | None, bool]:
-    """The top face and its inlier ratio, or None; and whether a flat face was refused.
+def _faces(
+    cloud: np.ndarray, table: Plane, cfg: FitConfig, width_pad_m: float = 0.0
+) -> tuple[list[Plane], Plane | None, bool]:
+    """The object's visible faces, its top face (or None), and whether a flat face was refused.
 
-    Up to ``face_max_planes`` times: the largest plane of the points not yet explained
-    (``_largest_plane``); a side face (tilted more than ``face_max_tilt_deg``) is set
-    aside with its inliers. The first face within that tilt is the top only when almost
-    all points lie at or below it (at most ``face_max_above_fraction`` more than 2 x
-    ``face_distance_m`` above): a bowl's inside or a slice of a cup's wall fails, and
-    the fit falls back to the highest points.
+    Up to ``face_max_planes`` rounds: the largest plane of the points not yet explained
+    (``_largest_plane``), kept as a face when it is supported (at least ``min_points``
+    inliers, and ``face_min_width_m`` wide unless it is level; ``width_pad_m`` is added to
+    the width measured on the points, the margin lost to the mask's erosion) and within
+    ``face_square_deg`` of perpendicular to every face kept before it. Each face's
+    ``inlier_ratio`` is its share of the whole cloud. The top is the most upward face
+    tilted at most ``face_max_tilt_deg`` on which almost all points lie at or below it (at
+    most ``face_max_above_fraction`` more than 2 x ``face_distance_m`` above): a bowl's
+    inside or a slice of a cup's wall fails (concave, when the refused face is within
+    ``concave_max_tilt_deg`` of level), the next most upward face is tried, and without
+    one the fit falls back to the highest points.
     """
+    faces: list[Plane] = []
+    square = math.sin(math.radians(cfg.face_square_deg))
     remaining = cloud
     for attempt in range(cfg.face_max_planes):
         if len(remaining) < cfg.min_points:
-            return None, False
+            break
         plane, inliers = _largest_plane(remaining, cfg, cfg.seed + attempt)
-        if tilt_deg(plane.normal, table.normal) <= cfg.face_max_tilt_deg:
-            above = float(np.mean(plane.height(cloud) > 2 * cfg.face_distance_m))
-            if above > cfg.face_max_above_fraction:
-                return None, True
-            return (plane, float(inliers.sum() / len(cloud))), False
-        remaining = remaining[~inliers]
-    return None, False
+        count = int(inliers.sum())
+        on_plane, remaining = remaining[inliers], remaining[~inliers]
+        if count < cfg.min_points:
+            break
+        if any(abs(float(plane.normal @ f.normal)) > square for f in faces):
+            continue
+        tilt = tilt_deg(plane.normal, table.normal)
+        if (
+            tilt >= cfg.level_max_tilt_deg
+            and _face_width(on_plane) + width_pad_m < cfg.face_min_width_m
+        ):
+            continue
+        plane.inlier_ratio = count / len(cloud)
+        faces.append(plane)
+    tilts = [tilt_deg(f.normal, table.normal) for f in faces]
+    upward = sorted((t, k) for k, t in enumerate(tilts) if t <= cfg.face_max_tilt_deg)
+    concave = False
+    for tilt, k in upward:
+        above = float(np.mean(faces[k].height(cloud) > 2 * cfg.face_distance_m))
+        if above <= cfg.face_max_above_fraction:
+            return faces, faces[k], concave
+        concave = concave or tilt <= cfg.concave_max_tilt_deg
+    return faces, None, concave
 
 
 def _largest_plane(points: np.ndarray, cfg: FitConfig, seed: int) -> tuple[Plane, np.ndarray]:
     """The plane of (N, 3) ``points`` with the most inliers after settling, and its inliers.
 
-    The ``FACE_CANDIDATES`` best RANSAC hypotheses are each refitted to their own inliers
+    Candidates are found and compared on at most ``face_ransac_points`` of the points (a
+    random subset drawn from ``seed``); the winner is settled again on all of them. The
+    ``FACE_CANDIDATES`` best RANSAC hypotheses are each refitted to their own inliers
     until those stop changing (``plane.settle_plane``); the largest settled plane wins
     (ties: the higher plane, then the normal's components). Taking the largest settled
     plane, not the best raw hypothesis, makes the choice depend on the points, not on
     the seed.
     """
+    distance = cfg.face_distance_m
+    sub = points
+    if len(points) > cfg.face_ransac_points:  # a fixed subset, sorted: the same for a seed
+        rng = np.random.default_rng(seed)
+        sub = points[np.sort(rng.choice(len(points), cfg.face_ransac_points, replace=False))]
     best: tuple[tuple, Plane, np.ndarray] | None = None
     settled: list[np.ndarray] = []
-    for guess in ransac_candidates(
-        points, cfg.face_distance_m, cfg.face_ransac_iters, seed, FACE_CANDIDATES
-    ):
-        inliers = np.abs(guess.height(points)) <= cfg.face_distance_m
+    for guess in ransac_candidates(sub, distance, cfg.face_ransac_iters, seed, FACE_CANDIDATES):
+        inliers = np.abs(guess.height(sub)) <= distance
         need = SAME_BASIN * inliers.sum()
         if any((inliers & done).sum() >= need for done in settled):
             continue  # it would settle where an earlier hypothesis did
-        plane, inliers = settle_plane(points, guess, inliers, cfg.face_distance_m)
+        plane, inliers = settle_plane(sub, guess, inliers, distance)
         settled.append(inliers)
         key = (-int(inliers.sum()), round(plane.offset, 4), *np.round(-plane.normal, 3).tolist())
         if best is None or key < best[0]:
             best = (key, plane, inliers)
     if best is None:  # fewer than 3 points
         return Plane(np.array([0.0, 0.0, -1.0]), 0.0), np.zeros(len(points), dtype=bool)
-    return best[1], best[2]
+    if sub is points:
+        return best[1], best[2]
+    plane = best[1]
+    return settle_plane(points, plane, np.abs(plane.height(points)) <= distance, distance)
 
 
 def _face_region(
@@ -642,6 +743,8 @@ def _fit_flags(
         flags.add("points_above_box")
     if not cfg.min_plausible_height_m <= record.extent[2] <= cfg.max_plausible_height_m:
         flags.add("implausible_height")
+    if record.fit_quality.confidence < cfg.confidence_floor:
+        flags.add(LOW_CONFIDENCE)
     return tuple(f for f in FIT_FLAGS if f in flags)
 
 

@@ -77,6 +77,34 @@ def distance_to_box(points_world: np.ndarray, obj: ObjectRecord) -> np.ndarray:
     return np.linalg.norm(excess, axis=1)
 
 
+def depth_agreement(
+    points_cam: np.ndarray, obj: ObjectRecord, cam_to_world: np.ndarray, tol_m: float
+) -> np.ndarray:
+    """(N,) bool: the (N, 3) camera-frame points that the object's box would show the
+    camera, within ``tol_m``: a point outside the box lies within ``tol_m`` of it; a point
+    inside it lies within ``tol_m`` (along that face's normal) of the face through which
+    its camera ray enters the box. Points deep under the box's visible faces disagree:
+    the box hides them."""
+    t_wc = np.asarray(cam_to_world, dtype=np.float64)
+    rot_w = Rotation.from_quat(np.asarray(obj.quat_world, dtype=np.float64)).as_matrix()
+    rot = t_wc[:3, :3].T @ rot_w  # box axes, camera frame
+    centre = t_wc[:3, :3].T @ (np.asarray(obj.center_world, dtype=np.float64) - t_wc[:3, 3])
+    half = 0.5 * np.asarray(obj.extent, dtype=np.float64)
+    origin = -centre @ rot  # (3,) the camera in box coordinates
+    ray = points_cam @ rot  # (N, 3) box axes; the point is origin + 1 x ray
+    local = origin + ray
+    gap = np.abs(local) - half  # (N, 3), all < 0 inside
+    inside = np.all(gap <= 0, axis=1)
+    agree = np.linalg.norm(np.maximum(gap, 0.0), axis=1) <= tol_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-half - origin) / ray, (half - origin) / ray
+    enter = np.nan_to_num(np.minimum(t1, t2), nan=-np.inf)  # (N, 3) per slab
+    axis = np.argmax(enter, axis=1)  # the face the ray enters through
+    near = enter[np.arange(len(ray)), axis]
+    depth = (1.0 - near) * np.abs(ray[np.arange(len(ray)), axis])  # along that face's normal
+    return np.where(inside, depth <= tol_m, agree)
+
+
 def check_fit(
     sample: Sample,
     obj: ObjectRecord,

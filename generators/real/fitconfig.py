@@ -49,20 +49,47 @@ class FitConfig:
     """RANSAC hypotheses per face; the best ``boxfit.FACE_CANDIDATES`` are refitted to
     their own inliers, so a face is found from any hypothesis near it, not only from an
     exact one."""
-    face_max_tilt_deg: float = 20.0
+    face_max_tilt_deg: float = 60.0
+    """The top face may lean up to this from the table: the arm's reach limit (the closed
+    loop's ``max_approach_tilt_deg``, 60 degrees: a face tilted further cannot be
+    approached along its normal)."""
     face_max_planes: int = 3
+    """Sequential plane fits per object: a box shows a camera at most three faces."""
     min_points: int = 30
     face_max_above_fraction: float = 0.03
     """Top-face test: a flat face is the top only when at most this fraction of the
     object's points lies more than 2 x ``face_distance_m`` above it (else: concave)."""
+    concave_max_tilt_deg: float = 20.0
+    """A face refused as the top because points lie above it flags ``concave`` when it is
+    within this of level (a bowl's inside, a cup's bottom); a steeper one with points
+    above it is a side wall, and the next face is tried."""
     level_max_tilt_deg: float = 5.0
     """A top face tilted less than this from the table is level (box z = table normal);
     a more tilted one (up to ``face_max_tilt_deg``) gives the box its roll and pitch."""
-    tilt_min_face_m: float = 0.05
-    tilt_min_inlier_ratio: float = 0.4
-    """A tilted face narrower than ``tilt_min_face_m`` or holding less than this fraction
-    of the object's points does not tilt the box: the fit falls back to the highest
-    points (the normal of a small face, or of one of many flat parts, is too unsure)."""
+    face_square_deg: float = 20.0
+    """A later plane is another face of the same box when it is within this of
+    perpendicular to every face kept before it (a box's faces meet at 90 degrees; a plane
+    at another angle is a curved part or a neighbour's bleeding, and is set aside). 20
+    degrees: above the normal error of a 2 cm face (``face_min_width_m``) within the
+    ``face_distance_m`` band (atan(2 x 4 mm / 2 cm) = 22 degrees is its worst case, for
+    two points), well below the 45 degrees that separate two 90-degree candidates."""
+    face_min_width_m: float = 0.02
+    """A face narrower than this (across its minor in-plane axis) is not supported: its
+    normal cannot tilt a box. 2 cm is the diameter of the suction cup's sealing ring
+    (10.5 mm effective radius): a narrower face cannot be sealed on, so its normal is
+    never needed. A level top face takes the table's normal, so its width does not matter."""
+    confidence_floor: float = 0.75
+    """A fit whose confidence (``fit_quality.confidence``: the share of the object's points
+    that lie on the fitted box's surface, within 2 x ``face_distance_m``) is below this is
+    flagged ``low_confidence``, and the closed loop's image policies do not aim at it.
+    0.75 is ``fitcheck.CheckRule.bad_inside``, the real-frame check's line below which a
+    box is bad: a box that explains less than three quarters of its own points is not the
+    object's box."""
+    face_ransac_points: int = 1500
+    """RANSAC hypotheses of a face are scored on at most this many of the object's points
+    (a fixed random subset; the settled face is refitted on all of them). At the 3 mm voxel
+    a 12 x 12 cm face holds about 1600 points; counts on 1500 rank a plane holding 10 % of
+    the points with a standard error under 1 % of them."""
     edge_jump_m: float = 0.015
     """Footprint without a top face: pixels whose 3 x 3 neighbourhood spans more depth
     than this (mixed depth at silhouette edges) are left out of it."""
@@ -112,7 +139,7 @@ class FitConfig:
             "table_max_planes", "table_max_points", "voxel_m", "outlier_neighbors",
             "outlier_std_ratio", "face_distance_m", "face_ransac_iters", "face_max_planes",
             "min_points", "depth_gate_m", "min_depth_m", "face_max_above_fraction", "edge_jump_m",
-            "tilt_min_face_m", "tilt_min_inlier_ratio",
+            "face_square_deg", "face_min_width_m", "confidence_floor", "face_ransac_points",
             "table_contact_m", "support_gap_m", "support_min_points", "hang_table_fraction", "few_points",
             "min_sensor_fraction", "points_above_fraction", "max_plausible_height_m",
         )  # fmt: skip
@@ -129,6 +156,13 @@ class FitConfig:
             raise ValueError(
                 f"level_max_tilt_deg must be < face_max_tilt_deg ({self.face_max_tilt_deg})"
             )
-        for name in ("table_max_tilt_deg", "face_max_tilt_deg", "level_max_tilt_deg"):
+        if self.confidence_floor > 1:
+            raise ValueError(f"confidence_floor must be <= 1, got {self.confidence_floor}")
+        for name in (
+            "table_max_tilt_deg",
+            "face_max_tilt_deg",
+            "level_max_tilt_deg",
+            "face_square_deg",
+        ):
             if not 0 < getattr(self, name) < 90:
                 raise ValueError(f"{name} must be in (0, 90) degrees, got {getattr(self, name)}")

@@ -42,8 +42,8 @@ CELL_M = 0.01
 
 @dataclass
 class ScenePoints:
-    """The frame's sensor depth points, strided. uv: (N, 2) metres, table coordinates;
-    height: (N,) metres above the table; label: (N,) uint16 instance id (0 none)."""
+    """The frame's sensor depth points, strided. uv: (N, 2) metres, table coordinates,
+    sorted by u; height: (N,) metres above the table; label: (N,) uint16 instance id (0 none)."""
 
     uv: np.ndarray
     height: np.ndarray
@@ -66,7 +66,16 @@ class ScenePoints:
         rows, cols = np.nonzero(valid & grid)
         points = backproject(depth, k, rows, cols)  # (N, 3) camera
         uv = np.stack([points @ e1, points @ e2], axis=1)
-        return cls(uv=uv, height=plane.height(points), label=instances[rows, cols])
+        order = np.argsort(uv[:, 0], kind="stable")  # by u: ``near`` cuts a slice
+        labels = instances[rows, cols]
+        return cls(uv=uv[order], height=plane.height(points)[order], label=labels[order])
+
+    def near(self, corners_uv: np.ndarray, margin: float) -> ScenePoints:
+        """The points within ``margin`` (m) of the (K, 2) corners' bounding box in u (a slice)."""
+        lo, hi = np.searchsorted(
+            self.uv[:, 0], [corners_uv[:, 0].min() - margin, corners_uv[:, 0].max() + margin]
+        )
+        return ScenePoints(self.uv[lo:hi], self.height[lo:hi], self.label[lo:hi])
 
 
 @dataclass(frozen=True)
@@ -109,6 +118,7 @@ def find_support(
     """
     if lowest_m <= cfg.table_contact_m:
         return Support(0.0, "table")
+    scene = scene.near(corners_uv, 2 * cfg.support_margin_m)  # all that the footprint can hold
     inside = _in_footprint(scene.uv, corners_uv, cfg.support_margin_m)
     near = _in_footprint(scene.uv, corners_uv, -cfg.support_margin_m)
     other = (scene.label != obj_id) & (scene.height > cfg.table_contact_m)

@@ -12,7 +12,8 @@
    top face by RANSAC, footprint rectangle, support), configured for clean simulated
    frames by ``perception_config.SimFitConfig``. The observation's recorded ``cam_to_world`` makes the
    boxes come out in the simulator's world frame (z up, table top at z = 0). A mask
-   whose fit fails (NaN box) is left out of the plan, its reason kept.
+   whose fit fails (NaN box) or is flagged ``low_confidence`` (the box explains too few
+   of its points) is left out of the plan, its reason kept.
 3. **Order.** The named policy (``sph``, ``distance``, ``random``, ``vlm``) runs on a
    copy of the observation whose objects are the fitted boxes (ids 1..K, category
    ``unknown``) and whose instance map is the detections' (``fit:vlm`` draws those ids).
@@ -42,7 +43,7 @@ from generators.sim.render import Frame
 from labelkit.closed_loop.observation import Observation, to_sample
 from labelkit.closed_loop.perception_config import PerceptionConfig
 from labelkit.closed_loop.targets import Target
-from schemas.records import ObjectArrays, ObjectRecord, Sample
+from schemas.records import LOW_CONFIDENCE, ObjectArrays, ObjectRecord, Sample
 
 OrderPlan = Callable[[Observation, np.random.Generator], list[int]]
 """An ordering policy's ``plan``: the observation (fitted boxes as its objects) -> ids."""
@@ -58,7 +59,8 @@ class Detections:
     instances: (H, W) uint16, 0 background, k = detection k (1..K, raster order of each
     degraded mask's first pixel). boxes: the detections whose fit succeeded, ids their
     detection ids, world frame (the observation's), categories ``unknown``. failed:
-    detection id -> why its box could not be fitted. info: the fitter's frame summary.
+    detection id -> why its box could not be fitted or is not aimed at. info: the
+    fitter's frame summary.
     """
 
     instances: np.ndarray
@@ -158,12 +160,16 @@ def detect(obs: Observation, cfg: PerceptionConfig) -> Detections:
     detections = relabel(degrade_masks(obs.frame.instances, cfg, rng))
     sample = _detection_sample(obs, detections)
     records, info = fit_boxes(sample, cfg.fit)
-    fitted = [r for r in records if _finite(r)]
+    fitted = [r for r in records if _finite(r) and LOW_CONFIDENCE not in r.fit_flags]
     failed = {
         r.id: (r.fit_quality.reason if r.fit_quality else "no fit") or "no fit"
         for r in records
         if not _finite(r)
     }
+    failed.update(
+        {r.id: f"{LOW_CONFIDENCE} ({r.fit_quality.confidence:.2f})" for r in records
+         if _finite(r) and LOW_CONFIDENCE in r.fit_flags}
+    )  # fmt: skip
     return Detections(detections, ObjectArrays.from_records(fitted), failed, info)
 
 

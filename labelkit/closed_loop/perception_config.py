@@ -29,11 +29,21 @@ class SimFitConfig(FitConfig):
       same two scenes fit the same boxes within those tolerances (13 / 16, 9 / 23) at
       0.57 instead of 1.05 CPU-s per 60-object frame; the table RANSAC and the face
       hypotheses were 0.46 and 0.28 of the 1.05 s.
+
+    - ``table_ransac_iters = 100``: the table holds at least half of the pixels outside
+      the masks (the rest is the floor beyond its edge), so a 3-point sample is all
+      table with probability 1/8 or more and 100 samples all miss it with probability
+      (7/8)^100 = 2e-6; the winner is refined on its inliers either way.
+
+    Everything else, the face search included (``face_max_tilt_deg``, ``face_square_deg``,
+    ``face_min_width_m``, ``confidence_floor``), is the real-data setting: those come from
+    the box's and the suction cup's geometry, not from the sensor.
     """
 
     inpaint_method: str = "none"
     support_gap_m: float = 0.06
     table_max_points: int = 5000
+    table_ransac_iters: int = 100
     face_ransac_iters: int = 100
 
 
