@@ -19,7 +19,8 @@ Outline of ``fit_boxes(sample, cfg)``:
    explained, each the largest of the best RANSAC hypotheses once refitted to its own
    inliers (so the seed hardly matters; hypotheses are scored on at most
    ``face_ransac_points`` points), kept when supported (``min_points``; a tilted face at
-   least ``face_min_width_m`` wide) and within ``face_square_deg`` of perpendicular to
+   least ``face_min_width_m`` wide, its normal sure within ``face_max_normal_error_deg``)
+   and within ``face_square_deg`` of perpendicular to
    the faces kept before it. The top is the most upward face tilted at most
    ``face_max_tilt_deg`` (the arm's reach) on which almost all points lie at or below
    it (``face_max_above_fraction``); without one the fit falls back to the highest
@@ -575,7 +576,8 @@ def _faces(
 
     Up to ``face_max_planes`` rounds: the largest plane of the points not yet explained
     (``_largest_plane``), kept as a face when it is supported (at least ``min_points``
-    inliers, and ``face_min_width_m`` wide unless it is level; ``width_pad_m`` is added to
+    inliers; unless it is level, ``face_min_width_m`` wide and its normal sure within
+    ``face_max_normal_error_deg``, else the search stops; ``width_pad_m`` is added to
     the width measured on the points, the margin lost to the mask's erosion) and within
     ``face_square_deg`` of perpendicular to every face kept before it. Each face's
     ``inlier_ratio`` is its share of the whole cloud. The top is the most upward face
@@ -598,12 +600,13 @@ def _faces(
             break
         if any(abs(float(plane.normal @ f.normal)) > square for f in faces):
             continue
-        tilt = tilt_deg(plane.normal, table.normal)
-        if (
-            tilt >= cfg.level_max_tilt_deg
-            and _face_width(on_plane) + width_pad_m < cfg.face_min_width_m
-        ):
-            continue
+        if tilt_deg(plane.normal, table.normal) >= cfg.level_max_tilt_deg:
+            width = _face_width(on_plane) + width_pad_m
+            unsure = math.degrees(math.atan(2 * math.sqrt(3) * plane.residual / width))
+            if unsure > cfg.face_max_normal_error_deg:
+                break  # the largest plane left is this noisy: the smaller ones are no surer
+            if width < cfg.face_min_width_m:
+                continue
         plane.inlier_ratio = count / len(cloud)
         faces.append(plane)
     tilts = [tilt_deg(f.normal, table.normal) for f in faces]

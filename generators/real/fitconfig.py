@@ -78,6 +78,13 @@ class FitConfig:
     normal cannot tilt a box. 2 cm is the diameter of the suction cup's sealing ring
     (10.5 mm effective radius): a narrower face cannot be sealed on, so its normal is
     never needed. A level top face takes the table's normal, so its width does not matter."""
+    face_max_normal_error_deg: float = 7.0
+    """A tilted face whose normal is less sure than this is not supported. Its
+    uncertainty is the tilt that moves the face's points from edge to edge by the full
+    width of a uniform band with the face's RMS residual: atan(2 sqrt(3) x residual /
+    width). 7 degrees is half the seal's 14-degree tolerance: a less sure normal cannot
+    aim the cup, and a level box is the safer guess (a 3 cm strip of a flat box seen
+    through 12 mm depth steps reads 20-36 degrees tilted)."""
     confidence_floor: float = 0.75
     """A fit whose confidence (``fit_quality.confidence``: the share of the object's points
     that lie on the fitted box's surface, within 2 x ``face_distance_m``) is below this is
@@ -140,6 +147,7 @@ class FitConfig:
             "outlier_std_ratio", "face_distance_m", "face_ransac_iters", "face_max_planes",
             "min_points", "depth_gate_m", "min_depth_m", "face_max_above_fraction", "edge_jump_m",
             "face_square_deg", "face_min_width_m", "confidence_floor", "face_ransac_points",
+            "face_max_normal_error_deg",
             "table_contact_m", "support_gap_m", "support_min_points", "hang_table_fraction", "few_points",
             "min_sensor_fraction", "points_above_fraction", "max_plausible_height_m",
         )  # fmt: skip
