@@ -576,16 +576,18 @@ def _faces(
 
     Up to ``face_max_planes`` rounds: the largest plane of the points not yet explained
     (``_largest_plane``), kept as a face when it is supported (at least ``min_points``
-    inliers; unless it is level, ``face_min_width_m`` wide and its normal sure within
+    inliers; unless it is level, ``face_min_width_m`` wide, holding ``tilt_min_share`` of
+    the points, and its normal sure within
     ``face_max_normal_error_deg``, else the search stops; ``width_pad_m`` is added to
     the width measured on the points, the margin lost to the mask's erosion) and within
     ``face_square_deg`` of perpendicular to every face kept before it. Each face's
     ``inlier_ratio`` is its share of the whole cloud. The top is the most upward face
+    (faces within ``level_max_tilt_deg`` all count as level: the largest of them)
     tilted at most ``face_max_tilt_deg`` on which almost all points lie at or below it (at
     most ``face_max_above_fraction`` more than 2 x ``face_distance_m`` above): a bowl's
-    inside or a slice of a cup's wall fails (concave, when the refused face is within
-    ``concave_max_tilt_deg`` of level), the next most upward face is tried, and without
-    one the fit falls back to the highest points.
+    inside or a slice of a cup's wall fails. A refused face within ``concave_max_tilt_deg``
+    of level is a concave inside and the fit falls back to the highest points; after a
+    steeper one (a side wall with points above it) the next most upward face is tried.
     """
     faces: list[Plane] = []
     square = math.sin(math.radians(cfg.face_square_deg))
@@ -605,26 +607,32 @@ def _faces(
             unsure = math.degrees(math.atan(2 * math.sqrt(3) * plane.residual / width))
             if unsure > cfg.face_max_normal_error_deg:
                 break  # the largest plane left is this noisy: the smaller ones are no surer
-            if width < cfg.face_min_width_m:
+            if width < cfg.face_min_width_m or count < cfg.tilt_min_share * len(cloud):
                 continue
         plane.inlier_ratio = count / len(cloud)
         faces.append(plane)
     tilts = [tilt_deg(f.normal, table.normal) for f in faces]
-    upward = sorted((t, k) for k, t in enumerate(tilts) if t <= cfg.face_max_tilt_deg)
-    concave = False
+    # most upward first; level faces all count as level, the largest (found first) first
+    upward = sorted(
+        (t if t >= cfg.level_max_tilt_deg else 0.0, k)
+        for k, t in enumerate(tilts)
+        if t <= cfg.face_max_tilt_deg
+    )
     for tilt, k in upward:
         above = float(np.mean(faces[k].height(cloud) > 2 * cfg.face_distance_m))
         if above <= cfg.face_max_above_fraction:
-            return faces, faces[k], concave
-        concave = concave or tilt <= cfg.concave_max_tilt_deg
-    return faces, None, concave
+            return faces, faces[k], False
+        if tilt <= cfg.concave_max_tilt_deg:  # a bowl's inside: its walls are no top either
+            return faces, None, True
+    return faces, None, False
 
 
 def _largest_plane(points: np.ndarray, cfg: FitConfig, seed: int) -> tuple[Plane, np.ndarray]:
     """The plane of (N, 3) ``points`` with the most inliers after settling, and its inliers.
 
-    Candidates are found and compared on at most ``face_ransac_points`` of the points (a
-    random subset drawn from ``seed``); the winner is settled again on all of them. The
+    Candidates are found and compared on at most ``face_ransac_points`` of the points
+    (every k-th, so the subset does not depend on ``seed``); the winner is settled again
+    on all of them. The
     ``FACE_CANDIDATES`` best RANSAC hypotheses are each refitted to their own inliers
     until those stop changing (``plane.settle_plane``); the largest settled plane wins
     (ties: the higher plane, then the normal's components). Taking the largest settled
@@ -633,9 +641,8 @@ def _largest_plane(points: np.ndarray, cfg: FitConfig, seed: int) -> tuple[Plane
     """
     distance = cfg.face_distance_m
     sub = points
-    if len(points) > cfg.face_ransac_points:  # a fixed subset, sorted: the same for a seed
-        rng = np.random.default_rng(seed)
-        sub = points[np.sort(rng.choice(len(points), cfg.face_ransac_points, replace=False))]
+    if len(points) > cfg.face_ransac_points:  # every k-th point: the same for every seed
+        sub = points[:: math.ceil(len(points) / cfg.face_ransac_points)]
     best: tuple[tuple, Plane, np.ndarray] | None = None
     settled: list[np.ndarray] = []
     for guess in ransac_candidates(sub, distance, cfg.face_ransac_iters, seed, FACE_CANDIDATES):

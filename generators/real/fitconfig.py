@@ -60,9 +60,10 @@ class FitConfig:
     """Top-face test: a flat face is the top only when at most this fraction of the
     object's points lies more than 2 x ``face_distance_m`` above it (else: concave)."""
     concave_max_tilt_deg: float = 20.0
-    """A face refused as the top because points lie above it flags ``concave`` when it is
-    within this of level (a bowl's inside, a cup's bottom); a steeper one with points
-    above it is a side wall, and the next face is tried."""
+    """A face refused as the top because points lie above it is a concave inside (a
+    bowl's, a cup's: flag ``concave``, height from the highest points) when it is within
+    this of level, the old top-face gate; a steeper one with points above it is a side
+    wall, and the next face is tried."""
     level_max_tilt_deg: float = 5.0
     """A top face tilted less than this from the table is level (box z = table normal);
     a more tilted one (up to ``face_max_tilt_deg``) gives the box its roll and pitch."""
@@ -78,6 +79,12 @@ class FitConfig:
     normal cannot tilt a box. 2 cm is the diameter of the suction cup's sealing ring
     (10.5 mm effective radius): a narrower face cannot be sealed on, so its normal is
     never needed. A level top face takes the table's normal, so its width does not matter."""
+    tilt_min_share: float = 0.2
+    """A tilted face holding less than this share of the object's points is not
+    supported: it is one of many flat parts of a curved object (a bowl's facet), not a
+    box's top, which a camera above sees at least as large as a side. (0.2: the value
+    that the gate study of the fourth wave measured as enough, with 2 cm and 50 degrees;
+    the earlier 0.4 uprighted partly hidden leaning tops.)"""
     face_max_normal_error_deg: float = 7.0
     """A tilted face whose normal is less sure than this is not supported. Its
     uncertainty is the tilt that moves the face's points from edge to edge by the full
@@ -94,7 +101,7 @@ class FitConfig:
     object's box."""
     face_ransac_points: int = 1500
     """RANSAC hypotheses of a face are scored on at most this many of the object's points
-    (a fixed random subset; the settled face is refitted on all of them). At the 3 mm voxel
+    (every k-th point; the settled face is refitted on all of them). At the 3 mm voxel
     a 12 x 12 cm face holds about 1600 points; counts on 1500 rank a plane holding 10 % of
     the points with a standard error under 1 % of them."""
     edge_jump_m: float = 0.015
@@ -147,7 +154,7 @@ class FitConfig:
             "outlier_std_ratio", "face_distance_m", "face_ransac_iters", "face_max_planes",
             "min_points", "depth_gate_m", "min_depth_m", "face_max_above_fraction", "edge_jump_m",
             "face_square_deg", "face_min_width_m", "confidence_floor", "face_ransac_points",
-            "face_max_normal_error_deg",
+            "face_max_normal_error_deg", "tilt_min_share",
             "table_contact_m", "support_gap_m", "support_min_points", "hang_table_fraction", "few_points",
             "min_sensor_fraction", "points_above_fraction", "max_plausible_height_m",
         )  # fmt: skip
