@@ -29,6 +29,7 @@ from labelkit.closed_loop.perception_config import PerceptionConfig, SimFitConfi
 from labelkit.closed_loop.policies import make_policy
 from labelkit.closed_loop.scenes import GeneratedScenes
 from labelkit.closed_loop.targets import pose_error
+from labelkit.closed_loop.world import BoxSpec, build_box_world
 from labelkit.config import load_config, to_dict
 
 SCENE = SimConfig(width=352, height=256, renderer="tiny", difficulty_objects={"easy": 6})
@@ -187,3 +188,20 @@ def test_perception_table_loads_validates_and_round_trips() -> None:
             PerceptionConfig(**bad)
     with pytest.raises(ValueError, match="voxel_m"):
         PerceptionConfig(fit={"voxel_m": 0.0})
+
+
+def test_a_low_confidence_fit_is_not_aimed_at() -> None:
+    # A tall and a flat box touching, merged into one detection (merge_q = 1): one box
+    # cannot explain both tops, so the fit is flagged and left out of the plan.
+    specs = [BoxSpec(1, (0.0, 0.0, 0.06), (0.08, 0.08, 0.12)),
+             BoxSpec(2, (0.09, 0.0, 0.015), (0.10, 0.10, 0.03))]  # fmt: skip
+    with BulletClient("tiny") as client:
+        world = build_box_world(client, specs, SCENE)
+        ee = ee_start_pose(SCENE.width, SCENE.height, SCENE.fov_y_deg)
+        obs = observe(world, "easy-e0", 0, ee, (SCENE.width, SCENE.height), SCENE.fov_y_deg,
+                      with_image=True, privileged=False)  # fmt: skip
+    merged = detect(obs, PerceptionConfig(merge_q=1.0))
+    assert len(merged.boxes.ids) == 0
+    assert list(merged.failed.values())[0].startswith("low_confidence")
+    separate = detect(obs, PerceptionConfig())
+    assert len(separate.boxes.ids) == 2 and not separate.failed
