@@ -329,7 +329,7 @@ def _attempt(
     now = world.pose(entry.paired) if entry.paired in world.objects else None
     result = attempt_pick(world, cup, entry.target, pose[:3], cfg.pick)
     executed = result.outcome not in PRECHECK_OUTCOMES
-    record = _attempt_record(len(state.attempts), result, executed)
+    record = _attempt_record(len(state.attempts), result, executed, cfg.pick.cup_change_s)
     record.update(_pose_fields(entry, now))
     if executed:
         concerned = named if named is not None else result.object
@@ -397,7 +397,8 @@ def _after_action(world: EvalWorld, cfg: EvalConfig, before: dict, target: int |
     }
 
 
-def _attempt_record(index: int, result: PickResult, executed: bool) -> dict:
+def _attempt_record(index: int, result: PickResult, executed: bool, change_s: float) -> dict:
+    """The attempt's record; ``change_s``: s of robot time one cup change costs."""
     return _jsonable(
         {
             "event": "attempt",
@@ -415,6 +416,9 @@ def _attempt_record(index: int, result: PickResult, executed: bool) -> dict:
             "tilt_deg": result.tilt_deg,
             "covered": result.covered,
             "ee_to_object": result.ee_to_object,
+            "cup": result.cup,
+            "cup_change_s": change_s if result.cup_changed else 0.0,
+            "binned": result.object if result.binned else None,
         }
     )
 

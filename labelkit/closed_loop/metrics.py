@@ -38,6 +38,11 @@ Per episode (``EpisodeMetrics``), from the attempts of one episode:
   whose believed box could be paired with an object; the truth is taken at planning
   time, so this is the perception error. ``stale_cm``: mean distance (cm) the concerned
   object moved between planning and the attempt (the staleness of a kept plan).
+- ``tool_change_s``: robot time (s) the episode spent changing cups (each attempt
+  that mounted another cup of the tool costs ``PickConfig.cup_change_s``).
+- ``wrong_picks``: wrongly gripped objects carried out of the scene
+  (``on_wrong_contact = "bin"``): neither a success nor in ``rc``; they count in
+  ``left``.
 """
 
 from __future__ import annotations
@@ -82,6 +87,8 @@ class EpisodeMetrics:
     pose_error_cm: float = math.nan
     angle_error_deg: float = math.nan
     stale_cm: float = math.nan
+    tool_change_s: float = 0.0
+    wrong_picks: int = 0
 
     @property
     def sr(self) -> float:
@@ -113,6 +120,8 @@ def episode_metrics(
         succ=succ,
         fail=len(attempts) - succ,
         rc=sum(len(a["residuals"]) for a in attempts),
+        tool_change_s=sum(a.get("cup_change_s", 0.0) for a in attempts),
+        wrong_picks=sum(a.get("binned") is not None for a in attempts),
         spill=spill,
         left=n0 - succ,
         od=float(np.mean(executed)) if executed else 0.0,

@@ -58,14 +58,24 @@ def believed_target(world: EvalWorld, target: int | Target, cfg: PickConfig) -> 
     return Target(center, quat, np.asarray(world.objects[target].extent), target)
 
 
-def plan_approach(world: EvalWorld, target: Target, cfg: PickConfig) -> Approach:
+def plan_approach(
+    world: EvalWorld,
+    target: Target,
+    cfg: PickConfig,
+    lip_radius: float | None = None,
+    point: np.ndarray | None = None,
+) -> Approach:
     """The pre-motion checks and the approach geometry (steps 1-2 of the module docs),
-    on the believed box ``target``."""
+    on the believed box ``target``. ``lip_radius``: m, the mounted cup's outer lip, the
+    cover rays' rim (None: the tool's first cup). ``point``: (3,) m world, the contact
+    point aimed at on the pick face (None: the face's centre; ``contact.aim_point``)."""
     center, quat = target.center, target.quat
     up = np.array([0.0, 0.0, 1.0])
     if not in_workspace(center)[0]:
         return Approach(OUT_OF_WORKSPACE, np.full(3, np.nan), up)
-    point, normal = _pick_face(center, quat, target.extent)
+    centre, normal = _pick_face(center, quat, target.extent)
+    point = centre if point is None else np.asarray(point, dtype=np.float64)
+    radius = cfg.cups()[0].lip_radius if lip_radius is None else lip_radius
     tilt = math.degrees(math.acos(min(1.0, float(normal[2]))))
     if cfg.approach == "normal":
         axis, limit = normal, cfg.max_approach_tilt_deg
@@ -74,9 +84,9 @@ def plan_approach(world: EvalWorld, target: Target, cfg: PickConfig) -> Approach
     if tilt > limit:
         return Approach(SURFACE_TILT, point, axis, tilt)
     if cfg.aim == "live" and target.object_id is not None:
-        covers = _cover_heights(world, target.object_id, point, axis, cfg)
+        covers = _cover_heights(world, target.object_id, point, axis, cfg, radius)
     else:
-        covers = _clearance_heights(world, point, axis, cfg)
+        covers = _clearance_heights(world, point, axis, cfg, radius)
     covered = bool(covers)
     if covered and cfg.refuse_not_exposed:
         return Approach(NOT_EXPOSED, point, axis, tilt, covered=True)
@@ -95,7 +105,12 @@ def _pick_face(
 
 
 def _cover_heights(
-    world: EvalWorld, target: int, point: np.ndarray, axis: np.ndarray, cfg: PickConfig
+    world: EvalWorld,
+    target: int,
+    point: np.ndarray,
+    axis: np.ndarray,
+    cfg: PickConfig,
+    radius: float,
 ) -> list[float]:
     """Heights (m, along ``axis`` above the face plane) of the other bodies that the
     cover rays meet first; empty when the face is clear under the whole cup.
@@ -105,7 +120,7 @@ def _cover_heights(
     """
     body = world.objects[target].body_id
     heights = []
-    for k, (hit_body, height) in enumerate(_cover_hits(world, point, axis, cfg)):
+    for k, (hit_body, height) in enumerate(_cover_hits(world, point, axis, cfg, radius)):
         if hit_body in (body, -1):
             continue
         if k == 0 or height >= -cfg.occluder_tolerance:
@@ -114,12 +129,13 @@ def _cover_heights(
 
 
 def _cover_hits(
-    world: EvalWorld, point: np.ndarray, axis: np.ndarray, cfg: PickConfig
+    world: EvalWorld, point: np.ndarray, axis: np.ndarray, cfg: PickConfig, radius: float
 ) -> list[tuple[int, float]]:
     """(first body hit, -1 for none; its height in m along ``axis`` above the face plane)
     of each cover ray: the central one through ``point``, then ``rim_rays`` on the cup's
-    rim, cast along the axis from ``RAY_LENGTH`` out to ``RAY_BEYOND`` behind the face."""
-    offsets = disc_offsets(axis, cfg.cup_radius, cfg.rim_rays) + point  # (1 + R, 3)
+    rim (``radius``, m), cast along the axis from ``RAY_LENGTH`` out to ``RAY_BEYOND``
+    behind the face."""
+    offsets = disc_offsets(axis, radius, cfg.rim_rays) + point  # (1 + R, 3)
     starts = offsets + axis * RAY_LENGTH
     ends = offsets - axis * RAY_BEYOND
     # rayTestBatch tuples: 0 = body id (-1 none), 3 = hit position (m)
@@ -128,11 +144,11 @@ def _cover_hits(
 
 
 def _clearance_heights(
-    world: EvalWorld, point: np.ndarray, axis: np.ndarray, cfg: PickConfig
+    world: EvalWorld, point: np.ndarray, axis: np.ndarray, cfg: PickConfig, radius: float
 ) -> list[float]:
     """Heights (m, along ``axis`` above the believed face plane) of whatever the cover
     rays meet first above that plane, the target included: the robot knows only the box
     it believes in, so the pre-pick pose is placed beyond anything in the cup's column
     (an object that moved up, a neighbour over the face). Empty when nothing is above."""
-    hits = _cover_hits(world, point, axis, cfg)
+    hits = _cover_hits(world, point, axis, cfg, radius)
     return [h for body, h in hits if body != -1 and h > cfg.occluder_tolerance]

@@ -69,6 +69,7 @@ import numpy as np
 from generators.sim.static import TIME_STEP
 from labelkit.picking.approach import Approach, believed_target, plan_approach
 from labelkit.picking.config import PickConfig, PickMotion
+from labelkit.picking.contact import aim_point
 from labelkit.picking.geometry import quat_z_to
 from labelkit.picking.outcomes import (
     COLLISION_AT_PREPICK,
@@ -85,6 +86,7 @@ from labelkit.picking.outcomes import (
 from labelkit.picking.seal import load_failure, seal_failure
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
+from labelkit.picking.tool import choose_cup, face_sides
 from labelkit.picking.world import EvalWorld
 
 
@@ -99,17 +101,31 @@ def attempt_pick(
     ``world``. The caller settles the scene.
     """
     aim = believed_target(world, target, cfg)
-    plan = plan_approach(world, aim, cfg)
+    choice = choose_cup(cfg, face_sides(aim), _known_mass(world, aim), cfg.lift_accel)
+    changed = cup.mount(choice.cup)
+    point = aim_point(world, aim, choice.cup, cfg)
+    plan = plan_approach(world, aim, cfg, choice.cup.lip_radius, point)
     if plan.outcome is not None:
         return PickResult(aim.object_id, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
-                          covered=plan.covered)  # fmt: skip
+                          covered=plan.covered, cup=choice.cup.name,
+                          cup_changed=changed)  # fmt: skip
     result = _execute(world, cup, aim.object_id, plan, world.pile_top(), cfg)
     result.tilt_deg, result.covered = plan.tilt_deg, plan.covered
+    result.cup, result.cup_changed = choice.cup.name, changed
     cup.release()
     cup.teleport(park)
     if result.success:
         world.remove(result.object)
+    elif result.binned:
+        world.remove(result.object)  # carried to the bin: out of the scene, not a pick
     return result
+
+
+def _known_mass(world: EvalWorld, aim: Target) -> float | None:
+    """kg: the mass the policy knows, the named object's (a privileged policy); None
+    for a detection."""
+    oid = aim.object_id
+    return float(world.objects[oid].mass) if oid in world.objects else None
 
 
 def _execute(
@@ -158,17 +174,19 @@ def _execute(
         steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, MISSED, point, steps, touched)
     if only is None or (target is not None and only != target):
-        if cfg.on_wrong_contact == "lift" and only is not None:
+        if cfg.on_wrong_contact in ("lift", "bin") and only is not None:
             grip = next(iter(touching))
             if _seal_fails(world, cup, grip) is None:
                 cup.attach(grip)
                 wrong = _lift(world, cup, only, point, pile_top, steps, touched, cfg)
-                if cfg.lift_mode == "clear" and wrong.outcome == SUCCESS:
+                held = wrong.outcome == SUCCESS
+                if cfg.lift_mode == "clear" and held:
                     top = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
                     wrong.rise += _hoist(world, cup, grip, top, cfg.lift_speed)
-                cup.release()  # the wrong object falls back on the scene
+                cup.release()  # "lift": the wrong object falls back on the scene
                 return PickResult(target, CONTACT_OTHER, point, wrong.steps, touched,
-                                  wrong.rise, object=only)  # fmt: skip
+                                  wrong.rise, object=only,
+                                  binned=held and cfg.on_wrong_contact == "bin")  # fmt: skip
         steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, CONTACT_OTHER, point, steps, touched, object=only)
     body = world.objects[only].body_id

@@ -16,16 +16,18 @@ wall-clock time. Lengths in metres, speeds in m/s, forces in newtons, angles in 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-from priors.workspace import MAX_APPROACH_TILT_DEG, SUCTION_CUP_RADIUS
+from labelkit.picking.catalogue import DEFAULT_CUP, Cup, catalogue
+from priors.workspace import MAX_APPROACH_TILT_DEG
 
 APPROACHES = ("normal", "vertical")
 SUCCESS_RULES = ("physical", "paper")
-WRONG_CONTACT = ("lift", "stop")
+WRONG_CONTACT = ("lift", "stop", "bin")
 LIFT_MODES = ("clear", "full")
 AIMS = ("plan", "live")
 SEALS = ("model", "rigid")
+POINTS = ("face_centre", "best_seal")
 
 
 def check_positive(name: str, value: float) -> None:
@@ -52,9 +54,37 @@ def _check_at_least_zero(name: str, value: float) -> None:
 
 @dataclass
 class CupTool:
-    """The tool: the floating suction cup's body and drive, and its seal model."""
+    """The tool: the floating cup's body and drive, its cups and its seal model.
 
-    cup_radius: float = SUCTION_CUP_RADIUS
+    The cups come from the catalogue (``labelkit.picking.catalogue``): ``tool`` names
+    them, and each attempt mounts one (``labelkit.picking.tool.choose_cup``). A cup's
+    figures (lip, sealing line, effective area, stroke, friction) are the catalogue's;
+    the override fields below (None: the cup's) replace them for a single-cup tool, as
+    earlier configs set them.
+    """
+
+    tool: list[str] = field(default_factory=lambda: [DEFAULT_CUP])
+    """Catalogue names of the cups the robot carries (one or more). Each attempt chooses
+    the largest whose sealing line fits inside the believed face and, where the policy
+    knows the object's mass, whose force holds it (``tool.choose_cup``). The default,
+    the single 30 mm SPB1 30, is the table set's protocol."""
+    catalogue: str = ""
+    """A user's cup file (a path from the working directory), added to the built-in
+    catalogue; "" for none. One ``[[cups]]`` table per cup (``catalogue`` module docs)."""
+    vacuum_kpa: float = 60.0
+    """kPa below ambient: the vacuum the cups hold; a cup's force is its effective area
+    times this. 60 kPa (60 % vacuum) is the vacuum at which Schmalz rates its cups."""
+    safety_factor: float = 1.5
+    """The cup choice's margin: a cup holds an object of known mass m when its force is
+    at least this times m (g + ``lift_accel``). Schmalz's minimum for smooth, dense
+    parts (2 for porous ones). The seal model itself applies no safety factor."""
+    cup_change_s: float = 6.0
+    """s: the time one cup change adds to the episode's robot time. Estimated: a move
+    to a tool rack beside the workspace and back (about 2 x 1.5 s) and an unlock and a
+    lock of a pneumatic tool changer (about 1.5 s each); no datasheet gives it."""
+    cup_radius: float | None = None
+    """m: override of the cup body's radius (None: the mounted cup's outer lip). The
+    body meets neighbours, and is the rim about which a peeling cup tips."""
     cup_height: float = 0.04
     cup_mass: float = 0.1
     cup_friction: float = 1.0
@@ -65,32 +95,26 @@ class CupTool:
     contact_distance: float = 1e-3
     """Contacts with ``contactDistance`` at most this count as touching."""
     seal: str = "model"
-    """``model``: the suction seal forms only where the cup's rim can conform to the
-    surface, and breaks when the load exceeds what the vacuum holds
+    """``model``: the suction seal forms only where the cup's sealing line can conform
+    to the surface, and breaks when the load exceeds what the vacuum holds
     (``labelkit.picking.seal``). ``rigid``: the cup seals on any first contact and
-    holds any load up to ``attach_force`` (the earlier evaluator, for comparison)."""
-    suction_force: float = 20.7
-    """N: the cup's theoretical holding force, vacuum times effective area. Schmalz's
-    SPB1 30 bellows cup (30 mm, the workspace's ``SUCTION_CUP_RADIUS``) is rated 20.7 N
-    at -0.6 bar on a dry, smooth, flat surface, without a safety factor (a safety factor
-    is a design margin, not physics, and is not applied)."""
-    seal_radius: float = 0.0105
-    """m: radius of the lip's sealing line, the ring that must lie on the surface for the
-    seal to form. The datasheet's force gives it: 20.7 N / 60 kPa = 3.45 cm^2 of
-    effective area, a 21 mm circle inside the 30 mm lip; the lip outside it is the
-    flexible skirt. The cup's outer radius (``cup_radius``) stays the body that meets
-    neighbours and the rim about which a peeling cup tips."""
-    seal_friction: float = 0.5
-    """Friction coefficient of the cup's lip on the object: Schmalz's guide value for
-    dry surfaces (0.5; rubber on cardboard is quoted at 0.5-0.8, the lower end kept)."""
-    rim_compliance: float = 0.006
-    """m: how far the bellows let a rim point travel past the first contact to close on
-    the surface. Once the rim first touches, the cup presses on; the seal forms when
-    every point of the sealing line (``seal_radius``) meets the contacted surface within this distance. A planar face then
-    seals up to atan(rim_compliance / (2 seal_radius)) = 16 degrees off the cup's axis.
-    The figure is the compression of a 1.5-fold 30 mm bellows, a fifth of its diameter:
-    an estimate from the cup's geometry (the datasheets state no stroke), fixed before
-    any evaluation and not fitted to a result."""
+    holds any load up to ``attach_force`` (ideal suction, the earlier evaluator and the
+    paper's protocol, for comparison)."""
+    suction_force: float | None = None
+    """N: override of the cup's holding force (None: its effective area x
+    ``vacuum_kpa``; the SPB1 30's is 20.7 N at 60 kPa)."""
+    seal_radius: float | None = None
+    """m: override of the radius of the lip's sealing line, the ring that must lie on the
+    surface for the seal to form (None: the catalogue's; 13.5 mm for the SPB1 30). The
+    earlier default, 10.5 mm, was the effective area's radius, a lenient line."""
+    seal_friction: float | None = None
+    """Override of the lip's friction coefficient on the object (None: the cup's; 0.5,
+    Schmalz's guide value for dry surfaces)."""
+    rim_compliance: float | None = None
+    """m: override of how far the bellows let a lip point travel past the first contact
+    to close on the surface (None: the cup's stroke, estimated at a fifth of its
+    diameter). A flat face seals up to atan(stroke / (lip radius + seal radius)) off the
+    cup's axis (``Cup.tilt_tolerance_deg``): the lip's outer edge touches first."""
     seal_rays: int = 16
     """Rim points tested for the seal (rays along the cup axis)."""
 
@@ -98,19 +122,72 @@ class CupTool:
         self.check_tool()
 
     def check_tool(self) -> None:
-        for name in ("cup_radius", "cup_height", "cup_mass", "drive_force", "attach_force",
-                     "contact_distance", "suction_force", "rim_compliance", "seal_radius"):  # fmt: skip
+        for name in ("cup_height", "cup_mass", "drive_force", "attach_force",
+                     "contact_distance", "vacuum_kpa", "cup_change_s"):  # fmt: skip
             check_positive(name, getattr(self, name))
+        for name in OVERRIDES:
+            if name == "seal_friction" and self.seal_friction is not None:
+                _check_at_least_zero(name, self.seal_friction)
+            elif getattr(self, name) is not None:
+                check_positive(name, getattr(self, name))
+        if not (isinstance(self.safety_factor, int | float) and self.safety_factor >= 1.0):
+            raise ValueError(f"safety_factor must be a number >= 1, got {self.safety_factor!r}")
         if self.cup_friction < 0:
             raise ValueError(f"cup_friction must be >= 0, got {self.cup_friction!r}")
         _check_choice("seal", self.seal, SEALS)
         check_positive_int("seal_rays", self.seal_rays)
-        if self.seal_radius > self.cup_radius:
+        self._cups = self._resolve_cups()
+
+    def _resolve_cups(self) -> list[Cup]:
+        if not isinstance(self.tool, list | tuple) or not self.tool:
+            raise ValueError(f"tool must be a non-empty list of cup names, got {self.tool!r}")
+        known = catalogue(self.catalogue)
+        cups = []
+        for name in self.tool:
+            if name not in known:
+                raise ValueError(
+                    f"tool: unknown cup {name!r}; expected catalogue names: {', '.join(known)}"
+                )
+            cups.append(known[name])
+        given = [n for n in OVERRIDES if getattr(self, n) is not None]
+        if given and len(cups) > 1:
             raise ValueError(
-                f"seal_radius ({self.seal_radius!r}) must not exceed cup_radius "
-                f"({self.cup_radius!r}): the sealing line lies on the cup's lip"
+                f"{given[0]} overrides one cup's figure, but tool names {len(cups)} cups; "
+                "give the figure in a catalogue file instead"
             )
-        _check_at_least_zero("seal_friction", self.seal_friction)
+        return [self._override(c) for c in cups]
+
+    def _override(self, cup: Cup) -> Cup:
+        lip = self.cup_radius or cup.lip_radius
+        seal = self.seal_radius or min(cup.seal_radius, lip)
+        if seal > lip:
+            raise ValueError(
+                f"seal_radius ({seal!r}) must not exceed cup_radius ({lip!r}): the sealing "
+                "line lies on the cup's lip"
+            )
+        area = cup.effective_area
+        if self.suction_force is not None:
+            area = self.suction_force / (self.vacuum_kpa * 1e3)
+        return replace(
+            cup,
+            lip_radius=lip,
+            seal_radius=seal,
+            effective_area=area,
+            stroke=self.rim_compliance or cup.stroke,
+            friction=cup.friction if self.seal_friction is None else self.seal_friction,
+        )
+
+    def cups(self) -> list[Cup]:
+        """The tool's cups, in ``tool`` order, with the override fields applied."""
+        return list(self._cups)
+
+    @property
+    def vacuum_pa(self) -> float:
+        return self.vacuum_kpa * 1e3
+
+
+OVERRIDES = ("cup_radius", "suction_force", "seal_radius", "seal_friction", "rim_compliance")
+"""``CupTool`` fields that replace the mounted cup's catalogue figure when given."""
 
 
 @dataclass
@@ -180,6 +257,14 @@ class PickMotion:
     """``clear`` lift: the overhead rays start this far (m) above the held object's top."""
     clear_hold_steps: int = 6
     """``clear`` lift: consecutive steps (25 ms) without any contact but the cup's."""
+    point: str = "face_centre"
+    """Where on the believed pick face the cup aims (``labelkit.picking.contact``):
+    ``face_centre``, the face's centre; ``best_seal``, the best of a deterministic grid
+    of contact points, each scored by the seal test the attempt will run (on the true
+    shape, by ray casts, for a policy that names its object; an image policy's detection
+    keeps the face centre) and then by its distance from the centre of mass."""
+    contact_grid: int = 7
+    """``best_seal``: candidate points per side of the face (``contact_grid``^2 in all)."""
 
     def __post_init__(self) -> None:
         self.check_motion()
@@ -200,6 +285,8 @@ class PickMotion:
         if self.clear_margin < 0:
             raise ValueError(f"clear_margin must be >= 0, got {self.clear_margin!r}")
         check_positive_int("clear_hold_steps", self.clear_hold_steps)
+        _check_choice("point", self.point, POINTS)
+        check_positive_int("contact_grid", self.contact_grid)
         if self.approach_travel <= self.prepick_clearance:
             raise ValueError(
                 f"approach_travel ({self.approach_travel!r}) must exceed prepick_clearance "

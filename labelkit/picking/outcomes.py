@@ -57,6 +57,9 @@ class PickResult:
     or of the pick face (vertical approach). covered: the cover rays found something
     between the cup and the face. ee_to_object: cup tip to the target's centre (m) at the
     end of the lift (inf if not lifted), the paper's success distance.
+    cup: the catalogue cup mounted for the attempt (``tool.choose_cup``); cup_changed:
+    it replaced another (a cup change, ``cup_change_s`` of robot time). binned: a wrong
+    grip (``contact_other``) carried out of the scene (``on_wrong_contact = "bin"``).
     """
 
     target: int | None
@@ -71,6 +74,9 @@ class PickResult:
     ee_to_object: float = float("inf")
     object: int | None = None
     reason: str = ""
+    cup: str = ""
+    cup_changed: bool = False
+    binned: bool = False
 
     @property
     def success(self) -> bool:

@@ -1,8 +1,9 @@
 """A floating suction cup: a dynamic cylinder driven by a world ``JOINT_FIXED`` constraint.
 
 No arm: inverse-kinematics failures and link sweeps would add noise that has nothing to
-do with the picking order. The cup is a cylinder (radius ``CupTool.cup_radius``, the
-workspace's ``SUCTION_CUP_RADIUS``; height ``cup_height``) whose tip (the centre of its
+do with the picking order. The cup is a cylinder (radius: the mounted catalogue cup's
+outer lip, ``SuctionCup.spec``; 15 mm for the default SPB1 30, the workspace's
+``SUCTION_CUP_RADIUS``; height ``cup_height``) whose tip (the centre of its
 bottom face) is the commanded point. Each step the world constraint's pivot moves to the
 next waypoint (``maxForce = drive_force``), so the cup pushes on what it meets, as a
 compliant real cup would, instead of teleporting through it.
@@ -24,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from generators.bullet import BulletClient
+from labelkit.picking.catalogue import Cup
 from labelkit.picking.config import CupTool
 from priors.rotations import quat_to_matrix
 from priors.workspace import IMAGE_HEIGHT, IMAGE_WIDTH, ee_start_pose
@@ -41,17 +43,29 @@ class SuctionCup:
     """The cup body, its drive constraint and (while holding) the suction constraint."""
 
     def __init__(self, client: BulletClient, tool: CupTool, tip: np.ndarray) -> None:
-        """Create the cup (``tool``: its body, drive and seal settings) with its tip at
-        ``tip`` (3,) metres, world."""
+        """Create the cup (``tool``: its body, drive and seal settings; the tool's first
+        cup mounted) with its tip at ``tip`` (3,) metres, world."""
         self.client = client
         self.tool = tool
         self.quat = IDENTITY_QUAT
+        self.spec: Cup = tool.cups()[0]
+        """The mounted catalogue cup (``mount``): its lip sizes the body, its sealing
+        line, stroke, area and friction are the seal model's."""
+        self._grip: int | None = None
+        self.held: int | None = None
+        self._contact_local: np.ndarray | None = None
+        self._build(np.asarray(tip, dtype=np.float64))
+
+    def _build(self, tip: np.ndarray) -> None:
+        """Create the body (radius: the mounted cup's lip) and its drive at ``tip``."""
+        client, tool = self.client, self.tool
+        radius = self.spec.lip_radius
         shape = client.createCollisionShape(
-            client.GEOM_CYLINDER, radius=tool.cup_radius, height=tool.cup_height
+            client.GEOM_CYLINDER, radius=radius, height=tool.cup_height
         )
         visual = client.createVisualShape(
             client.GEOM_CYLINDER,
-            radius=tool.cup_radius,
+            radius=radius,
             length=tool.cup_height,
             rgbaColor=[0.2, 0.2, 0.25, 1],
         )
@@ -60,6 +74,7 @@ class SuctionCup:
             baseCollisionShapeIndex=shape,
             baseVisualShapeIndex=visual,
             basePosition=list(self._centre(tip)),
+            baseOrientation=list(self.quat),
         )
         client.changeDynamics(self.body_id, -1, lateralFriction=tool.cup_friction)
         self._drive = client.createConstraint(
@@ -73,9 +88,22 @@ class SuctionCup:
             list(tip),
         )
         client.changeConstraint(self._drive, maxForce=tool.drive_force)
-        self._grip: int | None = None
-        self.held: int | None = None
-        self._contact_local: np.ndarray | None = None
+
+    def mount(self, spec: Cup) -> bool:
+        """Mount catalogue cup ``spec`` (not while holding); True when it is a change. A
+        body of another radius replaces the cup's body at the same tip pose."""
+        if spec == self.spec:
+            return False
+        if self.held is not None:
+            raise RuntimeError("cannot change cups while holding an object")
+        tip = self.tip()
+        old = self.spec
+        self.spec = spec
+        if spec.lip_radius != old.lip_radius:
+            self.client.removeConstraint(self._drive)
+            self.client.removeBody(self.body_id)
+            self._build(tip)
+        return True
 
     def _centre(self, tip: np.ndarray) -> np.ndarray:
         """(3,) m, world: the body centre when the tip is at ``tip`` with ``self.quat``."""

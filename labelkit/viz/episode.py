@@ -144,7 +144,7 @@ class EpisodeRecorder:
         )
         self.rec.log(
             "world/cup",
-            rr.Points3D.from_fields(radii=[cup.tool.cup_radius], colors=[CUP_COLOUR]),
+            rr.Points3D.from_fields(radii=[cup.spec.lip_radius], colors=[CUP_COLOUR]),
             static=True,
         )
         self._sample()
@@ -203,7 +203,7 @@ class EpisodeRecorder:
                     [record["pick_point"]],
                     radii=0.006,
                     colors=[colour],
-                    labels=[f"{attempt_subject(record)}: {outcome}"],
+                    labels=[f"{attempt_subject(record)}: {outcome} ({record.get('cup', '')})"],
                 ),  # fmt: skip
             )
         self.rec.log(
