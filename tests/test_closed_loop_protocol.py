@@ -114,6 +114,25 @@ def test_covered_object_chosen_by_a_policy_is_attempted_and_lifts_its_cover() ->
     assert pressed.outcome == CONTACT_OTHER and pressed.rise == 0.0
 
 
+def test_a_wrong_grip_with_bin_leaves_the_scene() -> None:
+    # The cup seals on the cover (box 2) instead of box 1 and carries it away: out of the
+    # scene, logged as a wrong pick, neither a success nor a residual (rc).
+    import dataclasses
+
+    cfg = _cfg(sim=SimSettings())
+    cfg = dataclasses.replace(cfg, pick=dataclasses.replace(cfg.pick, on_wrong_contact="bin"))
+    result, _, after = _pick_once(_covered(), 1, cfg.pick, settle_steps=240)
+    assert result.outcome == CONTACT_OTHER and result.binned and result.object == 2
+    assert 2 not in after and 1 in after
+    episode = _run(_covered(), FixedOrder([1, 2]), cfg)
+    first = [r for r in episode.records if r["event"] == "attempt"][0]
+    assert first["outcome"] == CONTACT_OTHER and first["binned"] == 2
+    assert first["residuals"] == []
+    targets = [r["target"] for r in episode.records if r["event"] == "attempt"]
+    assert 2 not in targets  # gone: never offered again
+    assert episode.metrics.wrong_picks == 1 and episode.metrics.rc == 0
+
+
 def test_covered_object_pulled_out_from_under_its_cover_moves_it() -> None:
     # Box 2 rests on box 1's far end, outside the cup's footprint: the pick succeeds and
     # box 2 loses its support.

@@ -61,7 +61,7 @@ def test_pen_is_narrower_than_the_suction_seal():
     from labelkit.picking.config import PickConfig
 
     pen = next(s for s in load_object_set("generalisation") if s.category == "correction_pen")
-    assert 1.2 * pen.extent[0] < 2.0 * PickConfig().seal_radius  # even at the largest scale
+    assert 1.2 * pen.extent[0] < 2.0 * PickConfig().cups()[0].seal_radius  # at any scale
 
 
 def _tray_cfg(**kw) -> SimConfig:
