@@ -155,6 +155,10 @@ fov_y_deg = 80.0
 """
 
 
+def gaps_of(data: dict) -> dict:
+    return {g["Comparison"]: g["easy"] for g in data["gaps"]}
+
+
 def test_generalisation_study_writes_table10_with_gaps_and_a_reference_row(tmp_path, capsys):
     text = CONFIG.read_text() + PHYSICS_LABELER
     text = text.replace("[generate.sim]\n", "[generate.sim]\n" + TRAY)
@@ -173,11 +177,18 @@ def test_generalisation_study_writes_table10_with_gaps_and_a_reference_row(tmp_p
     assert names == [  # Table 10's sections: heuristic (Fit+SPH), then privileged
         "Fit+SPH", "GT+SPH", "GT+random", "OrderMind (offline labels)",
         "OrderMind (physics labels)", "OrderMind (fused labels)", "GT+SPH (reference scene)",
+        "GT+SPH (ideal suction)",
     ]  # fmt: skip
     by_name = {r["Framework"]: r for r in data["rows"]}
     assert by_name["GT+SPH"]["easy paper SR (%)"] == 89.5  # Table 10's, not Table 1's
     assert by_name["Fit+SPH"]["easy paper SR (%)"] == 59.0
     assert by_name["GT+SPH (reference scene)"]["easy paper SR (%)"] is None
+    assert by_name["GT+SPH (ideal suction)"]["easy paper SR (%)"] is None
+    ideal = data["eval"]["GT+SPH (ideal suction)"]["rows"]["easy"]["sr"]
+    assert gaps_of(data)["GT+SPH (ideal suction) − GT+SPH"] == pytest.approx(
+        ideal - data["eval"]["GT+SPH"]["rows"]["easy"]["sr"]
+    )
+    assert any(c.name.startswith("eval-ideal-sph-") for c in (out / "cells").iterdir())
     gaps = {g["Comparison"]: g["easy"] for g in data["gaps"]}
     sph = data["eval"]["GT+SPH"]["rows"]["easy"]["sr"]
     fused = data["eval"]["OrderMind (fused labels)"]["rows"]["easy"]["sr"]

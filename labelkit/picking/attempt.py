@@ -8,7 +8,11 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    policy, a prediction or a fitted box for an image policy); under ``"live"``, or for a
    bare object id, at the named object's true pose now. Steps 1-3 read only that box.
 1. **Checks before moving** (no simulation). ``out_of_workspace`` if the box's centre
-   is outside W. The **pick point** is the centre of the box's most upward face.
+   is outside W. The **cup** is chosen from the tool (``tool.cup_preference``: the
+   largest whose sealing line fits the believed face and, mass known, holds it) and
+   mounted. The **pick point** is the centre of the box's most upward face
+   (``point = "face_centre"``) or the best-sealing contact point on it
+   (``"best_seal"``, ``contact.aim_point``; the first cup in the preference with one).
    The **approach axis** is that face's normal (``PickConfig.approach = "normal"``, a 6D
    approach: the cup's axis, and so the end effector's orientation, follows the face) or
    world +z (``"vertical"``). ``surface_tilt`` if the axis would be further from vertical
@@ -35,7 +39,8 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    and the cup pushes ``press_depth`` further and retreats. Another object than the
    named one -> ``contact_other``: with ``on_wrong_contact = "lift"`` (default) and a
    seal on it (a real cup grips whatever closes it), it is lifted as in step 5 and let
-   go at the top, so it falls back on the scene; otherwise (several bodies, no seal, a
+   go at the top, so it falls back on the scene (``"bin"``: carried out of the scene,
+   removed and logged as a wrong pick, ``PickResult.binned``); otherwise (several bodies, no seal, a
    static body such as a tray's wall met before the believed face, or ``"stop"``) the
    cup pushes on and retreats. Only the support, met at or past the believed face, or no
    contact within the travel -> ``missed`` (the aimed box was not there: a stale pose,
@@ -86,7 +91,7 @@ from labelkit.picking.outcomes import (
 from labelkit.picking.seal import load_failure, seal_failure
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
-from labelkit.picking.tool import choose_cup, face_sides
+from labelkit.picking.tool import cup_preference, face_sides
 from labelkit.picking.world import EvalWorld
 
 
@@ -101,9 +106,8 @@ def attempt_pick(
     ``world``. The caller settles the scene.
     """
     aim = believed_target(world, target, cfg)
-    choice = choose_cup(cfg, face_sides(aim), _known_mass(world, aim), cfg.lift_accel)
+    choice, point = _choose(world, aim, cfg)
     changed = cup.mount(choice.cup)
-    point = aim_point(world, aim, choice.cup, cfg)
     plan = plan_approach(world, aim, cfg, choice.cup.lip_radius, point)
     if plan.outcome is not None:
         return PickResult(aim.object_id, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
@@ -119,6 +123,18 @@ def attempt_pick(
     elif result.binned:
         world.remove(result.object)  # carried to the bin: out of the scene, not a pick
     return result
+
+
+def _choose(world: EvalWorld, aim: Target, cfg: PickConfig):
+    """(the cup to mount, the contact point to aim at or None for the face centre):
+    the tool's preferred cup (``tool.cup_preference``); under ``best_seal`` the first
+    cup in that order with a contact point that seals (``contact.aim_point``)."""
+    prefs = cup_preference(cfg, face_sides(aim), _known_mass(world, aim), cfg.lift_accel)
+    for choice in prefs:
+        point = aim_point(world, aim, choice.cup, cfg)
+        if point is not None or cfg.point != "best_seal" or aim.object_id is None:
+            return choice, point
+    return prefs[0], None
 
 
 def _known_mass(world: EvalWorld, aim: Target) -> float | None:

@@ -325,8 +325,10 @@ class PickRules:
     """What the cup does when it first touches one other object instead of the target
     (``contact_other``): ``lift``: suction seals on what closed the cup, as a real cup
     does, lifts it like a pick and lets it go at the top (the wrong object falls back on
-    the scene: the ordering mistake costs disturbance); ``stop``: push ``press_depth``
-    further and retreat. Touching the table or several bodies at once always stops."""
+    the scene: the ordering mistake costs disturbance); ``bin``: lifts it the same way
+    and carries it out of the scene, as a robot takes what it gripped to the place bin
+    (removed, logged as a wrong pick: neither a success nor a residual in ``rc``);
+    ``stop``: push ``press_depth`` further and retreat. Touching the table or several bodies at once always stops."""
     success_rule: str = "physical"
     """``physical``: the suction constraint holds, the target rose at least
     ``lift_fraction`` of the commanded lift and the stored contact point stays within

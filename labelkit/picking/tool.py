@@ -11,6 +11,10 @@ The rule (``choose_cup``), on the box the plan believes in:
    stroke scales with the cup) and holds the most. When no fitting cup holds the mass,
    the largest fitting cup (the best the tool has); when no cup fits, the smallest.
 
+With ``point = "best_seal"`` on a privileged target the attempt goes down the same
+preference (``cup_preference``) to the first cup for which a contact point seals on the
+true shape (a large ring cannot close on a narrow cylinder that a small one can).
+
 Deterministic: no random draws. A cup different from the mounted one is a cup change,
 which costs ``cup_change_s`` of robot time (the episode's ``tool_change_s``).
 """
@@ -58,15 +62,22 @@ def choose_cup(tool: CupTool, face: tuple[float, float], mass: float | None,
                accel: float) -> CupChoice:  # fmt: skip
     """The cup to mount for a face of sides ``face`` (m) and an object of ``mass`` kg
     (None: unknown), lifted at ``accel`` m/s^2 (the module docs give the rule)."""
+    return cup_preference(tool, face, mass, accel)[0]
+
+
+def cup_preference(tool: CupTool, face: tuple[float, float], mass: float | None,
+                   accel: float) -> list[CupChoice]:  # fmt: skip
+    """Every cup of the tool, best first: ``choose_cup``'s rule, then the next best.
+    Fitting cups that hold the mass, largest first; then fitting cups that do not
+    (largest first); then the cups that do not fit, smallest first. ``best_seal``
+    (``contact``) goes down this list to the first cup that seals on the true shape."""
     cups = sorted(tool.cups(), key=lambda c: (c.seal_radius, c.effective_area))
-    fitting = [c for c in cups if 2.0 * c.seal_radius <= face[0]]
-    if not fitting:
-        return CupChoice(cups[0], False, _holds(cups[0], mass, tool, accel))
-    if mass is not None:
-        holding = [c for c in fitting if _holds(c, mass, tool, accel)]
-        if holding:
-            return CupChoice(holding[-1], True, True)
-    return CupChoice(fitting[-1], True, _holds(fitting[-1], mass, tool, accel))
+    choices = [CupChoice(c, 2.0 * c.seal_radius <= face[0], _holds(c, mass, tool, accel))
+               for c in cups]  # fmt: skip
+    fitting = [c for c in reversed(choices) if c.fits]
+    return ([c for c in fitting if c.holds is not False]
+            + [c for c in fitting if c.holds is False]
+            + [c for c in choices if not c.fits])  # fmt: skip
 
 
 def _holds(cup: Cup, mass: float | None, tool: CupTool, accel: float) -> bool | None:

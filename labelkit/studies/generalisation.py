@@ -14,7 +14,8 @@ closed loop's seal model, does. This study measures whether that shows in a robo
    of ``[study] variants`` on it;
 3. evaluate in the tray's closed loop: GT+SPH, GT+random, the two-stage Fit+SPH and each
    model; and GT+SPH once more on ``[study] reference_scene`` (the table set), the row
-   the tray's GT+SPH is compared with.
+   the tray's GT+SPH is compared with; and GT+SPH with ideal suction
+   (``[study] ideal_suction``, the rigid seal: the paper's protocol) as a comparison.
 
 Writes ``DIR/generalisation.{md,csv,json,png}``: the paper's Table 10 layout (RC, OD, SR
 per difficulty, the paper's SR beside ours, FPS), "Why picks fail" per row, and each
@@ -54,6 +55,10 @@ BASELINES = {"sph": "GT+SPH", "random": "GT+random", "fit:sph": "Fit+SPH"}
 REFERENCE = "GT+SPH (reference scene)"
 """The row of GT+SPH on ``[study] reference_scene`` (the table set)."""
 
+IDEAL = "GT+SPH (ideal suction)"
+"""The row of GT+SPH in the tray with ideal suction (``seal = "rigid"``), the paper's
+protocol, a comparison beside the tray's tool (``[study] ideal_suction``)."""
+
 
 def main(args: argparse.Namespace) -> int:
     study = load_study(args)
@@ -81,6 +86,8 @@ def main(args: argparse.Namespace) -> int:
     if study.settings.reference_scene:
         done[REFERENCE] = eval_cell(study, "reference-sph", "sph",
                                     scene=study.settings.reference_scene)  # fmt: skip
+    if study.settings.ideal_suction:
+        done[IDEAL] = eval_cell(study, "ideal-sph", "sph", pick={"seal": "rigid"})
     for policy in chosen:
         if BASELINES[policy] not in done:
             done[BASELINES[policy]] = eval_cell(study, policy.replace(":", "-"), policy)
@@ -114,7 +121,7 @@ def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str
         per = cell["rows"]
         first = next(iter(per.values()), {})
         privileged = bool(first.get("privileged"))
-        paper = None if name == REFERENCE else PAPER_GENERALISATION.get(
+        paper = None if name in (REFERENCE, IDEAL) else PAPER_GENERALISATION.get(
             paper_key(cell["policy"], privileged)
         )  # fmt: skip
         row: list[object] = [name, _policy_text(cell["policy"]), privilege_mark(privileged)]
@@ -144,6 +151,10 @@ def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str
             f"{REFERENCE}: GT+SPH with [eval.scene] = {_inline(ref)}, the same seeds and "
             "protocol: the scene the tray's GT+SPH is compared with."
         )
+    if IDEAL in evals:
+        notes.append(f"{IDEAL}: GT+SPH in the tray with a seal that forms on any contact and "
+                     "holds any load (pick.seal = \"rigid\"), the paper's protocol; a "
+                     "comparison, not the tray's tool ([eval.pick] tool).")  # fmt: skip
     notes.append(f"config: {study.config_path}")
     return Table("Table 10: generalisation to a tray of new objects", columns, rows, notes,
                  sections=[section_of(evals[n]) for n in names])  # fmt: skip
@@ -158,6 +169,9 @@ def gap_table(study: Study, evals: dict[str, dict]) -> Table:
     for name, cell in evals.items():
         if name.startswith("OrderMind"):
             rows.append([f"{name} − GT+SPH", *(_diff(cell["rows"], sph, d) for d in difficulties)])
+    if IDEAL in evals:
+        rows.append([f"{IDEAL} − GT+SPH",
+                     *(_diff(evals[IDEAL]["rows"], sph, d) for d in difficulties)])  # fmt: skip
     if REFERENCE in evals:
         rows.append([f"GT+SPH − {REFERENCE}",
                      *(_diff(sph, evals[REFERENCE]["rows"], d) for d in difficulties)])  # fmt: skip

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -93,7 +94,9 @@ class StudySettings:
     reference_scene: the generalisation study: the whole ``[eval.scene]`` of its reference
     row, GT+SPH on another scene (keys left out take ``SimConfig``'s defaults; empty: no
     reference row). baselines: the generalisation study's baseline policies (``sph``
-    first; ``fit:sph`` is the slowest row).
+    first; ``fit:sph`` is the slowest row). ideal_suction: the generalisation study adds GT+SPH with
+    ideal suction (``seal = "rigid"``: seals on any contact, holds any load), the
+    paper's protocol, as a labelled comparison row beside the tray's tool.
     """
 
     variants: list[str] = field(default_factory=lambda: ["privileged"])
@@ -111,6 +114,7 @@ class StudySettings:
     )
     reference_scene: dict[str, Any] = field(default_factory=dict)
     baselines: list[str] = field(default_factory=lambda: ["sph", "random", "fit:sph"])
+    ideal_suction: bool = True
 
     def __post_init__(self) -> None:
         bad = [v for v in self.variants if v not in ("privileged", "vision")]
@@ -343,11 +347,15 @@ def eval_cell(
     policy: str,
     difficulties: list[str] | None = None,
     scene: dict[str, Any] | None = None,
+    pick: dict[str, Any] | None = None,
 ) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
-    ``scene``: another ``[eval.scene]`` (``Study.eval_config``)."""
+    ``scene``: another ``[eval.scene]`` (``Study.eval_config``); ``pick``: ``[eval.pick]``
+    fields replaced for this cell (the generalisation study's ideal-suction row)."""
 
     cfg = study.eval_config([policy], difficulties, scene)
+    if pick:
+        cfg = dataclasses.replace(cfg, pick=dataclasses.replace(cfg.pick, **pick))
 
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval
