@@ -9,6 +9,9 @@ and the physics labeller (``labelkit.physics``).
 - ``config``: the settings, by what each describes: ``CupTool`` (the cup and its seal),
   ``PickMotion`` (approach and lift), ``PickRules`` (checks and success), ``PickConfig``
   (the three as one flat table) and ``SimSettings`` (the settle's rest test).
+- ``catalogue``: the cup catalogue (``cups/*.toml``, each figure with its source).
+- ``tool``: which of the tool's cups an attempt mounts (``choose_cup``).
+- ``contact``: where on the believed face the cup aims (``point = "best_seal"``).
 - ``world``: a scene's objects by id, poses, settling, falls; hand-built box scenes.
 - ``suction``: the cup (a driven cylinder and its suction constraint), its start pose.
 - ``seal``: whether a seal forms and whether a load breaks it.
