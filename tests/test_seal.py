@@ -63,7 +63,7 @@ def test_a_pick_aimed_at_a_stale_pose_misses_an_object_that_moved_3_cm() -> None
 
 def test_a_cup_on_a_box_edge_does_not_seal() -> None:
     # The believed box is 4 cm off in x: the cup's centre lands 5 mm inside the edge, its
-    # 10.5 mm sealing line hangs 5.5 mm over it.
+    # 13.5 mm sealing line hangs 8.5 mm over it.
     specs = [_box((0.09, 0.09, 0.04))]
 
     def off(world):
@@ -78,14 +78,14 @@ def test_a_cup_on_a_box_edge_does_not_seal() -> None:
 
 
 def test_a_face_narrower_than_the_cup_does_not_seal() -> None:
-    # A 1.8 cm wide top face under the cup's 2.1 cm sealing line, aimed at its centre.
+    # A 1.8 cm wide top face under the cup's 2.7 cm sealing line, aimed at its centre.
     result = _pick([_box((0.10, 0.018, 0.05), mass=0.1)], 1)
     assert (result.outcome, result.reason) == (NO_SEAL, "narrow_face")
 
 
 def test_a_face_tilted_past_the_bellows_reach_does_not_seal() -> None:
     # The plan believes the box level; it is tilted 20 degrees about x, beyond the
-    # atan(6 mm / 21 mm) = 16 degrees the bellows conform to.
+    # atan(6 mm / 28.5 mm) = 11.9 degrees the bellows conform to.
     a = math.radians(20.0)
     tilt = (math.sin(a / 2.0), 0.0, 0.0, math.cos(a / 2.0))
     wedge = BoxSpec(2, (0.0, 0.0, 0.03), (0.25, 0.25, 0.02), tilt, mass=0.0, friction=1.0)
