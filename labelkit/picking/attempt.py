@@ -39,10 +39,10 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    and the cup pushes ``press_depth`` further and retreats. Another object than the
    named one -> ``contact_other``: with ``on_wrong_contact = "lift"`` (default) and a
    seal on it (a real cup grips whatever closes it), it is lifted as in step 5 and let
-   go at the top, so it falls back on the scene (``"bin"``: carried out of the scene,
-   removed and logged as a wrong pick, ``PickResult.binned``); otherwise (several bodies, no seal, a
-   static body such as a tray's wall met before the believed face, or ``"stop"``) the
-   cup pushes on and retreats. Only the support, met at or past the believed face, or no
+   go at the top, so it falls back on the scene (``"bin"``: carried out of the
+   scene, removed and logged as a wrong pick, ``PickResult.binned``); otherwise
+   (several bodies, no seal, a static body such as a tray's wall met before the
+   believed face, or ``"stop"``) the cup pushes on and retreats. Only the support, met at or past the believed face, or no
    contact within the travel -> ``missed`` (the aimed box was not there: a stale pose,
    a false positive);
    under ``aim = "live"`` the earlier codes, ``contact_other`` and ``no_contact``.
@@ -91,7 +91,7 @@ from labelkit.picking.outcomes import (
 from labelkit.picking.seal import load_failure, seal_failure
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
-from labelkit.picking.tool import cup_preference, face_sides
+from labelkit.picking.tool import CupChoice, cup_preference, face_sides
 from labelkit.picking.world import EvalWorld
 
 
@@ -125,7 +125,7 @@ def attempt_pick(
     return result
 
 
-def _choose(world: EvalWorld, aim: Target, cfg: PickConfig):
+def _choose(world: EvalWorld, aim: Target, cfg: PickConfig) -> tuple[CupChoice, np.ndarray | None]:
     """(the cup to mount, the contact point to aim at or None for the face centre):
     the tool's preferred cup (``tool.cup_preference``); under ``best_seal`` the first
     cup in that order with a contact point that seals (``contact.aim_point``)."""
