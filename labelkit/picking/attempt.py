@@ -42,9 +42,9 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    go at the top, so it falls back on the scene (``"bin"``: carried out of the
    scene, removed and logged as a wrong pick, ``PickResult.binned``); otherwise
    (several bodies, no seal, a static body such as a tray's wall met before the
-   believed face, or ``"stop"``) the cup pushes on and retreats. Only the support, met at or past the believed face, or no
-   contact within the travel -> ``missed`` (the aimed box was not there: a stale pose,
-   a false positive);
+   believed face, or ``"stop"``) the cup pushes on and retreats. Only the support, met
+   at or past the believed face, or no contact within the travel -> ``missed`` (the
+   aimed box was not there: a stale pose, a false positive);
    under ``aim = "live"`` the earlier codes, ``contact_other`` and ``no_contact``.
 5. **Attach and lift** straight up, accelerating at ``lift_accel`` to ``lift_speed``, to
    max(``lift_height``, pile top + ``lift_above_pile``); pulling a target out from under
