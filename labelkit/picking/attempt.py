@@ -8,7 +8,11 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    policy, a prediction or a fitted box for an image policy); under ``"live"``, or for a
    bare object id, at the named object's true pose now. Steps 1-3 read only that box.
 1. **Checks before moving** (no simulation). ``out_of_workspace`` if the box's centre
-   is outside W. The **pick point** is the centre of the box's most upward face.
+   is outside W. The **cup** is chosen from the tool (``tool.cup_preference``: the
+   largest whose sealing line fits the believed face and, mass known, holds it) and
+   mounted. The **pick point** is the centre of the box's most upward face
+   (``point = "face_centre"``) or the best-sealing contact point on it
+   (``"best_seal"``, ``contact.aim_point``; the first cup in the preference with one).
    The **approach axis** is that face's normal (``PickConfig.approach = "normal"``, a 6D
    approach: the cup's axis, and so the end effector's orientation, follows the face) or
    world +z (``"vertical"``). ``surface_tilt`` if the axis would be further from vertical
@@ -35,11 +39,12 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    and the cup pushes ``press_depth`` further and retreats. Another object than the
    named one -> ``contact_other``: with ``on_wrong_contact = "lift"`` (default) and a
    seal on it (a real cup grips whatever closes it), it is lifted as in step 5 and let
-   go at the top, so it falls back on the scene; otherwise (several bodies, no seal, a
-   static body such as a tray's wall met before the believed face, or ``"stop"``) the
-   cup pushes on and retreats. Only the support, met at or past the believed face, or no
-   contact within the travel -> ``missed`` (the aimed box was not there: a stale pose,
-   a false positive);
+   go at the top, so it falls back on the scene (``"bin"``: carried out of the
+   scene, removed and logged as a wrong pick, ``PickResult.binned``); otherwise
+   (several bodies, no seal, a static body such as a tray's wall met before the
+   believed face, or ``"stop"``) the cup pushes on and retreats. Only the support, met
+   at or past the believed face, or no contact within the travel -> ``missed`` (the
+   aimed box was not there: a stale pose, a false positive);
    under ``aim = "live"`` the earlier codes, ``contact_other`` and ``no_contact``.
 5. **Attach and lift** straight up, accelerating at ``lift_accel`` to ``lift_speed``, to
    max(``lift_height``, pile top + ``lift_above_pile``); pulling a target out from under
@@ -69,6 +74,7 @@ import numpy as np
 from generators.sim.static import TIME_STEP
 from labelkit.picking.approach import Approach, believed_target, plan_approach
 from labelkit.picking.config import PickConfig, PickMotion
+from labelkit.picking.contact import aim_point
 from labelkit.picking.geometry import quat_z_to
 from labelkit.picking.outcomes import (
     COLLISION_AT_PREPICK,
@@ -85,6 +91,7 @@ from labelkit.picking.outcomes import (
 from labelkit.picking.seal import load_failure, seal_failure
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.targets import Target
+from labelkit.picking.tool import CupChoice, cup_preference, face_sides
 from labelkit.picking.world import EvalWorld
 
 
@@ -99,17 +106,42 @@ def attempt_pick(
     ``world``. The caller settles the scene.
     """
     aim = believed_target(world, target, cfg)
-    plan = plan_approach(world, aim, cfg)
+    choice, point = _choose(world, aim, cfg)
+    changed = cup.mount(choice.cup)
+    plan = plan_approach(world, aim, cfg, choice.cup.lip_radius, point)
     if plan.outcome is not None:
         return PickResult(aim.object_id, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
-                          covered=plan.covered)  # fmt: skip
+                          covered=plan.covered, cup=choice.cup.name,
+                          cup_changed=changed)  # fmt: skip
     result = _execute(world, cup, aim.object_id, plan, world.pile_top(), cfg)
     result.tilt_deg, result.covered = plan.tilt_deg, plan.covered
+    result.cup, result.cup_changed = choice.cup.name, changed
     cup.release()
     cup.teleport(park)
     if result.success:
         world.remove(result.object)
+    elif result.binned:
+        world.remove(result.object)  # carried to the bin: out of the scene, not a pick
     return result
+
+
+def _choose(world: EvalWorld, aim: Target, cfg: PickConfig) -> tuple[CupChoice, np.ndarray | None]:
+    """(the cup to mount, the contact point to aim at or None for the face centre):
+    the tool's preferred cup (``tool.cup_preference``); under ``best_seal`` the first
+    cup in that order with a contact point that seals (``contact.aim_point``)."""
+    prefs = cup_preference(cfg, face_sides(aim), _known_mass(world, aim), cfg.lift_accel)
+    for choice in prefs:
+        point = aim_point(world, aim, choice.cup, cfg)
+        if point is not None or cfg.point != "best_seal" or aim.object_id is None:
+            return choice, point
+    return prefs[0], None
+
+
+def _known_mass(world: EvalWorld, aim: Target) -> float | None:
+    """kg: the mass the policy knows, the named object's (a privileged policy); None
+    for a detection."""
+    oid = aim.object_id
+    return float(world.objects[oid].mass) if oid in world.objects else None
 
 
 def _execute(
@@ -158,17 +190,19 @@ def _execute(
         steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, MISSED, point, steps, touched)
     if only is None or (target is not None and only != target):
-        if cfg.on_wrong_contact == "lift" and only is not None:
+        if cfg.on_wrong_contact in ("lift", "bin") and only is not None:
             grip = next(iter(touching))
             if _seal_fails(world, cup, grip) is None:
                 cup.attach(grip)
                 wrong = _lift(world, cup, only, point, pile_top, steps, touched, cfg)
-                if cfg.lift_mode == "clear" and wrong.outcome == SUCCESS:
+                held = wrong.outcome == SUCCESS
+                if cfg.lift_mode == "clear" and held:
                     top = max(cfg.lift_height, pile_top + cfg.lift_above_pile)
                     wrong.rise += _hoist(world, cup, grip, top, cfg.lift_speed)
-                cup.release()  # the wrong object falls back on the scene
+                cup.release()  # "lift": the wrong object falls back on the scene
                 return PickResult(target, CONTACT_OTHER, point, wrong.steps, touched,
-                                  wrong.rise, object=only)  # fmt: skip
+                                  wrong.rise, object=only,
+                                  binned=held and cfg.on_wrong_contact == "bin")  # fmt: skip
         steps += _press_on(cup, tip, axis, cfg)
         return PickResult(target, CONTACT_OTHER, point, steps, touched, object=only)
     body = world.objects[only].body_id

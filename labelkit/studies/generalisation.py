@@ -14,8 +14,9 @@ closed loop's seal model, does. This study measures whether that shows in a robo
    of ``[study] variants`` on it;
 3. evaluate in the tray's closed loop: GT+SPH, GT+random, the two-stage Fit+SPH and each
    model; and GT+SPH once more on ``[study.generalisation] reference_scene`` (the table
-   set), the row
-   the tray's GT+SPH is compared with.
+   set), the row the tray's GT+SPH is compared with; and GT+SPH with ideal suction
+   (``[study.generalisation] ideal_suction``, the rigid seal: the paper's protocol) as a
+   comparison.
 
 Writes ``DIR/generalisation.{md,csv,json,png}``: the paper's Table 10 layout (RC, OD, SR
 per difficulty, the paper's SR beside ours, FPS), "Why picks fail" per row, and each
@@ -68,6 +69,9 @@ class GeneralisationSettings:
     scene (keys left out take ``SimConfig``'s defaults; empty: no reference row).
     baselines: the baseline policies of ``BASELINES`` (``sph`` among them; ``fit:sph``
     is the slowest row).
+    ideal_suction: add GT+SPH with ideal suction (``seal = "rigid"``: seals on any contact,
+    holds any load), the paper's protocol, as a labelled comparison row beside the tray's
+    tool.
     """
 
     label_sets: dict[str, list[str]] = field(
@@ -75,6 +79,7 @@ class GeneralisationSettings:
     )
     reference_scene: dict[str, Any] = field(default_factory=dict)
     baselines: list[str] = field(default_factory=lambda: ["sph", "random", "fit:sph"])
+    ideal_suction: bool = True
 
     def __post_init__(self) -> None:
         unknown = [b for b in self.baselines if b not in BASELINES]
@@ -91,6 +96,10 @@ class GeneralisationSettings:
 
 
 SETTINGS = GeneralisationSettings
+
+IDEAL = "GT+SPH (ideal suction)"
+"""The row of GT+SPH in the tray with ideal suction (``seal = "rigid"``), the paper's
+protocol, a comparison beside the tray's tool (``[study.generalisation] ideal_suction``)."""
 
 
 def main(args: argparse.Namespace) -> int:
@@ -113,6 +122,8 @@ def main(args: argparse.Namespace) -> int:
     if study.own.reference_scene:
         done[REFERENCE] = eval_cell(study, "reference-sph", "sph",
                                     scene=study.own.reference_scene)  # fmt: skip
+    if study.own.ideal_suction:
+        done[IDEAL] = eval_cell(study, "ideal-sph", "sph", pick={"seal": "rigid"})
     for policy in chosen:
         if BASELINES[policy] not in done:
             done[BASELINES[policy]] = eval_cell(study, policy.replace(":", "-"), policy)
@@ -146,7 +157,7 @@ def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str
         per = cell["rows"]
         first = next(iter(per.values()), {})
         privileged = bool(first.get("privileged"))
-        paper = None if name == REFERENCE else PAPER_GENERALISATION.get(
+        paper = None if name in (REFERENCE, IDEAL) else PAPER_GENERALISATION.get(
             paper_key(cell["policy"], privileged)
         )  # fmt: skip
         row: list[object] = [name, _policy_text(cell["policy"]), privilege_mark(privileged)]
@@ -176,6 +187,10 @@ def generalisation_table(study: Study, evals: dict[str, dict], trained: dict[str
             f"{REFERENCE}: GT+SPH with [eval.scene] = {_inline(ref)}, the same seeds and "
             "protocol: the scene the tray's GT+SPH is compared with."
         )
+    if IDEAL in evals:
+        notes.append(f"{IDEAL}: GT+SPH in the tray with a seal that forms on any contact and "
+                     "holds any load (pick.seal = \"rigid\"), the paper's protocol; a "
+                     "comparison, not the tray's tool ([eval.pick] tool).")  # fmt: skip
     notes.append(f"config: {study.config_path}")
     return Table("Table 10: generalisation to a tray of new objects", columns, rows, notes,
                  sections=[section_of(evals[n]) for n in names])  # fmt: skip
@@ -190,6 +205,9 @@ def gap_table(study: Study, evals: dict[str, dict]) -> Table:
     for name, cell in evals.items():
         if name.startswith("OrderMind"):
             rows.append([f"{name} − GT+SPH", *(_diff(cell["rows"], sph, d) for d in difficulties)])
+    if IDEAL in evals:
+        rows.append([f"{IDEAL} − GT+SPH",
+                     *(_diff(evals[IDEAL]["rows"], sph, d) for d in difficulties)])  # fmt: skip
     if REFERENCE in evals:
         rows.append([f"GT+SPH − {REFERENCE}",
                      *(_diff(sph, evals[REFERENCE]["rows"], d) for d in difficulties)])  # fmt: skip

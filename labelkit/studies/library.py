@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -360,11 +361,15 @@ def eval_cell(
     policy: str,
     difficulties: list[str] | None = None,
     scene: dict[str, Any] | None = None,
+    pick: dict[str, Any] | None = None,
 ) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
-    ``scene``: another ``[eval.scene]`` (``Study.eval_config``)."""
+    ``scene``: another ``[eval.scene]`` (``Study.eval_config``); ``pick``: ``[eval.pick]``
+    fields replaced for this cell (the generalisation study's ideal-suction row)."""
 
     cfg = study.eval_config([policy], difficulties, scene)
+    if pick:
+        cfg = dataclasses.replace(cfg, pick=dataclasses.replace(cfg.pick, **pick))
 
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval
