@@ -23,7 +23,11 @@ Loop (``run_episode``):
    believed box, the true pose of its object at planning time (for a detection: the
    object whose centre was nearest, within ``MATCH_RADIUS``; metrics only) and the
    errors between them (``pose_error_cm``, ``angle_error_deg``), and how far that
-   object had moved since the plan (``stale_cm``).
+   object had moved since the plan (``stale_cm``). Under the surface pick
+   (``policies.refine_mode`` is ``surface``: an image policy) a detection's attempt
+   reads its aim from the plan's depth image (``labelkit.picking.surface``; the
+   detection's mask when the policy has one) and logs it against the believed aim
+   (``refine_shift_cm``, ``refine_turn_deg``, ...; None on the other attempts).
 4. After an attempt that moved the robot the scene settles; objects that fell off the
    table or whose centre left W are residuals (removed); the other objects'
    displacements give the attempt's disturbance.
@@ -42,6 +46,7 @@ policy's wall time per decision is returned separately in ``EpisodeResult.plan_s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -55,11 +60,13 @@ import numpy as np
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.metrics import EpisodeMetrics, episode_metrics
 from labelkit.closed_loop.observation import Frame, observe
-from labelkit.closed_loop.policies import Policy
+from labelkit.closed_loop.policies import Policy, refine_mode
+from labelkit.picking.approach import pick_face
 from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.displacement import displacements, disturbance_cm
 from labelkit.picking.outcomes import PRECHECK_OUTCOMES, PickResult
 from labelkit.picking.suction import SuctionCup, start_pose
+from labelkit.picking.surface import BELIEVED, Refinement, SurfaceView
 from labelkit.picking.targets import Target, nearest_object, pose_error, targets_from_ids
 from labelkit.picking.world import EvalWorld
 from schemas.records import ObjectArrays
@@ -134,6 +141,8 @@ class _State:
     attempts: list[dict] = field(default_factory=list)
     plans: list[list[int]] = field(default_factory=list)
     plan_seconds: list[float] = field(default_factory=list)
+    view: SurfaceView | None = None
+    """The plan's depth image and camera, kept for the surface pick (else None)."""
 
 
 def run_episode(
@@ -161,7 +170,8 @@ def run_episode(
     records = [{"event": "start", **header, **start}]
     n0 = len(world.objects)
     state = _State()
-    ctx = _Context(world, cup, policy, cfg, rng, pose, scene_key, frame_sink, recorder)
+    refine = None if policy.privileged else refine_mode(policy, cfg)
+    ctx = _Context(world, cup, policy, cfg, rng, pose, scene_key, frame_sink, recorder, refine)
     reason = _loop(ctx, state, records)
     metrics = episode_metrics(
         state.attempts, state.plans, state.plan_seconds, n0, start["spill"], reason
@@ -203,6 +213,9 @@ class _Context:
     scene_key: str
     frame_sink: FrameSink | None
     recorder: EpisodeRecorder | None = None
+    refine: str | None = None
+    """An image policy's aim (``policies.refine_mode``); None for a privileged policy,
+    whose attempt records carry no refine fields."""
 
 
 def _loop(ctx: _Context, state: _State, records: list[dict]) -> str:
@@ -221,7 +234,7 @@ def _loop(ctx: _Context, state: _State, records: list[dict]) -> str:
             index = _next_entry(world, state, cfg)
             if index is None:
                 return PLAN_EXHAUSTED
-        _attempt(world, ctx.cup, cfg, ctx.pose, index, state, records)
+        _attempt(world, ctx.cup, cfg, ctx.pose, index, state, records, ctx.refine)
         if ctx.recorder is not None:
             ctx.recorder.on_attempt(state.attempts[-1], world, state.attempts)
 
@@ -277,6 +290,8 @@ def _replan(ctx: _Context, state: _State, records: list[dict]) -> None:
     state.consumed = set()
     state.since_plan = 0
     state.plans.append(ids)
+    if ctx.refine == "surface" and obs.frame is not None:
+        state.view = SurfaceView(obs.frame.depth, obs.intrinsics, obs.cam_to_world)
     record = {"event": "plan", "decision": decision, "plan": ids}
     if given:
         record["targets"] = [e.target.to_json() for e in entries]
@@ -322,14 +337,20 @@ def _attempt(
     index: int,
     state: _State,
     records: list[dict],
+    refine: str | None = None,
 ) -> None:
     entry = state.plan[index]
     named = entry.target.object_id
     before = world.positions()
     now = world.pose(entry.paired) if entry.paired in world.objects else None
-    result = attempt_pick(world, cup, entry.target, pose[:3], cfg.pick)
+    view = None
+    if refine == "surface" and named is None and state.view is not None:
+        view = dataclasses.replace(state.view, mask=entry.target.mask)
+    result = attempt_pick(world, cup, entry.target, pose[:3], cfg.pick, view)
     executed = result.outcome not in PRECHECK_OUTCOMES
     record = _attempt_record(len(state.attempts), result, executed)
+    if refine is not None:
+        record.update(_refine_fields(result.refine, entry.target, refine))
     record.update(_pose_fields(entry, now))
     if executed:
         concerned = named if named is not None else result.object
@@ -395,6 +416,16 @@ def _after_action(world: EvalWorld, cfg: EvalConfig, before: dict, target: int |
         "settle_steps": settle.steps,
         "settle_timeout": settle.timeout,
     }
+
+
+def _refine_fields(refine: dict | None, target: Target, mode: str) -> dict:
+    """An image policy's attempt: the aim against the believed face
+    (``surface.Refinement.to_json``); under ``refine = "none"`` the believed face alone
+    (source ``believed``, no shift, no turn)."""
+    if refine is None:
+        point, normal = pick_face(target.center, target.quat, target.extent)
+        refine = Refinement(point, normal, point, normal, BELIEVED, f"refine = {mode}").to_json()
+    return _jsonable(refine)
 
 
 def _attempt_record(index: int, result: PickResult, executed: bool) -> dict:

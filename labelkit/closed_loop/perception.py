@@ -222,6 +222,7 @@ class FitPolicy:
                     np.array(found.boxes.extents[k]),
                     None,
                     f"det{int(det)}",
+                    found.instances == int(det),
                 )  # fmt: skip
             )
         return targets

@@ -21,6 +21,14 @@ Built in:
   degraded by ``EvalConfig.perception``) -> depth points -> RANSAC oriented boxes
   (``generators.real.boxfit``) -> ORDER on the fitted boxes; returns detections.
 
+**The surface pick.** An image policy (not ``privileged``: ``fit:*``, an image
+``model:*``) may aim at the surface it will touch rather than at its believed box
+(``PickConfig.refine``, ``labelkit.picking.surface``). A spec's suffix sets it for that
+policy alone: ``fit:sph+surface`` (or ``fit:sph+none``), so one run can hold "Fit+SPH"
+and "Fit+SPH, surface pick" as separate rows; the built policy then has ``refine`` set
+(``refine_mode`` reads it, else the config's). A privileged policy always aims at its
+box: the setting is ignored for it, and a suffix on it is an error.
+
 Optional dependencies (priors, vlm_clients' engine, torch, the box fitter's open3d) are
 imported when the policy is built, so the evaluator itself imports none of them.
 """
@@ -35,6 +43,7 @@ import numpy as np
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.observation import Observation, to_sample
 from labelkit.picking.geometry import box_tops
+from labelkit.picking.surface import split_refine
 from labelkit.picking.targets import Target
 
 
@@ -232,10 +241,29 @@ TAKES_ARGUMENT = ("vlm", "model", "fit")
 
 
 def make_policy(spec: str, cfg: EvalConfig | None = None) -> Policy:
-    """Build a policy from ``name`` or ``name:argument`` (``model:runs/ckpt.pt``)."""
-    name, sep, arg = spec.partition(":")
+    """Build a policy from ``name`` or ``name:argument`` (``model:runs/ckpt.pt``), with an
+    optional refine suffix (``fit:sph+surface``; see the module docs)."""
+    base, refine = split_refine(spec)
+    name, sep, arg = base.partition(":")
     if name not in POLICIES:
         raise ValueError(f"unknown policy {spec!r}; known: {', '.join(sorted(POLICIES))}")
     if sep and name not in TAKES_ARGUMENT:
         raise ValueError(f"policy {name!r} takes no argument, got {spec!r}")
-    return POLICIES[name](arg if sep else None, cfg if cfg is not None else EvalConfig())
+    policy = POLICIES[name](arg if sep else None, cfg if cfg is not None else EvalConfig())
+    if refine is not None:
+        if policy.privileged:
+            raise ValueError(
+                f"policy {spec!r}: the +{refine} suffix is for image policies (fit:*, an "
+                f"image model:*); {base!r} reads ground-truth boxes and aims at them"
+            )
+        policy.name = spec
+        policy.refine = refine
+    return policy
+
+
+def refine_mode(policy: Policy, cfg: EvalConfig) -> str:
+    """The aim of ``policy``'s picks (a ``REFINES`` value): ``none`` for a privileged
+    policy; else its spec's suffix, else ``cfg.pick.refine``."""
+    if policy.privileged:
+        return "none"
+    return getattr(policy, "refine", None) or cfg.pick.refine

@@ -22,6 +22,7 @@ import statistics
 from dataclasses import dataclass, field
 
 from labelkit.closed_loop.metrics import TABLE_FIELDS, EpisodeMetrics, MetricSummary, summarize
+from labelkit.picking.surface import split_refine
 
 EXTRA_FIELDS = ("spill", "left", "attempts", "executed", "refusals", "ld_tail")
 """Per-episode counts reported beside the paper's columns (see ``metrics``)."""
@@ -93,7 +94,9 @@ def policy_group(spec: str, privileged: bool) -> str:
 
     ``fit:sph|distance|random``: heuristic; ``fit:vlm[:...]``: two-stage; GT policies and
     ``vlm[:...]``: privileged; ``model:*``: privileged or unified by its flag; anything
-    else by its flag (privileged or heuristic)."""
+    else by its flag (privileged or heuristic). A refine suffix (``fit:sph+surface``)
+    keeps the section of the spec without it."""
+    spec = split_refine(spec)[0]
     name = spec.partition(":")[0]
     if spec in HEURISTIC_FITS:
         return "heuristic"
@@ -106,9 +109,25 @@ def policy_group(spec: str, privileged: bool) -> str:
     return "privileged" if privileged else "heuristic"
 
 
-def display_name(spec: str, privileged: bool) -> str:
+def display_name(spec: str, privileged: bool, refine: str = "none") -> str:
     """The paper-style name of ``spec``: ``GT+SPH``, ``Fit+random``, ``GT+VLM (gemini)``,
-    ``OrderMind`` (``OrderMind (GT boxes)`` when privileged); other specs as they are."""
+    ``OrderMind`` (``OrderMind (GT boxes)`` when privileged); other specs as they are.
+
+    An image policy aimed by the surface pick (the spec's suffix ``+surface``, else
+    ``refine``, the run's ``PickConfig.refine``) gets ``SURFACE_PICK`` after its name:
+    ``Fit+SPH, surface pick``; a privileged policy never does (it ignores the setting)."""
+    base, suffix = split_refine(spec)
+    name = _paper_name(base, privileged)
+    if not privileged and (suffix or refine) == "surface":
+        return name + SURFACE_PICK
+    return name
+
+
+SURFACE_PICK = ", surface pick"
+"""Appended to the display name of an image policy aimed by the surface pick."""
+
+
+def _paper_name(spec: str, privileged: bool) -> str:
     name, _, arg = spec.partition(":")
     if name == "model":
         return "OrderMind (GT boxes)" if privileged else "OrderMind"
@@ -191,7 +210,7 @@ class ResultRow:
     @property
     def framework(self) -> str:
         """The paper-style name of the policy (``display_name``)."""
-        return display_name(self.policy, self.privileged)
+        return display_name(self.policy, self.privileged, self.protocol.get("refine", "none"))
 
     @property
     def failures_per_episode(self) -> dict[str, float]:
@@ -269,7 +288,8 @@ def markdown(rows: list[ResultRow]) -> str:
         p = rows[0].protocol
         out.append(
             f"success rule: {p.get('success_rule')}, approach: {p.get('approach')}, "
-            f"replanning interval: {p.get('interval')}\n"
+            f"replanning interval: {p.get('interval')}, "
+            f"image policies' pick refine: {p.get('refine', 'none')}\n"
         )
     laid_out = paper_layout(rows)
     for difficulty in dict.fromkeys(r.difficulty for r in laid_out):

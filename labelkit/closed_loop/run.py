@@ -36,7 +36,7 @@ from labelkit.closed_loop.episode import EpisodeResult, run_episode
 from labelkit.closed_loop.failure_chart import write_failure_chart
 from labelkit.closed_loop.frames import FrameWriter
 from labelkit.closed_loop.metrics import EpisodeMetrics
-from labelkit.closed_loop.policies import make_policy
+from labelkit.closed_loop.policies import make_policy, refine_mode
 from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
 from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
 from labelkit.errors import UsageError
@@ -128,6 +128,8 @@ def run_one(
             "success_rule": cfg.pick.success_rule,
             "approach": cfg.pick.approach,
         }
+        if not policy.privileged:
+            header["refine"] = refine_mode(policy, cfg)
         sink = None
         if task.frames and out_dir is not None:
             folder = out_dir / "frames" / policy_slug(task.policy) / task.difficulty
@@ -236,6 +238,7 @@ def _rows(cfg: EvalConfig, summaries: dict[EpisodeTask, EpisodeSummary]) -> list
         "success_rule": cfg.pick.success_rule,
         "approach": cfg.pick.approach,
         "interval": cfg.interval,
+        "refine": cfg.pick.refine,
     }
     for policy in cfg.policies:
         for difficulty in cfg.difficulties:

@@ -58,14 +58,21 @@ def believed_target(world: EvalWorld, target: int | Target, cfg: PickConfig) -> 
     return Target(center, quat, np.asarray(world.objects[target].extent), target)
 
 
-def plan_approach(world: EvalWorld, target: Target, cfg: PickConfig) -> Approach:
+def plan_approach(
+    world: EvalWorld,
+    target: Target,
+    cfg: PickConfig,
+    face: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Approach:
     """The pre-motion checks and the approach geometry (steps 1-2 of the module docs),
-    on the believed box ``target``."""
+    on the believed box ``target``. ``face``: the pick point (3,) m and outward unit
+    normal (3,), world, to aim at instead of the box's most upward face (the surface
+    pick, ``surface.refine_face``); the standoff and cover rays follow from them."""
     center, quat = target.center, target.quat
     up = np.array([0.0, 0.0, 1.0])
     if not in_workspace(center)[0]:
         return Approach(OUT_OF_WORKSPACE, np.full(3, np.nan), up)
-    point, normal = _pick_face(center, quat, target.extent)
+    point, normal = face if face is not None else pick_face(center, quat, target.extent)
     tilt = math.degrees(math.acos(min(1.0, float(normal[2]))))
     if cfg.approach == "normal":
         axis, limit = normal, cfg.max_approach_tilt_deg
@@ -84,7 +91,7 @@ def plan_approach(world: EvalWorld, target: Target, cfg: PickConfig) -> Approach
     return Approach(None, point, axis, tilt, standoff, covered)
 
 
-def _pick_face(
+def pick_face(
     center: np.ndarray, quat: np.ndarray, extent: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centre (3,) m world and outward unit normal (3,) of the box face most upward."""

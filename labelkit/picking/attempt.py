@@ -67,7 +67,7 @@ import math
 import numpy as np
 
 from generators.sim.static import TIME_STEP
-from labelkit.picking.approach import Approach, believed_target, plan_approach
+from labelkit.picking.approach import Approach, believed_target, pick_face, plan_approach
 from labelkit.picking.config import PickConfig, PickMotion
 from labelkit.picking.geometry import quat_z_to
 from labelkit.picking.outcomes import (
@@ -84,27 +84,43 @@ from labelkit.picking.outcomes import (
 )
 from labelkit.picking.seal import load_failure, seal_failure
 from labelkit.picking.suction import SuctionCup
+from labelkit.picking.surface import SurfaceView, refine_face
 from labelkit.picking.targets import Target
 from labelkit.picking.world import EvalWorld
 
 
 def attempt_pick(
-    world: EvalWorld, cup: SuctionCup, target: int | Target, park: np.ndarray, cfg: PickConfig
+    world: EvalWorld,
+    cup: SuctionCup,
+    target: int | Target,
+    park: np.ndarray,
+    cfg: PickConfig,
+    surface: SurfaceView | None = None,
 ) -> PickResult:
     """Attempt a pick under ``cfg`` (its motion and rules; the cup is the tool); the cup
     ends parked with its tip at ``park`` (3,) m.
 
     ``target``: an object id (aimed at its true pose now) or a plan ``Target`` (aimed at
-    its believed box under ``aim = "plan"``). On success the object picked is removed from
-    ``world``. The caller settles the scene.
+    its believed box under ``aim = "plan"``). ``surface``: what the robot sensed, given
+    for a surface pick (``surface.refine_face``; the caller decides when: image policies
+    under ``refine = "surface"``): the pick point and normal are read from it, and
+    ``PickResult.refine`` logs them against the believed ones. On success the object
+    picked is removed from ``world``. The caller settles the scene.
     """
     aim = believed_target(world, target, cfg)
-    plan = plan_approach(world, aim, cfg)
+    refined = None
+    if surface is not None:
+        point, normal = pick_face(aim.center, aim.quat, aim.extent)
+        refined = refine_face(surface, point, normal, cup.tool.seal_radius,
+                              cfg.max_approach_tilt_deg)  # fmt: skip
+    face = None if refined is None else (refined.point, refined.normal)
+    plan = plan_approach(world, aim, cfg, face)
+    log = None if refined is None else refined.to_json()
     if plan.outcome is not None:
         return PickResult(aim.object_id, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
-                          covered=plan.covered)  # fmt: skip
+                          covered=plan.covered, refine=log)  # fmt: skip
     result = _execute(world, cup, aim.object_id, plan, world.pile_top(), cfg)
-    result.tilt_deg, result.covered = plan.tilt_deg, plan.covered
+    result.tilt_deg, result.covered, result.refine = plan.tilt_deg, plan.covered, log
     cup.release()
     cup.teleport(park)
     if result.success:

@@ -25,6 +25,7 @@ SUCCESS_RULES = ("physical", "paper")
 WRONG_CONTACT = ("lift", "stop")
 LIFT_MODES = ("clear", "full")
 AIMS = ("plan", "live")
+REFINES = ("none", "surface")
 SEALS = ("model", "rigid")
 
 
@@ -129,6 +130,13 @@ class PickMotion:
     the outcome, and an attempt that touches no object is ``missed``. ``live``: every pick
     aims at the target's true pose at the moment of the attempt (the earlier evaluator,
     for comparison; detections, having no object, still aim at their box)."""
+    refine: str = "none"
+    """An image policy's aim (``fit:*``, an image ``model:*``): ``none`` (default) aims at
+    the believed box's face, as the paper's two-stage baselines do; ``surface`` reads the
+    surface the cup will touch from the plan's depth image: the sensed point at the
+    believed face centre's pixel and a plane fitted within the sealing ring
+    (``surface.refine_face``). Privileged policies ignore it. A policy spec's suffix
+    (``fit:sph+surface``) overrides it for that policy."""
     prepick_clearance: float = 0.03
     """The cup is placed this far (m) from the pick point along the approach axis (or just
     beyond what covers the face) before its guarded approach. A suction arm makes its
@@ -190,6 +198,7 @@ class PickMotion:
             check_positive(name, getattr(self, name))
         _check_choice("approach", self.approach, APPROACHES)
         _check_choice("aim", self.aim, AIMS)
+        _check_choice("refine", self.refine, REFINES)
         _check_choice("lift_mode", self.lift_mode, LIFT_MODES)
         if self.lift_above_pile < 0:
             raise ValueError(f"lift_above_pile must be >= 0, got {self.lift_above_pile!r}")

@@ -56,7 +56,9 @@ class PickResult:
     tilt_deg: angle (degrees) between the approach axis and vertical (normal approach)
     or of the pick face (vertical approach). covered: the cover rays found something
     between the cup and the face. ee_to_object: cup tip to the target's centre (m) at the
-    end of the lift (inf if not lifted), the paper's success distance.
+    end of the lift (inf if not lifted), the paper's success distance. refine: the
+    surface pick's aim against the believed one (``surface.Refinement.to_json``), None
+    when the attempt aimed at the believed box alone.
     """
 
     target: int | None
@@ -71,6 +73,7 @@ class PickResult:
     ee_to_object: float = float("inf")
     object: int | None = None
     reason: str = ""
+    refine: dict | None = None
 
     @property
     def success(self) -> bool:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,13 +35,16 @@ from schemas.records import ObjectArrays
 class Target:
     """One plan entry. center: (3,) m world; quat: (4,) xyzw; extent: (3,) m full edges
     along the box's own axes; object_id: the object a privileged policy names (None for a
-    detection); label: free text for logs (a category, a detection index)."""
+    detection); label: free text for logs (a category, a detection index). mask: (H, W)
+    bool, the detection's pixels in the plan's observation when the policy segmented it
+    (``fit:*``; the surface pick keeps to them), else None; not logged."""
 
     center: np.ndarray
     quat: np.ndarray
     extent: np.ndarray
     object_id: int | None = None
     label: str = ""
+    mask: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict:
         return {
