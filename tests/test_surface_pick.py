@@ -63,16 +63,16 @@ def _top(center, quat, extent) -> tuple[np.ndarray, np.ndarray]:
     return pick_face(np.asarray(center), np.asarray(quat), np.asarray(extent))
 
 
-@pytest.mark.parametrize("true_tilt", [0.0, 30.0])
+@pytest.mark.parametrize(("true_tilt", "believed_tilt"), [(0.0, 20.0), (30.0, 10.0)])
 def test_a_believed_box_2_cm_off_and_20_degrees_wrong_is_refined_onto_the_true_face(
-    true_tilt,
+    true_tilt, believed_tilt
 ) -> None:
     extent = (0.10, 0.10, 0.04)
     center, quat = np.array([0.05, 0.02, 0.12]), _quat_x(true_tilt)
     obs = _observe([BoxSpec(1, tuple(center), extent, tuple(quat))])
     true_point, true_normal = _top(center, quat, extent)
     believed_center = center + np.array([0.02, 0.0, 0.0])
-    believed_point, believed_normal = _top(believed_center, _quat_x(true_tilt + 20.0), extent)
+    believed_point, believed_normal = _top(believed_center, _quat_x(believed_tilt), extent)
     mask = obs.frame.instances == 1
     for view in (_view(obs, mask), _view(obs)):  # with the mask and by depth continuity
         aim = refine_face(view, believed_point, believed_normal, SEAL_RADIUS, REACH)
