@@ -13,6 +13,7 @@ and the physics labeller (``labelkit.physics``).
 - ``suction``: the cup (a driven cylinder and its suction constraint), its start pose.
 - ``seal``: whether a seal forms and whether a load breaks it.
 - ``attempt``: one pick attempt and its outcome code (``attempt_pick``).
+- ``surface``: the surface pick, the aim read from the depth image (``refine_face``).
 - ``targets``: plan entries with the box the robot believes in; pose errors.
 - ``geometry``: the pick's small box and ray geometry.
 - ``displacement``: what a pick did to the others (displacements, disturbance OD).

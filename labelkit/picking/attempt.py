@@ -14,7 +14,9 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    world +z (``"vertical"``). ``surface_tilt`` if the axis would be further from vertical
    than the reach limit (``max_approach_tilt_deg``; ``max_surface_tilt_deg`` for the
    vertical cup, whose seal fails on tilted faces). These are the only refusals by
-   default: they depend on the target's own pose alone.
+   default: they depend on the target's own pose alone. Given a ``SurfaceView`` (the
+   surface pick, ``refine = "surface"``, an image policy's detection) the pick point and
+   the normal are the sensed surface's about that face centre (``surface.refine_face``).
 2. **Cover test**: 1 + ``rim_rays`` rays are cast along the axis onto the face, one
    through the pick point and the others on the cup's rim around it. A ray whose first
    hit is another body at or above the face plane (less ``occluder_tolerance``) means
