@@ -139,7 +139,8 @@ def replanning_table(
     for k in intervals:
         for policy in cfg.policies:
             privileged = bool(cells[policy, k, cfg.difficulties[0]]["privileged"])
-            row: list[object] = [k, display_name(policy, privileged), privilege_mark(privileged)]
+            name = display_name(policy, privileged, cfg.pick.refine)
+            row: list[object] = [k, name, privilege_mark(privileged)]
             for d in cfg.difficulties:
                 cell = cells[policy, k, d]
                 row += [cell["ld"], cell.get("ld_tail"), cell["sr"]]
@@ -170,7 +171,7 @@ def failures_table(
         for policy in cfg.policies:
             for d in cfg.difficulties:
                 cell = cells[policy, k, d]
-                name = display_name(policy, bool(cell["privileged"]))
+                name = display_name(policy, bool(cell["privileged"]), cfg.pick.refine)
                 rows.append([k, name, d, *failure_cells(cell)])
     notes = ["Failed attempts per episode by cause group (labelkit.closed_loop.report)."]
     return Table("Why picks fail, per replanning interval", columns, rows, notes)
