@@ -8,7 +8,7 @@ point cloud (``refine_face``):
 1. **Point.** The believed face centre is projected into the observation's depth image
    (camera intrinsics and ``cam_to_world``); the median of the valid depths in a
    ``CENTRE_PX``-wide square about that pixel (only the target's pixels when the policy
-   has its mask) is back-projected along the pixel's ray: the sensed point.
+   has its mask) is taken along the believed centre's line of sight: the sensed point.
 2. **Normal.** A least-squares plane (SVD) is fitted to the sensed points within a disc
    of the sealing ring's radius (``CupTool.seal_radius``, in pixels at the sensed
    depth) about the pixel; its normal, turned towards the camera, is the approach
@@ -172,7 +172,7 @@ def refine_face(
     if centre.size < MIN_CENTRE:
         return fallback(f"{centre.size} depths at the face centre")
     d0 = float(np.median(centre))
-    ray = np.linalg.solve(k, np.array([col + 0.5, row + 0.5, 1.0]))  # z = 1
+    ray = np.linalg.solve(k, np.array([u, v, 1.0]))  # the believed centre's ray, z = 1
     sensed_cam = ray * d0
     radius_px = max(MIN_WINDOW_PX, seal_radius * k[1, 1] / d0)
     rows, cols = _window(row, col, math.ceil(radius_px), radius_px, h, w)
