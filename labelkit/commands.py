@@ -229,11 +229,19 @@ def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
 
 
 def check_policies(policies: list[str] | None) -> None:
-    """``--policy`` names must be registered policies; ``model:CKPT`` must name a checkpoint."""
+    """``--policy`` names must be registered policies; ``model:CKPT`` must name a checkpoint.
+    A refine suffix (``fit:sph+surface``) is checked when the policy is built."""
     from labelkit.closed_loop.policies import POLICIES, TAKES_ARGUMENT
+    from labelkit.picking.surface import split_refine
 
     for spec in policies or []:
-        name, sep, arg = spec.partition(":")
+        base, refine = split_refine(spec)
+        name, sep, arg = base.partition(":")
+        if refine is not None and name in POLICIES and name not in ("fit", "model"):
+            raise UsageError(
+                f"--policy {spec}: the +{refine} suffix is for image policies "
+                "(fit:ORDER, an image model:CKPT); the others aim at ground-truth boxes"
+            )
         if name not in POLICIES:
             raise UsageError(
                 f"--policy {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"

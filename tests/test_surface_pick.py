@@ -15,6 +15,7 @@ import pytest
 
 from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
+from labelkit.cli import main
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.observation import observe
 from labelkit.closed_loop.policies import make_policy, refine_mode
@@ -34,6 +35,7 @@ from labelkit.picking.surface import (
 from labelkit.picking.world import BoxSpec, build_box_world
 from priors.rotations import quat_to_matrix
 from priors.workspace import ee_start_pose
+from tests.fixtures import one_line_error
 
 SCENE = SimConfig(width=352, height=256, renderer="tiny")
 SEAL_RADIUS = PickConfig().seal_radius
@@ -181,3 +183,12 @@ def test_a_fit_sph_run_holds_both_rows_and_logs_the_refined_aim(tmp_path) -> Non
     assert records["fit_sph_surface"][0]["refine"] == "surface"
     assert records["fit_sph"][0]["refine"] == "none"
     assert report.rows[2].values["sr"].mean > 0.0
+
+
+def test_labelkit_eval_refuses_a_refine_suffix_on_a_privileged_policy(tmp_path, capsys) -> None:
+    out = tmp_path / "e"
+    assert main(["eval", "--policy", "sph+surface", "--episodes", "1", "--out", str(out)]) == 2
+    one_line_error(capsys, "--policy sph+surface: the +surface suffix is for image policies")
+    assert main(["eval", "--set", "pick.refine=cloud", "--out", str(out)]) == 2
+    one_line_error(capsys, "pick.refine must be one of ('none', 'surface')")
+    assert not out.exists()
