@@ -222,7 +222,8 @@ class FitPolicy:
                     np.array(found.boxes.extents[k]),
                     None,
                     f"det{int(det)}",
-                    found.instances == int(det),
+                    found.instances,
+                    int(det),
                 )  # fmt: skip
             )
         return targets

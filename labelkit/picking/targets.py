@@ -35,16 +35,24 @@ from schemas.records import ObjectArrays
 class Target:
     """One plan entry. center: (3,) m world; quat: (4,) xyzw; extent: (3,) m full edges
     along the box's own axes; object_id: the object a privileged policy names (None for a
-    detection); label: free text for logs (a category, a detection index). mask: (H, W)
-    bool, the detection's pixels in the plan's observation when the policy segmented it
-    (``fit:*``; the surface pick keeps to them), else None; not logged."""
+    detection); label: free text for logs (a category, a detection index). instances:
+    (H, W) uint16, the policy's detection map of the plan's observation when it segmented
+    the scene (``fit:*``; one array shared by the plan's targets), else None; instance:
+    this detection's id in it. The surface pick keeps to those pixels (``mask``); neither
+    is logged."""
 
     center: np.ndarray
     quat: np.ndarray
     extent: np.ndarray
     object_id: int | None = None
     label: str = ""
-    mask: np.ndarray | None = field(default=None, compare=False, repr=False)
+    instances: np.ndarray | None = field(default=None, compare=False, repr=False)
+    instance: int = 0
+
+    @property
+    def mask(self) -> np.ndarray | None:
+        """(H, W) bool, this detection's pixels, or None when the policy has no masks."""
+        return None if self.instances is None else self.instances == self.instance
 
     def to_json(self) -> dict:
         return {
