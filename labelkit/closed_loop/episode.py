@@ -26,8 +26,10 @@ Loop (``run_episode``):
    object had moved since the plan (``stale_cm``). Under the surface pick
    (``policies.refine_mode`` is ``surface``: an image policy) a detection's attempt
    reads its aim from the plan's depth image (``labelkit.picking.surface``; the
-   detection's mask when the policy has one) and logs it against the believed aim
-   (``refine_shift_cm``, ``refine_turn_deg``, ...; None on the other attempts).
+   detection's mask when the policy has one). An image policy's attempt logs its aim
+   against the believed face (``refine_source``, ``refine_shift_cm``,
+   ``refine_turn_deg``, ...: source ``believed`` and no shift under ``refine =
+   "none"``); a privileged policy's records carry none of these fields.
 4. After an attempt that moved the robot the scene settles; objects that fell off the
    table or whose centre left W are residuals (removed); the other objects'
    displacements give the attempt's disturbance.
