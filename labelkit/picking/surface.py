@@ -167,7 +167,7 @@ def refine_face(
     if view.mask is not None:
         valid &= np.asarray(view.mask, dtype=bool)
     half = CENTRE_PX // 2
-    rows, cols = _window(row, col, half, half + 0.5, h, w)
+    rows, cols = _window(row, col, half, math.hypot(half, half), h, w)  # the full square
     centre = depth[rows, cols][valid[rows, cols]]
     if centre.size < MIN_CENTRE:
         return fallback(f"{centre.size} depths at the face centre")
