@@ -64,17 +64,24 @@ def plan_approach(
     cfg: PickConfig,
     lip_radius: float | None = None,
     point: np.ndarray | None = None,
+    face: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Approach:
     """The pre-motion checks and the approach geometry (steps 1-2 of the module docs),
     on the believed box ``target``. ``lip_radius``: m, the mounted cup's outer lip, the
     cover rays' rim (None: the tool's first cup). ``point``: (3,) m world, the contact
-    point aimed at on the pick face (None: the face's centre; ``contact.aim_point``)."""
+    point aimed at on the pick face (None: the face's centre; ``contact.aim_point``).
+    ``face``: the pick point (3,) m and outward unit normal (3,), world, to aim at
+    instead of the box's most upward face (the surface pick, ``surface.refine_face``);
+    it takes precedence over ``point``; the standoff and cover rays follow from it."""
     center, quat = target.center, target.quat
     up = np.array([0.0, 0.0, 1.0])
     if not in_workspace(center)[0]:
         return Approach(OUT_OF_WORKSPACE, np.full(3, np.nan), up)
-    centre, normal = _pick_face(center, quat, target.extent)
-    point = centre if point is None else np.asarray(point, dtype=np.float64)
+    if face is not None:
+        point, normal = (np.asarray(v, dtype=np.float64) for v in face)
+    else:
+        centre, normal = pick_face(center, quat, target.extent)
+        point = centre if point is None else np.asarray(point, dtype=np.float64)
     radius = cfg.cups()[0].lip_radius if lip_radius is None else lip_radius
     tilt = math.degrees(math.acos(min(1.0, float(normal[2]))))
     if cfg.approach == "normal":
@@ -94,7 +101,7 @@ def plan_approach(
     return Approach(None, point, axis, tilt, standoff, covered)
 
 
-def _pick_face(
+def pick_face(
     center: np.ndarray, quat: np.ndarray, extent: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centre (3,) m world and outward unit normal (3,) of the box face most upward."""

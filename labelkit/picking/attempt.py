@@ -18,7 +18,9 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    world +z (``"vertical"``). ``surface_tilt`` if the axis would be further from vertical
    than the reach limit (``max_approach_tilt_deg``; ``max_surface_tilt_deg`` for the
    vertical cup, whose seal fails on tilted faces). These are the only refusals by
-   default: they depend on the target's own pose alone.
+   default: they depend on the target's own pose alone. Given a ``SurfaceView`` (the
+   surface pick, ``refine = "surface"``, an image policy's detection) the pick point and
+   the normal are the sensed surface's about that face centre (``surface.refine_face``).
 2. **Cover test**: 1 + ``rim_rays`` rays are cast along the axis onto the face, one
    through the pick point and the others on the cup's rim around it. A ray whose first
    hit is another body at or above the face plane (less ``occluder_tolerance``) means
@@ -72,7 +74,7 @@ import math
 import numpy as np
 
 from generators.sim.static import TIME_STEP
-from labelkit.picking.approach import Approach, believed_target, plan_approach
+from labelkit.picking.approach import Approach, believed_target, pick_face, plan_approach
 from labelkit.picking.config import PickConfig, PickMotion
 from labelkit.picking.contact import aim_point
 from labelkit.picking.geometry import quat_z_to
@@ -90,31 +92,47 @@ from labelkit.picking.outcomes import (
 )
 from labelkit.picking.seal import load_failure, seal_failure
 from labelkit.picking.suction import SuctionCup
+from labelkit.picking.surface import SurfaceView, refine_face
 from labelkit.picking.targets import Target
 from labelkit.picking.tool import CupChoice, cup_preference, face_sides
 from labelkit.picking.world import EvalWorld
 
 
 def attempt_pick(
-    world: EvalWorld, cup: SuctionCup, target: int | Target, park: np.ndarray, cfg: PickConfig
+    world: EvalWorld,
+    cup: SuctionCup,
+    target: int | Target,
+    park: np.ndarray,
+    cfg: PickConfig,
+    surface: SurfaceView | None = None,
 ) -> PickResult:
     """Attempt a pick under ``cfg`` (its motion and rules; the cup is the tool); the cup
     ends parked with its tip at ``park`` (3,) m.
 
     ``target``: an object id (aimed at its true pose now) or a plan ``Target`` (aimed at
-    its believed box under ``aim = "plan"``). On success the object picked is removed from
-    ``world``. The caller settles the scene.
+    its believed box under ``aim = "plan"``). ``surface``: what the robot sensed, given
+    for a surface pick (``surface.refine_face``; the caller decides when: image policies
+    under ``refine = "surface"``): the pick point and normal are read from it, and
+    ``PickResult.refine`` logs them against the believed ones. On success the object
+    picked is removed from ``world``. The caller settles the scene.
     """
     aim = believed_target(world, target, cfg)
     choice, point = _choose(world, aim, cfg)
     changed = cup.mount(choice.cup)
-    plan = plan_approach(world, aim, cfg, choice.cup.lip_radius, point)
+    refined = None
+    if surface is not None:
+        centre, normal = pick_face(aim.center, aim.quat, aim.extent)
+        refined = refine_face(surface, centre, normal, choice.cup.seal_radius,
+                              cfg.max_approach_tilt_deg)  # fmt: skip
+    face = None if refined is None else (refined.point, refined.normal)
+    plan = plan_approach(world, aim, cfg, choice.cup.lip_radius, point, face)
+    log = None if refined is None else refined.to_json()
     if plan.outcome is not None:
         return PickResult(aim.object_id, plan.outcome, plan.point, tilt_deg=plan.tilt_deg,
-                          covered=plan.covered, cup=choice.cup.name,
-                          cup_changed=changed)  # fmt: skip
+                          covered=plan.covered, cup=choice.cup.name, cup_changed=changed,
+                          refine=log)  # fmt: skip
     result = _execute(world, cup, aim.object_id, plan, world.pile_top(), cfg)
-    result.tilt_deg, result.covered = plan.tilt_deg, plan.covered
+    result.tilt_deg, result.covered, result.refine = plan.tilt_deg, plan.covered, log
     result.cup, result.cup_changed = choice.cup.name, changed
     cup.release()
     cup.teleport(park)

@@ -60,6 +60,8 @@ class PickResult:
     cup: the catalogue cup mounted for the attempt (``tool.choose_cup``); cup_changed:
     it replaced another (a cup change, ``cup_change_s`` of robot time). binned: a wrong
     grip (``contact_other``) carried out of the scene (``on_wrong_contact = "bin"``).
+    refine: the surface pick's aim against the believed one
+    (``surface.Refinement.to_json``), None when the attempt aimed at the believed box alone.
     """
 
     target: int | None
@@ -77,6 +79,7 @@ class PickResult:
     cup: str = ""
     cup_changed: bool = False
     binned: bool = False
+    refine: dict | None = None
 
     @property
     def success(self) -> bool:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,13 +35,24 @@ from schemas.records import ObjectArrays
 class Target:
     """One plan entry. center: (3,) m world; quat: (4,) xyzw; extent: (3,) m full edges
     along the box's own axes; object_id: the object a privileged policy names (None for a
-    detection); label: free text for logs (a category, a detection index)."""
+    detection); label: free text for logs (a category, a detection index). instances:
+    (H, W) uint16, the policy's detection map of the plan's observation when it segmented
+    the scene (``fit:*``; one array shared by the plan's targets), else None; instance:
+    this detection's id in it. The surface pick keeps to those pixels (``mask``); neither
+    is logged."""
 
     center: np.ndarray
     quat: np.ndarray
     extent: np.ndarray
     object_id: int | None = None
     label: str = ""
+    instances: np.ndarray | None = field(default=None, compare=False, repr=False)
+    instance: int = 0
+
+    @property
+    def mask(self) -> np.ndarray | None:
+        """(H, W) bool, this detection's pixels, or None when the policy has no masks."""
+        return None if self.instances is None else self.instances == self.instance
 
     def to_json(self) -> dict:
         return {
