@@ -1,6 +1,6 @@
 """Real RGB-D data: import frames and masks, fill depth holes, fit table planes and 3D boxes.
 
-Modules (import them directly; only ``plane`` and ``boxfit`` need open3d):
+Modules (import them directly; only ``plane``, ``fitframe`` and ``boxfit`` need open3d):
 
 - ``frames``: ``import_frames(root, cfg)`` / ``import_shard``: frames -> ``Sample``s, with
   ``ImportStats`` (skipped frames, mask ids out of range).
@@ -15,6 +15,9 @@ Modules (import them directly; only ``plane`` and ``boxfit`` need open3d):
 - ``inpaint``: ``inpaint_depth`` (colorization as in the NYU toolbox, OpenCV, nearest).
 - ``plane``: back-projection, RANSAC table plane, table frame.
 - ``boxfit``: ``fit_boxes(sample, cfg)`` and ``annotate_sample``.
+- ``faces``: an object's visible faces and its top (``find_faces``, ``joint_axes``).
+- ``fitframe``: the per-frame arrays of a fit and the point sets of a mask crop.
+- ``boxes``: the top face's rectangle, the box under it, its confidence and flags.
 - ``support``: what holds an object up (table, another object, the gripper).
 - ``fitcheck``: grade a fitted box against its own mask's depth points.
 - ``solids``: splatted depth frames of boxes and bowls at any pose (tests, benchmarks).

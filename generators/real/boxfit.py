@@ -15,7 +15,7 @@ Outline of ``fit_boxes(sample, cfg)``:
    bleeding edges; back-project; gate points lower than ``min_height_m`` above the
    table (table pixels) or farther than ``depth_gate_m`` from the median depth
    (background, neighbours); voxel-downsample and remove statistical outliers.
-5. The faces (``_faces``): round by round, the largest plane of the points not yet
+5. The faces (``faces.find_faces``): round by round, the largest plane of the points not yet
    explained, each the largest of the best RANSAC hypotheses once refitted to its own
    inliers (so the seed hardly matters; hypotheses are scored on at most
    ``face_ransac_points`` points), kept when supported (``min_points``; a tilted face at
@@ -34,7 +34,7 @@ Outline of ``fit_boxes(sample, cfg)``:
    largest connected part) seen along the box's z; yaw and the two extents from its
    minimum-area rectangle, plus one pixel (points are pixel centres). With other faces
    kept, a second box is built on the frame that fits all of them at once
-   (``_joint_axes``: z the top's normal, x a side's, weighted by their points), and the
+   (``faces.joint_axes``: z the top's normal, x a side's, weighted by their points), and the
    box that explains more of the points (the confidence, step 9) is kept. Without a top
    face: the gated points whose 3 x 3 depth neighbourhood spans at most
    ``edge_jump_m`` (mixed-depth pixels at silhouette edges would stretch it along the
@@ -70,13 +70,20 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-import open3d as o3d
-from scipy.spatial.transform import Rotation
 
+from generators.real.boxes import TopFace, box_confidence, box_flags, box_record, box_top
 from generators.real.errors import RealDataError
-from generators.real.fitcheck import depth_agreement
+from generators.real.faces import find_faces, joint_axes
 from generators.real.fitconfig import FitConfig
-from generators.real.frames import mask_bbox
+from generators.real.fitframe import (
+    FitFrame,
+    clean_cloud,
+    crop_mask,
+    disk,
+    edge_free_footprint,
+    face_region,
+    gated_points,
+)
 from generators.real.inpaint import inpaint_depth
 from generators.real.plane import (
     Plane,
@@ -84,37 +91,19 @@ from generators.real.plane import (
     fit_table_plane,
     optical_axis_point,
     plane_basis,
-    ransac_candidates,
     ray_plane,
-    settle_plane,
     table_frame,
     tilt_deg,
 )
-from generators.real.support import ScenePoints, Support, find_support, lowest_height
+from generators.real.support import ScenePoints, find_support, lowest_height
 from priors.workspace import EE_START_HEIGHT
-from schemas.records import (
-    FIT_FLAGS,
-    HELD,
-    LOW_CONFIDENCE,
-    NO_BOX,
-    FitQuality,
-    ObjectRecord,
-    Sample,
-)
+from schemas.records import NO_BOX, FitQuality, ObjectRecord, Sample
 
 HIGH_PERCENTILE = 98.0
 """Height of an object without a horizontal top face: this percentile of its point heights."""
 
 MIN_FACE_PIXELS = 10
 """Fewest top-face pixels from which a footprint is taken (else the face's RANSAC inliers)."""
-
-FACE_CANDIDATES = 24
-"""RANSAC hypotheses (the best by inlier count) settled into candidate faces."""
-SAME_BASIN = 0.9
-"""A hypothesis whose inliers lie this much inside an already settled face is skipped."""
-
-POINTS_ABOVE_M = 0.01
-"""``points_above_box``: a mask point this far above the box's top counts as above it."""
 
 log = logging.getLogger("generators.real.boxfit")
 
@@ -151,21 +140,6 @@ class FrameFitInfo:
     reason: str = ""
 
 
-@dataclass
-class _Frame:
-    """Per-frame arrays shared by the object fits."""
-
-    depth: np.ndarray  # (H, W) float32 metres, filled, 0 outside [min, max] depth
-    raw_valid: np.ndarray  # (H, W) bool, the sensor's own valid pixels
-    instances: np.ndarray  # (H, W) uint16
-    k: np.ndarray  # (3, 3)
-    plane: Plane
-    t_wc: np.ndarray  # (4, 4)
-    e1: np.ndarray  # (3,) in-plane axes, camera frame
-    e2: np.ndarray
-    scene: ScenePoints  # the frame's sensor points, for what lies under each object
-
-
 def fit_boxes(sample: Sample, cfg: FitConfig) -> tuple[list[ObjectRecord], FrameFitInfo]:
     """Fit an oriented box to every object of a real ``sample``; see the module docstring."""
     start = time.perf_counter()
@@ -187,7 +161,7 @@ def fit_boxes(sample: Sample, cfg: FitConfig) -> tuple[list[ObjectRecord], Frame
     scene = ScenePoints.from_frame(
         depth, raw_valid, sample.instances, sample.intrinsics, plane, e1, e2
     )
-    frame = _Frame(
+    frame = FitFrame(
         depth, raw_valid, sample.instances, sample.intrinsics, plane, t_wc, e1, e2, scene
     )
     objects = [_fit_one(obj, frame, cfg, info) for obj in sample.objects]
@@ -230,7 +204,7 @@ def _table(
     sample: Sample, raw_valid: np.ndarray, cfg: FitConfig, info: FrameFitInfo
 ) -> Plane | None:
     """The table plane from valid pixels outside the (dilated) masks; fills the table fields of info."""
-    objects = cv2.dilate((sample.instances > 0).astype(np.uint8), _disk(cfg.erosion_px + 1)) > 0
+    objects = cv2.dilate((sample.instances > 0).astype(np.uint8), disk(cfg.erosion_px + 1)) > 0
     rows, cols = np.nonzero(raw_valid & ~objects)
     stride = max(1, math.ceil(rows.size / cfg.table_max_points))
     rows, cols = rows[::stride], cols[::stride]
@@ -291,8 +265,10 @@ def _default_ee(sample: Sample, plane: Plane, t_wc: np.ndarray) -> np.ndarray:
     return np.array([p[0], p[1], p[2], 0.0, 0.0, 0.0, 1.0])
 
 
-def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInfo) -> ObjectRecord:
-    crop = _crop(frame.instances == obj.id, cfg.erosion_px + 2)
+def _fit_one(
+    obj: ObjectRecord, frame: FitFrame, cfg: FitConfig, info: FrameFitInfo
+) -> ObjectRecord:
+    crop = crop_mask(frame.instances == obj.id, cfg.erosion_px + 2)
     if crop is None:
         return _with_fit(obj, FitQuality(reason="empty mask"), 0, 0.0)
     (r0, c0), mask = crop
@@ -308,12 +284,12 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
         )
         return _with_fit(obj, FitQuality(visible_fraction=visible, reason=reason), mask_px, visible)
     depth = frame.depth[window]
-    eroded = cv2.erode(mask.astype(np.uint8), _disk(cfg.erosion_px)) > 0
+    eroded = cv2.erode(mask.astype(np.uint8), disk(cfg.erosion_px)) > 0
     notes = []
     if (eroded & (depth > 0)).sum() < cfg.min_points:
         eroded = mask
         notes.append("mask too thin to erode")
-    points = _gated_points(eroded & (depth > 0), r0, c0, frame, cfg)
+    points = gated_points(eroded & (depth > 0), r0, c0, frame, cfg)
     if len(points) < cfg.min_points:
         quality = FitQuality(
             visible_fraction=visible,
@@ -321,7 +297,7 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
             reason="too few points after depth gating",
         )
         return _with_fit(obj, quality, mask_px, visible)
-    cloud = _clean_cloud(points, cfg)
+    cloud = clean_cloud(points, cfg)
     if len(cloud) < cfg.min_points:
         quality = FitQuality(
             visible_fraction=visible,
@@ -331,10 +307,10 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
         return _with_fit(obj, quality, mask_px, visible)
     pixel_m = float(np.median(depth[eroded & (depth > 0)])) / frame.k[0, 0]
     # the cloud comes from the mask eroded by erosion_px: a face is that much wider
-    faces, face, concave = _faces(cloud, frame.plane, cfg, (2 * cfg.erosion_px + 1) * pixel_m)
+    faces, face, concave = find_faces(cloud, frame.plane, cfg, (2 * cfg.erosion_px + 1) * pixel_m)
     if face is None:
-        top = _Top.level(float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE)), frame)
-        footprint = _edge_free_footprint(eroded & (depth > 0), depth, r0, c0, frame, cfg, cloud)
+        top = TopFace.level(float(np.percentile(frame.plane.height(cloud), HIGH_PERCENTILE)), frame)
+        footprint = edge_free_footprint(eroded & (depth > 0), depth, r0, c0, frame, cfg, cloud)
         quality = FitQuality(0.0, math.nan, visible, len(cloud), "")
         candidates = [("highest points", top, footprint, None, quality)]
         notes.append(
@@ -345,24 +321,24 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
     else:
         plane = face
         on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]
-        top = _Top.of_face(plane, on_face, frame, cfg)
+        top = TopFace.of_face(plane, on_face, frame, cfg)
         quality = FitQuality(face.inlier_ratio, plane.residual, visible, len(cloud), "")
         if not top.tilted:  # level: the face is the table-parallel plane at its height
             plane = Plane(top.normal, top.offset)  # (a narrow face's own plane may lean
             on_face = cloud[np.abs(plane.height(cloud)) <= cfg.face_distance_m]  # over an edge)
-        footprint = _face_region(mask & raw, depth, r0, c0, plane, frame, cfg)
+        footprint = face_region(mask & raw, depth, r0, c0, plane, frame, cfg)
         if len(footprint) < MIN_FACE_PIXELS:
             footprint = on_face
         candidates = [("face", top, footprint, None, quality)]
         sides = [f for f in faces if f is not face]
         if sides:  # the box frame that fits all its kept faces at once
-            rot = _joint_axes(face, sides)
+            rot = joint_axes(face, sides)
             on_top = cloud[np.abs(face.height(cloud)) <= cfg.face_distance_m]
             joint = Plane(rot[:, 2], -float(np.median(on_top @ rot[:, 2])))
-            joint_top = _Top.of_face(joint, on_top, frame, cfg)
+            joint_top = TopFace.of_face(joint, on_top, frame, cfg)
             if not joint_top.tilted:
                 joint = Plane(joint_top.normal, joint_top.offset)
-            joint_print = _face_region(mask & raw, depth, r0, c0, joint, frame, cfg)
+            joint_print = face_region(mask & raw, depth, r0, c0, joint, frame, cfg)
             if len(joint_print) < MIN_FACE_PIXELS:
                 joint_print = on_top
             candidates.append(("faces", joint_top, joint_print, rot[:, 0], replace(quality)))
@@ -371,10 +347,10 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
     for name, top, footprint, x_hint, quality in candidates:
         if top.height_m <= 0:
             continue
-        box = _box_geometry(footprint, top, pixel_m, frame, x_hint)
+        box = box_top(footprint, top, pixel_m, frame, x_hint)
         support = find_support(obj.id, box.top_corners_uv, lowest, obj.held, frame.scene, cfg)
-        record = _box_record(obj, box, support.bottom_m, frame, quality, mask_px, visible)
-        quality.confidence = _confidence(cloud, record, frame, cfg)
+        record = box_record(obj, box, support.bottom_m, frame, quality, mask_px, visible)
+        quality.confidence = box_confidence(cloud, record, frame, cfg)
         # the joint frame ("faces", listed last) uses more of the evidence: it wins ties
         if best is None or quality.confidence >= best[0].fit_quality.confidence:
             best = (record, support, name)
@@ -393,386 +369,13 @@ def _fit_one(obj: ObjectRecord, frame: _Frame, cfg: FitConfig, info: FrameFitInf
             "%s: object %d is held by the robot; it is left out of the pick order",
             info.sample_id, obj.id,
         )  # fmt: skip
-    flags = _fit_flags(
+    flags = box_flags(
         record, obj, support, concave, len(cloud), visible, eroded & raw, r0, c0, frame, cfg
     )
     quality.note = "; ".join(notes)
     if quality.note:
         info.notes[obj.id] = quality.note
     return replace(record, fit_flags=flags)
-
-
-@dataclass(frozen=True)
-class _Top:
-    """The top face: normal (3,) unit, camera frame (the table's for a level face);
-    offset: its plane's d (n . p + d = 0); height_m: its height above the table where
-    level (the highest corner decides for a tilted face)."""
-
-    normal: np.ndarray
-    offset: float
-    height_m: float
-    tilted: bool
-
-    @classmethod
-    def level(cls, height: float, frame: _Frame) -> _Top:
-        return cls(frame.plane.normal, frame.plane.offset - height, height, False)
-
-    @classmethod
-    def of_face(cls, face: Plane, on_face: np.ndarray, frame: _Frame, cfg: FitConfig) -> _Top:
-        heights = frame.plane.height(on_face)
-        if tilt_deg(face.normal, frame.plane.normal) < cfg.level_max_tilt_deg:
-            return cls.level(float(np.median(heights)), frame)
-        return cls(face.normal, face.offset, float(np.max(heights)), True)
-
-
-def _joint_axes(top: Plane, sides: list[Plane]) -> np.ndarray:
-    """(3, 3) rotation, camera frame, columns the box's x, y, z: the proper rotation that
-    best matches (weighted by inlier share; orthogonal Procrustes) z to the top face's
-    normal and x, y to the side faces' normals (the first side is x unless that makes the
-    visible faces a left-handed frame)."""
-    normals = [top.normal, *[f.normal for f in sides[:2]]]
-    weights = [top.inlier_ratio, *[f.inlier_ratio for f in sides[:2]]]
-    axes = [2, 0, 1]
-    if len(normals) == 3 and np.linalg.det(np.column_stack(normals[1:] + normals[:1])) < 0:
-        axes = [2, 1, 0]
-    m = sum(w * np.outer(n, np.eye(3)[a]) for n, w, a in zip(normals, weights, axes, strict=False))
-    u, _, vt = np.linalg.svd(m)
-    fix = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)) or 1.0)])
-    return u @ fix @ vt
-
-
-def _face_width(points: np.ndarray) -> float:
-    """Width (m) of a face's (N, 3) points across their minor in-plane axis (2nd-98th percentile)."""
-    centred = points - points.mean(axis=0)
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    across = centred @ vt[1]
-    return float(np.percentile(across, 98) - np.percentile(across, 2))
-
-
-def _confidence(cloud: np.ndarray, record: ObjectRecord, frame: _Frame, cfg: FitConfig) -> float:
-    """The share of the object's (N, 3) camera-frame ``cloud`` points that the box would
-    show the camera: each point's ray enters the box within 2 x ``face_distance_m`` of it
-    (``fitcheck.depth_agreement``). A box fitted level over a leaning object hides the
-    points under its top; one fitted on a side face misses the rest."""
-    if not len(cloud):
-        return 0.0
-    return float(np.mean(depth_agreement(cloud, record, frame.t_wc, 2 * cfg.face_distance_m)))
-
-
-@dataclass(frozen=True)
-class _BoxGeometry:
-    """A box's top face: centre (3,), x axis (3,) and normal (3,), camera frame; length,
-    width (m); top_corners_uv: (4, 2) its corners in table coordinates."""
-
-    top_centre: np.ndarray
-    x_axis: np.ndarray
-    normal: np.ndarray
-    length: float
-    width: float
-    top_corners_uv: np.ndarray
-    top_corner_heights: np.ndarray
-
-
-def _box_geometry(
-    footprint: np.ndarray,
-    top: _Top,
-    pixel_m: float,
-    frame: _Frame,
-    x_hint: np.ndarray | None = None,
-) -> _BoxGeometry:
-    """The top face rectangle of ``footprint`` (N, 3) camera points seen along ``top.normal``.
-
-    Its sides: along ``x_hint`` (3,), camera frame (a second face's normal), projected on
-    the top plane, when given; else the footprint's minimum-area rectangle. x is the
-    longer side.
-    """
-    b1, b2 = plane_basis(Plane(top.normal, top.offset), frame.e1)
-    uv = np.stack([footprint @ b1, footprint @ b2], axis=1)
-    hint = None if x_hint is None else np.array([x_hint @ b1, x_hint @ b2])
-    if hint is not None and np.linalg.norm(hint) > 0.5:  # the hint lies mostly in the top plane
-        axis = hint / np.linalg.norm(hint)
-        if np.ptp(uv @ axis) < np.ptp(uv @ np.array([-axis[1], axis[0]])):
-            axis = np.array([-axis[1], axis[0]])  # x along the longer side
-    else:
-        (_, _), (w, h), angle = cv2.minAreaRect(uv.astype(np.float32))
-        theta = math.radians(angle) + (0.0 if w >= h else math.pi / 2)
-        axis = np.array([math.cos(theta), math.sin(theta)])
-    side = np.array([-axis[1], axis[0]])
-    a, b = uv @ axis, uv @ side
-    length = float(a.max() - a.min()) + pixel_m
-    width = float(b.max() - b.min()) + pixel_m
-    mid = 0.5 * (a.max() + a.min()) * axis + 0.5 * (b.max() + b.min()) * side
-    centre = mid[0] * b1 + mid[1] * b2 - top.offset * top.normal  # on the top plane
-    x_cam = axis[0] * b1 + axis[1] * b2
-    y_cam = np.cross(top.normal, x_cam)
-    corners = np.array(
-        [
-            centre + sx * 0.5 * length * x_cam + sy * 0.5 * width * y_cam
-            for sx in (-1, 1)
-            for sy in (-1, 1)
-        ]
-    )  # (4, 3)
-    corners_uv = np.stack([corners @ frame.e1, corners @ frame.e2], axis=1)
-    return _BoxGeometry(
-        centre, x_cam, top.normal, length, width, corners_uv, frame.plane.height(corners)
-    )
-
-
-def _edge_free_footprint(
-    sel: np.ndarray,
-    depth: np.ndarray,
-    r0: int,
-    c0: int,
-    frame: _Frame,
-    cfg: FitConfig,
-    cloud: np.ndarray,
-) -> np.ndarray:
-    """(N, 3) footprint points of an object without a top face: the gated ``sel`` pixels
-    whose 3 x 3 neighbourhood spans at most ``edge_jump_m`` of depth (mixed-depth pixels
-    along silhouette edges stretch a footprint along the view rays); ``cloud`` when too
-    few remain."""
-    kernel = np.ones((3, 3), np.uint8)
-    high = cv2.dilate(depth, kernel)
-    low = cv2.erode(np.where(depth > 0, depth, np.float32(1e6)).astype(np.float32), kernel)
-    steady = (high - low) <= cfg.edge_jump_m
-    points = _gated_points(sel & steady, r0, c0, frame, cfg)
-    if len(points) < cfg.min_points:
-        return cloud
-    kept = _clean_cloud(points, cfg)
-    return kept if len(kept) >= cfg.min_points else cloud
-
-
-def _crop(mask: np.ndarray, pad: int) -> tuple[tuple[int, int], np.ndarray] | None:
-    x0, y0, x1, y1 = (int(v) for v in mask_bbox(mask))
-    if x1 == 0:
-        return None
-    h, w = mask.shape
-    r0, c0 = max(0, y0 - pad), max(0, x0 - pad)
-    r1, c1 = min(h, y1 + pad), min(w, x1 + pad)
-    return (r0, c0), mask[r0:r1, c0:c1]
-
-
-def _gated_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame, cfg: FitConfig) -> np.ndarray:
-    """(N, 3) camera points of the selected crop pixels that pass the height and depth gates."""
-    points = _crop_points(sel, r0, c0, frame)
-    z = points[:, 2]
-    keep = (frame.plane.height(points) >= cfg.min_height_m) & (
-        np.abs(z - np.median(z)) <= cfg.depth_gate_m
-    )
-    return points[keep]
-
-
-def _crop_points(sel: np.ndarray, r0: int, c0: int, frame: _Frame) -> np.ndarray:
-    """(N, 3) camera points of the ``sel`` pixels of the crop whose top-left pixel is (r0, c0)."""
-    rows, cols = np.nonzero(sel)
-    return backproject(frame.depth, frame.k, rows + r0, cols + c0)
-
-
-def _clean_cloud(points: np.ndarray, cfg: FitConfig) -> np.ndarray:
-    """Voxel-downsample and drop statistical outliers: (N, 3) -> (M, 3) camera frame."""
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud = cloud.voxel_down_sample(cfg.voxel_m)
-    if len(cloud.points) > cfg.outlier_neighbors:
-        cloud, _ = cloud.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std_ratio)
-    return np.asarray(cloud.points)
-
-
-def _faces(
-    cloud: np.ndarray, table: Plane, cfg: FitConfig, width_pad_m: float = 0.0
-) -> tuple[list[Plane], Plane | None, bool]:
-    """The object's visible faces, its top face (or None), and whether a flat face was refused.
-
-    Up to ``face_max_planes`` rounds: the largest plane of the points not yet explained
-    (``_largest_plane``), kept as a face when it is supported (at least ``min_points``
-    inliers; unless it is level, ``face_min_width_m`` wide, holding ``tilt_min_share`` of
-    the points, and its normal sure within
-    ``face_max_normal_error_deg``, else the search stops; ``width_pad_m`` is added to
-    the width measured on the points, the margin lost to the mask's erosion) and within
-    ``face_square_deg`` of perpendicular to every face kept before it. Each face's
-    ``inlier_ratio`` is its share of the whole cloud. The top is the most upward face
-    (faces within ``level_max_tilt_deg`` all count as level: the largest of them)
-    tilted at most ``face_max_tilt_deg`` on which almost all points lie at or below it (at
-    most ``face_max_above_fraction`` more than 2 x ``face_distance_m`` above): a bowl's
-    inside or a slice of a cup's wall fails. A refused face within ``concave_max_tilt_deg``
-    of level is a concave inside and the fit falls back to the highest points; after a
-    steeper one (a side wall with points above it) the next most upward face is tried.
-    """
-    faces: list[Plane] = []
-    square = math.sin(math.radians(cfg.face_square_deg))
-    remaining = cloud
-    for attempt in range(cfg.face_max_planes):
-        if len(remaining) < cfg.min_points:
-            break
-        plane, inliers = _largest_plane(remaining, cfg, cfg.seed + attempt)
-        count = int(inliers.sum())
-        on_plane, remaining = remaining[inliers], remaining[~inliers]
-        if count < cfg.min_points:
-            break
-        if any(abs(float(plane.normal @ f.normal)) > square for f in faces):
-            continue
-        if tilt_deg(plane.normal, table.normal) >= cfg.level_max_tilt_deg:
-            width = _face_width(on_plane) + width_pad_m
-            unsure = math.degrees(math.atan(2 * math.sqrt(3) * plane.residual / width))
-            if unsure > cfg.face_max_normal_error_deg:
-                break  # the largest plane left is this noisy: the smaller ones are no surer
-            if width < cfg.face_min_width_m or count < cfg.tilt_min_share * len(cloud):
-                continue
-        plane.inlier_ratio = count / len(cloud)
-        faces.append(plane)
-    tilts = [tilt_deg(f.normal, table.normal) for f in faces]
-    # most upward first; level faces all count as level, the largest (found first) first
-    upward = sorted(
-        (t if t >= cfg.level_max_tilt_deg else 0.0, k)
-        for k, t in enumerate(tilts)
-        if t <= cfg.face_max_tilt_deg
-    )
-    for tilt, k in upward:
-        above = float(np.mean(faces[k].height(cloud) > 2 * cfg.face_distance_m))
-        if above <= cfg.face_max_above_fraction:
-            return faces, faces[k], False
-        if tilt <= cfg.concave_max_tilt_deg:  # a bowl's inside: its walls are no top either
-            return faces, None, True
-    return faces, None, False
-
-
-def _largest_plane(points: np.ndarray, cfg: FitConfig, seed: int) -> tuple[Plane, np.ndarray]:
-    """The plane of (N, 3) ``points`` with the most inliers after settling, and its inliers.
-
-    Candidates are found and compared on at most ``face_ransac_points`` of the points
-    (every k-th, so the subset does not depend on ``seed``); the winner is settled again
-    on all of them. The
-    ``FACE_CANDIDATES`` best RANSAC hypotheses are each refitted to their own inliers
-    until those stop changing (``plane.settle_plane``); the largest settled plane wins
-    (ties: the higher plane, then the normal's components). Taking the largest settled
-    plane, not the best raw hypothesis, makes the choice depend on the points, not on
-    the seed.
-    """
-    distance = cfg.face_distance_m
-    sub = points
-    if len(points) > cfg.face_ransac_points:  # every k-th point: the same for every seed
-        sub = points[:: math.ceil(len(points) / cfg.face_ransac_points)]
-    best: tuple[tuple, Plane, np.ndarray] | None = None
-    settled: list[np.ndarray] = []
-    for guess in ransac_candidates(sub, distance, cfg.face_ransac_iters, seed, FACE_CANDIDATES):
-        inliers = np.abs(guess.height(sub)) <= distance
-        need = SAME_BASIN * inliers.sum()
-        if any((inliers & done).sum() >= need for done in settled):
-            continue  # it would settle where an earlier hypothesis did
-        plane, inliers = settle_plane(sub, guess, inliers, distance)
-        settled.append(inliers)
-        key = (-int(inliers.sum()), round(plane.offset, 4), *np.round(-plane.normal, 3).tolist())
-        if best is None or key < best[0]:
-            best = (key, plane, inliers)
-    if best is None:  # fewer than 3 points
-        return Plane(np.array([0.0, 0.0, -1.0]), 0.0), np.zeros(len(points), dtype=bool)
-    if sub is points:
-        return best[1], best[2]
-    plane = best[1]
-    return settle_plane(points, plane, np.abs(plane.height(points)) <= distance, distance)
-
-
-def _face_region(
-    mask: np.ndarray,
-    depth: np.ndarray,
-    r0: int,
-    c0: int,
-    face: Plane,
-    frame: _Frame,
-    cfg: FitConfig,
-) -> np.ndarray:
-    """(N, 3) camera points of the top face: on its plane, inside the mask, largest connected part."""
-    sel = mask & (depth > 0)
-    rows, cols = np.nonzero(sel)
-    points = _crop_points(sel, r0, c0, frame)
-    on = np.abs(face.height(points)) <= cfg.face_distance_m
-    image = np.zeros(mask.shape, np.uint8)
-    image[rows[on], cols[on]] = 1
-    count, comps, stats, _ = cv2.connectedComponentsWithStats(image, connectivity=8)
-    if count <= 1:
-        return points[:0]
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    return points[on & (comps[rows, cols] == largest)]
-
-
-def _box_record(
-    obj: ObjectRecord,
-    box: _BoxGeometry,
-    bottom_m: float,
-    frame: _Frame,
-    quality: FitQuality,
-    mask_px: int,
-    visible: float,
-) -> ObjectRecord:
-    """The box under the top face ``box`` whose lowest corner is ``bottom_m`` above the table.
-
-    Its height along its own z (the top face's normal) is (lowest top corner height -
-    bottom) / cos(tilt): a level box spans bottom .. top; a leaning one touches the
-    bottom with its lowest edge.
-    """
-    cos_tilt = float(box.normal @ frame.plane.normal)
-    height = max(float(box.top_corner_heights.min()) - bottom_m, 0.0) / max(cos_tilt, 1e-6)
-    center_cam = box.top_centre - 0.5 * height * box.normal
-    rot_cam = np.column_stack([box.x_axis, np.cross(box.normal, box.x_axis), box.normal])
-    rot_world = frame.t_wc[:3, :3] @ rot_cam
-    if rot_world[0, 0] < 0:  # yaw in (-90, 90]: turn the box half a turn about its z
-        rot_world[:, :2] *= -1.0
-    center_world = frame.t_wc[:3, :3] @ center_cam + frame.t_wc[:3, 3]
-    rotation = Rotation.from_matrix(rot_world)
-    return replace(
-        obj,
-        center_world=tuple(float(x) for x in center_world),
-        quat_world=tuple(float(x) for x in rotation.as_quat()),  # scipy's order is xyzw
-        euler_world=tuple(float(x) for x in rotation.as_euler("xyz")),  # extrinsic, like pybullet
-        extent=(box.length, box.width, float(height)),
-        center_cam=tuple(float(x) for x in center_cam),
-        visible_px=mask_px,
-        visibility=visible,
-        fit_quality=quality,
-    )
-
-
-def _fit_flags(
-    record: ObjectRecord,
-    obj: ObjectRecord,
-    support: Support,
-    concave: bool,
-    num_points: int,
-    visible: float,
-    sensor: np.ndarray,
-    r0: int,
-    c0: int,
-    frame: _Frame,
-    cfg: FitConfig,
-) -> tuple[str, ...]:
-    """The ``FIT_FLAGS`` that apply to a fitted ``record``; ``sensor``: (h, w) bool crop of
-    the eroded mask's sensor-depth pixels."""
-    flags = set(obj.fit_flags) & {HELD}
-    if support.bottom_m > cfg.table_contact_m:
-        flags.add("off_table")
-    if concave:
-        flags.add("concave")
-    if num_points < cfg.few_points:
-        flags.add("few_points")
-    if visible < cfg.min_sensor_fraction:
-        flags.add("mostly_inpainted")
-    heights = frame.plane.height(_crop_points(sensor, r0, c0, frame))
-    top = _top_height(record, frame)
-    if heights.size and float(np.mean(heights > top + POINTS_ABOVE_M)) > cfg.points_above_fraction:
-        flags.add("points_above_box")
-    if not cfg.min_plausible_height_m <= record.extent[2] <= cfg.max_plausible_height_m:
-        flags.add("implausible_height")
-    if record.fit_quality.confidence < cfg.confidence_floor:
-        flags.add(LOW_CONFIDENCE)
-    return tuple(f for f in FIT_FLAGS if f in flags)
-
-
-def _top_height(record: ObjectRecord, frame: _Frame) -> float:
-    """Height (m) above the table of the box's highest corner."""
-    rot = Rotation.from_quat(record.quat_world).as_matrix()
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    corners = np.asarray(record.center_world) + (signs * 0.5 * np.asarray(record.extent)) @ rot.T
-    t_cw = np.linalg.inv(frame.t_wc)
-    return float(frame.plane.height(corners @ t_cw[:3, :3].T + t_cw[:3, 3]).max())
 
 
 def _with_fit(obj: ObjectRecord, quality: FitQuality, mask_px: int, visible: float) -> ObjectRecord:
@@ -798,7 +401,3 @@ def _finish(info: FrameFitInfo, objects: list[ObjectRecord], start: float) -> Fr
     info.num_fitted = len(objects) - failed
     info.seconds = time.perf_counter() - start
     return info
-
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))

@@ -46,7 +46,7 @@ class FitConfig:
     outlier_std_ratio: float = 2.0
     face_distance_m: float = 0.004
     face_ransac_iters: int = 500
-    """RANSAC hypotheses per face; the best ``boxfit.FACE_CANDIDATES`` are refitted to
+    """RANSAC hypotheses per face; the best ``faces.FACE_CANDIDATES`` are refitted to
     their own inliers, so a face is found from any hypothesis near it, not only from an
     exact one."""
     face_max_tilt_deg: float = 60.0
