@@ -20,285 +20,37 @@ mirror of every pose, colour jitter) with a generator seeded by
 ``(seed, epoch, row index)``, so an item's augmentation does not depend on which
 worker reads it, and finally a ``transform(Sample) -> dict``
 (default ``sample_arrays``).
+
+The torch-free parts live beside this module: ``schemas.augment`` (``Augment``,
+``hflip_sample``, ``color_jitter``), ``schemas.arrays`` (``sample_arrays``,
+``object_ranks``) and ``schemas.row_groups`` (``RowGroup``, ``list_row_groups``, the
+row-group reader). ``Augment``, ``sample_arrays`` and ``list_row_groups`` are also
+importable from here, as the README shows.
 """
 
 from __future__ import annotations
 
 import bisect
-import dataclasses
 import os
-from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
 import torch
-from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
-from schemas.cache import CacheFile, cache_files, is_cache, resize_sample
-from schemas.codec import decode_row
-from schemas.errors import DamagedFile
-from schemas.io import open_dataset, parquet_file
-from schemas.records import SIM_CATEGORIES, ObjectRecord, Sample
+from schemas.arrays import sample_arrays
+from schemas.augment import Augment
+from schemas.cache import resize_sample
+from schemas.records import Sample
+from schemas.row_groups import RowGroup, RowReader, decode_item, list_row_groups, source_scale
 
 Transform = Callable[[Sample], dict]
-
-
-# ----------------------------------------------------------------------------- augmentation
-
-
-@dataclass
-class Augment:
-    """Training augmentation; all image and pose changes are applied consistently.
-
-    hflip_prob: probability of a horizontal image flip (= a mirrored scene: poses,
-    boxes, intrinsics and the end effector mirrored with it). brightness / contrast /
-    saturation: maximum relative change, drawn uniformly in [1 - x, 1 + x].
-    """
-
-    hflip_prob: float = 0.5
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.hflip_prob <= 1.0:
-            raise ValueError(f"hflip_prob must be in [0, 1], got {self.hflip_prob}")
-        for name in ("brightness", "contrast", "saturation"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-
-    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        if rng.random() < self.hflip_prob:
-            sample = hflip_sample(sample)
-        factors = rng.uniform(-1.0, 1.0, size=3) * (self.brightness, self.contrast, self.saturation)
-        return dataclasses.replace(sample, rgb=color_jitter(sample.rgb, 1.0 + factors))
-
-
-def color_jitter(rgb: np.ndarray, factors: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 -> uint8 with brightness, contrast, saturation scaled by ``factors`` (3,)."""
-    x = rgb.astype(np.float32) * factors[0]
-    x = (x - x.mean()) * factors[1] + x.mean()
-    gray = x @ np.array([0.299, 0.587, 0.114], np.float32)
-    x = (x - gray[..., None]) * factors[2] + gray[..., None]
-    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
-
-
-def hflip_sample(sample: Sample) -> Sample:
-    """Mirror image columns and every pose with them (camera x -> -x), keeping T_wc.
-
-    The mirror in world is A = R_wc diag(-1, 1, 1) R_wc^T about the camera's y-z plane;
-    a box rotation R becomes A R diag(-1, 1, 1) (proper again; a box is symmetric under
-    flipping its x axis). Pixel x -> W - x (continuous), so cx -> W - cx and
-    bbox x0, x1 -> W - x1, W - x0.
-    """
-    w = sample.width
-    t_wc = sample.cam_to_world
-    mirror_c = np.diag([-1.0, 1.0, 1.0])
-    a = t_wc[:3, :3] @ mirror_c @ t_wc[:3, :3].T
-
-    def point(p: np.ndarray) -> np.ndarray:
-        return a @ (np.asarray(p) - t_wc[:3, 3]) + t_wc[:3, 3]
-
-    def rot(quat: np.ndarray) -> Rotation:
-        return Rotation.from_matrix(a @ Rotation.from_quat(quat).as_matrix() @ mirror_c)
-
-    objects = []
-    for o in sample.objects:
-        r = rot(o.quat_world)
-        x0, y0, x1, y1 = o.bbox_2d
-        box = (0.0, 0.0, 0.0, 0.0) if x1 <= x0 else (w - x1, y0, w - x0, y1)
-        cc = o.center_cam
-        objects.append(
-            dataclasses.replace(
-                o,
-                center_world=tuple(point(o.center_world)),
-                quat_world=tuple(r.as_quat()),
-                euler_world=tuple(r.as_euler("xyz")),
-                center_cam=(-cc[0], cc[1], cc[2]),
-                bbox_2d=box,
-            )
-        )
-    k = sample.intrinsics.copy()
-    k[0, 2] = w - k[0, 2]
-    ee = sample.ee_pose
-    ee_new = np.concatenate([point(ee[:3]), rot(ee[3:7]).as_quat()])
-    return dataclasses.replace(
-        sample,
-        rgb=np.ascontiguousarray(sample.rgb[:, ::-1]),
-        depth=np.ascontiguousarray(sample.depth[:, ::-1]),
-        instances=np.ascontiguousarray(sample.instances[:, ::-1]),
-        intrinsics=k,
-        ee_pose=ee_new,
-        objects=objects,
-    )
-
-
-# ----------------------------------------------------------------------------- tensors
-
-
-def object_ranks(objects: Sequence[ObjectRecord], order: Sequence[int]) -> np.ndarray:
-    """(N,) int64: each object's position in ``order`` (ids, first pick first); -1 if absent."""
-    pos = {int(i): r for r, i in enumerate(order)}
-    return np.array([pos.get(int(o.id), -1) for o in objects], dtype=np.int64)
-
-
-def sample_arrays(
-    sample: Sample,
-    max_objects: int = 64,
-    categories: Sequence[str] = SIM_CATEGORIES,
-    compact: bool = False,
-) -> dict:
-    """A ``Sample`` as fixed-shape arrays that the default collate stacks.
-
-    image (4, H, W) float32: RGB in [0, 1], depth in metres (0 = missing); with
-    ``compact=True`` instead rgb (3, H, W) uint8 and depth (1, H, W) float32 metres, 2.3x
-    fewer bytes through the DataLoader's shared memory (``image_from_compact`` makes the
-    same ``image`` on the device: uint8 is how a GPU trainer should ship pixels);
-    ee_pose (7,), intrinsics (3, 3), cam_to_world (4, 4) float32;
-    obj_* padded to ``max_objects`` (M): obj_mask (M,) bool, obj_id (M,) int64,
-    obj_class (M,) int64 index into ``categories`` (-1 = other), obj_rank (M,) int64
-    (-1 = not in ``order``), obj_center_world / obj_center_cam / obj_extent (M, 3),
-    obj_quat_world (M, 4) xyzw, obj_bbox_2d (M, 4) pixels; float32, metres.
-    """
-    objs = sample.objects
-    n = len(objs)
-    if n > max_objects:
-        raise ValueError(f"{sample.sample_id}: {n} objects > max_objects={max_objects}; raise it")
-    cat_index = {c: i for i, c in enumerate(categories)}
-
-    def pad(values: list, width: int, dtype: type) -> np.ndarray:
-        out = np.zeros((max_objects, width), dtype=dtype)
-        if n:
-            out[:n] = np.asarray(values, dtype=np.float64).reshape(n, width)
-        return out
-
-    mask = np.zeros(max_objects, bool)
-    mask[:n] = True
-    ids = np.zeros(max_objects, np.int64)
-    ids[:n] = [o.id for o in objs]
-    cls = np.full(max_objects, -1, np.int64)
-    cls[:n] = [cat_index.get(o.category, -1) for o in objs]
-    rank = np.full(max_objects, -1, np.int64)
-    rank[:n] = object_ranks(objs, sample.order)
-    h, w = sample.depth.shape
-    if compact:
-        pixels = {
-            "rgb": np.ascontiguousarray(sample.rgb.transpose(2, 0, 1)),
-            "depth": sample.depth.reshape(1, h, w).astype(np.float32),
-        }
-    else:  # one float32 buffer, written in two passes (memory bandwidth bounds the loader)
-        image = np.empty((4, h, w), np.float32)
-        np.divide(sample.rgb.transpose(2, 0, 1), np.float32(255.0), out=image[:3])
-        image[3] = sample.depth
-        pixels = {"image": image}
-    return {
-        "sample_id": sample.sample_id,
-        **pixels,
-        "ee_pose": np.asarray(sample.ee_pose, np.float32),
-        "intrinsics": np.asarray(sample.intrinsics, np.float32),
-        "cam_to_world": np.asarray(sample.cam_to_world, np.float32),
-        "obj_mask": mask,
-        "obj_id": ids,
-        "obj_class": cls,
-        "obj_rank": rank,
-        "obj_center_world": pad([o.center_world for o in objs], 3, np.float32),
-        "obj_center_cam": pad([o.center_cam for o in objs], 3, np.float32),
-        "obj_extent": pad([o.extent for o in objs], 3, np.float32),
-        "obj_quat_world": pad([o.quat_world for o in objs], 4, np.float32),
-        "obj_bbox_2d": pad([o.bbox_2d for o in objs], 4, np.float32),
-    }
 
 
 def image_from_compact(batch: dict) -> torch.Tensor:
     """(B, 4, H, W) float32 ``image`` from a compact batch's ``rgb`` (B, 3, H, W) uint8 and
     ``depth`` (B, 1, H, W) float32, on their device; equal to ``sample_arrays``' image."""
     return torch.cat([batch["rgb"].float() / 255.0, batch["depth"].float()], dim=1)
-
-
-# ----------------------------------------------------------------------------- datasets
-
-
-@dataclass(frozen=True)
-class RowGroup:
-    """One Parquet row group (or one cached sample): ``file`` path, ``index`` in the file,
-    ``rows``, ``start`` (global row)."""
-
-    file: str
-    index: int
-    rows: int
-    start: int
-
-
-def source_scale(path: str | os.PathLike) -> float:
-    """The scale of the images stored under ``path``: 1.0 for shards, a cache's own scale."""
-    return cache_files(path)[1] if is_cache(path) else 1.0
-
-
-def list_row_groups(path: str | os.PathLike) -> list[RowGroup]:
-    """Row groups of a benchmark (folder or file) from Parquet metadata, in file order; for
-    a cache folder one group per sample (a record batch of its Arrow files)."""
-    groups, start = [], 0
-    if is_cache(path):
-        for f in cache_files(path)[0]:
-            for i in range(len(CacheFile(f))):
-                groups.append(RowGroup(str(f), i, 1, start))
-                start += 1
-        return groups
-    for f in open_dataset(path, kind="sample").files:
-        meta = parquet_file(f).metadata
-        for i in range(meta.num_row_groups):
-            rows = meta.row_group(i).num_rows
-            groups.append(RowGroup(f, i, rows, start))
-            start += rows
-    return groups
-
-
-@dataclass(frozen=True)
-class _CachedRow:
-    """A sample in a cache file, decoded on demand (``decode``)."""
-
-    file: CacheFile
-    index: int
-
-
-OPEN_CACHE_FILES = 32
-"""Cache files a reader keeps open (memory-mapped), least recently used closed first."""
-
-
-class _Reader:
-    """Reads row groups; keeps up to ``OPEN_CACHE_FILES`` cache files open per process."""
-
-    def __init__(self) -> None:
-        self._files: OrderedDict[str, CacheFile] = OrderedDict()
-
-    def __getstate__(self) -> dict:
-        return {"_files": OrderedDict()}  # memory maps do not travel to DataLoader workers
-
-    def rows(self, group: RowGroup) -> list:
-        if group.file.endswith(".parquet"):
-            return read_row_group(group.file, group.index)
-        f = self._files.pop(group.file, None) or CacheFile(group.file)
-        self._files[group.file] = f
-        while len(self._files) > OPEN_CACHE_FILES:
-            self._files.popitem(last=False)
-        return [_CachedRow(f, group.index)]
-
-
-def read_row_group(file: str, index: int) -> list[dict]:
-    """Rows of one row group, page checksums verified (``DamagedFile`` names the file)."""
-    try:
-        return parquet_file(file).read_row_group(index).to_pylist()
-    except (pa.ArrowInvalid, OSError) as e:
-        raise DamagedFile(f"{file}: damaged Parquet data in row group {index} ({e})") from None
-
-
-def _decode(row: dict | _CachedRow) -> Sample:
-    if isinstance(row, _CachedRow):
-        return row.file.sample(row.index)
-    return decode_row(row)
 
 
 def _resolve_scale(scale: float | None, stored: float) -> float:
@@ -369,7 +121,7 @@ class BenchmarkDataset(Dataset):
             self.samples = list(source)
         self.pipeline = _Pipeline(transform, augment, scale, seed, stored)
         self._starts = [g.start for g in self.groups]
-        self._reader = _Reader()
+        self._reader = RowReader()
         self._cache: tuple[RowGroup | None, list] = (None, [])
 
     def set_epoch(self, epoch: int) -> None:
@@ -389,7 +141,7 @@ class BenchmarkDataset(Dataset):
         group = self.groups[bisect.bisect_right(self._starts, index) - 1]
         if self._cache[0] != group:
             self._cache = (group, self._reader.rows(group))
-        return _decode(self._cache[1][index - group.start])
+        return decode_item(self._cache[1][index - group.start])
 
     def __getitem__(self, index: int) -> dict:
         return self.pipeline(self.sample(index), index)
@@ -419,7 +171,7 @@ class StreamingBenchmark(IterableDataset):
         super().__init__()
         self.groups = list_row_groups(path)
         self.pipeline = _Pipeline(transform, augment, scale, seed, source_scale(path))
-        self._reader = _Reader()
+        self._reader = RowReader()
         self.seed, self.shuffle = seed, shuffle
         dist = torch.distributed
         initialised = dist.is_available() and dist.is_initialized()
@@ -482,7 +234,7 @@ class StreamingBenchmark(IterableDataset):
                 if limit is not None and position >= limit:
                     return
                 if position >= skip:
-                    item = self.pipeline(_decode(rows[i]), group.start + int(i))
+                    item = self.pipeline(decode_item(rows[i]), group.start + int(i))
                     item.update(stream=stream, position=position)
                     yield item
                 position += 1
@@ -543,7 +295,7 @@ class GlobalBatches(IterableDataset):
         self.batch_size, self.seed, self.shuffle = batch_size, seed, shuffle
         self.rank, self.world_size = rank, world_size
         self.start = 0
-        self._reader = _Reader()
+        self._reader = RowReader()
         self._last: tuple[int, list] = (-1, [])
 
     @property
@@ -580,7 +332,7 @@ class GlobalBatches(IterableDataset):
         else:
             if self._last[0] != g:
                 self._last = (g, self._reader.rows(group))
-            sample = _decode(self._last[1][i])
+            sample = decode_item(self._last[1][i])
         return self.pipeline(sample, group.start + int(i))
 
     def __iter__(self) -> Iterator[dict]:

@@ -7,13 +7,13 @@ from scipy.spatial.transform import Rotation
 torch = pytest.importorskip("torch")
 
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
+from schemas.augment import hflip_sample  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
 from schemas.io import ShardWriter, shard_path  # noqa: E402
 from schemas.torch_dataset import (  # noqa: E402
     Augment,
     BenchmarkDataset,
     StreamingBenchmark,
-    hflip_sample,
     list_row_groups,
     resize_sample,
     sample_arrays,
