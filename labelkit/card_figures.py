@@ -12,6 +12,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+FIGURE_DIR = "figures"
+EXAMPLE_FIGURE = "example_order.png"
+OBJECTS_FIGURE = "objects_per_sample.png"
+AGREEMENT_FIGURE = "label_agreement.png"
+PREVIEW_FIGURE = "depth_instances_preview.png"
+"""File names of the card's figures, under ``FIGURE_DIR`` beside the card."""
+
 FIGURE_BACKENDS = ("auto", "matplotlib", "cv2")
 
 AGREEMENT_BINS = 40

@@ -228,7 +228,7 @@ def test_header_is_hub_card_data_with_license_sizes_and_configs(tmp_path, stats)
 
 
 def test_size_categories_follow_the_hub_bins():
-    from labelkit.card import size_category
+    from labelkit.card_header import size_category
 
     assert [size_category(n) for n in (0, 999, 1000, 163_222, 10**7)] == [
         "n<1K", "n<1K", "1K<n<10K", "100K<n<1M", "10M<n<100M"
@@ -236,7 +236,7 @@ def test_size_categories_follow_the_hub_bins():
 
 
 def test_the_intro_names_the_labellers_used(tmp_path, stats):
-    from labelkit.card import labellers_sentence
+    from labelkit.card_sections import labellers_sentence
 
     assert "vision-language" not in write_card(tmp_path, stats, None, "cv2").read_text()
     stats.labelers = ["offline (n/a) simulated"]

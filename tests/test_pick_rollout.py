@@ -146,7 +146,7 @@ def test_the_generate_pick_table_is_typed_and_reaches_the_picker():
 
 
 def test_the_manifest_and_the_card_record_the_pick_settings_of_a_pick_rollout(tmp_path):
-    from labelkit.card import _rollout_pick_lines
+    from labelkit.card_sections import rollout_pick_lines
     from labelkit.config import load_config, to_dict
     from labelkit.manifest import init_manifest
     from labelkit.stages.aggregate import rollout_pick_settings
@@ -160,6 +160,6 @@ def test_the_manifest_and_the_card_record_the_pick_settings_of_a_pick_rollout(tm
     picked = rollout_pick_settings(tmp_path / "pick")
     assert picked["seal_radius"] == 0.009 and picked["settle"]["settle_hold_steps"] == 24
     assert rollout_pick_settings(tmp_path / "teleport") == {}  # set but never used
-    (line,) = _rollout_pick_lines(picked)
+    (line,) = rollout_pick_lines(picked)
     assert "`seal_radius = 0.009`" in line and "`settle.settle_hold_steps = 24`" in line
-    assert _rollout_pick_lines({}) == []
+    assert rollout_pick_lines({}) == []
