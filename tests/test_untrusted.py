@@ -131,6 +131,48 @@ class _Staged:
         return (_reconstruct, (np.ndarray, (0,), b"b"), self.state)
 
 
+def _nested_list_bomb(levels: int) -> list:
+    x: list = []
+    for _ in range(levels):
+        x = [x, x]  # one list named twice: 2^levels entries once expanded
+    return x
+
+
+def test_the_nested_list_bomb_is_refused_by_the_entry_budget(tmp_path, monkeypatch):
+    from generators.real.errors import RealDataError
+    from generators.real.readers import read_intrinsics
+    from generators.real.safe_pickle import MAX_CONTAINER_ELEMENTS, _Walk
+
+    data = pickle.dumps({"intrinsics": _nested_list_bomb(30)}, protocol=4)
+    assert len(data) < 2000
+    (tmp_path / "meta_data.pkl").write_bytes(data)
+    charges = []
+    charge = _Walk.charge
+    monkeypatch.setattr(_Walk, "charge", lambda self, n: (charges.append(n), charge(self, n)))
+    with pytest.raises(RealDataError, match="meta_data.pkl.*more entries") as info:
+        read_intrinsics(tmp_path / "meta_data.pkl", "00")
+    assert "\n" not in str(info.value)
+    assert sum(charges) > MAX_CONTAINER_ELEMENTS and len(charges) < 200  # stopped, not walked
+
+
+def test_shared_lists_stay_shared_and_a_self_holding_list_is_refused():
+    from generators.real.safe_pickle import UnsafePickleError, load_restricted
+
+    inner = [1, 2]
+    back = load_restricted(pickle.dumps({"a": inner, "b": inner, "c": _nested_list_bomb(8)}))
+    assert back["a"] is back["b"] and back["a"] == [1, 2]
+    assert back["c"][0] is back["c"][1]
+    loop: list = [1]
+    loop.append(loop)
+    with pytest.raises(UnsafePickleError, match="holds itself"):
+        load_restricted(pickle.dumps(loop))
+    deep: list = []
+    for _ in range(40):
+        deep = [deep]
+    with pytest.raises(UnsafePickleError, match="deeper than 32"):
+        load_restricted(pickle.dumps(deep))
+
+
 def test_genuine_side_files_still_read(assets):
     from generators.real.readers import read_ee_pose, read_intrinsics, read_pose
 

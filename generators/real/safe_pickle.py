@@ -20,6 +20,14 @@ against these before the array exists. ``_reconstruct`` returns a placeholder wh
 sub-arrays, no objects) and byte count, and only then builds the array; the placeholders
 are swapped for their arrays once the stream is read. A 1 kB pickle that names a
 200-million-element array is refused without allocating it.
+
+Containers are bounded the same way. A pickle can name one list many times (its memo),
+so 30 shared levels of ``x = [x, x]`` are a 1 kB file that stands for 2^30 elements.
+The walk over the loaded value visits each container once (shared references stay
+shared in the result) and charges every container its expanded size, the number of
+entries a consumer that copies or serialises the value would visit, against
+``MAX_CONTAINER_ELEMENTS``; it also refuses nesting deeper than ``MAX_DEPTH`` and a
+container that holds itself. The cost of reading is so bounded by the file's size.
 """
 
 from __future__ import annotations
@@ -45,6 +53,13 @@ MAX_ARRAY_ELEMENTS = 16
 
 MAX_TOTAL_ELEMENTS = 4096
 """Most elements all arrays of one side file may hold together."""
+
+MAX_CONTAINER_ELEMENTS = 65_536
+"""Most entries all containers (dict items, list and tuple items) of one side file may
+hold together, counted as expanded (a list reached twice counts twice). M2T2's has 12."""
+
+MAX_DEPTH = 32
+"""Deepest nesting of containers in a side file (M2T2's is 2)."""
 
 
 class UnsafePickleError(pickle.UnpicklingError):
@@ -189,27 +204,66 @@ class _Restricted(pickle.Unpickler):
 _PLAIN = (str, int, float, bool, bytes, type(None), np.generic)
 
 
-def _check_tree(value: object, depth: int = 0) -> object:
-    """``value`` with every placeholder swapped for its array; refuses anything not plain."""
-    if depth > 32:
-        raise UnsafePickleError("nested deeper than 32 levels")
-    if isinstance(value, _PendingArray):
-        if value.array is None:
-            raise UnsafePickleError("an array without data")
-        return value.array
-    if isinstance(value, np.ndarray):
-        if value.dtype.hasobject:
-            raise UnsafePickleError("object arrays are not allowed")
-        return value
-    if isinstance(value, dict):
-        return {_check_tree(k, depth + 1): _check_tree(v, depth + 1) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_check_tree(item, depth + 1) for item in value]
-    if isinstance(value, tuple):
-        return tuple(_check_tree(item, depth + 1) for item in value)
-    if not isinstance(value, _PLAIN):
-        raise UnsafePickleError(f"a {type(value).__name__} is not plain data")
-    return value
+class _Walk:
+    """One walk over a loaded value: swaps placeholders for arrays, visits each container
+    once (``done``: id -> (checked value, expanded size)) and charges expanded sizes
+    against ``left``."""
+
+    def __init__(self, max_entries: int) -> None:
+        self.left = int(max_entries)
+        self.done: dict[int, tuple[object, int]] = {}
+        self.open: set[int] = set()
+
+    def charge(self, n: int) -> None:
+        self.left -= n
+        if self.left < 0:
+            raise UnsafePickleError(
+                "the containers hold more entries than a frame's side data allows "
+                f"({MAX_CONTAINER_ELEMENTS}, counting shared ones each time they appear)"
+            )
+
+    def check(self, value: object, depth: int = 0) -> tuple[object, int]:
+        """(``value`` checked, its expanded entry count); refuses anything not plain."""
+        if isinstance(value, _PendingArray):
+            if value.array is None:
+                raise UnsafePickleError("an array without data")
+            return value.array, 0
+        if isinstance(value, np.ndarray):
+            if value.dtype.hasobject:
+                raise UnsafePickleError("object arrays are not allowed")
+            return value, 0
+        if not isinstance(value, (dict, list, tuple)):
+            if not isinstance(value, _PLAIN):
+                raise UnsafePickleError(f"a {type(value).__name__} is not plain data")
+            return value, 0
+        if depth >= MAX_DEPTH:
+            raise UnsafePickleError(f"nested deeper than {MAX_DEPTH} levels")
+        key = id(value)
+        if key in self.done:
+            checked, size = self.done[key]
+            self.charge(size)
+            return checked, size
+        if key in self.open:
+            raise UnsafePickleError(f"a {type(value).__name__} that holds itself")
+        self.open.add(key)
+        items = value.items() if isinstance(value, dict) else ((v,) for v in value)
+        parts, size = [], 0
+        for item in items:
+            self.charge(1)
+            size += 1
+            checked_item = []
+            for part in item:
+                checked_part, n = self.check(part, depth + 1)
+                checked_item.append(checked_part)
+                size += n
+            parts.append(checked_item)
+        self.open.discard(key)
+        if isinstance(value, dict):
+            checked = {k: v for k, v in parts}
+        else:
+            checked = type(value)(p for (p,) in parts)
+        self.done[key] = (checked, size)
+        return checked, size
 
 
 def load_restricted(
@@ -226,7 +280,7 @@ def load_restricted(
         raise UnsafePickleError(f"{len(data)} bytes is more than {MAX_PICKLE_BYTES}")
     try:
         value = _Restricted(io.BytesIO(data), _Budget(max_elements, max_total)).load()
-        return _check_tree(value)
+        return _Walk(MAX_CONTAINER_ELEMENTS).check(value)[0]
     except UnsafePickleError:
         raise
     except Exception as exc:  # a malformed stream raises many kinds; all mean "not readable"
