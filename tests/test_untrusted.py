@@ -526,10 +526,18 @@ def _files_holding(root: Path, needle: str) -> list[Path]:
 
 
 @pytest.mark.parametrize(
-    "url", [f"http://user:{KEY}@127.0.0.1:9/v1", f"http://127.0.0.1:9/v1?key={KEY}"]
+    "url",
+    [
+        f"http://user:{KEY}@127.0.0.1:9/v1",
+        f"http://127.0.0.1:9/v1?key={KEY}",
+        f"http://127.0.0.1:9/v1#key={KEY}",
+        f"http://127.0.0.1:9/v1;key={KEY}",
+        f"http://127.0.0.1:9/v1;api_key={KEY}/chat",
+    ],
+    ids=["userinfo", "query", "fragment", "path-param", "inner-path-param"],
 )
 def test_a_key_in_base_url_is_refused_and_written_nowhere(
-    built, tmp_path, capsys, url, monkeypatch
+    built, tmp_path, capsys, caplog, url, monkeypatch
 ):
     monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "logs"))
     out = tmp_path / "lab"
@@ -549,6 +557,21 @@ def test_a_key_in_base_url_is_refused_and_written_nowhere(
     assert KEY not in captured.out + captured.err and "api_key_env" in captured.err
     assert not out.exists() and not (tmp_path / "logs").exists()
     assert _files_holding(tmp_path, KEY) == [cfg]  # only the file the user wrote
+    assert KEY not in caplog.text
+
+
+def test_httpx_request_logs_are_redacted(caplog):
+    import logging
+
+    from vlm_clients.urls import redact_logger
+
+    redact_logger("httpx")
+    redact_logger("httpx")  # once per logger
+    assert sum(type(f).__name__ == "_RedactUrls" for f in logging.getLogger("httpx").filters) == 1
+    with caplog.at_level("INFO", logger="httpx"):
+        for url in (f"http://h/v1#key={KEY}", f"http://h/v1;token={KEY}", f"http://h/?sig={KEY}"):
+            logging.getLogger("httpx").info('HTTP Request: %s %s "%s"', "POST", url, "200 OK")
+    assert KEY not in caplog.text and caplog.text.count("=***") == 3
 
 
 def test_the_internal_error_log_is_private_and_redacted(tmp_path, capsys, monkeypatch):
@@ -584,3 +607,9 @@ def test_redact_urls_keeps_what_is_not_secret():
     assert redact_urls(text) == "GET http://***@h:80/v1/x?model=m&key=***&n=2 failed"
     assert url_credential("http://localhost:11434/v1?model=x") is None
     assert url_credential(f"https://h/v1?Token={KEY}") == "query parameter 'Token'"
+    assert url_credential(f"https://h/v1#key={KEY}") == "fragment parameter 'key'"
+    assert url_credential(f"https://h/v1;v=2;key={KEY}") == "path parameter 'key'"
+    assert url_credential("https://h/v1;v=2#section") is None
+    assert redact_urls(f"see https://h/v1;v=2;key={KEY}#sig={KEY}") == (
+        "see https://h/v1;v=2;key=***#sig=***"
+    )

@@ -75,6 +75,7 @@ from vlm_clients.providers import PROVIDERS, ProviderSpec
 from vlm_clients.ratelimit import Gate, TokenBucket
 from vlm_clients.retry import PAUSE_ALL_STATUS, STOP, classify, retry_delay
 from vlm_clients.transport import ShardedTransport
+from vlm_clients.urls import redact_logger
 from vlm_clients.wire import (
     BLOCKED,
     ERROR,
@@ -539,6 +540,7 @@ class _Run:
 
     async def _run_http(self, eps: list[_Endpoint], rows: dict, bar: tqdm, transport) -> None:
         conns = sum(ep.lab.concurrency for ep in eps)
+        redact_logger("httpx")  # httpx logs each request's URL at INFO
         limits = httpx.Limits(max_connections=conns, max_keepalive_connections=conns)
         if transport is None and not (self.cfg.trust_env and urllib.request.getproxies()):
             transport = ShardedTransport(conns)  # env proxies need httpx's own transports
