@@ -249,6 +249,9 @@ def run_build(opts: BuildOptions) -> int:
         on_commit = ImageDropper(folders["generate"], folders["aggregate"])
     try:
         report = run_chain(runs, executor, progress=opts.progress, on_commit=on_commit)
+    except KeyboardInterrupt:
+        executor.terminate()  # Ctrl-C: end the workers now, not after their shards
+        raise
     finally:
         executor.close()
     if on_commit is not None:

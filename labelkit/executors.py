@@ -9,11 +9,26 @@ down, so the pool is replaced after every ``recycle_after * workers`` shards: ne
 submissions wait until the running shards finish, then a fresh pool starts. (The
 standard library's ``max_tasks_per_child`` deadlocks on Python 3.11 when a worker
 retires while tasks are queued, so it is not used.)
+
+Start method (local): workers start from a clean forkserver (``POOL_START_METHOD``), not
+as forks of this process. A fork copies the parent's EGL context and PyBullet client
+state, and a worker forked after the parent rendered blocks for good on its first
+render (a notebook that renders a scene and then builds; a test session that renders
+before it builds). The workers then import the stage modules themselves (measured in
+BENCHMARKS.md, "pool start method").
+
+Interrupts (local): workers ignore SIGINT, so Ctrl-C (SIGINT to the whole process
+group) reaches only the parent; the caller then calls ``terminate()``, which ends the
+workers at once (the shards they were writing are left unfinished, as a kill would
+leave them; a rerun redoes them) instead of waiting for them.
 """
 
 from __future__ import annotations
 
+import importlib
+import multiprocessing
 import os
+import signal
 import threading
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -26,18 +41,32 @@ from labelkit.stages import base
 from labelkit.stages.base import ShardResult, StagePlan
 from labelkit.stages.registry import stage_module
 
+POOL_START_METHOD = "forkserver"
+"""How local pool workers start: from a clean forkserver, never as forks of a process
+that may hold EGL or PyBullet state (see the module docstring)."""
 
-def run_shard(stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> ShardResult:
-    """``labelkit.stages.base.run_shard`` of a stage given by its registered name (names,
-    not modules, cross process boundaries)."""
-    return base.run_shard(stage_module(stage), cfg, plan, out, index)
+TERMINATE_WAIT_S = 5.0
+"""How long ``terminate`` waits for a worker to end after SIGTERM before SIGKILL."""
 
 
-def worker_init() -> None:
+def run_shard(module: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> ShardResult:
+    """``labelkit.stages.base.run_shard`` of the stage module named ``module``
+    (``stage_module(name).__name__``: dotted names, not modules, cross process
+    boundaries, and a worker need not share the parent's registry)."""
+    return base.run_shard(importlib.import_module(module), cfg, plan, out, index)
+
+
+def _module_name(stage: str) -> str:
+    return stage_module(stage).__name__
+
+
+def worker_init(owner: int | None = None) -> None:
     """One Mesa thread per worker process: the pool provides the parallelism. The
-    worker ends when its parent dies (``labelkit.orphans``)."""
+    worker ignores SIGINT (the parent handles Ctrl-C and ends its workers) and ends
+    when the pool's owner, pid ``owner`` (None: its parent), dies (``labelkit.orphans``)."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    exit_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_with_parent(parent=owner)
 
 
 class InlineExecutor:
@@ -45,7 +74,7 @@ class InlineExecutor:
 
     def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> Future:
         handle: Future = Future()
-        handle.set_result(run_shard(stage, cfg, plan, out, index))
+        handle.set_result(run_shard(_module_name(stage), cfg, plan, out, index))
         return handle
 
     @staticmethod
@@ -57,6 +86,9 @@ class InlineExecutor:
         return handle.result()
 
     def close(self) -> None:
+        pass
+
+    def terminate(self) -> None:
         pass
 
 
@@ -84,11 +116,16 @@ class LocalExecutor:
 
     def _new_pool(self) -> ProcessPoolExecutor:
         self._submitted = 0
-        return ProcessPoolExecutor(max_workers=self.workers, initializer=worker_init)
+        return ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=multiprocessing.get_context(POOL_START_METHOD),
+            initializer=worker_init,
+            initargs=(os.getpid(),),  # a forkserver's worker is not this process's child
+        )
 
     def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int) -> Future:
         handle: Future = Future()
-        self._queued.append((handle, (stage, cfg, plan, out, index)))
+        self._queued.append((handle, (_module_name(stage), cfg, plan, out, index)))
         self._dispatch()
         return handle
 
@@ -117,7 +154,7 @@ class LocalExecutor:
             handle.set_result(inner.result())
         except BrokenProcessPool as e:  # a worker died (segfault, OOM kill)
             handle.set_result(ShardResult(args[4], error=f"worker process died: {e}"))
-        except Exception as e:
+        except BaseException as e:  # noqa: BLE001 - a callback must not raise
             handle.set_result(ShardResult(args[4], error=f"{type(e).__name__}: {e}"))
         with self._lock:
             self._finished.append(handle)
@@ -151,6 +188,24 @@ class LocalExecutor:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
+    def terminate(self) -> None:
+        """End the workers now (SIGTERM, then SIGKILL after ``TERMINATE_WAIT_S``) without
+        waiting for their shards: what an interrupted run does."""
+        self._queued.clear()
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.join(TERMINATE_WAIT_S)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(TERMINATE_WAIT_S)
+
 
 class RayExecutor:
     """Shard tasks on Ray; worker or node deaths and shard errors are retried.
@@ -178,7 +233,7 @@ class RayExecutor:
         )
 
     def submit(self, stage: str, cfg: Any, plan: StagePlan, out: Path, index: int):
-        return self._task.remote(stage, cfg, plan, str(out), index)
+        return self._task.remote(_module_name(stage), cfg, plan, str(out), index)
 
     def wait_any(self, handles: set) -> set:
         done, _ = self.ray.wait(list(handles), num_returns=1)
@@ -194,10 +249,13 @@ class RayExecutor:
         if self.ray.is_initialized():
             self.ray.shutdown()
 
+    def terminate(self) -> None:
+        self.close()
 
-def _ray_shard(stage: str, cfg: Any, plan: StagePlan, out: str, index: int) -> ShardResult:
+
+def _ray_shard(module: str, cfg: Any, plan: StagePlan, out: str, index: int) -> ShardResult:
     worker_init()
-    result = run_shard(stage, cfg, plan, Path(out), index)
+    result = run_shard(module, cfg, plan, Path(out), index)
     if result.error:
         # Raise so that Ray retries it; the last error is what the driver reports.
         raise RuntimeError(result.error.strip().splitlines()[-1])

@@ -151,6 +151,9 @@ def run_one(
     executor = make_executor("local", workers, inline_one=True)
     try:
         return run_chain([run], executor, progress=progress)
+    except KeyboardInterrupt:
+        executor.terminate()  # Ctrl-C: end the workers now, not after their shards
+        raise
     finally:
         executor.close()
 

@@ -151,6 +151,8 @@ def test_failed_shard_is_reported_and_retried(tmp_path, monkeypatch, capsys):
         yield from real(cfg_, plan, index, stats)
 
     monkeypatch.setattr(annotate, "shard_rows", flaky)
+    # the injected failure lives in this process: let the pool's worker inherit it
+    monkeypatch.setattr("labelkit.executors.POOL_START_METHOD", "fork")
     assert labelkit("build", cfg, "--out", out, "--workers", "1") == 1
     text = capsys.readouterr().out
     assert "shard 1 failed: RuntimeError: injected failure in shard 1" in text
