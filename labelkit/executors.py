@@ -25,6 +25,7 @@ leave them; a rerun redoes them) instead of waiting for them.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import multiprocessing
 import os
@@ -39,7 +40,7 @@ from labelkit.errors import ConfigError
 from labelkit.orphans import exit_with_parent
 from labelkit.stages import base
 from labelkit.stages.base import ShardResult, StagePlan
-from labelkit.stages.registry import stage_module
+from labelkit.stages.registry import REGISTRY, stage_module
 
 POOL_START_METHOD = "forkserver"
 """How local pool workers start: from a clean forkserver, never as forks of a process
@@ -101,6 +102,41 @@ def make_executor(kind: str, workers: int, address: str | None = None, **options
     return LocalExecutor(workers, options.get("recycle_after", 8))
 
 
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold Ctrl-C back until the block ends, then raise it. A pool starts a worker
+    inside ``submit`` and waits there for the forkserver's answer; an interrupt at that
+    moment leaves a worker the pool does not know, which ``terminate`` cannot end."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught and callable(previous):
+            previous(signal.SIGINT, None)  # default_int_handler: KeyboardInterrupt
+
+
+def _start_forkserver(context) -> None:
+    """Start the forkserver (once per process) with the stage modules imported there,
+    not once per worker, and with SIGINT ignored: it and the workers forked from it
+    inherit that, so Ctrl-C reaches only this process (see the module docstring)."""
+    from multiprocessing import forkserver
+
+    context.set_forkserver_preload([__name__, *REGISTRY.values()])
+    if threading.current_thread() is not threading.main_thread():
+        forkserver.ensure_running()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class LocalExecutor:
     """A process pool of ``workers`` processes, replaced every ``recycle_after`` shards each."""
 
@@ -116,9 +152,12 @@ class LocalExecutor:
 
     def _new_pool(self) -> ProcessPoolExecutor:
         self._submitted = 0
+        context = multiprocessing.get_context(POOL_START_METHOD)
+        if POOL_START_METHOD == "forkserver":
+            _start_forkserver(context)
         return ProcessPoolExecutor(
             max_workers=self.workers,
-            mp_context=multiprocessing.get_context(POOL_START_METHOD),
+            mp_context=context,
             initializer=worker_init,
             initargs=(os.getpid(),),  # a forkserver's worker is not this process's child
         )
@@ -130,6 +169,10 @@ class LocalExecutor:
         return handle
 
     def _dispatch(self) -> None:
+        with _sigint_deferred():  # a worker's start is never cut in half (see below)
+            self._dispatch_queued()
+
+    def _dispatch_queued(self) -> None:
         while self._queued:
             if self._pool is None:
                 self._pool = self._new_pool()

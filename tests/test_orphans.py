@@ -36,8 +36,10 @@ slow.__module__, slow.__qualname__ = module.__name__, name
 setattr(module, name, slow)
 """
 DRIVER = """
-import multiprocessing, sys
-multiprocessing.set_forkserver_preload(["_slow_patch"])
+import sys
+from multiprocessing import forkserver
+preload = forkserver.set_forkserver_preload  # labelkit names its own modules; add the patch
+forkserver.set_forkserver_preload = lambda names: preload([*names, "_slow_patch"])
 import _slow_patch
 from labelkit.cli import main
 sys.exit(main(sys.argv[1:]))
