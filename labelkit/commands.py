@@ -121,6 +121,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         check_max_objects(args.input, cfg)
     if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():
         check_nproc(nproc, cfg.data.batch_size, args.device)
+        distributed.check_cpu_processes(nproc, args.device)
         return launch_training(nproc, train_argv(args), Path(args.out))
     import torch.distributed as dist
 

@@ -264,6 +264,60 @@ def test_nproc_bad_input_exits_2_and_writes_nothing(bench, tmp_path, capsys):
     assert not run.exists()
 
 
+def test_nproc_beyond_the_cores_or_memory_is_refused_before_torchrun(
+    bench, tmp_path, capsys, monkeypatch
+):
+    from labelkit.ordermind import distributed
+
+    cfg = tmp_path / "p.toml"
+    cfg.write_text(PRIVILEGED_TOML.format(epochs=1, every=1000))
+    run = tmp_path / "run"
+    launched = []
+    monkeypatch.setattr(distributed, "launch", lambda *a: launched.append(a) or 0)
+    cores = len(os.sched_getaffinity(0))
+    args = ["train", str(bench), str(cfg), "--out", str(run), "--device", "cpu", "--nproc"]
+    assert main([*args, str(cores + 1)]) == 2
+    err = capsys.readouterr().err
+    assert f"--nproc {cores + 1}: this machine has {cores} CPU core" in err
+    assert len(err.strip().splitlines()) == 1
+    monkeypatch.setattr(distributed, "available_memory_bytes", lambda: 2**29)  # 0.5 GiB
+    monkeypatch.setattr(distributed.os, "sched_getaffinity", lambda pid: set(range(64)))
+    assert main([*args, "2"]) == 2
+    err = capsys.readouterr().err
+    assert "0.5 GiB is available; use at most --nproc 1" in err
+    assert launched == [] and not run.exists()
+
+
+def test_a_process_torchrun_started_ends_when_torchrun_dies(tmp_path):
+    """torchrun starts each process in a session of its own: when torchrun is killed,
+    nothing else would end them."""
+    psutil = pytest.importorskip("psutil")
+    child = (
+        "from labelkit.ordermind.distributed import watch_launcher; import time; "
+        "watch_launcher(); print('watching', flush=True); time.sleep(120)"
+    )
+    agent = (
+        "import subprocess, sys, time; "
+        f"p = subprocess.Popen([sys.executable, '-c', {child!r}], start_new_session=True); "
+        "print(p.pid, flush=True); time.sleep(120)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", agent], env=env, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        worker = psutil.Process(int(proc.stdout.readline()))
+        assert proc.stdout.readline().strip() == "watching"  # the worker shares the pipe
+        proc.kill()
+        proc.wait(timeout=10)
+        gone, alive = psutil.wait_procs([worker], timeout=15)
+    finally:
+        proc.kill()
+    for p in alive:
+        p.kill()
+    assert alive == [] and gone == [worker]
+
+
 def _labelkit(*args: str, **kw) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.Popen([sys.executable, "-m", "labelkit", *args], cwd=REPO, env=env,

@@ -22,6 +22,12 @@ What makes N processes train like one (``tests/test_ordermind_ddp.py``):
 - A global batch with fewer rows than processes (only ever the last of an epoch) leaves
   some processes without a row: they run a copy of the batch's first row with weight 0,
   so that every process takes part in every collective.
+
+Bounds and clean-up: on CPU, ``check_cpu_processes`` refuses more processes than the
+machine has cores, or than its available memory holds at ``CPU_PROCESS_MEMORY_BYTES``
+each, before torchrun starts. torchrun starts every process in a session of its own, so
+a torchrun that dies (killed, out of memory) would leave them running: each process
+started by torchrun watches its launcher and ends when it is gone (``watch_launcher``).
 """
 
 from __future__ import annotations
@@ -78,11 +84,60 @@ def launched_by_torchrun() -> bool:
     return int(os.environ.get("WORLD_SIZE", "1")) > 1 and "LOCAL_RANK" in os.environ
 
 
+CPU_PROCESS_MEMORY_BYTES = 512 * 2**20
+"""Memory one CPU training process is assumed to need (≈ 360 MB resident measured for a
+privileged model on the tiny benchmark, rounded up for larger batches)."""
+
+
+def check_cpu_processes(nproc: int, device: str) -> None:
+    """Refuse ``--nproc N`` on CPU when N exceeds the cores this process may run on or
+    the available memory at ``CPU_PROCESS_MEMORY_BYTES`` per process (``UsageError``)."""
+    from labelkit.errors import UsageError
+
+    if device.startswith("cuda") or nproc <= 1:
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if cores and nproc > cores:
+        raise UsageError(
+            f"--nproc {nproc}: this machine has {cores} CPU core(s) for training; "
+            f"use at most --nproc {cores} on --device {device}"
+        )
+    free = available_memory_bytes()
+    if free is not None and nproc * CPU_PROCESS_MEMORY_BYTES > free:
+        fits = max(1, free // CPU_PROCESS_MEMORY_BYTES)
+        raise UsageError(
+            f"--nproc {nproc}: {nproc} training processes need about "
+            f"{nproc * CPU_PROCESS_MEMORY_BYTES / 2**30:.1f} GiB and {free / 2**30:.1f} GiB "
+            f"is available; use at most --nproc {fits}"
+        )
+
+
+def available_memory_bytes() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes (None where there is none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def watch_launcher() -> None:
+    """In a process torchrun started: end it once torchrun (its parent) is gone."""
+    from labelkit.orphans import exit_with_parent
+
+    exit_with_parent()
+
+
 def init_from_env(device: str) -> bool:
     """Join the process group torchrun describes (NCCL for CUDA, else gloo); False when
-    this process was not started as one of several."""
+    this process was not started as one of several. The process ends if torchrun dies
+    (``watch_launcher``)."""
     if not launched_by_torchrun() or dist.is_initialized():
         return False
+    watch_launcher()
     backend = "nccl" if device.startswith("cuda") else "gloo"
     if backend == "nccl":
         torch.cuda.set_device(int(os.environ["LOCAL_RANK"]))
