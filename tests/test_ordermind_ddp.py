@@ -313,6 +313,8 @@ def test_a_process_torchrun_started_ends_when_torchrun_dies(tmp_path):
         gone, alive = psutil.wait_procs([worker], timeout=15)
     finally:
         proc.kill()
+        proc.wait()
+        proc.stdout.close()
     for p in alive:
         p.kill()
     assert alive == [] and gone == [worker]
