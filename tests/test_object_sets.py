@@ -195,6 +195,39 @@ def test_unknown_shape_or_negative_size_is_a_one_line_error(tmp_path, capsys, ca
     assert not (tmp_path / "g").exists()
 
 
+@pytest.mark.parametrize(
+    ("category", "needle"),
+    [
+        ('shape = "box", size = [0.1, nan, 0.1], mass = 0.1', "size"),
+        ('shape = "cylinder", size = [inf, 0.1], mass = 0.1', "size"),
+        ('shape = "box", size = [0.1, 0.1, 0.1], mass = nan', "mass"),
+        ('shape = "box", size = [0.1, "x", 0.1], mass = 0.1', "size"),
+        ('shape = "compound", mass = 0.1, parts = [{ shape = "box", size = [0.1, 0.1, 0.1], '
+         "position = [0.0, nan, 0.0] }]", "position"),
+        ('shape = "compound", mass = 0.1, parts = [{ shape = "box", size = [0.1, nan, 0.1] }]',
+         "size"),
+        ('shape = "compound", mass = 0.1, parts = [{ shape = "box", size = [0.1, 0.1, 0.1], '
+         "rpy_deg = [inf, 0.0, 0.0] }]", "rpy_deg"),
+    ],
+    ids=["size-nan", "size-inf", "mass-nan", "size-text", "part-position-nan", "part-size-nan",
+         "part-rpy-inf"],
+)  # fmt: skip
+def test_every_number_in_a_set_file_is_checked_like_an_inline_one(
+    tmp_path, capsys, category, needle
+):
+    set_file = tmp_path / "my-set.toml"
+    set_file.write_text(f'categories = [{{ name = "thing", {category} }}]\n')
+    text = TINY.format(easy=2, moderate=0, policy="sph", renderer="tiny")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        text.replace('renderer = "tiny"\n', f'renderer = "tiny"\nobject_set = "{set_file}"\n')
+    )
+    for command in (["build", cfg, "--plan"], ["generate", cfg]):
+        assert labelkit(*command, "--out", tmp_path / "g") == 2
+        one_line_error(capsys, "my-set.toml", needle)
+    assert not (tmp_path / "g").exists()
+
+
 def test_one_eval_episode_runs_in_the_tray(tmp_path):
     from labelkit.closed_loop.config import EvalConfig
     from labelkit.closed_loop.run import run_eval

@@ -95,8 +95,11 @@ class PartConfig:
 
     def __post_init__(self) -> None:
         for name in ("position", "rpy_deg"):
-            if len(getattr(self, name)) != 3:
-                raise ValueError(f"{name}: must be 3 numbers, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not isinstance(value, list) or len(value) != 3 or not all(map(_number, value)):
+                raise ValueError(f"{name}: must be 3 finite numbers, got {value}")
+        if not isinstance(self.size, list) or not all(map(_number, self.size)):
+            raise ValueError(f"size: must be finite positive numbers, got {self.size}")
         self.part()  # validates shape and size
 
     def part(self) -> Part:
@@ -139,6 +142,8 @@ class CategoryConfig:
             raise ValueError(f"mass: must be a positive number of kg, got {self.mass!r}")
         self.parts = [p if isinstance(p, PartConfig) else _part(p) for p in self.parts]
         if self.shape in ("box", "cylinder", "capsule"):
+            if not isinstance(self.size, list) or not all(map(_number, self.size)):
+                raise ValueError(f"size: must be finite positive numbers, got {self.size}")
             Part(self.shape, tuple(self.size))  # validates the size
         elif self.size:
             raise ValueError(f"size: a {self.shape} takes no size (its parts or mesh give it)")

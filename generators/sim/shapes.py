@@ -26,6 +26,15 @@ RIM_POINTS = 32
 32-gon of a 21 mm circle lies within 0.1 mm of it."""
 
 
+def _finite(x: object) -> bool:
+    """A real, finite number (not a bool, NaN or an infinity)."""
+    return (
+        isinstance(x, (int, float, np.integer, np.floating))
+        and not isinstance(x, (bool, np.bool_))
+        and math.isfinite(x)
+    )
+
+
 @dataclass(frozen=True)
 class Part:
     """One primitive of an object's shape.
@@ -44,8 +53,12 @@ class Part:
         if self.shape not in PART_SHAPES:
             raise ValueError(f"shape: must be one of {PART_SHAPES}, got {self.shape!r}")
         want = 3 if self.shape == "box" else 2
-        if len(self.size) != want or min(self.size) <= 0:
+        if len(self.size) != want or not all(_finite(s) and s > 0 for s in self.size):
             raise ValueError(f"size: a {self.shape} needs {want} positive lengths, got {self.size}")
+        for name, n in (("position", 3), ("quat", 4)):
+            value = getattr(self, name)
+            if len(value) != n or not all(_finite(x) for x in value):
+                raise ValueError(f"{name}: must be {n} finite numbers, got {value}")
         if self.shape == "capsule" and self.size[1] < self.size[0]:
             raise ValueError(
                 f"size: a capsule's length {self.size[1]} m is shorter than its diameter"
