@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -11,6 +13,8 @@ from generators.sim.object_sets import OBJECT_SETS, load_object_set
 from generators.sim.objects import box_corners, box_inertia, fit_oriented_box
 from generators.sim.rollout import ROLLOUT_POLICIES
 from schemas.records import SIM_CATEGORIES
+
+REPO = Path(__file__).resolve().parents[1]
 
 # Sorted min-volume box edges (m) from shared/assets/ycb/README.md.
 README_BOXES = {
@@ -141,11 +145,41 @@ def test_missing_mesh_folder_names_the_path(tmp_path):
         ({"renderer": "vulkan"}, "renderer"),
         ({"rollout_policy": "greedy"}, "rollout_policy"),
         ({"hold_steps": 50, "max_settle_steps": 10}, "hold_steps"),
+        ({"difficulty_objects": {"hard": 1_000_000}}, "difficulty_objects.hard"),
+        ({"support": "tray", "tray_wall_height": 1.0}, "tray_wall_height"),  # at the camera
+        ({"support": "tray", "tray_wall_height": 1.5}, "tray_wall_height"),
+        ({"support": "tray", "tray_wall_height": 15.0}, "tray_wall_height"),
+        ({"support": "tray", "tray_wall_height": 0.99}, "tray_wall_height"),
+        ({"width": 0, "support": "tray"}, "width"),
     ],
 )
 def test_bad_config_values_name_the_field(overrides, field):
     with pytest.raises(ValueError, match=f"^{field}"):
         SimConfig(**overrides)
+
+
+def test_walls_and_object_counts_are_refused_on_every_path_that_builds_a_scene(tmp_path, capsys):
+    """[generate] (build --plan), [eval.scene] and a study's reference_scene: one line,
+    exit 2, nothing written; a wall just below the bound is accepted."""
+    from labelkit.cli import main
+    from tests.fixtures import one_line_error, tiny_config
+
+    cfg = tiny_config(tmp_path)
+    tray = ["--set", 'generate.sim.support="tray"', "--set"]
+    cases = [
+        (["build", cfg, "--plan", *tray, "generate.sim.tray_wall_height=1.0"], "tray_wall_height"),
+        (["build", cfg, "--plan", "--set", "generate.sim.difficulty_objects.easy=1000000"],
+         "difficulty_objects.easy"),
+        (["eval", "--policy", "sph", "--set", 'scene.support="tray"', "--set",
+          "scene.tray_wall_height=10.0"], "tray_wall_height"),
+        (["study", "generalisation", REPO / "configs" / "generalisation.toml", "--set",
+          'study.reference_scene={support="tray", tray_wall_height=1.5}'], "tray_wall_height"),
+    ]  # fmt: skip
+    for args, needle in cases:
+        assert main([str(a) for a in args] + ["--out", str(tmp_path / "o")]) == 2, args
+        one_line_error(capsys, needle, "camera" if "wall" in needle else "240")
+    assert not (tmp_path / "o").exists()
+    SimConfig(support="tray", tray_wall_height=0.5, fov_y_deg=120.0)  # below the bound: fine
 
 
 def test_num_objects_follows_the_difficulty_preset():

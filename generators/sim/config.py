@@ -26,6 +26,10 @@ from schemas.records import DIFFICULTIES
 DIFFICULTY_OBJECTS: dict[str, int] = {"easy": 24, "moderate": 36, "hard": 60}
 """Objects per scene for each difficulty (the paper's Experimental Settings)."""
 
+MAX_OBJECTS_PER_SCENE = 240
+"""Most objects one scene may hold (4x the paper's hardest, 60): dropping, settling and
+rendering cost grows with the count, and a pile of more does not stay in the workspace."""
+
 RENDERERS = ("auto", "egl", "tiny")
 SUPPORTS = ("table", "tray")
 
@@ -69,6 +73,19 @@ def view_half_extents(
     horizontal plane at height ``z`` (metres); the principal point is the image centre."""
     half_y = math.tan(math.radians(fov_y_deg) / 2.0) * (cam_height - z)
     return half_y * width / height, half_y
+
+
+MAX_FOV_Y_DEG = 170.0
+"""Widest vertical field of view accepted (degrees)."""
+
+
+def max_wall_height(
+    width: int, height: int, half_extent: float, cam_height: float = CAMERA_HEIGHT
+) -> float:
+    """Highest plane (m) whose square ``|x|, |y| <= half_extent`` the top-down camera at
+    ``cam_height`` still sees whole at ``MAX_FOV_Y_DEG``: the inverse of ``min_fov_y_deg``."""
+    limiting = half_extent * max(1.0, height / width)
+    return cam_height - limiting / math.tan(math.radians(MAX_FOV_Y_DEG) / 2.0)
 
 
 def min_fov_y_deg(
@@ -163,13 +180,15 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         check_object_set(self.object_set, self.objects, self.mesh_dir)
-        self._check_support()
         for name in ("width", "height"):
             value = getattr(self, name)
             if not 8 <= value <= MAX_IMAGE_SIDE:
                 raise ValueError(f"{name}: must be in 8..{MAX_IMAGE_SIDE} pixels, got {value}")
-        if not 1.0 <= self.fov_y_deg <= 170.0:
-            raise ValueError(f"fov_y_deg: must be in 1..170 degrees, got {self.fov_y_deg}")
+        self._check_support()
+        if not 1.0 <= self.fov_y_deg <= MAX_FOV_Y_DEG:
+            raise ValueError(
+                f"fov_y_deg: must be in 1..{MAX_FOV_Y_DEG:g} degrees, got {self.fov_y_deg}"
+            )
         need = min_fov_y_deg(self.width, self.height)
         if self.fov_y_deg < need:
             raise ValueError(
@@ -197,6 +216,11 @@ class SimConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(
                     f"difficulty_objects.{name}: must be a positive integer, got {value!r}"
+                )
+            if value > MAX_OBJECTS_PER_SCENE:
+                raise ValueError(
+                    f"difficulty_objects.{name}: {value} objects per scene is more than "
+                    f"{MAX_OBJECTS_PER_SCENE} (generators.sim.config.MAX_OBJECTS_PER_SCENE)"
                 )
         for name in ("wave_size", "wave_steps", "hold_steps", "rollout_hold_steps", "max_settle_steps",
                      "solver_iterations", "states_per_scene"):  # fmt: skip
@@ -233,6 +257,13 @@ class SimConfig:
         if len(rgb) != 3 or not all(isinstance(c, int) and 0 <= c <= 255 for c in rgb):
             raise ValueError(f"tray_color: must be 3 integers in 0..255, got {rgb}")
         if self.support == "tray":
+            highest = max_wall_height(self.width, self.height, self.tray_outer_half_extent)
+            if self.tray_wall_height > highest:
+                raise ValueError(
+                    f"tray_wall_height: {self.tray_wall_height} m walls come too close to the "
+                    f"camera ({CAMERA_HEIGHT} m above the floor) to be seen whole at any field of "
+                    f"view up to {MAX_FOV_Y_DEG:g} degrees; use at most {highest:.3f} m"
+                )
             need = min_fov_y_deg(
                 self.width, self.height, self.tray_wall_height, self.tray_outer_half_extent
             )
