@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -30,7 +31,17 @@ LOG_DIR_ENV = "LABELKIT_LOG_DIR"
 """Where tracebacks of unexpected errors go (default: the per-user ``log_dir()``)."""
 
 
+def _add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress bars and no INFO log lines (as TQDM_DISABLE=1); the summary stays",
+    )
+
+
 def _add_common(p: argparse.ArgumentParser, config_optional: bool = True) -> None:
+    _add_quiet(p)
     p.add_argument(
         "--set",
         dest="overrides",
@@ -88,6 +99,8 @@ def add_stage_commands(sub, only: str | None = None) -> None:
         _add_shard_args(p)
         if spec.section is not None:
             _add_common(p)
+        else:
+            _add_quiet(p)
 
 
 OTHER_COMMANDS = ("build", "train", "predict", "eval", "study", "show", "view", "info")
@@ -172,6 +185,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--device", default="cpu")
     p.add_argument("--limit", type=int, help="at most this many samples")
+    _add_quiet(p)
 
     p = sub.add_parser("eval", help="closed-loop suction picking with replanning")
     p.add_argument("config", nargs="?", type=Path, help="TOML config ([eval] section)")
@@ -225,6 +239,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument(
         "--max-depth", type=float, default=0.0, help="point cloud: drop depth beyond M metres"
     )
+    _add_quiet(p)
 
     p = sub.add_parser("info", help="print a stage folder's manifest readably")
     p.add_argument("input", type=Path)
@@ -241,8 +256,13 @@ def main(argv: list[str] | None = None) -> int:
     word = command_word(argv)
     parser = build_parser(only=word)
     args = parser.parse_args(argv)
+    quiet = getattr(args, "quiet", False)
+    if quiet:
+        from schemas.progress import QUIET_ENV
+
+        os.environ[QUIET_ENV] = "1"  # this process's bars and those of what it starts
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING if quiet else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
     from labelkit import commands

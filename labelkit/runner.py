@@ -34,6 +34,7 @@ from tqdm import tqdm
 from labelkit.manifest import clean_orphans, done_shards
 from labelkit.stages.base import ShardResult, StagePlan, open_stage
 from labelkit.stages.registry import stage_module
+from schemas.progress import bars_enabled
 
 log = logging.getLogger("labelkit.runner")
 
@@ -120,7 +121,7 @@ def open_run(run: StageRun, upstream: StageRun | None, progress: bool) -> None:
         else len(run.done & set(wanted)),
         desc=f"{run.name:9s}",
         unit="sample" if by_rows else "shard",
-        disable=not progress,
+        disable=not bars_enabled(progress),
     )
 
 

@@ -53,6 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from schemas.errors import InputError
+from schemas.progress import bars_enabled
 from vlm_clients.answers import parse_answer
 from vlm_clients.cache import ResponseCache, cache_key
 from vlm_clients.config import LabelConfig, LabelerConfig
@@ -524,7 +525,9 @@ class _Run:
         rows: dict[tuple[int, int, int], LabelRow] = {}
         http_eps = [ep for ep in endpoints if ep.spec is not None]
         n_slots = sum(len(self.requests) * ep.lab.samples for ep in endpoints)
-        with tqdm(total=n_slots, disable=not progress, desc="label", unit="label") as bar:
+        with tqdm(
+            total=n_slots, disable=not bars_enabled(progress), desc="label", unit="label"
+        ) as bar:
             for li, ep in enumerate(endpoints):
                 if ep.spec is None:
                     for ri, req in enumerate(self.requests):

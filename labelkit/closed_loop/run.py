@@ -42,6 +42,7 @@ from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
 from labelkit.errors import UsageError
 from labelkit.orphans import exit_with_parent
 from labelkit.viz.episode import recorder_for
+from schemas.progress import bars_enabled
 from schemas.records import DIFFICULTIES
 
 PLANNER_STREAM = 1
@@ -201,7 +202,7 @@ def _run_tasks(
 ) -> dict:
     done: dict[EpisodeTask, EpisodeSummary] = {}
     total = len(cfg.policies) * len(cfg.difficulties) * cfg.episodes
-    bar = tqdm(total=total, desc="eval episodes", unit="ep", disable=not cfg.progress)
+    bar = tqdm(total=total, desc="eval episodes", unit="ep", disable=not bars_enabled(cfg.progress))
     with bar:
         if cfg.workers == 1:
             for task in tasks:

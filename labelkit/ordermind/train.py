@@ -50,6 +50,7 @@ from labelkit.ordermind.model import build_model, decode_boxes
 from labelkit.ordermind.objects import ObjectBatches, ObjectTable, require_rows
 from labelkit.ordermind.train_config import TrainConfig, Validation  # noqa: F401  (re-exported)
 from schemas.io import shard_files
+from schemas.progress import bars_enabled
 from schemas.records import Sample
 from schemas.torch_dataset import GlobalBatches
 
@@ -375,7 +376,7 @@ def train(
     stages = cfg.stage_epochs()
     total = sum(e for _, e in stages) * steps_per_epoch
     total = min(total, max_steps) if max_steps is not None else total
-    bar = tqdm(total=total, initial=min(state.step, total), disable=not (cfg.progress and d.main),
+    bar = tqdm(total=total, initial=min(state.step, total), disable=not bars_enabled(cfg.progress and d.main),
                desc="train", unit="step", dynamic_ncols=True)  # fmt: skip
     last = run_dir / LAST_CHECKPOINT if ckpt is not None else None
     saver = Saver(run_dir, d, cfg)
