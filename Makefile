@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 EXTRAS := dev,torch,real,ray,viz
 
-.PHONY: demo test test-all fmt setup
+.PHONY: demo test test-all test-shuffled fmt setup
 
 setup:
 	bash scripts/setup.sh $(EXTRAS)
@@ -22,6 +22,11 @@ test: setup
 
 test-all: setup
 	.venv/bin/pytest
+
+## The fast tier in a shuffled order (modules and the tests in each; SEED=N picks another).
+SEED ?= 20261222
+test-shuffled: setup
+	.venv/bin/pytest -m "not slow and not ray" --shuffle-seed $(SEED)
 
 fmt:
 	.venv/bin/ruff format .

@@ -5,6 +5,7 @@ rather than build again. Factories live in ``tests/fixtures``."""
 from __future__ import annotations
 
 import os
+import random
 from pathlib import Path
 
 import pytest
@@ -49,3 +50,32 @@ def tiny_build(tmp_path_factory) -> Path:
     out = tmp / "out"
     assert labelkit("build", tiny_config(tmp), "--out", out, "--workers", "1") == 0
     return out
+
+
+def pytest_addoption(parser) -> None:
+    parser.addoption(
+        "--shuffle-seed",
+        type=int,
+        default=None,
+        help="run the test modules, and the tests within each, in an order shuffled with "
+        "this seed (no test may depend on what another left behind)",
+    )
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """``--shuffle-seed S``: shuffle the modules' order and each module's tests (a module
+    stays together, so its module-scoped fixtures are built once)."""
+    seed = config.getoption("--shuffle-seed")
+    if seed is None:
+        return
+    rng = random.Random(seed)
+    modules: dict[str, list] = {}
+    for item in items:
+        modules.setdefault(item.nodeid.split("::")[0], []).append(item)
+    order = list(modules)
+    rng.shuffle(order)
+    items[:] = []
+    for name in order:
+        group = modules[name]
+        rng.shuffle(group)
+        items.extend(group)
