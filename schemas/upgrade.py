@@ -1,4 +1,4 @@
-"""Upgrade a stage folder or benchmark written with schema 1.x to the current schema.
+"""Upgrade a stage folder or benchmark written with schema 1.x or an older 2.x to the current schema.
 
     python -m schemas.upgrade OLD_DIR NEW_DIR
 
@@ -8,7 +8,10 @@ Schema 2.0 changed one thing: the image columns (``rgb``, ``depth``, ``instances
 under ``OLD_DIR`` into the same path under ``NEW_DIR`` with the same rows and the same
 PNG bytes (nothing is decoded), copies every other file, updates ``manifest.json``
 (schema version, each shard's bytes and sha256) and adds the ``dataset_info`` block to
-a dataset card's front matter. ``OLD_DIR`` is never modified.
+a dataset card's front matter. ``OLD_DIR`` is never modified. A file of an older minor
+version of the current major (2.0 before 2.3) is rewritten too, its added fields null,
+so that every file of ``NEW_DIR`` carries the version the upgrade reports; a file
+already at the current version is copied byte for byte, and the summary counts both.
 
 ``OLD_DIR`` is a shared file like any dataset, so the upgrade reads only what it knows:
 ``OLD_DIR`` must be a labelkit stage folder (a ``manifest.json`` with a ``stage`` and
@@ -28,6 +31,7 @@ import json
 import os
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
@@ -40,6 +44,7 @@ from schemas.arrow import (
     SCHEMA_VERSION_KEY,
     SCHEMAS,
     TABLE_KIND_KEY,
+    missing_since,
 )
 from schemas.errors import InputError
 from schemas.hf import features_yaml
@@ -90,15 +95,24 @@ def _upgrade_objects(col: pa.ChunkedArray, target: pa.DataType) -> pa.ChunkedArr
     return pa.chunked_array([pa.array(rows, type=target)], type=target)
 
 
-def upgrade_file(src: Path, dst: Path) -> None:
-    """Rewrite one Parquet shard, keeping its row groups."""
+def upgrade_file(src: Path, dst: Path) -> bool:
+    """Rewrite one Parquet shard at ``SCHEMA_VERSION``, keeping its row groups; a shard
+    already at it is copied. True when it was rewritten. An older minor version of the
+    current major is rewritten too (its added fields null), so every file of the new
+    folder carries the version the upgrade reports."""
     meta = pq.read_schema(src).metadata or {}
     found = meta.get(SCHEMA_VERSION_KEY, b"").decode() or "none"
     kind = meta.get(TABLE_KIND_KEY, b"").decode()
-    if found.split(".")[0] == SCHEMA_VERSION.split(".")[0]:
+    if found == SCHEMA_VERSION:
         dst.write_bytes(_read_bytes(src))
-        return
-    if found.split(".")[0] not in UPGRADABLE_MAJORS or kind not in SCHEMAS:
+        return False
+    same_major = found.split(".")[0] == SCHEMA_VERSION.split(".")[0]
+    if same_major and not missing_since(found):
+        raise ValueError(
+            f"{src}: schema {found} is not older than this labelkit's {SCHEMA_VERSION}; "
+            "upgrade labelkit instead"
+        )
+    if not (same_major or found.split(".")[0] in UPGRADABLE_MAJORS) or kind not in SCHEMAS:
         raise ValueError(
             f"{src}: schema {found} table '{kind}' cannot be upgraded to {SCHEMA_VERSION}"
         )
@@ -107,6 +121,7 @@ def upgrade_file(src: Path, dst: Path) -> None:
         for i in range(pf.num_row_groups):
             w.write_rows(upgrade_table(pf.read_row_group(i), kind).to_pylist())
             w.end_row_group()  # one output row group per input row group
+    return True
 
 
 def _upgrade_manifest(old: Path, new: Path) -> None:
@@ -143,8 +158,24 @@ def _old_version(lines: list[str]) -> str:
     return SCHEMA_VERSION
 
 
-def upgrade_folder(old_dir: str | os.PathLike, new_dir: str | os.PathLike) -> int:
-    """Upgrade the stage folder ``old_dir`` into ``new_dir`` (must not exist); returns shards."""
+@dataclass(frozen=True)
+class Upgraded:
+    """What ``upgrade_folder`` did: Parquet files in all, and how many it rewrote (the
+    others already carried ``SCHEMA_VERSION`` and were copied)."""
+
+    files: int
+    rewritten: int
+
+    def __str__(self) -> str:
+        kept = self.files - self.rewritten
+        return (
+            f"rewrote {self.rewritten} of {self.files} Parquet files to schema {SCHEMA_VERSION}"
+            + (f" ({kept} already at it, copied)" if kept else "")
+        )
+
+
+def upgrade_folder(old_dir: str | os.PathLike, new_dir: str | os.PathLike) -> Upgraded:
+    """Upgrade the stage folder ``old_dir`` into ``new_dir`` (must not exist)."""
     old, new = Path(old_dir), Path(new_dir)
     if not old.is_dir():
         raise FileNotFoundError(f"{old}: not a folder")
@@ -153,13 +184,13 @@ def upgrade_folder(old_dir: str | os.PathLike, new_dir: str | os.PathLike) -> in
     if new.resolve().is_relative_to(old.resolve()):
         raise UpgradeError(f"{new}: lies inside {old}; choose a folder outside the input")
     files = known_files(old)
-    shards = 0
+    shards = rewritten = 0
     try:
         for rel in files:
             src, dst = old / rel, new / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
             if src.suffix == ".parquet":
-                upgrade_file(src, dst)
+                rewritten += upgrade_file(src, dst)
                 shards += 1
             elif rel == CARD:
                 dst.write_text(upgrade_card(_read_bytes(src).decode("utf-8")))
@@ -169,7 +200,7 @@ def upgrade_folder(old_dir: str | os.PathLike, new_dir: str | os.PathLike) -> in
     except BaseException:
         shutil.rmtree(new, ignore_errors=True)  # nothing half-written
         raise
-    return shards
+    return Upgraded(shards, rewritten)
 
 
 def known_files(old: Path) -> list[str]:
@@ -242,11 +273,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("new_dir")
     args = ap.parse_args(argv)
     try:
-        n = upgrade_folder(args.old_dir, args.new_dir)
+        done = upgrade_folder(args.old_dir, args.new_dir)
     except (FileNotFoundError, FileExistsError, ValueError, OSError) as e:
         print(f"python -m schemas.upgrade: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print(f"upgraded {n} Parquet files to schema {SCHEMA_VERSION}: {args.new_dir}")
+    print(f"{done}: {args.new_dir}")
     return 0
 
 

@@ -22,7 +22,8 @@ from schemas.arrow import (
 from schemas.codec import decode_png, encode_sample, quantise_depth
 from schemas.hf import features_yaml, hf_features
 from schemas.io import SchemaVersionError, ShardWriter, check_schema, iter_samples
-from schemas.upgrade import upgrade_folder
+from schemas.upgrade import Upgraded, upgrade_folder
+from schemas.upgrade import main as upgrade_main
 from tests.fixtures.samples import make_sample
 
 H, W = 24, 32
@@ -124,7 +125,7 @@ def test_old_export_is_refused_with_the_upgrade_command_then_upgraded(tmp_path):
     old_card = head + rest[rest.index("---") :]
     (old / "README.md").write_text(old_card.replace(f"`{SCHEMA_VERSION}`", "`1.0`"))
     new = tmp_path / "new"
-    assert upgrade_folder(old, new) == 2
+    assert upgrade_folder(old, new) == Upgraded(files=2, rewritten=1)
     check_schema(new / "data" / "train" / "easy" / "shard-00000.parquet", "sample")
     back = list(iter_samples(new / "data" / "train"))
     assert [s.sample_id for s in back] == [s.sample_id for s in samples[:3]]
@@ -132,6 +133,28 @@ def test_old_export_is_refused_with_the_upgrade_command_then_upgraded(tmp_path):
     manifest = json.loads((new / "manifest.json").read_text())
     assert manifest["schema_version"] == SCHEMA_VERSION and "sha256" in manifest["shards"]["0"]
     assert (new / "README.md").read_text() == card  # the card as 2.0 writes it
+
+
+def test_an_older_minor_version_is_rewritten_to_the_version_reported(tmp_path, capsys):
+    old = tmp_path / "old"
+    _write_export(old)
+    files = ["data/train/easy/shard-00000.parquet", "data/val/easy/shard-00000.parquet"]
+    for rel in files:  # as 2.0 wrote them (their rows hold nothing 2.1-2.3 added)
+        table = pq.read_table(old / rel)
+        meta = {**table.schema.metadata, SCHEMA_VERSION_KEY: b"2.0"}
+        pq.write_table(table.replace_schema_metadata(meta), old / rel)
+    shards = {str(i): {"file": f, "status": "done"} for i, f in enumerate(files)}
+    (old / "manifest.json").write_text(
+        json.dumps({"stage": "aggregate", "schema_version": "2.0", "shards": shards})
+    )
+    assert upgrade_main([str(old), str(tmp_path / "new")]) == 0
+    out = capsys.readouterr().out
+    assert f"rewrote 2 of 2 Parquet files to schema {SCHEMA_VERSION}" in out, out
+    for rel in files:
+        meta = pq.read_schema(tmp_path / "new" / rel).metadata
+        assert meta[SCHEMA_VERSION_KEY] == SCHEMA_VERSION.encode()
+        check_schema(tmp_path / "new" / rel, "sample")
+    assert len(list(iter_samples(tmp_path / "new" / "data" / "train"))) == 3
 
 
 def test_readme_duckdb_query_runs(tmp_path, monkeypatch):

@@ -216,7 +216,7 @@ def test_the_upgrade_copies_only_the_files_it_knows(built, tmp_path):
     old = _copy(built / "benchmark", tmp_path / "old")
     (old / "notes.txt").write_text("stray")
     (old / "data" / "planted.parquet").write_bytes((old / "manifest.json").read_bytes())
-    assert upgrade_folder(old, tmp_path / "new") == 3
+    assert upgrade_folder(old, tmp_path / "new").files == 3
     new_files = {str(p.relative_to(tmp_path / "new")) for p in (tmp_path / "new").rglob("*")}
     assert "notes.txt" not in new_files and "data/planted.parquet" not in new_files
     assert {"README.md", "manifest.json", "splits.json"} <= new_files
