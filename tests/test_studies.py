@@ -47,12 +47,18 @@ def test_rerun_reuses_every_cell(study_dir, capsys):
     assert "TrainResult(" not in out and "Table 1" in out
 
 
-def test_changed_eval_settings_make_new_cells(study_dir):
+def test_changed_eval_settings_make_new_cells(study_dir, capsys):
     before = {p.name for p in (study_dir / "cells").glob("eval-*.json")}
     args = ("--out", study_dir, "--set", "eval.max_attempts_factor=4.0")
     assert labelkit("study", "main", CONFIG, *args) == 0
     after = {p.name for p in (study_dir / "cells").glob("eval-*.json")}
     assert len(after - before) == len(before)  # every policy again, under a new key
+    out = capsys.readouterr().out  # one line per new cell and the study table, no cell tables
+    cells = [line for line in out.splitlines() if line.startswith("  eval cell ")]
+    assert len(cells) == len(before) and "Table 1" in out
+    for line in cells:
+        assert Path(line.split(": tables in ")[1]).is_file()
+    assert len(out.splitlines()) < 60, out  # 140 with every cell's tables
     trains = list((study_dir / "cells").glob("train-*.json"))
     assert len(trains) == 1  # [train] unchanged: the model is reused
 

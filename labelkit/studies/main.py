@@ -288,7 +288,7 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
             result = train_on_processes(study, cfg, benchmark, run, max_steps)
         else:
             result = train(benchmark, run, cfg, max_steps=max_steps, device=study.settings.device)
-            print(result)
+            cell_summary(f"training cell {name}", str(result), run)
         model, _ = load_checkpoint(result.last_checkpoint)
         v = result.validation
         return {
@@ -337,6 +337,20 @@ def _without_none(data):
     return data
 
 
+CELL_SUMMARY = "summary.txt"
+"""A study cell's own summary (its tables), in the cell's folder: the study prints one
+line per cell and its study table, not every cell's tables."""
+
+
+def cell_summary(what: str, text: str, folder: Path) -> Path:
+    """Write ``text`` to ``folder/summary.txt`` and print one line saying where."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / CELL_SUMMARY
+    path.write_text(text.rstrip() + "\n")
+    print(f"  {what}: tables in {path}")
+    return path
+
+
 def eval_cell(
     study: Study,
     key: str,
@@ -353,7 +367,7 @@ def eval_cell(
         from labelkit.closed_loop.run import run_eval
 
         report = run_eval(cfg, study.out / "eval" / key)
-        print(report)
+        cell_summary(f"eval cell {key}", str(report), study.out / "eval" / key)
         return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
 
     protocol = {k: v for k, v in to_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
