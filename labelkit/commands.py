@@ -15,6 +15,7 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
     check_device,
     check_not_inside,
     check_out,
+    check_out_file,
     check_utf8,
     check_workers,
 )
@@ -229,7 +230,7 @@ def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
         raise UsageError(f"{flag} {path}: not a checkpoint (expected a file from labelkit train)")
 
 
-def check_policies(policies: list[str] | None) -> None:
+def check_policies(policies: list[str] | None, where: str = "--policy") -> None:
     """``--policy`` names must be registered policies; ``model:CKPT`` must name a checkpoint."""
     from labelkit.closed_loop.policies import POLICIES, TAKES_ARGUMENT
 
@@ -237,10 +238,18 @@ def check_policies(policies: list[str] | None) -> None:
         name, sep, arg = spec.partition(":")
         if name not in POLICIES:
             raise UsageError(
-                f"--policy {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"
+                f"{where} {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"
             )
         if sep and name not in TAKES_ARGUMENT:
-            raise UsageError(f"--policy {spec}: '{name}' takes no argument")
+            raise UsageError(f"{where} {spec}: '{name}' takes no argument")
+        if name == "fit":
+            from labelkit.closed_loop.perception import FIT_ORDERS
+
+            if arg.partition(":")[0] not in FIT_ORDERS:
+                raise UsageError(
+                    f"{where} {spec}: fit takes the order of its boxes, fit:ORDER with ORDER "
+                    f"one of {', '.join(FIT_ORDERS)}"
+                )
         if name == "model":
             check_checkpoint(Path(arg), flag="--policy model:")
             from labelkit.ordermind.checkpoint import load_checkpoint
@@ -307,6 +316,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         load_config(EvalConfig, args.config, section="eval", overrides=args.overrides), args
     )
     check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
+    check_policies(cfg.policies, f"{args.config or '[eval]'} policies:")  # before any write
     if cfg.record.enabled:
         from labelkit.viz import require_rerun
 
@@ -347,10 +357,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     from schemas.io import iter_samples, read_sample
 
     if args.out is not None:
-        check_utf8(args.out, "--out")
-        if args.out.is_dir():
-            raise UsageError(f"--out {args.out}: is a folder; expected the path of a PNG file")
-        check_not_inside(args.out, [args.input])
+        check_out_file(args.out, reads=[args.input])
     scenes, annotated = with_annotations(Path(args.input))
     require_samples(scenes, "show")
     if args.sample_id:
@@ -365,8 +372,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     boxes = has_boxes(sample) if args.boxes is None else args.boxes
     out = args.out or Path(f"{sample.sample_id}.png")
     png = render_sample_png(sample, boxes=boxes, beside=args.beside)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(png)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(png)
+    except OSError as e:  # a read-only or special file system
+        raise UsageError(f"--out {out}: cannot be written ({e.strerror})") from None
     print(f"wrote {out}")
     return EXIT_OK
 
@@ -382,6 +392,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     out = args.out or default_out(args.input)
     if out.suffix != ".rrd":
         raise UsageError(f"--out {out}: expected a .rrd file name")
+    check_out_file(out, reads=[args.input])  # never inside the folder it shows
     summary = write_view(args.input, args.sample_ids, out, cfg)
     print(summary)
     if args.spawn:
