@@ -7,7 +7,7 @@ a config without importing the training loop.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from labelkit.ordermind.data import DataConfig
@@ -99,6 +99,12 @@ class TrainConfig:
         unknown = set(self.detection_weights) - {"heatmap", "offset", "depth", "log_size", "rot6"}
         if unknown:
             raise ValueError(f"detection_weights: unknown head {sorted(unknown)[0]!r}")
+        known = sorted(f.name for f in fields(OrderMindConfig))
+        unknown = sorted(set(self.model_overrides) - set(known))
+        if unknown:
+            raise ValueError(
+                f"model_overrides: unknown key {unknown[0]!r}; expected some of {', '.join(known)}"
+            )
         try:
             self.model_config()
         except (TypeError, ValueError) as e:
