@@ -18,12 +18,31 @@ def check_out(out: Path, flag: str = "--out", reads: tuple | list = ()) -> None:
     check_utf8(out, flag)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{flag} {out}: is a file; expected a folder (or a new path)")
-    parent = out
+    check_writable_parent(out, flag)
+    check_not_inside(out, reads, flag)
+
+
+def check_out_file(out: Path, flag: str = "--out", reads: tuple | list = ()) -> None:
+    """An output file's path: not a folder, in a folder that exists or can be made and is
+    writable, named in UTF-8, and outside every folder the command reads."""
+    out = Path(out)
+    check_utf8(out, flag)
+    if out.is_dir():
+        raise UsageError(f"{flag} {out}: is a folder; expected the path of a file")
+    check_writable_parent(out, flag)
+    check_not_inside(out, reads, flag)
+
+
+def check_writable_parent(out: Path, flag: str) -> None:
+    """The nearest existing folder above ``out`` must be a folder (not a file) that this
+    user may write in."""
+    parent = out if out.exists() else out.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
-    if not os.access(parent, os.W_OK):
+    if not parent.is_dir():
+        raise UsageError(f"{flag} {out}: {parent} is a file, not a folder; choose another path")
+    if not os.access(parent, os.W_OK | os.X_OK):
         raise UsageError(f"{flag} {out}: {parent} is not writable; choose a writable folder")
-    check_not_inside(out, reads, flag)
 
 
 def check_utf8(path: Path, flag: str) -> None:

@@ -165,3 +165,49 @@ def test_garbage_checkpoint_and_unknown_policy(built, tmp_path, capsys):
     assert labelkit("eval", "--policy", f"model:{bad}", "--out", tmp_path / "e") == 2
     one_line_error(capsys, "not a checkpoint")
     assert not (tmp_path / "e").exists()
+
+
+# ----------------------------------------------------------------------------- the probe's "poor" cases
+
+
+def test_fit_policies_without_a_known_order_are_one_line(tmp_path, capsys):
+    for spec in ("fit:bogus", "fit", "fit:"):
+        assert labelkit("eval", "--policy", spec, "--out", tmp_path / "e") == 2
+        one_line_error(capsys, f"--policy {spec}:", "fit:ORDER", "sph")
+    cfg = tmp_path / "ev.toml"
+    cfg.write_text('[eval]\npolicies = ["sph", "fit:nope"]\n')
+    assert labelkit("eval", cfg, "--out", tmp_path / "e") == 2
+    one_line_error(capsys, "ev.toml", "fit:nope", "fit:ORDER")
+    assert not (tmp_path / "e").exists()
+
+
+def test_an_unknown_model_override_names_the_key(built, tmp_path, capsys):
+    pytest.importorskip("torch")
+    cfg = tmp_path / "t.toml"
+    cfg.write_text("[train]\nmodel_overrides = { bogus = 3 }\n")
+    assert labelkit("train", built / "benchmark", cfg, "--out", tmp_path / "r") == 2
+    err = one_line_error(capsys, "model_overrides: unknown key 'bogus'", "d_model")
+    assert "__init__" not in err and not (tmp_path / "r").exists()
+
+
+def test_an_out_under_a_file_is_one_line_for_every_command(built, tmp_path, capsys):
+    a_file = tmp_path / "note.txt"
+    a_file.write_text("x")
+    bench = built / "benchmark"
+    for args in (
+        ["build", tiny_config(tmp_path), "--out", a_file / "x" / "y"],
+        ["show", bench, "--out", a_file / "x.png"],
+        ["view", bench, "--out", a_file / "x.rrd"],
+    ):
+        assert labelkit(*args) == 2, args
+        err = one_line_error(capsys, "note.txt is a file, not a folder")
+        assert "Errno" not in err
+    assert a_file.read_text() == "x"
+
+
+def test_view_refuses_a_recording_inside_its_input(built, tmp_path, capsys):
+    bench = built / "benchmark"
+    before = sorted(p.relative_to(bench) for p in bench.rglob("*"))
+    assert labelkit("view", bench, "--out", bench / "data" / "x.rrd") == 2
+    one_line_error(capsys, "lies inside the input")
+    assert sorted(p.relative_to(bench) for p in bench.rglob("*")) == before
