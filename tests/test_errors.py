@@ -211,3 +211,11 @@ def test_view_refuses_a_recording_inside_its_input(built, tmp_path, capsys):
     assert labelkit("view", bench, "--out", bench / "data" / "x.rrd") == 2
     one_line_error(capsys, "lies inside the input")
     assert sorted(p.relative_to(bench) for p in bench.rglob("*")) == before
+
+
+def test_a_config_that_asks_for_no_scene_is_refused_up_front(tmp_path, capsys):
+    cfg = tiny_config(tmp_path, easy=0, moderate=0)
+    for command in ("build", "generate"):
+        assert labelkit(command, cfg, "--out", tmp_path / "o") == 2
+        one_line_error(capsys, "samples:", "asks for no scene")
+    assert not (tmp_path / "o").exists()

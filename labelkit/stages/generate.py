@@ -79,6 +79,11 @@ class GenerateConfig:
                     f"samples.{name}: {n} is more than the {MAX_SAMPLES:,} samples per "
                     "difficulty labelkit plans for; split the build into several configs"
                 )
+        if self.source != "real" and not any(self.samples.values()):
+            raise ValueError(
+                f"samples: {self.samples or '{}'} asks for no scene at all; give at least one "
+                "difficulty a count >= 1"
+            )
         if self.scenes_per_shard < 1:
             raise ValueError(f"scenes_per_shard: must be >= 1, got {self.scenes_per_shard}")
         if self.frames_per_shard < 1:
