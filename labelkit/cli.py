@@ -286,10 +286,13 @@ def main(argv: list[str] | None = None) -> int:
 
             print(_redact(traceback.format_exc()), file=sys.stderr, end="")
             return EXIT_INTERNAL
-        log = _write_traceback(args.command, argv)
+        try:
+            where = f"the traceback is in {_write_traceback(args.command, argv)}"
+        except OSError as log_error:  # LABELKIT_LOG_DIR unwritable, a full disk
+            where = f"the traceback could not be written ({_one_line(log_error)})"
         print(
             f"labelkit {args.command}: internal error: {type(e).__name__}: {_one_line(e)}\n"
-            f"  the traceback is in {log} (or rerun with --debug); please report it",
+            f"  {where} (or rerun with --debug); please report it",
             file=sys.stderr,
         )
         return EXIT_INTERNAL

@@ -137,6 +137,22 @@ def test_unexpected_error_prints_a_line_and_a_log(tmp_path, capsys, monkeypatch)
     assert "Traceback" in capsys.readouterr().err
 
 
+def test_an_unwritable_log_dir_gives_two_lines_not_two_tracebacks(tmp_path, capsys, monkeypatch):
+    import labelkit.commands as commands
+
+    def broken(args):
+        raise TypeError("an internal bug")
+
+    monkeypatch.setattr(commands, "cmd_info", broken)
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "a-file" / "logs"))  # cannot exist
+    assert labelkit("info", tmp_path) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 2, err
+    assert "internal error: TypeError: an internal bug" in err
+    assert "the traceback could not be written" in err and "--debug" in err
+
+
 def test_damaged_manifest_json_is_not_a_traceback_in_build(built, tmp_path, capsys):
     out = tmp_path / "copy"
     shutil.copytree(built, out)
