@@ -63,7 +63,8 @@ def test_a_code_running_checkpoint_never_runs(built, tmp_path, capsys):
     with pytest.raises(UsageError, match="refused"):
         load_checkpoint(ckpt)
     assert labelkit("predict", ckpt, built / "benchmark", "--out", tmp_path / "p") == 2
-    one_line_error(capsys, "evil.pt", "refused")
+    err = one_line_error(capsys, "evil.pt", "refused", "posix.system")
+    assert "weights_only" not in err and "PyTorch" not in err  # not torch's advice to disable it
     assert not (tmp_path / "p").exists()
     pytest.importorskip("pybullet")
     assert labelkit("eval", "--policy", f"model:{ckpt}", "--out", tmp_path / "e") == 2

@@ -48,9 +48,11 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     except pickle.UnpicklingError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         if "weights_only" in str(e) or "Unsupported global" in str(e):
+            what = _unsupported(str(e))
             raise UsageError(
-                f"{path}: refused: the file holds objects other than tensors and plain "
-                f"types (torch.load weights_only: {_unsupported(str(e)) or first}); {FROM_TRAIN}"
+                f"{path}: refused: the file holds objects other than tensors and plain types"
+                + (f" ({what})" if what else "")
+                + f"; it is never loaded with code; {FROM_TRAIN}"
             ) from None
         raise UsageError(f"{path}: not a checkpoint ({first}); {FROM_TRAIN}") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
@@ -63,9 +65,10 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
 def _unsupported(message: str) -> str:
     """The global torch refused (``Unsupported global: GLOBAL posix.system``), if named."""
     for line in message.splitlines():
-        if "Unsupported global" in line or "Unsupported operand" in line:
-            return " ".join(line.split())[:160]
-    return ""
+        low = line.lower()
+        if "unsupported global" in low or "unsupported operand" in low:
+            return " ".join(line.split())[:160].rstrip(".")
+    return ""  # torch's own paragraph (and its advice to turn the check off) stays out
 
 
 def check_checkpoint_dict(ckpt: object, path: str | os.PathLike) -> None:
