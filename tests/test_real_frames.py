@@ -282,3 +282,20 @@ def test_frame_with_many_objects_is_hard_and_its_name_is_made_safe(tmp_path):
     (s,) = import_frames(tmp_path, RealConfig())
     assert s.difficulty == "hard" and len(s.objects) == 50
     assert s.sample_id == "real-hard-s0000000-t00-scan_7" and s.scene_id == "real-hard-s0000000"
+
+
+def test_a_bool_depth_map_is_refused_not_read_as_metres(tmp_path):
+    from generators.real.readers import read_depth
+
+    np.save(tmp_path / "depth.npy", np.ones((4, 4), bool))
+    with pytest.raises(RealDataError, match="'00'.*depth.npy holds bool values; expected numbers"):
+        read_depth(tmp_path / "depth.npy", "00", 1e-3)
+
+
+def test_a_non_numeric_focal_length_is_reported_as_such(tmp_path):
+    path = tmp_path / "k.json"
+    path.write_text(json.dumps({"fx": "abc", "fy": 500, "cx": 16, "cy": 12}))
+    with pytest.raises(RealDataError, match="k.json: fx is 'abc'; expected a number"):
+        read_intrinsics(path, "00")
+    path.write_text(json.dumps({"fx": "500.5", "fy": 500, "cx": 16, "cy": 12}))
+    assert read_intrinsics(path, "00").k[0, 0] == 500.5  # a number written as text

@@ -66,7 +66,14 @@ def read_depth(path: Path, frame: str, scale: float, npy_scale: float = 1.0) -> 
     would end up beyond the stored depth range (missing).
     """
     if path.suffix.lower() == ".npy":
-        depth = _load_npy(path, frame, "depth") * np.float64(npy_scale)
+        raw = _load_npy(path, frame, "depth")
+        if raw.dtype.kind not in "iuf":  # a bool or text map would read as 0 / 1 m
+            raise RealDataError(
+                frame,
+                f"depth {path.name} holds {raw.dtype} values; expected numbers (metres, or "
+                "units that [generate.real] npy_depth_scale turns into metres)",
+            )
+        depth = raw * np.float64(npy_scale)
         setting = "[generate.real] npy_depth_scale = 0.001"
     else:
         raw = _imread(path, frame, "depth", cv2.IMREAD_UNCHANGED)
@@ -123,7 +130,10 @@ def read_intrinsics(path: Path, frame: str) -> Intrinsics:
     """
     data = read_mapping(path, frame, "intrinsics")
     flat = {str(key).lstrip("_"): value for key, value in data.items()}
-    k = _k_from_matrix(flat) if _has_any(flat, INTRINSICS_KEYS) else _k_from_scalars(flat)
+    if _has_any(flat, INTRINSICS_KEYS):
+        k = _k_from_matrix(flat)
+    else:
+        k = _k_from_scalars(flat, frame, path.name)
     if k is None:
         raise RealDataError(
             frame,
@@ -263,15 +273,29 @@ def _k_from_matrix(flat: dict) -> np.ndarray | None:
     return k
 
 
-def _k_from_scalars(flat: dict) -> np.ndarray | None:
-    aliases = {"cx": ("cx", "x_offset", "ppx"), "cy": ("cy", "y_offset", "ppy")}
-    try:
-        fx, fy = float(flat["fx"]), float(flat["fy"])
-        cx = float(next(flat[a] for a in aliases["cx"] if a in flat))
-        cy = float(next(flat[a] for a in aliases["cy"] if a in flat))
-    except (KeyError, StopIteration, TypeError, ValueError):
-        return None
-    skew = float(flat.get("skew", 0.0) or 0.0)
+def _k_from_scalars(flat: dict, frame: str = "", name: str = "") -> np.ndarray | None:
+    """K from fx, fy, cx, cy (None when a key is missing; ``RealDataError`` when one is
+    present but not a number)."""
+    aliases = {"fx": ("fx",), "fy": ("fy",), "cx": ("cx", "x_offset", "ppx"),
+               "cy": ("cy", "y_offset", "ppy"), "skew": ("skew",)}  # fmt: skip
+    values = {}
+    for key, names in aliases.items():
+        found = next((a for a in names if a in flat), None)
+        if found is None:
+            if key == "skew":
+                values[key] = 0.0
+                continue
+            return None
+        value = flat[found]
+        try:  # numbers, or numbers written as text ("615.3")
+            if isinstance(value, bool) or not isinstance(value, (int, float, str, np.number)):
+                raise ValueError
+            values[key] = float(value)
+        except ValueError:
+            raise RealDataError(
+                frame, f"intrinsics {name}: {found} is {value!r}; expected a number (pixels)"
+            ) from None
+    fx, fy, cx, cy, skew = (values[k] for k in ("fx", "fy", "cx", "cy", "skew"))
     return np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
