@@ -305,9 +305,10 @@ def require_input(stage_dir: str | os.PathLike, index: int) -> Path:
     """The committed input shard ``index`` of ``stage_dir`` (its manifest's file), or a clear
     error."""
     data = read_manifest(stage_dir)
-    if not shard_done(stage_dir, index, data):
+    entry = (data or {}).get("shards", {}).get(str(index)) or {}
+    if entry.get("status") != "done":
         raise FileNotFoundError(f"{stage_dir}: shard {index} is not committed yet")
-    problem = shard_problem(stage_dir, index, data)
+    problem = shard_problem(stage_dir, index, data)  # committed, then deleted or changed
     if problem is not None:
         stage = data.get("stage", "?")
         raise DamagedShard(

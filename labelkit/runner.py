@@ -273,8 +273,17 @@ class RunReport:
                 folder = run.module.STAGE.folder
                 lines.append(f"  {folder}: {run.out} (dataset card: {run.card})")
         lines += [f"  {n}" for n in self.notes]
-        if self.failures:
-            lines.append(f"  {self.failures} shard(s) failed; rerun the same command to retry them")
+        failed = [r for run in self.runs for r in run.failed]
+        on_input = sum(r.bad_input for r in failed)
+        if on_input:
+            lines.append(
+                f"  {on_input} shard(s) failed on their inputs (named above); repair or rebuild "
+                "those inputs, then rerun the same command"
+            )
+        if len(failed) > on_input:
+            lines.append(
+                f"  {len(failed) - on_input} shard(s) failed; rerun the same command to retry them"
+            )
         return "\n".join(lines)
 
 

@@ -118,3 +118,25 @@ def test_info_verify_names_missing_and_damaged_shards(reference, tmp_path, capsy
     text = capsys.readouterr().out
     assert "shard-00002.parquet: missing" in text
     assert "annotate/data/shard-00001.parquet: sha256 does not match" in text
+
+
+def test_a_truncated_committed_input_shard_is_named_as_damaged(tiny_build, tmp_path, capsys):
+    out = copy_build(tiny_build, tmp_path / "out")
+    shard = out / "generate" / "data" / "shard-00001.parquet"
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    assert labelkit("annotate", out / "generate", "--out", tmp_path / "a") == 1
+    text = capsys.readouterr().out
+    assert "shard 1 failed:" in text and "bytes, the manifest says" in text, text
+    assert "not committed yet" not in text and "DamagedShard" not in text
+    assert "failed on their inputs" in text and "retry them" not in text
+
+
+def test_a_deleted_benchmark_shard_is_one_line_for_cache(tiny_build, tmp_path, capsys):
+    from tests.fixtures import one_line_error
+
+    out = copy_build(tiny_build, tmp_path / "out")
+    (gone,) = list((out / "benchmark" / "data" / "train" / "easy").glob("shard-00001.parquet"))
+    gone.unlink()
+    assert labelkit("cache", out / "benchmark", "--out", tmp_path / "c") == 2
+    err = one_line_error(capsys, "shard-00001.parquet", "listed in the manifest but missing")
+    assert "Errno" not in err and not (tmp_path / "c").exists()

@@ -55,6 +55,7 @@ from labelkit.manifest import (  # noqa: F401  (input_shards, require_input: re-
     shard_done,
     shard_problem,
 )
+from schemas.errors import InputError
 from schemas.io import ShardWriter, shard_path
 
 Sharding = Literal["source", "follow", "gather"]
@@ -112,6 +113,8 @@ class ShardResult:
     skipped: bool = False
     error: str = ""
     stats: dict = field(default_factory=dict)
+    bad_input: bool = False
+    """The shard failed on what it reads (an ``InputError``): a rerun alone cannot help."""
 
 
 def stage_inputs_hash(stage: ModuleType, inputs: dict[str, str]) -> dict[str, str]:
@@ -201,6 +204,10 @@ def run_shard(
             with ShardWriter(path, stage.SCHEMA) as writer:
                 writer.write_rows(stage.shard_rows(cfg, plan, index, stats))
             info = writer.info
+    except InputError as e:  # a damaged or unusable input: its message says what to do
+        err = " ".join(str(e).split())
+        record_failure(out_dir, index, err)
+        return ShardResult(index, error=err, bad_input=True)
     except Exception:
         err = traceback.format_exc()
         record_failure(out_dir, index, err.strip().splitlines()[-1])
