@@ -101,9 +101,9 @@ def prepare(cfg: CacheConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePl
             f"{bench}: is a training cache already; give the benchmark folder it was made from"
         )
     shards = source_shards(bench)
+    shard_files(bench)  # every listed shard there, with its manifest's size and sha256
     for file, _ in shards:
         check_schema(bench / file, "sample")
-    shard_files(bench)  # every listed shard against its manifest's sha256, before writing
     rows = [n for _, n in shards]
     return StagePlan(
         num_shards=len(shards),
