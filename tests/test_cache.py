@@ -129,3 +129,12 @@ def test_train_reads_a_cache_folder(bench, tmp_path, capsys):
     code = main(["train", str(out), str(cfg), "--out", str(run), "--max-steps", "2"])
     assert code == 0, capsys.readouterr().err
     assert (run / "last.pt").is_file()
+
+
+def test_a_folder_inside_a_benchmark_is_refused(tiny_build, tmp_path, capsys):
+    from tests.fixtures import one_line_error
+
+    inner = tiny_build / "benchmark" / "data" / "train"
+    assert main(["cache", str(inner), "--out", str(tmp_path / "c")]) == 2
+    one_line_error(capsys, "is a folder inside the benchmark", "give the benchmark folder")
+    assert not (tmp_path / "c").exists()

@@ -96,6 +96,13 @@ def prepare(cfg: CacheConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePl
     bench = Path(inputs["benchmark"])
     if not bench.is_dir():
         raise UsageError(f"{bench}: not a benchmark folder")
+    if read_manifest(bench) is None:
+        above = next((p for p in bench.absolute().parents if (p / "manifest.json").is_file()), None)
+        if above is not None:
+            raise UsageError(
+                f"{bench}: is a folder inside the benchmark {above}; give the benchmark folder "
+                "itself (the cache keeps its splits and shard names)"
+            )
     if (read_manifest(bench) or {}).get("stage") == CACHE_STAGE:
         raise UsageError(
             f"{bench}: is a training cache already; give the benchmark folder it was made from"
