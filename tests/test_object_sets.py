@@ -381,3 +381,31 @@ def test_physics_trials_rebuild_bodies_with_their_frictions():
         info = c.getDynamicsInfo(world.objects[1].body_id, -1)
     assert info[1] == pytest.approx(0.7) and info[6] == pytest.approx(pen.rolling_friction)
     assert pen.rolling_friction > 0
+
+
+@pytest.mark.parametrize(
+    ("mesh", "needle"),
+    [
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "span no volume"),
+        ("v 0 0 0\nv 0 0 0\nv 0 0 0\nv 0 0 0\n", "span no volume"),
+        ("v a b c\n", "a vertex line is not three numbers"),
+        ("", "no vertices"),
+    ],
+    ids=["flat", "one-point", "text", "empty"],
+)
+def test_a_mesh_that_makes_no_solid_is_one_line_naming_it(tmp_path, capsys, mesh, needle):
+    (tmp_path / "bad.obj").write_text(mesh)
+    set_file = tmp_path / "my-set.toml"
+    set_file.write_text(
+        f'categories = [{{ name = "blob", shape = "mesh", mesh = "{tmp_path}/bad.obj", '
+        "mass = 0.1 }]\n"
+    )
+    text = TINY.format(easy=1, moderate=0, policy="sph", renderer="tiny")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        text.replace('renderer = "tiny"\n', f'renderer = "tiny"\nobject_set = "{set_file}"\n')
+    )
+    assert labelkit("generate", cfg, "--out", tmp_path / "g") == 1
+    out = capsys.readouterr().out
+    (line,) = [line for line in out.splitlines() if "shard 0 failed:" in line]
+    assert "bad.obj" in line and needle in line and "maxoutside" not in out, out

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 from generators.sim.shapes import Part, parts_inertia, round_axis
 from priors.rotations import CORNER_SIGNS
+from schemas.errors import InputError
 
 MAX_HULL_VERTICES = 32
 """Collision hulls of mesh objects keep at most this many vertices (farthest-point
@@ -254,8 +255,8 @@ def mesh_spec(
     has one (YCB's). ``options``: further ``ObjectSpec`` fields (friction, rolling_friction,
     scale_range)."""
     visual, hull_file = find_model_files(model)
-    points = read_obj_vertices(collision_file or hull_file)
-    hull = points[ConvexHull(points).vertices]
+    hull_path = collision_file or hull_file
+    hull = solid_hull(read_obj_vertices(hull_path), hull_path)
     extent, box_to_mesh = fit_oriented_box(hull)
     mesh_to_box = np.linalg.inv(box_to_mesh)
     collision = farthest_points(hull, MAX_HULL_VERTICES)
@@ -282,12 +283,34 @@ def _urdf_mass(path: Path, default: float) -> float:
     return default if node is None else float(node.get("value", default))
 
 
+class MeshError(InputError, ValueError):
+    """A mesh file of an object set cannot make a solid (one line naming the file)."""
+
+
 def read_obj_vertices(path: Path) -> np.ndarray:
     """(M, 3) float64 vertex positions of a Wavefront OBJ file, in its own units (metres)."""
     rows = [line.split()[1:4] for line in path.read_text().splitlines() if line.startswith("v ")]
     if not rows:
-        raise ValueError(f"{path}: no vertices")
-    return np.asarray(rows, dtype=np.float64)
+        raise MeshError(f"{path}: no vertices")
+    try:
+        points = np.asarray(rows, dtype=np.float64)
+    except ValueError:  # a short or non-numeric "v" line
+        raise MeshError(f"{path}: a vertex line is not three numbers") from None
+    if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
+        raise MeshError(f"{path}: every vertex needs three finite numbers")
+    return points
+
+
+def solid_hull(points: np.ndarray, path: Path) -> np.ndarray:
+    """(K, 3) the convex-hull vertices of ``points`` (M, 3); ``MeshError`` when they span
+    no volume (qhull's own message is many lines of its options)."""
+    try:
+        return points[ConvexHull(points).vertices]
+    except (QhullError, ValueError):
+        raise MeshError(
+            f"{path}: its {len(points)} vertices span no volume (flat, a line or one point); "
+            "an object needs a solid mesh"
+        ) from None
 
 
 def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
