@@ -123,6 +123,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():
         check_nproc(nproc, cfg.data.batch_size, args.device)
         distributed.check_cpu_processes(nproc, args.device)
+        check_resume_checkpoint(Path(args.out))  # one line here, not one per process
         return launch_training(nproc, train_argv(args), Path(args.out))
     import torch.distributed as dist
 
@@ -140,6 +141,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if rank == 0:
         print(result)
     return EXIT_OK
+
+
+def check_resume_checkpoint(run: Path) -> None:
+    """The checkpoint a run folder would resume from is readable (``UsageError`` else)."""
+    from labelkit.ordermind.checkpoint import read_checkpoint
+    from labelkit.ordermind.train import LAST_CHECKPOINT
+
+    if (run / LAST_CHECKPOINT).is_file():
+        read_checkpoint(run / LAST_CHECKPOINT)
 
 
 def check_nproc(nproc: int, batch_size: int, device: str) -> None:

@@ -288,6 +288,25 @@ def test_nproc_beyond_the_cores_or_memory_is_refused_before_torchrun(
     assert launched == [] and not run.exists()
 
 
+def test_a_tampered_resume_checkpoint_is_one_line_before_torchrun(
+    bench, tmp_path, capsys, monkeypatch
+):
+    from labelkit.ordermind import distributed
+
+    cfg = tmp_path / "p.toml"
+    cfg.write_text(PRIVILEGED_TOML.format(epochs=1, every=1000))
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"PK\x03\x04 not a checkpoint any more")
+    launched = []
+    monkeypatch.setattr(distributed, "launch", lambda *a: launched.append(a) or 0)
+    monkeypatch.setattr(distributed, "check_cpu_processes", lambda nproc, device: None)
+    assert main(["train", str(bench), str(cfg), "--out", str(run), "--nproc", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "last.pt" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert launched == []
+
+
 def test_a_process_torchrun_started_ends_when_torchrun_dies(tmp_path):
     """torchrun starts each process in a session of its own: when torchrun is killed,
     nothing else would end them."""
