@@ -11,7 +11,8 @@ from labelkit.cli import main
 def test_view_and_eval_record_exit_2_with_the_install_command(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "rerun", None)  # `import rerun` raises ImportError
     out = tmp_path / "x.rrd"
-    assert main(["view", str(tmp_path), "--out", str(out)]) == 2
+    (tmp_path / "in").mkdir()
+    assert main(["view", str(tmp_path / "in"), "--out", str(out)]) == 2  # out: not inside
     err = capsys.readouterr().err
     assert "needs the viz extra" in err and "pip install -e '.[viz]'" in err
     assert "Traceback" not in err and not out.exists()
