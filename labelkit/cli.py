@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -41,11 +42,21 @@ SET_EXAMPLES: dict[str, str] = {
 ``build`` and ``study``); a stage's is its module's ``SET_EXAMPLE``. A test runs every one."""
 
 
+def _add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress bars and no INFO log lines (as TQDM_DISABLE=1); the summary stays",
+    )
+
+
 def _add_common(
     p: argparse.ArgumentParser, section: str | None, example: str | None = None
 ) -> None:
     where = f"of the [{section}] section" if section else "of any section of CONFIG"
     eg = f", e.g. --set {example}" if example else ""
+    _add_quiet(p)
     p.add_argument(
         "--set",
         dest="overrides",
@@ -104,6 +115,8 @@ def add_stage_commands(sub, only: str | None = None) -> None:
         _add_shard_args(p)
         if spec.section is not None:
             _add_common(p, spec.section, getattr(module, "SET_EXAMPLE", None))
+        else:
+            _add_quiet(p)
 
 
 OTHER_COMMANDS = ("build", "train", "predict", "eval", "study", "show", "view", "info")
@@ -188,6 +201,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--device", default="cpu")
     p.add_argument("--limit", type=int, help="at most this many samples")
+    _add_quiet(p)
 
     p = sub.add_parser("eval", help="closed-loop suction picking with replanning")
     p.add_argument("config", nargs="?", type=Path, help="TOML config ([eval] section)")
@@ -247,6 +261,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument(
         "--max-depth", type=float, default=0.0, help="point cloud: drop depth beyond M metres"
     )
+    _add_quiet(p)
 
     p = sub.add_parser("info", help="print a stage folder's manifest readably")
     p.add_argument("input", type=Path)
@@ -263,8 +278,13 @@ def main(argv: list[str] | None = None) -> int:
     word = command_word(argv)
     parser = build_parser(only=word)
     args = parser.parse_args(argv)
+    quiet = getattr(args, "quiet", False)
+    if quiet:
+        from schemas.progress import QUIET_ENV
+
+        os.environ[QUIET_ENV] = "1"  # this process's bars and those of what it starts
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING if quiet else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
     from labelkit import commands
@@ -287,10 +307,13 @@ def main(argv: list[str] | None = None) -> int:
 
             print(_redact(traceback.format_exc()), file=sys.stderr, end="")
             return EXIT_INTERNAL
-        log = _write_traceback(args.command, argv)
+        try:
+            where = f"the traceback is in {_write_traceback(args.command, argv)}"
+        except OSError as log_error:  # LABELKIT_LOG_DIR unwritable, a full disk
+            where = f"the traceback could not be written ({_one_line(log_error)})"
         print(
             f"labelkit {args.command}: internal error: {type(e).__name__}: {_one_line(e)}\n"
-            f"  the traceback is in {log} (or rerun with --debug); please report it",
+            f"  {where} (or rerun with --debug); please report it",
             file=sys.stderr,
         )
         return EXIT_INTERNAL

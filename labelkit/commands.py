@@ -16,6 +16,7 @@ from labelkit.checks import (  # noqa: F401  (check_out, check_workers: re-expor
     check_device,
     check_not_inside,
     check_out,
+    check_out_file,
     check_utf8,
     check_workers,
 )
@@ -148,6 +149,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         check_max_objects(args.input, cfg)
     if nproc is not None and nproc > 1 and not distributed.launched_by_torchrun():
         check_nproc(nproc, cfg.data.batch_size, args.device)
+        distributed.check_cpu_processes(nproc, args.device)
+        check_resume_checkpoint(Path(args.out))  # one line here, not one per process
         return launch_training(nproc, train_argv(args), Path(args.out))
     import torch.distributed as dist
 
@@ -165,6 +168,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if rank == 0:
         print(result)
     return EXIT_OK
+
+
+def check_resume_checkpoint(run: Path) -> None:
+    """The checkpoint a run folder would resume from is readable (``UsageError`` else)."""
+    from labelkit.ordermind.checkpoint import read_checkpoint
+    from labelkit.ordermind.train import LAST_CHECKPOINT
+
+    if (run / LAST_CHECKPOINT).is_file():
+        read_checkpoint(run / LAST_CHECKPOINT)
 
 
 def check_nproc(nproc: int, batch_size: int, device: str) -> None:
@@ -253,7 +265,7 @@ def check_checkpoint(path: Path, flag: str = "CHECKPOINT") -> None:
         raise UsageError(f"{flag} {path}: not a checkpoint (expected a file from labelkit train)")
 
 
-def check_policies(policies: list[str] | None) -> None:
+def check_policies(policies: list[str] | None, where: str = "--policy") -> None:
     """``--policy`` names must be registered policies; ``model:CKPT`` must name a checkpoint.
     A refine suffix (``fit:sph+surface``) is checked when the policy is built."""
     from labelkit.closed_loop.policies import POLICIES, TAKES_ARGUMENT
@@ -269,10 +281,18 @@ def check_policies(policies: list[str] | None) -> None:
             )
         if name not in POLICIES:
             raise UsageError(
-                f"--policy {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"
+                f"{where} {spec}: unknown policy; expected one of {', '.join(sorted(POLICIES))}"
             )
         if sep and name not in TAKES_ARGUMENT:
-            raise UsageError(f"--policy {spec}: '{name}' takes no argument")
+            raise UsageError(f"{where} {spec}: '{name}' takes no argument")
+        if name == "fit":
+            from labelkit.closed_loop.perception import FIT_ORDERS
+
+            if arg.partition(":")[0] not in FIT_ORDERS:
+                raise UsageError(
+                    f"{where} {spec}: fit takes the order of its boxes, fit:ORDER with ORDER "
+                    f"one of {', '.join(FIT_ORDERS)}"
+                )
         if name == "model":
             check_checkpoint(Path(arg), flag="--policy model:")
             require("torch", "eval --policy model:")
@@ -342,6 +362,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         load_config(EvalConfig, args.config, section="eval", overrides=args.overrides), args
     )
     check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
+    check_policies(cfg.policies, f"{args.config or '[eval]'} policies:")  # before any write
     if any(p.startswith("model:") for p in cfg.policies):
         require("torch", "eval --policy model:")
     if cfg.record.enabled:
@@ -383,10 +404,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     from labelkit.show import has_boxes, show_png, with_annotations
 
     if args.out is not None:
-        check_utf8(args.out, "--out")
-        if args.out.is_dir():
-            raise UsageError(f"--out {args.out}: is a folder; expected the path of a PNG file")
-        check_not_inside(args.out, [args.input])
+        check_out_file(args.out, reads=[args.input])
     scenes, annotated = with_annotations(Path(args.input))
     require_samples(scenes, "show")
     if args.sample_id:
@@ -402,8 +420,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     beside = bool(sample.order) and boxes if args.beside is None else args.beside
     out = args.out or Path(f"{sample.sample_id}.png")
     png = show_png(sample, boxes=boxes, beside=beside)  # ranks left, ids right when beside
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(png)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(png)
+    except OSError as e:  # a read-only or special file system
+        raise UsageError(f"--out {out}: cannot be written ({e.strerror})") from None
     print(f"wrote {out}")
     return EXIT_OK
 
@@ -419,6 +440,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     out = args.out or default_out(args.input)
     if out.suffix != ".rrd":
         raise UsageError(f"--out {out}: expected a .rrd file name")
+    check_out_file(out, reads=[args.input])  # never inside the folder it shows
     summary = write_view(args.input, args.sample_ids, out, cfg)
     print(summary)
     if args.spawn:

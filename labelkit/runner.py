@@ -34,6 +34,7 @@ from tqdm import tqdm
 from labelkit.manifest import clean_orphans, done_shards
 from labelkit.stages.base import ShardResult, StagePlan, open_stage
 from labelkit.stages.registry import stage_module
+from schemas.progress import bars_enabled
 
 log = logging.getLogger("labelkit.runner")
 
@@ -120,7 +121,7 @@ def open_run(run: StageRun, upstream: StageRun | None, progress: bool) -> None:
         else len(run.done & set(wanted)),
         desc=f"{run.name:9s}",
         unit="sample" if by_rows else "shard",
-        disable=not progress,
+        disable=not bars_enabled(progress),
     )
 
 
@@ -151,6 +152,9 @@ def run_one(
     executor = make_executor("local", workers, inline_one=True)
     try:
         return run_chain([run], executor, progress=progress)
+    except KeyboardInterrupt:
+        executor.terminate()  # Ctrl-C: end the workers now, not after their shards
+        raise
     finally:
         executor.close()
 
@@ -269,8 +273,17 @@ class RunReport:
                 folder = run.module.STAGE.folder
                 lines.append(f"  {folder}: {run.out} (dataset card: {run.card})")
         lines += [f"  {n}" for n in self.notes]
-        if self.failures:
-            lines.append(f"  {self.failures} shard(s) failed; rerun the same command to retry them")
+        failed = [r for run in self.runs for r in run.failed]
+        on_input = sum(r.bad_input for r in failed)
+        if on_input:
+            lines.append(
+                f"  {on_input} shard(s) failed on their inputs (named above); repair or rebuild "
+                "those inputs, then rerun the same command"
+            )
+        if len(failed) > on_input:
+            lines.append(
+                f"  {len(failed) - on_input} shard(s) failed; rerun the same command to retry them"
+            )
         return "\n".join(lines)
 
 

@@ -163,3 +163,12 @@ def test_train_on_a_cache_of_another_scale_is_one_line(bench, tmp_path, capsys):
     assert len(err.splitlines()) == 1
     assert "data.scale = 0.25" in err and "scale 0.5" in err
     assert not (run / "last.pt").exists()
+
+
+def test_a_folder_inside_a_benchmark_is_refused(tiny_build, tmp_path, capsys):
+    from tests.fixtures import one_line_error
+
+    inner = tiny_build / "benchmark" / "data" / "train"
+    assert main(["cache", str(inner), "--out", str(tmp_path / "c")]) == 2
+    one_line_error(capsys, "is a folder inside the benchmark", "give the benchmark folder")
+    assert not (tmp_path / "c").exists()

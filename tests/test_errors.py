@@ -137,6 +137,22 @@ def test_unexpected_error_prints_a_line_and_a_log(tmp_path, capsys, monkeypatch)
     assert "Traceback" in capsys.readouterr().err
 
 
+def test_an_unwritable_log_dir_gives_two_lines_not_two_tracebacks(tmp_path, capsys, monkeypatch):
+    import labelkit.commands as commands
+
+    def broken(args):
+        raise TypeError("an internal bug")
+
+    monkeypatch.setattr(commands, "cmd_info", broken)
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "a-file" / "logs"))  # cannot exist
+    assert labelkit("info", tmp_path) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 2, err
+    assert "internal error: TypeError: an internal bug" in err
+    assert "the traceback could not be written" in err and "--debug" in err
+
+
 def test_damaged_manifest_json_is_not_a_traceback_in_build(built, tmp_path, capsys):
     out = tmp_path / "copy"
     shutil.copytree(built, out)
@@ -165,3 +181,57 @@ def test_garbage_checkpoint_and_unknown_policy(built, tmp_path, capsys):
     assert labelkit("eval", "--policy", f"model:{bad}", "--out", tmp_path / "e") == 2
     one_line_error(capsys, "not a checkpoint")
     assert not (tmp_path / "e").exists()
+
+
+# ----------------------------------------------------------------------------- the probe's "poor" cases
+
+
+def test_fit_policies_without_a_known_order_are_one_line(tmp_path, capsys):
+    for spec in ("fit:bogus", "fit", "fit:"):
+        assert labelkit("eval", "--policy", spec, "--out", tmp_path / "e") == 2
+        one_line_error(capsys, f"--policy {spec}:", "fit:ORDER", "sph")
+    cfg = tmp_path / "ev.toml"
+    cfg.write_text('[eval]\npolicies = ["sph", "fit:nope"]\n')
+    assert labelkit("eval", cfg, "--out", tmp_path / "e") == 2
+    one_line_error(capsys, "ev.toml", "fit:nope", "fit:ORDER")
+    assert not (tmp_path / "e").exists()
+
+
+def test_an_unknown_model_override_names_the_key(built, tmp_path, capsys):
+    pytest.importorskip("torch")
+    cfg = tmp_path / "t.toml"
+    cfg.write_text("[train]\nmodel_overrides = { bogus = 3 }\n")
+    assert labelkit("train", built / "benchmark", cfg, "--out", tmp_path / "r") == 2
+    err = one_line_error(capsys, "model_overrides: unknown key 'bogus'", "d_model")
+    assert "__init__" not in err and not (tmp_path / "r").exists()
+
+
+def test_an_out_under_a_file_is_one_line_for_every_command(built, tmp_path, capsys):
+    a_file = tmp_path / "note.txt"
+    a_file.write_text("x")
+    bench = built / "benchmark"
+    for args in (
+        ["build", tiny_config(tmp_path), "--out", a_file / "x" / "y"],
+        ["show", bench, "--out", a_file / "x.png"],
+        ["view", bench, "--out", a_file / "x.rrd"],
+    ):
+        assert labelkit(*args) == 2, args
+        err = one_line_error(capsys, "note.txt is a file, not a folder")
+        assert "Errno" not in err
+    assert a_file.read_text() == "x"
+
+
+def test_view_refuses_a_recording_inside_its_input(built, tmp_path, capsys):
+    bench = built / "benchmark"
+    before = sorted(p.relative_to(bench) for p in bench.rglob("*"))
+    assert labelkit("view", bench, "--out", bench / "data" / "x.rrd") == 2
+    one_line_error(capsys, "lies inside the input")
+    assert sorted(p.relative_to(bench) for p in bench.rglob("*")) == before
+
+
+def test_a_config_that_asks_for_no_scene_is_refused_up_front(tmp_path, capsys):
+    cfg = tiny_config(tmp_path, easy=0, moderate=0)
+    for command in ("build", "generate"):
+        assert labelkit(command, cfg, "--out", tmp_path / "o") == 2
+        one_line_error(capsys, "samples:", "asks for no scene")
+    assert not (tmp_path / "o").exists()

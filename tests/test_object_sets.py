@@ -196,6 +196,39 @@ def test_unknown_shape_or_negative_size_is_a_one_line_error(tmp_path, capsys, ca
     assert not (tmp_path / "g").exists()
 
 
+@pytest.mark.parametrize(
+    ("category", "needle"),
+    [
+        ('shape = "box", size = [0.1, nan, 0.1], mass = 0.1', "size"),
+        ('shape = "cylinder", size = [inf, 0.1], mass = 0.1', "size"),
+        ('shape = "box", size = [0.1, 0.1, 0.1], mass = nan', "mass"),
+        ('shape = "box", size = [0.1, "x", 0.1], mass = 0.1', "size"),
+        ('shape = "compound", mass = 0.1, parts = [{ shape = "box", size = [0.1, 0.1, 0.1], '
+         "position = [0.0, nan, 0.0] }]", "position"),
+        ('shape = "compound", mass = 0.1, parts = [{ shape = "box", size = [0.1, nan, 0.1] }]',
+         "size"),
+        ('shape = "compound", mass = 0.1, parts = [{ shape = "box", size = [0.1, 0.1, 0.1], '
+         "rpy_deg = [inf, 0.0, 0.0] }]", "rpy_deg"),
+    ],
+    ids=["size-nan", "size-inf", "mass-nan", "size-text", "part-position-nan", "part-size-nan",
+         "part-rpy-inf"],
+)  # fmt: skip
+def test_every_number_in_a_set_file_is_checked_like_an_inline_one(
+    tmp_path, capsys, category, needle
+):
+    set_file = tmp_path / "my-set.toml"
+    set_file.write_text(f'categories = [{{ name = "thing", {category} }}]\n')
+    text = TINY.format(easy=2, moderate=0, policy="sph", renderer="tiny")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        text.replace('renderer = "tiny"\n', f'renderer = "tiny"\nobject_set = "{set_file}"\n')
+    )
+    for command in (["build", cfg, "--plan"], ["generate", cfg]):
+        assert labelkit(*command, "--out", tmp_path / "g") == 2
+        one_line_error(capsys, "my-set.toml", needle)
+    assert not (tmp_path / "g").exists()
+
+
 def test_one_eval_episode_runs_in_the_tray(tmp_path):
     from labelkit.closed_loop.config import EvalConfig
     from labelkit.closed_loop.run import run_eval
@@ -349,3 +382,31 @@ def test_physics_trials_rebuild_bodies_with_their_frictions():
         info = c.getDynamicsInfo(world.objects[1].body_id, -1)
     assert info[1] == pytest.approx(0.7) and info[6] == pytest.approx(pen.rolling_friction)
     assert pen.rolling_friction > 0
+
+
+@pytest.mark.parametrize(
+    ("mesh", "needle"),
+    [
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "span no volume"),
+        ("v 0 0 0\nv 0 0 0\nv 0 0 0\nv 0 0 0\n", "span no volume"),
+        ("v a b c\n", "a vertex line is not three numbers"),
+        ("", "no vertices"),
+    ],
+    ids=["flat", "one-point", "text", "empty"],
+)
+def test_a_mesh_that_makes_no_solid_is_one_line_naming_it(tmp_path, capsys, mesh, needle):
+    (tmp_path / "bad.obj").write_text(mesh)
+    set_file = tmp_path / "my-set.toml"
+    set_file.write_text(
+        f'categories = [{{ name = "blob", shape = "mesh", mesh = "{tmp_path}/bad.obj", '
+        "mass = 0.1 }]\n"
+    )
+    text = TINY.format(easy=1, moderate=0, policy="sph", renderer="tiny")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        text.replace('renderer = "tiny"\n', f'renderer = "tiny"\nobject_set = "{set_file}"\n')
+    )
+    assert labelkit("generate", cfg, "--out", tmp_path / "g") == 1
+    out = capsys.readouterr().out
+    (line,) = [line for line in out.splitlines() if "shard 0 failed:" in line]
+    assert "bad.obj" in line and needle in line and "maxoutside" not in out, out

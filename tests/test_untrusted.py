@@ -63,7 +63,8 @@ def test_a_code_running_checkpoint_never_runs(built, tmp_path, capsys):
     with pytest.raises(UsageError, match="refused"):
         load_checkpoint(ckpt)
     assert labelkit("predict", ckpt, built / "benchmark", "--out", tmp_path / "p") == 2
-    one_line_error(capsys, "evil.pt", "refused")
+    err = one_line_error(capsys, "evil.pt", "refused", "posix.system")
+    assert "weights_only" not in err and "PyTorch" not in err  # not torch's advice to disable it
     assert not (tmp_path / "p").exists()
     pytest.importorskip("pybullet")
     assert labelkit("eval", "--policy", f"model:{ckpt}", "--out", tmp_path / "e") == 2
@@ -131,6 +132,48 @@ class _Staged:
         return (_reconstruct, (np.ndarray, (0,), b"b"), self.state)
 
 
+def _nested_list_bomb(levels: int) -> list:
+    x: list = []
+    for _ in range(levels):
+        x = [x, x]  # one list named twice: 2^levels entries once expanded
+    return x
+
+
+def test_the_nested_list_bomb_is_refused_by_the_entry_budget(tmp_path, monkeypatch):
+    from generators.real.errors import RealDataError
+    from generators.real.readers import read_intrinsics
+    from generators.real.safe_pickle import MAX_CONTAINER_ELEMENTS, _Walk
+
+    data = pickle.dumps({"intrinsics": _nested_list_bomb(30)}, protocol=4)
+    assert len(data) < 2000
+    (tmp_path / "meta_data.pkl").write_bytes(data)
+    charges = []
+    charge = _Walk.charge
+    monkeypatch.setattr(_Walk, "charge", lambda self, n: (charges.append(n), charge(self, n)))
+    with pytest.raises(RealDataError, match="meta_data.pkl.*more entries") as info:
+        read_intrinsics(tmp_path / "meta_data.pkl", "00")
+    assert "\n" not in str(info.value)
+    assert sum(charges) > MAX_CONTAINER_ELEMENTS and len(charges) < 200  # stopped, not walked
+
+
+def test_shared_lists_stay_shared_and_a_self_holding_list_is_refused():
+    from generators.real.safe_pickle import UnsafePickleError, load_restricted
+
+    inner = [1, 2]
+    back = load_restricted(pickle.dumps({"a": inner, "b": inner, "c": _nested_list_bomb(8)}))
+    assert back["a"] is back["b"] and back["a"] == [1, 2]
+    assert back["c"][0] is back["c"][1]
+    loop: list = [1]
+    loop.append(loop)
+    with pytest.raises(UnsafePickleError, match="holds itself"):
+        load_restricted(pickle.dumps(loop))
+    deep: list = []
+    for _ in range(40):
+        deep = [deep]
+    with pytest.raises(UnsafePickleError, match="deeper than 32"):
+        load_restricted(pickle.dumps(deep))
+
+
 def test_genuine_side_files_still_read(assets):
     from generators.real.readers import read_ee_pose, read_intrinsics, read_pose
 
@@ -174,7 +217,7 @@ def test_the_upgrade_copies_only_the_files_it_knows(built, tmp_path):
     old = _copy(built / "benchmark", tmp_path / "old")
     (old / "notes.txt").write_text("stray")
     (old / "data" / "planted.parquet").write_bytes((old / "manifest.json").read_bytes())
-    assert upgrade_folder(old, tmp_path / "new") == 3
+    assert upgrade_folder(old, tmp_path / "new").files == 3
     new_files = {str(p.relative_to(tmp_path / "new")) for p in (tmp_path / "new").rglob("*")}
     assert "notes.txt" not in new_files and "data/planted.parquet" not in new_files
     assert {"README.md", "manifest.json", "splits.json"} <= new_files
@@ -484,10 +527,18 @@ def _files_holding(root: Path, needle: str) -> list[Path]:
 
 
 @pytest.mark.parametrize(
-    "url", [f"http://user:{KEY}@127.0.0.1:9/v1", f"http://127.0.0.1:9/v1?key={KEY}"]
+    "url",
+    [
+        f"http://user:{KEY}@127.0.0.1:9/v1",
+        f"http://127.0.0.1:9/v1?key={KEY}",
+        f"http://127.0.0.1:9/v1#key={KEY}",
+        f"http://127.0.0.1:9/v1;key={KEY}",
+        f"http://127.0.0.1:9/v1;api_key={KEY}/chat",
+    ],
+    ids=["userinfo", "query", "fragment", "path-param", "inner-path-param"],
 )
 def test_a_key_in_base_url_is_refused_and_written_nowhere(
-    built, tmp_path, capsys, url, monkeypatch
+    built, tmp_path, capsys, caplog, url, monkeypatch
 ):
     monkeypatch.setenv("LABELKIT_LOG_DIR", str(tmp_path / "logs"))
     out = tmp_path / "lab"
@@ -507,6 +558,21 @@ def test_a_key_in_base_url_is_refused_and_written_nowhere(
     assert KEY not in captured.out + captured.err and "api_key_env" in captured.err
     assert not out.exists() and not (tmp_path / "logs").exists()
     assert _files_holding(tmp_path, KEY) == [cfg]  # only the file the user wrote
+    assert KEY not in caplog.text
+
+
+def test_httpx_request_logs_are_redacted(caplog):
+    import logging
+
+    from vlm_clients.urls import redact_logger
+
+    redact_logger("httpx")
+    redact_logger("httpx")  # once per logger
+    assert sum(type(f).__name__ == "_RedactUrls" for f in logging.getLogger("httpx").filters) == 1
+    with caplog.at_level("INFO", logger="httpx"):
+        for url in (f"http://h/v1#key={KEY}", f"http://h/v1;token={KEY}", f"http://h/?sig={KEY}"):
+            logging.getLogger("httpx").info('HTTP Request: %s %s "%s"', "POST", url, "200 OK")
+    assert KEY not in caplog.text and caplog.text.count("=***") == 3
 
 
 def test_the_internal_error_log_is_private_and_redacted(tmp_path, capsys, monkeypatch):
@@ -542,3 +608,9 @@ def test_redact_urls_keeps_what_is_not_secret():
     assert redact_urls(text) == "GET http://***@h:80/v1/x?model=m&key=***&n=2 failed"
     assert url_credential("http://localhost:11434/v1?model=x") is None
     assert url_credential(f"https://h/v1?Token={KEY}") == "query parameter 'Token'"
+    assert url_credential(f"https://h/v1#key={KEY}") == "fragment parameter 'key'"
+    assert url_credential(f"https://h/v1;v=2;key={KEY}") == "path parameter 'key'"
+    assert url_credential("https://h/v1;v=2#section") is None
+    assert redact_urls(f"see https://h/v1;v=2;key={KEY}#sig={KEY}") == (
+        "see https://h/v1;v=2;key=***#sig=***"
+    )

@@ -53,6 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from schemas.errors import InputError
+from schemas.progress import bars_enabled
 from vlm_clients.answers import parse_answer
 from vlm_clients.cache import ResponseCache, cache_key
 from vlm_clients.config import LabelConfig, LabelerConfig
@@ -75,6 +76,7 @@ from vlm_clients.providers import PROVIDERS, ProviderSpec
 from vlm_clients.ratelimit import Gate, TokenBucket
 from vlm_clients.retry import PAUSE_ALL_STATUS, STOP, classify, retry_delay
 from vlm_clients.transport import ShardedTransport
+from vlm_clients.urls import redact_logger
 from vlm_clients.wire import (
     BLOCKED,
     ERROR,
@@ -523,7 +525,9 @@ class _Run:
         rows: dict[tuple[int, int, int], LabelRow] = {}
         http_eps = [ep for ep in endpoints if ep.spec is not None]
         n_slots = sum(len(self.requests) * ep.lab.samples for ep in endpoints)
-        with tqdm(total=n_slots, disable=not progress, desc="label", unit="label") as bar:
+        with tqdm(
+            total=n_slots, disable=not bars_enabled(progress), desc="label", unit="label"
+        ) as bar:
             for li, ep in enumerate(endpoints):
                 if ep.spec is None:
                     for ri, req in enumerate(self.requests):
@@ -539,6 +543,7 @@ class _Run:
 
     async def _run_http(self, eps: list[_Endpoint], rows: dict, bar: tqdm, transport) -> None:
         conns = sum(ep.lab.concurrency for ep in eps)
+        redact_logger("httpx")  # httpx logs each request's URL at INFO
         limits = httpx.Limits(max_connections=conns, max_keepalive_connections=conns)
         if transport is None and not (self.cfg.trust_env and urllib.request.getproxies()):
             transport = ShardedTransport(conns)  # env proxies need httpx's own transports

@@ -61,6 +61,7 @@ from labelkit.ordermind.train_data import (
     with_cache_scale,
     with_card_classes,
 )
+from schemas.progress import bars_enabled
 from schemas.records import Sample
 
 # ----------------------------------------------------------------------------- one step
@@ -130,7 +131,7 @@ def train(
     stages = cfg.stage_epochs()
     total = sum(e for _, e in stages) * steps_per_epoch
     total = min(total, max_steps) if max_steps is not None else total
-    bar = tqdm(total=total, initial=min(state.step, total), disable=not (cfg.progress and d.main),
+    bar = tqdm(total=total, initial=min(state.step, total), disable=not bars_enabled(cfg.progress and d.main),
                desc="train", unit="step", dynamic_ncols=True)  # fmt: skip
     last = run_dir / LAST_CHECKPOINT if ckpt is not None else None
     saver = Saver(run_dir, d, cfg)

@@ -35,6 +35,14 @@ def stage_module(stage: ModuleType | str) -> ModuleType:
     return importlib.import_module(REGISTRY[stage])
 
 
+def module_named(dotted: str) -> ModuleType:
+    """The stage module whose dotted name a pool worker was handed
+    (``stage_module(name).__name__``): a worker that starts clean does not share the
+    parent's registry (a stage registered at run time, as tests do), so modules cross
+    process boundaries by name and are imported here, beside the registry's names."""
+    return importlib.import_module(dotted)
+
+
 def spec(name: str):
     """The ``StageSpec`` of a registered stage."""
     return stage_module(name).STAGE
