@@ -14,7 +14,7 @@ from labelkit.config import load_config  # noqa: E402
 from labelkit.ordermind import OrderMindPolicy, TrainConfig, evaluate, predict, train  # noqa: E402
 from labelkit.ordermind.data import DataConfig  # noqa: E402
 from labelkit.ordermind.predict import PredictResult  # noqa: E402
-from labelkit.ordermind.run_log import TrainResult  # noqa: E402
+from labelkit.ordermind.run_log import TrainResult, read_summary, write_summary  # noqa: E402
 from labelkit.ordermind.train_config import Validation  # noqa: E402
 from schemas.arrow import SAMPLE_SCHEMA  # noqa: E402
 from schemas.codec import encode_sample  # noqa: E402
@@ -90,6 +90,12 @@ def test_predict_and_evaluate_vision_checkpoint(bench, tmp_path):
     assert ev.samples == 2 and ev.fps > 0
     if math.isnan(ev.kendall_tau):  # two steps rarely detect anything: the reason is given
         assert ev.tau_note
+    assert (
+        set(paths.scores) == {"train"} and paths.scores["train"].samples == 2
+    )  # scored: they hold objects
+    stored = json.loads((tmp_path / "pred" / "scores.json").read_text())["train"]
+    assert set(stored["pick"]) == {"matched", "centre_median", "centre_within", "height_median",
+                                   "normal_median_deg", "normal_within"}  # fmt: skip
     boxes = sum(len(json.loads(p.read_text())["boxes"]) for p in paths)
     assert paths.detections == [len(json.loads(p.read_text())["boxes"]) for p in paths]
     assert "above the score threshold 0.3" in str(paths)
@@ -104,6 +110,14 @@ def test_summaries_say_rates_with_digits_and_why_tau_is_missing(tmp_path):
     assert "0.42 samples/s" in text and "nan" not in text
     assert "Kendall tau n/a (no predicted order shares 2 or more objects), top-1 n/a" in text
     assert "123 samples/s" in str(dataclasses.replace(res, samples_per_s=123.4))
+    picked = Validation(4, 0.5, 1.0, 0.6, pick_matched=12, pick_centre_median=0.0375,
+                        pick_centre_within=0.125, pick_height_median=0.0293,
+                        pick_normal_median_deg=10.8, pick_normal_within=0.62)  # fmt: skip
+    text = str(dataclasses.replace(res, validation=picked))
+    assert ("pick face     12 matched: centre 3.75 cm median (12 % within 1.5 cm), height "
+            "2.93 cm, up-normal 10.8 deg (62 % within 14 deg)") in text  # fmt: skip
+    write_summary(tmp_path, dataclasses.replace(res, validation=picked))
+    assert read_summary(tmp_path).validation == picked
     empty = PredictResult(tmp_path, threshold=0.3)
     empty += [tmp_path / "a.json", tmp_path / "b.json"]
     empty.detections = [0, 0]

@@ -4,6 +4,7 @@ runs as ``model:CKPT`` in the closed loop."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -73,8 +74,17 @@ def tiny_vision_checkpoint(tmp: Path, scale: float = 1.0) -> Path:
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.5])  # below 1: the model reads a resized image
-def test_vision_checkpoint_runs_one_closed_loop_episode(tmp_path, scale):
+def test_vision_checkpoint_runs_one_closed_loop_episode(tmp_path, capsys, scale):
     ckpt = tiny_vision_checkpoint(tmp_path, scale)
+    bench = tmp_path / "build" / "benchmark"
+    assert main(["predict", str(ckpt), str(bench), "--out", str(tmp_path / "pred"),
+                 "--limit", "4"]) == 0  # fmt: skip
+    printed = capsys.readouterr().out  # the samples hold their objects: the pick face is scored
+    scores = json.loads((tmp_path / "pred" / "scores.json").read_text())["train"]
+    assert scores["samples"] == 4 and scores["pick"]["matched"] > 0, printed
+    assert math.isfinite(scores["pick"]["centre_median"]) and scores["pick"]["centre_median"] >= 0
+    assert 0.0 <= scores["pick"]["centre_within"] <= 1.0
+    assert f"{scores['pick']['matched']} matched: centre " in printed
     scene = SimConfig(width=128, height=96, renderer="tiny", states_per_scene=1,
                       difficulty_objects={"easy": 4, "moderate": 6, "hard": 8})  # fmt: skip
     cfg = EvalConfig(policies=[f"model:{ckpt}"], difficulties=["easy"], episodes=1,
@@ -122,6 +132,8 @@ def test_smoke_recipe_detection_losses_fall_and_bev_map_rises_above_zero(tmp_pat
     assert v is not None and v.samples == 32
     assert v.map50 > 0.0, str(res)
     assert "BEV mAP@50" in str(res)
+    assert v.pick_matched > 0 and 0.0 <= v.pick_centre_within <= 1.0
+    assert f"pick face     {v.pick_matched} matched: centre" in str(res)
 
 
 def test_rot6_loss_scores_every_axis_flip_twin_alike():

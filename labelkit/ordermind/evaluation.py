@@ -1,10 +1,12 @@
 """Evaluation of a trained model against the label order: validation and ``labelkit eval``.
 
 - ``evaluate(checkpoint, benchmark_dir)``: Kendall tau and top-1 agreement with the
-  label order, bird's-eye mAP@50, frames per second (``labelkit predict --evaluate``).
+  label order, bird's-eye mAP@50, the pick-face errors, frames per second (the figures
+  ``labelkit predict`` prints for inputs that hold their objects).
 - ``order_agreement(model, table)``: a privileged model's Kendall tau and top-1 on boxes.
 - ``validate(model, source, cfg, ...)``: what ``train`` measures on the val split after
-  its last step (a benchmark export's ``data/val`` or a training cache's).
+  its last step (a benchmark export's ``data/val`` or a training cache's), the pick-face
+  errors (``scoring.PickErrors``) included.
 """
 
 from __future__ import annotations
@@ -12,36 +14,28 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from labelkit.ordermind.data import to_device
-from labelkit.ordermind.geometry import quat_to_matrix_np
-from labelkit.ordermind.matching import hungarian_match
-from labelkit.ordermind.metrics import DetectionAccumulator, kendall_tau, top1_agreement
-from labelkit.ordermind.predict import Prediction, Predictor
+from labelkit.ordermind.metrics import kendall_tau, top1_agreement
+from labelkit.ordermind.predict import Predictor
 from labelkit.ordermind.privileged import ObjectBatches, ObjectTable
+from labelkit.ordermind.scoring import (  # noqa: F401  (EvalResult, matched_order: re-exported)
+    EvalResult,
+    Scores,
+    matched_order,
+    nanmean,
+    pick_fields,
+    tau_note,
+)
 from labelkit.ordermind.train_config import TrainConfig, Validation
 from labelkit.ordermind.train_data import count_rows, split_folder
 from schemas.cache import CacheFile, cache_files, is_cache
 from schemas.io import iter_samples
-from schemas.records import ObjectRecord, Sample
-
-
-@dataclass
-class EvalResult:
-    """Means over samples; ``map50`` is NaN for the privileged model (it detects nothing)."""
-
-    samples: int
-    kendall_tau: float
-    top1: float
-    map50: float
-    fps: float
-    tau_note: str = ""
-    """Why ``kendall_tau`` is NaN ('' when it is a number; ``tau_note``)."""
+from schemas.records import Sample
 
 
 def evaluate(
@@ -50,45 +44,19 @@ def evaluate(
     device: str = "cpu",
     limit: int | None = None,
 ) -> EvalResult:
-    """Order agreement with the label ``order``, BEV mAP@50 and FPS (median model time)."""
+    """Order agreement with the label ``order``, BEV mAP@50, the pick-face errors
+    (``scoring``) and FPS (median model time)."""
     predictor = Predictor(checkpoint, device)
-    acc = DetectionAccumulator(len(predictor.categories))
-    taus, tops, secs = [], [], []
-    n = ranked = 0
+    scores = Scores(predictor.categories, predictor.privileged)
+    secs = []
     samples, stored = eval_samples(benchmark_dir)
     for sample in samples:
-        if limit is not None and n >= limit:
+        if limit is not None and scores.samples >= limit:
             break
-        n += 1
         pred = predictor.predict_sample(sample, stored)
         secs.append(pred.seconds)
-        order = pred.order if predictor.privileged else matched_order(pred, sample)
-        if sample.order:
-            ranked += len(sample.order) >= 2
-            taus.append(kendall_tau(order, sample.order))
-            tops.append(top1_agreement(order, sample.order))
-        if not predictor.privileged:
-            acc.add(*detection_arrays(pred, sample, predictor.categories))
-    return EvalResult(
-        samples=n,
-        kendall_tau=float(np.nanmean(taus)) if taus and not np.all(np.isnan(taus)) else math.nan,
-        top1=float(np.nanmean(tops)) if tops and not np.all(np.isnan(tops)) else math.nan,
-        map50=math.nan if predictor.privileged else acc.map(),
-        fps=1.0 / float(np.median(secs)) if secs else math.nan,
-        tau_note=tau_note(taus, ranked, n),
-    )
-
-
-def tau_note(taus: list[float], ranked: int, samples: int) -> str:
-    """Why the mean of ``taus`` (per sample, NaN where undefined) is not a number, in
-    words ('' when it is): ``ranked`` of the ``samples`` have a label order of 2+ ids."""
-    if any(not math.isnan(t) for t in taus):
-        return ""
-    if samples == 0:
-        return "no sample"
-    if ranked == 0:
-        return f"none of the {samples} samples has a label order of 2 or more objects"
-    return f"none of the {ranked} predicted orders shares 2 or more objects with its label order"
+        scores.add(pred, sample)
+    return scores.result(fps=1.0 / float(np.median(secs)) if secs else math.nan)
 
 
 def eval_samples(path: str | os.PathLike) -> tuple[Iterator[Sample], float]:
@@ -125,49 +93,14 @@ def order_agreement(
         for i in range(min(len(scores), n - len(taus))):
             k = int(counts[i])
             pred = ids[i, :k][np.argsort(-scores[i, :k], kind="stable")]
-            ranked = np.flatnonzero(ranks[i, :k] >= 0)
-            ref = ids[i, :k][ranked[np.argsort(ranks[i, :k][ranked])]]
+            kept = np.flatnonzero(ranks[i, :k] >= 0)
+            ref = ids[i, :k][kept[np.argsort(ranks[i, :k][kept])]]
             taus.append(kendall_tau(pred.tolist(), ref.tolist()))
             tops.append(top1_agreement(pred.tolist(), ref.tolist()))
             ranked += len(ref) >= 2
     model.train(was_training)
     note = tau_note(taus, ranked, len(taus))
-    return Validation(len(taus), _nanmean(taus), _nanmean(tops), tau_note=note)
-
-
-def _nanmean(values: list[float]) -> float:
-    finite = [v for v in values if not math.isnan(v)]
-    return float(np.mean(finite)) if finite else math.nan
-
-
-def matched_order(pred: Prediction, sample: Sample) -> list[int]:
-    """The predicted order as ground-truth ids: each box (priority order) matched by centre."""
-    if not pred.boxes or not sample.objects:
-        return []
-    cats = sorted({o.category for o in sample.objects} | {b.category for b in pred.boxes})
-    pc = np.array([b.center_world for b in pred.boxes])
-    gc = np.array([o.center_world for o in sample.objects])
-    pk = np.array([cats.index(b.category) for b in pred.boxes])
-    gk = np.array([cats.index(o.category) for o in sample.objects])
-    pi, gi = hungarian_match(pc, pk, gc, gk)
-    gt_of = dict(zip(pi.tolist(), gi.tolist(), strict=True))
-    return [sample.objects[gt_of[i]].id for i in range(len(pred.boxes)) if i in gt_of]
-
-
-def detection_arrays(pred: Prediction, sample: Sample, categories) -> tuple[dict, dict]:
-    def arrays(items: list, scores: list[float]) -> dict:
-        return {
-            "centers": np.array([x.center_world for x in items]).reshape(-1, 3),
-            "extents": np.array([x.extent for x in items]).reshape(-1, 3),
-            "rots": quat_to_matrix_np(np.array([x.quat_world for x in items]).reshape(-1, 4)),
-            "classes": np.array(
-                [categories.index(x.category) if x.category in categories else -1 for x in items]
-            ),
-            "scores": np.array(scores),
-        }
-
-    gt: list[ObjectRecord] = [o for o in sample.objects if o.visible_px > 0]
-    return arrays(pred.boxes, [b.confidence for b in pred.boxes]), arrays(gt, [1.0] * len(gt))
+    return Validation(len(taus), nanmean(taus), nanmean(tops), tau_note=note)
 
 
 @torch.no_grad()
@@ -184,4 +117,5 @@ def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Pat
     if val_dir == Path(source) or checkpoint is None or count_rows(val_dir, "val") == 0:
         return None
     ev = evaluate(checkpoint, val_dir, device=str(dev), limit=cfg.val_samples)
-    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50, ev.tau_note)
+    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50, ev.tau_note,
+                      **pick_fields(ev.pick))  # fmt: skip

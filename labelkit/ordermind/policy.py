@@ -12,8 +12,8 @@ import os
 
 import numpy as np
 
-from labelkit.ordermind.evaluation import matched_order
 from labelkit.ordermind.predict import Box, Prediction, Predictor
+from labelkit.ordermind.scoring import matched_order
 from schemas.records import Sample
 
 

@@ -3,7 +3,9 @@
 - ``Predictor``: one loaded model; ``predict_sample(sample) -> Prediction``.
 - ``predict(checkpoint, input_path, out_dir)``: benchmark shards or an RGB-D frame
   description (``*.json``, see ``read_frame``) -> ``<sample_id>.json`` (boxes,
-  scores, order) and ``<sample_id>.png`` (projected 3D boxes numbered by pick order).
+  scores, order) and ``<sample_id>.png`` (projected 3D boxes numbered by pick order);
+  for samples that hold their objects also ``scores.json``: per split, Kendall tau,
+  top-1, BEV mAP@50 and the pick-face errors (``scoring``), printed in the summary.
 
 Evaluation against the label order is ``evaluation``; the closed-loop policy ``policy``.
 """
@@ -24,6 +26,7 @@ from labelkit.ordermind.checkpoint import load_checkpoint
 from labelkit.ordermind.data import CenterNetTargets, to_device
 from labelkit.ordermind.geometry import box_corners_np, matrix_to_quat_np, quat_to_matrix_np
 from labelkit.ordermind.privileged import ObjectTable
+from labelkit.ordermind.scoring import EvalResult, Scores
 from schemas.codec import decode_png
 from schemas.io import iter_samples
 from schemas.records import DEPTH_SCALE, Sample
@@ -31,6 +34,10 @@ from schemas.torch_dataset import resize_sample
 
 BOX_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
 """The 12 edges of a box as pairs of ``geometry.BOX_CORNER_SIGNS`` corner indices."""
+
+SCORES_JSON = "scores.json"
+"""``predict``'s scores of the input samples that hold their objects, per split
+(``scoring.EvalResult.to_json``)."""
 
 
 @dataclass
@@ -232,6 +239,9 @@ class PredictResult(list):
         super().__init__()
         self.out_dir, self.threshold = out_dir, threshold
         self.detections: list[int] = []
+        self.scores: dict[str, EvalResult] = {}
+        """Per split of the input samples that hold their objects (the truth): order
+        agreement, BEV mAP@50 and pick-face errors (``scoring``); empty for frames."""
 
     def __str__(self) -> str:
         noun = "prediction" if len(self) == 1 else "predictions"
@@ -250,6 +260,12 @@ class PredictResult(list):
                 "checkpoint, or images unlike its training data)"
             )
             lines.append(f"  warning: every prediction is empty: {why}")
+        for split, result in self.scores.items():
+            head, *rest = result.text().splitlines()
+            lines.append(f"  {split or 'samples'}: {head}")
+            lines += [f"    {line}" for line in rest]
+        if self.scores:
+            lines.append(f"  scores        {self.out_dir / SCORES_JSON}")
         return "\n".join(lines)
 
 
@@ -267,10 +283,16 @@ def predict(
     out.mkdir(parents=True, exist_ok=True)
     threshold = None if predictor.privileged else predictor.model.cfg.score_threshold
     written = PredictResult(out, threshold)
+    scores: dict[str, Scores] = {}
     for i, sample in enumerate(iter_inputs(input_path)):
         if limit is not None and i >= limit:
             break
         pred = predictor.predict_sample(sample)
+        if sample.objects:  # the truth is known: score it, per split
+            split = scores.setdefault(
+                sample.split, Scores(predictor.categories, predictor.privileged)
+            )
+            split.add(pred, sample)
         path = out / f"{sample.sample_id}.json"
         path.write_text(json.dumps(pred.to_json(), indent=1))
         if images:
@@ -280,4 +302,8 @@ def predict(
             )
         written.append(path)
         written.detections.append(len(pred.boxes))
+    written.scores = {split: acc.result() for split, acc in sorted(scores.items())}
+    if written.scores:
+        data = {split: r.to_json() for split, r in written.scores.items()}
+        (out / SCORES_JSON).write_text(json.dumps(data, indent=1) + "\n")
     return written

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelkit.ordermind.checkpoint import RunState
+from labelkit.ordermind.scoring import pick_of
 from labelkit.ordermind.train_config import Validation
 
 METRICS_CSV = "metrics.csv"
@@ -73,6 +74,8 @@ class TrainResult:
             if not math.isnan(v.top1):
                 tau += f", top-1 {v.top1:.3f}"
             lines.append(f"  validation    {v.samples} val samples: {tau}{bev}")
+            if not math.isnan(v.map50):
+                lines.append(f"  pick face     {pick_of(v).text()}")
         return "\n".join(lines)
 
     def to_json(self) -> dict:

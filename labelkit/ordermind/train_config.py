@@ -117,7 +117,8 @@ class TrainConfig:
 @dataclass
 class Validation:
     """Order agreement of a trained model with the consensus on the val split (means), and
-    for the vision variant its bird's-eye detection mAP at IoU 0.5 (NaN: privileged)."""
+    for the vision variant its bird's-eye detection mAP at IoU 0.5 and the pick-face
+    errors (NaN: privileged)."""
 
     samples: int
     kendall_tau: float
@@ -126,3 +127,13 @@ class Validation:
     tau_note: str = ""
     """Why ``kendall_tau`` is NaN ('' when it is a number), e.g. no predicted order shares
     two objects with its label order."""
+    pick_matched: int = 0
+    """The pick-face errors of the vision variant's matched detections
+    (``scoring.PickErrors``, flat: ``scoring.pick_of`` reads them back): how many were
+    matched, the face centre error's median (m) and share within 1.5 cm, the face height
+    error's median (m), the up-normal error's median (degrees) and share within 14."""
+    pick_centre_median: float = math.nan
+    pick_centre_within: float = math.nan
+    pick_height_median: float = math.nan
+    pick_normal_median_deg: float = math.nan
+    pick_normal_within: float = math.nan

@@ -24,6 +24,19 @@ def box_tops(centers: np.ndarray, quats: np.ndarray, extents: np.ndarray) -> np.
     return np.array(tops, dtype=np.float64).reshape(len(tops))
 
 
+def pick_faces(
+    centers: np.ndarray, rots: np.ndarray, extents: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (N, 3) m world and outward unit normals (N, 3) of each box's most upward
+    face (the pick face); inputs (N, 3), rotation matrices (N, 3, 3), full extents (N, 3)."""
+    rots = np.asarray(rots, dtype=np.float64).reshape(-1, 3, 3)
+    n = np.arange(len(rots))
+    k = np.argmax(np.abs(rots[:, 2, :]), axis=1)
+    normals = rots[n, :, k] * np.where(rots[n, 2, k] >= 0, 1.0, -1.0)[:, None]
+    half = np.asarray(extents, dtype=np.float64).reshape(-1, 3)[n, k] / 2.0
+    return np.asarray(centers, dtype=np.float64).reshape(-1, 3) + normals * half[:, None], normals
+
+
 def quat_z_to(direction: np.ndarray) -> np.ndarray:
     """(4,) float64 xyzw: the shortest rotation taking world +z onto ``direction`` (3,)."""
     d = np.asarray(direction, dtype=np.float64)
