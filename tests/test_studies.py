@@ -211,7 +211,7 @@ def test_generalisation_study_baselines_must_include_gt_sph(tmp_path, capsys):
         ('[study.noise]\nvariants = ["vision"]\n', "[study.noise]: 'variants' is shared by"),
         ("[study.noise]\nratio = [0.5]\n", "[study.noise]: unknown key 'ratio'"),
         ("[study.nosie]\nratios = [0.5]\n", "[study]: unknown key 'nosie'"),
-        ("[study.main]\nmax_steps = 2\n", "[study.main]: the main study has no settings"),
+        ("[study.main]\nmax_steps = 2\n", "[study.main]: 'max_steps' is shared by every study"),
         ('[study.loss-weight]\ndifficulty = "hardest"\n', "[study.loss-weight]: difficulty must"),
     ],
 )
@@ -260,3 +260,67 @@ def test_replanning_reads_its_intervals_from_its_own_table(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "[study.replanning]: intervals: expected a list of positive integers" in err
     assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+VISION_ROWS = """
+[[study.main.models]]
+label = "OrderMind (privileged)"
+variant = "privileged"
+
+[[study.main.models]]
+label = "OrderMind (vision)"
+
+[[study.main.models]]
+label = "OrderMind (vision), lift 0.3 m"
+pick = { lift_height = 0.3 }
+"""
+"""Model rows of Table 1: both variants, and the vision model again under another pick."""
+
+TINY_VISION = (
+    "study.vision_train={model_overrides = {stem_channels = 8, stage_channels = [8, 16, 16, 16], "
+    "stage_blocks = [1, 1, 1, 1], neck_channels = 8, head_channels = 8, d_model = 16, "
+    "n_heads = 2, order_layers = 1, knn_k = 2, memory_size = [2, 2], score_threshold = 0.01}, "
+    "lr = 3e-3, detector_epochs = 2, end_to_end_epochs = 1, data = {scale = 1.0}}"
+)
+
+
+def test_main_study_rows_the_vision_model_beside_the_privileged_one(tmp_path, capsys):
+    cfg = tmp_path / "vision.toml"
+    cfg.write_text(CONFIG.read_text() + VISION_ROWS)
+    out = tmp_path / "o"
+    assert labelkit("study", "main", cfg, "--out", out, "--set", TINY_VISION) == 0
+    table = json.loads((out / "table1.json").read_text())
+    rows = {r["Framework"]: r for r in table["rows"]}
+    assert {"GT+SPH", "GT+random", "Fit+SPH", "OrderMind (privileged)", "OrderMind (vision)",
+            "OrderMind (vision), lift 0.3 m"} <= set(rows)  # fmt: skip
+    vision = rows["OrderMind (vision)"]
+    assert vision["easy SR (%) ↑"] != "" and vision["val mAP@50"] != ""
+    assert vision["easy paper SR (%)"] == 94.2  # the paper's OrderMind-Mini, Table 1
+    assert "val face ≤1.5 cm (%)" in vision and "val normal ≤14° (%)" in vision
+    trains = sorted(p.name for p in (out / "cells").glob("train-vision-*.json"))
+    assert len(trains) == 1  # the two vision rows share one model
+    train = json.loads((out / "cells" / trains[0]).read_text())
+    assert "val_pick" in train
+    evals = {p.name.rsplit("-", 1)[0] for p in (out / "cells").glob("eval-model-*.json")}
+    assert evals == {"eval-model-privileged", "eval-model-vision",
+                     "eval-model-ordermind-vision-lift-0-3-m"}  # fmt: skip
+    why = {r["Framework"]: r for r in table["more"][0]["rows"]}  # failure causes per row
+    assert why["OrderMind (vision), lift 0.3 m"]["Failed / ep."] != ""
+    assert "Pose err. (cm)" in why["OrderMind (vision)"]
+
+
+def test_a_model_row_pick_key_unknown_to_the_evaluator_is_refused_before_the_build(
+    tmp_path, capsys
+):
+    from labelkit.picking.config import PickConfig
+
+    cfg = tmp_path / "surface.toml"
+    cfg.write_text(CONFIG.read_text() + '\n[[study.main.models]]\nlabel = "OrderMind (privileged), '
+                   'surface pick"\nvariant = "privileged"\npick = { refine = "surface" }\n')  # fmt: skip
+    code = labelkit("study", "main", cfg, "--out", tmp_path / "o", "--set", "study.max_steps=1")
+    if "refine" in PickConfig.__dataclass_fields__:  # the surface pick is built: the row runs
+        assert code == 0
+        return
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "refine" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o" / "build").exists()

@@ -169,13 +169,17 @@ class Study:
         policies: list[str],
         difficulties: list[str] | None = None,
         scene: dict[str, Any] | None = None,
+        pick: dict[str, Any] | None = None,
     ):
         """``[eval]`` for ``policies`` (and ``difficulties``); ``scene``: a whole
-        ``[eval.scene]`` in place of the config's."""
+        ``[eval.scene]`` in place of the config's; ``pick``: ``[eval.pick]`` keys
+        (dotted) replaced."""
         from labelkit.closed_loop.config import EvalConfig
 
         data = json.loads(json.dumps(self.data.get("eval", {})))
         data["policies"] = policies
+        for key, value in (pick or {}).items():
+            set_value(data, f"pick.{key}", copy.deepcopy(value), what=f"[eval.pick] {key}")
         if scene is not None:
             data["scene"] = json.loads(json.dumps(scene))
         if difficulties is not None:
@@ -317,9 +321,20 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
             "val_kendall_tau": _finite(v.kendall_tau) if v else None,
             "val_top1": _finite(v.top1) if v else None,
             "val_map50": _finite(getattr(v, "map50", None)) if v else None,
+            "val_pick": val_pick(v),
         }
 
     return cached_cell(study.out, f"train-{name}", compute)
+
+
+def val_pick(v) -> dict | None:
+    """The pick-face errors of a ``Validation`` as plain data (NaN as None); None for a
+    model that detects nothing (privileged) or no validation."""
+    if v is None or not math.isfinite(getattr(v, "map50", math.nan)):
+        return None
+    from labelkit.ordermind.scoring import json_floats, pick_of
+
+    return json_floats(dict(vars(pick_of(v))))
 
 
 def train_on_processes(study: Study, cfg, benchmark: Path, run: Path, max_steps: int | None):
@@ -358,11 +373,13 @@ def eval_cell(
     policy: str,
     difficulties: list[str] | None = None,
     scene: dict[str, Any] | None = None,
+    pick: dict[str, Any] | None = None,
 ) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
-    ``scene``: another ``[eval.scene]`` (``Study.eval_config``)."""
+    ``scene``: another ``[eval.scene]``, ``pick``: ``[eval.pick]`` keys replaced
+    (``Study.eval_config``)."""
 
-    cfg = study.eval_config([policy], difficulties, scene)
+    cfg = study.eval_config([policy], difficulties, scene, pick)
 
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval

@@ -1,28 +1,36 @@
 """``labelkit study main CONFIG --out DIR``: build, train, closed loop; the paper's Table 1.
 
-One config holds everything (``configs/study-cpu.toml``): the build sections
-(``[generate]`` .. ``[build]``, handed to ``labelkit build`` as they are), ``[train]``
-(``TrainConfig``), ``[eval]`` (``EvalConfig``) and ``[study]`` (``StudySettings``, the
-settings every study shares; the main study has none of its own).
+One config holds everything (``configs/study-cpu.toml``, ``configs/vision-cpu.toml``):
+the build sections (``[generate]`` .. ``[build]``, handed to ``labelkit build`` as they
+are), ``[train]`` (``TrainConfig``), ``[eval]`` (``EvalConfig``), ``[study]``
+(``StudySettings``, the settings every study shares) and ``[study.main]``
+(``MainSettings``: the model rows, each a trained variant with its own ``[train]`` and
+``[eval.pick]`` changes, e.g. "OrderMind (vision), surface pick").
 
 Steps, each reusing its finished output on rerun (``labelkit.studies.library``):
 
 1. build the benchmark into ``DIR/build`` (``labelkit.build.run_build``; finished shards
    are skipped);
-2. train each variant of ``[study] variants`` into ``DIR/runs/<variant>`` (cell
-   ``train-<variant>``; an interrupted run resumes from its ``last.pt``);
-3. evaluate GT+SPH, GT+random, distance, the two-stage Fit+SPH and every trained model
-   in closed loop into
-   ``DIR/eval/<name>`` (cells ``eval-<name>``);
-4. write ``DIR/table1.{md,csv,json}`` and ``DIR/table1.png`` (SR per difficulty).
+2. train the model of each row (``model_rows``) into ``DIR/runs/<variant>-<hash>``
+   (cell ``train-<variant>-<hash>``; rows with the same training share it; an
+   interrupted run resumes from its ``last.pt``);
+3. evaluate GT+SPH, GT+random, distance, the two-stage Fit+SPH and every model row in
+   closed loop into ``DIR/eval/<name>`` (cells ``eval-<name>``);
+4. write ``DIR/table1.{md,csv,json}`` and ``DIR/table1.png`` (SR per difficulty), with
+   the failure causes and pose errors per row ("Why picks fail") and each trained
+   model's val mAP, Kendall tau and pick-face errors.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from labelkit.closed_loop.report import privilege_mark
+from labelkit.config import ConfigError
 from labelkit.errors import EXIT_OK
 from labelkit.studies.library import (
     Study,
@@ -38,8 +46,72 @@ from labelkit.studies.library import (
 )
 from labelkit.studies.report import Table, paper_key, paper_sr, write_table
 
-SETTINGS = None
-"""The main study has no ``[study.main]`` settings: it reads the shared ``[study]``."""
+
+@dataclass
+class ModelRow:
+    """One OrderMind row of Table 1: ``label`` (its Framework name), the ``variant``
+    trained (``privileged`` or ``vision``; vision with ``[study] vision_train``), then
+    ``train``: more ``[train]`` keys replaced (dotted, e.g. ``"data.scale"``), and
+    ``pick``: ``[eval.pick]`` keys replaced for this row's closed loop only (e.g.
+    ``{ refine = "surface" }``: the same weights, another pick). Rows with the same
+    training share one trained model."""
+
+    label: str
+    variant: str = "vision"
+    train: dict[str, Any] = field(default_factory=dict)
+    pick: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.variant not in ("privileged", "vision"):
+            raise ValueError(f"variant: expected 'privileged' or 'vision', got {self.variant!r}")
+        if not self.label.strip():
+            raise ValueError("label: expected a Framework name, got ''")
+
+    @property
+    def key(self) -> str:
+        """The row's eval cell and folder name: ``model-<variant>`` for a plain row, else
+        ``model-<label as a slug>``."""
+        if not self.train and not self.pick and self.label == default_label(self.variant):
+            return f"model-{self.variant}"
+        return "model-" + re.sub(r"[^a-z0-9]+", "-", self.label.lower()).strip("-")
+
+
+def default_label(variant: str) -> str:
+    return f"OrderMind ({variant})"
+
+
+@dataclass
+class MainSettings:
+    """``[study.main]``: the model rows of Table 1 (``ModelRow`` tables,
+    ``[[study.main.models]]``). Empty (the default): one plain row per ``[study]
+    variants``. ``[eval.pick]`` keys a row names must exist in this build's
+    ``PickConfig``: a config naming one that does not is refused when loaded."""
+
+    models: list[ModelRow] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        labels = [m.label for m in self.models]
+        twice = sorted({x for x in labels if labels.count(x) > 1})
+        if twice:
+            raise ValueError(f"models: the label {twice[0]!r} names two rows")
+
+    def rows(self, variants: list[str]) -> list[ModelRow]:
+        """The rows to train and evaluate: ``models``, or one per variant."""
+        return list(self.models) or [ModelRow(default_label(v), v) for v in variants]
+
+    def check(self, study) -> None:
+        """Each row's ``[train]`` and ``[eval.pick]`` changes make a valid config."""
+        for row in self.rows(study.settings.variants):
+            study.train_config(row.variant, **row.train)
+            study.eval_config(["sph"], pick=row.pick)
+            if not re.fullmatch(r"model-[a-z0-9-]+", row.key):
+                raise ConfigError(
+                    f"{study.config_path} [study.main] models: the label {row.label!r} has no "
+                    "letter or digit to name its cell"
+                )
+
+
+SETTINGS = MainSettings
 
 BASELINES = {
     "sph": "GT+SPH",
@@ -66,7 +138,7 @@ def table1(
     columns = ["Framework", "Policy", "Privilege"]
     for d in difficulties:
         columns += [f"{d} RC ↓", f"{d} OD (cm) ↓", f"{d} SR (%) ↑", f"{d} paper SR (%)"]
-    columns += ["#Param.", "FPS", "val tau", "val top-1", "val mAP@50"]
+    columns += ["#Param.", "FPS", "val tau", "val top-1", "val mAP@50", *pick_columns()]
     rows = []
     for name in laid_out(evals):
         cell = evals[name]
@@ -89,6 +161,7 @@ def table1(
         row += [params, "" if fps is None else f"{fps:.1f}",
                 "" if tau is None else f"{tau:.3f}", "" if top1 is None else f"{top1:.3f}",
                 "" if map50 is None else f"{map50:.3f}"]  # fmt: skip
+        row += pick_cells(model.get("val_pick") if model else None)
         rows.append(row)
     notes = [
         f"{eval_cfg.episodes} episodes per difficulty, replanning every {eval_cfg.interval} "
@@ -101,6 +174,29 @@ def table1(
     sections = [section_of(evals[name]) for name in laid_out(evals)]
     return Table("Table 1: manipulation performance in simulation", columns, rows, notes,
                  sections=sections)  # fmt: skip
+
+
+def pick_columns() -> list[str]:
+    """Table 1's pick-face columns (``ordermind.scoring``): the share of matched val
+    detections whose pick-face centre lies within the seal's tolerance, the median face
+    centre error, and the share whose up-normal does."""
+    from labelkit.ordermind.scoring import PICK_CENTRE_TOLERANCE, PICK_NORMAL_TOLERANCE_DEG
+
+    return [f"val face ≤{100 * PICK_CENTRE_TOLERANCE:g} cm (%)", "val face (cm)",
+            f"val normal ≤{PICK_NORMAL_TOLERANCE_DEG:g}° (%)"]  # fmt: skip
+
+
+def pick_cells(pick: dict | None) -> list[str]:
+    """The ``pick_columns`` cells of a train cell's ``val_pick`` (blank: none)."""
+    if not pick or not pick.get("matched"):
+        return ["", "", ""]
+
+    def share(x):
+        return "" if x is None else f"{100 * x:.0f}"
+
+    median = pick.get("centre_median")
+    return [share(pick.get("centre_within")), "" if median is None else f"{100 * median:.2f}",
+            share(pick.get("normal_within"))]  # fmt: skip
 
 
 def _short_spec(spec: str, root: Path) -> str:
@@ -118,18 +214,19 @@ def main(args: argparse.Namespace) -> int:
     trained: dict[str, dict] = {}
     names: dict[str, str] = {}
     sizes: dict[str, str] = {}
-    for variant in study.settings.variants:
-        cfg = study.train_config(variant)
-        cell = train_cell(study, variant, cfg, bench)
-        trained[f"OrderMind ({variant})"] = cell
-        names[f"OrderMind ({variant})"] = f"model:{cell['checkpoint']}"
-        sizes[f"OrderMind ({variant})"] = cfg.size
+    rows = study.own.rows(study.settings.variants)
+    for row in rows:
+        cfg = study.train_config(row.variant, **row.train)
+        cell = train_cell(study, row.variant, cfg, bench)
+        trained[row.label] = cell
+        names[row.label] = f"model:{cell['checkpoint']}"
+        sizes[row.label] = cfg.size
     evals = {
         label: eval_cell(study, policy.replace(":", "-"), policy)
         for policy, label in BASELINES.items()
     }
-    for label, policy in names.items():
-        evals[label] = eval_cell(study, "model-" + label.split("(")[1].rstrip(")"), policy)
+    for row in rows:
+        evals[row.label] = eval_cell(study, row.key, names[row.label], pick=row.pick or None)
     table = table1(study, evals, trained, sizes)
     failures = failures_table(study, evals)
     paths = write_table(study.out, "table1", table, extra={"train": trained, "eval": evals},
