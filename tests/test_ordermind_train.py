@@ -148,3 +148,38 @@ def test_tau_note_says_why_the_mean_tau_is_undefined():
     assert tau_note([], 0, 0) == "no sample"
     assert tau_note([], 0, 3) == "none of the 3 samples has a label order of 2 or more objects"
     assert "none of the 2 predicted orders shares 2 or more objects" in tau_note([nan, nan], 2, 2)
+
+
+def test_frozen_detector_keeps_its_weights_in_the_end_to_end_stage(bench, tmp_path):
+    cfg = tiny_cfg(end_to_end_freeze="detector", end_to_end_lr=1e-5, order_tokens="gt")
+    first = train(bench, tmp_path / "f", cfg, max_steps=3)  # the detector stage: 3 steps
+    before = torch.load(first.last_checkpoint, weights_only=True)["model"]
+    full = train(bench, tmp_path / "f", cfg)
+    after = torch.load(full.last_checkpoint, weights_only=True)["model"]
+    frozen = [k for k in before if k.startswith(("backbone.", "heads."))]
+    assert frozen and all(torch.equal(before[k], after[k]) for k in frozen)  # BN stats too
+    order = [k for k in before if k.startswith("order_head.") and before[k].is_floating_point()]
+    assert any(not torch.equal(before[k], after[k]) for k in order)
+    rows = list(csv.DictReader((tmp_path / "f" / "steps.csv").read_text().splitlines()))
+    lrs = [float(r["lr"]) for r in rows if r["stage"] == "end_to_end"]
+    assert lrs and max(lrs) <= 1e-5 < max(float(r["lr"]) for r in rows if r["stage"] == "detector")
+
+
+def test_score_threshold_chosen_on_val_is_written_into_the_checkpoint(bench, tmp_path):
+    from labelkit.ordermind.checkpoint import load_checkpoint
+    from labelkit.ordermind.evaluation import choose_score_threshold, validate
+    from labelkit.ordermind.train_config import SCORE_THRESHOLDS
+
+    cfg = tiny_cfg(choose_score_threshold=True, lr=3e-3, detector_epochs=6)
+    res = train(bench, tmp_path / "t", cfg)
+    threshold, f1 = choose_score_threshold(res.last_checkpoint, bench)
+    assert threshold in SCORE_THRESHOLDS and 0.0 <= f1 <= 1.0
+    rng = np.random.default_rng(0)  # a benchmark whose val split holds the training samples
+    val = [dataclasses.replace(synthetic_sample(rng, W, H, 5, i), split="val") for i in range(6)]
+    with ShardWriter(shard_path(tmp_path / "b" / "data" / "val", 0), SAMPLE_SCHEMA) as w:
+        w.write_rows(encode_sample(x) for x in val)
+    model, _ = load_checkpoint(res.last_checkpoint)
+    v = validate(model, tmp_path / "b", cfg, torch.device("cpu"), res.last_checkpoint, choose=True)
+    assert v.score_threshold == threshold and v.threshold_f1 == pytest.approx(f1)
+    assert load_checkpoint(res.last_checkpoint)[0].cfg.score_threshold == threshold
+    assert train(bench, tmp_path / "t", cfg).steps == res.steps  # the run still resumes

@@ -189,8 +189,24 @@ def save_checkpoint(
     return last
 
 
+def set_score_threshold(path: str | os.PathLike, threshold: float) -> None:
+    """Rewrite the checkpoint at ``path`` (atomically) with ``threshold`` as its model
+    config's ``score_threshold`` (``[train] choose_score_threshold``); the weights, the
+    optimizer and the data position are kept, so a resume continues as before."""
+    ckpt = read_checkpoint(path)
+    ckpt["model_config"]["score_threshold"] = float(threshold)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
 def check_same_config(ckpt: dict, cfg: TrainConfig) -> None:
-    saved, now = _flat(ckpt["train_config"]), _flat(to_dict(cfg))
+    """Refuse to resume a run whose config differs (but for ``RUNTIME_FIELDS``); the
+    saved config is read with today's defaults, so fields added since it was written
+    compare at their defaults."""
+    saved = to_dict(from_dict(TrainConfig, ckpt["train_config"], where="checkpoint"))
+    saved, now = _flat(saved), _flat(to_dict(cfg))
     for key in RUNTIME_FIELDS:
         saved.pop(key, None), now.pop(key, None)
     if saved != now:

@@ -3,6 +3,8 @@
 - ``evaluate(checkpoint, benchmark_dir)``: Kendall tau and top-1 agreement with the
   label order, bird's-eye mAP@50, the pick-face errors, frames per second (the figures
   ``labelkit predict`` prints for inputs that hold their objects).
+- ``choose_score_threshold(checkpoint, val_dir)``: the score threshold of best val F1
+  (``[train] choose_score_threshold``).
 - ``order_agreement(model, table)``: a privileged model's Kendall tau and top-1 on boxes.
 - ``validate(model, source, cfg, ...)``: what ``train`` measures on the val split after
   its last step (a benchmark export's ``data/val`` or a training cache's), the pick-face
@@ -19,19 +21,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from labelkit.ordermind.checkpoint import set_score_threshold
 from labelkit.ordermind.data import to_device
-from labelkit.ordermind.metrics import kendall_tau, top1_agreement
+from labelkit.ordermind.metrics import DetectionAccumulator, kendall_tau, top1_agreement
 from labelkit.ordermind.predict import Predictor
 from labelkit.ordermind.privileged import ObjectBatches, ObjectTable
 from labelkit.ordermind.scoring import (  # noqa: F401  (EvalResult, matched_order: re-exported)
     EvalResult,
     Scores,
+    detection_arrays,
     matched_order,
     nanmean,
     pick_fields,
     tau_note,
 )
-from labelkit.ordermind.train_config import TrainConfig, Validation
+from labelkit.ordermind.train_config import SCORE_THRESHOLDS, TrainConfig, Validation
 from labelkit.ordermind.train_data import count_rows, split_folder
 from schemas.cache import CacheFile, cache_files, is_cache
 from schemas.io import iter_samples
@@ -103,9 +107,55 @@ def order_agreement(
     return Validation(len(taus), nanmean(taus), nanmean(tops), tau_note=note)
 
 
+def choose_score_threshold(
+    checkpoint: str | os.PathLike,
+    benchmark_dir: str | os.PathLike,
+    device: str = "cpu",
+    limit: int | None = None,
+    candidates: tuple[float, ...] = SCORE_THRESHOLDS,
+) -> tuple[float, float]:
+    """(threshold, F1): the candidate score threshold whose detections on the samples
+    under ``benchmark_dir`` (at most ``limit``) have the highest F1, pooled over classes.
+
+    A detection is a true positive as for mAP (``metrics.DetectionAccumulator``: same
+    class, BEV IoU >= 0.5, greedy by score), so the matches of the detections above a
+    threshold are the same at every lower one and one pass at the lowest candidate scores
+    them all. Ties go to the higher threshold."""
+    predictor = Predictor(checkpoint, device)
+    predictor.model.cfg.score_threshold = min(candidates)
+    acc = DetectionAccumulator(len(predictor.categories))
+    samples, stored = eval_samples(benchmark_dir)
+    for n, sample in enumerate(samples):
+        if limit is not None and n >= limit:
+            break
+        acc.add(*detection_arrays(predictor.predict_sample(sample, stored), sample,
+                                  predictor.categories))  # fmt: skip
+    scores = np.array([x for c in acc.scores for x in c], np.float64)
+    hits = np.array([x for c in acc.tps for x in c], bool)
+    gt = int(acc.num_gt.sum())
+    best = (max(candidates), 0.0)
+    for t in sorted(candidates, reverse=True):
+        tp = int(hits[scores >= t].sum())
+        fp = int((scores >= t).sum()) - tp
+        f1 = 2 * tp / max(2 * tp + fp + (gt - tp), 1)
+        if f1 > best[1]:
+            best = (float(t), float(f1))
+    return best
+
+
 @torch.no_grad()
-def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Path | None):
-    """Kendall tau and top-1 on the val split (at most ``cfg.val_samples``); None if none."""
+def validate(
+    model,
+    source,
+    cfg: TrainConfig,
+    dev: torch.device,
+    checkpoint: Path | None,
+    choose: bool = False,
+):
+    """Kendall tau, top-1 (and for the vision variant mAP and the pick-face errors) on
+    the val split (at most ``cfg.val_samples``); None if none. ``choose``: first pick
+    the score threshold on it (``choose_score_threshold``) and write it into
+    ``checkpoint`` (``checkpoint.set_score_threshold``); the figures are at it."""
     if not isinstance(source, (str, os.PathLike)):
         return None
     if cfg.variant == "privileged":
@@ -116,6 +166,11 @@ def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Pat
     val_dir = split_folder(source, "val")
     if val_dir == Path(source) or checkpoint is None or count_rows(val_dir, "val") == 0:
         return None
+    threshold, f1 = model.cfg.score_threshold, math.nan
+    if choose:
+        threshold, f1 = choose_score_threshold(checkpoint, val_dir, str(dev), cfg.val_samples)
+        set_score_threshold(checkpoint, threshold)
     ev = evaluate(checkpoint, val_dir, device=str(dev), limit=cfg.val_samples)
     return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50, ev.tau_note,
+                      score_threshold=threshold, threshold_f1=f1,
                       **pick_fields(ev.pick))  # fmt: skip

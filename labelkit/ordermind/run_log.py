@@ -73,7 +73,15 @@ class TrainResult:
                 tau = f"Kendall tau {v.kendall_tau:.3f}"
             if not math.isnan(v.top1):
                 tau += f", top-1 {v.top1:.3f}"
-            lines.append(f"  validation    {v.samples} val samples: {tau}{bev}")
+            at = ""
+            if not math.isnan(v.score_threshold) and not math.isnan(v.map50):
+                chosen = (
+                    ""
+                    if math.isnan(v.threshold_f1)
+                    else f", chosen on val: F1 {v.threshold_f1:.3f}"
+                )
+                at = f" at score threshold {v.score_threshold:g}{chosen}"
+            lines.append(f"  validation    {v.samples} val samples: {tau}{bev}{at}")
             if not math.isnan(v.map50):
                 lines.append(f"  pick face     {pick_of(v).text()}")
         return "\n".join(lines)

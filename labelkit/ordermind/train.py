@@ -137,7 +137,9 @@ def train(
     t0 = time.perf_counter()
     while state.stage < len(stages):
         stage, epochs = stages[state.stage]
-        opt, sched, scaler = make_optimizer(model, cfg, epochs * steps_per_epoch, dev)
+        freeze_detector(model, cfg, stage)
+        opt, sched, scaler = make_optimizer(model, cfg, epochs * steps_per_epoch, dev,
+                                            cfg.stage_lr(stage))  # fmt: skip
         if ckpt is not None:  # mid-stage: continue its optimizer; at a stage start: a fresh one
             restore_optimizer(ckpt, opt, sched, scaler, dev, state.stage_step > 0)
             restore_rng(ckpt, d, cfg.seed, state.step)
@@ -166,7 +168,8 @@ def train(
     )  # fmt: skip
     if d.main:
         if cfg.validate:
-            result.validation = validate(model, benchmark_dir, cfg, dev, last)
+            result.validation = validate(model, benchmark_dir, cfg, dev, last,
+                                         choose=cfg.choose_score_threshold)  # fmt: skip
         write_summary(run_dir, result)
     return result
 
@@ -210,6 +213,7 @@ def run_epoch(run: EpochRun, state: RunState, max_steps: int | None) -> bool:
     cfg, dev = run.cfg, run.dev
     set_data_position(run.loader, run.dataset, state)
     run.model.train()
+    freeze_detector(run.model, cfg, run.stage)
     sums: dict[str, float] = {}
     n_batches, n_samples, t0 = 0, 0, time.perf_counter()
     dtype = amp_dtype(cfg, dev)
@@ -276,10 +280,29 @@ def maybe_compile(model, cfg: TrainConfig, device: torch.device) -> None:
         model.backbone.compile()
 
 
-def make_optimizer(model, cfg: TrainConfig, total_steps: int, device: torch.device):
-    """AdamW and a per-stage cosine schedule over ``total_steps`` (the paper's settings),
-    after a linear warm-up over ``warmup_fraction`` of them (0 = none, the paper)."""
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+def freeze_detector(model, cfg: TrainConfig, stage: str) -> None:
+    """``end_to_end_freeze = "detector"`` in the end-to-end stage: the backbone and the
+    dense heads get no gradient and keep their batch-norm statistics (eval mode); in any
+    other stage (or setting) everything trains. Call after ``model.train()``."""
+    frozen = cfg.end_to_end_freeze == "detector" and stage == "end_to_end"
+    for name in ("backbone", "heads"):
+        part = getattr(model, name, None)
+        if part is None:
+            continue
+        part.requires_grad_(not frozen)
+        if frozen:
+            part.eval()
+
+
+def make_optimizer(
+    model, cfg: TrainConfig, total_steps: int, device: torch.device, lr: float | None = None
+):
+    """AdamW (peak ``lr``, default ``cfg.lr``) and a per-stage cosine schedule over
+    ``total_steps`` (the paper's settings), after a linear warm-up over
+    ``warmup_fraction`` of them (0 = none, the paper). Parameters that need no gradient
+    (``freeze_detector``) are left out."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr if lr is None else lr, weight_decay=cfg.weight_decay)
     horizon = max(total_steps, 1)
     warm = cfg.warmup_fraction * horizon
 

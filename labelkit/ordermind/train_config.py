@@ -16,6 +16,9 @@ from labelkit.ordermind.model import OrderMindConfig
 
 STAGES = ("detector", "end_to_end")
 
+SCORE_THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6, 0.7)
+"""The score thresholds ``choose_score_threshold`` tries on the val split."""
+
 
 @dataclass
 class TrainConfig:
@@ -38,6 +41,18 @@ class TrainConfig:
     first_pick_weight * top-k ListMLE of the first first_pick_k picks), see
     ``loss.first_pick_loss``; it makes the first pick, which Eq. 3 weights least,
     count on its own.
+    end_to_end_lr: the end-to-end stage's peak learning rate (0 = ``lr``, the paper's
+    one schedule); a lower one keeps the detector stage's boxes: with the smoke recipe's
+    restart at 7.5e-4 and order_weight 5 the heatmap loss went 0.086 -> 0.167 between the
+    stages' ends (DESIGN.md, the vision smoke model's errors). end_to_end_freeze:
+    ``detector``: in the end-to-end stage the backbone and the dense heads are frozen
+    (no gradient, batch-norm statistics kept), so the detections are those of the
+    detector stage and only the ordering head (and its token projections) learns;
+    ``none``: everything trains (the paper). choose_score_threshold: after the last step,
+    on the val split, the score threshold among ``SCORE_THRESHOLDS`` that maximises the
+    F1 of detections (a true positive as for mAP: same class, BEV IoU >= 0.5) is written
+    into the checkpoint's model config (``evaluation.choose_score_threshold``), and the
+    validation is measured at it; never on evaluation episodes.
     """
 
     size: Literal["mini", "full"] = "mini"
@@ -65,6 +80,9 @@ class TrainConfig:
     )
     detector_epochs: int = 50
     end_to_end_epochs: int = 10
+    end_to_end_lr: float = 0.0
+    end_to_end_freeze: Literal["none", "detector"] = "none"
+    choose_score_threshold: bool = False
     grad_clip: float = 10.0
     seed: int = 0
     amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
@@ -81,6 +99,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.warmup_fraction < 1.0:
             raise ValueError(f"warmup_fraction must be in [0, 1), got {self.warmup_fraction}")
+        if self.end_to_end_lr < 0:
+            raise ValueError(f"end_to_end_lr must be >= 0 (0 = lr), got {self.end_to_end_lr}")
         if self.weight_decay < 0:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         for name in ("detector_epochs", "end_to_end_epochs"):
@@ -107,6 +127,10 @@ class TrainConfig:
     def model_config(self) -> OrderMindConfig:
         return OrderMindConfig.preset(self.size, variant=self.variant, **self.model_overrides)
 
+    def stage_lr(self, stage: str) -> float:
+        """The peak learning rate of ``stage`` (``end_to_end_lr`` where set)."""
+        return self.end_to_end_lr if stage == "end_to_end" and self.end_to_end_lr > 0 else self.lr
+
     def stage_epochs(self) -> list[tuple[str, int]]:
         stages = [("detector", self.detector_epochs), ("end_to_end", self.end_to_end_epochs)]
         if self.variant == "privileged":
@@ -127,6 +151,11 @@ class Validation:
     tau_note: str = ""
     """Why ``kendall_tau`` is NaN ('' when it is a number), e.g. no predicted order shares
     two objects with its label order."""
+    score_threshold: float = math.nan
+    """The vision model's score threshold the figures were measured at (chosen on this
+    split when ``choose_score_threshold``); NaN: privileged."""
+    threshold_f1: float = math.nan
+    """The val F1 of detections at ``score_threshold`` when it was chosen (NaN: not chosen)."""
     pick_matched: int = 0
     """The pick-face errors of the vision variant's matched detections
     (``scoring.PickErrors``, flat: ``scoring.pick_of`` reads them back): how many were
