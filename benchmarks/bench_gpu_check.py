@@ -13,7 +13,11 @@ Records, on the first CUDA device (``--smoke``: on CPU at toy sizes, for tests):
   at one process and at every visible GPU (``--nproc N``, NCCL), the same global batch
   of 24, steady state (``train.steady_rate``: after 5 warm-up steps), backbone not
   compiled (compilation would take longer than the timed steps); with one GPU, the
-  one-process figure only. ``--smoke``: 1 and 2 CPU processes over gloo.
+  one-process figure only. ``--smoke``: 1 and 2 CPU processes over gloo;
+- ``recipe`` (with ``--recipe CONFIG``): a short run of a training recipe at its
+  resolution (configs/ordermind-gpu.toml: 1408 x 1024): build, ``labelkit train``
+  samples/s, the model's FPS and val pick-face errors, and 5 closed-loop easy episodes
+  of the checkpoint (``recipe_run``).
 
 Every section is timed and guarded: an error (out of memory, a compile failure) is
 written into the JSON instead of ending the run.
@@ -218,6 +222,106 @@ def data_parallel(args, dev: torch.device) -> dict:
     return out
 
 
+RECIPE_BUILD = """\
+[generate]
+seed = 20261222
+scenes_per_shard = 4
+samples = {{ easy = {samples} }}
+[generate.sim]
+object_set = "primitives"
+width = {width}
+height = {height}
+renderer = "{renderer}"
+states_per_scene = 4
+rollout_policy = "sph"
+{objects}
+[label]
+[[label.labelers]]
+name = "offline"
+provider = "offline"
+samples = 3
+[aggregate]
+val_samples = {val}
+[build]
+workers = {workers}
+"""
+"""The short run's benchmark: easy scenes at the recipe's resolution, offline labels."""
+
+
+def recipe_run(args, dev: torch.device) -> dict:
+    """A short run of ``--recipe`` (a ``[train]`` + ``[eval]`` config, e.g.
+    configs/ordermind-gpu.toml): build a small benchmark at its ``[eval.scene]``
+    resolution, ``labelkit train`` it for ``--recipe-steps`` steps (samples/s, steady
+    state), the val figures and model FPS at that resolution (``evaluation.evaluate``:
+    median model time, batch 1), then ``--recipe-episodes`` closed-loop easy episodes of
+    the checkpoint. ``--smoke``: the same steps on CPU at toy sizes (64 x 48, ``TOY``)."""
+    import dataclasses
+    import os
+
+    from labelkit.cli import main as labelkit
+    from labelkit.closed_loop.config import EvalConfig
+    from labelkit.closed_loop.run import run_eval
+    from labelkit.config import load_config
+    from labelkit.ordermind.evaluation import evaluate
+    from labelkit.ordermind.run_log import read_summary, steady_rate
+
+    recipe = Path(args.recipe)
+    eval_cfg = load_config(EvalConfig, recipe, section="eval")
+    cores = os.cpu_count() or 2
+    if args.smoke:
+        width, height, renderer, samples, val = 64, 48, "tiny", 12, 4
+        objects = "difficulty_objects = { easy = 4, moderate = 6, hard = 8 }"
+        overrides = "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in TOY.items()) + " }"
+        sets = [f"model_overrides={overrides}", "size=mini", "data.scale=1.0",
+                "data.batch_size=2", "data.num_workers=0", "compile=off",
+                "detector_epochs=1", "end_to_end_epochs=1", "val_samples=4"]  # fmt: skip
+        steps, episodes = 4, 1
+        scene = dataclasses.replace(eval_cfg.scene, width=64, height=48, renderer="tiny",
+                                    difficulty_objects={"easy": 4, "moderate": 6, "hard": 8})  # fmt: skip
+    else:
+        width, height, renderer = eval_cfg.scene.width, eval_cfg.scene.height, "auto"
+        samples, val, objects = args.recipe_samples, 16, ""
+        sets = [f"data.num_workers={max(1, min(8, cores - 2))}", f"val_samples={val}"]
+        steps, episodes, scene = args.recipe_steps, args.recipe_episodes, eval_cfg.scene
+    out: dict = {"recipe": str(recipe), "width": width, "height": height, "steps": steps}
+    with tempfile.TemporaryDirectory() as tmp:
+        build = Path(tmp) / "build.toml"
+        build.write_text(RECIPE_BUILD.format(samples=samples, width=width, height=height,
+                                             renderer=renderer, objects=objects, val=val,
+                                             workers=max(1, min(16, cores)) if not args.smoke
+                                             else 1))  # fmt: skip
+        t0 = time.perf_counter()
+        if labelkit(["build", str(build), "--out", f"{tmp}/build"]) != 0:
+            raise RuntimeError("the short run's build failed")
+        out["build_s"] = time.perf_counter() - t0
+        bench, run = Path(tmp) / "build" / "benchmark", Path(tmp) / "run"
+        cmd = ["train", str(bench), str(recipe), "--out", str(run), "--device", dev.type,
+               "--max-steps", str(steps), "--set", "progress=false"]  # fmt: skip
+        for item in sets:
+            cmd += ["--set", item]
+        t0 = time.perf_counter()
+        if labelkit(cmd) != 0:
+            raise RuntimeError("labelkit train of the recipe failed")
+        out["train_s"] = time.perf_counter() - t0
+        res = read_summary(run)
+        v = res.validation
+        out.update(samples_per_s=steady_rate(run), samples_per_s_all_steps=res.samples_per_s,
+                   final=res.final, validation=None if v is None else vars(v))  # fmt: skip
+        ev = evaluate(res.last_checkpoint, bench / "data" / "val", device=dev.type, limit=16)
+        out["model_fps"] = ev.fps
+        out["val_pick"] = vars(ev.pick)
+        cfg = dataclasses.replace(eval_cfg, policies=[f"model:{res.last_checkpoint}"],
+                                  difficulties=["easy"], episodes=episodes, scene=scene,
+                                  progress=False, workers=1 if args.smoke else min(episodes, cores))  # fmt: skip
+        t0 = time.perf_counter()
+        report = run_eval(cfg, Path(tmp) / "eval")
+        out["eval_s"] = time.perf_counter() - t0
+        row = report.rows[0].to_json()
+        out["closed_loop"] = {k: row.get(k) for k in ("episodes", "sr", "sr_std", "rc", "od",
+                                                     "failures_per_episode")}  # fmt: skip
+    return out
+
+
 def _toml(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(str(x) for x in v) + "]"
@@ -245,6 +349,12 @@ def main() -> None:
     ap.add_argument("--train-scale", type=float, default=0.5)
     ap.add_argument("--vision-epochs", type=int, default=8)
     ap.add_argument("--sections", help="comma-separated subset of the sections (default: all)")
+    ap.add_argument("--recipe", type=Path,
+                    help="a [train] + [eval] config (configs/ordermind-gpu.toml): adds the "
+                    "section 'recipe', a short run of it")  # fmt: skip
+    ap.add_argument("--recipe-steps", type=int, default=60)
+    ap.add_argument("--recipe-samples", type=int, default=64)
+    ap.add_argument("--recipe-episodes", type=int, default=5)
     args = ap.parse_args()
     if args.smoke:
         args.warmup, args.iters, args.train_iters, args.vision_epochs = 1, 2, 2, 2
@@ -270,6 +380,8 @@ def main() -> None:
         "vision_training": lambda: vision_training(args, dev),
         "data_parallel": lambda: data_parallel(args, dev),
     }
+    if args.recipe is not None:
+        sections["recipe"] = lambda: recipe_run(args, dev)
     if args.sections:
         wanted = args.sections.split(",")
         unknown = sorted(set(wanted) - set(sections))

@@ -7,6 +7,9 @@
 #   scripts/gpu-check.sh [OUT.json]            # on a CUDA machine
 #   scripts/gpu-check.sh --smoke [OUT.json]    # on CPU at toy sizes (tests the script)
 #   scripts/gpu-check.sh OUT.json --sections data_parallel    # a subset of the sections
+#   scripts/gpu-check.sh OUT.json --sections recipe --recipe configs/ordermind-gpu.toml
+#       # a short run of the GPU recipe at 1408 x 1024: build 64 easy samples, train 60 steps
+#       # (samples/s), model FPS and val pick-face errors, 5 closed-loop easy episodes
 #
 # Copy the JSON's figures into BENCHMARKS.md (model section) with the machine and date.
 set -euo pipefail

@@ -30,6 +30,17 @@ def test_gpu_check_smoke_writes_every_section(tmp_path):
     assert report["vision_training"]["steps"] > 0
 
 
+def test_gpu_check_smoke_runs_the_gpu_recipe_short(tmp_path):
+    pytest.importorskip("pybullet")
+    recipe = ROOT / "configs" / "ordermind-gpu.toml"
+    report = gpu_check_smoke(tmp_path / "gpu.json", "--sections", "recipe", "--recipe", str(recipe))
+    r = report["recipe"]
+    assert "error" not in r, r
+    assert r["samples_per_s_all_steps"] > 0 and r["model_fps"] > 0 and r["steps"] == 4
+    assert r["closed_loop"]["episodes"] == 1 and 0.0 <= r["closed_loop"]["sr"] <= 100.0
+    assert set(r["val_pick"]) >= {"matched", "centre_median", "normal_within"}
+
+
 @pytest.mark.slow
 def test_gpu_check_smoke_data_parallel_runs_one_and_two_processes(tmp_path):
     report = gpu_check_smoke(tmp_path / "gpu.json", "--sections", "data_parallel")
