@@ -2,6 +2,12 @@
 
     .venv/bin/python benchmarks/bench_ordermind.py                 # CPU, few iterations
     .venv/bin/python benchmarks/bench_ordermind.py --device cuda   # GPU: bf16 + compile
+    .venv/bin/python benchmarks/bench_ordermind.py --sizes mini configs/vision-cpu.toml \
+        --inference-only                                # CPU inference: mini and a recipe's model
+
+A ``--sizes`` entry is a preset (``mini``, ``full``) or a training config whose
+``[train]`` names the model (``size`` and ``model_overrides``, e.g. the CPU vision
+recipe's narrow mini); every model reads the benchmark's full 1408 x 1024 image.
 
 Baseline in the same run: the detector alone (backbone + dense heads), so the ratio
 column is the cost of the ordering head (tokens, kNN graph, attention). Reports
@@ -12,6 +18,7 @@ medians over ``--iters`` timed iterations after ``--warmup``; the paper's FPS
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 from contextlib import nullcontext
@@ -54,9 +61,19 @@ def inputs(batch: int, device: torch.device) -> tuple:
     return image, ee, k, t
 
 
+def model_config(size: str) -> OrderMindConfig:
+    """A preset, or the model of a training config's ``[train]`` (a path ending .toml)."""
+    if not size.endswith(".toml"):
+        return OrderMindConfig.preset(size)
+    from labelkit.config import load_config
+    from labelkit.ordermind.train_config import TrainConfig
+
+    return load_config(TrainConfig, size, section="train").model_config()
+
+
 def bench_size(size: str, device: torch.device, args) -> dict:
     torch.manual_seed(0)
-    model = OrderMind(OrderMindConfig.preset(size)).to(device)
+    model = OrderMind(model_config(size)).to(device)
     if device.type == "cuda":
         model.backbone.compile()
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
@@ -65,6 +82,10 @@ def bench_size(size: str, device: torch.device, args) -> dict:
     with torch.no_grad(), amp:
         det = timed(lambda: model.dense(image), device, args.warmup, args.iters)
         full = timed(lambda: model(image, ee, k, t), device, args.warmup, args.iters)
+    result = {"size": size, "params": count_parameters(model), "det_fps": 1 / det,
+              "fps": 1 / full, "train_sps": math.nan}  # fmt: skip
+    if args.inference_only:
+        return result
     model.train()
     timg, tee, tk, tt = inputs(args.train_batch, device)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
@@ -79,9 +100,8 @@ def bench_size(size: str, device: torch.device, args) -> dict:
         loss.backward()
         opt.step()
 
-    train_s = timed(step, device, 1, args.train_iters)
-    return {"size": size, "params": count_parameters(model), "det_fps": 1 / det, "fps": 1 / full,
-            "train_sps": args.train_batch / train_s}  # fmt: skip
+    result["train_sps"] = args.train_batch / timed(step, device, 1, args.train_iters)
+    return result
 
 
 def main() -> None:
@@ -92,7 +112,11 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=3)
     ap.add_argument("--train-iters", type=int, default=2)
     ap.add_argument("--train-batch", type=int, default=1)
+    ap.add_argument("--inference-only", action="store_true", help="skip the training step")
+    ap.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"device {device} ({torch.cuda.get_device_name() if device.type == 'cuda' else 'cpu'}), "
           f"threads {torch.get_num_threads()}, input 1 x 4 x {workspace.IMAGE_HEIGHT} x {workspace.IMAGE_WIDTH}\n")  # fmt: skip
@@ -101,8 +125,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
         r = bench_size(size, device, args)
-        pp, pf = PAPER[size]
-        print(f"| {size} | {r['params'] / 1e6:.1f} | {pp / 1e6:.1f} | {r['det_fps']:.2f} | {r['fps']:.2f} | "
+        pp, pf = PAPER.get(size, (math.nan, ""))
+        print(f"| {size} | {r['params'] / 1e6:.2f} | {pp / 1e6:.1f} | {r['det_fps']:.2f} | {r['fps']:.2f} | "
               f"{r['det_fps'] / r['fps']:.2f} | {pf} | {r['train_sps']:.3f} |")  # fmt: skip
 
 
