@@ -126,8 +126,10 @@ def main() -> None:
     for size in args.sizes:
         r = bench_size(size, device, args)
         pp, pf = PAPER.get(size, (math.nan, ""))
-        print(f"| {size} | {r['params'] / 1e6:.2f} | {pp / 1e6:.1f} | {r['det_fps']:.2f} | {r['fps']:.2f} | "
-              f"{r['det_fps'] / r['fps']:.2f} | {pf} | {r['train_sps']:.3f} |")  # fmt: skip
+        paper = "" if math.isnan(pp) else f"{pp / 1e6:.1f}"
+        sps = "" if math.isnan(r["train_sps"]) else f"{r['train_sps']:.3f}"
+        print(f"| {size} | {r['params'] / 1e6:.2f} | {paper} | {r['det_fps']:.2f} | {r['fps']:.2f} | "
+              f"{r['det_fps'] / r['fps']:.2f} | {pf} | {sps} |")  # fmt: skip
 
 
 if __name__ == "__main__":

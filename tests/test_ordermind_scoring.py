@@ -73,3 +73,14 @@ def test_validation_holds_the_pick_errors_flat():
     v = Validation(3, 0.5, 1.0, 0.7, **pick_fields(errors))
     assert pick_of(v) == errors
     assert pick_of(Validation(3, 0.5, 1.0)).matched == 0
+
+
+def test_best_f1_threshold_trades_false_positives_for_misses():
+    from labelkit.ordermind.evaluation import best_f1_threshold
+
+    scores = np.array([0.9, 0.8, 0.6, 0.4, 0.2, 0.1])
+    hits = np.array([True, True, False, True, False, False])
+    # at 0.5: TP 2, FP 1, FN 2 -> 4/7; at 0.3: TP 3, FP 1, FN 1 -> 6/8; at 0.05: 6/11
+    t, f1 = best_f1_threshold(scores, hits, 4, (0.05, 0.3, 0.5), fallback=0.3)
+    assert t == 0.3 and f1 == pytest.approx(0.75)
+    assert best_f1_threshold(scores, np.zeros(6, bool), 4, (0.05, 0.5), 0.25) == (0.25, 0.0)

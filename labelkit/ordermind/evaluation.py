@@ -120,8 +120,10 @@ def choose_score_threshold(
     A detection is a true positive as for mAP (``metrics.DetectionAccumulator``: same
     class, BEV IoU >= 0.5, greedy by score), so the matches of the detections above a
     threshold are the same at every lower one and one pass at the lowest candidate scores
-    them all. Ties go to the higher threshold."""
+    them all. Ties go to the higher threshold; where no candidate finds a true positive
+    (F1 0 at all), the checkpoint's own threshold is kept."""
     predictor = Predictor(checkpoint, device)
+    configured = predictor.model.cfg.score_threshold
     predictor.model.cfg.score_threshold = min(candidates)
     acc = DetectionAccumulator(len(predictor.categories))
     samples, stored = eval_samples(benchmark_dir)
@@ -132,12 +134,25 @@ def choose_score_threshold(
                                   predictor.categories))  # fmt: skip
     scores = np.array([x for c in acc.scores for x in c], np.float64)
     hits = np.array([x for c in acc.tps for x in c], bool)
-    gt = int(acc.num_gt.sum())
-    best = (max(candidates), 0.0)
+    return best_f1_threshold(scores, hits, int(acc.num_gt.sum()), candidates, configured)
+
+
+def best_f1_threshold(
+    scores: np.ndarray,
+    hits: np.ndarray,
+    num_gt: int,
+    candidates: tuple[float, ...],
+    fallback: float,
+) -> tuple[float, float]:
+    """(threshold, F1) of the candidate with the highest F1 = 2 TP / (2 TP + FP + FN) of
+    the detections scoring at least it; scores (D,), hits (D,) bool (true positives),
+    ``num_gt`` true objects. Ties go to the higher threshold; ``(fallback, 0.0)`` when
+    no candidate has a true positive."""
+    best = (fallback, 0.0)
     for t in sorted(candidates, reverse=True):
         tp = int(hits[scores >= t].sum())
         fp = int((scores >= t).sum()) - tp
-        f1 = 2 * tp / max(2 * tp + fp + (gt - tp), 1)
+        f1 = 2 * tp / max(2 * tp + fp + (num_gt - tp), 1)
         if f1 > best[1]:
             best = (float(t), float(f1))
     return best

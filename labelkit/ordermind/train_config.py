@@ -51,8 +51,9 @@ class TrainConfig:
     ``none``: everything trains (the paper). choose_score_threshold: after the last step,
     on the val split, the score threshold among ``SCORE_THRESHOLDS`` that maximises the
     F1 of detections (a true positive as for mAP: same class, BEV IoU >= 0.5) is written
-    into the checkpoint's model config (``evaluation.choose_score_threshold``), and the
-    validation is measured at it; never on evaluation episodes.
+    into the checkpoint's model config (``evaluation.choose_score_threshold``; where none
+    finds a true positive, the configured one stays), and the validation is measured at
+    it; never on evaluation episodes.
     """
 
     size: Literal["mini", "full"] = "mini"
