@@ -282,7 +282,10 @@ def recipe_run(args, dev: torch.device) -> dict:
         width, height, renderer = eval_cfg.scene.width, eval_cfg.scene.height, "auto"
         samples, val, objects = args.recipe_samples, 16, ""
         sets = [f"data.num_workers={max(1, min(8, cores - 2))}", f"val_samples={val}"]
-        steps, episodes, scene = args.recipe_steps, args.recipe_episodes, eval_cfg.scene
+        steps, episodes = args.recipe_steps, args.recipe_episodes
+        # the renderer of the short build; the closed loop's model policy runs on the CPU
+        # (it has no device setting), so these episodes time the CPU, not the GPU
+        scene = dataclasses.replace(eval_cfg.scene, renderer="auto")
     out: dict = {"recipe": str(recipe), "width": width, "height": height, "steps": steps}
     with tempfile.TemporaryDirectory() as tmp:
         build = Path(tmp) / "build.toml"
