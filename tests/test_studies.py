@@ -324,3 +324,28 @@ def test_a_model_row_pick_key_unknown_to_the_evaluator_is_refused_before_the_bui
     err = capsys.readouterr().err.strip()
     assert code == 2 and "refine" in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "o" / "build").exists()
+
+
+def test_vision_cpu_recipe_rows_the_vision_model_and_its_surface_pick():
+    import argparse
+
+    from labelkit.config import ConfigError
+    from labelkit.picking.config import PickConfig
+    from labelkit.studies import settings_registry
+    from labelkit.studies.library import load_study
+
+    recipe = CONFIG.parent / "vision-cpu.toml"
+    args = argparse.Namespace(name="main", config=recipe, out="unused", overrides=[],
+                              workers=None, study_settings=settings_registry())  # fmt: skip
+    if "refine" not in PickConfig.__dataclass_fields__:  # a build without the surface pick
+        with pytest.raises(ConfigError, match="refine"):
+            load_study(args)
+        return
+    study = load_study(args)
+    rows = study.own.rows(study.settings.variants)
+    assert [r.label for r in rows] == ["OrderMind (privileged)", "OrderMind (vision)",
+                                       "OrderMind (vision), surface pick"]  # fmt: skip
+    vision = study.train_config("vision", **rows[1].train)
+    assert vision.data.scale == 0.5 and vision.end_to_end_freeze == "detector"
+    assert vision.choose_score_threshold and rows[2].train == rows[1].train  # one model
+    assert study.eval_config(["sph"], pick=rows[2].pick).pick.refine == "surface"
