@@ -57,6 +57,95 @@ def test_changed_eval_settings_make_new_cells(study_dir):
     assert len(trains) == 1  # [train] unchanged: the model is reused
 
 
+VISION_ROWS = """
+[[study.main.models]]
+label = "OrderMind (privileged)"
+variant = "privileged"
+
+[[study.main.models]]
+label = "OrderMind (vision)"
+
+[[study.main.models]]
+label = "OrderMind (vision), lift 0.3 m"
+pick = { lift_height = 0.3 }
+"""
+"""Model rows of Table 1: both variants, and the vision model again under another pick."""
+
+TINY_VISION = (
+    "study.vision_train={model_overrides = {stem_channels = 8, stage_channels = [8, 16, 16, 16], "
+    "stage_blocks = [1, 1, 1, 1], neck_channels = 8, head_channels = 8, d_model = 16, "
+    "n_heads = 2, order_layers = 1, knn_k = 2, memory_size = [2, 2], score_threshold = 0.01}, "
+    "lr = 3e-3, detector_epochs = 2, end_to_end_epochs = 1, data = {scale = 1.0}}"
+)
+
+
+def test_main_study_rows_the_vision_model_beside_the_privileged_one(tmp_path, capsys):
+    cfg = tmp_path / "vision.toml"
+    cfg.write_text(CONFIG.read_text() + VISION_ROWS)
+    out = tmp_path / "o"
+    assert labelkit("study", "main", cfg, "--out", out, "--set", TINY_VISION) == 0
+    table = json.loads((out / "table1.json").read_text())
+    rows = {r["Framework"]: r for r in table["rows"]}
+    assert {"GT+SPH", "GT+random", "Fit+SPH", "OrderMind (privileged)", "OrderMind (vision)",
+            "OrderMind (vision), lift 0.3 m"} <= set(rows)  # fmt: skip
+    vision = rows["OrderMind (vision)"]
+    assert vision["easy SR (%) ↑"] != "" and vision["val mAP@50"] != ""
+    assert vision["easy paper SR (%)"] == 94.2  # the paper's OrderMind-Mini, Table 1
+    assert "val face ≤1.5 cm (%)" in vision and "val normal ≤14° (%)" in vision
+    trains = sorted(p.name for p in (out / "cells").glob("train-vision-*.json"))
+    assert len(trains) == 1  # the two vision rows share one model
+    train = json.loads((out / "cells" / trains[0]).read_text())
+    assert "val_pick" in train
+    evals = {p.name.rsplit("-", 1)[0] for p in (out / "cells").glob("eval-model-*.json")}
+    assert evals == {"eval-model-privileged", "eval-model-vision",
+                     "eval-model-ordermind-vision-lift-0-3-m"}  # fmt: skip
+    why = {r["Framework"]: r for r in table["more"][0]["rows"]}  # failure causes per row
+    assert why["OrderMind (vision), lift 0.3 m"]["Failed / ep."] != ""
+    assert "Pose err. (cm)" in why["OrderMind (vision)"]
+
+
+def test_a_model_row_pick_key_unknown_to_the_evaluator_is_refused_before_the_build(
+    tmp_path, capsys
+):
+    from labelkit.picking.config import PickConfig
+
+    cfg = tmp_path / "surface.toml"
+    cfg.write_text(CONFIG.read_text() + '\n[[study.main.models]]\nlabel = "OrderMind (privileged), '
+                   'surface pick"\nvariant = "privileged"\npick = { refine = "surface" }\n')  # fmt: skip
+    code = labelkit("study", "main", cfg, "--out", tmp_path / "o", "--set", "study.max_steps=1")
+    if "refine" in PickConfig.__dataclass_fields__:  # the surface pick is built: the row runs
+        assert code == 0
+        return
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "refine" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o" / "build").exists()
+
+
+def test_vision_cpu_recipe_rows_the_vision_model_and_its_surface_pick():
+    import argparse
+
+    from labelkit.config import ConfigError
+    from labelkit.picking.config import PickConfig
+    from labelkit.studies import settings_registry
+    from labelkit.studies.library import load_study
+
+    recipe = CONFIG.parent / "vision-cpu.toml"
+    args = argparse.Namespace(name="main", config=recipe, out="unused", overrides=[],
+                              workers=None, study_settings=settings_registry())  # fmt: skip
+    if "refine" not in PickConfig.__dataclass_fields__:  # a build without the surface pick
+        with pytest.raises(ConfigError, match="refine"):
+            load_study(args)
+        return
+    study = load_study(args)
+    rows = study.own.rows(study.settings.variants)
+    assert [r.label for r in rows] == ["OrderMind (privileged)", "OrderMind (vision)",
+                                       "OrderMind (vision), surface pick"]  # fmt: skip
+    vision = study.train_config("vision", **rows[1].train)
+    assert vision.data.scale == 0.5 and vision.end_to_end_freeze == "detector"
+    assert vision.choose_score_threshold and rows[2].train == rows[1].train  # one model
+    assert rows[2].pick == {"refine": "surface"}
+
+
 def test_noise_study_trains_per_ratio_with_gt_random_reference(study_dir):
     assert labelkit("study", "noise", CONFIG, "--out", study_dir, "--mode", "flip") == 0
     rows = json.loads((study_dir / "table3.json").read_text())["rows"]
@@ -260,92 +349,3 @@ def test_replanning_reads_its_intervals_from_its_own_table(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "[study.replanning]: intervals: expected a list of positive integers" in err
     assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
-
-
-VISION_ROWS = """
-[[study.main.models]]
-label = "OrderMind (privileged)"
-variant = "privileged"
-
-[[study.main.models]]
-label = "OrderMind (vision)"
-
-[[study.main.models]]
-label = "OrderMind (vision), lift 0.3 m"
-pick = { lift_height = 0.3 }
-"""
-"""Model rows of Table 1: both variants, and the vision model again under another pick."""
-
-TINY_VISION = (
-    "study.vision_train={model_overrides = {stem_channels = 8, stage_channels = [8, 16, 16, 16], "
-    "stage_blocks = [1, 1, 1, 1], neck_channels = 8, head_channels = 8, d_model = 16, "
-    "n_heads = 2, order_layers = 1, knn_k = 2, memory_size = [2, 2], score_threshold = 0.01}, "
-    "lr = 3e-3, detector_epochs = 2, end_to_end_epochs = 1, data = {scale = 1.0}}"
-)
-
-
-def test_main_study_rows_the_vision_model_beside_the_privileged_one(tmp_path, capsys):
-    cfg = tmp_path / "vision.toml"
-    cfg.write_text(CONFIG.read_text() + VISION_ROWS)
-    out = tmp_path / "o"
-    assert labelkit("study", "main", cfg, "--out", out, "--set", TINY_VISION) == 0
-    table = json.loads((out / "table1.json").read_text())
-    rows = {r["Framework"]: r for r in table["rows"]}
-    assert {"GT+SPH", "GT+random", "Fit+SPH", "OrderMind (privileged)", "OrderMind (vision)",
-            "OrderMind (vision), lift 0.3 m"} <= set(rows)  # fmt: skip
-    vision = rows["OrderMind (vision)"]
-    assert vision["easy SR (%) ↑"] != "" and vision["val mAP@50"] != ""
-    assert vision["easy paper SR (%)"] == 94.2  # the paper's OrderMind-Mini, Table 1
-    assert "val face ≤1.5 cm (%)" in vision and "val normal ≤14° (%)" in vision
-    trains = sorted(p.name for p in (out / "cells").glob("train-vision-*.json"))
-    assert len(trains) == 1  # the two vision rows share one model
-    train = json.loads((out / "cells" / trains[0]).read_text())
-    assert "val_pick" in train
-    evals = {p.name.rsplit("-", 1)[0] for p in (out / "cells").glob("eval-model-*.json")}
-    assert evals == {"eval-model-privileged", "eval-model-vision",
-                     "eval-model-ordermind-vision-lift-0-3-m"}  # fmt: skip
-    why = {r["Framework"]: r for r in table["more"][0]["rows"]}  # failure causes per row
-    assert why["OrderMind (vision), lift 0.3 m"]["Failed / ep."] != ""
-    assert "Pose err. (cm)" in why["OrderMind (vision)"]
-
-
-def test_a_model_row_pick_key_unknown_to_the_evaluator_is_refused_before_the_build(
-    tmp_path, capsys
-):
-    from labelkit.picking.config import PickConfig
-
-    cfg = tmp_path / "surface.toml"
-    cfg.write_text(CONFIG.read_text() + '\n[[study.main.models]]\nlabel = "OrderMind (privileged), '
-                   'surface pick"\nvariant = "privileged"\npick = { refine = "surface" }\n')  # fmt: skip
-    code = labelkit("study", "main", cfg, "--out", tmp_path / "o", "--set", "study.max_steps=1")
-    if "refine" in PickConfig.__dataclass_fields__:  # the surface pick is built: the row runs
-        assert code == 0
-        return
-    err = capsys.readouterr().err.strip()
-    assert code == 2 and "refine" in err and len(err.splitlines()) == 1, err
-    assert not (tmp_path / "o" / "build").exists()
-
-
-def test_vision_cpu_recipe_rows_the_vision_model_and_its_surface_pick():
-    import argparse
-
-    from labelkit.config import ConfigError
-    from labelkit.picking.config import PickConfig
-    from labelkit.studies import settings_registry
-    from labelkit.studies.library import load_study
-
-    recipe = CONFIG.parent / "vision-cpu.toml"
-    args = argparse.Namespace(name="main", config=recipe, out="unused", overrides=[],
-                              workers=None, study_settings=settings_registry())  # fmt: skip
-    if "refine" not in PickConfig.__dataclass_fields__:  # a build without the surface pick
-        with pytest.raises(ConfigError, match="refine"):
-            load_study(args)
-        return
-    study = load_study(args)
-    rows = study.own.rows(study.settings.variants)
-    assert [r.label for r in rows] == ["OrderMind (privileged)", "OrderMind (vision)",
-                                       "OrderMind (vision), surface pick"]  # fmt: skip
-    vision = study.train_config("vision", **rows[1].train)
-    assert vision.data.scale == 0.5 and vision.end_to_end_freeze == "detector"
-    assert vision.choose_score_threshold and rows[2].train == rows[1].train  # one model
-    assert study.eval_config(["sph"], pick=rows[2].pick).pick.refine == "surface"

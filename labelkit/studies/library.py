@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -169,17 +170,13 @@ class Study:
         policies: list[str],
         difficulties: list[str] | None = None,
         scene: dict[str, Any] | None = None,
-        pick: dict[str, Any] | None = None,
     ):
         """``[eval]`` for ``policies`` (and ``difficulties``); ``scene``: a whole
-        ``[eval.scene]`` in place of the config's; ``pick``: ``[eval.pick]`` keys
-        (dotted) replaced."""
+        ``[eval.scene]`` in place of the config's."""
         from labelkit.closed_loop.config import EvalConfig
 
         data = json.loads(json.dumps(self.data.get("eval", {})))
         data["policies"] = policies
-        for key, value in (pick or {}).items():
-            set_value(data, f"pick.{key}", copy.deepcopy(value), what=f"[eval.pick] {key}")
         if scene is not None:
             data["scene"] = json.loads(json.dumps(scene))
         if difficulties is not None:
@@ -376,10 +373,12 @@ def eval_cell(
     pick: dict[str, Any] | None = None,
 ) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
-    ``scene``: another ``[eval.scene]``, ``pick``: ``[eval.pick]`` keys replaced
-    (``Study.eval_config``)."""
+    ``scene``: another ``[eval.scene]`` (``Study.eval_config``); ``pick``: ``[eval.pick]``
+    fields replaced for this cell (the generalisation study's ideal-suction row)."""
 
-    cfg = study.eval_config([policy], difficulties, scene, pick)
+    cfg = study.eval_config([policy], difficulties, scene)
+    if pick:
+        cfg = dataclasses.replace(cfg, pick=dataclasses.replace(cfg.pick, **pick))
 
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval

@@ -24,6 +24,7 @@ Steps, each reusing its finished output on rerun (``labelkit.studies.library``):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,7 +104,13 @@ class MainSettings:
         """Each row's ``[train]`` and ``[eval.pick]`` changes make a valid config."""
         for row in self.rows(study.settings.variants):
             study.train_config(row.variant, **row.train)
-            study.eval_config(["sph"], pick=row.pick)
+            pick = study.eval_config(["sph"]).pick
+            try:  # as eval_cell applies it
+                dataclasses.replace(pick, **row.pick)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(
+                    f"{study.config_path} [study.main] models {row.label!r}: pick: {e}"
+                ) from None
             if not re.fullmatch(r"model-[a-z0-9-]+", row.key):
                 raise ConfigError(
                     f"{study.config_path} [study.main] models: the label {row.label!r} has no "
