@@ -1,10 +1,14 @@
 """Evaluation of a trained model against the label order: validation and ``labelkit eval``.
 
 - ``evaluate(checkpoint, benchmark_dir)``: Kendall tau and top-1 agreement with the
-  label order, bird's-eye mAP@50, frames per second (``labelkit predict --evaluate``).
+  label order, bird's-eye mAP@50, the pick-face errors, frames per second (the figures
+  ``labelkit predict`` prints for inputs that hold their objects).
+- ``choose_score_threshold(checkpoint, val_dir)``: the score threshold of best val F1
+  (``[train] choose_score_threshold``).
 - ``order_agreement(model, table)``: a privileged model's Kendall tau and top-1 on boxes.
 - ``validate(model, source, cfg, ...)``: what ``train`` measures on the val split after
-  its last step (a benchmark export's ``data/val`` or a training cache's).
+  its last step (a benchmark export's ``data/val`` or a training cache's), the pick-face
+  errors (``scoring.PickErrors``) included.
 """
 
 from __future__ import annotations
@@ -12,36 +16,30 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from labelkit.ordermind.checkpoint import set_score_threshold
 from labelkit.ordermind.data import to_device
-from labelkit.ordermind.geometry import quat_to_matrix_np
-from labelkit.ordermind.matching import hungarian_match
 from labelkit.ordermind.metrics import DetectionAccumulator, kendall_tau, top1_agreement
-from labelkit.ordermind.predict import Prediction, Predictor
+from labelkit.ordermind.predict import Predictor
 from labelkit.ordermind.privileged import ObjectBatches, ObjectTable
-from labelkit.ordermind.train_config import TrainConfig, Validation
+from labelkit.ordermind.scoring import (  # noqa: F401  (EvalResult, matched_order: re-exported)
+    EvalResult,
+    Scores,
+    detection_arrays,
+    matched_order,
+    nanmean,
+    pick_fields,
+    tau_note,
+)
+from labelkit.ordermind.train_config import SCORE_THRESHOLDS, TrainConfig, Validation
 from labelkit.ordermind.train_data import count_rows, split_folder
 from schemas.cache import CacheFile, cache_files, is_cache
 from schemas.io import iter_samples
-from schemas.records import ObjectRecord, Sample
-
-
-@dataclass
-class EvalResult:
-    """Means over samples; ``map50`` is NaN for the privileged model (it detects nothing)."""
-
-    samples: int
-    kendall_tau: float
-    top1: float
-    map50: float
-    fps: float
-    tau_note: str = ""
-    """Why ``kendall_tau`` is NaN ('' when it is a number; ``tau_note``)."""
+from schemas.records import Sample
 
 
 def evaluate(
@@ -50,45 +48,19 @@ def evaluate(
     device: str = "cpu",
     limit: int | None = None,
 ) -> EvalResult:
-    """Order agreement with the label ``order``, BEV mAP@50 and FPS (median model time)."""
+    """Order agreement with the label ``order``, BEV mAP@50, the pick-face errors
+    (``scoring``) and FPS (median model time)."""
     predictor = Predictor(checkpoint, device)
-    acc = DetectionAccumulator(len(predictor.categories))
-    taus, tops, secs = [], [], []
-    n = ranked = 0
+    scores = Scores(predictor.categories, predictor.privileged)
+    secs = []
     samples, stored = eval_samples(benchmark_dir)
     for sample in samples:
-        if limit is not None and n >= limit:
+        if limit is not None and scores.samples >= limit:
             break
-        n += 1
         pred = predictor.predict_sample(sample, stored)
         secs.append(pred.seconds)
-        order = pred.order if predictor.privileged else matched_order(pred, sample)
-        if sample.order:
-            ranked += len(sample.order) >= 2
-            taus.append(kendall_tau(order, sample.order))
-            tops.append(top1_agreement(order, sample.order))
-        if not predictor.privileged:
-            acc.add(*detection_arrays(pred, sample, predictor.categories))
-    return EvalResult(
-        samples=n,
-        kendall_tau=float(np.nanmean(taus)) if taus and not np.all(np.isnan(taus)) else math.nan,
-        top1=float(np.nanmean(tops)) if tops and not np.all(np.isnan(tops)) else math.nan,
-        map50=math.nan if predictor.privileged else acc.map(),
-        fps=1.0 / float(np.median(secs)) if secs else math.nan,
-        tau_note=tau_note(taus, ranked, n),
-    )
-
-
-def tau_note(taus: list[float], ranked: int, samples: int) -> str:
-    """Why the mean of ``taus`` (per sample, NaN where undefined) is not a number, in
-    words ('' when it is): ``ranked`` of the ``samples`` have a label order of 2+ ids."""
-    if any(not math.isnan(t) for t in taus):
-        return ""
-    if samples == 0:
-        return "no sample"
-    if ranked == 0:
-        return f"none of the {samples} samples has a label order of 2 or more objects"
-    return f"none of the {ranked} predicted orders shares 2 or more objects with its label order"
+        scores.add(pred, sample)
+    return scores.result(fps=1.0 / float(np.median(secs)) if secs else math.nan)
 
 
 def eval_samples(path: str | os.PathLike) -> tuple[Iterator[Sample], float]:
@@ -125,54 +97,80 @@ def order_agreement(
         for i in range(min(len(scores), n - len(taus))):
             k = int(counts[i])
             pred = ids[i, :k][np.argsort(-scores[i, :k], kind="stable")]
-            ranked = np.flatnonzero(ranks[i, :k] >= 0)
-            ref = ids[i, :k][ranked[np.argsort(ranks[i, :k][ranked])]]
+            kept = np.flatnonzero(ranks[i, :k] >= 0)
+            ref = ids[i, :k][kept[np.argsort(ranks[i, :k][kept])]]
             taus.append(kendall_tau(pred.tolist(), ref.tolist()))
             tops.append(top1_agreement(pred.tolist(), ref.tolist()))
             ranked += len(ref) >= 2
     model.train(was_training)
     note = tau_note(taus, ranked, len(taus))
-    return Validation(len(taus), _nanmean(taus), _nanmean(tops), tau_note=note)
+    return Validation(len(taus), nanmean(taus), nanmean(tops), tau_note=note)
 
 
-def _nanmean(values: list[float]) -> float:
-    finite = [v for v in values if not math.isnan(v)]
-    return float(np.mean(finite)) if finite else math.nan
+def choose_score_threshold(
+    checkpoint: str | os.PathLike,
+    benchmark_dir: str | os.PathLike,
+    device: str = "cpu",
+    limit: int | None = None,
+    candidates: tuple[float, ...] = SCORE_THRESHOLDS,
+) -> tuple[float, float]:
+    """(threshold, F1): the candidate score threshold whose detections on the samples
+    under ``benchmark_dir`` (at most ``limit``) have the highest F1, pooled over classes.
+
+    A detection is a true positive as for mAP (``metrics.DetectionAccumulator``: same
+    class, BEV IoU >= 0.5, greedy by score), so the matches of the detections above a
+    threshold are the same at every lower one and one pass at the lowest candidate scores
+    them all. Ties go to the higher threshold; where no candidate finds a true positive
+    (F1 0 at all), the checkpoint's own threshold is kept."""
+    predictor = Predictor(checkpoint, device)
+    configured = predictor.model.cfg.score_threshold
+    predictor.model.cfg.score_threshold = min(candidates)
+    acc = DetectionAccumulator(len(predictor.categories))
+    samples, stored = eval_samples(benchmark_dir)
+    for n, sample in enumerate(samples):
+        if limit is not None and n >= limit:
+            break
+        acc.add(*detection_arrays(predictor.predict_sample(sample, stored), sample,
+                                  predictor.categories))  # fmt: skip
+    scores = np.array([x for c in acc.scores for x in c], np.float64)
+    hits = np.array([x for c in acc.tps for x in c], bool)
+    return best_f1_threshold(scores, hits, int(acc.num_gt.sum()), candidates, configured)
 
 
-def matched_order(pred: Prediction, sample: Sample) -> list[int]:
-    """The predicted order as ground-truth ids: each box (priority order) matched by centre."""
-    if not pred.boxes or not sample.objects:
-        return []
-    cats = sorted({o.category for o in sample.objects} | {b.category for b in pred.boxes})
-    pc = np.array([b.center_world for b in pred.boxes])
-    gc = np.array([o.center_world for o in sample.objects])
-    pk = np.array([cats.index(b.category) for b in pred.boxes])
-    gk = np.array([cats.index(o.category) for o in sample.objects])
-    pi, gi = hungarian_match(pc, pk, gc, gk)
-    gt_of = dict(zip(pi.tolist(), gi.tolist(), strict=True))
-    return [sample.objects[gt_of[i]].id for i in range(len(pred.boxes)) if i in gt_of]
-
-
-def detection_arrays(pred: Prediction, sample: Sample, categories) -> tuple[dict, dict]:
-    def arrays(items: list, scores: list[float]) -> dict:
-        return {
-            "centers": np.array([x.center_world for x in items]).reshape(-1, 3),
-            "extents": np.array([x.extent for x in items]).reshape(-1, 3),
-            "rots": quat_to_matrix_np(np.array([x.quat_world for x in items]).reshape(-1, 4)),
-            "classes": np.array(
-                [categories.index(x.category) if x.category in categories else -1 for x in items]
-            ),
-            "scores": np.array(scores),
-        }
-
-    gt: list[ObjectRecord] = [o for o in sample.objects if o.visible_px > 0]
-    return arrays(pred.boxes, [b.confidence for b in pred.boxes]), arrays(gt, [1.0] * len(gt))
+def best_f1_threshold(
+    scores: np.ndarray,
+    hits: np.ndarray,
+    num_gt: int,
+    candidates: tuple[float, ...],
+    fallback: float,
+) -> tuple[float, float]:
+    """(threshold, F1) of the candidate with the highest F1 = 2 TP / (2 TP + FP + FN) of
+    the detections scoring at least it; scores (D,), hits (D,) bool (true positives),
+    ``num_gt`` true objects. Ties go to the higher threshold; ``(fallback, 0.0)`` when
+    no candidate has a true positive."""
+    best = (fallback, 0.0)
+    for t in sorted(candidates, reverse=True):
+        tp = int(hits[scores >= t].sum())
+        fp = int((scores >= t).sum()) - tp
+        f1 = 2 * tp / max(2 * tp + fp + (num_gt - tp), 1)
+        if f1 > best[1]:
+            best = (float(t), float(f1))
+    return best
 
 
 @torch.no_grad()
-def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Path | None):
-    """Kendall tau and top-1 on the val split (at most ``cfg.val_samples``); None if none."""
+def validate(
+    model,
+    source,
+    cfg: TrainConfig,
+    dev: torch.device,
+    checkpoint: Path | None,
+    choose: bool = False,
+):
+    """Kendall tau, top-1 (and for the vision variant mAP and the pick-face errors) on
+    the val split (at most ``cfg.val_samples``); None if none. ``choose``: first pick
+    the score threshold on it (``choose_score_threshold``) and write it into
+    ``checkpoint`` (``checkpoint.set_score_threshold``); the figures are at it."""
     if not isinstance(source, (str, os.PathLike)):
         return None
     if cfg.variant == "privileged":
@@ -183,5 +181,11 @@ def validate(model, source, cfg: TrainConfig, dev: torch.device, checkpoint: Pat
     val_dir = split_folder(source, "val")
     if val_dir == Path(source) or checkpoint is None or count_rows(val_dir, "val") == 0:
         return None
+    threshold, f1 = model.cfg.score_threshold, math.nan
+    if choose:
+        threshold, f1 = choose_score_threshold(checkpoint, val_dir, str(dev), cfg.val_samples)
+        set_score_threshold(checkpoint, threshold)
     ev = evaluate(checkpoint, val_dir, device=str(dev), limit=cfg.val_samples)
-    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50, ev.tau_note)
+    return Validation(ev.samples, ev.kendall_tau, ev.top1, ev.map50, ev.tau_note,
+                      score_threshold=threshold, threshold_f1=f1,
+                      **pick_fields(ev.pick))  # fmt: skip

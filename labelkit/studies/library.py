@@ -320,9 +320,20 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
             "val_kendall_tau": _finite(v.kendall_tau) if v else None,
             "val_top1": _finite(v.top1) if v else None,
             "val_map50": _finite(getattr(v, "map50", None)) if v else None,
+            "val_pick": val_pick(v),
         }
 
     return cached_cell(study.out, f"train-{name}", compute)
+
+
+def val_pick(v) -> dict | None:
+    """The pick-face errors of a ``Validation`` as plain data (NaN as None); None for a
+    model that detects nothing (privileged) or no validation."""
+    if v is None or not math.isfinite(getattr(v, "map50", math.nan)):
+        return None
+    from labelkit.ordermind.scoring import json_floats, pick_of
+
+    return json_floats(dict(vars(pick_of(v))))
 
 
 def train_on_processes(study: Study, cfg, benchmark: Path, run: Path, max_steps: int | None):
