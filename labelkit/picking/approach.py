@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labelkit.picking.config import PickConfig
-from labelkit.picking.geometry import disc_offsets
+from labelkit.picking.geometry import disc_offsets, pick_faces
 from labelkit.picking.outcomes import NOT_EXPOSED, OUT_OF_WORKSPACE, SURFACE_TILT
 from labelkit.picking.targets import Target
 from labelkit.picking.world import EvalWorld
@@ -104,11 +104,10 @@ def plan_approach(
 def pick_face(
     center: np.ndarray, quat: np.ndarray, extent: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Centre (3,) m world and outward unit normal (3,) of the box face most upward."""
-    rot = quat_to_matrix(quat)
-    k = int(np.argmax(np.abs(rot[2])))
-    normal = rot[:, k] * (1.0 if rot[2, k] >= 0 else -1.0)
-    return np.asarray(center) + normal * float(extent[k]) / 2.0, normal
+    """Centre (3,) m world and outward unit normal (3,) of the box face most upward
+    (``geometry.pick_faces`` of one box)."""
+    centres, normals = pick_faces(center, quat_to_matrix(quat), extent)
+    return centres[0], normals[0]
 
 
 def _cover_heights(
