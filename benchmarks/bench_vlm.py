@@ -161,12 +161,11 @@ async def _raw(url: str, bodies: list[bytes], conc: int) -> None:
 def raw_run(url: str, reqs: list[LabelRequest], conc: int) -> tuple[float, float]:
     """Bare httpx baseline; bodies are prebuilt (base64 + JSON excluded here)."""
     spec = PROVIDERS["openai"]
-    from vlm_clients.engine import _make_call, _PlanEndpoint
+    from vlm_clients.calls import make_call
 
     lab = LabelerConfig(name="raw", provider="openai", model="raw", api_key_env=KEY_ENV)
     bodies = [
-        spec.build_request(_make_call(r, _PlanEndpoint(lab, spec), 0, 0, "", 512), url, "").body
-        for r in reqs
+        spec.build_request(make_call(r, lab, spec, 0, 0, "", 512), url, "").body for r in reqs
     ]
     c0, t0 = time.process_time(), time.perf_counter()
     asyncio.run(_raw(url, bodies, conc))

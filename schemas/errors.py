@@ -9,7 +9,7 @@ derive from it without importing upward::
     InputError(ValueError)
      +-- labelkit.errors.UsageError (ConfigError, ManifestMismatch, DamagedShard)
      +-- generators.real.errors.RealDataError
-     +-- vlm_clients.engine.MissingCredentials
+     +-- vlm_clients.calls.MissingCredentials
      +-- schemas.io.SchemaVersionError, schemas.cache.CacheError,
      |   schemas.upgrade.UpgradeError
      +-- DataError (below)

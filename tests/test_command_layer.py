@@ -50,7 +50,7 @@ def test_every_bad_input_error_has_one_base():
     from schemas.errors import DamagedFile, DataError, InvalidOrder
     from schemas.io import SchemaVersionError
     from schemas.upgrade import UpgradeError
-    from vlm_clients.engine import MissingCredentials
+    from vlm_clients.calls import MissingCredentials
 
     family = [UsageError, ConfigError, ManifestMismatch, DamagedShard, RealDataError,
               DataError, DamagedFile, InvalidOrder, DecodeError, SchemaVersionError,

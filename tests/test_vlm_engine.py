@@ -18,14 +18,9 @@ import pytest
 
 from tests.fixtures.loopback import Fault, LoopbackServer
 from vlm_clients.cache import ResponseCache
+from vlm_clients.calls import MissingCredentials, check_credentials, plan
 from vlm_clients.config import LabelConfig, LabelerConfig, RetryPolicy
-from vlm_clients.engine import (
-    UNREACHABLE_ATTEMPTS,
-    MissingCredentials,
-    check_credentials,
-    label_requests,
-    plan,
-)
+from vlm_clients.engine import UNREACHABLE_ATTEMPTS, label_requests
 from vlm_clients.labels import LabelRequest
 from vlm_clients.ratelimit import TokenBucket
 

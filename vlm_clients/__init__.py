@@ -9,6 +9,7 @@ Entry points for the label stage::
     result = label_requests(reqs, cfg, cache_path)  # rows, totals, stopped
 """
 
+from vlm_clients.calls import plan
 from vlm_clients.config import (
     LabelConfig,
     LabelerConfig,
@@ -16,7 +17,7 @@ from vlm_clients.config import (
     RetryPolicy,
     apply_overrides,
 )
-from vlm_clients.engine import alabel_requests, label_requests, plan
+from vlm_clients.engine import alabel_requests, label_requests
 from vlm_clients.labels import (
     LabelRequest,
     LabelRow,

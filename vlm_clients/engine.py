@@ -44,7 +44,6 @@ import os
 import time
 import urllib.request
 from collections import deque
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,25 +51,27 @@ import httpx
 import numpy as np
 from tqdm import tqdm
 
-from schemas.errors import InputError
 from schemas.progress import bars_enabled
 from vlm_clients.answers import parse_answer
-from vlm_clients.cache import ResponseCache, cache_key
+from vlm_clients.cache import ResponseCache
+from vlm_clients.calls import (
+    call_key,
+    check_credentials,
+    estimate_input_tokens,
+    make_call,
+    reply_cost,
+)
 from vlm_clients.config import LabelConfig, LabelerConfig
 from vlm_clients.labels import (
     LabelRequest,
     LabelRow,
     LabelRunResult,
-    PlanSummary,
     RunTotals,
     samples_without_valid_label,
 )
 from vlm_clients.offline import simulated_ranking
 from vlm_clients.prompt_text import (
-    expected_output_tokens,
     prompt_version,
-    reask_text,
-    system_text,
 )
 from vlm_clients.providers import PROVIDERS, ProviderSpec
 from vlm_clients.ratelimit import Gate, TokenBucket
@@ -88,46 +89,9 @@ from vlm_clients.wire import (
     transport_error_info,
 )
 
-REASK_SEED_STRIDE = 1000
-"""Seed offset of each re-ask, so re-asks of sample k never reuse another sample's seed."""
-CHARS_PER_TOKEN = 4
-"""Rough text-token estimate for plans and the tokens-per-minute bucket."""
-TOKENS_PER_MILLION = 1e6
 UNREACHABLE_ATTEMPTS = 3
 """Consecutive attempts without any HTTP response, from a labeller that never had one,
 after which the endpoint counts as unreachable and the labeller stops."""
-
-
-class MissingCredentials(InputError):
-    """A labeller needs an API key that the environment does not hold (one-line message)."""
-
-
-def check_credentials(cfg: LabelConfig, environ: Mapping[str, str] | None = None) -> None:
-    """Raise ``MissingCredentials`` when an HTTP labeller lacks its key; reads nothing else.
-
-    Call it before creating any file (the label stage's ``prepare``, ``build``'s start):
-    it sends nothing and writes nothing. ``environ`` defaults to ``os.environ``.
-    """
-    environ = os.environ if environ is None else environ
-    for lab in cfg.labelers:
-        if lab.simulated:
-            continue
-        spec = PROVIDERS.get(lab.provider)
-        if spec is None:
-            raise MissingCredentials(
-                f"labeller {lab.name}: unknown provider {lab.provider!r}; known: "
-                f"{', '.join(sorted(PROVIDERS))}"
-            )
-        if lab.api_key_env and not environ.get(lab.api_key_env):
-            raise MissingCredentials(
-                f"labeller {lab.name}: environment variable {lab.api_key_env} is not set "
-                f"(it must hold the {lab.provider} API key; or use --provider offline)"
-            )
-        if spec.needs_key and not lab.api_key_env:
-            raise MissingCredentials(
-                f"labeller {lab.name}: provider {lab.provider} needs an API key: set "
-                "api_key_env (or --api-key-env NAME) to the variable that holds it"
-            )
 
 
 @dataclass
@@ -157,12 +121,6 @@ class _Endpoint:
 
 
 @dataclass
-class _PlanEndpoint:
-    lab: LabelerConfig
-    spec: ProviderSpec | None
-
-
-@dataclass
 class _Tally:
     """Usage of one label slot across its attempts."""
 
@@ -188,65 +146,6 @@ class _Failure:
     cause: str = ""
 
 
-def reply_cost(reply: Reply, lab: LabelerConfig) -> float:
-    """USD of one reply: the provider's reported cost, else tokens times the price table."""
-    if reply.reported_cost is not None:
-        return float(reply.reported_cost)
-    return (
-        (reply.input_tokens or 0) * lab.price_input_per_mtok
-        + (reply.output_tokens or 0) * lab.price_output_per_mtok
-    ) / TOKENS_PER_MILLION
-
-
-def _make_call(
-    req: LabelRequest,
-    ep: _Endpoint | _PlanEndpoint,
-    k: int,
-    reask: int,
-    note: str,
-    max_tokens: int,
-) -> Call:
-    """The content of attempt ``reask`` of sample ``k``: seed and text change per re-ask."""
-    lab = ep.lab
-    seeded = ep.spec is not None and ep.spec.supports_seed
-    seed = lab.seed + k + REASK_SEED_STRIDE * reask if seeded else None
-    return Call(
-        model=lab.model,
-        system=system_text(req.reasoning),
-        text=req.prompt_text + (reask_text(note, req.ids) if reask else ""),
-        image_b64=req.image_b64 if req.image else "",
-        image_mime=req.image_mime,
-        temperature=lab.temperature,
-        top_p=lab.top_p,
-        seed=seed,
-        max_tokens=max_tokens,
-        structured_output=lab.structured_output,
-        image_detail=lab.image_detail,
-    )
-
-
-def _call_key(lab: LabelerConfig, call: Call, req: LabelRequest, k: int, reask: int) -> str:
-    """Cache key: provider, model, every parameter, the texts and the image's hash."""
-    return cache_key(
-        {
-            "provider": lab.provider,
-            "model": call.model,
-            "system": call.system,
-            "text": call.text,
-            "image_sha256": req.image_sha256 if req.image else "",
-            "image_mime": call.image_mime if req.image else "",
-            "image_detail": call.image_detail,
-            "temperature": call.temperature,
-            "top_p": call.top_p,
-            "seed": call.seed,
-            "max_tokens": call.max_tokens,
-            "structured_output": call.structured_output,
-            "sample_index": k,
-            "reask": reask,
-        }
-    )
-
-
 def _make_endpoint(lab: LabelerConfig) -> _Endpoint:
     spec = None if lab.simulated else PROVIDERS.get(lab.provider)
     if not lab.simulated and spec is None:
@@ -265,16 +164,6 @@ def _make_endpoint(lab: LabelerConfig) -> _Endpoint:
     elif spec is not None and spec.needs_key and not lab.api_key_env:
         ep.stop(f"provider {lab.provider} needs a key: set api_key_env (labeller {lab.name})")
     return ep
-
-
-def estimate_input_tokens(req: LabelRequest, spec: ProviderSpec | None) -> int:
-    text = (len(req.prompt_text) + len(system_text(req.reasoning))) // CHARS_PER_TOKEN
-    image = spec.image_tokens(*req.image_size) if spec and req.image else 0
-    return text + image
-
-
-def estimate_output_tokens(req: LabelRequest, lab: LabelerConfig) -> int:
-    return min(lab.max_tokens, expected_output_tokens(req.reasoning, len(req.ids)))
 
 
 class _Run:
@@ -436,8 +325,8 @@ class _Run:
         lab, tally = ep.lab, _Tally()
         reask, note, max_tokens = 0, "", lab.max_tokens
         while True:
-            call = _make_call(req, ep, k, reask, note, max_tokens)
-            key = _call_key(lab, call, req, k, reask)
+            call = make_call(req, lab, ep.spec, k, reask, note, max_tokens)
+            key = call_key(lab, call, req, k, reask)
             hit = self.cache.get(key)
             if hit is not None:
                 reply, latency, fresh = hit.reply, hit.latency_s, False
@@ -603,63 +492,3 @@ def label_requests(
     ``MissingCredentials`` (nothing sent, no cache created) when a key is missing.
     """
     return asyncio.run(alabel_requests(requests, cfg, cache_path, transport, progress))
-
-
-def plan(
-    requests: list[LabelRequest], cfg: LabelConfig, cache_path: str | Path | None = None
-) -> PlanSummary:
-    """Count labels, estimate tokens and cost, and check the cache; sends nothing."""
-    per: dict[str, dict] = {}
-    cache = ResponseCache(cache_path) if cache_path is None or Path(cache_path).exists() else None
-    try:
-        for lab in cfg.labelers:
-            per[lab.name] = _plan_labeler(requests, lab, cache)
-    finally:
-        if cache is not None:
-            cache.close()
-    return PlanSummary(
-        labels=sum(p["labels"] for p in per.values()),
-        cached=sum(p["cached"] for p in per.values()),
-        to_send=sum(p["to_send"] for p in per.values()),
-        est_input_tokens=sum(p["input_tokens"] for p in per.values()),
-        est_output_tokens=sum(p["output_tokens"] for p in per.values()),
-        est_cost_usd=sum(p["cost_usd"] for p in per.values()),
-        per_labeler=per,
-    )
-
-
-def _plan_labeler(
-    requests: list[LabelRequest], lab: LabelerConfig, cache: ResponseCache | None
-) -> dict:
-    labels = len(requests) * lab.samples
-    if lab.simulated:
-        return {
-            "labels": labels,
-            "cached": 0,
-            "to_send": 0,
-            "input_tokens": 0,
-            "output_tokens": 0,
-            "cost_usd": 0.0,
-        }
-    spec = PROVIDERS.get(lab.provider)
-    if spec is None:
-        raise ValueError(f"provider: unknown {lab.provider!r}; known: {sorted(PROVIDERS)}")
-    cached = tin = tout = 0
-    for req in requests:
-        for k in range(lab.samples):
-            call = _make_call(req, _PlanEndpoint(lab, spec), k, 0, "", lab.max_tokens)
-            key = _call_key(lab, call, req, k, 0)
-            if cache is not None and cache.contains(key):
-                cached += 1
-                continue
-            tin += estimate_input_tokens(req, spec)
-            tout += estimate_output_tokens(req, lab)
-    cost = (tin * lab.price_input_per_mtok + tout * lab.price_output_per_mtok) / TOKENS_PER_MILLION
-    return {
-        "labels": labels,
-        "cached": cached,
-        "to_send": labels - cached,
-        "input_tokens": tin,
-        "output_tokens": tout,
-        "cost_usd": cost,
-    }

@@ -153,7 +153,7 @@ def cache_path(cfg: LabelStageConfig, out_dir: Path) -> Path:
 
 
 def prepare(cfg: LabelStageConfig, out_dir: Path, inputs: dict[str, Path]) -> StagePlan:
-    from vlm_clients.engine import MissingCredentials, check_credentials
+    from vlm_clients.calls import MissingCredentials, check_credentials
 
     vlm = cfg.vlm_config()
     try:  # before any request, file or cache is written
@@ -368,7 +368,7 @@ def estimate_cost(
 
 def print_plan(cfg: LabelStageConfig, inputs: dict[str, Path], out_dir: Path) -> None:
     """``labelkit label --plan``: requests, tokens, cost and cache hits; sends nothing."""
-    from vlm_clients.engine import plan as plan_requests
+    from vlm_clients.calls import plan as plan_requests
 
     stage_plan = _plan(cfg, out_dir, inputs)
     vlm = cfg.vlm_config()
@@ -407,7 +407,7 @@ def _unpriced(lab) -> bool:
 
 def _key_lines(vlm) -> list[str]:
     """What a real run would refuse for lack of a key (``--plan`` itself needs none)."""
-    from vlm_clients.engine import MissingCredentials, check_credentials
+    from vlm_clients.calls import MissingCredentials, check_credentials
 
     try:
         check_credentials(vlm)
