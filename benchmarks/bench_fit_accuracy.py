@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import math
 import os
 import sys
@@ -59,6 +58,7 @@ from labelkit.closed_loop.perception import relabel  # noqa: E402
 from labelkit.closed_loop.perception_config import SimFitConfig  # noqa: E402
 from labelkit.closed_loop.scenes import GeneratedScenes  # noqa: E402
 from labelkit.config import load_config  # noqa: E402
+from labelkit.picking.targets import AXIS_MAPS  # noqa: E402
 from priors.workspace import ee_start_pose  # noqa: E402
 from tests.fixtures.sensor_scenes import MaskModel, SensorModel, degrade_depth, degrade_masks  # noqa: E402
 
@@ -74,20 +74,8 @@ VIS_BINS = ((0.0, 0.3), (0.3, 0.6), (0.6, 0.8), (0.8, 1.01))
 FLAG = "low_confidence"
 
 
-def _proper_relabellings() -> np.ndarray:
-    """(24, 3, 3) signed permutation matrices with determinant +1."""
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1, -1), repeat=3):
-            m = np.zeros((3, 3))
-            for row, (col, s) in enumerate(zip(perm, signs, strict=True)):
-                m[row, col] = s
-            if np.linalg.det(m) > 0:
-                out.append(m)
-    return np.array(out)
-
-
-RELABEL = _proper_relabellings()
+RELABEL = AXIS_MAPS
+"""(24, 3, 3) proper signed permutations: a box's relabellings of its own axes."""
 
 
 def _up_axis(rot: np.ndarray) -> np.ndarray:
