@@ -4,6 +4,7 @@ and single boxes rendered by the closed loop's camera (leaning, flat, merged).""
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -239,3 +240,17 @@ def test_a_fit_below_the_confidence_floor_is_flagged():
     separate, _ = fit_boxes(sample, SimFitConfig())
     assert all(o.fit_quality.confidence >= 0.9 for o in separate)
     assert not any("low_confidence" in o.fit_flags for o in separate)
+
+
+def test_a_selection_without_points_gates_to_nothing_without_a_warning():
+    # a footprint whose pixels all straddle depth edges selects nothing: no median is taken
+    from generators.real.fitframe import FitFrame, gated_points
+
+    depth = np.ones((8, 8), np.float32)
+    k = np.array([[100.0, 0, 4], [0, 100.0, 4], [0, 0, 1]])
+    frame = FitFrame(depth, depth > 0, np.zeros((8, 8), np.uint16), k, None, np.eye(4),
+                     np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), None)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        points = gated_points(np.zeros((4, 4), bool), 2, 2, frame, RealConfig())
+    assert points.shape == (0, 3)

@@ -51,6 +51,8 @@ def crop_mask(mask: np.ndarray, pad: int) -> tuple[tuple[int, int], np.ndarray] 
 def gated_points(sel: np.ndarray, r0: int, c0: int, frame: FitFrame, cfg: FitConfig) -> np.ndarray:
     """(N, 3) camera points of the selected crop pixels that pass the height and depth gates."""
     points = crop_points(sel, r0, c0, frame)
+    if not len(points):  # no valid depth under the mask: nothing to gate (and no median)
+        return points
     z = points[:, 2]
     keep = (frame.plane.height(points) >= cfg.min_height_m) & (
         np.abs(z - np.median(z)) <= cfg.depth_gate_m
