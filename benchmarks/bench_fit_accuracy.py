@@ -10,7 +10,7 @@ one visible pixel counts. Two conditions:
 
 - **clean**: the rendered depth and instance masks, fitted with ``SimFitConfig`` (what
   ``fit:ORDER`` uses);
-- **sensor**: the depth degraded by ``generators.real.synthetic.degrade_depth`` and the
+- **sensor**: the depth degraded by ``generators.real.sensor.degrade_depth`` and the
   masks by its ``degrade_masks`` (the sensor and SAM model of the real-frame checks,
   ``benchmarks/bench_real.py``), fitted with the real-data defaults (``FitConfig()``).
 

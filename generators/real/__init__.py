@@ -20,6 +20,7 @@ Modules (import them directly; only ``plane``, ``fitframe`` and ``boxfit`` need 
 - ``boxes``: the top face's rectangle, the box under it, its confidence and flags.
 - ``support``: what holds an object up (table, another object, the gripper).
 - ``fitcheck``: grade a fitted box against its own mask's depth points.
+- ``sensor``: a real RGB-D sensor's depth errors (``SensorModel``, ``degrade_depth``).
 - ``solids``: splatted depth frames of boxes and bowls at any pose (tests, benchmarks).
 - ``metrics``: oriented-box IoU and the error measures used by tests and benchmarks.
 """
