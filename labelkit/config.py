@@ -208,6 +208,21 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+def set_fields_dict(cfg: Any) -> Any:
+    """``to_dict(cfg)`` without the fields marked ``KEY_IF_SET`` that hold their default,
+    in nested dataclasses too: what a study's cell key hashes, so that a field added later
+    with that mark (off by default) leaves the keys of earlier cells as they were."""
+    if not dataclasses.is_dataclass(cfg):
+        return to_dict(cfg)
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.metadata.get("labelkit_key_if_set") and to_dict(value) == to_dict(_default(f)):
+            continue
+        out[f.name] = set_fields_dict(value)
+    return out
+
+
 HASH_IF_SET = {"labelkit_hash_if_set": True}
 """``dataclasses.field(metadata=HASH_IF_SET)``: a field that enters ``config_hash`` only
 when it differs from its default. Fields added to a section after builds were made with
@@ -220,6 +235,12 @@ HASH_CHANGES = {"labelkit_hash_changes": True}
 ``config_hash`` as the table of its fields that differ from their defaults: the hash a
 plain-dict table of the same keys had, so typing a table that used to be a ``dict``
 (``[generate.real]``, ``[annotate.real]``) keeps the folders made with it valid."""
+
+
+KEY_IF_SET = {"labelkit_hash_if_set": True, "labelkit_key_if_set": True}
+"""``HASH_IF_SET`` that also keeps the field out of the studies' cell keys while it holds
+its default (``set_fields_dict``): for a field added to a config after cells were made
+with it (``PerceptionConfig.fp_blobs``), so that those cells are still reused."""
 
 
 HASH_AS = "labelkit_hash_as"

@@ -4,9 +4,11 @@
 
 1. **Masks.** A YOLO-seg-quality segmenter stands in for the detector (its weights are
    not part of labelkit): the render's instance map, degraded by ``degrade_masks``
-   (``PerceptionConfig``: missed masks, merged neighbours, grown or shrunk outlines),
-   then relabelled 1..K in raster order of each mask's first pixel, so no simulator id
-   reaches the policy.
+   (``PerceptionConfig``: missed masks, merged neighbours, grown or shrunk outlines,
+   false-positive blobs on the background), then relabelled 1..K in raster order of each
+   mask's first pixel, so no simulator id reaches the policy. The depth the fitter reads
+   is the render's, or with ``depth_noise`` the real sensor model's
+   (``generators.real.sensor``: axial noise, disparity steps, holes).
 2. **Boxes.** The real-data annotation pipeline, unchanged
    (``generators.real.boxfit.fit_boxes``: table plane by RANSAC, per-mask depth points,
    top face by RANSAC, footprint rectangle, support), configured for clean simulated
@@ -39,6 +41,7 @@ import numpy as np
 from generators.real.boxfit import FrameFitInfo, fit_boxes
 from generators.real.frames import initial_objects
 from generators.real.masks import InstanceMasks
+from generators.real.sensor import SensorModel, degrade_depth
 from generators.sim.render import Frame
 from labelkit.closed_loop.observation import Observation, to_sample
 from labelkit.closed_loop.perception_config import PerceptionConfig
@@ -57,13 +60,15 @@ class Detections:
     """What the two-stage perception found in one observation.
 
     instances: (H, W) uint16, 0 background, k = detection k (1..K, raster order of each
-    degraded mask's first pixel). boxes: the detections whose fit succeeded, ids their
+    degraded mask's first pixel). depth: (H, W) float32 metres (0 = missing), what the
+    fitter read (the render's, or degraded by ``depth_noise``). boxes: the detections whose fit succeeded, ids their
     detection ids, world frame (the observation's), categories ``unknown``. failed:
     detection id -> why its box could not be fitted or is not aimed at. info: the
     fitter's frame summary.
     """
 
     instances: np.ndarray
+    depth: np.ndarray
     boxes: ObjectArrays
     failed: dict[int, str]
     info: FrameFitInfo
@@ -84,7 +89,8 @@ def degrade_masks(
     In order: (1) drop: one draw per mask, in id order, missed with ``drop_p``; (2) merge:
     one draw per touching pair of the kept masks, in (smaller id, larger id) order,
     merged with ``merge_q`` (merges chain: a-b and b-c make one mask); (3) grow or
-    erode every mask by ``grow_px``.
+    erode every mask by ``grow_px``; (4) ``fp_blobs`` false-positive masks on the
+    background (``add_blobs``; ids after the largest rendered id).
     """
     labels = np.asarray(instances).astype(np.uint16, copy=True)
     ids = np.unique(labels[labels > 0])
@@ -98,7 +104,57 @@ def degrade_masks(
         kernel = _disk(-cfg.grow_px)
         inner = (cv2.erode(labels, kernel) == labels) & (cv2.dilate(labels, kernel) == labels)
         labels = np.where(inner, labels, 0).astype(np.uint16)
+    if cfg.fp_blobs:
+        labels = add_blobs(labels, instances, cfg.fp_blobs, rng)
     return labels
+
+
+BLOB_TRIES = 20
+"""Placements ``add_blobs`` tries per blob before giving up on it (a frame with little
+background left)."""
+
+BLOB_MIN_FRACTION = 0.5
+"""A placed blob keeps at least this share of its ellipse: one that the masks or the
+image border cut down further is placed again."""
+
+
+def add_blobs(
+    labels: np.ndarray, rendered: np.ndarray, count: int, rng: np.random.Generator
+) -> np.ndarray:
+    """``labels`` with ``count`` false-positive masks (fewer only when ``BLOB_TRIES``
+    placements all fail). labels: (H, W) uint16 degraded map; rendered: (H, W) uint16 the
+    render's instance map (0 = table, floor). Each blob is a filled ellipse whose area is
+    that of a randomly chosen rendered mask (a plausible object size), aspect ratio
+    U(1, 2.5), orientation U(0, 180) degrees, centred on a random background pixel; it
+    takes only pixels that are background in both maps and not already a blob, and keeps
+    at least ``BLOB_MIN_FRACTION`` of its ellipse. Blob k gets id max(rendered) + k."""
+    out = np.asarray(labels).astype(np.uint16, copy=True)
+    rendered = np.asarray(rendered)
+    ids, areas = np.unique(rendered[rendered > 0], return_counts=True)
+    if ids.size == 0:
+        return out
+    next_id = int(max(int(ids.max()), int(out.max()))) + 1
+    h, w = out.shape
+    for _ in range(count):
+        for _ in range(BLOB_TRIES):
+            free = (out == 0) & (rendered == 0)
+            rows, cols = np.nonzero(free)
+            if rows.size == 0:
+                return out
+            pick = int(rng.integers(rows.size))
+            area = float(areas[int(rng.integers(areas.size))])
+            aspect = float(rng.uniform(1.0, 2.5))
+            angle = float(rng.uniform(0.0, 180.0))
+            minor = max(1.0, math.sqrt(area / (math.pi * aspect)))
+            axes = (max(1, round(minor * aspect)), max(1, round(minor)))
+            ellipse = np.zeros((h, w), np.uint8)
+            cv2.ellipse(ellipse, (int(cols[pick]), int(rows[pick])), axes, angle, 0, 360, 1, -1)
+            blob = (ellipse > 0) & free
+            if blob.sum() >= BLOB_MIN_FRACTION * max(int((ellipse > 0).sum()), 1) and blob.any():
+                out[blob] = next_id
+                next_id += 1
+                break
+    return out
 
 
 def touching_pairs(labels: np.ndarray) -> list[tuple[int, int]]:
@@ -158,7 +214,8 @@ def detect(obs: Observation, cfg: PerceptionConfig) -> Detections:
         raise ValueError("fit policies need an observation with a rendered frame")
     rng = perception_rng(cfg, obs.scene_key, obs.decision)
     detections = relabel(degrade_masks(obs.frame.instances, cfg, rng))
-    sample = _detection_sample(obs, detections)
+    depth = sensed_depth(obs, cfg, rng)
+    sample = _detection_sample(obs, detections, depth)
     records, info = fit_boxes(sample, cfg.fit)
     fitted = [r for r in records if _finite(r) and LOW_CONFIDENCE not in r.fit_flags]
     failed = {
@@ -170,17 +227,70 @@ def detect(obs: Observation, cfg: PerceptionConfig) -> Detections:
         {r.id: f"{LOW_CONFIDENCE} ({r.fit_quality.confidence:.2f})" for r in records
          if _finite(r) and LOW_CONFIDENCE in r.fit_flags}
     )  # fmt: skip
-    return Detections(detections, ObjectArrays.from_records(fitted), failed, info)
+    return Detections(detections, depth, ObjectArrays.from_records(fitted), failed, info)
 
 
-def _detection_sample(obs: Observation, detections: np.ndarray) -> Sample:
-    """The frame as a ``Sample`` whose objects are the detections: boxfit's input records
-    (id, mask box and pixel counts; category ``unknown``; box fields NaN)."""
+def sensed_depth(obs: Observation, cfg: PerceptionConfig, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) float32 metres, 0 = missing: the frame's depth as the fitter reads it; with
+    ``depth_noise`` > 0 through ``SensorModel().scaled(depth_noise)`` (drawn from ``rng``
+    after the masks' draws, so the masks of a level do not change with its depth noise)."""
+    if cfg.depth_noise <= 0:
+        return obs.frame.depth
+    sensor = SensorModel().scaled(float(cfg.depth_noise))
+    return degrade_depth(obs.frame.depth, obs.frame.rgb, obs.intrinsics, rng, sensor)
+
+
+def _detection_sample(obs: Observation, detections: np.ndarray, depth: np.ndarray) -> Sample:
+    """The frame as a ``Sample`` whose objects are the detections (boxfit's input records:
+    id, mask box and pixel counts; category ``unknown``; box fields NaN) and whose depth
+    is ``depth``."""
     ids = tuple(int(i) for i in range(1, int(detections.max()) + 1))
-    records = initial_objects(InstanceMasks(detections, ids), obs.frame.depth, {})
+    records = initial_objects(InstanceMasks(detections, ids), depth, {})
     sample = to_sample(obs, None, f"fit-{obs.scene_key}-d{obs.decision:03d}")
     return dataclasses.replace(sample, scene_id=obs.scene_key, instances=detections,
-                               objects=records)  # fmt: skip
+                               depth=depth, objects=records)  # fmt: skip
+
+
+@dataclass
+class MaskQuality:
+    """How a degraded instance map compares with the rendered one (``mask_quality``).
+
+    iou: mean over the rendered masks of each one's best IoU with any degraded mask (a
+    missed mask counts 0; 1.0 for identical maps; NaN with no rendered mask). spurious:
+    degraded masks whose best IoU with every rendered mask is below ``SPURIOUS_IOU``.
+    masks, detections: the rendered and the degraded masks counted.
+    """
+
+    iou: float
+    spurious: int
+    masks: int
+    detections: int
+
+
+SPURIOUS_IOU = 0.5
+"""A degraded mask overlapping no rendered mask at IoU >= this is spurious (the usual
+detection threshold)."""
+
+
+def mask_quality(rendered: np.ndarray, degraded: np.ndarray) -> MaskQuality:
+    """IoU of each rendered mask with its best-matching degraded mask, and the spurious
+    detections. rendered, degraded: (H, W) integer label maps (0 background; ids need not
+    correspond). IoU(a, b) = |a and b| / |a or b| in pixels."""
+    r = np.asarray(rendered).astype(np.int64).ravel()
+    d = np.asarray(degraded).astype(np.int64).ravel()
+    r_ids, r_inv = np.unique(r, return_inverse=True)
+    d_ids, d_inv = np.unique(d, return_inverse=True)
+    inter = np.zeros((r_ids.size, d_ids.size), np.int64)  # pixels of (rendered i, degraded j)
+    np.add.at(inter, (r_inv, d_inv), 1)
+    r_area, d_area = inter.sum(axis=1), inter.sum(axis=0)
+    rk, dk = r_ids > 0, d_ids > 0
+    inter = inter[np.ix_(rk, dk)]
+    union = r_area[rk][:, None] + d_area[dk][None, :] - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)  # (R, D)
+    best_r = iou.max(axis=1) if iou.shape[1] else np.zeros(iou.shape[0])
+    best_d = iou.max(axis=0) if iou.shape[0] else np.zeros(iou.shape[1])
+    mean = float(best_r.mean()) if best_r.size else math.nan
+    return MaskQuality(mean, int((best_d < SPURIOUS_IOU).sum()), int(rk.sum()), int(dk.sum()))
 
 
 def _finite(record: ObjectRecord) -> bool:
@@ -213,7 +323,7 @@ class FitPolicy:
         self.last = found
         if len(found.boxes.ids) == 0:
             return []
-        frame = Frame(obs.frame.rgb, obs.frame.depth, found.instances)
+        frame = Frame(obs.frame.rgb, found.depth, found.instances)
         seen = dataclasses.replace(obs, frame=frame, objects=found.boxes)
         row = {int(i): k for k, i in enumerate(found.boxes.ids)}
         targets: list[Target] = []

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from generators.real.fitconfig import FitConfig
+from labelkit.config import KEY_IF_SET
 
 
 @dataclass
@@ -47,6 +48,11 @@ class SimFitConfig(FitConfig):
     face_ransac_iters: int = 100
 
 
+MAX_FP_BLOBS = 100
+"""Most false-positive masks per frame ``[eval.perception] fp_blobs`` accepts (a 60-object
+hard scene with 100 spurious masks is already far past any segmenter worth studying)."""
+
+
 @dataclass
 class PerceptionConfig:
     """The ``[eval.perception]`` table: how the stand-in segmenter degrades the render's
@@ -57,13 +63,22 @@ class PerceptionConfig:
     -grow_px against the background and the other masks (a mask eroded to nothing is
     dropped). drop_p: each mask is missed with this probability. merge_q: each pair of
     touching masks (8-connected neighbours: adjacent after a 1-px dilation) is merged
-    into one with this probability. seed: the degradation's seed (with the scene key
-    and decision). fit: the box fitter's options (``[eval.perception.fit]``).
+    into one with this probability. fp_blobs: this many false-positive masks per frame,
+    each an ellipse as large as a randomly chosen rendered mask (aspect 1-2.5, any
+    orientation), placed on pixels that are background in the render and in the degraded
+    map (``add_blobs``). depth_noise: what the fitter's depth goes through, the real
+    sensor model ``generators.real.sensor.SensorModel`` scaled by this (0: the rendered
+    depth; 1: the model as the real-frame checks use it; ``SensorModel.scaled``). seed:
+    the degradation's seed (with the scene key and decision). fit: the box fitter's
+    options (``[eval.perception.fit]``). Every degradation defaults to off; fp_blobs and
+    depth_noise enter the hashes (``config_hash``, the studies' cell keys) only when set.
     """
 
     grow_px: int = 0
     drop_p: float = 0.0
     merge_q: float = 0.0
+    fp_blobs: int = field(default=0, metadata=KEY_IF_SET)
+    depth_noise: float = field(default=0.0, metadata=KEY_IF_SET)
     seed: int = 0
     fit: SimFitConfig = field(default_factory=SimFitConfig)
 
@@ -78,5 +93,19 @@ class PerceptionConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
                 raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
+        if (
+            not isinstance(self.fp_blobs, int)
+            or isinstance(self.fp_blobs, bool)
+            or not (0 <= self.fp_blobs <= MAX_FP_BLOBS)
+        ):
+            raise ValueError(
+                f"fp_blobs must be an integer in [0, {MAX_FP_BLOBS}] (masks per frame), "
+                f"got {self.fp_blobs!r}"
+            )
+        d = self.depth_noise
+        if not (isinstance(d, int | float) and not isinstance(d, bool) and 0.0 <= d <= 10.0):
+            raise ValueError(
+                f"depth_noise must be a scale in [0, 10] of the sensor model, got {d!r}"
+            )
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")

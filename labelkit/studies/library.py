@@ -38,6 +38,7 @@ from labelkit.config import (
     check_finite,
     from_dict,
     load_toml,
+    set_fields_dict,
     set_value,
     to_dict,
 )
@@ -392,7 +393,7 @@ def eval_cell(
         cell_summary(f"eval cell {key}", str(report), study.out / "eval" / key)
         return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
 
-    protocol = {k: v for k, v in to_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
+    protocol = {k: v for k, v in set_fields_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
     return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 from labelkit.closed_loop.config import PAPER_INTERVALS, EvalConfig
 from labelkit.closed_loop.report import FAILURE_COLUMNS, display_name, privilege_mark
 from labelkit.closed_loop.run import policy_slug, run_eval
-from labelkit.config import ConfigError, load_config, load_toml, to_dict
+from labelkit.config import ConfigError, load_config, load_toml, set_fields_dict
 from labelkit.errors import UsageError
 from labelkit.studies.library import parse_study_section
 from labelkit.studies.report import (
@@ -131,7 +131,7 @@ def _load(args: argparse.Namespace) -> tuple[EvalConfig, list[int]]:
 
 def config_digest(cfg: EvalConfig) -> str:
     """8 hex digits naming the eval config's protocol (fields that change the numbers)."""
-    data = {k: v for k, v in to_dict(cfg).items() if k not in _RUN_ONLY}
+    data = {k: v for k, v in set_fields_dict(cfg).items() if k not in _RUN_ONLY}
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:8]
 
 
