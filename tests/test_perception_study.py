@@ -3,6 +3,8 @@ and the study end to end on a tiny config; a rerun reuses every cell."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -124,3 +126,100 @@ def test_new_degradations_default_off_and_leave_earlier_keys_as_they_were() -> N
     for bad in ({"fp_blobs": -1}, {"fp_blobs": 1.5}, {"depth_noise": -0.1}):
         with pytest.raises(ValueError):
             PerceptionConfig(**bad)
+
+
+TINY = """
+[study.perception.levels]
+clean = {}
+eroded = { grow_px = -2, merge_q = 0.5, fp_blobs = 1, depth_noise = 1.0 }
+
+[eval]
+difficulties = ["easy"]
+episodes = 1
+workers = 1
+frames_episodes = 0
+fill_rounds = 0
+
+[eval.scene]
+renderer = "tiny"
+width = 128
+height = 96
+difficulty_objects = { easy = 4 }
+"""
+
+
+def test_tiny_perception_study_writes_its_table_and_plot_and_a_rerun_reuses_cells(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    pytest.importorskip("pybullet")
+    pytest.importorskip("matplotlib")
+    from labelkit.cli import main
+    from labelkit.studies import perception
+
+    cfg = tmp_path / "perception.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / "study"
+    assert main(["study", "perception", str(cfg), "--out", str(out)]) == 0
+    for ext in ("md", "csv", "json", "png"):
+        assert (out / f"perception.{ext}").is_file()
+    data = json.loads((out / "perception.json").read_text())
+    rows = {r[""]: r for r in data["rows"]}
+    assert set(data["rows"][0]) == {"", "clean", "eroded", "GT+SPH", "GT+random"}
+    header = (out / "perception.csv").read_text().splitlines()[0]
+    assert header == ",clean,eroded,GT+SPH,GT+random"  # a column per level, then references
+    assert rows["mask IoU"]["clean"] == "1.000"
+    assert float(rows["mask IoU"]["eroded"]) < 1.0
+    assert float(rows["depth error (mm)"]["eroded"]) > 0.0
+    assert rows["degradation"]["eroded"].startswith("erode 2 px")
+    assert all(rows["SR (%) ↑"][c] != "" for c in ("clean", "eroded", "GT+SPH", "GT+random"))
+    assert "Why picks fail" not in data and "Failed / ep." in rows
+    cells = sorted(p.name for p in (out / "cells").iterdir())
+    assert len(cells) == 6  # 2 levels x (eval, quality) + 2 references
+
+    def boom(*args, **kwargs):
+        raise AssertionError("a reused cell was recomputed")
+
+    monkeypatch.setattr(perception, "run_eval", boom)
+    monkeypatch.setattr(perception, "first_frame", boom)
+    before = (out / "perception.md").read_text()
+    capsys.readouterr()
+    assert main(["study", "perception", str(cfg), "--out", str(out)]) == 0
+    assert (out / "perception.md").read_text() == before
+    assert sorted(p.name for p in (out / "cells").iterdir()) == cells
+
+
+def test_a_bad_level_is_one_line_before_any_work(tmp_path, capsys) -> None:
+    from labelkit.cli import main
+
+    cfg = tmp_path / "perception.toml"
+    cfg.write_text(TINY.replace("clean = {}", "clean = { grow = 1 }"))
+    assert main(["study", "perception", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "levels.clean" in err and "grow" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_study_config_is_the_eval_paper_protocol_on_moderate_clean_to_harsh() -> None:
+    import argparse
+    from pathlib import Path
+
+    from labelkit.config import load_config
+    from labelkit.studies import settings_registry
+    from labelkit.studies.perception import load
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    args = argparse.Namespace(config=root / "study-perception.toml", out="unused", overrides=[],
+                              workers=None, study_settings=settings_registry())  # fmt: skip
+    study = load(args)
+    paper = load_config(EvalConfig, root / "eval-paper.toml", section="eval")
+    cfg = study.cfg
+    assert cfg.difficulties == ["moderate"] and cfg.episodes == 20
+    assert (cfg.scene.width, cfg.scene.height) == (352, 256)
+    assert cfg.pick == paper.pick and cfg.sim == paper.sim and cfg.base_seed == paper.base_seed
+    names = list(study.levels)
+    assert names[0] == "clean" and names[-1] == "harsh"
+    assert study.levels["clean"] == PerceptionConfig()
+    ladder = [study.levels[n] for n in names if n != "dilate-2"]
+    for a, b in zip(ladder, ladder[1:], strict=False):  # each level no milder than the last
+        assert b.grow_px <= a.grow_px and b.drop_p >= a.drop_p and b.merge_q >= a.merge_q
+        assert b.fp_blobs >= a.fp_blobs and b.depth_noise >= a.depth_noise

@@ -24,6 +24,7 @@ STUDIES = {
     "ablation": "labelkit.studies.ablation",
     "labels": "labelkit.studies.labels",
     "generalisation": "labelkit.studies.generalisation",
+    "perception": "labelkit.studies.perception",
 }
 
 

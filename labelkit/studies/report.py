@@ -163,6 +163,7 @@ def plot_series(
     x: Sequence[object],
     series: dict[str, Sequence[Point]],
     percent: bool = True,
+    lines: dict[str, tuple[float, str]] | None = None,
 ) -> Path | None:
     """``series_figure`` written to the PNG ``path`` (a temporary name, then renamed);
     None, and no file, when no value is finite: nothing to draw."""
@@ -171,7 +172,7 @@ def plot_series(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = series_figure(title, x_label, y_label, x, series, percent)
+    fig = series_figure(title, x_label, y_label, x, series, percent, lines)
     if fig is None:
         return None
     path = Path(path)
@@ -190,9 +191,11 @@ def series_figure(
     x: Sequence[object],
     series: dict[str, Sequence[Point]],
     percent: bool = True,
+    lines: dict[str, tuple[float, str]] | None = None,
 ):
     """A matplotlib figure of named series over shared x values, or None when no value is
-    finite.
+    finite. ``lines``: label -> (y, matplotlib line style) of horizontal reference lines
+    across the plot (the perception study's GT+random, dashed); NaN draws none.
 
     Categorical x (names): grouped bars, one group per x, one bar per series. Numeric x
     (numbers, e.g. noise ratios or loss weights): dots joined by lines at their values
@@ -211,6 +214,9 @@ def series_figure(
         _dots(ax, [float(v) for v in x], points)
     else:
         _bars(ax, [str(v) for v in x], points)
+    for label, (y, style) in (lines or {}).items():
+        if math.isfinite(y):
+            ax.axhline(y, linestyle=style, color="0.3", linewidth=1, label=label)
     if percent:
         ax.set_ylim(0, 100)
     ax.set_xlabel(x_label)
