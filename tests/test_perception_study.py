@@ -175,6 +175,7 @@ def test_tiny_perception_study_writes_its_table_and_plot_and_a_rerun_reuses_cell
     assert "Why picks fail" not in data and "Failed / ep." in rows
     cells = sorted(p.name for p in (out / "cells").iterdir())
     assert len(cells) == 6  # 2 levels x (eval, quality) + 2 references
+    assert (out / "scenes").is_dir() and not list((out / "runs").glob("*/scenes"))  # built once
 
     def boom(*args, **kwargs):
         raise AssertionError("a reused cell was recomputed")

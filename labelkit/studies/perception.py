@@ -217,7 +217,7 @@ def _eval(study: PerceptionStudy, key: str, cfg: EvalConfig) -> dict:
     key = f"{key}-{protocol_digest(cfg)}"
 
     def compute() -> dict:
-        report = run_eval(cfg, study.out / "runs" / key)
+        report = run_eval(cfg, study.out / "runs" / key, scene_source(cfg, study.out))
         return report.rows[0].to_json()
 
     return cached_cell(study.out, key, compute)
@@ -242,20 +242,27 @@ def _quality(
     return cached_cell(study.out, key, compute)
 
 
+def scene_source(cfg: EvalConfig, out: Path):
+    """The scenes of every cell: ``run_eval``'s own source, its snapshots kept once for the
+    whole study in ``out/scenes`` (``scene_cache``), so each scene is built once."""
+    from labelkit.closed_loop.scenes import GeneratedScenes
+
+    cache = str(out / "scenes") if cfg.scene_cache else ""
+    return GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds, cache)
+
+
 def first_frame(cfg: EvalConfig, difficulty: str, episode: int, out: Path, frames: dict):
     """The observation of an episode's first decision, as ``run_one`` and ``run_episode``
-    make it (scene built from the scene cache ``out/scenes``, the cup at its start, the
+    make it (the scene from ``scene_source``, the cup at its start, the
     initial settle, objects outside the workspace removed); kept in ``frames``."""
     if (difficulty, episode) in frames:
         return frames[difficulty, episode]
     from generators.bullet import BulletClient
     from labelkit.closed_loop.episode import _initial_settle  # the evaluator's own settle
     from labelkit.closed_loop.observation import observe
-    from labelkit.closed_loop.scenes import GeneratedScenes
     from labelkit.picking.suction import SuctionCup, start_pose
 
-    cache = str(out / "scenes") if cfg.scene_cache else ""
-    scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds, cache)
+    scenes = scene_source(cfg, out)
     with BulletClient(cfg.scene.renderer) as client:
         world = scenes.build(client, difficulty, episode)
         pose = start_pose()
