@@ -173,6 +173,7 @@ def test_tiny_perception_study_writes_its_table_and_plot_and_a_rerun_reuses_cell
     assert rows["degradation"]["eroded"].startswith("erode 2 px")
     assert all(rows["SR (%) ↑"][c] != "" for c in ("clean", "eroded", "GT+SPH", "GT+random"))
     assert "Why picks fail" not in data and "Failed / ep." in rows
+    assert rows["episodes ended"]["GT+SPH"] and rows["left / ep."]["clean"]  # SR's context
     cells = sorted(p.name for p in (out / "cells").iterdir())
     assert len(cells) == 6  # 2 levels x (eval, quality) + 2 references
     assert (out / "scenes").is_dir() and not list((out / "runs").glob("*/scenes"))  # built once

@@ -35,8 +35,9 @@ evaluator's seed for that decision):
   mean |sensed - rendered| depth where both exist, and the share the sensor lost.
 
 Outputs: ``DIR/perception.md|csv|json`` (per difficulty, one column per level then the
-reference columns; rows SR ± one standard error, RC, OD, the mask quality, and "Why picks
-fail"; the CSV holds the first difficulty's table) and ``DIR/perception.png`` (SR per
+reference columns; rows SR ± one standard error, objects picked, attempts, objects left
+and how the episodes ended (SR = successes / attempts does not count objects a level's
+plans never reach), RC, OD, the mask quality, and "Why picks fail"; the CSV holds the first difficulty's table) and ``DIR/perception.png`` (SR per
 level with standard-error bars, y in [0, 100], GT+random dashed and GT+SPH dotted).
 """
 
@@ -337,6 +338,12 @@ def _sr_text(row: dict | None) -> str:
     return f"{mean:.1f}" + (f" ± {se:.1f}" if math.isfinite(se) else "")
 
 
+def _ends_text(row: dict | None) -> str:
+    """How the episodes ended, e.g. ``cleared 18, plan_exhausted 2``."""
+    ends = (row or {}).get("end_reasons") or {}
+    return ", ".join(f"{k} {v}" for k, v in sorted(ends.items(), key=lambda kv: -kv[1]))
+
+
 def _num(value: float | None, digits: int, scale: float = 1.0) -> str:
     return "" if value is None or not math.isfinite(value) else f"{value * scale:.{digits}f}"
 
@@ -360,6 +367,10 @@ def perception_table(
             *(["GT boxes"] * len(blank)),
         ],
         ["SR (%) ↑", *(_sr_text(e) for e in evals)],
+        ["picked / ep.", *(cell_text(e, "succ") for e in evals)],
+        ["attempts / ep.", *(cell_text(e, "attempts") for e in evals)],
+        ["left / ep.", *(cell_text(e, "left") for e in evals)],
+        ["episodes ended", *(_ends_text(e) for e in evals)],
         ["RC ↓", *(cell_text(e, "rc") for e in evals)],
         ["OD (cm) ↓", *(cell_text(e, "od", 2) for e in evals)],
         ["mask IoU", *(_num(q.get("iou"), 3) for q in qs), *blank],
@@ -374,7 +385,10 @@ def perception_table(
     notes = [
         f"{NAMES.get(s.policy, s.policy)} on {difficulty}, {cfg.episodes} episodes per column "
         f"(base seed {cfg.base_seed}, {cfg.scene.width} × {cfg.scene.height}, replanning every "
-        f"{cfg.interval} pick(s)); SR ± one standard error over episodes; RC, OD mean ± std.",
+        f"{cfg.interval} pick(s)); SR ± one standard error over episodes; the other rows "
+        "mean ± std. SR is successes / attempts: a level whose detections cannot be fitted "
+        "ends its episodes early (plan_exhausted) with objects left, which SR does not count; "
+        "read it with picked and left.",
         "mask IoU: per rendered instance of each episode's first frame, its best IoU with "
         "any degraded mask (missed: 0), averaged; spurious: degraded masks with IoU < 0.5 to "
         "every instance; depth error and holes over the instances' pixels.",
