@@ -68,6 +68,16 @@ def _add_common(
     )
 
 
+def _add_executor_args(p: argparse.ArgumentParser) -> None:
+    """``--executor`` and ``--address``: where the episodes run (``labelkit.executors``)."""
+    p.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        help="episodes on a local process pool (default) or as Ray tasks",
+    )
+    p.add_argument("--address", help="Ray cluster address (with --executor ray)")
+
+
 def _add_shard_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", type=int, help="run only shard I (e.g. $SLURM_ARRAY_TASK_ID)")
     p.add_argument(
@@ -209,7 +219,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--difficulty", action="append", choices=("easy", "moderate", "hard"))
     p.add_argument("--episodes", type=int)
     p.add_argument("--interval", type=int, help="replan every K picks (1, 5, 10)")
-    p.add_argument("--workers", type=int)
+    p.add_argument("--workers", type=int, help="worker processes (default: [eval] workers)")
     p.add_argument("--frames", type=int, help="write plan-annotated frames of the first N episodes")
     p.add_argument(
         "--record",
@@ -217,6 +227,12 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         help="write a Rerun recording (.rrd) per episode ([eval.record], viz extra)",
     )
     p.add_argument("--out", type=Path, required=True)
+    _add_executor_args(p)
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="print episodes per cell, CPU-hours, wall time and disk; run nothing",
+    )
     _add_common(p, "eval", SET_EXAMPLES["eval"])
 
     p = sub.add_parser("study", help="a paper study as one resumable command (tables and plot)")
@@ -227,6 +243,12 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="worker processes (default: the study's config)")
     p.add_argument(
         "--nproc", type=int, help="data-parallel processes for each training cell (torchrun)"
+    )
+    _add_executor_args(p)
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the eval cells' episodes, CPU-hours, wall time and disk; run nothing",
     )
     _add_common(p, None, SET_EXAMPLES["study"])
 

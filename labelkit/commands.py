@@ -338,6 +338,8 @@ def apply_eval_flags(cfg, args: argparse.Namespace):
         "interval": args.interval,
         "workers": args.workers,
         "frames_episodes": args.frames,
+        "executor": getattr(args, "executor", None),
+        "address": getattr(args, "address", None),
     }
     changes = {k: v for k, v in changes.items() if v is not None}
     if args.record:
@@ -354,20 +356,28 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes is not None:
         check_episodes(args.episodes, "--episodes")
-    require("plots", "eval")  # the failure chart, drawn after the episodes
     check_policies(args.policy)
     check_workers(args.workers)
-    check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
+    if args.address and args.executor != "ray":
+        raise UsageError("--address is for --executor ray")
     cfg = apply_eval_flags(
         load_config(EvalConfig, args.config, section="eval", overrides=args.overrides), args
     )
     check_episodes(cfg.episodes, f"{args.config or '[eval]'} episodes")
-    check_policies(cfg.policies, f"{args.config or '[eval]'} policies:")  # before any write
+    check_policies(cfg.policies, f"{args.config or '[eval]'} policies:")
+    if args.plan:  # counts and estimates only: nothing is made, not even a policy
+        from labelkit.stages.evaluate import print_plan
+
+        print_plan(cfg, {}, args.out)
+        return EXIT_OK
+    require("plots", "eval")  # the failure chart, drawn after the episodes
+    check_out(args.out, reads=[args.config, *model_checkpoints(args.policy)])
     if any(p.startswith("model:") for p in cfg.policies):
         require("torch", "eval --policy model:")
     if cfg.record.enabled:
         require("viz", "eval --record")  # exit 2 with the install command, before any episode
     report = run_eval(cfg, args.out)
+    print(report.summary)
     print(report)
     return EXIT_OK
 
@@ -377,7 +387,10 @@ def cmd_study(args: argparse.Namespace) -> int:
     from labelkit.studies import run_study
 
     check_workers(args.workers)
-    check_out(args.out, reads=[args.config])
+    if args.address and args.executor != "ray":
+        raise UsageError("--address is for --executor ray")
+    if not args.plan:
+        check_out(args.out, reads=[args.config])
     if args.mode is not None and args.name not in ("noise",):
         raise UsageError(f"study {args.name}: --mode is for the noise study, got {args.mode!r}")
     return run_study(args)

@@ -235,6 +235,16 @@ only when ``test(section)`` holds, and then with every value it has, defaults in
 ``rollout_mode = "pick"``, and there a changed default changes the hash)."""
 
 
+def _never(section: Any) -> bool:
+    return False
+
+
+RUN_ONLY = {HASH_WHEN: _never}
+"""``dataclasses.field(metadata=RUN_ONLY)``: a field that never enters ``config_hash``:
+how a run is carried out (worker processes, executor, progress bars, plan estimates),
+not what it makes, so a rerun with other values resumes the same folder."""
+
+
 def config_hash(cfg: Any) -> str:
     """sha256 of the canonical JSON of a config: equal configs, equal hashes (fields
     marked ``HASH_IF_SET`` are left out while at their default)."""

@@ -39,7 +39,7 @@ from labelkit.errors import ConfigError
 from labelkit.orphans import exit_with_parent
 from labelkit.stages import base
 from labelkit.stages.base import ShardResult, StagePlan
-from labelkit.stages.registry import REGISTRY, module_named, stage_module
+from labelkit.stages.registry import OWN_COMMAND, REGISTRY, module_named, stage_module
 
 POOL_START_METHOD = "forkserver"
 """How local pool workers start: from a clean forkserver, never as forks of a process
@@ -125,7 +125,7 @@ def _start_forkserver(context) -> None:
     inherit that, so Ctrl-C reaches only this process (see the module docstring)."""
     from multiprocessing import forkserver
 
-    context.set_forkserver_preload([__name__, *REGISTRY.values()])
+    context.set_forkserver_preload([__name__, *REGISTRY.values(), *OWN_COMMAND.values()])
     if threading.current_thread() is not threading.main_thread():
         forkserver.ensure_running()
         return

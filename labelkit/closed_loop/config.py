@@ -15,7 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from generators.sim.config import SimConfig
+from labelkit.closed_loop.cost import EvalCost
 from labelkit.closed_loop.perception_config import PerceptionConfig
+from labelkit.config import RUN_ONLY
 from labelkit.picking.config import PickConfig, SimSettings, check_positive, check_positive_int
 from labelkit.picking.displacement import DISTURBANCE_THRESHOLD
 from labelkit.viz.config import RecordConfig
@@ -95,9 +97,14 @@ class EvalConfig:
     refusal_move_m: float = 0.005
     refusal_turn_deg: float = 5.0
     fill_rounds: int = 12
-    workers: int = 1
+    workers: int = field(default=1, metadata=RUN_ONLY)
+    executor: str = field(default="local", metadata=RUN_ONLY)
+    """Where episodes run (``labelkit.executors``): ``local`` (a process pool of
+    ``workers``; in this process for one) or ``ray`` (``address``: a cluster to join,
+    "" = a local Ray started for the run)."""
+    address: str = field(default="", metadata=RUN_ONLY)
     frames_episodes: int = 0
-    progress: bool = True
+    progress: bool = field(default=True, metadata=RUN_ONLY)
     pick: PickConfig = field(default_factory=PickConfig)
     sim: SimSettings = field(default_factory=SimSettings)
     scene: SimConfig = field(default_factory=SimConfig)
@@ -112,6 +119,9 @@ class EvalConfig:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     """``[eval.perception]``: the ``fit:ORDER`` policies' stand-in segmenter and box fitter
     (``labelkit.closed_loop.perception``)."""
+    cost: EvalCost = field(default_factory=EvalCost, metadata=RUN_ONLY)
+    """``[eval.cost]``: measured cost per episode, what ``eval --plan`` estimates from
+    (``labelkit.closed_loop.cost``)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.pick, dict):
@@ -126,6 +136,10 @@ class EvalConfig:
             self.record = RecordConfig(**self.record)
         if isinstance(self.perception, dict):
             self.perception = PerceptionConfig(**self.perception)
+        if isinstance(self.cost, dict):
+            self.cost = EvalCost(**self.cost)
+        if self.executor not in ("local", "ray"):
+            raise ValueError(f"executor must be 'local' or 'ray', got {self.executor!r}")
         if not self.policies or not all(isinstance(p, str) and p for p in self.policies):
             raise ValueError(f"policies must be a non-empty list of names, got {self.policies!r}")
         if len(set(self.policies)) != len(self.policies):

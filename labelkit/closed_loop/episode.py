@@ -51,6 +51,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -110,13 +111,22 @@ class EpisodeResult:
         return "".join(json.dumps(r, sort_keys=True) + "\n" for r in self.records).encode()
 
     def write(self, path: Path) -> None:
-        """Write the JSONL log to ``path`` and the timings next to it (``.timing.json``)."""
+        """Write the timings (``.timing.json`` beside ``path``), then the JSONL log to
+        ``path``, each to a temporary name (``.NAME.PID.tmp``, what
+        ``labelkit.manifest.clean_orphans`` removes after a kill) renamed into place: a
+        log that exists is whole, and its timings are there."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_bytes(self.log_bytes())
-        tmp.replace(path)
         timing = {"plan_seconds": self.plan_seconds, "fps": self.metrics.fps}
-        path.with_suffix(".timing.json").write_text(json.dumps(timing, indent=1) + "\n")
+        _write_atomic(
+            path.with_suffix(".timing.json"), (json.dumps(timing, indent=1) + "\n").encode()
+        )
+        _write_atomic(path, self.log_bytes())
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
 
 
 @dataclass

@@ -27,6 +27,12 @@ from labelkit.picking.surface import split_refine
 EXTRA_FIELDS = ("spill", "left", "attempts", "executed", "refusals", "ld_tail")
 """Per-episode counts reported beside the paper's columns (see ``metrics``)."""
 
+TIMING_FIELDS = frozenset({"seconds_per_episode", "cpu_seconds_per_episode", "fps", "fps_std"})
+"""The ``results.json`` fields measured in wall or CPU time: the only ones that differ
+between runs of the same config, seeds and scene cache, however the run was split
+(kills and resumes, workers, executors). Every other field, and every episode log, is
+identical."""
+
 ERROR_FIELDS = ("pose_error_cm", "angle_error_deg", "stale_cm")
 """Per-episode means of the attempts' perception errors (cm, degrees) and staleness (cm);
 NaN in an episode where none was measured, skipped by the mean over episodes."""

@@ -10,40 +10,38 @@ Output folder::
     OUT/results.md, results.csv, results.json     one row per (policy, difficulty)
     OUT/failures.png                              failed attempts per episode by cause
 
-Each episode runs in its own pybullet client, in the main process when ``workers`` is 1,
-else in a ``spawn`` process pool (pybullet and torch are not fork-safe once threads
-exist); results are collected and ordered by (policy, difficulty, episode) whatever
-order the workers finish in, so outputs do not depend on ``workers``.
+    OUT/manifest.json                             every committed episode log: file,
+                                                  bytes, sha256, wall and CPU seconds
+    OUT/scenes/<difficulty>/ep00000-<key>.npz     scene snapshots (``scene_cache``)
+
+Each episode runs in its own pybullet client, as one shard of the runner's ``eval``
+stage (``labelkit.stages.evaluate``): in this process for one local worker, else in the
+runner's local pool or on Ray (``cfg.executor``). An episode's log is committed in the
+manifest once it is whole; a rerun (after a kill, a Ctrl-C, a failed episode) skips the
+committed ones and rebuilds the tables from the logs, ordered by (policy, difficulty,
+episode), so outputs depend neither on ``workers`` nor on how the run was split.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import re
-import time
-from collections.abc import Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, as_completed, wait
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from generators.bullet import BulletClient
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.episode import EpisodeResult, run_episode
-from labelkit.closed_loop.failure_chart import write_failure_chart
 from labelkit.closed_loop.frames import FrameWriter
-from labelkit.closed_loop.metrics import EpisodeMetrics
 from labelkit.closed_loop.policies import make_policy, refine_mode
-from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
-from labelkit.closed_loop.scenes import GeneratedScenes, SceneSource
+from labelkit.closed_loop.report import ResultRow, markdown
+from labelkit.closed_loop.scenes import SceneSource
 from labelkit.config import to_dict
-from labelkit.errors import UsageError
-from labelkit.orphans import exit_with_parent
+from labelkit.errors import StepFailed, UsageError
 from labelkit.viz.episode import recorder_for
-from schemas.progress import bars_enabled
 from schemas.records import DIFFICULTIES
 
 PLANNER_STREAM = 1
@@ -59,23 +57,13 @@ class EpisodeTask:
 
 
 @dataclass
-class EpisodeSummary:
-    """What a worker sends back: metrics, wall and CPU seconds (the worker process's own,
-    scene build included), and whether the policy is privileged."""
-
-    task: EpisodeTask
-    metrics: EpisodeMetrics
-    seconds: float
-    privileged: bool
-    cpu_seconds: float = float("nan")
-
-
-@dataclass
 class EvalReport:
-    """The results of ``run_eval``: one row per (policy, difficulty), and where they went."""
+    """The results of ``run_eval``: one row per (policy, difficulty), where they went, and
+    the runner's summary (episodes run and already done, core-hours, wall time)."""
 
     rows: list[ResultRow]
     out_dir: Path
+    summary: str = ""
 
     def __str__(self) -> str:
         return f"closed-loop results in {self.out_dir}\n\n{markdown(self.rows)}"
@@ -145,15 +133,6 @@ def run_one(
     return result, bool(policy.privileged)
 
 
-def _worker(
-    cfg: EvalConfig, scenes: SceneSource, task: EpisodeTask, out_dir: Path
-) -> EpisodeSummary:
-    t0, c0 = time.perf_counter(), time.process_time()
-    result, privileged = run_one(cfg, scenes, task, out_dir)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return EpisodeSummary(task, result.metrics, wall, privileged, cpu)
-
-
 MAX_EPISODES = 100_000
 """Most episodes per (policy, difficulty) one run accepts, as builds bound their samples
 (a hard episode costs about a CPU-minute: 100,000 are some 1,800 core-hours)."""
@@ -176,92 +155,57 @@ def tasks_of(cfg: EvalConfig) -> Iterator[EpisodeTask]:
 
 
 def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = None) -> EvalReport:
-    """Run the evaluation and write logs and tables under ``out_dir``.
+    """Run (or resume) the evaluation and write logs and tables under ``out_dir``.
 
-    scenes: defaults to ``GeneratedScenes(cfg.scene, cfg.base_seed)``; tests pass
-    hand-built ``BoxScenes``.
+    Episodes are the shards of the ``eval`` stage (``labelkit.stages.evaluate``) and run
+    through ``labelkit.runner`` on ``cfg.executor`` with ``cfg.workers``: committed
+    episodes are skipped, interrupted ones redone, and the tables are rebuilt from the
+    logs. Raises ``StepFailed`` when episodes failed (the rest stay committed; a rerun
+    retries them) and ``ManifestMismatch`` before any write when ``out_dir`` holds an
+    evaluation of another protocol.
+
+    scenes: defaults to ``GeneratedScenes(cfg.scene, cfg.base_seed)`` cached in
+    ``OUT/scenes``; tests pass hand-built ``BoxScenes``.
     """
+    from labelkit.executors import make_executor
+    from labelkit.runner import StageRun, open_run, run_chain
+    from labelkit.stages.registry import stage_module
+
     check_episodes(cfg.episodes)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if scenes is None:
-        cache = str(out / "scenes") if cfg.scene_cache else ""
-        scenes = GeneratedScenes(cfg.scene, cfg.base_seed, cfg.fill_rounds, cache)
-    for name in cfg.policies:  # fail fast on an unknown or unavailable policy
-        make_policy(name, cfg)
+    plan = stage_module("eval").prepare(cfg, out, {})  # every policy made: fail fast
+    if scenes is not None:
+        plan.extra["_scenes"] = scenes
+    run = StageRun("eval", cfg, out, plan=plan)
+    open_run(run, None, progress=cfg.progress)  # the manifest, checked before any write
     _write_config(cfg, out)
-    tasks = tasks_of(cfg)
-    summaries = _run_tasks(cfg, scenes, tasks, out)  # tasks: a lazy iterator
-    rows = _rows(cfg, summaries)
-    (out / "results.md").write_text(markdown(rows))
-    (out / "results.csv").write_text(csv_text(rows))
-    (out / "results.json").write_text(results_json(rows))
-    write_failure_chart(out / "failures.png", rows)
-    return EvalReport(rows, out)
+    executor = make_executor(
+        cfg.executor, cfg.workers, cfg.address or None, inline_one=True, max_retries=RAY_RETRIES
+    )
+    try:
+        summary = run_chain([run], executor, progress=cfg.progress)
+    except KeyboardInterrupt:
+        executor.terminate()  # Ctrl-C: end the workers now, not after their episodes
+        raise
+    finally:
+        executor.close()
+    summary.title = f"eval summary ({out})"
+    if summary.failures:
+        first = run.failed[0].error.strip().splitlines()[-1]
+        raise StepFailed(
+            f"{len(run.failed)} of {plan.num_shards} episodes failed (first: {first}); the "
+            f"others are committed in {out}: rerun the same command to retry the failed ones"
+        )
+    return EvalReport(plan.extra["_rows"], out, summary.format())
 
 
-def _run_tasks(
-    cfg: EvalConfig, scenes: SceneSource, tasks: Iterable[EpisodeTask], out: Path
-) -> dict:
-    done: dict[EpisodeTask, EpisodeSummary] = {}
-    total = len(cfg.policies) * len(cfg.difficulties) * cfg.episodes
-    bar = tqdm(total=total, desc="eval episodes", unit="ep", disable=not bars_enabled(cfg.progress))
-    with bar:
-        if cfg.workers == 1:
-            for task in tasks:
-                done[task] = _worker(cfg, scenes, task, out)
-                bar.update(1)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(
-                max_workers=cfg.workers, mp_context=ctx, initializer=exit_with_parent
-            ) as pool:
-                for summary in _windowed(pool, cfg, scenes, tasks, out, 4 * cfg.workers):
-                    done[summary.task] = summary
-                    bar.update(1)
-    return done
-
-
-def _windowed(pool, cfg, scenes, tasks: Iterable[EpisodeTask], out: Path, window: int):
-    """Summaries as they finish, with at most ``window`` episodes submitted at a time."""
-    pending = set()
-    for task in tasks:
-        pending.add(pool.submit(_worker, cfg, scenes, task, out))
-        if len(pending) >= window:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            yield from (f.result() for f in finished)
-    for future in as_completed(pending):
-        yield future.result()
-
-
-def _rows(cfg: EvalConfig, summaries: dict[EpisodeTask, EpisodeSummary]) -> list[ResultRow]:
-    rows = []
-    protocol = {
-        "success_rule": cfg.pick.success_rule,
-        "approach": cfg.pick.approach,
-        "interval": cfg.interval,
-        "refine": cfg.pick.refine,
-    }
-    for policy in cfg.policies:
-        for difficulty in cfg.difficulties:
-            group = [
-                s for t, s in summaries.items() if t.policy == policy and t.difficulty == difficulty
-            ]
-            group.sort(key=lambda s: s.task.episode)
-            row = aggregate(
-                policy,
-                difficulty,
-                group[0].privileged,
-                [s.metrics for s in group],
-                [s.seconds for s in group],
-                [s.cpu_seconds for s in group],
-            )
-            row.protocol = dict(protocol)
-            rows.append(row)
-    return rows
+RAY_RETRIES = 3
+"""Ray task retries of an episode (as ``[build] max_retries``): episodes are idempotent."""
 
 
 def _write_config(cfg: EvalConfig, out: Path) -> None:
+    import os
+
     import pybullet
 
     info = {
@@ -269,4 +213,6 @@ def _write_config(cfg: EvalConfig, out: Path) -> None:
         "pybullet_api_version": pybullet.getAPIVersion(),
         "numpy": np.__version__,
     }
-    (out / "config.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    tmp = out / f".config.json.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, out / "config.json")

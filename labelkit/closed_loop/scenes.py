@@ -24,11 +24,17 @@ start from the same bodies at the same poses, at rest. A snapshot rebuilt this w
 the bit-for-bit continuation of the build (velocities and the contact solver's warm
 start are not stored), so ``EvalConfig.scene_cache = false`` gives the earlier direct
 build for comparison.
+
+Workers share the cache safely: a snapshot is built under a lock of its own (the first
+worker that needs it builds it, the others wait, then read it) and written to a
+temporary name renamed into place, so it is written once and never read half-written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -83,9 +89,11 @@ class GeneratedScenes:
             return self._build(client, difficulty, episode)
         path = self.snapshot_path(difficulty, episode)
         if not path.exists():
-            with BulletClient("tiny") as scratch:
-                world = self._build(scratch, difficulty, episode)
-                _write_snapshot(path, world, self._key(difficulty, episode))
+            with _snapshot_lock(path):  # one writer per snapshot; the others wait, then read
+                if not path.exists():
+                    with BulletClient("tiny") as scratch:
+                        world = self._build(scratch, difficulty, episode)
+                        _write_snapshot(path, world, self._key(difficulty, episode))
         return self._restore(client, path, self._key(difficulty, episode))
 
     def _key(self, difficulty: str, episode: int) -> str:
@@ -160,6 +168,20 @@ class GeneratedScenes:
         specs = scene_object_set(self.scene)
         sim_scene = build_workspace_scene(client, self.scene, count, rng, specs, self.fill_rounds)
         return EvalWorld.of_scene(sim_scene)
+
+
+@contextlib.contextmanager
+def _snapshot_lock(path: Path):
+    """An exclusive ``flock`` on ``.NAME.lock`` beside snapshot ``path``: workers that
+    need the same scene at once (every policy of a run starts from it) build and write
+    it once; the lock ends with its holder, a killed one included."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _write_snapshot(path: Path, world: EvalWorld, key: str) -> None:

@@ -25,11 +25,20 @@ REGISTRY: dict[str, str] = {
 }
 """stage name -> module. Order: any stage comes after the stages it reads."""
 
+OWN_COMMAND: dict[str, str] = {
+    "eval": "labelkit.stages.evaluate",
+}
+"""Stages the runner runs like any other but whose command is written by hand
+(``labelkit eval``, in ``labelkit.commands``) and which no build runs: one closed-loop
+episode per shard."""
+
 
 def stage_module(stage: ModuleType | str) -> ModuleType:
     """A stage module, or its name (``"generate"``)."""
     if not isinstance(stage, str):
         return stage
+    if stage in OWN_COMMAND:
+        return importlib.import_module(OWN_COMMAND[stage])
     if stage not in REGISTRY:
         raise UsageError(f"unknown stage {stage!r}; expected one of {', '.join(REGISTRY)}")
     return importlib.import_module(REGISTRY[stage])

@@ -48,4 +48,46 @@ def run_study(args: argparse.Namespace) -> int:
             f"study: unknown study {args.name!r}; expected one of {', '.join(STUDIES)}"
         )
     args.study_settings = settings_registry()
+    if getattr(args, "plan", False):
+        print(plan_study(args))
+        return 0
     return int(importlib.import_module(module).main(args) or 0)
+
+
+def plan_study(args: argparse.Namespace) -> str:
+    """``study --plan``: the eval cells' episodes, CPU-hours, wall time and disk
+    (``labelkit.closed_loop.cost``), episodes already committed in a cell cut short left
+    out; nothing is run or written.
+
+    A study module that can list its eval cells up front defines ``plan_cells(args) ->
+    [(EvalConfig, folder, kept)]`` (``replanning``). The others choose their cells as
+    they go (one per trained model), so their plan is that of one eval cell of a GT
+    policy under ``[eval]``, and their training is not estimated."""
+    from labelkit.closed_loop.cost import estimate, executor_text, format_plan
+    from labelkit.stages.evaluate import committed_episodes
+
+    module = importlib.import_module(STUDIES[args.name])
+    lister = getattr(module, "plan_cells", None)
+    if lister is None:
+        from labelkit.studies.library import load_study
+
+        study = load_study(args)
+        cfg = study.eval_config(["sph"])
+        cells = estimate(cfg)
+        return format_plan(
+            f"study {args.name} plan ({args.out}): one eval cell of [eval] (GT+SPH); this "
+            "study evaluates one such cell per baseline and per trained model, and its "
+            "training cells are not estimated",
+            cells, cfg.workers, executor_text(cfg),
+        )  # fmt: skip
+    planned = lister(args)
+    cells = []
+    for cfg, folder, kept in planned:
+        done = (
+            {(p, d): cfg.episodes for p in cfg.policies for d in cfg.difficulties} if kept else {}
+        )
+        cells += estimate(cfg, done or committed_episodes(cfg, folder))
+    kept = sum(k for _, _, k in planned)
+    first = planned[0][0] if planned else None
+    title = f"study {args.name} plan ({args.out}): {len(planned)} eval cell(s), {kept} kept"
+    return format_plan(title, cells, first.workers if first else 1, executor_text(first))

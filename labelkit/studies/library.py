@@ -185,10 +185,20 @@ class Study:
             data["difficulties"] = difficulties
         if self.workers:
             data["workers"] = self.workers
+        if self.executor:
+            data["executor"] = self.executor
+        if self.address:
+            data["address"] = self.address
         return from_dict(EvalConfig, data, where=f"{self.config_path} [eval]")
 
     nproc: int | None = None
     """Data-parallel processes for each training cell (``--nproc``; None or 1: in this process)."""
+
+    executor: str | None = None
+    """Where eval cells run their episodes (``--executor``; None: ``[eval] executor``)."""
+
+    address: str | None = None
+    """The Ray cluster of ``--executor ray`` (``--address``)."""
 
     name: str = "main"
     """The running study's name (``labelkit.studies.STUDIES``; its section ``[study.NAME]``)."""
@@ -249,7 +259,8 @@ def load_study(args: argparse.Namespace) -> Study:
     cls = registry[args.name]
     mine = own.get(args.name, cls() if cls is not None else None)  # defaults when absent
     study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None),
-                  nproc=nproc, name=args.name, own=mine)  # fmt: skip
+                  nproc=nproc, name=args.name, own=mine, executor=getattr(args, "executor", None),
+                  address=getattr(args, "address", None))  # fmt: skip
     study.train_config()  # fail now, not after the build, on a bad [train] section
     study.eval_config(["sph"])
     check = getattr(mine, "check", None)
@@ -388,7 +399,7 @@ def eval_cell(
     def compute() -> dict:
         from labelkit.closed_loop.run import run_eval
 
-        report = run_eval(cfg, study.out / "eval" / key)
+        report = run_eval(cfg, study.out / "eval" / key)  # resumes a cell cut short
         cell_summary(f"eval cell {key}", str(report), study.out / "eval" / key)
         return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
 
@@ -396,7 +407,9 @@ def eval_cell(
     return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
 
 
-RUN_ONLY_EVAL_FIELDS = ("workers", "progress", "frames_episodes", "record")
+RUN_ONLY_EVAL_FIELDS = (
+    "workers", "executor", "address", "progress", "frames_episodes", "record", "cost",
+)  # fmt: skip
 """``[eval]`` fields that do not change results: a cell made with other values is reused."""
 
 

@@ -52,9 +52,12 @@ _RUN_ONLY = (
     "difficulties",
     "interval",
     "workers",
+    "executor",
+    "address",
     "progress",
     "frames_episodes",
     "record",
+    "cost",
 )
 """EvalConfig fields that do not change a cell's numbers (or are set per cell)."""
 
@@ -82,16 +85,10 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     digest = config_digest(cfg)
     cells: dict[tuple[str, int, str], dict] = {}
-    for interval in intervals:  # interval 1 of every policy first: the paper's Table 1
-        for policy in cfg.policies:
-            for difficulty in cfg.difficulties:
-                key = f"{policy_slug(policy)}-k{interval}-{difficulty}-{digest}"
-                sub = dataclasses.replace(
-                    cfg, policies=[policy], difficulties=[difficulty], interval=interval
-                )
-                cells[policy, interval, difficulty] = cached_cell(
-                    out, key, lambda sub=sub, key=key: _run_cell(sub, out / "runs" / key)
-                )
+    for key, sub in _cells(cfg, intervals):
+        cells[sub.policies[0], sub.interval, sub.difficulties[0]] = cached_cell(
+            out, key, lambda sub=sub, key=key: _run_cell(sub, out / "runs" / key)
+        )
     table = replanning_table(cfg, intervals, cells)
     failures = failures_table(cfg, intervals, cells)
     paths = write_table(out, "replanning", table, extra={"config_digest": digest},
@@ -111,10 +108,39 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cells(cfg: EvalConfig, intervals: list[int]) -> list[tuple[str, EvalConfig]]:
+    """(cell key, its config) of every (interval, policy, difficulty); interval 1 of every
+    policy first: the paper's Table 1."""
+    digest = config_digest(cfg)
+    cells = []
+    for interval in intervals:
+        for policy in cfg.policies:
+            for difficulty in cfg.difficulties:
+                key = f"{policy_slug(policy)}-k{interval}-{difficulty}-{digest}"
+                sub = dataclasses.replace(
+                    cfg, policies=[policy], difficulties=[difficulty], interval=interval
+                )
+                cells.append((key, sub))
+    return cells
+
+
+def plan_cells(args: argparse.Namespace) -> list[tuple[EvalConfig, Path, bool]]:
+    """Every eval cell of the study: (config, folder, whether its result is kept)."""
+    cfg, intervals = _load(args)
+    out = Path(args.out)
+    return [
+        (sub, out / "runs" / key, (out / "cells" / f"{key}.json").is_file())
+        for key, sub in _cells(cfg, intervals)
+    ]
+
+
 def _load(args: argparse.Namespace) -> tuple[EvalConfig, list[int]]:
     overrides = list(getattr(args, "overrides", None) or [])
     if getattr(args, "workers", None):
         overrides.append(f"workers={args.workers}")
+    for name in ("executor", "address"):
+        if getattr(args, name, None):
+            overrides.append(f"{name}={json.dumps(getattr(args, name))}")
     try:
         cfg = load_config(EvalConfig, args.config, section="eval", overrides=overrides)
         data = load_toml(args.config) if args.config else {}
