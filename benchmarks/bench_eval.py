@@ -13,7 +13,7 @@ of bodies, and the CPU ratio. ``--compare`` runs the whole suite with both setti
 the same held-out seeds and prints, per difficulty and policy, SR, OD, failure causes,
 physics steps and CPU seconds per episode before and after.
 
-Runs ``labelkit.closed_loop.run_eval`` (the default protocol: 6D approach, covered picks
+Runs ``labelkit.evaluation.run_eval`` (the default protocol: 6D approach, covered picks
 attempted physically, every object in reach at the start, physical success rule; the
 default ``SimConfig`` scenes, held-out base seed) and prints one Markdown table: our SR /
 RC / OD / Succ / Fail / LD / FPS (mean ± std over episodes), refusals and seconds per
@@ -34,8 +34,9 @@ import time
 from pathlib import Path
 
 from generators.sim.config import SimConfig
-from labelkit.closed_loop import EvalConfig, run_eval
+from labelkit.closed_loop import EvalConfig
 from labelkit.closed_loop.config import legacy_config as legacy
+from labelkit.evaluation import run_eval
 
 PAPER_SR = {
     ("random", "easy"): 75.50,

@@ -352,7 +352,8 @@ def apply_eval_flags(cfg, args: argparse.Namespace):
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from labelkit.closed_loop.config import EvalConfig
-    from labelkit.closed_loop.run import check_episodes, run_eval
+    from labelkit.closed_loop.run import check_episodes
+    from labelkit.evaluation import run_eval
 
     if args.episodes is not None:
         check_episodes(args.episodes, "--episodes")

@@ -16,8 +16,9 @@ from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.episode import CLEARED, run_episode
 from labelkit.closed_loop.metrics import levenshtein, summarize
 from labelkit.closed_loop.policies import POLICIES, make_policy
-from labelkit.closed_loop.run import EpisodeTask, run_eval, run_one
+from labelkit.closed_loop.run import EpisodeTask, run_one
 from labelkit.closed_loop.scenes import BoxScenes, stacked_boxes
+from labelkit.evaluation import run_eval
 from labelkit.picking.config import PickConfig, SimSettings
 from labelkit.picking.outcomes import CONTACT_OTHER, NOT_EXPOSED, SUCCESS
 from labelkit.picking.world import BoxSpec, build_box_world

@@ -23,8 +23,8 @@ from labelkit.closed_loop.episode import (
     _State,
     run_episode,
 )
-from labelkit.closed_loop.run import run_eval
 from labelkit.closed_loop.scenes import BoxScenes, GeneratedScenes
+from labelkit.evaluation import run_eval
 from labelkit.picking.attempt import attempt_pick
 from labelkit.picking.config import PickConfig, SimSettings
 from labelkit.picking.outcomes import CONTACT_OTHER, DROPPED, NOT_EXPOSED, SUCCESS, SURFACE_TILT

@@ -87,8 +87,8 @@ def _run_eval(config: Path, out: Path, workers: int = 1, **changes):
     import dataclasses
 
     from labelkit.closed_loop.config import EvalConfig
-    from labelkit.closed_loop.run import run_eval
     from labelkit.config import load_config
+    from labelkit.evaluation import run_eval
 
     cfg = load_config(EvalConfig, config, section="eval", overrides=[])
     return run_eval(dataclasses.replace(cfg, workers=workers, **changes), out)

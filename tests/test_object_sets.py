@@ -231,7 +231,7 @@ def test_every_number_in_a_set_file_is_checked_like_an_inline_one(
 
 def test_one_eval_episode_runs_in_the_tray(tmp_path):
     from labelkit.closed_loop.config import EvalConfig
-    from labelkit.closed_loop.run import run_eval
+    from labelkit.evaluation import run_eval
 
     scene = _tray_cfg(workspace_fill_rounds=12)
     cfg = EvalConfig(policies=["sph"], difficulties=["easy"], episodes=1, scene=scene,

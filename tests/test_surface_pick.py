@@ -20,8 +20,8 @@ from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.observation import observe
 from labelkit.closed_loop.policies import make_policy, refine_mode
 from labelkit.closed_loop.report import display_name, policy_group
-from labelkit.closed_loop.run import run_eval
 from labelkit.closed_loop.scenes import BoxScenes
+from labelkit.evaluation import run_eval
 from labelkit.picking.approach import pick_face
 from labelkit.picking.config import PickConfig, SimSettings
 from labelkit.picking.surface import (

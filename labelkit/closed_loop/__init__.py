@@ -80,11 +80,11 @@ _EXPORTS = {
     "Policy": "labelkit.closed_loop.policies",
     "make_policy": "labelkit.closed_loop.policies",
     "EvalReport": "labelkit.closed_loop.run",
-    "run_eval": "labelkit.closed_loop.run",
 }
 """The package's names, each imported from its module on first use (PEP 562), so that
 importing one sub-module (``labelkit.picking.geometry`` for the physics labeller)
-does not load the whole evaluator and pybullet."""
+does not load the whole evaluator and pybullet. ``run_eval``, which runs an evaluation
+through the runner, is in ``labelkit.evaluation``."""
 
 __all__ = sorted(_EXPORTS)
 

@@ -1,4 +1,6 @@
-"""``run_eval``: every (policy, difficulty, episode) of an ``EvalConfig``, in worker processes.
+"""One closed-loop episode of an evaluation (``run_one``) and the evaluation folder's layout;
+``labelkit.stages.evaluate.run_eval`` runs every (policy, difficulty, episode) of an
+``EvalConfig`` through the runner.
 
 Output folder::
 
@@ -40,7 +42,7 @@ from labelkit.closed_loop.policies import make_policy, refine_mode
 from labelkit.closed_loop.report import ResultRow, markdown
 from labelkit.closed_loop.scenes import SceneSource
 from labelkit.config import to_dict
-from labelkit.errors import StepFailed, UsageError
+from labelkit.errors import UsageError
 from labelkit.viz.episode import recorder_for
 from schemas.records import DIFFICULTIES
 
@@ -154,56 +156,7 @@ def tasks_of(cfg: EvalConfig) -> Iterator[EpisodeTask]:
                 yield EpisodeTask(p, d, e, frames=e < cfg.frames_episodes)
 
 
-def run_eval(cfg: EvalConfig, out_dir: str | Path, scenes: SceneSource | None = None) -> EvalReport:
-    """Run (or resume) the evaluation and write logs and tables under ``out_dir``.
-
-    Episodes are the shards of the ``eval`` stage (``labelkit.stages.evaluate``) and run
-    through ``labelkit.runner`` on ``cfg.executor`` with ``cfg.workers``: committed
-    episodes are skipped, interrupted ones redone, and the tables are rebuilt from the
-    logs. Raises ``StepFailed`` when episodes failed (the rest stay committed; a rerun
-    retries them) and ``ManifestMismatch`` before any write when ``out_dir`` holds an
-    evaluation of another protocol.
-
-    scenes: defaults to ``GeneratedScenes(cfg.scene, cfg.base_seed)`` cached in
-    ``OUT/scenes``; tests pass hand-built ``BoxScenes``.
-    """
-    from labelkit.executors import make_executor
-    from labelkit.runner import StageRun, open_run, run_chain
-    from labelkit.stages.registry import stage_module
-
-    check_episodes(cfg.episodes)
-    out = Path(out_dir)
-    plan = stage_module("eval").prepare(cfg, out, {})  # every policy made: fail fast
-    if scenes is not None:
-        plan.extra["_scenes"] = scenes
-    run = StageRun("eval", cfg, out, plan=plan)
-    open_run(run, None, progress=cfg.progress)  # the manifest, checked before any write
-    _write_config(cfg, out)
-    executor = make_executor(
-        cfg.executor, cfg.workers, cfg.address or None, inline_one=True, max_retries=RAY_RETRIES
-    )
-    try:
-        summary = run_chain([run], executor, progress=cfg.progress)
-    except KeyboardInterrupt:
-        executor.terminate()  # Ctrl-C: end the workers now, not after their episodes
-        raise
-    finally:
-        executor.close()
-    summary.title = f"eval summary ({out})"
-    if summary.failures:
-        first = run.failed[0].error.strip().splitlines()[-1]
-        raise StepFailed(
-            f"{len(run.failed)} of {plan.num_shards} episodes failed (first: {first}); the "
-            f"others are committed in {out}: rerun the same command to retry the failed ones"
-        )
-    return EvalReport(plan.extra["_rows"], out, summary.format())
-
-
-RAY_RETRIES = 3
-"""Ray task retries of an episode (as ``[build] max_retries``): episodes are idempotent."""
-
-
-def _write_config(cfg: EvalConfig, out: Path) -> None:
+def write_config(cfg: EvalConfig, out: Path) -> None:
     import os
 
     import pybullet

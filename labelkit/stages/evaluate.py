@@ -1,6 +1,6 @@
 """The closed-loop evaluation as a runner stage: one episode per shard.
 
-``labelkit eval`` (``labelkit.closed_loop.run.run_eval``) and every eval cell of a study
+``labelkit eval`` (``labelkit.evaluation.run_eval``) and every eval cell of a study
 run through ``labelkit.runner`` like a build's stages, so they get its executors (the
 local pool or Ray, ``--workers``, ``--executor``, ``--address``), its retries, its
 progress bar, its orphan handling, its Ctrl-C and its summary.
@@ -31,7 +31,11 @@ from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.failure_chart import write_failure_chart
 from labelkit.closed_loop.metrics import EpisodeMetrics
 from labelkit.closed_loop.report import ResultRow, aggregate, csv_text, markdown, results_json
-from labelkit.closed_loop.run import EpisodeTask, episode_path, run_one
+from labelkit.closed_loop.run import (
+    EpisodeTask,
+    episode_path,
+    run_one,
+)
 from labelkit.closed_loop.scenes import GeneratedScenes
 from labelkit.manifest import read_manifest
 from labelkit.stages.base import StagePlan, StageSpec

@@ -390,21 +390,26 @@ def eval_cell(
 ) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
     ``scene``: another ``[eval.scene]`` (``Study.eval_config``); ``pick``: ``[eval.pick]``
-    fields replaced for this cell (the generalisation study's ideal-suction row)."""
+    fields replaced for this cell (the generalisation study's ideal-suction row). Its
+    episodes go to ``DIR/eval/<key>-<settings hash>`` and are committed one by one, so a
+    study killed mid-cell redoes only the episodes it had not committed."""
 
     cfg = study.eval_config([policy], difficulties, scene)
     if pick:
         cfg = dataclasses.replace(cfg, pick=dataclasses.replace(cfg.pick, **pick))
 
-    def compute() -> dict:
-        from labelkit.closed_loop.run import run_eval
+    protocol = {k: v for k, v in to_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
+    name = f"{key}-{settings_hash(protocol)}"
+    folder = study.out / "eval" / name  # a cell's own folder: other settings, another one
 
-        report = run_eval(cfg, study.out / "eval" / key)  # resumes a cell cut short
-        cell_summary(f"eval cell {key}", str(report), study.out / "eval" / key)
+    def compute() -> dict:
+        from labelkit.evaluation import run_eval
+
+        report = run_eval(cfg, folder)  # resumes a cell cut short, episode by episode
+        cell_summary(f"eval cell {key}", str(report), folder)
         return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
 
-    protocol = {k: v for k, v in to_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
-    return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
+    return cached_cell(study.out, f"eval-{name}", compute)
 
 
 RUN_ONLY_EVAL_FIELDS = (

@@ -29,9 +29,10 @@ from pathlib import Path
 
 from labelkit.closed_loop.config import PAPER_INTERVALS, EvalConfig
 from labelkit.closed_loop.report import FAILURE_COLUMNS, display_name, privilege_mark
-from labelkit.closed_loop.run import policy_slug, run_eval
+from labelkit.closed_loop.run import policy_slug
 from labelkit.config import ConfigError, load_config, load_toml, to_dict
 from labelkit.errors import UsageError
+from labelkit.evaluation import run_eval
 from labelkit.studies.library import parse_study_section
 from labelkit.studies.report import (
     PAPER_RESULTS,
