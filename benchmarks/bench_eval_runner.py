@@ -88,7 +88,7 @@ def main() -> int:
             _run(REPO, config, warm, "runner")
             runs = {}
             for name, root in (("baseline", base), ("runner", REPO)):
-                out = tmp / name
+                out = tmp / f"out-{name}"
                 out.mkdir()
                 os.symlink(warm / "scenes", out / "scenes")
                 runs[name] = _run(root, config, out, name)
