@@ -260,8 +260,8 @@ def recipe_run(args, dev: torch.device) -> dict:
 
     from labelkit.cli import main as labelkit
     from labelkit.closed_loop.config import EvalConfig
-    from labelkit.closed_loop.run import run_eval
     from labelkit.config import load_config
+    from labelkit.evaluation import run_eval
     from labelkit.ordermind.evaluation import evaluate
     from labelkit.ordermind.run_log import read_summary, steady_rate
 

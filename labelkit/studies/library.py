@@ -186,10 +186,20 @@ class Study:
             data["difficulties"] = difficulties
         if self.workers:
             data["workers"] = self.workers
+        if self.executor:
+            data["executor"] = self.executor
+        if self.address:
+            data["address"] = self.address
         return from_dict(EvalConfig, data, where=f"{self.config_path} [eval]")
 
     nproc: int | None = None
     """Data-parallel processes for each training cell (``--nproc``; None or 1: in this process)."""
+
+    executor: str | None = None
+    """Where eval cells run their episodes (``--executor``; None: ``[eval] executor``)."""
+
+    address: str | None = None
+    """The Ray cluster of ``--executor ray`` (``--address``)."""
 
     name: str = "main"
     """The running study's name (``labelkit.studies.STUDIES``; its section ``[study.NAME]``)."""
@@ -250,7 +260,8 @@ def load_study(args: argparse.Namespace) -> Study:
     cls = registry[args.name]
     mine = own.get(args.name, cls() if cls is not None else None)  # defaults when absent
     study = Study(Path(args.out), Path(args.config), data, settings, getattr(args, "workers", None),
-                  nproc=nproc, name=args.name, own=mine)  # fmt: skip
+                  nproc=nproc, name=args.name, own=mine, executor=getattr(args, "executor", None),
+                  address=getattr(args, "address", None))  # fmt: skip
     study.train_config()  # fail now, not after the build, on a bad [train] section
     study.eval_config(["sph"])
     check = getattr(mine, "check", None)
@@ -391,24 +402,31 @@ def eval_cell(
 ) -> dict:
     """Closed-loop rows of one policy (``{difficulty: ResultRow.to_json()}``), once;
     ``scene``: another ``[eval.scene]`` (``Study.eval_config``); ``pick``: ``[eval.pick]``
-    fields replaced for this cell (the generalisation study's ideal-suction row)."""
+    fields replaced for this cell (the generalisation study's ideal-suction row). Its
+    episodes go to ``DIR/eval/<key>-<settings hash>`` and are committed one by one, so a
+    study killed mid-cell redoes only the episodes it had not committed."""
 
     cfg = study.eval_config([policy], difficulties, scene)
     if pick:
         cfg = dataclasses.replace(cfg, pick=dataclasses.replace(cfg.pick, **pick))
 
-    def compute() -> dict:
-        from labelkit.closed_loop.run import run_eval
+    protocol = {k: v for k, v in set_fields_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
+    name = f"{key}-{settings_hash(protocol)}"
+    folder = study.out / "eval" / name  # a cell's own folder: other settings, another one
 
-        report = run_eval(cfg, study.out / "eval" / key)
-        cell_summary(f"eval cell {key}", str(report), study.out / "eval" / key)
+    def compute() -> dict:
+        from labelkit.evaluation import run_eval
+
+        report = run_eval(cfg, folder)  # resumes a cell cut short, episode by episode
+        cell_summary(f"eval cell {key}", str(report), folder)
         return {"policy": policy, "rows": {r.difficulty: r.to_json() for r in report.rows}}
 
-    protocol = {k: v for k, v in set_fields_dict(cfg).items() if k not in RUN_ONLY_EVAL_FIELDS}
-    return cached_cell(study.out, f"eval-{key}-{settings_hash(protocol)}", compute)
+    return cached_cell(study.out, f"eval-{name}", compute)
 
 
-RUN_ONLY_EVAL_FIELDS = ("workers", "progress", "frames_episodes", "record")
+RUN_ONLY_EVAL_FIELDS = (
+    "workers", "executor", "address", "progress", "frames_episodes", "record", "cost",
+)  # fmt: skip
 """``[eval]`` fields that do not change results: a cell made with other values is reused."""
 
 

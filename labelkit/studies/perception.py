@@ -58,7 +58,7 @@ import numpy as np
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.perception_config import PerceptionConfig
 from labelkit.closed_loop.report import FAILURE_COLUMNS
-from labelkit.closed_loop.run import policy_slug, run_eval
+from labelkit.closed_loop.run import policy_slug
 from labelkit.config import (
     ConfigError,
     apply_override,
@@ -69,7 +69,8 @@ from labelkit.config import (
     to_dict,
 )
 from labelkit.errors import EXIT_OK, UsageError
-from labelkit.studies.library import cell_text, parse_study_section
+from labelkit.evaluation import run_eval
+from labelkit.studies.library import RUN_ONLY_EVAL_FIELDS, cell_text, parse_study_section
 from labelkit.studies.report import (
     Table,
     cached_cell,
@@ -84,7 +85,7 @@ NAMES = {"fit:sph": "Fit+SPH", "sph": "GT+SPH", "random": "GT+random"}
 
 _LEVEL_NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
 
-_RUN_ONLY = ("policies", "difficulties", "workers", "progress", "frames_episodes", "record")
+_RUN_ONLY = ("policies", "difficulties", *RUN_ONLY_EVAL_FIELDS)
 """``EvalConfig`` fields that do not change a cell's numbers (or are set per cell)."""
 
 
