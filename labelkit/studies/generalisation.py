@@ -33,18 +33,8 @@ from typing import Any
 from labelkit.closed_loop.report import privilege_mark
 from labelkit.errors import EXIT_OK
 from labelkit.studies.labels import LABEL_SETS, check_labelers, label_benchmark
-from labelkit.studies.library import (
-    Study,
-    build_benchmark,
-    cell_text,
-    eval_cell,
-    failures_table,
-    laid_out,
-    load_study,
-    section_of,
-    train_cell,
-    write_sr_plot,
-)
+from labelkit.studies.layout import cell_text, failures_table, laid_out, section_of, write_sr_plot
+from labelkit.studies.library import Study, build_benchmark, eval_cell, load_study, train_cell
 from labelkit.studies.report import (
     PAPER_GENERALISATION,
     Table,

@@ -25,15 +25,14 @@ from pathlib import Path
 
 from labelkit.config import from_dict
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
+from labelkit.studies.layout import cell_text, write_sr_plot
 from labelkit.studies.library import (
     Study,
     build_benchmark,
-    cell_text,
     eval_cell,
     load_study,
     settings_hash,
     train_cell,
-    write_sr_plot,
 )
 from labelkit.studies.report import Table, write_table
 

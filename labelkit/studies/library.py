@@ -4,8 +4,7 @@
   and the running study's own ``[study.NAME]``) parsed and checked before any work;
 - ``build_benchmark``, ``train_cell``, ``eval_cell``: the steps, each a cell kept in
   ``DIR/cells/`` and reused on rerun (``settings_hash`` names the settings it was made with);
-- ``cell_text``, ``failures_table``, ``laid_out``, ``section_of``, ``write_sr_plot``:
-  rows and tables in the paper's layout.
+- rows and tables in the paper's layout from those cells: ``labelkit.studies.layout``.
 
 ``[study]`` holds the settings every model study shares (``StudySettings``). A study
 with settings of its own declares a dataclass ``SETTINGS`` in its module, read from
@@ -26,12 +25,6 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from labelkit.closed_loop.metrics import format_mean_std
-from labelkit.closed_loop.report import (
-    FAILURE_COLUMNS,
-    POLICY_GROUPS,
-    policy_group,
-)
 from labelkit.config import (
     ConfigError,
     apply_override,
@@ -44,11 +37,7 @@ from labelkit.config import (
 )
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
 from labelkit.studies.report import (
-    Table,
     cached_cell,
-    failure_cells,
-    plot_series,
-    sr_point,
 )
 
 
@@ -338,6 +327,10 @@ def train_cell(study: Study, key: str, cfg, benchmark: Path) -> dict:
     return cached_cell(study.out, f"train-{name}", compute)
 
 
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
 def val_pick(v) -> dict | None:
     """The pick-face errors of a ``Validation`` as plain data (NaN as None); None for a
     model that detects nothing (privileged) or no validation."""
@@ -435,61 +428,6 @@ def settings_hash(*parts: object) -> str:
     changed ``[train]`` or ``[eval]`` section, or another benchmark, makes a new cell."""
     text = json.dumps(parts, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
-
-
-# ----------------------------------------------------------------------------- table
-
-
-def cell_text(row: dict | None, name: str, digits: int = 1) -> str:
-    """``mean ± std`` of metric ``name`` in a ``ResultRow.to_json()`` dict ('' if absent)."""
-    if not row:
-        return ""
-    count = int(row.get("episodes") or -1)
-    return format_mean_std(row.get(name), row.get(f"{name}_std"), count, digits)
-
-
-def _finite(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
-
-
-def failures_table(study: Study, evals: dict[str, dict]) -> Table:
-    """Why picks fail, per framework and difficulty: failed attempts per episode by cause
-    group, the commonest causes, and the perception errors (``failure_cells``)."""
-    eval_cfg = study.eval_config(["sph"])
-    rows, sections = [], []
-    for name in laid_out(evals):
-        per = evals[name]["rows"]
-        for d in eval_cfg.difficulties:
-            row = per.get(d)
-            rows.append([name, d, *failure_cells(row)])
-            sections.append(section_of(evals[name]))
-    notes = [
-        "Failed attempts per episode by cause group: seal (no_seal:*), grip (seal_lost:*, "
-        "dropped), aim (missed, no_contact), ordering (contact_other, "
-        "collision_at_prepick), refusal (surface_tilt, out_of_workspace, not_exposed); "
-        "errors are means over the attempts (cm, degrees), ± std over episodes.",
-    ]
-    return Table("Why picks fail", ["Framework", "Difficulty", *FAILURE_COLUMNS], rows, notes,
-                 sections=sections)  # fmt: skip
-
-
-def section_of(cell: dict) -> str:
-    """The Table 1 section title of an eval cell (``closed_loop.report.policy_group``)."""
-    privileged = bool(next(iter(cell["rows"].values()), {}).get("privileged"))
-    return POLICY_GROUPS[policy_group(cell["policy"], privileged)]
-
-
-def laid_out(evals: dict[str, dict]) -> list[str]:
-    """The names of ``evals`` by Table 1 section, keeping their order within a section."""
-    rank = {title: i for i, title in enumerate(POLICY_GROUPS.values())}
-    return sorted(evals, key=lambda name: rank[section_of(evals[name])])
-
-
-def write_sr_plot(study: Study, name: str, title: str, evals: dict[str, dict]) -> Path:
-    """``DIR/<name>.png``: each eval cell's SR (x: the cells, one line per difficulty)."""
-    difficulties = study.eval_config(["sph"]).difficulties
-    series = {d: [sr_point(c["rows"].get(d)) for c in evals.values()] for d in difficulties}
-    return plot_series(study.out / f"{name}.png", title, "policy", "SR (%)", list(evals), series)
 
 
 # ----------------------------------------------------------------------------- TOML

@@ -17,9 +17,9 @@ import argparse
 from dataclasses import dataclass, field
 
 from labelkit.errors import EXIT_OK
+from labelkit.studies.layout import cell_text
 from labelkit.studies.library import (
     build_benchmark,
-    cell_text,
     check_difficulty,
     eval_cell,
     load_study,

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelkit.errors import EXIT_OK, StepFailed, UsageError
+from labelkit.studies.layout import cell_text
 from labelkit.studies.library import (
     Study,
     build_benchmark,
-    cell_text,
     eval_cell,
     load_study,
     settings_hash,

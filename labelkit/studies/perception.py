@@ -70,7 +70,8 @@ from labelkit.config import (
 )
 from labelkit.errors import EXIT_OK, UsageError
 from labelkit.evaluation import run_eval
-from labelkit.studies.library import RUN_ONLY_EVAL_FIELDS, cell_text, parse_study_section
+from labelkit.studies.layout import cell_text
+from labelkit.studies.library import RUN_ONLY_EVAL_FIELDS, parse_study_section
 from labelkit.studies.report import (
     Table,
     cached_cell,
