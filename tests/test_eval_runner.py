@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from labelkit.closed_loop.report import TIMING_FIELDS
+from tests.fixtures import sigint_as_in_a_terminal
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -52,6 +53,7 @@ def _start(args: list[str], cwd: Path) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,  # its own process group, as a shell gives a job
+        preexec_fn=sigint_as_in_a_terminal,
     )
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.fixtures import tiny_config
+from tests.fixtures import sigint_as_in_a_terminal, tiny_config
 
 psutil = pytest.importorskip("psutil")
 REPO = Path(__file__).resolve().parents[1]
@@ -140,7 +140,9 @@ def _pool_workers(proc: subprocess.Popen) -> list:
     [("build", "1"), ("build", "2"), ("generate", "1"), ("generate", "2")],
 )
 def test_ctrl_c_of_a_pooled_command_exits_130_and_leaves_nothing(tmp_path, command, workers):
-    cfg = tiny_config(tmp_path, easy=8, moderate=4)
+    # enough scenes that the command is still running a second after its first worker
+    # (or, inline, its output folder) appears: 12 samples ran out in under a second
+    cfg = tiny_config(tmp_path, easy=48, moderate=24)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     args = [sys.executable, "-m", "labelkit.cli", command, str(cfg), "--out", str(tmp_path / "o")]
     proc = subprocess.Popen(
@@ -151,6 +153,7 @@ def test_ctrl_c_of_a_pooled_command_exits_130_and_leaves_nothing(tmp_path, comma
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,  # its own process group, as a shell gives a job
+        preexec_fn=sigint_as_in_a_terminal,
     )
     seen: list = []
     try:

@@ -174,7 +174,7 @@ def test_walls_and_object_counts_are_refused_on_every_path_that_builds_a_scene(t
         (["eval", "--policy", "sph", "--set", 'scene.support="tray"', "--set",
           "scene.tray_wall_height=10.0"], "tray_wall_height"),
         (["study", "generalisation", REPO / "configs" / "generalisation.toml", "--set",
-          'study.reference_scene={support="tray", tray_wall_height=1.5}'], "tray_wall_height"),
+          'study.generalisation.reference_scene={support="tray", tray_wall_height=1.5}'], "tray_wall_height"),
     ]  # fmt: skip
     for args, needle in cases:
         assert main([str(a) for a in args] + ["--out", str(tmp_path / "o")]) == 2, args
