@@ -296,8 +296,9 @@ def _stage_lines(run: StageRun) -> list[str]:
     cpu = sum(r.cpu_seconds for r in ran)
     size = sum(r.bytes for r in ran)
     cost = sum(float(r.stats.get("cost_usd", 0.0)) for r in ran)
+    unit = stage_module(run.name).STAGE.unit
     lines = [
-        f"  {run.name:9s} {len(run.done)}/{run.plan.num_shards} shards ({len(ran)} written, "
+        f"  {run.name:9s} {len(run.done)}/{run.plan.num_shards} {unit} ({len(ran)} written, "
         f"{len(run.done) - len(ran)} already done, {len(fails)} failed), {rows} new rows, {size / 1e6:.1f} MB, "
         f"{cpu / 3600:.3f} core-h" + (f", ${cost:.2f}" if cost else "") + f" -> {run.out}"
     ]
@@ -312,7 +313,7 @@ def _stage_lines(run: StageRun) -> list[str]:
             + ", ".join(f"{k.replace('_', ' ')} {_fmt(v)}" for k, v in counts.items())
         )
     for r in fails:
-        lines.append(f"    shard {r.index} failed: {r.error.strip().splitlines()[-1]}")
+        lines.append(f"    {unit.rstrip('s')} {r.index} failed: {r.error.strip().splitlines()[-1]}")
     return lines
 
 

@@ -86,6 +86,7 @@ class StageSpec:
     in_build: bool = True
     help: str = ""
     input_help: str = ""
+    unit: str = "shards"
 
     @property
     def folder(self) -> str:

@@ -49,6 +49,7 @@ STAGE = StageSpec(
     sharding="source",
     in_build=False,
     help="closed-loop suction picking with replanning",
+    unit="episodes",
 )
 
 RESULT_FILES = ("results.md", "results.csv", "results.json", "failures.png")
