@@ -6,7 +6,9 @@ Times ``--episodes`` easy GT+SPH episodes (one worker, default protocol, scene s
 built once beforehand so both sides restore the same cached scenes) twice: through this
 checkout's runner (``labelkit.evaluation.run_eval``: a manifest commit, sha256 and
 lock per episode) and through the previous evaluator's own loop, a checkout of commit
-``--baseline`` in a temporary ``git worktree``, each in a fresh process. Prints each
+``--baseline`` in a temporary ``git worktree``, each in a fresh process; and, to tell the runner's own cost from the changes to the
+episode code since ``--baseline``, this checkout's ``run_one`` in the same plain loop
+("loop"). Prints each
 side's per-episode wall seconds (from the manifest for the runner, measured by the
 process around each episode for the baseline: both include the scene restore, the
 episode and its log) and the median over episodes of runner / baseline, paired by
@@ -87,20 +89,30 @@ def main() -> int:
             warm = tmp / "warm"  # build the scene snapshots once; both sides restore them
             _run(REPO, config, warm, "runner")
             runs = {}
-            for name, root in (("baseline", base), ("runner", REPO)):
+            sides = (("baseline", base, "baseline"), ("loop", REPO, "baseline"),
+                     ("runner", REPO, "runner"))  # fmt: skip
+            for name, root, mode in sides:
                 out = tmp / f"out-{name}"
                 out.mkdir()
                 os.symlink(warm / "scenes", out / "scenes")
-                runs[name] = _run(root, config, out, name)
+                runs[name] = _run(root, config, out, mode)
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)],
                            check=False, capture_output=True)  # fmt: skip
-    ratios = [r / b for r, b in zip(runs["runner"], runs["baseline"], strict=True)]
+
+    def overhead(a: str, b: str) -> float:
+        return statistics.median(x / y for x, y in zip(runs[a], runs[b], strict=True)) - 1
+
     load = os.getloadavg()
     for name, seconds in runs.items():
         print(f"{name:9s} median {statistics.median(seconds):.3f} s/episode, "
               f"total {sum(seconds):.1f} s over {len(seconds)} episodes")  # fmt: skip
-    print(f"per-episode overhead (median runner / baseline): {statistics.median(ratios) - 1:+.1%}")
+    print(f"per-episode overhead (median runner / baseline): {overhead('runner', 'baseline'):+.1%}")
+    print(
+        f"  of which this checkout's episode code (loop / baseline): "
+        f"{overhead('loop', 'baseline'):+.1%}"
+    )
+    print(f"  and the runner itself (runner / loop, same code): {overhead('runner', 'loop'):+.1%}")
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs"
           + (" (busy machine: figures inflated and noisy)" if load[0] > 2 else ""))  # fmt: skip
     return 0
