@@ -108,6 +108,9 @@ def test_summaries_say_rates_with_digits_and_why_tau_is_missing(tmp_path):
                       samples_per_s=0.42, validation=v)  # fmt: skip
     text = str(res)
     assert "0.42 samples/s" in text and "nan" not in text
+    assert "metrics       none written (no epoch ended" in text  # no metrics.csv in tmp_path
+    (tmp_path / "metrics.csv").write_text("stage,epoch\n")
+    assert f"metrics       {tmp_path / 'metrics.csv'}" in str(res)
     assert "Kendall tau n/a (no predicted order shares 2 or more objects), top-1 n/a" in text
     assert "123 samples/s" in str(dataclasses.replace(res, samples_per_s=123.4))
     picked = Validation(4, 0.5, 1.0, 0.6, pick_matched=12, pick_centre_median=0.0375,

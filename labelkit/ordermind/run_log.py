@@ -60,7 +60,12 @@ class TrainResult:
             parts = ", ".join(f"{k} {v:.4f}" for k, v in self.final.items())
             lines.append(f"  final losses  {parts}")
         lines.append(f"  checkpoint    {self.last_checkpoint or '(none written)'}")
-        lines.append(f"  metrics       {self.metrics_csv}")
+        if self.metrics_csv.is_file():
+            lines.append(f"  metrics       {self.metrics_csv}")
+        else:  # rows are written as epochs end: a run of a few steps may end none
+            lines.append(
+                "  metrics       none written (no epoch ended; metrics.csv has a row per epoch)"
+            )
         v = self.validation
         if v is None:
             lines.append("  validation    no val rows in this benchmark")
