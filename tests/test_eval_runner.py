@@ -8,14 +8,13 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from labelkit.closed_loop.report import TIMING_FIELDS
-from tests.fixtures import sigint_as_in_a_terminal
+from tests.fixtures import start_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,17 +43,7 @@ def _config(tmp_path: Path, episodes: int) -> Path:
 
 
 def _start(args: list[str], cwd: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "TQDM_DISABLE": "1"}
-    return subprocess.Popen(
-        [sys.executable, "-m", "labelkit.cli", *args],
-        cwd=cwd,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,  # its own process group, as a shell gives a job
-        preexec_fn=sigint_as_in_a_terminal,
-    )
+    return start_cli(args, cwd, TQDM_DISABLE="1")
 
 
 def _committed(folder: Path) -> dict:

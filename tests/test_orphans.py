@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.fixtures import sigint_as_in_a_terminal, tiny_config
+from tests.fixtures import start_cli, tiny_config
 
 psutil = pytest.importorskip("psutil")
 REPO = Path(__file__).resolve().parents[1]
@@ -143,18 +143,8 @@ def test_ctrl_c_of_a_pooled_command_exits_130_and_leaves_nothing(tmp_path, comma
     # enough scenes that the command is still running a second after its first worker
     # (or, inline, its output folder) appears: 12 samples ran out in under a second
     cfg = tiny_config(tmp_path, easy=48, moderate=24)
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    args = [sys.executable, "-m", "labelkit.cli", command, str(cfg), "--out", str(tmp_path / "o")]
-    proc = subprocess.Popen(
-        [*args, "--workers", workers],
-        cwd=tmp_path,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,  # its own process group, as a shell gives a job
-        preexec_fn=sigint_as_in_a_terminal,
-    )
+    args = [command, str(cfg), "--out", str(tmp_path / "o"), "--workers", workers]
+    proc = start_cli(args, tmp_path)
     seen: list = []
     try:
         deadline = time.monotonic() + 120
