@@ -46,6 +46,12 @@ class EvalCost:
     one saved plan frame (PNG) per image pixel; a frame is saved per decision of the
     first ``frames_episodes`` episodes. recording_bytes_per_object: a Rerun recording
     (``[eval.record]``) per object of the scene.
+
+    Sizes measured on the 20-episode runs of BENCHMARKS.md (2026-12-22): logs take 1.2 kB
+    per object for GT+SPH, 1.4-2.1 kB for GT+random and about 8 kB for a vision model's
+    policy, whose plans list every detection (the 2.5 kB default sits between the GT
+    policies and under the vision one); a 352 x 256 plan frame takes 0.54 bytes per
+    pixel (median of 488). The recording size is not measured yet.
     """
 
     cpu_s_gt: dict[str, float] = field(default_factory=lambda: dict(MEASURED_GT_CPU_S))
@@ -53,7 +59,7 @@ class EvalCost:
     reference_width: int = 352
     reference_height: int = 256
     log_bytes_per_object: float = 2.5e3
-    frame_bytes_per_pixel: float = 1.2
+    frame_bytes_per_pixel: float = 0.54
     recording_bytes_per_object: float = 60e3
 
     def __post_init__(self) -> None:
