@@ -26,7 +26,9 @@ Loop (``run_episode``):
    object had moved since the plan (``stale_cm``). Under the surface pick
    (``policies.refine_mode`` is ``surface``: an image policy) a detection's attempt
    reads its aim from the plan's depth image (``labelkit.picking.surface``; the
-   detection's mask when the policy has one). An image policy's attempt logs its aim
+   detection's mask when the policy has one); under ``point = "best_seal"`` its contact
+   point is chosen on that depth image (``labelkit.picking.sensed_contact``), whatever
+   the refine. An image policy's attempt logs its aim
    against the believed face (``refine_source``, ``refine_shift_cm``,
    ``refine_turn_deg``, ...: source ``believed`` and no shift under ``refine =
    "none"``); a privileged policy's records carry none of these fields.
@@ -302,7 +304,8 @@ def _replan(ctx: _Context, state: _State, records: list[dict]) -> None:
     state.consumed = set()
     state.since_plan = 0
     state.plans.append(ids)
-    if ctx.refine == "surface" and obs.frame is not None:
+    senses = ctx.refine == "surface" or cfg.pick.point == "best_seal"
+    if ctx.refine is not None and senses and obs.frame is not None:
         state.view = SurfaceView(obs.frame.depth, obs.intrinsics, obs.cam_to_world)
     record = {"event": "plan", "decision": decision, "plan": ids}
     if given:
@@ -356,9 +359,9 @@ def _attempt(
     before = world.positions()
     now = world.pose(entry.paired) if entry.paired in world.objects else None
     view = None
-    if refine == "surface" and named is None and state.view is not None:
+    if refine is not None and named is None and state.view is not None:
         view = dataclasses.replace(state.view, mask=entry.target.mask)
-    result = attempt_pick(world, cup, entry.target, pose[:3], cfg.pick, view)
+    result = attempt_pick(world, cup, entry.target, pose[:3], cfg.pick, view, refine)
     executed = result.outcome not in PRECHECK_OUTCOMES
     record = _attempt_record(len(state.attempts), result, executed, cfg.pick.cup_change_s)
     if refine is not None:

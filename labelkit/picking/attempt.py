@@ -12,15 +12,18 @@ here. Procedure (at the simulation's fixed step; every loop is capped in steps):
    largest whose sealing line fits the believed face and, mass known, holds it) and
    mounted. The **pick point** is the centre of the box's most upward face
    (``point = "face_centre"``) or the best-sealing contact point on it
-   (``"best_seal"``, ``contact.aim_point``; the first cup in the preference with one).
+   (``"best_seal"``; the first cup in the preference with one): scored on the true
+   shape for a named object (``contact.aim_point``), on the plan's depth image for a
+   detection given a ``SurfaceView`` (``sensed_contact.sensed_aim``).
    The **approach axis** is that face's normal (``PickConfig.approach = "normal"``, a 6D
    approach: the cup's axis, and so the end effector's orientation, follows the face) or
    world +z (``"vertical"``). ``surface_tilt`` if the axis would be further from vertical
    than the reach limit (``max_approach_tilt_deg``; ``max_surface_tilt_deg`` for the
    vertical cup, whose seal fails on tilted faces). These are the only refusals by
-   default: they depend on the target's own pose alone. Given a ``SurfaceView`` (the
-   surface pick, ``refine = "surface"``, an image policy's detection) the pick point and
-   the normal are the sensed surface's about that face centre (``surface.refine_face``).
+   default: they depend on the target's own pose alone. Under the surface pick
+   (``refine = "surface"``, an image policy's detection, given its ``SurfaceView``) the
+   pick point and the normal are the sensed surface's about that point
+   (``surface.refine_face``).
 2. **Cover test**: 1 + ``rim_rays`` rays are cast along the axis onto the face, one
    through the pick point and the others on the cup's rim around it. A ray whose first
    hit is another body at or above the face plane (less ``occluder_tolerance``) means
@@ -91,6 +94,7 @@ from labelkit.picking.outcomes import (
     PickResult,
 )
 from labelkit.picking.seal import load_failure, seal_failure
+from labelkit.picking.sensed_contact import sensed_aim
 from labelkit.picking.suction import SuctionCup
 from labelkit.picking.surface import SurfaceView, refine_face
 from labelkit.picking.targets import Target
@@ -105,23 +109,28 @@ def attempt_pick(
     park: np.ndarray,
     cfg: PickConfig,
     surface: SurfaceView | None = None,
+    refine: str | None = None,
 ) -> PickResult:
     """Attempt a pick under ``cfg`` (its motion and rules; the cup is the tool); the cup
     ends parked with its tip at ``park`` (3,) m.
 
     ``target``: an object id (aimed at its true pose now) or a plan ``Target`` (aimed at
     its believed box under ``aim = "plan"``). ``surface``: what the robot sensed, given
-    for a surface pick (``surface.refine_face``; the caller decides when: image policies
-    under ``refine = "surface"``): the pick point and normal are read from it, and
-    ``PickResult.refine`` logs them against the believed ones. On success the object
-    picked is removed from ``world``. The caller settles the scene.
+    for a detection (the caller decides when: an image policy's attempt). ``refine``:
+    that policy's aim (default ``cfg.refine``); under ``surface`` the pick point and
+    normal are read from the sensed surface (``surface.refine_face``) and
+    ``PickResult.refine`` logs them against the believed ones. Under ``point =
+    "best_seal"`` the contact point is chosen on it (``sensed_contact.sensed_aim``),
+    whatever the refine. On success the object picked is removed from ``world``. The
+    caller settles the scene.
     """
     aim = believed_target(world, target, cfg)
-    choice, point = _choose(world, aim, cfg)
+    choice, point = _choose(world, aim, cfg, surface)
     changed = cup.mount(choice.cup)
     refined = None
-    if surface is not None:
+    if surface is not None and (cfg.refine if refine is None else refine) == "surface":
         centre, normal = pick_face(aim.center, aim.quat, aim.extent)
+        centre = centre if point is None else point
         refined = refine_face(surface, centre, normal, choice.cup.seal_radius,
                               cfg.max_approach_tilt_deg)  # fmt: skip
     face = None if refined is None else (refined.point, refined.normal)
@@ -143,14 +152,25 @@ def attempt_pick(
     return result
 
 
-def _choose(world: EvalWorld, aim: Target, cfg: PickConfig) -> tuple[CupChoice, np.ndarray | None]:
+def _choose(
+    world: EvalWorld, aim: Target, cfg: PickConfig, surface: SurfaceView | None
+) -> tuple[CupChoice, np.ndarray | None]:
     """(the cup to mount, the contact point to aim at or None for the face centre):
     the tool's preferred cup (``tool.cup_preference``); under ``best_seal`` the first
-    cup in that order with a contact point that seals (``contact.aim_point``)."""
+    cup in that order with a contact point that seals, on the true shape for a named
+    object (``contact.aim_point``) or on ``surface`` for a detection
+    (``sensed_contact.sensed_aim``)."""
     prefs = cup_preference(cfg, face_sides(aim), _known_mass(world, aim), cfg.lift_accel)
+    named = aim.object_id in world.objects
+    if cfg.point != "best_seal" or (not named and surface is None):
+        return prefs[0], None
     for choice in prefs:
-        point = aim_point(world, aim, choice.cup, cfg)
-        if point is not None or cfg.point != "best_seal" or aim.object_id is None:
+        if named:
+            point = aim_point(world, aim, choice.cup, cfg)
+        else:
+            sensed = sensed_aim(surface, aim, choice.cup, cfg)
+            point = None if sensed is None else sensed.point
+        if point is not None:
             return choice, point
     return prefs[0], None
 

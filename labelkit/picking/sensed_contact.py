@@ -1,0 +1,161 @@
+"""``best_seal`` for an image policy: the contact point chosen on the depth image.
+
+A policy that names its object scores its candidate contact points on the true shape
+(``contact.aim_point``). An image policy knows only what it sensed, so under
+``PickConfig.point = "best_seal"`` a detection's contact point is scored on the plan's
+depth image instead (``sensed_aim``), by the tests the attempt's seal will run, read off
+the sensed points:
+
+1. **Candidates**: a grid on the believed pick face's plane (``contact.face_frame``) at
+   ``GRID_STEP_M`` spacing (coarser along a long side: at most ``MAX_SIDE`` per side). With
+   the target's mask (``fit:*``) the grid covers the face and a margin of the sealing
+   line's radius past each edge: the believed box may be a few millimetres off, and the
+   mask says where the target is. Without a mask (the vision model predicts none) the grid
+   stays on the believed face, and the depth's continuity alone marks the target.
+2. **A seal on the sensed surface**: the candidate and each point of the mounted cup's
+   sealing line about it (``seal_rays`` of them, as in ``seal.seal_failure``) are
+   projected into the depth image. Each pixel must hold a return (and, with a mask, be the
+   target's); the sensed points, on those pixels' lines of sight at their depths, must lie
+   within the cup's stroke of the highest of them along the approach axis (the bellows
+   close on them). That highest point is the first contact; it must lie within
+   ``HEIGHT_TOL_M`` of the believed face along the axis, or the cup would meet another
+   surface than the one the policy believes in.
+3. **Nothing under the lip meets the cup first**: no sensed point under the lip's outer
+   ring (``contact.LIP_RAYS`` points) may lie more than ``LIP_TOL_M`` above the first
+   contact, unless (with a mask) it is the target's own, which then is the first contact
+   and must keep the sealing line within the stroke (a neighbour there is
+   ``contact_other``).
+4. **The choice**: among the candidates that pass, the one farthest on the grid from any
+   that fails (or from the grid's border), so that an error of the believed pose or of a
+   pixel keeps the sealing line on the face; ties go to the candidate nearest the believed
+   face centre, the centre of mass's proxy for a detection. The point aimed at is that
+   candidate at its first contact's height along the axis, so the approach starts its
+   travel from the sensed surface.
+
+No candidate passes: None, and the attempt aims at the face centre (as the privileged
+``best_seal`` does). Deterministic: the same depth gives the same point. Frames: world z
+up, metres; camera OpenCV, depth z-depth along the optical axis (``surface.SurfaceView``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from labelkit.picking.catalogue import Cup
+from labelkit.picking.config import PickConfig
+from labelkit.picking.contact import LIP_RAYS, face_frame
+from labelkit.picking.geometry import disc_offsets
+from labelkit.picking.surface import SurfaceView
+from labelkit.picking.targets import Target
+
+GRID_STEP_M = 0.001
+"""Candidate spacing (m) on the face: under half a pixel on the table at 352 x 256
+(2.6 mm a pixel), so the grid resolves where the image puts the face's edges."""
+
+MAX_SIDE = 81
+"""Most candidates along each side of the grid; a longer side gets a coarser step."""
+
+HEIGHT_TOL_M = 0.03
+"""The first contact lies within this (m) of the believed face along the axis (the
+approach travels 3 cm past the believed face before it is ``missed``)."""
+
+LIP_TOL_M = 0.002
+"""A sensed point under the lip higher than this (m) above the first contact meets the
+cup first (a few millimetres of sensor noise)."""
+
+
+@dataclass(frozen=True)
+class SensedContact:
+    """The contact point chosen on the depth image.
+
+    point: (3,) m world, aimed at. clearance: m, its distance on the grid to the nearest
+    candidate that fails. candidates, passing: how many were scored and passed.
+    """
+
+    point: np.ndarray
+    clearance: float
+    candidates: int
+    passing: int
+
+
+def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> SensedContact | None:
+    """The contact point on ``target``'s believed face that seals with ``cup`` on the
+    sensed surface (module docs, 1-4), or None when no candidate does."""
+    centre, normal, u, v = face_frame(target)
+    axis = normal if cfg.approach == "normal" else np.array([0.0, 0.0, 1.0])
+    margin = cup.seal_radius if view.mask is not None else 0.0
+    grid, step = _grid(centre, u, v, margin)  # (A, B, 3)
+    shape = grid.shape[:2]
+    points = grid.reshape(-1, 3)
+    ring = disc_offsets(axis, cup.seal_radius, cfg.seal_rays)  # centre first, then the line
+    lip = disc_offsets(axis, cup.lip_radius, LIP_RAYS)[1:]
+    probes = points[:, None, :] + np.concatenate([ring, lip])[None]  # (N, 1 + R + L, 3)
+    sensed, valid, on_target = _sense(view, probes.reshape(-1, 3))
+    n, width = len(points), probes.shape[1]
+    height = ((sensed.reshape(n, width, 3) - points[:, None, :]) @ axis)  # (N, P) m
+    valid, on_target = valid.reshape(n, width), on_target.reshape(n, width)
+    seal = slice(0, 1 + cfg.seal_rays)
+    under_lip = slice(1 + cfg.seal_rays, None)
+    ok = np.all(valid[:, seal] & on_target[:, seal], axis=1)
+    ring_h = np.where(valid[:, seal], height[:, seal], np.nan)
+    top = np.nanmax(np.where(ok[:, None], ring_h, 0.0), axis=1)
+    lip_h = np.where(valid[:, under_lip], height[:, under_lip], -np.inf)
+    high = lip_h > top[:, None] + LIP_TOL_M
+    if view.mask is None:
+        ok &= ~np.any(high, axis=1)
+    else:
+        ok &= ~np.any(high & ~on_target[:, under_lip], axis=1)
+        own = np.where(on_target[:, under_lip], lip_h, -np.inf).max(axis=1)
+        top = np.maximum(top, own)
+    low = np.nanmin(np.where(ok[:, None], ring_h, 0.0), axis=1)
+    ok &= (top - low <= cup.stroke) & (np.abs(top) <= HEIGHT_TOL_M)
+    passing = ok.reshape(shape)
+    if not passing.any():
+        return None
+    clearance = distance_transform_edt(np.pad(passing, 1), sampling=step)[1:-1, 1:-1]
+    off_centre = np.linalg.norm(points - centre, axis=1).reshape(shape)
+    order = np.lexsort((off_centre.ravel(), -np.round(clearance.ravel(), 9)))
+    best = int(order[0])
+    point = points[best] + axis * top[best]
+    return SensedContact(point, float(clearance.ravel()[best]), n, int(passing.sum()))
+
+
+def _grid(centre: np.ndarray, u: np.ndarray, v: np.ndarray, margin: float):
+    """((A, B, 3) candidate points on the face's plane, (step along u, step along v) m):
+    the face of half sides ``u``, ``v`` (3,) m plus ``margin`` past each edge."""
+    axes, steps, units = [], [], []
+    for half_axis in (u, v):
+        half = float(np.linalg.norm(half_axis))
+        step = max(GRID_STEP_M, 2.0 * (half + margin) / (MAX_SIDE - 1))
+        count = int(np.floor((half + margin) / step + 1e-9))
+        axes.append(np.arange(-count, count + 1) * step)
+        steps.append(step)
+        units.append(half_axis / max(half, 1e-12))
+    a, b = np.meshgrid(axes[0], axes[1], indexing="ij")
+    return centre + a[..., None] * units[0] + b[..., None] * units[1], tuple(steps)
+
+
+def _sense(view: SurfaceView, world_points: np.ndarray):
+    """For (M, 3) world points: (the sensed points on their lines of sight at their
+    pixels' depths (M, 3) m world, whether the pixel holds a return, whether it is the
+    target's: the mask's, or every return without a mask)."""
+    k = np.asarray(view.intrinsics, dtype=np.float64)
+    rot, origin = view.cam_to_world[:3, :3], view.cam_to_world[:3, 3]
+    cam = (world_points - origin) @ rot  # (M, 3) camera
+    depth = np.asarray(view.depth, dtype=np.float64)
+    h, w = depth.shape
+    z = cam[:, 2]
+    ahead = z > 1e-6
+    uv = (cam[:, :2] / np.where(ahead, z, 1.0)[:, None]) * np.diag(k)[:2] + k[:2, 2]
+    col, row = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    inside = ahead & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    col, row = np.where(inside, col, 0), np.where(inside, row, 0)
+    d = depth[row, col]
+    valid = inside & np.isfinite(d) & (d > 0)
+    d = np.where(valid, d, 1.0)
+    sensed_cam = cam / np.where(ahead, z, 1.0)[:, None] * d[:, None]
+    on_target = valid if view.mask is None else valid & np.asarray(view.mask, bool)[row, col]
+    return sensed_cam @ rot.T + origin, valid, on_target
