@@ -4,7 +4,7 @@ chosen on the depth image, and its place in the attempt and the closed loop.
 Hand-placed boxes are rendered (TinyRenderer, 352 x 256, 4 mm a pixel at a 6 cm box's
 top) without stepping the simulation. TinyRenderer rasterises half a pixel off the
 intrinsics (+0.5 in u, -0.5 in v; EGL does not), so the sensed middle of a face is
-up to 2 mm off here.
+2 mm off here.
 """
 
 from __future__ import annotations
@@ -64,7 +64,8 @@ def test_a_detection_6_mm_off_a_narrow_face_is_aimed_back_onto_it_and_seals() ->
         target = _detection(believed, NARROW.extent, obs, instance=1)
         contact = sensed_aim(_view(obs, 1), target, CUP, PICK)
         assert contact is not None and contact.passing > 0
-        assert abs(contact.point[0]) <= 0.0021  # the renderer's half pixel (module docs)
+        spare = NARROW.extent[0] / 2 - CUP.seal_radius  # 3.5 mm
+        assert abs(contact.point[0]) <= spare  # the whole line on the real face
         assert abs(contact.point[2] - 0.06) < 0.002  # on the sensed top
         assert contact.clearance > 0.001
         cup = SuctionCup(client, PICK, np.array([0.0, 0.0, 0.6]))
@@ -79,7 +80,7 @@ def test_a_detection_6_mm_off_a_narrow_face_is_aimed_back_onto_it_and_seals() ->
         result = attempt_pick(world, cup, target, np.array([0.0, 0.0, 0.6]), PICK,
                               _view(obs, 1))  # fmt: skip
         assert result.outcome == SUCCESS
-        assert abs(result.pick_point[0]) <= 0.0021
+        assert abs(result.pick_point[0]) <= NARROW.extent[0] / 2 - CUP.seal_radius
 
 
 def test_a_taller_neighbour_under_the_lip_is_kept_out_of_the_cups_way() -> None:

@@ -268,9 +268,10 @@ class PickMotion:
     point: str = "face_centre"
     """Where on the believed pick face the cup aims (``labelkit.picking.contact``):
     ``face_centre``, the face's centre; ``best_seal``, the best of a deterministic grid
-    of contact points, each scored by the seal test the attempt will run (on the true
-    shape, by ray casts, for a policy that names its object; an image policy's detection
-    keeps the face centre) and then by its distance from the centre of mass."""
+    of contact points, each scored by the seal test the attempt will run, on the true
+    shape by ray casts for a policy that names its object (then by its distance from the
+    centre of mass), on the plan's depth image for an image policy's detection (then by
+    its distance from the points that fail: ``labelkit.picking.sensed_contact``)."""
     contact_grid: int = 7
     """``best_seal``: candidate points per side of the face (``contact_grid``^2 in all)."""
 

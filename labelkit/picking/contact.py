@@ -19,9 +19,9 @@ stays inside it, each scored by the test the attempt's seal will run
 The point aimed at is the candidate at its first contact's height, on the true surface,
 so the guarded approach starts its travel from the surface the cup will meet. A face
 where no candidate seals keeps its centre. Only a policy that names its object (a
-privileged policy) knows the true shape; an image policy's detection keeps the face
-centre here (reading the sensed surface at pick time is the surface pick's,
-``[eval.pick] refine``). Frames: world, z up, metres. No random draws.
+privileged policy) knows the true shape; an image policy's detection is scored on the
+plan's depth image instead (``sensed_contact.sensed_aim``). Frames: world, z up, metres.
+No random draws.
 """
 
 from __future__ import annotations

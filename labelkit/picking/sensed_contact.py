@@ -25,12 +25,14 @@ the sensed points:
    contact, unless (with a mask) it is the target's own, which then is the first contact
    and must keep the sealing line within the stroke (a neighbour there is
    ``contact_other``).
-4. **The choice**: among the candidates that pass, the one farthest on the grid from any
-   that fails (or from the grid's border), so that an error of the believed pose or of a
-   pixel keeps the sealing line on the face; ties go to the candidate nearest the believed
-   face centre, the centre of mass's proxy for a detection. The point aimed at is that
-   candidate at its first contact's height along the axis, so the approach starts its
-   travel from the sensed surface.
+4. **The choice**: among the candidates that pass and lie at least one pixel (the
+   image's footprint at the face's depth; less when no candidate does, then the farthest)
+   on the grid from any that fails or from the grid's border, so that a pixel's error of
+   the image keeps the sealing line on the face, the one nearest the believed box's
+   centre across the axis (the centre of mass's proxy for a detection: the least peeling
+   moment), then nearest the face centre. The point aimed at is that candidate at its
+   first contact's height along the axis, so the approach starts its travel from the
+   sensed surface.
 
 No candidate passes: None, and the attempt aims at the face centre (as the privileged
 ``best_seal`` does). Deterministic: the same depth gives the same point. Frames: world z
@@ -72,7 +74,7 @@ class SensedContact:
     """The contact point chosen on the depth image.
 
     point: (3,) m world, aimed at. clearance: m, its distance on the grid to the nearest
-    candidate that fails. candidates, passing: how many were scored and passed.
+    candidate that fails (or to the grid's border). candidates, passing: how many were scored and passed.
     """
 
     point: np.ndarray
@@ -115,12 +117,16 @@ def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> 
     passing = ok.reshape(shape)
     if not passing.any():
         return None
-    clearance = distance_transform_edt(np.pad(passing, 1), sampling=step)[1:-1, 1:-1]
-    off_centre = np.linalg.norm(points - centre, axis=1).reshape(shape)
-    order = np.lexsort((off_centre.ravel(), -np.round(clearance.ravel(), 9)))
-    best = int(order[0])
+    clearance = distance_transform_edt(np.pad(passing, 1), sampling=step)[1:-1, 1:-1].ravel()
+    goal = min(float(clearance.max()), _pixel_m(view, centre))
+    com = np.asarray(target.center, dtype=np.float64)
+    across = (points - com) - np.outer((points - com) @ axis, axis)
+    off_com = np.linalg.norm(across, axis=1)
+    off_centre = np.linalg.norm(points - centre, axis=1)
+    key = np.where(clearance >= goal - 1e-9, off_com, np.inf)
+    best = int(np.lexsort((off_centre, key))[0])
     point = points[best] + axis * top[best]
-    return SensedContact(point, float(clearance.ravel()[best]), n, int(passing.sum()))
+    return SensedContact(point, float(clearance[best]), n, int(passing.sum()))
 
 
 def _grid(centre: np.ndarray, u: np.ndarray, v: np.ndarray, margin: float):
@@ -136,6 +142,13 @@ def _grid(centre: np.ndarray, u: np.ndarray, v: np.ndarray, margin: float):
         units.append(half_axis / max(half, 1e-12))
     a, b = np.meshgrid(axes[0], axes[1], indexing="ij")
     return centre + a[..., None] * units[0] + b[..., None] * units[1], tuple(steps)
+
+
+def _pixel_m(view: SurfaceView, point: np.ndarray) -> float:
+    """m: one pixel's footprint at ``point``'s depth (3,) m world."""
+    rot, origin = view.cam_to_world[:3, :3], view.cam_to_world[:3, 3]
+    depth = float((rot.T @ (point - origin))[2])
+    return abs(depth) / float(view.intrinsics[0, 0])
 
 
 def _sense(view: SurfaceView, world_points: np.ndarray):
