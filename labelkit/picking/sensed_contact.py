@@ -7,7 +7,8 @@ depth image instead (``sensed_aim``), by the tests the attempt's seal will run, 
 the sensed points:
 
 1. **Candidates**: a grid on the believed pick face's plane (``contact.face_frame``) at
-   ``GRID_STEP_M`` spacing (coarser along a long side: at most ``MAX_SIDE`` per side). With
+   ``GRID_STEP_M`` spacing (coarser along a long side: at most ``MAX_SIDE`` per side and
+   ``MAX_CANDIDATES`` in all). With
    the target's mask (``fit:*``) the grid covers the face and a margin of the sealing
    line's radius past each edge: the believed box may be a few millimetres off, and the
    mask says where the target is. Without a mask (the vision model predicts none) the grid
@@ -59,6 +60,10 @@ GRID_STEP_M = 0.001
 
 MAX_SIDE = 81
 """Most candidates along each side of the grid; a longer side gets a coarser step."""
+
+MAX_CANDIDATES = 2500
+"""Most candidates in all: the step of the side with more points grows first (a narrow
+side, where a millimetre decides whether the sealing line fits, keeps its fine step)."""
 
 HEIGHT_TOL_M = 0.03
 """The first contact lies within this (m) of the believed face along the axis (the
@@ -131,15 +136,20 @@ def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> 
 
 def _grid(centre: np.ndarray, u: np.ndarray, v: np.ndarray, margin: float):
     """((A, B, 3) candidate points on the face's plane, (step along u, step along v) m):
-    the face of half sides ``u``, ``v`` (3,) m plus ``margin`` past each edge."""
-    axes, steps, units = [], [], []
-    for half_axis in (u, v):
-        half = float(np.linalg.norm(half_axis))
-        step = max(GRID_STEP_M, 2.0 * (half + margin) / (MAX_SIDE - 1))
-        count = int(np.floor((half + margin) / step + 1e-9))
-        axes.append(np.arange(-count, count + 1) * step)
-        steps.append(step)
-        units.append(half_axis / max(half, 1e-12))
+    the face of half sides ``u``, ``v`` (3,) m plus ``margin`` past each edge, at most
+    ``MAX_SIDE`` points a side and ``MAX_CANDIDATES`` in all (the side with more points
+    coarsened first)."""
+    halves = [float(np.linalg.norm(a)) + margin for a in (u, v)]
+    steps = [max(GRID_STEP_M, 2.0 * h / (MAX_SIDE - 1)) for h in halves]
+
+    def counts() -> list[int]:
+        return [int(np.floor(h / s + 1e-9)) for h, s in zip(halves, steps)]
+
+    while (2 * counts()[0] + 1) * (2 * counts()[1] + 1) > MAX_CANDIDATES:
+        side = int(np.argmax(counts()))
+        steps[side] *= 1.1
+    axes = [np.arange(-c, c + 1) * s for c, s in zip(counts(), steps)]
+    units = [a / max(float(np.linalg.norm(a)), 1e-12) for a in (u, v)]
     a, b = np.meshgrid(axes[0], axes[1], indexing="ij")
     return centre + a[..., None] * units[0] + b[..., None] * units[1], tuple(steps)
 
