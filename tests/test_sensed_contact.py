@@ -106,7 +106,7 @@ def test_a_face_narrower_than_the_line_or_unseen_gives_no_contact_point() -> Non
     assert sensed_aim(blind, _detection((0, 0, 0.01), (0.06, 0.1, 0.02)), CUP, PICK) is None
 
 
-def test_without_a_mask_the_candidates_stay_on_the_believed_face() -> None:
+def test_without_a_mask_the_face_sensed_about_the_believed_centre_holds_the_line() -> None:
     box = BoxSpec(1, (0.0, 0.0, 0.02), (0.10, 0.10, 0.04))
     with BulletClient("tiny") as client:
         obs = _observe(build_box_world(client, [box], SCENE))
@@ -114,10 +114,21 @@ def test_without_a_mask_the_candidates_stay_on_the_believed_face() -> None:
     contact = sensed_aim(_view(obs, None), believed, CUP, PICK)
     assert contact is not None
     x, y = contact.point[:2]
-    assert 0.01 <= x <= 0.05 - CUP.seal_radius + 0.0021  # on the belief, the line off the edge
+    assert 0.01 <= x <= 0.05 - CUP.seal_radius + 0.0021  # near the belief, the line on the face
     assert abs(y) <= 0.02
     again = sensed_aim(_view(obs, None), believed, CUP, PICK)
     assert np.array_equal(contact.point, again.point)  # deterministic
+
+
+def test_without_a_mask_a_belief_12_mm_off_a_narrow_face_is_aimed_onto_it() -> None:
+    low = BoxSpec(2, (0.05, 0.0, 0.015), (0.06, 0.10, 0.03))  # a lower neighbour, touching
+    with BulletClient("tiny") as client:
+        obs = _observe(build_box_world(client, [NARROW, low], SCENE))
+    believed = _detection((0.012, 0.0, 0.03), NARROW.extent)  # its line half off the face
+    contact = sensed_aim(_view(obs, None), believed, CUP, PICK)
+    assert contact is not None
+    assert abs(contact.point[0]) <= NARROW.extent[0] / 2 - CUP.seal_radius
+    assert abs(contact.point[2] - 0.06) < 0.002
 
 
 def test_a_fit_policy_under_best_seal_aims_at_sensed_points_in_the_closed_loop(tmp_path) -> None:

@@ -12,7 +12,12 @@ the sensed points:
    the target's mask (``fit:*``) the grid covers the face and a margin of the sealing
    line's radius past each edge: the believed box may be a few millimetres off, and the
    mask says where the target is. Without a mask (the vision model predicts none) the grid
-   stays on the believed face, and the depth's continuity alone marks the target.
+   covers the face and ``SEGMENT_MARGIN_M`` more past its edges, and the face is the
+   one sensed about the believed centre (``face_segment``): the pixels on the plane the
+   surface pick reads there (``surface.refine_face``), grown from its pixel; the grid
+   lies on that plane and the approach axis is its normal. Where the surface cannot be
+   read, the grid stays on the believed face and the depth's continuity alone marks the
+   target.
 2. **A seal on the sensed surface**: the candidate and each point of the mounted cup's
    sealing line about it (``seal_rays`` of them, as in ``seal.seal_failure``) are
    projected into the depth image. Each pixel must hold a return (and, with a mask, be the
@@ -44,14 +49,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import dataclasses
+
 import numpy as np
-from scipy.ndimage import distance_transform_edt
+from scipy.ndimage import distance_transform_edt, label
 
 from labelkit.picking.catalogue import Cup
 from labelkit.picking.config import PickConfig
 from labelkit.picking.contact import LIP_RAYS, face_frame
 from labelkit.picking.geometry import disc_offsets
-from labelkit.picking.surface import SurfaceView
+from labelkit.picking.surface import SURFACE, SurfaceView, refine_face
 from labelkit.picking.targets import Target
 
 GRID_STEP_M = 0.001
@@ -68,6 +75,18 @@ side, where a millimetre decides whether the sealing line fits, keeps its fine s
 HEIGHT_TOL_M = 0.03
 """The first contact lies within this (m) of the believed face along the axis (the
 approach travels 3 cm past the believed face before it is ``missed``)."""
+
+SEGMENT_PLANE_M = 0.003
+"""Without a mask: a pixel is the face's when its sensed point lies within this (m) of
+the plane sensed at the believed centre (a few millimetres of sensor noise)."""
+
+SEGMENT_WINDOW_M = 0.12
+"""...and within this (m, a square's half side) of that centre in the image."""
+
+SEGMENT_MARGIN_M = 0.03
+"""Without a mask the grid reaches this far (m) past the believed face's edges beyond
+the sealing line's radius: a vision model's believed box may be centimetres off, and the
+sensed face says where the face is."""
 
 LIP_TOL_M = 0.002
 """A sensed point under the lip higher than this (m) above the first contact meets the
@@ -92,8 +111,15 @@ def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> 
     """The contact point on ``target``'s believed face that seals with ``cup`` on the
     sensed surface (module docs, 1-4), or None when no candidate does."""
     centre, normal, u, v = face_frame(target)
-    axis = normal if cfg.approach == "normal" else np.array([0.0, 0.0, 1.0])
     margin = cup.seal_radius if view.mask is not None else 0.0
+    if view.mask is None:
+        segment = face_segment(view, centre, normal, cup.seal_radius, cfg.max_approach_tilt_deg)
+        if segment is not None:
+            mask, centre, normal = segment
+            view = dataclasses.replace(view, mask=mask)
+            u, v = (a - np.dot(a, normal) * normal for a in (u, v))  # onto the sensed plane
+            margin = cup.seal_radius + SEGMENT_MARGIN_M
+    axis = normal if cfg.approach == "normal" else np.array([0.0, 0.0, 1.0])
     grid, step = _grid(centre, u, v, margin)  # (A, B, 3)
     shape = grid.shape[:2]
     points = grid.reshape(-1, 3)
@@ -132,6 +158,45 @@ def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> 
     best = int(np.lexsort((off_centre, key))[0])
     point = points[best] + axis * top[best]
     return SensedContact(point, float(clearance[best]), n, int(passing.sum()))
+
+
+def face_segment(
+    view: SurfaceView, centre: np.ndarray, normal: np.ndarray, seal_radius: float,
+    max_tilt_deg: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:  # fmt: skip
+    """A detection without a mask: (the sensed face's pixels (H, W) bool, a point (3,) m
+    and unit normal (3,) of its plane, world) about the believed face centre ``centre``
+    (outward ``normal``), or None when the surface there cannot be read.
+
+    The plane is the surface pick's at that centre (``surface.refine_face``); the face
+    is the 4-connected set of pixels, within ``SEGMENT_WINDOW_M`` of the centre, whose
+    sensed points lie within ``SEGMENT_PLANE_M`` of that plane, grown from the centre's
+    pixel. A neighbour coplanar with the face and touching it is not told apart."""
+    refined = refine_face(view, centre, normal, seal_radius, max_tilt_deg)
+    if refined.source != SURFACE:
+        return None
+    k = np.asarray(view.intrinsics, dtype=np.float64)
+    rot, origin = view.cam_to_world[:3, :3], view.cam_to_world[:3, 3]
+    cam = rot.T @ (refined.point - origin)
+    col, row = (int(np.floor(x)) for x in (k @ (cam / cam[2]))[:2])
+    depth = np.asarray(view.depth, dtype=np.float64)
+    h, w = depth.shape
+    half = int(np.ceil(SEGMENT_WINDOW_M * k[0, 0] / cam[2]))
+    r0, r1 = max(0, row - half), min(h, row + half + 1)
+    c0, c1 = max(0, col - half), min(w, col + half + 1)
+    rows, cols = np.mgrid[r0:r1, c0:c1]
+    d = depth[r0:r1, c0:c1]
+    valid = np.isfinite(d) & (d > 0)
+    uv1 = np.stack([cols + 0.5, rows + 0.5, np.ones_like(d)], axis=-1)
+    pts = (uv1 @ np.linalg.inv(k).T) * np.where(valid, d, 0.0)[..., None] @ rot.T + origin
+    on = valid & (np.abs((pts - refined.point) @ refined.normal) <= SEGMENT_PLANE_M)
+    labels, _ = label(on)
+    seed = labels[row - r0, col - c0] if (r0 <= row < r1 and c0 <= col < c1) else 0
+    if seed == 0:
+        return None
+    mask = np.zeros((h, w), dtype=bool)
+    mask[r0:r1, c0:c1] = labels == seed
+    return mask, refined.point, refined.normal
 
 
 def _grid(centre: np.ndarray, u: np.ndarray, v: np.ndarray, margin: float):
