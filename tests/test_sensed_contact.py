@@ -17,6 +17,7 @@ from generators.bullet import BulletClient
 from generators.sim.config import SimConfig
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.observation import observe
+from labelkit.closed_loop.report import display_name
 from labelkit.closed_loop.scenes import BoxScenes
 from labelkit.evaluation import run_eval
 from labelkit.picking.attempt import attempt_pick
@@ -101,7 +102,9 @@ def test_a_face_narrower_than_the_line_or_unseen_gives_no_contact_point() -> Non
     pen = BoxSpec(1, (0.0, 0.0, 0.01), (0.02, 0.10, 0.02))  # 20 mm against a 27 mm line
     with BulletClient("tiny") as client:
         obs = _observe(build_box_world(client, [pen], SCENE))
-    assert sensed_aim(_view(obs, 1), _detection((0, 0, 0.01), pen.extent, obs, 1), CUP, PICK) is None
+    assert (
+        sensed_aim(_view(obs, 1), _detection((0, 0, 0.01), pen.extent, obs, 1), CUP, PICK) is None
+    )
     blind = SurfaceView(np.zeros_like(obs.frame.depth), obs.intrinsics, obs.cam_to_world)
     assert sensed_aim(blind, _detection((0, 0, 0.01), (0.06, 0.1, 0.02)), CUP, PICK) is None
 
@@ -142,7 +145,9 @@ def test_a_fit_policy_under_best_seal_aims_at_sensed_points_in_the_closed_loop(t
         sim=SimSettings(settle_min_steps=60),
         progress=False,
     )
-    run_eval(cfg, tmp_path, scenes=BoxScenes({"easy": [specs]}, cfg.scene))
+    report = run_eval(cfg, tmp_path, scenes=BoxScenes({"easy": [specs]}, cfg.scene))
+    assert [r.framework for r in report.rows] == ["Fit+SPH, best-seal contact"]
+    assert "contact point: best_seal" in (tmp_path / "results.md").read_text()
     log = next((tmp_path / "episodes").rglob("*.jsonl"))
     attempts = [json.loads(line) for line in log.read_text().splitlines()]
     attempts = [r for r in attempts if r["event"] == "attempt"]
@@ -151,3 +156,11 @@ def test_a_fit_policy_under_best_seal_aims_at_sensed_points_in_the_closed_loop(t
     aimed = np.array([r["pick_point"] for r in attempts])
     assert np.any(np.linalg.norm(aimed - believed, axis=1) > 1e-4)  # not the face centre
     assert sum(r["outcome"] == SUCCESS for r in attempts) == 2
+
+
+def test_a_best_seal_row_is_named_so_never_as_the_papers_face_centre_row() -> None:
+    assert display_name("fit:sph", False, "none", "best_seal") == "Fit+SPH, best-seal contact"
+    assert (display_name("fit:sph", False, "surface", "best_seal")
+            == "Fit+SPH, surface pick, best-seal contact")  # fmt: skip
+    assert display_name("sph", True, "surface", "best_seal") == "GT+SPH, best-seal contact"
+    assert display_name("sph", True, "none", "face_centre") == "GT+SPH"

@@ -115,22 +115,32 @@ def policy_group(spec: str, privileged: bool) -> str:
     return "privileged" if privileged else "heuristic"
 
 
-def display_name(spec: str, privileged: bool, refine: str = "none") -> str:
+def display_name(spec: str, privileged: bool, refine: str = "none",
+                 point: str = "face_centre") -> str:  # fmt: skip
     """The paper-style name of ``spec``: ``GT+SPH``, ``Fit+random``, ``GT+VLM (gemini)``,
     ``OrderMind`` (``OrderMind (GT boxes)`` when privileged); other specs as they are.
 
     An image policy aimed by the surface pick (the spec's suffix ``+surface``, else
     ``refine``, the run's ``PickConfig.refine``) gets ``SURFACE_PICK`` after its name:
-    ``Fit+SPH, surface pick``; a privileged policy never does (it ignores the setting)."""
+    ``Fit+SPH, surface pick``; a privileged policy never does (it ignores the setting).
+    Under ``point = "best_seal"`` (the run's ``PickConfig.point``, which every policy
+    follows: on the true shape or on the depth image) every name gets ``BEST_SEAL``, so
+    such a row is never read as the paper's face-centre row."""
     base, suffix = split_refine(spec)
     name = _paper_name(base, privileged)
     if not privileged and (suffix or refine) == "surface":
-        return name + SURFACE_PICK
+        name += SURFACE_PICK
+    if point == "best_seal":
+        name += BEST_SEAL
     return name
 
 
 SURFACE_PICK = ", surface pick"
 """Appended to the display name of an image policy aimed by the surface pick."""
+
+BEST_SEAL = ", best-seal contact"
+"""Appended to the display name of a policy whose cup aims at the best-sealing contact
+point (``PickConfig.point = "best_seal"``) instead of the face centre."""
 
 
 def _paper_name(spec: str, privileged: bool) -> str:
@@ -216,7 +226,9 @@ class ResultRow:
     @property
     def framework(self) -> str:
         """The paper-style name of the policy (``display_name``)."""
-        return display_name(self.policy, self.privileged, self.protocol.get("refine", "none"))
+        p = self.protocol
+        return display_name(self.policy, self.privileged, p.get("refine", "none"),
+                            p.get("point", "face_centre"))  # fmt: skip
 
     @property
     def failures_per_episode(self) -> dict[str, float]:
@@ -295,7 +307,8 @@ def markdown(rows: list[ResultRow]) -> str:
         out.append(
             f"success rule: {p.get('success_rule')}, approach: {p.get('approach')}, "
             f"replanning interval: {p.get('interval')}, "
-            f"image policies' pick refine: {p.get('refine', 'none')}\n"
+            f"image policies' pick refine: {p.get('refine', 'none')}, "
+            f"contact point: {p.get('point', 'face_centre')}\n"
         )
     laid_out = paper_layout(rows)
     for difficulty in dict.fromkeys(r.difficulty for r in laid_out):

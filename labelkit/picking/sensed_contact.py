@@ -47,9 +47,8 @@ up, metres; camera OpenCV, depth z-depth along the optical axis (``surface.Surfa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt, label
@@ -107,7 +106,9 @@ class SensedContact:
     passing: int
 
 
-def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> SensedContact | None:
+def sensed_aim(
+    view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig
+) -> SensedContact | None:
     """The contact point on ``target``'s believed face that seals with ``cup`` on the
     sensed surface (module docs, 1-4), or None when no candidate does."""
     centre, normal, u, v = face_frame(target)
@@ -128,7 +129,7 @@ def sensed_aim(view: SurfaceView, target: Target, cup: Cup, cfg: PickConfig) -> 
     probes = points[:, None, :] + np.concatenate([ring, lip])[None]  # (N, 1 + R + L, 3)
     sensed, valid, on_target = _sense(view, probes.reshape(-1, 3))
     n, width = len(points), probes.shape[1]
-    height = ((sensed.reshape(n, width, 3) - points[:, None, :]) @ axis)  # (N, P) m
+    height = (sensed.reshape(n, width, 3) - points[:, None, :]) @ axis  # (N, P) m
     valid, on_target = valid.reshape(n, width), on_target.reshape(n, width)
     seal = slice(0, 1 + cfg.seal_rays)
     under_lip = slice(1 + cfg.seal_rays, None)
@@ -208,12 +209,12 @@ def _grid(centre: np.ndarray, u: np.ndarray, v: np.ndarray, margin: float):
     steps = [max(GRID_STEP_M, 2.0 * h / (MAX_SIDE - 1)) for h in halves]
 
     def counts() -> list[int]:
-        return [int(np.floor(h / s + 1e-9)) for h, s in zip(halves, steps)]
+        return [int(np.floor(h / s + 1e-9)) for h, s in zip(halves, steps, strict=True)]
 
     while (2 * counts()[0] + 1) * (2 * counts()[1] + 1) > MAX_CANDIDATES:
         side = int(np.argmax(counts()))
         steps[side] *= 1.1
-    axes = [np.arange(-c, c + 1) * s for c, s in zip(counts(), steps)]
+    axes = [np.arange(-c, c + 1) * s for c, s in zip(counts(), steps, strict=True)]
     units = [a / max(float(np.linalg.norm(a)), 1e-12) for a in (u, v)]
     a, b = np.meshgrid(axes[0], axes[1], indexing="ij")
     return centre + a[..., None] * units[0] + b[..., None] * units[1], tuple(steps)

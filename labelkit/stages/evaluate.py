@@ -150,6 +150,7 @@ def results_from_logs(cfg: EvalConfig, plan: StagePlan, out_dir: Path) -> list[R
         "approach": cfg.pick.approach,
         "interval": cfg.interval,
         "refine": cfg.pick.refine,
+        "point": cfg.pick.point,
     }
     rows = []
     for policy in layout.policies:

@@ -168,7 +168,7 @@ def replanning_table(
     for k in intervals:
         for policy in cfg.policies:
             privileged = bool(cells[policy, k, cfg.difficulties[0]]["privileged"])
-            name = display_name(policy, privileged, cfg.pick.refine)
+            name = display_name(policy, privileged, cfg.pick.refine, cfg.pick.point)
             row: list[object] = [k, name, privilege_mark(privileged)]
             for d in cfg.difficulties:
                 cell = cells[policy, k, d]
@@ -200,7 +200,9 @@ def failures_table(
         for policy in cfg.policies:
             for d in cfg.difficulties:
                 cell = cells[policy, k, d]
-                name = display_name(policy, bool(cell["privileged"]), cfg.pick.refine)
+                name = display_name(
+                    policy, bool(cell["privileged"]), cfg.pick.refine, cfg.pick.point
+                )
                 rows.append([k, name, d, *failure_cells(cell)])
     notes = ["Failed attempts per episode by cause group (labelkit.closed_loop.report)."]
     return Table("Why picks fail, per replanning interval", columns, rows, notes)
