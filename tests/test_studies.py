@@ -145,11 +145,13 @@ def test_vision_cpu_recipe_rows_the_vision_model_and_its_surface_pick():
     study = load_study(args)
     rows = study.own.rows(study.settings.variants)
     assert [r.label for r in rows] == ["OrderMind (privileged)", "OrderMind (vision)",
-                                       "OrderMind (vision), surface pick"]  # fmt: skip
+                                       "OrderMind (vision), surface pick",
+                                       "OrderMind (vision), surface pick, best-seal contact"]  # fmt: skip
     vision = study.train_config("vision", **rows[1].train)
     assert vision.data.scale == 0.5 and vision.end_to_end_freeze == "detector"
-    assert vision.choose_score_threshold and rows[2].train == rows[1].train  # one model
+    assert vision.choose_score_threshold and rows[2].train == rows[3].train == rows[1].train
     assert rows[2].pick == {"refine": "surface"}
+    assert rows[3].pick == {"refine": "surface", "point": "best_seal"}
 
 
 def test_noise_study_trains_per_ratio_with_gt_random_reference(study_dir):
