@@ -11,7 +11,8 @@ and the physics labeller (``labelkit.physics``).
   (the three as one flat table) and ``SimSettings`` (the settle's rest test).
 - ``catalogue``: the cup catalogue (``cups/*.toml``, each figure with its source).
 - ``tool``: which of the tool's cups an attempt mounts (``choose_cup``).
-- ``contact``: where on the believed face the cup aims (``point = "best_seal"``).
+- ``contact``: where on the believed face the cup aims (``point = "best_seal"``), scored
+  on the true shape; ``sensed_contact``: the same for a detection, on the depth image.
 - ``world``: a scene's objects by id, poses, settling, falls; hand-built box scenes.
 - ``suction``: the cup (a driven cylinder and its suction constraint), its start pose.
 - ``seal``: whether a seal forms and whether a load breaks it.
