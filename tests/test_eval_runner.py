@@ -191,3 +191,29 @@ def test_a_local_ray_cluster_agrees_with_the_local_pool(tmp_path, reference):
     assert "4 written" in report.summary
     assert _logs(out) == _logs(reference)
     assert _results(out) == _results(reference)
+
+
+def test_an_episode_runs_openblas_on_one_thread_and_gives_the_threads_back(tmp_path, monkeypatch):
+    import numpy  # noqa: F401  (loads numpy's OpenBLAS)
+    from threadpoolctl import ThreadpoolController, threadpool_info
+
+    from labelkit.evaluation import run_eval
+    from labelkit.stages import evaluate
+    from tests.fixtures.closed_loop import _cfg
+
+    def openblas() -> list[int]:
+        return [i["num_threads"] for i in threadpool_info() if i["internal_api"] == "openblas"]
+
+    seen: list[list[int]] = []
+    real = evaluate.run_one
+
+    def recording(*args, **kwargs):
+        seen.append(openblas())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "run_one", recording)
+    two = ThreadpoolController().select(internal_api="openblas")
+    with two.limit(limits=2):  # as on a 2-core machine, whatever this one has
+        run_eval(_cfg(policies=["sph"], workers=1), tmp_path / "run")
+        assert openblas() and set(openblas()) == {2}  # given back after the episode
+    assert seen and all(threads and set(threads) == {1} for threads in seen)

@@ -27,6 +27,8 @@ import math
 import os
 from pathlib import Path
 
+from threadpoolctl import ThreadpoolController
+
 from labelkit.closed_loop.config import EvalConfig
 from labelkit.closed_loop.failure_chart import write_failure_chart
 from labelkit.closed_loop.metrics import EpisodeMetrics
@@ -112,12 +114,23 @@ def shard_file(plan: StagePlan, index: int) -> str:
     return episode_path(Path("."), task).as_posix()
 
 
+EPISODE_OPENBLAS_THREADS = 1
+"""An episode runs numpy's and scipy's OpenBLAS on one thread. Its matrices are small
+(the fit's and the contact point's SVDs and least squares), where OpenBLAS's threads
+cost CPU and save no time: one hard Fit+SPH episode took 41.2 CPU-s with them and 28.7
+without, the same picks, the fit's wall time unchanged (BENCHMARKS.md, "The fit's cost
+with one BLAS thread"). The pool's workers are the parallelism. Other BLAS libraries (a
+model's, in torch) keep their threads."""
+
+
 def write_shard(cfg: EvalConfig, plan: StagePlan, index: int, path: Path, stats: dict) -> ShardInfo:
     """Run episode ``index`` and write its log (``run_one``: timings, then the log, each
     renamed into place); the frames and the recording go beside it in the folder."""
     task = plan.extra["_layout"].task(index)
     out_dir = path.parents[3]  # OUT/episodes/<policy>/<difficulty>/epNNNNN.jsonl
-    result, _ = run_one(cfg, plan.extra["_scenes"], task, out_dir)
+    openblas = ThreadpoolController().select(internal_api="openblas")  # numpy's, scipy's
+    with openblas.limit(limits=EPISODE_OPENBLAS_THREADS):
+        result, _ = run_one(cfg, plan.extra["_scenes"], task, out_dir)
     stats["attempts"] = result.metrics.attempts
     rel = path.relative_to(out_dir).as_posix()
     return ShardInfo(rel, 1, path.stat().st_size, sha256_file(path))
