@@ -97,7 +97,8 @@ class SensedContact:
     """The contact point chosen on the depth image.
 
     point: (3,) m world, aimed at. clearance: m, its distance on the grid to the nearest
-    candidate that fails (or to the grid's border). candidates, passing: how many were scored and passed.
+    candidate that fails (or to the grid's border). candidates, passing: how many were
+    scored and how many passed.
     """
 
     point: np.ndarray
