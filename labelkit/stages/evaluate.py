@@ -117,9 +117,9 @@ def shard_file(plan: StagePlan, index: int) -> str:
 EPISODE_OPENBLAS_THREADS = 1
 """An episode runs numpy's and scipy's OpenBLAS on one thread. Its matrices are small
 (the fit's and the contact point's SVDs and least squares), where OpenBLAS's threads
-cost CPU and save no time: one hard Fit+SPH episode took 41.2 CPU-s with them and 28.7
-without, the same picks, the fit's wall time unchanged (BENCHMARKS.md, "The fit's cost
-with one BLAS thread"). The pool's workers are the parallelism. Other BLAS libraries (a
+cost CPU and save no time: one hard Fit+SPH episode took 41.2 CPU-s with them and 30.1
+under this limit, the same picks, the fit's wall time unchanged (BENCHMARKS.md, "The
+fit's cost with one BLAS thread"). The pool's workers are the parallelism. Other BLAS libraries (a
 model's, in torch) keep their threads."""
 
 
